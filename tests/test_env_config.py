@@ -166,3 +166,39 @@ def test_lerobot_eval_lumen_servo_writes_info_and_video(tmp_path):
     video = out / "videos" / "endoscope_0" / "eval_episode_0.mp4"
     assert video.is_file() and video.stat().st_size > 1000
     assert str(video) in overall["video_paths"]
+
+
+def test_lerobot_eval_several_procedures_with_outcome_log(tmp_path):
+    """--env.task=a,b runs both procedures in one lerobot-eval call (task id i = i-th procedure,
+    each from --seed), and --env.outcome_log records every episode's outcome, which is what the
+    failure breakdown of the benchmark tables is read from."""
+    out, log = tmp_path / "eval", tmp_path / "outcomes.jsonl"
+    res = _cli(
+        "lerobot-eval", "--policy.type=lumen_servo", "--policy.device=cpu", "--env.type=endoscope",
+        "--env.task=ureteroscopy,ercp", "--env.episode_length=15", f"--env.outcome_log={log}",
+        "--eval.n_episodes=2", "--eval.batch_size=1", "--seed=1000", f"--output_dir={out}",
+    )
+    assert res.returncode == 0, res.stderr[-4000:]
+    info = json.loads((out / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 4
+    per_task = {t["task_id"]: t["metrics"]["successes"] for t in info["per_task"]}
+    assert sorted(per_task) == [0, 1] and all(len(s) == 2 for s in per_task.values())
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [(r["task"], r["seed"]) for r in records] == [
+        ("ureteroscopy", 1000), ("ureteroscopy", 1001), ("ercp", 1000), ("ercp", 1001)
+    ]
+    for r, success in zip(records, per_task[0] + per_task[1], strict=True):
+        assert r["is_success"] == success and (r["outcome"] == "success") == success
+        assert r["outcome"] in ("success", "lumen_loss", "wall_impaction", "timeout") and 1 <= r["steps"] <= 15
+
+
+def test_task_list_validation():
+    cfg = EndoscopeEnvConfig(task="ureteroscopy, ercp")
+    assert cfg.tasks == ["ureteroscopy", "ercp"]
+    assert cfg.gym_kwargs_for("ercp")["max_episode_steps"] == SPECS["ercp"].max_steps
+    with pytest.raises(ValueError, match="several procedures"):
+        _ = cfg.gym_kwargs
+    with pytest.raises(ValueError, match="twice"):
+        EndoscopeEnvConfig(task="ercp,ercp")
+    with pytest.raises(ValueError, match="Unknown endoscope task"):
+        EndoscopeEnvConfig(task="ercp,colon")

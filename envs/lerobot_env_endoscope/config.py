@@ -7,7 +7,9 @@ imports this module).
 
 How LeRobot uses it (lerobot 0.6.1):
 - `make_env(cfg, n_envs, use_async_envs)` calls `create_envs`, which returns
-  `{"endoscope": {0: VectorEnv}}`; `lerobot-eval` rolls that vector env out.
+  `{"endoscope": {i: VectorEnv}}`, one task id per procedure of `--env.task` (a comma-separated
+  list, as LeRobot's LIBERO suites take it); `lerobot-eval` rolls each out in turn with the same
+  `--seed`, so one call runs the viewpoint protocol on several procedures.
 - Observations go through `lerobot.envs.utils.preprocess_observation`, which maps a flat
   `pixels` array to `observation.image` but a dict `pixels={"endoscope": HxWx3 uint8}` to
   `observation.images.endoscope` (B,3,H,W float in [0,1]); `agent_pos` becomes
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import json
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -49,8 +52,9 @@ class EndoscopeEnvConfig(EnvConfig):
     """The MuJoCo flexible-endoscope navigation benchmark.
 
     task: the procedure, one of `lerobot_env_endoscope.procedures.PROCEDURES`
-        ("ureteroscopy", "esophagoscopy", "ercp"). The language instruction a policy receives is
-        the env's `task_description`, set per episode at reset.
+        ("ureteroscopy", "esophagoscopy", "ercp"), or a comma-separated list of them: task id i
+        of the vector-env dict is the i-th procedure. The language instruction a policy receives
+        is the env's `task_description`, set per episode at reset.
     fps: control rate; the simulator runs at 10 Hz (any other value is rejected).
     episode_length: step limit per episode; None = the procedure's own default.
     image_size: side of the square tip-camera image.
@@ -58,9 +62,13 @@ class EndoscopeEnvConfig(EnvConfig):
         (`lerobot_env_endoscope.procedures.SHIFTS`).
     roll_offset_deg: fixed initial roll offset; None = the viewpoint protocol derives it from the
         episode seed (lerobot-eval seeds episode k with `--seed` + k).
+    outcome_log: a JSONL file that every finished episode appends one line to (procedure, seed,
+        shift, roll offset, outcome, steps). lerobot-eval's eval_info.json keeps only success per
+        episode; this is where the failure breakdown (lumen loss, wall impaction, timeout) of a
+        lerobot-eval run is read from. None = no log.
     """
 
-    # Procedure: ureteroscopy | esophagoscopy | ercp.
+    # Procedure: ureteroscopy | esophagoscopy | ercp, or a comma-separated list of them.
     task: str = "ureteroscopy"
     # Control rate in Hz (the simulator runs at 10).
     fps: int = ENV_FPS
@@ -73,6 +81,8 @@ class EndoscopeEnvConfig(EnvConfig):
     # Initial roll offset in degrees; None = viewpoint protocol from the episode seed.
     roll_offset_deg: float | None = None
     render_mode: str = "rgb_array"
+    # JSONL file each finished episode appends its outcome to (None: no log).
+    outcome_log: str | None = None
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,)),
@@ -88,10 +98,14 @@ class EndoscopeEnvConfig(EnvConfig):
     )
 
     def __post_init__(self) -> None:
-        if self.task not in PROCEDURES:
+        unknown = [t for t in self.tasks if t not in PROCEDURES]
+        if unknown or not self.tasks:
             raise ValueError(
-                f"Unknown endoscope task {self.task!r}; valid choices for --env.task: {', '.join(PROCEDURES)}."
+                f"Unknown endoscope task {self.task!r}; valid choices for --env.task: {', '.join(PROCEDURES)} "
+                "(or a comma-separated list of them)."
             )
+        if len(set(self.tasks)) != len(self.tasks):
+            raise ValueError(f"--env.task lists a procedure twice: {self.task!r}.")
         if self.shift is not None and str(self.shift).lower() in ("", "none", "null"):
             self.shift = None
         if self.shift is not None and self.shift not in SHIFTS:
@@ -119,17 +133,34 @@ class EndoscopeEnvConfig(EnvConfig):
         return GYM_ID
 
     @property
+    def tasks(self) -> list[str]:
+        """The procedures of `task`, in order (task id i = tasks[i])."""
+        return [t.strip() for t in str(self.task).split(",") if t.strip()]
+
+    @property
     def max_episode_steps(self) -> int:
-        """The resolved step limit: `episode_length`, else the procedure's default."""
-        return self.episode_length if self.episode_length is not None else SPECS[self.task].max_steps
+        """The resolved step limit of a single-procedure config (see `max_steps_for`)."""
+        return self.max_steps_for(self._single_task())
+
+    def max_steps_for(self, task: str) -> int:
+        """`episode_length`, else the procedure's default."""
+        return self.episode_length if self.episode_length is not None else SPECS[task].max_steps
+
+    def _single_task(self) -> str:
+        if len(self.tasks) != 1:
+            raise ValueError(f"--env.task={self.task!r} lists several procedures; ask per procedure (gym_kwargs_for).")
+        return self.tasks[0]
 
     @property
     def gym_kwargs(self) -> dict:
+        return self.gym_kwargs_for(self._single_task())
+
+    def gym_kwargs_for(self, task: str) -> dict:
         return {
-            "task": self.task,
+            "task": task,
             "image_size": self.image_size,
             "shift": self.shift,
-            "max_episode_steps": self.max_episode_steps,
+            "max_episode_steps": self.max_steps_for(task),
             "roll_offset_deg": self.roll_offset_deg,
             "render_mode": self.render_mode,
         }
@@ -155,24 +186,21 @@ class EndoscopeEnvConfig(EnvConfig):
                 raise gym.error.NameNotFound(
                     f"Environment '{self.gym_id}' not registered after importing '{self.package_name}'."
                 )
-        # Pass max_episode_steps both to the env constructor (through the spec kwargs: gym.make's
-        # own `max_episode_steps` argument never reaches the constructor) and to TimeLimit.
-        spec = dataclasses.replace(
-            gym.spec(self.gym_id),
-            kwargs={**gym.spec(self.gym_id).kwargs, **self.gym_kwargs},
-            max_episode_steps=self.max_episode_steps,
-        )
-        env_fn = _EnvFactory(spec, self.disable_env_checker)
-        env_fns = [env_fn for _ in range(n_envs)]
+        return {self.type: {i: self._vector_env(task, n_envs, use_async_envs) for i, task in enumerate(self.tasks)}}
+
+    def _vector_env(self, task: str, n_envs: int, use_async_envs: bool) -> gym.vector.VectorEnv:
         from gymnasium.vector import AutoresetMode
 
+        # Pass max_episode_steps both to the env constructor (through the spec kwargs: gym.make's
+        # own `max_episode_steps` argument never reaches the constructor) and to TimeLimit.
+        base = gym.spec(self.gym_id)
+        spec = dataclasses.replace(
+            base, kwargs={**base.kwargs, **self.gym_kwargs_for(task)}, max_episode_steps=self.max_steps_for(task)
+        )
+        env_fns = [_EnvFactory(spec, self.disable_env_checker, self.outcome_log)] * n_envs
         if use_async_envs and n_envs > 1:
-            vec = gym.vector.AsyncVectorEnv(
-                env_fns, context="forkserver", autoreset_mode=AutoresetMode.SAME_STEP
-            )
-        else:
-            vec = gym.vector.SyncVectorEnv(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
-        return {self.type: {0: vec}}
+            return gym.vector.AsyncVectorEnv(env_fns, context="forkserver", autoreset_mode=AutoresetMode.SAME_STEP)
+        return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
 
 
 class NestPixels(gym.ObservationWrapper):
@@ -198,18 +226,54 @@ class NestPixels(gym.ObservationWrapper):
         return {**observation, "pixels": {CAMERA: observation["pixels"]}}
 
 
+class OutcomeLog(gym.Wrapper):
+    """Appends one JSON line per finished episode to `path` (see `EndoscopeEnvConfig.outcome_log`).
+
+    The line carries the seed of the reset that started the episode, so a reader can match it to
+    lerobot-eval's episode order (`--seed` + k). One `write` of one line in append mode, so
+    AsyncVectorEnv workers appending to the same file do not interleave within a line.
+    """
+
+    def __init__(self, env: gym.Env, path: str):
+        super().__init__(env)
+        self.path = path
+        self._seed: int | None = None
+        self._steps = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        self._seed, self._steps = seed, 0
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._steps += 1
+        if terminated or truncated:
+            base = self.env.unwrapped
+            record = {
+                "task": base.task, "seed": self._seed, "shift": base.shift,
+                "roll_offset_deg": float(base.roll_offset_deg), "outcome": info["outcome"],
+                "is_success": bool(info["is_success"]), "steps": self._steps,
+            }
+            with open(self.path, "a", encoding="utf-8") as f:
+                f.write(json.dumps(record) + "\n")
+        return obs, reward, terminated, truncated, info
+
+
 class _EnvFactory:
     """Picklable env constructor (AsyncVectorEnv sends it to forkserver workers)."""
 
-    def __init__(self, spec: gym.envs.registration.EnvSpec, disable_env_checker: bool):
+    def __init__(self, spec: gym.envs.registration.EnvSpec, disable_env_checker: bool, outcome_log: str | None = None):
         self.spec = spec
         self.disable_env_checker = disable_env_checker
+        self.outcome_log = outcome_log
 
     def __call__(self) -> gym.Env:
         from lerobot.envs.utils import FreezeAfterEpisodeEnd
 
         env = gym.make(self.spec, disable_env_checker=self.disable_env_checker)
+        if self.outcome_log is not None:
+            env = OutcomeLog(env, self.outcome_log)
         return FreezeAfterEpisodeEnd(NestPixels(env))
 
 
-__all__ = ["EndoscopeEnvConfig", "NestPixels", "GYM_ID", "IMAGE_KEY", "CAMERA", "ENV_FPS"]
+__all__ = ["EndoscopeEnvConfig", "NestPixels", "OutcomeLog", "GYM_ID", "IMAGE_KEY", "CAMERA", "ENV_FPS"]
