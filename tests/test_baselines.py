@@ -297,14 +297,29 @@ def test_without_declared_inputs_make_policy_would_feed_the_labels(endomotion_ro
     assert all(cfg.policy.input_features[k].type is FeatureType.STATE for k in schema.SUPERVISION_KEYS)
 
 
-def test_matched_protocol_across_baselines(endomotion_root):
-    cfgs = {name: parse_train_config(name, f"--dataset.root={endomotion_root}") for name in EXPECTED_TYPE}
+ENDOWAM_CONFIGS = {
+    "endowam_small.json": "fg", "endowam_cg.json": "cg", "endowam_fg_gen.json": "fg_gen",
+    "endowam_eg.json": "eg", "endowam_none.json": "none", "endowam_noaug.json": "fg", "endowam_cosmos2b.json": "fg",
+}
+
+
+def test_matched_protocol_across_baselines_and_endowam(endomotion_root):
+    """The paper's matched protocol: every training config (baselines, EndoWAM presets, variants and
+    ablations) uses the same data, steps, batch, seed and periodic eval; only the no-augmentation
+    ablation reads the unrotated (--rolls 1) build of the same trajectories."""
+    names = sorted(EXPECTED_TYPE) + sorted(ENDOWAM_CONFIGS)
+    cfgs = {name: parse_train_config(name, f"--dataset.root={endomotion_root}") for name in names}
     protocol = {
-        name: (c.dataset.repo_id, c.steps, c.batch_size, c.seed, c.env.type, c.env.task, c.env_eval_freq)
+        name: (c.steps, c.batch_size, c.seed, c.env.type, c.env.task, c.env_eval_freq, c.save_freq)
         for name, c in cfgs.items()
     }
     assert len(set(protocol.values())) == 1, protocol
-    assert protocol["diffusion.json"][1:3] == (30000, 32)
+    assert protocol["diffusion.json"][:2] == (30000, 32)
+    data = {name: c.dataset.repo_id for name, c in cfgs.items()}
+    assert data.pop("endowam_noaug.json") == "endowam/endomotion_rolls1"
+    assert set(data.values()) == {"endowam/endomotion"}
+    for name, variant in ENDOWAM_CONFIGS.items():
+        assert cfgs[name].policy.type == "endowam" and cfgs[name].policy.variant == variant
 
 
 @pytest.mark.parametrize("name", ["diffusion.json", "act.json"])

@@ -18,7 +18,9 @@ CONFIGS = Path(__file__).parents[1] / "configs"
 
 
 @pytest.mark.parametrize(
-    "name, preset, block", [("endowam_small.json", "small", 3), ("endowam_cosmos2b.json", "cosmos-predict2.5-2b", 17)]
+    "name, preset, block",
+    [("endowam_small.json", "small", 3), ("endowam_cosmos2b.json", "cosmos-predict2.5-2b", 17)]
+    + [(f"endowam_{v}.json", "small", 3) for v in ("cg", "fg_gen", "eg", "none", "noaug")],
 )
 def test_config_files_parse_as_lerobot_train_configs(name, preset, block):
     cfg = draccus.parse(
