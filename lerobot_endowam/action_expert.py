@@ -85,6 +85,33 @@ class ActionExpert(nn.Module):
         x = self.blocks(q, memory)
         return self.head(x).unflatten(-1, (len(AXES), self.n_bins))
 
+    def cross_attention(self, feats: Features, state: Tensor | None = None) -> tuple[Tensor, list[Tensor]]:
+        """`forward` plus each layer's cross-attention weights, for attention maps (paper Fig. 5).
+
+        -> (logits (B, K, 3, n_bins), [(B, heads, K, N) per layer]); N = H's tokens (+ the state
+        token last, when the expert has one). The norm_first decoder layer's computation is written
+        out with each layer's own modules because nn.TransformerDecoderLayer discards the weights
+        (need_weights=False); `forward` stays the fast path."""
+        memory = self.context(feats)
+        if self.state_proj is not None:
+            if state is None:
+                raise ValueError("this action expert was built with use_state=True but got no state")
+            memory = torch.cat([memory, self.state_proj(state)[:, None]], dim=1)
+        x = self.queries[None].expand(memory.shape[0], -1, -1)
+        maps = []
+        for layer in self.blocks.layers:
+            h = layer.norm1(x)
+            x = x + layer.dropout1(layer.self_attn(h, h, h, need_weights=False)[0])
+            h, w = layer.multihead_attn(
+                layer.norm2(x), memory, memory, need_weights=True, average_attn_weights=False
+            )
+            x = x + layer.dropout2(h)
+            maps.append(w)
+            x = x + layer.dropout3(layer.linear2(layer.dropout(layer.activation(layer.linear1(layer.norm3(x))))))
+        if self.blocks.norm is not None:
+            x = self.blocks.norm(x)
+        return self.head(x).unflatten(-1, (len(AXES), self.n_bins)), maps
+
 
 def action_loss(logits: Tensor, labels: Tensor, mask: Tensor, class_weights: Tensor) -> Tensor:
     """Per-axis weighted, masked cross-entropy (paper Sec. 3.3):
