@@ -1,0 +1,1 @@
+"""endowam-benchmark: the paper's tables and figures from trained checkpoints."""
