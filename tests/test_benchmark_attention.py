@@ -1,0 +1,91 @@
+"""Attention overlays (paper Fig. 5) from saved EndoWAM checkpoints, and the action expert's
+explicit cross-attention pass that they read (it must reproduce `forward` exactly)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))  # the shared helpers (no tests/__init__.py by design)
+
+from endowam_fixtures import small_config  # noqa: E402
+from lerobot.policies.factory import make_pre_post_processors  # noqa: E402
+from PIL import Image  # noqa: E402
+
+from lerobot_endowam.action_expert import ActionExpert  # noqa: E402
+from lerobot_endowam.benchmark.attention import attention_overlays, png_size  # noqa: E402
+from lerobot_endowam.modeling_endowam import EndoWAMPolicy  # noqa: E402
+from lerobot_endowam.world_model import Features  # noqa: E402
+
+SIZE = 64
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def save_tiny_endowam(out: Path, variant: str) -> Path:
+    """A random-weight small EndoWAM saved as lerobot-train saves it: weights, config, processors."""
+    cfg = small_config(SIZE, variant=variant)
+    EndoWAMPolicy(cfg).save_pretrained(out)
+    for processor in make_pre_post_processors(cfg):
+        processor.save_pretrained(out)
+    return out
+
+
+@pytest.mark.parametrize("state_dim", [None, 3])
+def test_cross_attention_reproduces_forward(state_dim):
+    torch.manual_seed(0)
+    expert = ActionExpert(32, chunk_size=8, n_bins=3, dim=48, n_layers=2, n_heads=4, state_dim=state_dim).eval()
+    feats = Features(torch.randn(2, 2 * 4 * 4, 32), (2, 4, 4))
+    state = torch.randn(2, 3) if state_dim else None
+    logits, maps = expert.cross_attention(feats, state)
+    assert torch.allclose(logits, expert(feats, state), atol=1e-5)
+    n_tokens = 32 + (1 if state_dim else 0)
+    assert len(maps) == 2 and all(m.shape == (2, 4, 8, n_tokens) for m in maps)
+    for m in maps:
+        assert (m >= 0).all() and torch.allclose(m.sum(-1), torch.ones(2, 4, 8), atol=1e-5)
+
+
+def test_attention_overlays_writes_grid_and_maps(tmp_path):
+    torch.manual_seed(0)
+    ckpts = {"EndoWAM": save_tiny_endowam(tmp_path / "fg", "fg"),
+             "w/o Grounding DiT": save_tiny_endowam(tmp_path / "none", "none")}  # fmt: skip
+    out = attention_overlays(ckpts, tmp_path / "fig" / "attention.png", seed=1000, frames=3, image_size=SIZE)
+    assert out == tmp_path / "fig" / "attention.png"
+    with Image.open(out) as im:
+        assert im.size == png_size(rows=2, cols=3)
+        pixels = np.asarray(im.convert("RGB"))
+    assert pixels.std() > 10  # not a blank canvas
+    raw = np.load(out.with_suffix(".npz"))
+    assert list(raw["labels"]) == list(ckpts)
+    steps = raw["steps"]
+    assert len(steps) == 3 and steps[0] == 0 and (np.diff(steps) > 0).all()  # evenly spaced, first to last
+    assert raw["images"].shape == (3, SIZE, SIZE, 3) and raw["images"].dtype == np.uint8
+    for i in range(2):
+        maps, mass = raw[f"maps_{i}"], raw[f"mass_{i}"]
+        # The small preset's grid: 64 px / (8 px DCT blocks x 2x2 patches) = 4 x 4 tokens per frame.
+        assert maps.shape == (3, 4, 4)
+        assert np.isfinite(maps).all() and (maps >= 0).all()
+        np.testing.assert_allclose(maps.sum(axis=(1, 2)), 1.0, atol=1e-4)
+        # The current frame is one of H's frames (conditioning + future latent): a share in (0, 1].
+        assert ((mass > 0) & (mass <= 1 + 1e-6)).all()
+
+
+def test_attention_overlays_rejects_bad_input(tmp_path):
+    with pytest.raises(ValueError, match="at least one checkpoint"):
+        attention_overlays({}, tmp_path / "a.png")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        attention_overlays({"x": tmp_path / "missing"}, tmp_path / "a.png")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="no config.json"):
+        attention_overlays({"x": tmp_path / "empty"}, tmp_path / "a.png")
+    ckpt = save_tiny_endowam(tmp_path / "fg", "fg")
+    with pytest.raises(ValueError, match="takes 64x64 images"):
+        attention_overlays({"x": ckpt}, tmp_path / "a.png", image_size=128)
+    with pytest.raises(ValueError, match=r"\.png"):
+        attention_overlays({"x": ckpt}, tmp_path / "a.jpg", image_size=SIZE)
+    with pytest.raises(ValueError, match="Unknown endoscope task"):
+        attention_overlays({"x": ckpt}, tmp_path / "a.png", task="colonoscopy", image_size=SIZE)
