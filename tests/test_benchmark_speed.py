@@ -74,5 +74,7 @@ def test_bad_input_fails_clearly(endowam_dir, tmp_path):
         policy_speed("lumen_servo", path, image_size=SIZE)
     with pytest.raises(ValueError, match="Pass image_size=64"):
         policy_speed("endowam", path, image_size=128)
+    with pytest.raises(ValueError, match="One procedure per measurement"):
+        policy_speed("lumen_servo", None, task="ercp,ureteroscopy")
     with pytest.raises(ValueError, match="steps must be >= 1"):
         policy_speed("lumen_servo", None, steps=0)

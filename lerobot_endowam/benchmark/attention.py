@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .speed import checkpoint_dir
+from .speed import checkpoint_dir, env_config
 
 # Exact PNG geometry (pixels): every size is a whole number of inches at DPI, so savefig's
 # pixel size is exactly LABEL_PX + cols * PANEL_PX by TITLE_PX + rows * PANEL_PX.
@@ -65,10 +65,9 @@ def expert_frames(task: str, seed: int, frames: int, image_size: int) -> list[di
     Each item: {"step", "obs" (the vector env's batched observation), "task" (list[str])}. The
     last frame is the episode's end: after a success, the target centred in view."""
     from lerobot.envs.utils import NEW_ROLLOUT_OPTION
-    from lerobot_env_endoscope.config import EndoscopeEnvConfig
     from lerobot_env_endoscope.expert import Expert
 
-    env_cfg = EndoscopeEnvConfig(task=task, image_size=image_size)
+    env_cfg = env_config(task, image_size)
     vec = env_cfg.create_envs(n_envs=1)[env_cfg.type][0]
     try:
         obs, _ = vec.reset(seed=[seed], options={NEW_ROLLOUT_OPTION: True})
@@ -181,9 +180,7 @@ def attention_overlays(
     out_png = Path(out_png)
     if out_png.suffix.lower() != ".png":
         raise ValueError(f"out_png must end in .png, got {out_png}.")
-    from lerobot_env_endoscope.config import EndoscopeEnvConfig
-
-    EndoscopeEnvConfig(task=task, image_size=image_size)  # task and size checked before any model loads
+    env_config(task, image_size)  # task and size checked before any model loads
     for d in checkpoints.values():
         checkpoint_dir(d)
     loaded = {label: load_endowam(d) for label, d in checkpoints.items()}

@@ -53,6 +53,16 @@ def checkpoint_dir(path: str | Path) -> Path:
     return d
 
 
+def env_config(task: str, image_size: int) -> Any:
+    """The registered env config of ONE procedure (its own checks: task name, image size)."""
+    from lerobot_env_endoscope.config import EndoscopeEnvConfig
+
+    env_cfg = EndoscopeEnvConfig(task=task, image_size=image_size)
+    if len(env_cfg.tasks) != 1:
+        raise ValueError(f"One procedure per measurement; got task={task!r}.")
+    return env_cfg
+
+
 def build_policy(policy_type: str, pretrained_path: str | Path | None, env_cfg: Any, device: str):
     """(policy in eval mode, preprocessor, postprocessor), as lerobot-eval builds them."""
     from lerobot.configs.policies import PreTrainedConfig
@@ -183,14 +193,13 @@ def policy_speed(
     steps, inferences (model inferences in the timed steps), policy_ms (mean policy-side time of a
     step) and image_size. inference_ms: mean select_action time of the calls that ran a model."""
     from lerobot.envs.factory import make_env_pre_post_processors
-    from lerobot_env_endoscope.config import EndoscopeEnvConfig
 
     if steps < 1 or warmup < 0:
         raise ValueError(f"steps must be >= 1 and warmup >= 0, got steps={steps}, warmup={warmup}.")
     config_class(policy_type)  # before the env: a typo fails in milliseconds
     if pretrained_path is not None:
         checkpoint_dir(pretrained_path)
-    env_cfg = EndoscopeEnvConfig(task=task, image_size=image_size)
+    env_cfg = env_config(task, image_size)
     policy, pre, post = build_policy(policy_type, pretrained_path, env_cfg, device)
     env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
     vec = env_cfg.create_envs(n_envs=1)[env_cfg.type][0]
