@@ -1,0 +1,270 @@
+"""`endowam-benchmark`: the paper's comparison in simulation, with LeRobot's own train and eval CLIs.
+
+    endowam-benchmark --quick                  # the whole chain in under 15 min on 2 CPU cores
+    endowam-benchmark --profile cpu            # what the README's tables come from (a few CPU hours)
+    endowam-benchmark --profile full --device cuda   # the matched protocol of configs/README.md
+
+For every policy the machine can run (see `lerobot_endowam.benchmark.plan`): build EndoMotion
+(8-roll and, for the ablation, 1-roll) with endowam-build-dataset, train with `lerobot-train
+--config_path=configs/<policy>.json`, evaluate with `lerobot-eval` under the viewpoint protocol
+(seeds 1000.., all procedures in one call, `--env.outcome_log` for the failure breakdown), the
+zero-shot shifts, the privileged expert as a reference, then Table 4 (parameters, control
+frequency) and the attention overlays in this process. Writes into --output-dir:
+benchmark.json (table1..table4, meta with seeds, steps, dataset and every command), tables.md,
+table1.png, attention.png, videos/. Rerun the same command to resume: finished jobs are skipped,
+trainings continue from their last checkpoint. The last stdout line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import shutil
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+
+def _args(argv: list[str] | None) -> argparse.Namespace:
+    from lerobot_endowam.benchmark.plan import BY_NAME, PROFILES
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="same as --profile quick")
+    p.add_argument("--profile", choices=sorted(PROFILES), default=None, help="run size (default cpu)")
+    p.add_argument("--policies", nargs="+", metavar="NAME", help=f"subset of: {' '.join(BY_NAME)}")
+    p.add_argument("--output-dir", type=Path, help="results folder (default results/ or results/quick/)")
+    p.add_argument("--work-dir", type=Path, help="datasets, checkpoints, eval folders, logs "
+                                                 "(default outputs/benchmark/<profile>)")
+    p.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
+    p.add_argument("--jobs", type=int, default=2, help="subprocesses at a time (CPU threads are split among them)")
+    p.add_argument("--dataset-root", type=Path, help="an EndoMotion build to use instead of building one")
+    p.add_argument("--dataset-repo-id", default=None, help="its repo id (with --dataset-root)")
+    p.add_argument("--no-zero-shot", action="store_true", help="skip Table 3")
+    p.add_argument("--tasks", nargs="+", metavar="TASK", help="procedures (default all three)")
+    p.add_argument("--shifts", nargs="+", metavar="SHIFT", help="zero-shot shifts (default all six)")
+    p.add_argument("--speed-threads", type=int, default=1,
+                   help="torch threads for Table 4 (default 1: the same for every policy, robust to a busy machine)")
+    for name in ("episodes_per_task", "steps", "batch_size", "trials", "zero_shot_trials", "speed_steps"):
+        p.add_argument(f"--{name.replace('_', '-')}", type=int, default=None, help="override the profile")
+    args = p.parse_args(argv)
+    if args.quick and args.profile not in (None, "quick"):
+        p.error("--quick and --profile disagree")
+    args.profile = "quick" if args.quick else (args.profile or "cpu")
+    if args.dataset_root is not None and not args.dataset_repo_id:
+        p.error("--dataset-root needs --dataset-repo-id (the id the dataset was built with)")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _args(argv)
+    import torch
+
+    from lerobot_endowam.benchmark import plan, runner, tables
+
+    profile = plan.PROFILES[args.profile]
+    profile = dataclasses.replace(profile, **{k: getattr(args, k) for k in (
+        "episodes_per_task", "steps", "batch_size", "trials", "zero_shot_trials", "speed_steps")
+        if getattr(args, k) is not None})
+    for name in ("tasks", "shifts"):
+        if getattr(args, name):
+            profile = dataclasses.replace(profile, **{name: tuple(getattr(args, name))})
+    _check_names(profile)
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    out = args.output_dir or (Path("results") if args.profile != "quick" else Path("results/quick"))
+    work = (args.work_dir or Path("outputs/benchmark") / args.profile).resolve()
+    out, logs = out.resolve(), work / "logs"
+    try:
+        specs = plan.select(args.policies)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    not_run = {s.name: s.needs for s in specs if s.needs and device != "cuda"}
+    specs = [s for s in specs if s.name not in not_run]
+    learned = [s for s in specs if s.config is not None]
+    cpus = os.cpu_count() or 1
+    threads = max(1, cpus // max(1, args.jobs))
+    t_start = time.perf_counter()
+    failed: list[runner.Job] = []
+
+    # 1. data
+    if args.dataset_root is not None:
+        if not (args.dataset_root / "meta" / "info.json").exists():
+            raise SystemExit(f"--dataset-root {args.dataset_root} is not a LeRobotDataset (no meta/info.json).")
+        augmented = runner.DatasetBuild(args.dataset_repo_id, args.dataset_root.resolve(), 8)
+    else:
+        augmented = runner.DatasetBuild("local/endomotion_benchmark", work / "data" / "endomotion", 8)
+    unaugmented = runner.DatasetBuild("local/endomotion_benchmark_rolls1", work / "data" / "endomotion_rolls1", 1)
+    builds = [b for b in (augmented, unaugmented) if (b is augmented and args.dataset_root is None)
+              or (b is unaugmented and any(s.dataset == "unaugmented" for s in learned))]
+    data_jobs = [runner.dataset_job(b, profile, logs) for b in builds]
+    failed += _failed(runner.run_jobs(data_jobs, 1, "datasets", cpus))
+    if failed:
+        return _abort(failed)
+
+    # 2. training (matched: same steps and batch for every learned policy)
+    train = {s.name: runner.train_job(s, profile, unaugmented if s.dataset == "unaugmented" else augmented,
+                                      work, device) for s in learned}
+    failed += _failed(runner.run_jobs(list(train.values()), args.jobs, "training", threads))
+    checkpoints = {name: runner.final_checkpoint(work / "train" / name, profile.steps) for name in train
+                   if train[name].status != "failed"}
+
+    # 3. evaluation with lerobot-eval (+ zero-shot, + the expert as a reference)
+    evals = {s.name: runner.EvalRun(s.name, None, work / "eval" / s.name, profile.trials, profile.tasks)
+             for s in specs if s.config is None or s.name in checkpoints}
+    zero = {} if args.no_zero_shot else {
+        (p, shift): runner.EvalRun(p, shift, work / "eval_zero_shot" / p / shift, profile.zero_shot_trials,
+                                   profile.tasks)
+        for p in plan.ZERO_SHOT_POLICIES if p in evals for shift in profile.shifts}
+    eval_jobs = [runner.eval_job(r, plan.BY_NAME[r.policy], checkpoints.get(r.policy), device, work)
+                 for r in [*evals.values(), *zero.values()]]
+    expert_jobs = [runner.expert_job(t, profile.trials, work) for t in profile.tasks]
+    failed += _failed(runner.run_jobs([*eval_jobs, *expert_jobs], args.jobs, "evaluation", threads))
+
+    # 4. tables
+    table1, per_policy = {}, {}
+    for name, run in evals.items():
+        if run.complete():
+            per_policy[name] = runner.read_eval(run)
+            table1[name] = tables.success_row(per_policy[name], profile.tasks)
+    zero_rows: dict[str, dict] = {}
+    for (policy, shift), run in zero.items():
+        if run.complete():
+            zero_rows.setdefault(policy, {})[shift] = runner.read_eval(run)
+    torch.set_num_threads(args.speed_threads)
+    table4 = _speed(specs, checkpoints, profile, device, work)
+    results = {
+        "table1": table1, "table2": tables.table2(table1), "table3": tables.table3(zero_rows, profile.tasks),
+        "table4": table4, "reference": {"expert": _expert(profile, work)},
+        "per_policy": {n: {t: {k: v for k, v in r[t].items()} for t in profile.tasks} for n, r in per_policy.items()},
+        "meta": _meta(args, profile, device, augmented, specs, not_run, train, eval_jobs + expert_jobs, failed,
+                      time.perf_counter() - t_start, threads),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    artefacts = _artefacts(out, results, evals, checkpoints, profile)
+    results["meta"]["files"] = artefacts
+    results["meta"]["seconds"] = round(time.perf_counter() - t_start, 1)
+    (out / "benchmark.json").write_text(json.dumps(results, indent=2) + "\n")
+    md = tables.markdown(results)
+    (out / "tables.md").write_text(md)
+    print(md)
+    summary = {"output_dir": str(out), "profile": profile.name, "seconds": results["meta"]["seconds"],
+               "average_success": {n: r["average"] for n, r in table1.items()},
+               "failed_jobs": [j.name for j in failed]}
+    print(json.dumps(summary))
+    return 1 if failed else 0
+
+
+def _check_names(profile) -> None:
+    from lerobot_env_endoscope.procedures import PROCEDURES, SHIFTS
+
+    for given, valid, what in ((profile.tasks, PROCEDURES, "task"), (profile.shifts, SHIFTS, "shift")):
+        bad = [x for x in given if x not in valid]
+        if bad:
+            raise SystemExit(f"Unknown {what} {bad}; choose from {', '.join(valid)}.")
+
+
+def _failed(jobs: list) -> list:
+    return [j for j in jobs if j.status == "failed"]
+
+
+def _abort(failed: list) -> int:
+    from lerobot_endowam.benchmark.runner import log_tail
+
+    for job in failed:
+        print(f"FAILED: {job.name}\n  command: {job.command_line()}\n  log: {job.log}\n{log_tail(job.log)}",
+              file=sys.stderr)
+    print(json.dumps({"failed_jobs": [j.name for j in failed]}))
+    return 1
+
+
+def _speed(specs, checkpoints: dict, profile, device: str, work: Path) -> dict:
+    """Table 4, every policy measured here, one after the other (cached per policy in the work dir)."""
+    from lerobot_endowam.benchmark.speed import policy_speed
+
+    out = {}
+    for s in specs:
+        if s.config is not None and s.name not in checkpoints:
+            continue
+        cache = work / "speed" / f"{s.name}.json"
+        if not cache.exists():
+            row = policy_speed(s.policy_type, checkpoints.get(s.name), task=profile.tasks[0],
+                               steps=profile.speed_steps, device=device)
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            cache.write_text(json.dumps(row))
+        out[s.name] = json.loads(cache.read_text())
+    return out
+
+
+def _expert(profile, work: Path) -> dict:
+    rows = {}
+    for t in profile.tasks:
+        path = work / "expert" / f"{t}.json"
+        if path.exists():
+            rows[t] = json.loads(path.read_text().strip().splitlines()[-1])
+    if len(rows) != len(profile.tasks):
+        return {}
+    ref = {t: round(100 * rows[t]["success_rate"], 1) for t in profile.tasks}
+    ref["average"] = round(sum(ref.values()) / len(profile.tasks), 1)
+    ref["trials"] = profile.trials
+    ref["outcomes"] = {t: rows[t]["outcomes"] for t in profile.tasks}
+    return ref
+
+
+def _artefacts(out: Path, results: dict, evals: dict, checkpoints: dict, profile) -> dict:
+    from lerobot_endowam.benchmark import plan, tables
+
+    files = {}
+    if results["table1"]:
+        files["bar_chart"] = str(tables.bar_chart(results["table1"], profile.tasks, out / "table1.png"))
+    videos = out / "videos"
+    shutil.rmtree(videos, ignore_errors=True)
+    for name in ("endowam", "lumen_servo"):  # lerobot-eval's first rollout of each procedure (task id i)
+        for i, task in enumerate(profile.tasks):
+            src = evals[name].out_dir / "videos" / f"endoscope_{i}" / "eval_episode_0.mp4" if name in evals else None
+            if src is not None and src.is_file():
+                videos.mkdir(parents=True, exist_ok=True)
+                shutil.copy(src, videos / f"{name}_{task}.mp4")
+    if videos.exists():
+        files["videos"] = sorted(str(p) for p in videos.iterdir())
+    pair = {"EndoWAM": plan.FULL, "w/o Grounding DiT": plan.NO_GROUNDING}
+    if all(n in checkpoints for n in pair.values()):
+        from lerobot_endowam.benchmark.attention import attention_overlays
+
+        files["attention"] = str(attention_overlays({k: checkpoints[v] for k, v in pair.items()},
+                                                    out / "attention.png", task=profile.tasks[0]))
+    return files
+
+
+def _meta(args, profile, device, data, specs, not_run, train, jobs, failed, seconds, threads) -> dict:
+    import torch
+
+    from lerobot_endowam.benchmark.plan import EVAL_SEED, TRAIN_SEED
+
+    summary = data.summary
+    built = json.loads(summary.read_text()) if summary.exists() else {}
+    return {
+        "profile": profile.name, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "seconds": round(seconds, 1),
+        "machine": f"{platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, "
+                   f"device {device}" + (f" ({torch.cuda.get_device_name()})" if device == "cuda" else ""),
+        "tasks": list(profile.tasks), "shifts": list(profile.shifts), "steps": profile.steps,
+        "batch_size": profile.batch_size, "trials": profile.trials, "zero_shot_trials": profile.zero_shot_trials,
+        "episodes_per_task": profile.episodes_per_task, "train_seed": TRAIN_SEED, "eval_seed": EVAL_SEED,
+        "threads_per_job": threads, "parallel_jobs": args.jobs,
+        "dataset": {"repo_id": data.repo_id, "root": str(data.root), "rolls": data.rolls,
+                    "episodes": built.get("episodes"), "frames": built.get("frames")},
+        "policies": {s.name: {"label": s.label, "block": s.block, "config": s.config,
+                              "cpu_overrides": list(s.cpu_overrides) if device == "cpu" else []} for s in specs},
+        "not_run": not_run,
+        "commands": {j.name: j.command_line() for j in [*train.values(), *jobs]},
+        "job_seconds": {j.name: round(j.seconds, 1) for j in [*train.values(), *jobs] if j.status == "ok"},
+        "failed": {j.name: str(j.log) for j in failed},
+    }
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,119 @@
+"""`endowam-benchmark`: the whole chain at the smallest size, its files, its resume, and its tables."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from lerobot_endowam.benchmark import plan, runner, tables
+
+BIN = Path(sys.executable).parent
+CLI_ENV = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+TINY = [
+    "--quick", "--tasks", "ercp", "--shifts", "texture", "--policies", "lumen_servo", "endowam", "endowam_none",
+    "--episodes-per-task", "1", "--steps", "4", "--trials", "1", "--zero-shot-trials", "1", "--speed-steps", "8",
+]
+
+
+def _bench(work: Path, out: Path, *extra: str, timeout: int = 900) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [str(BIN / "endowam-benchmark"), *TINY, "--work-dir", str(work), "--output-dir", str(out), *extra],
+        capture_output=True, text=True, timeout=timeout, env=CLI_ENV,
+    )
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    work, out = tmp_path_factory.mktemp("work"), tmp_path_factory.mktemp("results")
+    res = _bench(work, out)
+    assert res.returncode == 0, res.stderr[-4000:]
+    return work, out, res
+
+
+def test_benchmark_writes_the_tables_and_files(bench):
+    work, out, res = bench
+    summary = json.loads(res.stdout.strip().splitlines()[-1])
+    assert summary["failed_jobs"] == [] and summary["output_dir"] == str(out)
+    results = json.loads((out / "benchmark.json").read_text())
+    assert set(results) >= {"table1", "table2", "table3", "table4", "meta"}
+    t1 = results["table1"]
+    assert set(t1) == {"lumen_servo", "endowam", "endowam_none"}
+    for row in t1.values():
+        assert set(row) == {"ercp", "average", "failures", "trials"} and row["trials"] == 1
+        assert row["ercp"] in (0.0, 100.0) and row["average"] == row["ercp"]
+        # the one episode either succeeded or is counted under exactly one failure kind
+        assert sum(row["failures"].values()) == (0 if row["ercp"] == 100.0 else 1)
+    assert set(results["table2"]) == {"endowam", "endowam_none"}
+    assert set(results["table3"]) == {"endowam", "lumen_servo"} and "texture" in results["table3"]["endowam"]
+    t4 = results["table4"]
+    assert t4["lumen_servo"]["params"] == 0 and t4["endowam"]["params"] > t4["endowam_none"]["params"] > 0
+    assert all(r["actions_per_s"] > 0 and r["threads"] == 1 for r in t4.values())
+    meta = results["meta"]
+    assert meta["steps"] == 4 and meta["eval_seed"] == plan.EVAL_SEED and meta["not_run"] == {}
+    assert "--steps=4" in meta["commands"]["train endowam"] and "lerobot-eval" in meta["commands"]["eval endowam"]
+    assert results["per_policy"]["endowam"]["ercp"]["seeds"] == [plan.EVAL_SEED]
+    for name in ("table1.png", "attention.png", "attention.npz", "tables.md"):
+        assert (out / name).stat().st_size > 1000, name
+    assert (out / "videos" / "endowam_ercp.mp4").is_file() and (out / "videos" / "lumen_servo_ercp.mp4").is_file()
+    md = (out / "tables.md").read_text()
+    assert "Table 1" in md and "Table 4" in md and "EndoWAM w/o Grounding DiT" in md
+    # the checkpoint EndoWAM was evaluated from is the final one of the matched budget
+    assert runner.final_checkpoint(work / "train" / "endowam", 4).joinpath("model.safetensors").is_file()
+
+
+def test_benchmark_rerun_skips_finished_jobs(bench):
+    work, out, _ = bench
+    before = (work / "eval" / "endowam" / "outcomes.jsonl").stat().st_mtime_ns
+    res = _bench(work, out, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "training" not in res.stderr and "evaluation" not in res.stderr  # no job bar: nothing ran again
+    assert (work / "eval" / "endowam" / "outcomes.jsonl").stat().st_mtime_ns == before
+
+
+def test_benchmark_refuses_unknown_names(tmp_path):
+    res = subprocess.run([str(BIN / "endowam-benchmark"), "--quick", "--policies", "gpt"], capture_output=True,
+                         text=True, env=CLI_ENV, timeout=120)
+    assert res.returncode != 0 and "Unknown policy ['gpt']" in res.stderr
+    res = subprocess.run([str(BIN / "endowam-benchmark"), "--quick", "--tasks", "colonoscopy"], capture_output=True,
+                         text=True, env=CLI_ENV, timeout=120)
+    assert res.returncode != 0 and "Unknown task ['colonoscopy']" in res.stderr
+
+
+def _per_task(success: int, trials: int, **fails: int) -> dict:
+    outcomes = {"success": success, "lumen_loss": 0, "wall_impaction": 0, "timeout": 0, **fails}
+    return {"success": success, "trials": trials, "outcomes": outcomes}
+
+
+def test_tables_from_counts():
+    tasks = ("ureteroscopy", "ercp")
+    full = {"ureteroscopy": _per_task(3, 4, timeout=1), "ercp": _per_task(4, 4)}
+    none = {"ureteroscopy": _per_task(1, 4, lumen_loss=3), "ercp": _per_task(2, 4, wall_impaction=2)}
+    t1 = {"endowam": tables.success_row(full, tasks), "endowam_none": tables.success_row(none, tasks)}
+    assert t1["endowam"] == {"ureteroscopy": 75.0, "ercp": 100.0, "average": 87.5,
+                             "failures": {"lumen_loss": 0, "wall_impaction": 0, "timeout": 1}, "trials": 4}
+    assert tables.table2(t1)["endowam_none"]["delta_average"] == pytest.approx(37.5 - 87.5)
+    t3 = tables.table3({"endowam": {"texture": full, "geometry": none}}, tasks)
+    assert t3["endowam"]["average"] == pytest.approx((87.5 + 37.5) / 2)
+    with pytest.raises(ValueError, match="different trial counts"):
+        tables.success_row({"ureteroscopy": _per_task(1, 4), "ercp": _per_task(1, 3)}, tasks)
+
+
+def test_read_eval_refuses_an_inconsistent_folder(tmp_path):
+    run = runner.EvalRun("endowam", None, tmp_path, trials=2, tasks=("ercp",))
+    info = {"per_task": [{"task_group": "endoscope", "task_id": 0, "metrics": {"successes": [True, False]}}]}
+    (tmp_path / "eval_info.json").write_text(json.dumps(info))
+    rec = {"task": "ercp", "shift": None, "roll_offset_deg": 5.6, "steps": 10}
+    lines = [{**rec, "seed": 1000, "outcome": "success", "is_success": True},
+             {**rec, "seed": 1001, "outcome": "timeout", "is_success": False}]
+    run.outcomes.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    got = runner.read_eval(run)["ercp"]
+    assert got["success"] == 1 and got["outcomes"]["timeout"] == 1 and got["seeds"] == [1000, 1001]
+    lines[1] = {**lines[1], "outcome": "success", "is_success": True}
+    run.outcomes.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    with pytest.raises(ValueError, match="disagree"):
+        runner.read_eval(run)
