@@ -35,8 +35,18 @@ class Deformation:
                    float(rng.uniform(0, 2 * np.pi)), u(spec.breathing_amplitude), u(spec.breathing_period),
                    float(rng.uniform(0, 2 * np.pi)), tuple(float(x) for x in d), onset_s)
 
+    def still(self, path_s: np.ndarray) -> np.ndarray:
+        """True where the wall never moves: up to the onset both peristalsis and breathing are 0."""
+        return np.asarray(path_s) <= self.onset_s
+
+    def max_displacement(self, radius: np.ndarray | float) -> np.ndarray | float:
+        """Upper bound (mm) on how far a wall point of rest radius `radius` ever moves: the radius
+        wave scales it by at most 1 +- peri_amp, breathing shifts it by at most breath_amp."""
+        return abs(self.peri_amp) * np.asarray(radius) + abs(self.breath_amp)
+
     def _weight(self, path_s: np.ndarray) -> np.ndarray:
-        x = np.clip((np.asarray(path_s) - self.onset_s) / 25.0, 0.0, 1.0)
+        # np.minimum/np.maximum: the same values as np.clip at a fraction of its call overhead.
+        x = np.minimum(np.maximum((np.asarray(path_s) - self.onset_s) / 25.0, 0.0), 1.0)
         return x * x * (3.0 - 2.0 * x)
 
     def radius_scale(self, path_s: np.ndarray, t: float) -> np.ndarray:
@@ -47,6 +57,10 @@ class Deformation:
         """Breathing displacement (mm) of the wall at arc length path_s: the organ moves more the
         deeper it lies (0 at the entrance, full 60 mm past it), so the lumen ahead of the tip
         sways while the shaft is carried by the tissue around it."""
+        return self.offset_along(path_s, t)[..., None] * np.asarray(self.breath_dir)
+
+    def offset_along(self, path_s: np.ndarray, t: float) -> np.ndarray:
+        """The breathing displacement as a signed length along `breath_dir` (mm)."""
         amp = self.breath_amp * np.sin(2 * np.pi * t / self.breath_period + self.breath_phase)
-        w = np.clip((np.asarray(path_s, dtype=float) - self.onset_s) / 60.0, 0.0, 1.0)
-        return (amp * w)[..., None] * np.asarray(self.breath_dir)
+        w = np.minimum(np.maximum((np.asarray(path_s, dtype=float) - self.onset_s) / 60.0, 0.0), 1.0)
+        return amp * w

@@ -15,9 +15,24 @@ def fov_mask(size: int) -> np.ndarray:
     return (edge * vignette).astype(np.float32)[..., None]
 
 
+_MASK_CACHE: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
 def apply_mask(frame: np.ndarray, mask_u16: np.ndarray) -> np.ndarray:
-    """uint8 frame times the FOV mask in fixed point (mask scaled to 0..256)."""
-    return ((frame.astype(np.uint16) * mask_u16) >> 8).astype(np.uint8)
+    """uint8 frame times the FOV mask in fixed point (mask scaled to 0..256); a new array.
+
+    The mask broadcast to the frame's channels and the uint16 work buffer are kept per mask
+    (broadcasting an HxWx1 mask on every frame costs 3-4x the arithmetic)."""
+    got = _MASK_CACHE.get(id(mask_u16))
+    if got is None or got[0] is not mask_u16 or got[1].shape != frame.shape:
+        if len(_MASK_CACHE) > 32:
+            _MASK_CACHE.clear()
+        full = np.ascontiguousarray(np.broadcast_to(mask_u16, frame.shape), dtype=np.uint16)
+        got = _MASK_CACHE[id(mask_u16)] = (mask_u16, full, np.empty(frame.shape, np.uint16))
+    _, full, work = got
+    np.multiply(frame, full, out=work)
+    np.right_shift(work, 8, out=work)
+    return work.astype(np.uint8)
 
 
 def _box_blur(img: np.ndarray, r: int) -> np.ndarray:
