@@ -1,8 +1,11 @@
 """The MuJoCo scene: lumen mesh, mucosa material, tip camera and spotlight, landmarks, lens debris.
 
 Built with MjSpec from the `Lumen` data. Kept cheap to render on a CPU (DESIGN.md section 2):
-no shadows, no MSAA, an offscreen buffer of exactly the image size, and about 10k triangles.
-Deformation moves the mesh vertices each step and re-uploads them to the GL context.
+no shadows, no MSAA, an offscreen buffer of exactly the image size, and 2-5k triangles.
+Deformation moves the mesh vertices and re-uploads them to the GL context. The wall is split
+into chunks of a few rings along each tube (neighbouring chunks share their boundary ring), each
+its own MuJoCo mesh: a frame draws and re-uploads only the chunks that can be in the camera's
+view cone, so what is drawn is exactly the full deformed wall at the current time.
 """
 
 from __future__ import annotations
@@ -25,6 +28,11 @@ HALF_FOV_DEG = 55.0  # endoscope optics: 110 degree field of view
 N_BUBBLES = 3
 N_DEBRIS = 2
 TEX_SIZE = 128
+CHUNK_RINGS = 3  # rings per wall chunk (drawn and re-uploaded as a unit)
+# Half-angle of a cone holding the whole square image (its corners): atan(sqrt(2) tan 55 deg)
+# = 63.7 deg, with a margin. A chunk whose bounding sphere misses this cone has no pixel.
+_CULL_HALF_ANGLE = np.radians(66.0)
+_HIDDEN_GROUP = 5  # a geom group the default mjvOption does not draw
 
 # Segmentation classes returned by `Scene.render_annotations` (per pixel).
 SEG_WALL, SEG_TARGET, SEG_DISTRACTOR, SEG_OCCLUDER, SEG_NONE = 0, 1, 2, 3, 255
@@ -76,8 +84,11 @@ def _ring_indices(tube: Tube) -> np.ndarray:
 class LumenMesh:
     """Vertex data of the lumen as rings around every tube's centreline (faces point inward)."""
 
-    def __init__(self, lumen: Lumen, segments_main: int = 18, segments_branch: int = 12, tex_repeat: float = 8.0):
-        centres, radials, radius, path_s, texc, faces = [], [], [], [], [], []
+    def __init__(self, lumen: Lumen, segments_main: int = 18, segments_branch: int = 12, tex_repeat: float = 8.0,
+                 chunk_rings: int = CHUNK_RINGS):
+        centres, radials, radius, path_s, texc, faces, face_chunk = [], [], [], [], [], [], []
+        n_chunks, chunk_info = 0, []
+        self.portals = np.zeros(0, int)  # main-tube samples of the rings between main chunks
         main = lumen.main
         branches = [t for n, t in lumen.tubes.items() if n != "main"]
         base = 0
@@ -106,6 +117,14 @@ class LumenMesh:
             b = (base + i * m + (j + 1) % m).ravel()
             # Two triangles per quad between consecutive rings.
             faces.append(np.stack([np.stack([a, b, b + m], 1), np.stack([a, b + m, a + m], 1)], 1).reshape(-1, 3))
+            # Chunk of each quad row (rows k*chunk_rings.. of this tube; a short tail joins the last).
+            nc = max(1, int(round((nr - 1) / chunk_rings)))
+            face_chunk.append(n_chunks + np.repeat(np.minimum(i.ravel() // chunk_rings, nc - 1), 2))
+            bounds = [0] + [k * chunk_rings for k in range(1, nc)] + [nr - 1]
+            chunk_info += [(name, int(rings[a]), int(rings[b])) for a, b in zip(bounds[:-1], bounds[1:])]
+            if name == "main":
+                self.portals = rings[bounds[1:-1]]
+            n_chunks += nc
             base += nr * m
         self.centre = np.concatenate(centres)
         self.radial = np.concatenate(radials)
@@ -128,6 +147,18 @@ class LumenMesh:
             d = np.min(np.linalg.norm(centroid[:, None, :] - br.points[None, :, :], axis=2), axis=1)
             keep &= ~(on_main & (d < br.radius.max() * 0.85))
         self.faces = faces[keep]
+        # Chunks: (vertex indices, faces in those local indices). Vertices of a boundary ring
+        # belong to both neighbours, so adjacent chunks meet without a seam.
+        fc = np.concatenate(face_chunk)[keep]
+        # chunk_span: (tube name, first and last centreline sample of its rings).
+        self.chunks: list[tuple[np.ndarray, np.ndarray]] = []
+        self.chunk_span: list[tuple[str, int, int]] = []
+        for c in range(n_chunks):
+            f = self.faces[fc == c]
+            if len(f):
+                idx = np.unique(f)
+                self.chunks.append((idx, np.searchsorted(idx, f)))
+                self.chunk_span.append(chunk_info[c])
 
     def vertices(self, deform: Deformation | None = None, t: float = 0.0) -> np.ndarray:
         """Wall vertices with peristalsis and breathing at time t."""
@@ -135,6 +166,19 @@ class LumenMesh:
             return self.centre + self.radial * self.radius[:, None]
         r = self.radius * deform.radius_scale(self.path_s, t)
         return self.centre + deform.offset(self.path_s, t) + self.radial * r[:, None]
+
+
+def _in_cones(centre: np.ndarray, radius: np.ndarray, apex: np.ndarray, axis: np.ndarray,
+              sin_half: np.ndarray | float) -> np.ndarray:
+    """(spheres, cones) bool: sphere (centre, radius) meets the cone from `apex` along unit `axis`
+    with half-angle asin(sin_half). The distance to the cone's surface is bounded below by
+    perp cos - along sin (exact beside the cone, smaller behind the apex): conservative."""
+    sin_half = np.broadcast_to(np.asarray(sin_half, float), (len(axis),))
+    cos_half = np.sqrt(1.0 - sin_half**2)
+    d = centre - apex
+    along = d @ axis.T
+    perp = np.sqrt(np.maximum((d * d).sum(1)[:, None] - along**2, 0.0))
+    return perp * cos_half[None, :] - along * sin_half[None, :] < radius[:, None]
 
 
 def _quat_from_frame(frame: np.ndarray) -> np.ndarray:
@@ -182,12 +226,14 @@ class Scene:
         mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "mucosa"
 
         verts = self.mesh.vertices(deform, 0.0)
-        spec.add_mesh(name="lumen", uservert=verts.reshape(-1).tolist(),
-                      usernormal=(-self.mesh.radial).reshape(-1).tolist(),
-                      usertexcoord=self.mesh.texcoord.reshape(-1).tolist(),
-                      userface=self.mesh.faces.reshape(-1).tolist(), inertia=mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL)
-        spec.worldbody.add_geom(name="lumen", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="lumen", material="mucosa",
-                                contype=0, conaffinity=0, group=0)
+        self._chunk_names = [f"lumen{c}" for c in range(len(self.mesh.chunks))]
+        for name, (idx, faces) in zip(self._chunk_names, self.mesh.chunks):
+            spec.add_mesh(name=name, uservert=verts[idx].reshape(-1).tolist(),
+                          usernormal=(-self.mesh.radial[idx]).reshape(-1).tolist(),
+                          usertexcoord=self.mesh.texcoord[idx].reshape(-1).tolist(),
+                          userface=faces.reshape(-1).tolist(), inertia=mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL)
+            spec.worldbody.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=name, material="mucosa",
+                                    contype=0, conaffinity=0, group=0)
 
         tip = spec.worldbody.add_body(name="tip", mocap=True)
         tip.add_camera(name="tip", fovy=2 * HALF_FOV_DEG)
@@ -214,57 +260,135 @@ class Scene:
 
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
-        self.mesh_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_MESH, "lumen")
-        adr = self.model.mesh_vertadr[self.mesh_id]
-        nv = self.model.mesh_vertnum[self.mesh_id]
-        if nv != len(verts):
-            raise RuntimeError(f"MuJoCo changed the lumen mesh ({nv} != {len(verts)} vertices)")
-        self._vert_slice = slice(adr, adr + nv)
-        # MuJoCo stores mesh vertices in the mesh frame: remember it to write deformed vertices.
-        self._mesh_pos = self.model.mesh_pos[self.mesh_id].copy()
-        rot = np.zeros(9)
-        mujoco.mju_quat2Mat(rot, self.model.mesh_quat[self.mesh_id])
-        self._mesh_rot = rot.reshape(3, 3)
+        self._init_chunks(deform)
         self._geom_ids = {name: mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, name)
-                          for name in ["lumen"] + [f"lm{k}" for k in range(len(lumen.landmarks))]
+                          for name in [f"lm{k}" for k in range(len(lumen.landmarks))]
                           + [f"bubble{k}" for k in range(N_BUBBLES)] + [f"debris{k}" for k in range(N_DEBRIS)]}
         self._mocap = {name: self.model.body_mocapid[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)]
                        for name in ["tip"] + [f"lm{k}" for k in range(len(lumen.landmarks))]
                        + [f"bubble{k}" for k in range(N_BUBBLES)] + [f"debris{k}" for k in range(N_DEBRIS)]}
         self._occluder_alpha = {name: float(self.model.geom_rgba[gid, 3]) for name, gid in self._geom_ids.items()
                                 if name.startswith(("bubble", "debris"))}
-        self._lm_centre_idx = [lumen.tubes[lm.tube].nearest(lm.position)[0] for lm in lumen.landmarks]
-        self._lm_quat = [_quat_z_to(lm.normal) for lm in lumen.landmarks]
+        self._occluder_gids = np.array([self._geom_ids[name] for name in self._occluder_alpha], int)
+        lms = lumen.landmarks
+        self._lm_mocap = np.array([self._mocap[f"lm{k}"] for k in range(len(lms))], int)
+        self._lm_ps = np.array([lumen.tubes[lm.tube].path_offset + lm.s for lm in lms], float)
+        self._lm_centre = np.array([lumen.tubes[lm.tube].points[lumen.tubes[lm.tube].nearest(lm.position)[0]]
+                                    for lm in lms], float).reshape(-1, 3)
+        self._lm_position = np.array([lm.position for lm in lms], float).reshape(-1, 3)
+        self.data.mocap_quat[self._lm_mocap] = np.array([_quat_z_to(lm.normal) for lm in lms]).reshape(-1, 4)
         self._renderer: mujoco.Renderer | None = None
+        self.partial_upload = True  # False: re-upload and draw every chunk (the reference path)
+        self.portal_cull = True  # also cull chunks hidden behind rings of the main lumen
         self.wall_t = 0.0
         self._wall_state_t: float | None = None
-        self._initialised = False
-        self._needs_upload = False
         self.hide_occluders()
         self.set_time(0.0)
+
+    def _init_chunks(self, deform: Deformation) -> None:
+        """Per-row tables of the chunk meshes in `model.mesh_vert` (all of it is the wall)."""
+        m, chunks = self.model, self.mesh.chunks
+        ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_MESH, n) for n in self._chunk_names]
+        self._chunk_geoms = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in self._chunk_names])
+        self._chunk_meshes = ids
+        src, pos, rot = [], [], []
+        for mid, (idx, _) in zip(ids, chunks):
+            nv = int(m.mesh_vertnum[mid])
+            if nv != len(idx) or m.mesh_vertadr[mid] != sum(len(x) for x in src):
+                raise RuntimeError(f"MuJoCo changed the lumen mesh ({nv} != {len(idx)} vertices)")
+            src.append(idx)
+            # MuJoCo stores mesh vertices in the mesh frame: keep it to write deformed vertices.
+            r = np.zeros(9)
+            mujoco.mju_quat2Mat(r, m.mesh_quat[mid])
+            pos.append(np.repeat(m.mesh_pos[mid][None], nv, 0))
+            rot.append(np.repeat(r.reshape(1, 3, 3), nv, 0))
+        if m.nmeshvert != sum(len(x) for x in src):
+            raise RuntimeError("the lumen chunks must be the only meshes")
+        mesh = self.mesh
+        rows = np.concatenate(src)
+        row_pos, row_rot = np.concatenate(pos), np.concatenate(rot)
+        # A deformed vertex in its mesh frame is c + along(s, t) d + q scale(s, t), with (see
+        # LumenMesh.vertices and Deformation.offset) these per-row terms fixed at build time:
+        self._row_c = np.einsum("ni,nij->nj", mesh.centre[rows] - row_pos, row_rot)
+        self._row_q = np.einsum("ni,nij->nj", mesh.radial[rows] * mesh.radius[rows, None], row_rot)
+        self._row_d = np.einsum("i,nij->nj", np.asarray(deform.breath_dir), row_rot)
+        self._row_s = mesh.path_s[rows]
+        self._chunk_nvert = np.array([len(x) for x in src])
+        # Bounding sphere of each chunk: around its rest centre, carried along by the breathing
+        # displacement at the chunk's middle (`_chunk_mid_s`); the radius adds how far the
+        # radius wave and the change of breathing along the chunk can move a vertex from there.
+        self._chunk_centre = np.zeros((len(src), 3))
+        self._chunk_bound = np.zeros(len(src))
+        self._chunk_mid_s = np.zeros(len(src))
+        rest = mesh.vertices()
+        for c, idx in enumerate(src):
+            v, ps = rest[idx], mesh.path_s[idx]
+            self._chunk_centre[c] = 0.5 * (v.min(0) + v.max(0))
+            self._chunk_mid_s[c] = 0.5 * (ps.min() + ps.max())
+            self._chunk_bound[c] = (np.linalg.norm(v - self._chunk_centre[c], axis=1).max()
+                                    + abs(deform.peri_amp) * float(mesh.radius[idx].max())
+                                    + abs(deform.breath_amp) * 0.5 * float(ps.max() - ps.min()) / 60.0 + 1e-3)
+        self._init_portals(deform)
+        # Wall time of each chunk's vertices in model.mesh_vert (and so in the GL context, which
+        # always gets a chunk right after it is written); chunks before the onset never move.
+        self._chunk_t = np.zeros(len(src))
+        self._chunk_still = np.array([bool(np.all(deform.still(mesh.path_s[idx]))) for idx in src])
+        self.uploaded_faces = 0  # faces re-uploaded so far (diagnostics)
+        self._shown: np.ndarray | None = None
+
+    def _init_portals(self, deform: Deformation) -> None:
+        """Portals: the rings between main-lumen chunks. The drawn main wall is a closed tube, so a
+        ray from a camera inside it reaches the wall beyond a ring only through that ring's disk;
+        a chunk beyond a ring is culled when its bounding sphere misses the cone from the camera
+        through the disk. A branch is reached only through its mouth: it counts as lying over
+        the stretch of the main lumen its vertices face (its zone, padded); rings with a mouth
+        between them and the camera are not used (the joint of branch and main wall may leak)."""
+        lumen, mesh = self.lumen, self.mesh
+        main = lumen.main
+        self._portal_i = mesh.portals
+        self._portal_s = main.s[mesh.portals]
+        self._portal_tan = main.tangent[mesh.portals]
+        self._cam_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "tip")
+        zones = {}
+        for name, tube in lumen.tubes.items():
+            if name == "main":
+                continue
+            d = np.linalg.norm(tube.points[:, None, :] - main.points[None, :, :], axis=2)
+            si = main.s[np.argmin(d, axis=1)]
+            pad = float(tube.radius.max()) + deform.max_displacement(float(tube.radius.max())) + 2.0
+            zones[name] = (float(si.min()) - pad, float(si.max()) + pad)
+        self._zones = zones
+        self._zone_lo = np.array([z[0] for z in zones.values()])
+        self._zone_hi = np.array([z[1] for z in zones.values()])
+        lo, hi = [], []
+        for name, a, b in mesh.chunk_span:
+            z = (main.s[a], main.s[b]) if name == "main" else zones[name]
+            lo.append(z[0])
+            hi.append(z[1])
+        self._chunk_lo, self._chunk_hi = np.array(lo), np.array(hi)
+        # First sample of each tube in `wall_state` (tubes concatenated in order, main first).
+        if next(iter(lumen.tubes)) != "main" or list(zones) != list(lumen.tubes)[1:]:
+            raise RuntimeError("the main lumen must be the first tube")
+        self._tube_starts = np.cumsum([0] + [len(t.s) for t in lumen.tubes.values()])[:-1]
+        self._main_s = main.s
+        self._samples = lumen.samples()
+        self._samples_ps = np.concatenate([t.path_offset + t.s for t in lumen.tubes.values()])
 
     # ------------------------------------------------------------------ state updates
     def set_time(self, wall_t: float) -> None:
         """Deform the wall (and move the landmarks with it) to time wall_t.
 
-        Re-uploading the mesh costs about as much as a render on llvmpipe, so the env re-shapes
-        the wall every few steps (`wall_t` is held in between).
+        The env re-shapes the wall every few steps (`wall_t` is held in between). The vertices
+        are computed and uploaded at the next render, for the chunks in view only; a chunk out of
+        view keeps its older shape until it comes into view (it is neither drawn nor touched by
+        the contact model, which uses `wall_state`).
         """
-        if wall_t != self.wall_t or not self._initialised:
-            verts = self.mesh.vertices(self.deform, wall_t)
-            self.model.mesh_vert[self._vert_slice] = ((verts - self._mesh_pos) @ self._mesh_rot).astype(np.float32)
-            self.wall_t = wall_t
-            self._initialised = True
-            self._needs_upload = True
-        for k, lm in enumerate(self.lumen.landmarks):
-            tube = self.lumen.tubes[lm.tube]
-            ps = np.array([tube.path_offset + lm.s])
-            scale = float(self.deform.radius_scale(ps, wall_t)[0])
-            shift = self.deform.offset(ps, wall_t)[0]
-            centre = tube.points[self._lm_centre_idx[k]]
-            mid = self._mocap[f"lm{k}"]
-            self.data.mocap_pos[mid] = centre + (lm.position - centre) * scale + shift
-            self.data.mocap_quat[mid] = self._lm_quat[k]
+        self.wall_t = wall_t
+        if len(self._lm_mocap):
+            ps = self._lm_ps
+            scale = self.deform.radius_scale(ps, wall_t)[:, None]
+            c = self._lm_centre
+            self.data.mocap_pos[self._lm_mocap] = c + (self._lm_position - c) * scale + self.deform.offset(ps, wall_t)
 
     def set_tip(self, position: np.ndarray, frame: np.ndarray) -> None:
         mid = self._mocap["tip"]
@@ -280,38 +404,103 @@ class Scene:
 
     def hide_occluders(self) -> None:
         # A fully transparent geom is skipped by mjv_updateScene: hidden occluders cost nothing.
-        for name in self._occluder_alpha:
-            self.model.geom_rgba[self._geom_ids[name], 3] = 0.0
+        self.model.geom_rgba[self._occluder_gids, 3] = 0.0
 
     # ------------------------------------------------------------------ rendering
     def _ensure_renderer(self) -> mujoco.Renderer:
         # Created on first use so vector-env workers each open their own GL context.
         if self._renderer is None:
             # max_geom: MjvScene preallocates per geom; the default 10000 costs ~40 ms a reset.
-            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size, max_geom=64)
+            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size,
+                                             max_geom=self.model.ngeom + 8)
         return self._renderer
 
-    def _upload(self, renderer: mujoco.Renderer) -> None:
-        if self._needs_upload:
-            renderer._gl_context.make_current()
-            mujoco.mjr_uploadMesh(self.model, renderer._mjr_context, self.mesh_id)
-            self._needs_upload = False
+    def chunks_in_view(self, portals: bool = True) -> np.ndarray:
+        """Which wall chunks can have a pixel: the bounding sphere is inside the camera's view
+        cone and (with `portals`) inside the cone through every ring between camera and chunk
+        (see `_init_portals`)."""
+        pos = self.data.cam_xpos[self._cam_id]
+        fwd = -self.data.cam_xmat[self._cam_id].reshape(3, 3)[:, 2]
+        self.wall_state()  # the chunks' current centres
+        axes, sins, beyond = fwd[None], np.array([np.sin(_CULL_HALF_ANGLE)]), None
+        if portals and len(self._portal_i):
+            got = self._portal_cones(pos)
+            if got is not None:
+                paxes, psins, beyond = got
+                axes, sins = np.concatenate([axes, paxes]), np.concatenate([sins, psins])
+        inside = _in_cones(self._chunk_centre_t, self._chunk_bound, pos, axes, sins)
+        show = inside[:, 0]
+        if beyond is not None:
+            show &= ~(beyond & ~inside[:, 1:]).any(1)
+        return show
 
-    def render(self) -> np.ndarray:
+    def _portal_cones(self, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(axes, sines of the half-angles, chunk-beyond-ring mask) of the usable rings."""
+        centres, radii = self.wall_state()
+        d = centres - pos
+        clear = radii - np.sqrt(np.einsum("ij,ij->i", d, d))
+        per_tube = np.maximum.reduceat(clear, self._tube_starts)
+        ti = int(np.argmax(per_tube))
+        # Only from well inside the lumen (the near plane must not cut through the wall).
+        if per_tube[ti] < 1.0:
+            return None
+        ps, pc, pr = self._portal_s, self._portal_c, self._portal_r
+        zl, zh = self._zone_lo, self._zone_hi
+        if ti == 0:  # in the main lumen
+            cam_lo = cam_hi = float(self._main_s[int(np.argmax(clear[: len(self._main_s)]))])
+            side = np.einsum("ij,ij->i", pos - pc, self._portal_tan)
+            ahead, behind = (ps > cam_hi) & (side < -0.5), (ps < cam_lo) & (side > 0.5)
+        else:  # in a branch: the main lumen is seen through its mouth
+            cam_lo, cam_hi = zl[ti - 1], zh[ti - 1]
+            ahead, behind = ps > cam_hi, ps < cam_lo
+            zl, zh = np.delete(zl, ti - 1), np.delete(zh, ti - 1)
+        # No branch mouth between the camera and the ring: rings up to the nearest mouth ahead
+        # (behind) of the camera only.
+        ahead &= ps <= zl[zh > cam_hi].min(initial=np.inf)
+        behind &= ps >= zh[zl < cam_lo].max(initial=-np.inf)
+        axis = pc - pos
+        dist = np.sqrt(np.einsum("ij,ij->i", axis, axis))
+        use = (ahead | behind) & (dist > pr * 1.01)
+        if not use.any():
+            return None
+        dist, ps_u, ahead = dist[use], ps[use], ahead[use]
+        beyond = np.where(ahead, self._chunk_lo[:, None] >= ps_u, self._chunk_hi[:, None] <= ps_u)
+        return axis[use] / dist[:, None], pr[use] / dist, beyond
+
+    def _prepare_wall(self, renderer: mujoco.Renderer) -> None:
+        """Re-shape and re-upload the stale chunks in view; draw only the chunks in view."""
+        show = self.chunks_in_view(self.portal_cull) if self.partial_upload else np.ones(len(self._chunk_t), bool)
+        stale = show & (self._chunk_t != self.wall_t) & ~self._chunk_still
+        if self._shown is None or not np.array_equal(show, self._shown):
+            self.model.geom_group[self._chunk_geoms] = np.where(show, 0, _HIDDEN_GROUP)
+            self._shown = show
+        if not stale.any():
+            return
+        rows = np.repeat(stale, self._chunk_nvert)
+        deform, t = self.deform, self.wall_t
+        s = self._row_s[rows]
+        self.model.mesh_vert[rows] = (self._row_c[rows] + deform.offset_along(s, t)[:, None] * self._row_d[rows]
+                                      + self._row_q[rows] * deform.radius_scale(s, t)[:, None])
+        self._chunk_t[stale] = t
+        renderer._gl_context.make_current()
+        for c in np.flatnonzero(stale):
+            mujoco.mjr_uploadMesh(self.model, renderer._mjr_context, self._chunk_meshes[c])
+            self.uploaded_faces += int(self.model.mesh_facenum[self._chunk_meshes[c]])
+
+    def _prepare(self) -> mujoco.Renderer:
         r = self._ensure_renderer()
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
-        self._upload(r)
+        self._prepare_wall(r)
         r.update_scene(self.data, camera="tip")
-        return r.render()
+        return r
+
+    def render(self) -> np.ndarray:
+        return self._prepare().render()
 
     def render_annotations(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-pixel class (SEG_*) and depth (mm) of the current view, for the annotator."""
-        r = self._ensure_renderer()
-        mujoco.mj_kinematics(self.model, self.data)
-        mujoco.mj_camlight(self.model, self.data)
-        self._upload(r)
-        r.update_scene(self.data, camera="tip")
+        r = self._prepare()
         r.enable_segmentation_rendering()
         seg = r.render()[..., 0]
         r.disable_segmentation_rendering()
@@ -319,7 +508,7 @@ class Scene:
         depth = r.render().copy()
         r.disable_depth_rendering()
         out = np.full(seg.shape, SEG_NONE, np.uint8)
-        out[seg == self._geom_ids["lumen"]] = SEG_WALL
+        out[np.isin(seg, self._chunk_geoms)] = SEG_WALL
         for k, lm in enumerate(self.lumen.landmarks):
             out[seg == self._geom_ids[f"lm{k}"]] = SEG_TARGET if lm.is_target else SEG_DISTRACTOR
         for name, gid in self._geom_ids.items():
@@ -336,11 +525,14 @@ class Scene:
     def wall_state(self) -> tuple[np.ndarray, np.ndarray]:
         """Centreline samples (displaced) and radii of all tubes as currently drawn."""
         if self._wall_state_t != self.wall_t:
-            ps = np.concatenate([t.path_offset + t.s for t in self.lumen.tubes.values()])
-            centres, radii = self.lumen.samples()
+            ps, (centres, radii) = self._samples_ps, self._samples
             self._wall_state = (centres + self.deform.offset(ps, self.wall_t),
                                 radii * self.deform.radius_scale(ps, self.wall_t))
             self._wall_state_t = self.wall_t
+            # The rings between main chunks as drawn now (padded a little), for `chunks_in_view`.
+            self._portal_c = self._wall_state[0][self._portal_i]
+            self._portal_r = self._wall_state[1][self._portal_i] + 0.05
+            self._chunk_centre_t = self._chunk_centre + self.deform.offset(self._chunk_mid_s, self.wall_t)
         return self._wall_state
 
     def landmark_position(self, k: int) -> np.ndarray:
