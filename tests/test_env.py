@@ -197,3 +197,42 @@ def test_annotations_segment_the_target():
         if term or trunc:
             break
     assert seen
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_partial_wall_upload_draws_the_full_deformed_wall(task):
+    """Only the wall chunks in view are re-shaped, uploaded and drawn; the frame must equal
+    re-uploading and drawing every chunk at the same wall time (the deformation stays visible)."""
+    from lerobot_env_endoscope.expert import Expert
+
+    env = EndoscopeEnv(task)
+    env.reset(seed=1001)
+    scene = env.scene
+    assert len(scene.mesh.chunks) > 4
+    # The chunks' triangles are exactly the wall's, on the same (shared) vertices: no seam.
+    def rows(f):
+        f = np.sort(f, 1)
+        return f[np.lexsort(f.T[::-1])]
+
+    assert np.array_equal(rows(np.concatenate([idx[f] for idx, f in scene.mesh.chunks])), rows(scene.mesh.faces))
+    assert len(np.intersect1d(scene.mesh.chunks[0][0], scene.mesh.chunks[1][0])) >= 18  # a shared ring
+    ex = Expert(env)
+    compared, culled, stale = 0, 0, 0
+    for i in range(120):
+        _, _, term, trunc, _ = env.step(ex.act())
+        if term or trunc:
+            break
+        if i % 7 == 3:
+            part = scene.render()
+            culled += int((~scene._shown).sum())
+            stale += int(((scene._chunk_t != scene.wall_t) & ~scene._chunk_still).sum())
+            scene.partial_upload = False
+            full = scene.render()
+            scene.partial_upload = True
+            assert np.array_equal(part, full), f"step {i}: partial upload differs from the full one"
+            compared += 1
+    assert compared >= 5 and culled > 0 and stale > 0  # chunks were left out and some were out of date
+    # The wall really moves between two wall times (the drawn deformation is visible).
+    scene.set_time(scene.wall_t + 0.7)
+    assert not np.array_equal(scene.render(), full)
+    env.close()
