@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -46,7 +47,8 @@ def main(argv: list[str] | None = None) -> int:
             sps, reset_ms = bench(t, s, args.steps)
             rows[f"{t}@{s}"], resets[f"{t}@{s}"] = round(sps, 1), round(reset_ms, 1)
             print(f"{t + '@' + str(s):24s} {sps:8.1f} steps/s   reset {reset_ms:6.1f} ms")
-    print(json.dumps({"steps_per_s": rows, "reset_ms": resets}))
+    # This CPU is shared: the load average says how far to trust the numbers.
+    print(json.dumps({"steps_per_s": rows, "reset_ms": resets, "loadavg_1min": round(os.getloadavg()[0], 2)}))
     return 0
 
 
