@@ -108,3 +108,11 @@ def test_obb_from_pixels_matches_an_ellipse():
     np.testing.assert_allclose(box[:2], [0.5, 0.5], atol=1e-3)
     np.testing.assert_allclose(box[2:4] * size, [2 * a, 2 * b], rtol=0.05)
     assert abs(box[4] - theta) < math.radians(1)
+
+
+def test_hits_count_the_detections_a_track_has_taken():
+    """A track's `hits` grow with its detections only (a coasting frame adds none): the annotator
+    waits for a few before it trusts a new target track (annotate.AnnotatorConfig.confirm_hits)."""
+    box = np.array([0.5, 0.5, 0.1, 0.1, 0.0])
+    steps = track([box, box, None, box, None, None])
+    assert [s.hits for s in steps] == [1, 2, 2, 3, 3, 3]

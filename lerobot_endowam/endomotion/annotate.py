@@ -4,7 +4,15 @@ Two tracks run side by side, one on the instructed target, one on the lumen/orif
 task-relevant region is the target once it is tracked and near (its depth within `approach_mm`,
 the env's localization distance; once chosen it stays chosen up to `approach_mm + hysteresis_mm`
 so the choice does not flicker), else the lumen. This mirrors the paper's phases from what the
-camera sees: cannulate the orifice, follow the lumen, then reach the target.
+camera sees: cannulate the orifice, follow the lumen, then reach the target. Two guards, both
+from the view alone:
+- a target track counts only once confirmed (`confirm_hits` detections): a single outlier box
+  (the detector's look-alike or random patch, whose depth is the view's median, i.e. "near" in a
+  narrow tube) otherwise takes over and the rule turns hard toward nothing;
+- a far target (depth > `yield_depth_mm`) yields to the lumen while the nearest wall is within
+  `yield_near_mm` (until it is `yield_clear_mm` away again): a stone seen past the end of the
+  ureter cannot be turned to from inside it (bending sweeps the tip into a 2 mm clearance); the
+  lumen carries the tip out first. A near target (the final approach to a wall target) never yields.
 
 Two modes share the detector, the tracker model and the choice (`Chooser`):
 - `annotate_sequence`: a recorded trajectory, with Kalman-smoothed tracks (the dataset's labels);
@@ -27,6 +35,10 @@ KINDS = ("none", "lumen", "target")
 class AnnotatorConfig:
     approach_mm: float = 25.0
     hysteresis_mm: float = 10.0
+    confirm_hits: int = 3  # detections a target track needs before it is chosen (outliers never get there)
+    yield_near_mm: float = 1.5  # a far target yields to the lumen once a wall is this close...
+    yield_clear_mm: float = 2.5  # ... until the nearest wall is this far again (hysteresis) ...
+    yield_depth_mm: float = 12.0  # ... while the target is farther than this (seen past a narrow tube's end)
     noise: DetectorNoise = field(default_factory=DetectorNoise)
     rule: RegionRule = field(default_factory=RegionRule)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
@@ -51,6 +63,7 @@ class Chooser:
         self.cfg = config
         self._target_depth = float("inf")
         self._on_target = False
+        self._yielded = False
 
     def choose(self, t: TrackStep, t_det: Detection | None, lu: TrackStep, l_det: Detection | None,
                near_mm: float) -> FrameAnnotation:
@@ -59,8 +72,11 @@ class Chooser:
         if not t.tracked:
             self._target_depth = float("inf")
         limit = self.cfg.approach_mm + (self.cfg.hysteresis_mm if self._on_target else 0.0)
-        self._on_target = t.tracked and self._target_depth <= limit
-        if self._on_target:
+        confirmed = t.tracked and t.hits >= self.cfg.confirm_hits
+        self._on_target = confirmed and self._target_depth <= limit
+        wall = self.cfg.yield_clear_mm if self._yielded else self.cfg.yield_near_mm
+        self._yielded = self._on_target and near_mm < wall and self._target_depth > self.cfg.yield_depth_mm
+        if self._on_target and not (self._yielded and lu.tracked):
             return FrameAnnotation("target", t.obb, t.detected, True, self._target_depth, near_mm)
         if lu.tracked:
             return FrameAnnotation("lumen", lu.obb, lu.detected, True, l_det.depth_mm if l_det else 0.0, near_mm)

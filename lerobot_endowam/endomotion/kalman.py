@@ -55,6 +55,7 @@ class TrackStep:
     P: np.ndarray | None = None
     x_pred: np.ndarray | None = None  # predicted state and covariance (before this frame's update)
     P_pred: np.ndarray | None = None
+    hits: int = 0  # detections taken by this track so far (a track with few is still tentative)
 
 
 _H = np.zeros((5, 7))
@@ -85,6 +86,7 @@ class OBBTracker:
         self.P: np.ndarray | None = None
         self._coast = 0
         self._rejected = 0
+        self._hits = 0
         self._id = -1
 
     @property
@@ -102,11 +104,13 @@ class OBBTracker:
         self.x = np.array([z[0], z[1], 0.0, 0.0, z[2], z[3], z[4]])
         self.P = np.diag(np.concatenate([R[:2], [0.02**2] * 2, R[2:]]))
         self._coast = self._rejected = 0
+        self._hits = 1
         self._id, self._next_id = self._next_id, self._next_id + 1
         return self._report(True, self.x, self.P)
 
     def _report(self, detected: bool, x_pred, P_pred) -> TrackStep:
-        return TrackStep(_box(self.x), detected, True, self._id, self.x.copy(), self.P.copy(), x_pred, P_pred)
+        return TrackStep(_box(self.x), detected, True, self._id, self.x.copy(), self.P.copy(), x_pred, P_pred,
+                         self._hits)
 
     def step(self, detection: np.ndarray | None) -> TrackStep:
         """Advance one frame with the detector's box (or None for a missed detection)."""
@@ -130,6 +134,7 @@ class OBBTracker:
         self.x = x_pred + K @ innov
         self.P = (np.eye(7) - K @ _H) @ P_pred
         self._coast = self._rejected = 0
+        self._hits += 1
         return self._report(True, x_pred, P_pred)
 
     def _coast_step(self, x_pred, P_pred) -> TrackStep:
