@@ -92,8 +92,11 @@ PROFILES = {
     # Under 15 minutes on 2 CPU cores: the whole chain, numbers without meaning (policies barely trained).
     "quick": Profile("quick", episodes_per_task=2, steps=20, batch_size=4, trials=2, zero_shot_trials=1,
                      speed_steps=24, num_workers=0),
-    # What the README's tables come from on this machine (a few CPU hours).
-    "cpu": Profile("cpu", episodes_per_task=8, steps=1500, batch_size=16, trials=32, zero_shot_trials=8,
+    # The README's demo (scripts/demo.sh, with --policies lumen_servo endowam --no-zero-shot).
+    "demo": Profile("demo", episodes_per_task=4, steps=300, batch_size=16, trials=8, zero_shot_trials=0,
+                    speed_steps=40),
+    # What the README's tables come from: about 1.5 hours on this 2-core machine.
+    "cpu": Profile("cpu", episodes_per_task=6, steps=400, batch_size=16, trials=16, zero_shot_trials=4,
                    speed_steps=120),
     # The paper's matched protocol (configs/README.md): for a GPU machine.
     "full": Profile("full", episodes_per_task=170, steps=30000, batch_size=32, trials=32, zero_shot_trials=32,

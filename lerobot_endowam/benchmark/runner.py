@@ -52,8 +52,9 @@ class Job:
         return " ".join(self.cmd)
 
 
-def run_jobs(jobs: list[Job], parallel: int, desc: str, threads_per_job: int) -> list[Job]:
-    """Runs the jobs that are not done yet, `parallel` at a time; a failed job does not stop the others."""
+def run_jobs(jobs: list[Job], parallel: int, desc: str, cpus: int) -> list[Job]:
+    """Runs the jobs that are not done yet, `parallel` at a time, each with its share of the `cpus`
+    as torch/OpenMP threads; a failed job does not stop the others."""
     todo = []
     for job in jobs:
         if job.done():
@@ -62,6 +63,8 @@ def run_jobs(jobs: list[Job], parallel: int, desc: str, threads_per_job: int) ->
             todo.append(job)
     if not todo:
         return jobs
+    parallel = max(1, min(parallel, len(todo)))
+    threads_per_job = max(1, cpus // parallel)
     bar = tqdm(total=len(todo), desc=desc, unit="job", file=sys.stderr)
 
     def one(job: Job) -> Job:
@@ -70,7 +73,7 @@ def run_jobs(jobs: list[Job], parallel: int, desc: str, threads_per_job: int) ->
         bar.write(f"  {job.status:6s} {job.name} ({job.seconds:.0f} s)  log: {job.log}", file=sys.stderr)
         return job
 
-    with ThreadPoolExecutor(max_workers=max(1, parallel)) as pool:
+    with ThreadPoolExecutor(max_workers=parallel) as pool:
         list(pool.map(one, todo))
     bar.close()
     return jobs

@@ -1,7 +1,7 @@
 """`endowam-benchmark`: the paper's comparison in simulation, with LeRobot's own train and eval CLIs.
 
     endowam-benchmark --quick                  # the whole chain in under 15 min on 2 CPU cores
-    endowam-benchmark --profile cpu            # what the README's tables come from (a few CPU hours)
+    endowam-benchmark --profile cpu            # what the README's tables come from (~1.5 h on 2 cores)
     endowam-benchmark --profile full --device cuda   # the matched protocol of configs/README.md
 
 For every policy the machine can run (see `lerobot_endowam.benchmark.plan`): build EndoMotion
@@ -87,7 +87,6 @@ def main(argv: list[str] | None = None) -> int:
     specs = [s for s in specs if s.name not in not_run]
     learned = [s for s in specs if s.config is not None]
     cpus = os.cpu_count() or 1
-    threads = max(1, cpus // max(1, args.jobs))
     t_start = time.perf_counter()
     failed: list[runner.Job] = []
 
@@ -109,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     # 2. training (matched: same steps and batch for every learned policy)
     train = {s.name: runner.train_job(s, profile, unaugmented if s.dataset == "unaugmented" else augmented,
                                       work, device) for s in learned}
-    failed += _failed(runner.run_jobs(list(train.values()), args.jobs, "training", threads))
+    failed += _failed(runner.run_jobs(list(train.values()), args.jobs, "training", cpus))
     checkpoints = {name: runner.final_checkpoint(work / "train" / name, profile.steps) for name in train
                    if train[name].status != "failed"}
 
@@ -123,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     eval_jobs = [runner.eval_job(r, plan.BY_NAME[r.policy], checkpoints.get(r.policy), device, work)
                  for r in [*evals.values(), *zero.values()]]
     expert_jobs = [runner.expert_job(t, profile.trials, work) for t in profile.tasks]
-    failed += _failed(runner.run_jobs([*eval_jobs, *expert_jobs], args.jobs, "evaluation", threads))
+    failed += _failed(runner.run_jobs([*eval_jobs, *expert_jobs], args.jobs, "evaluation", cpus))
 
     # 4. tables
     table1, per_policy = {}, {}
@@ -142,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         "table4": table4, "reference": {"expert": _expert(profile, work)},
         "per_policy": {n: {t: {k: v for k, v in r[t].items()} for t in profile.tasks} for n, r in per_policy.items()},
         "meta": _meta(args, profile, device, augmented, specs, not_run, train, eval_jobs + expert_jobs, failed,
-                      time.perf_counter() - t_start, threads),
+                      time.perf_counter() - t_start),
     }
     out.mkdir(parents=True, exist_ok=True)
     artefacts = _artefacts(out, results, evals, checkpoints, profile)
@@ -192,8 +191,11 @@ def _speed(specs, checkpoints: dict, profile, device: str, work: Path) -> dict:
             continue
         cache = work / "speed" / f"{s.name}.json"
         if not cache.exists():
-            row = policy_speed(s.policy_type, checkpoints.get(s.name), task=profile.tasks[0],
-                               steps=profile.speed_steps, device=device)
+            # Best of 3 windows: other work on the machine only ever slows a window down.
+            rounds = [policy_speed(s.policy_type, checkpoints.get(s.name), task=profile.tasks[0],
+                                   steps=profile.speed_steps, device=device) for _ in range(3)]
+            row = max(rounds, key=lambda r: r["actions_per_s"])
+            row["rounds_actions_per_s"] = [round(r["actions_per_s"], 1) for r in rounds]
             cache.parent.mkdir(parents=True, exist_ok=True)
             cache.write_text(json.dumps(row))
         out[s.name] = json.loads(cache.read_text())
@@ -240,7 +242,21 @@ def _artefacts(out: Path, results: dict, evals: dict, checkpoints: dict, profile
     return files
 
 
-def _meta(args, profile, device, data, specs, not_run, train, jobs, failed, seconds, threads) -> dict:
+def _commit() -> str | None:
+    """The code's git commit (None outside a checkout), so a table can be traced to its code."""
+    import subprocess
+
+    from lerobot_endowam.benchmark.runner import REPO
+
+    res = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True)
+    if res.returncode != 0:
+        return None
+    dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True).stdout.strip()
+    return res.stdout.strip() + ("+uncommitted changes" if dirty else "")
+
+
+def _meta(args, profile, device, data, specs, not_run, train, jobs, failed, seconds) -> dict:
     import torch
 
     from lerobot_endowam.benchmark.plan import EVAL_SEED, TRAIN_SEED
@@ -248,13 +264,14 @@ def _meta(args, profile, device, data, specs, not_run, train, jobs, failed, seco
     summary = data.summary
     built = json.loads(summary.read_text()) if summary.exists() else {}
     return {
-        "profile": profile.name, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "seconds": round(seconds, 1),
+        "profile": profile.name, "commit": _commit(), "date": time.strftime("%Y-%m-%d %H:%M:%S"), "seconds": round(seconds, 1),
         "machine": f"{platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, "
                    f"device {device}" + (f" ({torch.cuda.get_device_name()})" if device == "cuda" else ""),
         "tasks": list(profile.tasks), "shifts": list(profile.shifts), "steps": profile.steps,
         "batch_size": profile.batch_size, "trials": profile.trials, "zero_shot_trials": profile.zero_shot_trials,
         "episodes_per_task": profile.episodes_per_task, "train_seed": TRAIN_SEED, "eval_seed": EVAL_SEED,
-        "threads_per_job": threads, "parallel_jobs": args.jobs,
+        "parallel_jobs": args.jobs, "cpu_threads_split_among_jobs": os.cpu_count(),
+        "speed_threads": args.speed_threads,
         "dataset": {"repo_id": data.repo_id, "root": str(data.root), "rolls": data.rolls,
                     "episodes": built.get("episodes"), "frames": built.get("frames")},
         "policies": {s.name: {"label": s.label, "block": s.block, "config": s.config,
