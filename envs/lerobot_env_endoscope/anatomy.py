@@ -92,6 +92,9 @@ class Landmark:
     is_target: bool
 
 
+_CLEARANCE_BLOCK = 1 << 16  # point-sample pairs per block in Lumen.wall_clearance
+
+
 @dataclass
 class Lumen:
     """The whole anatomy of one episode."""
@@ -126,8 +129,15 @@ class Lumen:
         pts = np.atleast_2d(points)
         if len(centres) == 0:
             return np.full(len(pts), -np.inf)
-        d2 = (pts**2).sum(1)[:, None] + (centres**2).sum(1)[None, :] - 2.0 * pts @ centres.T
-        return (radii[None, :] - np.sqrt(np.maximum(d2, 0.0))).max(axis=1)
+        if len(pts) == 1:  # the common query (a tip): one (N, 3) difference
+            diff = centres - pts[0]
+            return (radii - np.sqrt(np.add.reduce(diff * diff, axis=1))).max(keepdims=True)
+        out = np.empty(len(pts))
+        rows = max(1, _CLEARANCE_BLOCK // len(centres))  # bounds the (rows, N, 3) temporary
+        for a in range(0, len(pts), rows):
+            diff = pts[a:a + rows, None, :] - centres[None, :, :]
+            out[a:a + rows] = (radii[None, :] - np.sqrt(np.add.reduce(diff * diff, axis=2))).max(axis=1)
+        return out
 
     def samples(self) -> tuple[np.ndarray, np.ndarray]:
         """Centreline samples and radii of all tubes, concatenated (undeformed)."""
