@@ -28,6 +28,9 @@ from .scope import Scope
 
 PHASES = ("entrance", "traversal", "localization")
 OUTCOMES = ("running", "success", "lumen_loss", "wall_impaction", "timeout")
+LOS_SAMPLES = 8  # points tested on the segment from the camera to a point (line_of_sight)
+LOS_MARGIN = 0.3  # mm a tested point may lie outside the wall and still count as in sight
+_LOS_K = np.arange(float(LOS_SAMPLES))  # np.linspace's own ramp, reused
 
 
 @dataclass(frozen=True)
@@ -102,6 +105,9 @@ class EndoscopeEnv(gym.Env):
         else:
             self.roll_offset_deg = float(rng.uniform(0.0, 360.0))
         self.task_description = spec.instruction.format(where=self.lumen.target_choice)
+        self._target_k = next(i for i, lm in enumerate(self.lumen.landmarks) if lm.is_target)
+        self._target_size = float(self.lumen.target.size.max())
+        self._wall_key = None
         self.scope = Scope(*self._initial_pose(rng), roll=math.radians(self.roll_offset_deg),
                            insertion_step_mm=spec.insertion_mm_per_step)
         self._events_rng = np.random.default_rng(rng.integers(2**63))
@@ -124,10 +130,11 @@ class EndoscopeEnv(gym.Env):
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (3,):
             raise ValueError(f"action must have shape (3,) (insertion, roll, bending), got {a.shape}")
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             raise ValueError(f"action must be finite, got {a.tolist()}")
-        # Out-of-range commands are clipped to [-1, 1] (the per-step limits), never extrapolated.
-        a = np.clip(a, -1.0, 1.0)
+        # Out-of-range commands are clipped to [-1, 1] (the per-step limits), never extrapolated
+        # (np.minimum/np.maximum: np.clip's values for finite input, less call overhead).
+        a = np.minimum(np.maximum(a, -1.0), 1.0)
         self.scope.apply(a)
         self.steps += 1
         self._update_events()
@@ -209,16 +216,25 @@ class EndoscopeEnv(gym.Env):
         every = self.hard.wall_update_every
         wall_t = (self.steps // every) * every / self.metadata["render_fps"]
         self.scene.set_time(wall_t)
-        self.wall_centres, self.wall_radii = self.scene.wall_state()
+        state = self.scene.wall_state()  # the same tuple while wall_t is held
+        self.wall_centres, self.wall_radii = state
+        if state is not self._wall_key:
+            self._wall_key = state
+            # line_of_sight: clearance > -m  <=>  |p - c_j| < r_j + m for some j (squared).
+            self._los_r2 = (self.wall_radii + LOS_MARGIN) ** 2
         self._cache: dict = {}  # per-step memo of geometry queries
         tip, self.tip_frame = self.scope.tip_pose()
         # The tissue carries the shaft: the tip moves with the breathing displacement around it.
         path = self.lumen.path
-        i = int(np.argmin(np.linalg.norm(path.points - tip, axis=1)))
+        # sqrt(add.reduce(x * x)): np.linalg.norm(x, axis=1) bit for bit, without its overhead.
+        dp = path.points - tip
+        i = int(np.argmin(np.sqrt(np.add.reduce(dp * dp, axis=1))))
         self.carry = self.deform.offset(np.array([path.s[i]]), wall_t)[0]
         self.tip_pos = tip + self.carry
-        self._centre_dist = np.linalg.norm(self.wall_centres - self.tip_pos, axis=1)
-        self._r_max = float(self.wall_radii.max())
+        # Tip to every wall sample, kept for the step's clearance and line-of-sight queries.
+        self._tip_to_centre = dc = self.wall_centres - self.tip_pos
+        self._centre_d2 = np.add.reduce(dc * dc, axis=1)
+        self._centre_dist = np.sqrt(self._centre_d2)
         self.scene.set_tip(self.tip_pos, self.tip_frame)
         self.scene.hide_occluders()
         for o in self._occluders:
@@ -238,25 +254,40 @@ class EndoscopeEnv(gym.Env):
     def clearance(self, points: np.ndarray) -> np.ndarray:
         """Signed distance (mm) from points to the current (deformed) wall; positive inside.
 
-        Only centreline samples that can matter are searched: those within reach of the query
-        points (exact for clearances above -3 mm, i.e. wherever a decision depends on it).
+        All centreline samples are searched (a few hundred: cheaper than selecting the near ones).
         """
-        pts = np.atleast_2d(points)
-        reach = float(np.max(np.linalg.norm(pts - self.tip_pos, axis=1))) + self._r_max + 3.0
-        near = self._centre_dist < reach
-        return self.lumen.wall_clearance(pts, self.wall_centres[near], self.wall_radii[near])
+        return self.lumen.wall_clearance(points, self.wall_centres, self.wall_radii)
+
+    def tip_clearance(self) -> float:
+        """`clearance(tip_pos)`, from the tip-to-sample distances `_update_world` keeps."""
+        if "tip_clear" not in self._cache:
+            self._cache["tip_clear"] = float((self.wall_radii - self._centre_dist).max())
+        return self._cache["tip_clear"]
 
     def to_camera(self, p: np.ndarray) -> np.ndarray:
         return self.tip_frame.T @ (np.asarray(p) - self.tip_pos)
 
     def line_of_sight(self, p: np.ndarray, stop_short: float = 1.0) -> bool:
-        """True when the straight segment from the camera to p stays inside the lumen."""
-        d = np.asarray(p) - self.tip_pos
-        dist = float(np.linalg.norm(d))
+        """True when the straight segment from the camera to p stays inside the lumen: each of
+        LOS_SAMPLES points on it (from 5 % of the way to stop_short mm before p) has clearance
+        above -LOS_MARGIN.
+
+        Vectorised over points and samples: with q = tip + w d and e_j = c_j - tip,
+        |q - c_j|^2 = |e_j|^2 - 2 w (e_j . d) + w^2 |d|^2, from the step's |e_j|^2.
+        """
+        d = np.asarray(p, dtype=np.float64) - self.tip_pos
+        dd = float(d.dot(d))
+        dist = math.sqrt(dd)  # np.linalg.norm(d)
         if dist <= stop_short:
             return True
-        w = np.linspace(0.05, 1.0 - stop_short / dist, 8)
-        return bool(np.all(self.clearance(self.tip_pos + w[:, None] * d) > -0.3))
+        hi = 1.0 - stop_short / dist
+        w = _LOS_K * ((hi - 0.05) / (LOS_SAMPLES - 1))  # np.linspace(0.05, hi, LOS_SAMPLES)
+        w += 0.05
+        w[-1] = hi
+        q = np.multiply.outer(-2.0 * w, self._tip_to_centre @ d)
+        q += self._centre_d2
+        q += (w * w * dd)[:, None]
+        return bool((q < self._los_r2).any(axis=1).all())
 
     def project(self, p: np.ndarray, radius: float) -> tuple[float, float, float, bool]:
         """(dx, dy, apparent radius, visible) of a world point in the normalised image."""
@@ -278,13 +309,13 @@ class EndoscopeEnv(gym.Env):
         """Arc length on the path to the target of the nearest path sample to the tip."""
         if "s_tip" not in self._cache:
             path = self.lumen.path
-            i = int(np.argmin(np.linalg.norm(path.points + self.carry - self.tip_pos, axis=1)))
+            dp = path.points + self.carry - self.tip_pos
+            i = int(np.argmin(np.sqrt(np.add.reduce(dp * dp, axis=1))))  # np.linalg.norm(dp, axis=1)
             self._cache["s_tip"] = float(path.s[i])
         return self._cache["s_tip"]
 
     def target_position(self) -> np.ndarray:
-        k = next(i for i, lm in enumerate(self.lumen.landmarks) if lm.is_target)
-        return self.scene.landmark_position(k)
+        return self.scene.landmark_position(self._target_k)
 
     def phase(self) -> str:
         """Current phase from the tip's progress along the path, with 10 mm of hysteresis so
@@ -302,8 +333,12 @@ class EndoscopeEnv(gym.Env):
 
     def lookahead_point(self, s_tip: float | None = None) -> tuple[np.ndarray, float]:
         """Centreline point ahead of the tip on the path to the target, with the radius there."""
+        if s_tip is None:
+            if "lookahead" not in self._cache:
+                self._cache["lookahead"] = self.lookahead_point(self.path_position())
+            p, r = self._cache["lookahead"]
+            return p.copy(), r
         path = self.lumen.path
-        s_tip = self.path_position() if s_tip is None else s_tip
         r = path.radius_at(s_tip)
         s_look = min(s_tip + float(np.clip(3.0 * r, 8.0, 24.0)), path.s[-1] - path.radius[-1])
         return path.point_at(s_look) + self.deform.offset(np.array([s_look]), self.scene.wall_t)[0], path.radius_at(s_look)
@@ -320,7 +355,7 @@ class EndoscopeEnv(gym.Env):
             p, radius = self.lookahead_point()
         else:
             p = self.target_position()
-            radius = float(self.lumen.target.size.max())
+            radius = self._target_size
         dx, dy, rad, vis = self.project(p, radius)
         self._cache["region"] = {"phase": ph, "point": p, "dx": dx, "dy": dy, "radius": rad, "visible": vis}
         return self._cache["region"]
@@ -328,19 +363,20 @@ class EndoscopeEnv(gym.Env):
     # ------------------------------------------------------------------ outcome
     def _judge(self) -> bool:
         rules = self.rules
-        clear = float(self.clearance(self.tip_pos)[0])
+        clear = self.tip_clearance()
         if self.spec_.scope_radius - clear > rules.impaction_margin:
             self.outcome = "wall_impaction"
             return True
         tgt = self.target_position()
-        tdx, tdy, _, t_vis = self.project(tgt, float(self.lumen.target.size.max()))
+        tdx, tdy, _, t_vis = self.project(tgt, self._target_size)
         region = self.task_region()
         lumen_vis = region["visible"] or self.project(*self.lookahead_point())[3]
         self._lost = 0 if (lumen_vis or t_vis) else self._lost + 1
         if self._lost >= rules.lost_steps:
             self.outcome = "lumen_loss"
             return True
-        dist = float(np.linalg.norm(tgt - self.tip_pos)) - float(self.lumen.target.size.max())
+        v = tgt - self.tip_pos
+        dist = math.sqrt(float(v.dot(v))) - self._target_size  # np.linalg.norm(v)
         reached = t_vis and dist < rules.reach_distance and math.hypot(tdx, tdy) < rules.centred_radius
         self._held = self._held + 1 if reached else 0
         if self._held >= rules.hold_steps:
