@@ -236,3 +236,132 @@ def test_partial_wall_upload_draws_the_full_deformed_wall(task):
     scene.set_time(scene.wall_t + 0.7)
     assert not np.array_equal(scene.render(), full)
     env.close()
+
+
+class _Recorder:
+    """Records the tip clearance and every line-of-sight decision of a step (no behaviour change)."""
+
+    def reset(self, **kw):
+        self.clear_log, self.los_log = [], []
+        return super().reset(**kw)
+
+    def _judge(self):
+        self.clear_log.append(self.tip_clearance())
+        return super()._judge()
+
+    def line_of_sight(self, p, stop_short=1.0):
+        out = super().line_of_sight(p, stop_short)
+        self.los_log.append(out)
+        return out
+
+
+class _FastEnv(_Recorder, EndoscopeEnv):
+    pass
+
+
+class _ReferenceEnv(_Recorder, EndoscopeEnv):
+    """The straightforward geometry: every clearance a brute-force max over all wall samples with
+    np.linalg.norm, the line of sight as np.linspace points through it, nothing memoised."""
+
+    def clearance(self, points):
+        pts = np.atleast_2d(points)
+        dist = np.linalg.norm(pts[:, None, :] - self.wall_centres[None, :, :], axis=2)
+        return (self.wall_radii[None, :] - dist).max(axis=1)
+
+    def tip_clearance(self):
+        return float(self.clearance(self.tip_pos)[0])
+
+    def line_of_sight(self, p, stop_short=1.0):
+        d = np.asarray(p) - self.tip_pos
+        dist = float(np.linalg.norm(d))
+        if dist <= stop_short:
+            out = True
+        else:
+            w = np.linspace(0.05, 1.0 - stop_short / dist, 8)
+            out = bool(np.all(self.clearance(self.tip_pos + w[:, None] * d) > -0.3))
+        self.los_log.append(out)
+        return out
+
+    def lookahead_point(self, s_tip=None):
+        path = self.lumen.path
+        s_tip = self.path_position() if s_tip is None else s_tip
+        r = path.radius_at(s_tip)
+        s_look = min(s_tip + float(np.clip(3.0 * r, 8.0, 24.0)), path.s[-1] - path.radius[-1])
+        return path.point_at(s_look) + self.deform.offset(np.array([s_look]), self.scene.wall_t)[0], path.radius_at(s_look)
+
+    def target_position(self):
+        k = next(i for i, lm in enumerate(self.lumen.landmarks) if lm.is_target)
+        return self.scene.landmark_position(k)
+
+
+def _twin_rollout(fast, ref, seed, policy):
+    """Step both envs with the same policy; assert identical frames, states, rewards and infos."""
+    from lerobot_env_endoscope.expert import Expert
+
+    o1, i1 = fast.reset(seed=seed)
+    o2, i2 = ref.reset(seed=seed)
+    assert np.array_equal(o1["pixels"], o2["pixels"]) and i1 == i2
+    experts = (Expert(fast), Expert(ref)) if policy == "expert" else None
+    for k in range(fast.max_episode_steps):
+        if experts:
+            a1, a2 = experts[0].act(), experts[1].act()
+            assert np.array_equal(a1, a2), (seed, k)
+        else:
+            a1 = a2 = policy[k % len(policy)]
+        r1, r2 = fast.step(a1), ref.step(a2)
+        assert np.array_equal(r1[0]["pixels"], r2[0]["pixels"]) and np.array_equal(r1[0]["agent_pos"], r2[0]["agent_pos"])
+        assert r1[1:] == r2[1:], (seed, k, r1[1:], r2[1:])
+        if r1[2] or r1[3]:
+            break
+    assert fast.los_log == ref.los_log and len(fast.clear_log) == len(ref.clear_log)
+    np.testing.assert_allclose(fast.clear_log, ref.clear_log, rtol=0, atol=1e-9)
+    return r1[4]["outcome"], fast.steps
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_fast_geometry_matches_the_brute_force_reference(task):
+    """The vectorised clearance / line of sight and the per-step memos change nothing: the expert
+    and fixed command sequences give the same frames, outcomes and step counts as brute force."""
+    fast, ref = _FastEnv(task, max_episode_steps=400), _ReferenceEnv(task, max_episode_steps=400)
+    outcomes = {}
+    for seed in (1000, 1001, 1002):
+        outcomes[("expert", seed)] = _twin_rollout(fast, ref, seed, "expert")
+    fixed = {"push_bend": [np.array([1.0, 0.0, 1.0])], "still": [np.zeros(3)],
+             "bend_away": [np.array([0.0, 0.0, 1.0])],
+             "wiggle": [np.array([0.5, 0.8, -0.6]), np.array([0.3, -0.4, 0.7]), np.array([-0.2, 0.1, 0.0])]}
+    for name, seq in fixed.items():
+        for seed in (1, 2):
+            fast.max_episode_steps = ref.max_episode_steps = 40 if name != "wiggle" else 120
+            outcomes[(name, seed)] = _twin_rollout(fast, ref, seed, seq)
+    assert {o for o, _ in outcomes.values()} >= {"success", "wall_impaction", "timeout"}, outcomes
+
+
+def test_line_of_sight_and_clearance_match_brute_force(monkeypatch):
+    from lerobot_env_endoscope import anatomy
+
+    fast, ref = EndoscopeEnv("ureteroscopy"), _ReferenceEnv("ureteroscopy")
+    rng = np.random.default_rng(0)
+    for seed in (3, 4):
+        fast.reset(seed=seed)
+        ref.reset(seed=seed)
+        for _ in range(30):
+            fast.step(np.array([0.6, 0.3, 0.1]))
+            ref.step(np.array([0.6, 0.3, 0.1]))
+            if fast.outcome != "running":
+                break
+            # Points around the tip (some through the wall, some short of stop_short).
+            pts = fast.tip_pos + rng.normal(scale=8.0, size=(60, 3))
+            for p in pts:
+                assert fast.line_of_sight(p) == ref.line_of_sight(p)
+            np.testing.assert_allclose(fast.clearance(pts), ref.clearance(pts), atol=1e-9)
+            np.testing.assert_allclose(fast.clearance(pts[0]), ref.clearance(pts[0]), atol=1e-9)
+            assert fast.tip_clearance() == float(fast.clearance(fast.tip_pos)[0])
+            assert abs(fast.tip_clearance() - ref.tip_clearance()) < 1e-9
+    # Large queries are evaluated in blocks of rows: same values.
+    monkeypatch.setattr(anatomy, "_CLEARANCE_BLOCK", 1000)
+    np.testing.assert_allclose(fast.clearance(pts), ref.clearance(pts), atol=1e-9)
+    # The undeformed default and an empty sample set.
+    c, r = fast.lumen.samples()
+    brute = (r[None] - np.linalg.norm(pts[:, None] - c[None], axis=2)).max(1)
+    np.testing.assert_allclose(fast.lumen.wall_clearance(pts), brute, atol=1e-9)
+    assert np.all(fast.lumen.wall_clearance(pts, c[:0], r[:0]) == -np.inf)
