@@ -63,6 +63,8 @@ class Tube:
         seg = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
         self.s = np.concatenate([[0.0], np.cumsum(seg)])
         self.tangent, self.normal, self.binormal = parallel_transport(self.points)
+        # Contiguous coordinate columns for point_at (np.interp copies a strided column each call).
+        self._columns = tuple(np.ascontiguousarray(self.points[:, k]) for k in range(3))
 
     def nearest(self, p: np.ndarray) -> tuple[int, float]:
         """Index of the nearest centreline sample and the distance to the centreline there."""
@@ -71,8 +73,8 @@ class Tube:
         return i, float(d[i])
 
     def point_at(self, s: float) -> np.ndarray:
-        s = float(np.clip(s, 0.0, self.s[-1]))
-        return np.array([np.interp(s, self.s, self.points[:, k]) for k in range(3)])
+        s = float(min(max(s, 0.0), self.s[-1]))  # np.clip's value, without its call overhead
+        return np.array([np.interp(s, self.s, col) for col in self._columns])
 
     def radius_at(self, s: float) -> float:
         return float(np.interp(s, self.s, self.radius))
