@@ -68,11 +68,27 @@ def test_benchmark_writes_the_tables_and_files(bench):
 
 def test_benchmark_rerun_skips_finished_jobs(bench):
     work, out, _ = bench
-    before = (work / "eval" / "endowam" / "outcomes.jsonl").stat().st_mtime_ns
+    outcomes = work / "eval" / "endowam" / "step_000004" / "outcomes.jsonl"
+    before = outcomes.stat().st_mtime_ns
     res = _bench(work, out, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "training" not in res.stderr and "evaluation" not in res.stderr  # no job bar: nothing ran again
-    assert (work / "eval" / "endowam" / "outcomes.jsonl").stat().st_mtime_ns == before
+    assert outcomes.stat().st_mtime_ns == before
+
+
+def test_benchmark_extends_a_finished_training(bench):
+    """More --steps on the same work dir: lerobot-train resumes from the last checkpoint (its own
+    --resume) instead of starting over, and the longer run is evaluated afresh."""
+    work, out, _ = bench
+    extra = ["--policies", "endowam", "lumen_servo", "--no-zero-shot", "--steps", "6"]
+    res = _bench(work, out / "longer", *extra)
+    assert res.returncode == 0, res.stderr[-3000:]
+    log = (work / "logs" / "train_endowam.log").read_text()
+    assert "--resume=true" in log.splitlines()[0] and "--steps=6" in log.splitlines()[0]
+    assert runner.final_checkpoint(work / "train" / "endowam", 6).joinpath("model.safetensors").is_file()
+    assert runner.final_checkpoint(work / "train" / "endowam", 4).joinpath("model.safetensors").is_file()
+    results = json.loads((out / "longer" / "benchmark.json").read_text())
+    assert results["meta"]["steps"] == 6 and (work / "eval" / "endowam" / "step_000006" / "eval_info.json").is_file()
 
 
 def test_benchmark_refuses_unknown_names(tmp_path):

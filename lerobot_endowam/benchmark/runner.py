@@ -174,10 +174,12 @@ def train_job(spec: PolicySpec, profile: Profile, data: DatasetBuild, work: Path
               done=lambda: (ckpt / "model.safetensors").exists())
 
     def prepare() -> None:
-        # Resume from LeRobot's last checkpoint when there is one; a run that died before its first
-        # checkpoint is started over (lerobot-train refuses an existing output dir otherwise).
+        # Resume from LeRobot's last checkpoint when there is one (also to extend a finished run to
+        # more --steps); a run that died before its first checkpoint is started over (lerobot-train
+        # refuses an existing output dir otherwise).
         if (last / "train_config.json").exists():
-            job.cmd = [cli("lerobot-train"), f"--config_path={last / 'train_config.json'}", "--resume=true"]
+            job.cmd = [cli("lerobot-train"), f"--config_path={last / 'train_config.json'}", "--resume=true",
+                       f"--steps={profile.steps}", f"--save_freq={max(1, profile.steps // 4)}"]
         elif out_dir.exists():
             shutil.rmtree(out_dir)
 

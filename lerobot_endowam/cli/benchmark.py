@@ -113,10 +113,12 @@ def main(argv: list[str] | None = None) -> int:
                    if train[name].status != "failed"}
 
     # 3. evaluation with lerobot-eval (+ zero-shot, + the expert as a reference)
-    evals = {s.name: runner.EvalRun(s.name, None, work / "eval" / s.name, profile.trials, profile.tasks)
+    # A learned policy's evaluations are kept per training length, so extending --steps re-evaluates.
+    tag = {s.name: s.name if s.config is None else f"{s.name}/step_{profile.steps:06d}" for s in specs}
+    evals = {s.name: runner.EvalRun(s.name, None, work / "eval" / tag[s.name], profile.trials, profile.tasks)
              for s in specs if s.config is None or s.name in checkpoints}
     zero = {} if args.no_zero_shot else {
-        (p, shift): runner.EvalRun(p, shift, work / "eval_zero_shot" / p / shift, profile.zero_shot_trials,
+        (p, shift): runner.EvalRun(p, shift, work / "eval_zero_shot" / tag[p] / shift, profile.zero_shot_trials,
                                    profile.tasks)
         for p in plan.ZERO_SHOT_POLICIES if p in evals for shift in profile.shifts}
     eval_jobs = [runner.eval_job(r, plan.BY_NAME[r.policy], checkpoints.get(r.policy), device, work)
@@ -189,7 +191,7 @@ def _speed(specs, checkpoints: dict, profile, device: str, work: Path) -> dict:
     for s in specs:
         if s.config is not None and s.name not in checkpoints:
             continue
-        cache = work / "speed" / f"{s.name}.json"
+        cache = work / "speed" / (f"{s.name}.json" if s.config is None else f"{s.name}_step{profile.steps}.json")
         if not cache.exists():
             # Best of 3 windows: other work on the machine only ever slows a window down.
             rounds = [policy_speed(s.policy_type, checkpoints.get(s.name), task=profile.tasks[0],
