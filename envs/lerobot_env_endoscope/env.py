@@ -292,18 +292,20 @@ class EndoscopeEnv(gym.Env):
     def project(self, p: np.ndarray, radius: float) -> tuple[float, float, float, bool]:
         """(dx, dy, apparent radius, visible) of a world point in the normalised image."""
         key = ("project", *np.round(p, 6), radius)
-        if key not in self._cache:
-            self._cache[key] = self._project(p, radius)
-        return self._cache[key]
+        got = self._cache.get(key)
+        if got is None:
+            dx, dy, rad, in_fov = self._in_view(p, radius)
+            got = self._cache[key] = (dx, dy, rad, in_fov and self.line_of_sight(p))
+        return got
 
-    def _project(self, p: np.ndarray, radius: float) -> tuple[float, float, float, bool]:
+    def _in_view(self, p: np.ndarray, radius: float) -> tuple[float, float, float, bool]:
+        """`project` without the line of sight: visible is only "in front and inside the FOV"."""
         c = self.to_camera(p)
         if c[2] <= 0.5:
             return 0.0, 0.0, 0.0, False
         dx, dy = c[0] / c[2] / self._tan, c[1] / c[2] / self._tan
         rad = radius / c[2] / self._tan
-        visible = math.hypot(dx, dy) < 1.0 and self.line_of_sight(p)
-        return float(dx), float(dy), float(rad), visible
+        return float(dx), float(dy), float(rad), math.hypot(dx, dy) < 1.0
 
     def path_position(self) -> float:
         """Arc length on the path to the target of the nearest path sample to the tip."""
@@ -368,16 +370,20 @@ class EndoscopeEnv(gym.Env):
             self.outcome = "wall_impaction"
             return True
         tgt = self.target_position()
-        tdx, tdy, _, t_vis = self.project(tgt, self._target_size)
+        tdx, tdy, _, t_in_fov = self._in_view(tgt, self._target_size)
         region = self.task_region()
         lumen_vis = region["visible"] or self.project(*self.lookahead_point())[3]
+        v = tgt - self.tip_pos
+        dist = math.sqrt(float(v.dot(v))) - self._target_size  # np.linalg.norm(v)
+        close = dist < rules.reach_distance and math.hypot(tdx, tdy) < rules.centred_radius
+        # The target's line of sight can only change this step's outcome while the lumen is out
+        # of view (the lumen-loss count) or the target is close and centred (the hold count).
+        t_vis = t_in_fov and (close or not lumen_vis) and self.project(tgt, self._target_size)[3]
         self._lost = 0 if (lumen_vis or t_vis) else self._lost + 1
         if self._lost >= rules.lost_steps:
             self.outcome = "lumen_loss"
             return True
-        v = tgt - self.tip_pos
-        dist = math.sqrt(float(v.dot(v))) - self._target_size  # np.linalg.norm(v)
-        reached = t_vis and dist < rules.reach_distance and math.hypot(tdx, tdy) < rules.centred_radius
+        reached = t_vis and close
         self._held = self._held + 1 if reached else 0
         if self._held >= rules.hold_steps:
             self.outcome = "success"
