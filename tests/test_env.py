@@ -1,5 +1,7 @@
 """The endoscope env: gymnasium API, determinism, outcomes, protocol, bad input."""
 
+import math
+
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
@@ -251,7 +253,7 @@ class _Recorder:
 
     def line_of_sight(self, p, stop_short=1.0):
         out = super().line_of_sight(p, stop_short)
-        self.los_log.append(out)
+        self.los_log.append((self.steps, *np.round(p, 6), out))
         return out
 
 
@@ -279,8 +281,43 @@ class _ReferenceEnv(_Recorder, EndoscopeEnv):
         else:
             w = np.linspace(0.05, 1.0 - stop_short / dist, 8)
             out = bool(np.all(self.clearance(self.tip_pos + w[:, None] * d) > -0.3))
-        self.los_log.append(out)
+        self.los_log.append((self.steps, *np.round(p, 6), out))
         return out
+
+    def project(self, p, radius):
+        key = ("project", *np.round(p, 6), radius)
+        if key not in self._cache:
+            c = self.to_camera(p)
+            if c[2] <= 0.5:
+                self._cache[key] = 0.0, 0.0, 0.0, False
+            else:
+                dx, dy = c[0] / c[2] / self._tan, c[1] / c[2] / self._tan
+                rad = radius / c[2] / self._tan
+                self._cache[key] = float(dx), float(dy), float(rad), math.hypot(dx, dy) < 1.0 and self.line_of_sight(p)
+        return self._cache[key]
+
+    def _judge(self):  # every query made, in the order the rules read
+        rules = self.rules
+        self.clear_log.append(self.tip_clearance())
+        clear = float(self.clearance(self.tip_pos)[0])
+        if self.spec_.scope_radius - clear > rules.impaction_margin:
+            self.outcome = "wall_impaction"
+            return True
+        tgt = self.target_position()
+        tdx, tdy, _, t_vis = self.project(tgt, float(self.lumen.target.size.max()))
+        region = self.task_region()
+        lumen_vis = region["visible"] or self.project(*self.lookahead_point())[3]
+        self._lost = 0 if (lumen_vis or t_vis) else self._lost + 1
+        if self._lost >= rules.lost_steps:
+            self.outcome = "lumen_loss"
+            return True
+        dist = float(np.linalg.norm(tgt - self.tip_pos)) - float(self.lumen.target.size.max())
+        reached = t_vis and dist < rules.reach_distance and math.hypot(tdx, tdy) < rules.centred_radius
+        self._held = self._held + 1 if reached else 0
+        if self._held >= rules.hold_steps:
+            self.outcome = "success"
+            return True
+        return False
 
     def lookahead_point(self, s_tip=None):
         path = self.lumen.path
@@ -313,7 +350,9 @@ def _twin_rollout(fast, ref, seed, policy):
         assert r1[1:] == r2[1:], (seed, k, r1[1:], r2[1:])
         if r1[2] or r1[3]:
             break
-    assert fast.los_log == ref.los_log and len(fast.clear_log) == len(ref.clear_log)
+    # The fast env skips the target's line of sight where it cannot decide anything: its
+    # decisions are a subset of the reference's, each the same.
+    assert set(fast.los_log) <= set(ref.los_log) and len(fast.clear_log) == len(ref.clear_log)
     np.testing.assert_allclose(fast.clear_log, ref.clear_log, rtol=0, atol=1e-9)
     return r1[4]["outcome"], fast.steps
 
@@ -333,7 +372,8 @@ def test_fast_geometry_matches_the_brute_force_reference(task):
         for seed in (1, 2):
             fast.max_episode_steps = ref.max_episode_steps = 40 if name != "wiggle" else 120
             outcomes[(name, seed)] = _twin_rollout(fast, ref, seed, seq)
-    assert {o for o, _ in outcomes.values()} >= {"success", "wall_impaction", "timeout"}, outcomes
+    expected = {"success", "wall_impaction", "timeout"} | ({"lumen_loss"} if task == "ureteroscopy" else set())
+    assert {o for o, _ in outcomes.values()} >= expected, outcomes
 
 
 def test_line_of_sight_and_clearance_match_brute_force(monkeypatch):
@@ -353,6 +393,9 @@ def test_line_of_sight_and_clearance_match_brute_force(monkeypatch):
             pts = fast.tip_pos + rng.normal(scale=8.0, size=(60, 3))
             for p in pts:
                 assert fast.line_of_sight(p) == ref.line_of_sight(p)
+                fast._cache.clear()
+                ref._cache.clear()
+                assert fast.project(p, 1.0) == ref.project(p, 1.0)
             np.testing.assert_allclose(fast.clearance(pts), ref.clearance(pts), atol=1e-9)
             np.testing.assert_allclose(fast.clearance(pts[0]), ref.clearance(pts[0]), atol=1e-9)
             assert fast.tip_clearance() == float(fast.clearance(fast.tip_pos)[0])
