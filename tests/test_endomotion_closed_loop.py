@@ -1,20 +1,23 @@
 """The labelling rule in closed loop: camera-side annotator + rule (no privileged state) drive the env.
 
 Target (issue 3): >= 90% success per procedure. Measured on protocol seeds 1000-1031, 128 px,
-continuous command, noisy detector (python -m lerobot_endowam.endomotion.closed_loop --continuous):
-ureteroscopy 84.4 %, esophagoscopy 96.9 %, ERCP 100 % (see README). Ureteroscopy is still below
-target: the stone's calyx is found from the renal pelvis only when the stone is seen from there
-(the remaining lumen losses), and the UPJ is where the tip is cramped. The floors guard the
-measured rates on the first 8 protocol seeds (6/8, 8/8, 8/8) so a regression of the labels shows
+continuous command, noisy detector (python -m lerobot_endowam.endomotion.closed_loop --continuous),
+with the z-depth radius fix, the room-based yield and the pelvis search: ureteroscopy 75.0 %,
+esophagoscopy 96.9 %, ERCP 90.6 % (dev seeds 3000-3063: ureteroscopy 81.3 %). Ureteroscopy is
+still below target: wall impactions in the ureter (a lumen track coasting through missed
+detections keeps bending the tip) and calyx choice from the renal pelvis. The floors guard the
+measured rates on the first 8 protocol seeds (6/8, 7/8, 8/8) so a regression of the labels shows
 up here.
 """
+
+import math
 
 import numpy as np
 import pytest
 
 from lerobot_endowam.endomotion.annotate import AnnotatorConfig, Chooser
 from lerobot_endowam.endomotion.closed_loop import evaluate
-from lerobot_endowam.endomotion.detect import Detection
+from lerobot_endowam.endomotion.detect import Detection, Detector, DetectorNoise
 from lerobot_endowam.endomotion.kalman import TrackStep
 
 FLOORS = {"ureteroscopy": 0.625, "esophagoscopy": 0.875, "ercp": 0.875}
@@ -47,15 +50,63 @@ def test_a_tentative_target_track_is_not_chosen():
     assert chooser.choose(_step(cfg.confirm_hits), _det(4.0), LUMEN, _det(40.0), 5.0).kind == "target"
 
 
-def test_a_far_target_yields_to_the_lumen_while_a_wall_is_close():
-    """Seen past a narrow tube's end, the target waits while the wall is at the tip (with hysteresis)."""
+NO_TARGET = TrackStep(None, False, False)
+
+
+def test_a_far_target_yields_to_the_lumen_while_the_tube_is_narrow():
+    """Seen past a narrow tube's end, the target waits until there is room to turn to it."""
     cfg = AnnotatorConfig()
     chooser = Chooser(cfg)
-    far, room = _det(20.0), cfg.yield_clear_mm + 1.0
-    assert chooser.choose(_step(5), far, LUMEN, _det(40.0), room).kind == "target"
-    assert chooser.choose(_step(6), far, LUMEN, _det(40.0), cfg.yield_near_mm - 0.1).kind == "lumen"
-    mid = (cfg.yield_near_mm + cfg.yield_clear_mm) / 2
-    assert chooser.choose(_step(7), far, LUMEN, _det(40.0), mid).kind == "lumen"  # not clear yet
-    assert chooser.choose(_step(8), far, LUMEN, _det(40.0), room).kind == "target"
-    # A near target (final approach to a wall target) never yields.
-    assert chooser.choose(_step(9), _det(cfg.yield_depth_mm - 1), LUMEN, _det(40.0), 0.5).kind == "target"
+    far, narrow, room = _det(20.0), cfg.yield_radius_mm - 2.0, cfg.yield_radius_mm + 1.0
+    for k in range(cfg.radius_window):
+        assert chooser.choose(_step(5 + k), far, LUMEN, _det(40.0), 5.0, narrow).kind == "lumen"
+    kinds = [chooser.choose(_step(10 + k), far, LUMEN, _det(40.0), 5.0, room).kind for k in range(cfg.radius_window)]
+    assert kinds[0] == "lumen" and kinds[-1] == "target"  # the room is a running median: one wide frame is not room
+    # A near target (the final approach to a wall target) never yields.
+    chooser = Chooser(cfg)
+    assert chooser.choose(_step(9), _det(cfg.yield_depth_mm - 1), LUMEN, _det(40.0), 0.5, narrow).kind == "target"
+
+
+def test_entering_a_wide_space_without_a_target_starts_one_search():
+    """After a narrow tube, a view that opens wide (the renal pelvis) is swept until the target shows."""
+    cfg = AnnotatorConfig()
+    chooser = Chooser(cfg)
+    for _ in range(cfg.tube_window):
+        assert chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 2.0, 3.0).kind == "lumen"
+    kinds = [chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, 3.0 * cfg.search_widening + 1).kind
+             for _ in range(cfg.radius_window)]
+    assert kinds[0] == "lumen" and kinds[-1] == "search"
+    a = chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, 10.0)
+    assert a.kind == "search" and a.tracked and a.obb[2] == 0  # nothing to look at: the rule sweeps
+    # A tentative target: the search holds it in view (its box) until it is confirmed, then it is chosen.
+    a = chooser.choose(_step(1), _det(15.0), LUMEN, _det(40.0), 4.0, 10.0)
+    assert a.kind == "search" and a.obb[2] > 0
+    assert chooser.choose(_step(cfg.confirm_hits), _det(15.0), LUMEN, _det(40.0), 4.0, 10.0).kind == "target"
+    # Found: no more searching in this episode.
+    assert chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, 10.0).kind == "lumen"
+
+
+def test_search_runs_out():
+    cfg = AnnotatorConfig()
+    chooser = Chooser(cfg)
+    for _ in range(cfg.tube_window):
+        chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 2.0, 3.0)
+    kinds = [chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, 12.0).kind
+             for _ in range(cfg.search_steps + cfg.radius_window + 5)]
+    assert kinds.count("search") == cfg.search_steps and kinds[-1] == "lumen"
+
+
+def test_local_radius_reads_z_depth():
+    """MuJoCo's depth is along the optical axis: in a tube of radius R seen along its axis, a rim
+    pixel at view radius r has z = R / (r tan(half FOV)); the estimate must give R back."""
+    from lerobot_env_endoscope.scene import HALF_FOV_DEG, SEG_WALL
+
+    n = 128
+    det = Detector(n, np.random.default_rng(0), DetectorNoise.off())
+    c = (n - 1) / 2.0
+    rows, cols = np.mgrid[0:n, 0:n]
+    r = np.hypot((cols - c) / (n / 2.0), (rows - c) / (n / 2.0))
+    for R in (3.0, 10.0):
+        depth = R / np.maximum(r, 1e-3) / math.tan(math.radians(HALF_FOV_DEG))
+        seg = np.full((n, n), SEG_WALL, np.uint8)
+        assert det.local_radius(seg, depth) == pytest.approx(R, rel=0.02)

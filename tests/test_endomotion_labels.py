@@ -56,6 +56,20 @@ def test_roll_sign_turns_the_offset_onto_the_bending_axis():
     assert math.isclose(cmd[1], -1.0)  # 45 degrees is more than one 10-degree step
 
 
+def test_search_sweeps_the_view_and_holds_a_tentative_target():
+    """Search (a wide space, no target yet): creep, roll, bend toward search_bend_deg; with a
+    tentative target's box in the frame, hold still so the detector can confirm it."""
+    sweep = command("search", np.zeros(5), 0.0, FAR, True, 0.0, RULE)
+    assert sweep[0] == pytest.approx(RULE.search_advance) and sweep[1] == pytest.approx(RULE.search_roll)
+    assert sweep[2] == pytest.approx(1.0)  # straight tip: bend (either way) toward the search angle
+    bent = math.radians(RULE.search_bend_deg)
+    assert command("search", np.zeros(5), 0.0, FAR, True, bent, RULE)[2] == pytest.approx(0.0, abs=1e-6)
+    assert command("search", np.zeros(5), 0.0, FAR, True, -bent - 0.5, RULE)[2] > 0  # bent down too far: back
+    assert command("search", np.zeros(5), 0.0, 0.3, True, 0.0, RULE)[0] == 0.0  # the wall stop still holds
+    np.testing.assert_array_equal(command("search", box(0.3, 0.2), 15.0, FAR, True, 0.0, RULE), 0.0)
+    assert to_bins(sweep).tolist() == [1, 2, 2]  # 3 bins: hold insertion (0.15 is within "hold"), roll, bend
+
+
 def test_wall_stop_scales_insertion():
     a, b = (r * RULE.tip_radius_mm for r in RULE.wall_stop_radii)
     free = command("lumen", box(0, 0), FAR, FAR, True, 0.0, RULE)[0]

@@ -9,10 +9,20 @@ from the view alone:
 - a target track counts only once confirmed (`confirm_hits` detections): a single outlier box
   (the detector's look-alike or random patch, whose depth is the view's median, i.e. "near" in a
   narrow tube) otherwise takes over and the rule turns hard toward nothing;
-- a far target (depth > `yield_depth_mm`) yields to the lumen while the nearest wall is within
-  `yield_near_mm` (until it is `yield_clear_mm` away again): a stone seen past the end of the
-  ureter cannot be turned to from inside it (bending sweeps the tip into a 2 mm clearance); the
-  lumen carries the tip out first. A near target (the final approach to a wall target) never yields.
+- a far target (depth > `yield_depth_mm`) yields to the lumen while the tube is narrow (the
+  room, a running median of the local radius read from the depth at the rim of the view, is below
+  `yield_radius_mm`): a stone seen past the end of the ureter cannot be turned to from inside it
+  (bending sweeps the tip into a 2 mm clearance); the lumen carries the tip out first. A near
+  target (the final approach to a wall target) never yields. (The nearest-wall reading is not
+  used here: phantom wall pixels a fraction of a mm from the lens flicker in and out near the
+  calyx mouths and made the choice oscillate.)
+
+Search: when the view opens into a wide space after a narrow tube (the room exceeds
+`search_widening` x the median room of the last `tube_window` frames, e.g. ureter -> renal pelvis)
+and no target is confirmed, the region is "search" for up to `search_steps` frames, once per
+episode: the rule sweeps the view (labels.py: creep, roll, tip bent to `search_bend_deg`); a
+tentative target track (seen, not yet confirmed) is held still in view until it is confirmed
+(then it is the target) or lost. In a lumen that only narrows (esophagus, duodenum) it never starts.
 
 Two modes share the detector, the tracker model and the choice (`Chooser`):
 - `annotate_sequence`: a recorded trajectory, with Kalman-smoothed tracks (the dataset's labels);
@@ -21,6 +31,7 @@ Two modes share the detector, the tracker model and the choice (`Chooser`):
 
 from __future__ import annotations
 
+import collections
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,7 +39,7 @@ import numpy as np
 from .detect import Detection, Detector, DetectorNoise, RegionRule
 from .kalman import OBBTracker, TrackerConfig, TrackStep, track
 
-KINDS = ("none", "lumen", "target")
+KINDS = ("none", "lumen", "target", "search")
 
 
 @dataclass(frozen=True)
@@ -36,9 +47,12 @@ class AnnotatorConfig:
     approach_mm: float = 25.0
     hysteresis_mm: float = 10.0
     confirm_hits: int = 3  # detections a target track needs before it is chosen (outliers never get there)
-    yield_near_mm: float = 1.5  # a far target yields to the lumen once a wall is this close...
-    yield_clear_mm: float = 2.5  # ... until the nearest wall is this far again (hysteresis) ...
-    yield_depth_mm: float = 12.0  # ... while the target is farther than this (seen past a narrow tube's end)
+    yield_radius_mm: float = 5.0  # a far target yields to the lumen while the room (local radius) is below this ...
+    yield_depth_mm: float = 12.0  # ... and the target is farther than this (seen past a narrow tube's end)
+    radius_window: int = 5  # frames in the running median of the local radius ("room"; holes, phantom walls)
+    tube_window: int = 30  # frames in the median radius of the tube just travelled
+    search_widening: float = 2.5  # entering a wide space: room > this x the tube just travelled ...
+    search_steps: int = 40  # ... starts a search of this many frames (once), unless a target is confirmed
     noise: DetectorNoise = field(default_factory=DetectorNoise)
     rule: RegionRule = field(default_factory=RegionRule)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
@@ -63,10 +77,23 @@ class Chooser:
         self.cfg = config
         self._target_depth = float("inf")
         self._on_target = False
-        self._yielded = False
+        self._radii: collections.deque[float] = collections.deque(maxlen=config.radius_window)
+        self._tube: collections.deque[float] = collections.deque(maxlen=config.tube_window)
+        self._searched = False
+        self._search_left = 0
+
+    def _room(self, radius_mm: float) -> float:
+        """Running median of the local radius; starts the search when the view opens into a wide space."""
+        self._radii.append(radius_mm)
+        room = float(np.median(self._radii))
+        if len(self._tube) == self._tube.maxlen and not self._searched:
+            if room > self.cfg.search_widening * float(np.median(self._tube)):
+                self._searched, self._search_left = True, self.cfg.search_steps
+        self._tube.append(room)
+        return room
 
     def choose(self, t: TrackStep, t_det: Detection | None, lu: TrackStep, l_det: Detection | None,
-               near_mm: float) -> FrameAnnotation:
+               near_mm: float, radius_mm: float = float("inf")) -> FrameAnnotation:
         if t.detected and t_det is not None:
             self._target_depth = t_det.depth_mm
         if not t.tracked:
@@ -74,18 +101,26 @@ class Chooser:
         limit = self.cfg.approach_mm + (self.cfg.hysteresis_mm if self._on_target else 0.0)
         confirmed = t.tracked and t.hits >= self.cfg.confirm_hits
         self._on_target = confirmed and self._target_depth <= limit
-        wall = self.cfg.yield_clear_mm if self._yielded else self.cfg.yield_near_mm
-        self._yielded = self._on_target and near_mm < wall and self._target_depth > self.cfg.yield_depth_mm
-        if self._on_target and not (self._yielded and lu.tracked):
+        room = self._room(radius_mm) if np.isfinite(radius_mm) else float("inf")
+        yielded = self._on_target and room < self.cfg.yield_radius_mm and self._target_depth > self.cfg.yield_depth_mm
+        if self._on_target and not (yielded and lu.tracked):
+            self._search_left = 0  # found
             return FrameAnnotation("target", t.obb, t.detected, True, self._target_depth, near_mm)
+        if self._search_left > 0 and not confirmed:
+            # Look around; a tentative target (seen, not yet confirmed) is held in view to confirm it.
+            self._search_left -= 1
+            box = t.obb if t.tracked else np.zeros(5)
+            return FrameAnnotation("search", box, t.detected, True, self._target_depth, near_mm)
         if lu.tracked:
             return FrameAnnotation("lumen", lu.obb, lu.detected, True, l_det.depth_mm if l_det else 0.0, near_mm)
         return FrameAnnotation("none", np.zeros(5), False, False, 0.0, near_mm)
 
 
-def _detect(detector: Detector, seg: np.ndarray, depth: np.ndarray) -> tuple[Detection | None, Detection | None, float]:
+def _detect(detector: Detector, seg: np.ndarray, depth: np.ndarray
+            ) -> tuple[Detection | None, Detection | None, float, float]:
     detector.next_frame()
-    return detector.detect_target(seg, depth), detector.detect_lumen(seg, depth), detector.nearest_wall(seg, depth)
+    return (detector.detect_target(seg, depth), detector.detect_lumen(seg, depth), detector.nearest_wall(seg, depth),
+            detector.local_radius(seg, depth))
 
 
 def annotate_sequence(segs, depths, rng: np.random.Generator, config: AnnotatorConfig = AnnotatorConfig()
@@ -93,10 +128,11 @@ def annotate_sequence(segs, depths, rng: np.random.Generator, config: AnnotatorC
     """Annotate a recorded trajectory (T segmentations and depth maps) with smoothed tracks."""
     detector = Detector(segs[0].shape[0], rng, config.noise, config.rule)
     dets = [_detect(detector, s, d) for s, d in zip(segs, depths, strict=True)]
-    t_steps = track([None if t is None else t.obb for t, _, _ in dets], config.tracker, smooth=True)
-    l_steps = track([None if lu is None else lu.obb for _, lu, _ in dets], config.tracker, smooth=True)
+    t_steps = track([None if d[0] is None else d[0].obb for d in dets], config.tracker, smooth=True)
+    l_steps = track([None if d[1] is None else d[1].obb for d in dets], config.tracker, smooth=True)
     chooser = Chooser(config)
-    return [chooser.choose(t, td, lu, ld, near) for t, lu, (td, ld, near) in zip(t_steps, l_steps, dets, strict=True)]
+    return [chooser.choose(t, td, lu, ld, near, rad)
+            for t, lu, (td, ld, near, rad) in zip(t_steps, l_steps, dets, strict=True)]
 
 
 class Annotator:
@@ -110,7 +146,7 @@ class Annotator:
 
     def update(self, seg: np.ndarray, depth: np.ndarray) -> FrameAnnotation:
         """Annotate the next frame from its segmentation (SEG_* classes) and depth (mm)."""
-        t_det, l_det, near = _detect(self.detector, seg, depth)
+        t_det, l_det, near, radius = _detect(self.detector, seg, depth)
         t = self.target.step(None if t_det is None else t_det.obb)
         lu = self.lumen.step(None if l_det is None else l_det.obb)
-        return self.chooser.choose(t, t_det, lu, l_det, near)
+        return self.chooser.choose(t, t_det, lu, l_det, near, radius)

@@ -37,10 +37,11 @@ def run_episode(env: EndoscopeEnv, seed: int, rule: LabelRule | None = None, dis
     rule = rule or LabelRule.for_task(env.task)
     obs, info = env.reset(seed=seed)
     annotator = Annotator(env.image_size, np.random.default_rng([seed, 0xC105]), config)
-    detected = 0
+    detected = searched = 0
     while True:
         a = annotator.update(*env.scene.render_annotations())
         detected += a.detected
+        searched += a.kind == "search"
         cmd = command(a.kind, a.obb, a.depth_mm, a.near_mm, a.tracked, float(obs["agent_pos"][2]), rule)
         if discrete:
             cmd = from_bins(to_bins(cmd, rule.n_bins), rule.n_bins)
@@ -48,7 +49,7 @@ def run_episode(env: EndoscopeEnv, seed: int, rule: LabelRule | None = None, dis
         if term or trunc:
             break
     return {"seed": seed, "outcome": info["outcome"], "phase": info["phase"], "steps": env.steps,
-            "detection_rate": detected / env.steps}
+            "detection_rate": detected / env.steps, "search_steps": searched}
 
 
 def evaluate(task: str, seeds: list[int], n_bins: int = 3, discrete: bool = False, image_size: int = 128,
@@ -67,6 +68,7 @@ def evaluate(task: str, seeds: list[int], n_bins: int = 3, discrete: bool = Fals
         "failures": [(r["seed"], r["outcome"], r["phase"]) for r in results if r["outcome"] != "success"],
         "detection_rate": float(np.mean([r["detection_rate"] for r in results])),
         "mean_steps": float(np.mean([r["steps"] for r in results])),
+        "episodes_searched": sum(r["search_steps"] > 0 for r in results),
     }
 
 

@@ -11,7 +11,9 @@ pose, no target position.
 - lumen / orifice: where the view sees far. Within a tube, the pixels whose depth exceeds a
   look-ahead L = 2 x (local radius) look through the cross-section L ahead, so their centroid is
   that cross-section's centre: aiming there is pure pursuit of the centreline. The local radius
-  is read from the depth at the rim of the field of view (rim ray at the half FOV angle). When
+  is read from the depth at the rim of the field of view: the depth map is along the optical
+  axis (z, as MuJoCo renders it), so a rim pixel at view radius r sees the wall at lateral
+  distance z * r * tan(half FOV) (the median over the rim annulus). When
   nothing is that deep (a turn, a wall ahead), or in the antechamber (all far), the deepest part
   of the view is used: depth >= the geometric mean of its maximum and median.
 
@@ -85,7 +87,9 @@ class Detector:
         r = np.hypot(xx, yy)
         self._fov = r <= rule.fov_radius
         self._rim = self._fov & (r > rule.rim)
-        self._sin_half_fov = math.sin(math.radians(HALF_FOV_DEG))
+        # MuJoCo's depth is along the optical axis (z), not along the ray: a pixel at view radius r
+        # (r = 1 at the half FOV) sees a point at lateral distance z * r * tan(half FOV).
+        self._lateral = r * math.tan(math.radians(HALF_FOV_DEG))
         self._in_burst = False
 
     def next_frame(self) -> None:
@@ -111,13 +115,20 @@ class Detector:
         top, med = float(d.max()), float(np.median(d))
         if top < rule.min_contrast * med:
             return None
-        rim = self._rim & ok
-        radius = self._sin_half_fov * float(np.median(depth[rim])) if rim.sum() >= 20 else med
+        radius = self.local_radius(seg, depth, med)
         look = float(np.clip(rule.lookahead_radii * radius, *rule.lookahead_mm))
         mask = ok & (depth >= look)
         if int(mask.sum()) < rule.min_lumen_px:
             mask = ok & (depth >= math.sqrt(top * med))
         return Detection(obb_ops.from_pixels(self._rows[mask], self._cols[mask], self.size), top, int(mask.sum()))
+
+    def local_radius(self, seg: np.ndarray, depth: np.ndarray, fallback: float | None = None) -> float:
+        """The tube's local radius (mm) from the rim annulus: median of z * r * tan(half FOV)."""
+        rim = self._rim & (seg != SEG_OCCLUDER)
+        if rim.sum() >= 20:
+            return float(np.median(depth[rim] * self._lateral[rim]))
+        ok = self._fov & (seg != SEG_OCCLUDER)
+        return float(np.median(depth[ok])) if fallback is None and ok.any() else float(fallback or 0.0)
 
     def nearest_wall(self, seg: np.ndarray, depth: np.ndarray) -> float:
         """How close the wall is (mm): a low percentile of the view's depth, lens debris excluded."""

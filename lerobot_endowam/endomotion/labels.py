@@ -13,9 +13,14 @@ lerobot_env_endoscope.steering.steer):
    capped at clip((near - a) / (b - a), 0, 1) where near is the nearest wall in view (depth) and
    (a, b) = `wall_stop_radii` x the instrument's tip radius; a narrow lumen and an oblique approach
    to a wall target otherwise drive the shaft into the wall while the view looks centred.
-4. No live track (nothing seen for a while): the recovery command `lost_command` (back off
+4. Search (annotate.py: the view opened into a wide space, e.g. the renal pelvis, and no target is
+   confirmed yet): creep in at `search_advance` (under the wall stop), roll at `search_roll` and
+   bend the tip toward `search_bend_deg` (on the side it is bent to), so the view sweeps a cone
+   around the shaft; when the frame carries a tentative target's box, hold still (all zeros) so
+   the detector can confirm it. A constant of the state, so roll augmentation leaves it unchanged.
+5. No live track (nothing seen for a while): the recovery command `lost_command` (back off
    slowly, hold roll and bending), with the labels marked invalid.
-5. `steering.to_bins(command, n_bins)`: n_bins equal bins over [-1, 1] per axis; with the
+6. `steering.to_bins(command, n_bins)`: n_bins equal bins over [-1, 1] per axis; with the
    default 3 bins, 0 = negative (retract / roll one way / bend down), 1 = hold, 2 = positive.
 
 The continuous command is the dataset's `action` (continuous baselines train on it); the bins are
@@ -42,6 +47,9 @@ class LabelRule:
     tip_radius_mm: float = 1.05  # the instrument's (ProcedureSpec.scope_radius; see for_task)
     wall_stop_radii: tuple[float, float] = (0.6, 1.2)  # (a, b) of the wall stop, in tip radii
     lost_command: tuple[float, float, float] = (-0.5, 0.0, 0.0)
+    search_advance: float = 0.15  # search (a wide space, no target yet): creep in at this rate ...
+    search_roll: float = 1.0  # ... rolling at this rate ...
+    search_bend_deg: float = 30.0  # ... with the tip bent this far: the view sweeps a cone
 
     def __post_init__(self):
         if not isinstance(self.n_bins, int) or self.n_bins < 2:
@@ -58,6 +66,12 @@ def command(kind: str, obb: np.ndarray, depth_mm: float, near_mm: float, tracked
     """Continuous command (3,) float32 for one frame's annotation."""
     if not tracked or kind == "none":
         return np.asarray(rule.lost_command, dtype=np.float32)
+    if kind == "search":
+        if obb[2] > 0:  # a tentative target in view: hold still until it is confirmed (or lost)
+            return np.zeros(3, dtype=np.float32)
+        bend = (rule.search_bend_deg - np.degrees(abs(bend_rad))) / BEND_STEP_DEG * (1.0 if bend_rad >= 0 else -1.0)
+        cmd = np.array([rule.search_advance, rule.search_roll, np.clip(bend, -1.0, 1.0)], dtype=np.float32)
+        return _wall_stop(cmd, near_mm, rule)
     dx, dy = obb_ops.view_offset(obb)
     if kind == "target":
         radius, advance = obb_ops.view_radius(obb), depth_mm > rule.hold_mm
@@ -65,6 +79,10 @@ def command(kind: str, obb: np.ndarray, depth_mm: float, near_mm: float, tracked
         radius, advance = 0.0, True
     cmd = steer(dx, dy, radius, half_fov_deg=HALF_FOV_DEG, roll_step_deg=ROLL_STEP_DEG, bend_step_deg=BEND_STEP_DEG,
                 advance=advance, bend_rad=float(bend_rad))
+    return _wall_stop(cmd, near_mm, rule)
+
+
+def _wall_stop(cmd: np.ndarray, near_mm: float, rule: LabelRule) -> np.ndarray:
     a, b = (r * rule.tip_radius_mm for r in rule.wall_stop_radii)
     cmd[0] = min(cmd[0], float(np.clip((near_mm - a) / (b - a), 0.0, 1.0))) if cmd[0] > 0 else cmd[0]
     return cmd
