@@ -48,7 +48,7 @@ def test_benchmark_writes_the_tables_and_files(bench):
         assert row["ercp"] in (0.0, 100.0) and row["average"] == row["ercp"]
         # the one episode either succeeded or is counted under exactly one failure kind
         assert sum(row["failures"].values()) == (0 if row["ercp"] == 100.0 else 1)
-    assert set(results["table2"]) == {"endowam", "endowam_none"}
+    assert set(results["table2"]) == {"endowam", "endowam_none", "lumen_servo"}
     assert set(results["table3"]) == {"endowam", "lumen_servo"} and "texture" in results["table3"]["endowam"]
     t4 = results["table4"]
     assert t4["lumen_servo"]["params"] == 0 and t4["endowam"]["params"] > t4["endowam_none"]["params"] > 0

@@ -68,7 +68,8 @@ POLICIES: tuple[PolicySpec, ...] = (
 BY_NAME = {p.name: p for p in POLICIES}
 # The table rows of the full model and its two ablations (Table 2), and the zero-shot policies (Table 3).
 FULL, NO_GROUNDING, NO_AUGMENTATION = "endowam", "endowam_none", "endowam_noaug"
-ZERO_SHOT_POLICIES = ("endowam", "lumen_servo")
+FLOOR = "lumen_servo"  # the classical baseline every learned policy must beat, in every table
+ZERO_SHOT_POLICIES = (FULL, FLOOR)
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .plan import BY_NAME, FULL, NO_AUGMENTATION, NO_GROUNDING
+from .plan import BY_NAME, FLOOR, FULL, NO_AUGMENTATION, NO_GROUNDING
 
 FAILURES = ("lumen_loss", "wall_impaction", "timeout")
 
@@ -27,11 +27,12 @@ def success_row(per_task: dict, tasks: tuple[str, ...]) -> dict:
 
 
 def table2(table1: dict) -> dict:
-    """The full model and its ablations, with the drop in average success (points)."""
+    """The full model and its ablations, with the change in average success (points), and the
+    classical servo as the floor."""
     if FULL not in table1:
         return {}
     out = {FULL: {**table1[FULL], "delta_average": 0.0}}
-    for name in (NO_GROUNDING, NO_AUGMENTATION):
+    for name in (NO_GROUNDING, NO_AUGMENTATION, FLOOR):
         if name in table1:
             out[name] = {**table1[name], "delta_average": round(table1[name]["average"] - table1[FULL]["average"], 1)}
     return out
