@@ -96,7 +96,7 @@ PROFILES = {
     # The README's demo (scripts/demo.sh, with --policies lumen_servo endowam --no-zero-shot).
     "demo": Profile("demo", episodes_per_task=4, steps=300, batch_size=16, trials=8, zero_shot_trials=0,
                     speed_steps=40),
-    # What the README's tables come from: about 1.5 hours on this 2-core machine.
+    # What the README's tables come from: about 50 minutes on this 2-core machine.
     "cpu": Profile("cpu", episodes_per_task=6, steps=300, batch_size=16, trials=12, zero_shot_trials=3,
                    speed_steps=120),
     # The paper's matched protocol (configs/README.md): for a GPU machine.
