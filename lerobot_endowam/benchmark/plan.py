@@ -9,7 +9,7 @@ and they are written into the results next to every number they produced.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from lerobot_env_endoscope.procedures import PROCEDURES, SHIFTS
 
@@ -86,7 +86,6 @@ class Profile:
     tasks: tuple[str, ...] = PROCEDURES
     shifts: tuple[str, ...] = SHIFTS
     num_workers: int = 2  # lerobot-train data-loader workers
-    extra: dict = field(default_factory=dict)
 
 
 PROFILES = {
