@@ -333,7 +333,6 @@ class Scene:
         # always gets a chunk right after it is written); chunks before the onset never move.
         self._chunk_t = np.zeros(len(src))
         self._chunk_still = np.array([bool(np.all(deform.still(mesh.path_s[idx]))) for idx in src])
-        self.uploaded_faces = 0  # faces re-uploaded so far (diagnostics)
         self._shown: np.ndarray | None = None
 
     def _init_portals(self, deform: Deformation) -> None:
@@ -357,7 +356,6 @@ class Scene:
             si = main.s[np.argmin(d, axis=1)]
             pad = float(tube.radius.max()) + deform.max_displacement(float(tube.radius.max())) + 2.0
             zones[name] = (float(si.min()) - pad, float(si.max()) + pad)
-        self._zones = zones
         self._zone_lo = np.array([z[0] for z in zones.values()])
         self._zone_hi = np.array([z[1] for z in zones.values()])
         lo, hi = [], []
@@ -485,7 +483,6 @@ class Scene:
         renderer._gl_context.make_current()
         for c in np.flatnonzero(stale):
             mujoco.mjr_uploadMesh(self.model, renderer._mjr_context, self._chunk_meshes[c])
-            self.uploaded_faces += int(self.model.mesh_facenum[self._chunk_meshes[c]])
 
     def _prepare(self) -> mujoco.Renderer:
         r = self._ensure_renderer()

@@ -16,7 +16,7 @@ import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from tqdm import tqdm
@@ -44,7 +44,6 @@ class Job:
     done: Callable[[], bool]
     prepare: Callable[[], None] | None = None  # called right before the command (clean up, pick resume)
     stdout_to: Path | None = None  # write stdout here (stderr goes to the log)
-    env: dict[str, str] = field(default_factory=dict)
     seconds: float = 0.0
     status: str = "pending"  # pending | skipped (already done) | ok | failed
 
@@ -86,7 +85,7 @@ def _run(job: Job, threads: int) -> None:
     env = {
         **os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "HF_HUB_OFFLINE": os.environ.get(
             "HF_HUB_OFFLINE", "1"), "WANDB_MODE": "disabled", "OMP_NUM_THREADS": str(threads),
-        "MKL_NUM_THREADS": str(threads), **job.env,
+        "MKL_NUM_THREADS": str(threads),
     }
     t0 = time.perf_counter()
     with open(job.log, "w", encoding="utf-8") as log:
@@ -250,7 +249,6 @@ def read_eval(run: EvalRun) -> dict:
                          ("success", "lumen_loss", "wall_impaction", "timeout")},
             "mean_steps": sum(r["steps"] for r in mine) / max(1, len(mine)),
         }
-    result["videos"] = sorted(str(p) for p in (run.out_dir / "videos").rglob("*.mp4"))
     return result
 
 

@@ -39,10 +39,10 @@ def table2(table1: dict) -> dict:
 
 
 def table3(zero_shot: dict[str, dict[str, dict]], tasks: tuple[str, ...]) -> dict:
-    """policy -> shift -> success row (no failure breakdown), plus the mean over shifts."""
+    """policy -> shift -> Table 1 row of that shift, plus "average": the mean over the shifts."""
     out = {}
     for policy, shifts in zero_shot.items():
-        rows = {shift: {k: v for k, v in success_row(per_task, tasks).items()} for shift, per_task in shifts.items()}
+        rows = {shift: success_row(per_task, tasks) for shift, per_task in shifts.items()}
         if rows:
             rows["average"] = round(sum(r["average"] for r in rows.values()) / len(rows), 1)
         out[policy] = rows
