@@ -51,6 +51,13 @@ def test_lumen_servo_from_its_config():
     assert r["inferences"] == 12  # no chunks: every call computes its action
 
 
+def test_rounds_report_the_fastest_window():
+    r = policy_speed("lumen_servo", None, steps=12, warmup=2, image_size=SIZE, rounds=3)
+    _check_rates(r, 12)
+    assert len(r["rounds_actions_per_s"]) == 3
+    assert round(r["actions_per_s"], 1) == max(r["rounds_actions_per_s"])
+
+
 def test_saved_endowam(endowam_dir):
     path, n_params = endowam_dir
     r = policy_speed("endowam", path, task="ercp", steps=16, warmup=4, image_size=SIZE)

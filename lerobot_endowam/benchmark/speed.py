@@ -186,16 +186,21 @@ def policy_speed(
     warmup: int = 8,
     image_size: int = 128,
     device: str = "cpu",
+    rounds: int = 1,
 ) -> dict:
     """Parameters and control rate of one policy in the endoscope env (see the module docstring).
+
+    rounds > 1 times that many windows of `steps` on the same policy and env and reports the
+    fastest (other work on the machine only ever slows a window down); `rounds_actions_per_s`
+    lists every window's rate.
 
     -> {params, trainable_params, actions_per_s, inference_ms, device, threads} plus device_name,
     steps, inferences (model inferences in the timed steps), policy_ms (mean policy-side time of a
     step) and image_size. inference_ms: mean select_action time of the calls that ran a model."""
     from lerobot.envs.factory import make_env_pre_post_processors
 
-    if steps < 1 or warmup < 0:
-        raise ValueError(f"steps must be >= 1 and warmup >= 0, got steps={steps}, warmup={warmup}.")
+    if steps < 1 or warmup < 0 or rounds < 1:
+        raise ValueError(f"steps must be >= 1, rounds >= 1 and warmup >= 0, got {steps=}, {rounds=}, {warmup=}.")
     config_class(policy_type)  # before the env: a typo fails in milliseconds
     if pretrained_path is not None:
         checkpoint_dir(pretrained_path)
@@ -204,9 +209,11 @@ def policy_speed(
     env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
     vec = env_cfg.create_envs(n_envs=1)[env_cfg.type][0]
     try:
-        t = timed_rollout(policy, pre, post, env_pre, env_post, vec, steps, warmup, device)
+        windows = [timed_rollout(policy, pre, post, env_pre, env_post, vec, steps, warmup, device)
+                   for _ in range(rounds)]
     finally:
         vec.close()
+    t = min(windows, key=lambda w: float(w["total"].sum()))
     params, trainable = _params(policy)
     inferences = int(t["inferred"].sum())
     return {
@@ -221,4 +228,5 @@ def policy_speed(
         "inferences": inferences,
         "policy_ms": 1e3 * float(t["total"].mean()),
         "image_size": image_size,
+        "rounds_actions_per_s": [round(steps / float(w["total"].sum()), 1) for w in windows],
     }

@@ -98,8 +98,9 @@ def main(argv: list[str] | None = None) -> int:
     else:
         augmented = runner.DatasetBuild("local/endomotion_benchmark", work / "data" / "endomotion", 8)
     unaugmented = runner.DatasetBuild("local/endomotion_benchmark_rolls1", work / "data" / "endomotion_rolls1", 1)
-    builds = [b for b in (augmented, unaugmented) if (b is augmented and args.dataset_root is None)
-              or (b is unaugmented and any(s.dataset == "unaugmented" for s in learned))]
+    builds = [augmented] if args.dataset_root is None else []
+    if any(s.dataset == "unaugmented" for s in learned):
+        builds.append(unaugmented)
     data_jobs = [runner.dataset_job(b, profile, logs) for b in builds]
     failed += _failed(runner.run_jobs(data_jobs, 1, "datasets", cpus))
     if failed:
@@ -141,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     results = {
         "table1": table1, "table2": tables.table2(table1), "table3": tables.table3(zero_rows, profile.tasks),
         "table4": table4, "reference": {"expert": _expert(profile, work)},
-        "per_policy": {n: {t: {k: v for k, v in r[t].items()} for t in profile.tasks} for n, r in per_policy.items()},
+        "per_policy": per_policy,
         "meta": _meta(args, profile, device, augmented, specs, not_run, train, eval_jobs + expert_jobs, failed,
                       time.perf_counter() - t_start),
     }
@@ -193,11 +194,8 @@ def _speed(specs, checkpoints: dict, profile, device: str, work: Path) -> dict:
             continue
         cache = work / "speed" / (f"{s.name}.json" if s.config is None else f"{s.name}_step{profile.steps}.json")
         if not cache.exists():
-            # Best of 3 windows: other work on the machine only ever slows a window down.
-            rounds = [policy_speed(s.policy_type, checkpoints.get(s.name), task=profile.tasks[0],
-                                   steps=profile.speed_steps, device=device) for _ in range(3)]
-            row = max(rounds, key=lambda r: r["actions_per_s"])
-            row["rounds_actions_per_s"] = [round(r["actions_per_s"], 1) for r in rounds]
+            row = policy_speed(s.policy_type, checkpoints.get(s.name), task=profile.tasks[0],
+                               steps=profile.speed_steps, device=device, rounds=3)
             cache.parent.mkdir(parents=True, exist_ok=True)
             cache.write_text(json.dumps(row))
         out[s.name] = json.loads(cache.read_text())
