@@ -10,7 +10,7 @@ from lerobot_env_endoscope import protocol
 from lerobot_env_endoscope.env import EndoscopeEnv
 from lerobot_env_endoscope.expert import run_episode
 from lerobot_env_endoscope.procedures import PROCEDURES, SHIFTS
-from lerobot_env_endoscope.scene import SEG_TARGET
+from lerobot_env_endoscope.scene import SEG_BRANCH, SEG_TARGET
 
 TASKS = list(PROCEDURES)
 
@@ -199,6 +199,72 @@ def test_annotations_segment_the_target():
         if term or trunc:
             break
     assert seen
+
+
+def test_calyces_leave_the_renal_pelvis():
+    """The calyces branch off where the main lumen has widened into the pelvis, not off the ureter
+    (the radius knots are in the centreline parameter, the branch position in arc length)."""
+    env = EndoscopeEnv("ureteroscopy")
+    for seed in range(1000, 1012):
+        env.reset(seed=seed)
+        main = env.lumen.main
+        pelvis = main.radius.max()
+        for name in ("upper", "middle", "lower"):
+            assert main.radius_at(env.lumen.tubes[name].parent_s) > 0.8 * pelvis, (seed, name)
+
+
+def test_contact_balls_stay_inside_the_drawn_domes():
+    """On a domed end the contact model's union of balls is the drawn hemisphere: no point the tip
+    may reach lies beyond the cap (where it would see the wall from behind)."""
+    env = EndoscopeEnv("ureteroscopy")
+    env.reset(seed=1003)
+    for tube in env.lumen.tubes.values():
+        end_r = float(tube.radius[np.searchsorted(tube.s, tube.s[-1] - tube.radius[-60:].max())])
+        centre = tube.point_at(tube.s[-1] - end_r)
+        rng = np.random.default_rng(0)
+        pts = centre + rng.uniform(-1.6 * end_r, 1.6 * end_r, (4000, 3))
+        inside = env.lumen.wall_clearance(pts, tube.points, tube.balls) > 0  # this tube's balls only
+        beyond = (pts - centre) @ tube.tangent[-1] > 0  # in the cap's half-space
+        far = np.linalg.norm(pts - centre, axis=1) > end_r + 0.05
+        assert inside.sum() > 500 and not (inside & beyond & far).any(), tube.name
+        # The drawn rings are the hemisphere itself (its radius sqrt(R^2 - x^2), x into the cap).
+        x = tube.s - (tube.s[-1] - end_r)
+        cap = x > 0
+        np.testing.assert_allclose(tube.radius[cap], np.sqrt(np.clip(end_r**2 - x[cap] ** 2, 0, None)), rtol=0.01, atol=0.02)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_the_wall_is_closed_along_expert_runs(task):
+    """Nothing inside the field of view sees past the wall (the far plane): the mouths of the
+    branches are joined to the main wall and the domes hold the tip. Before, up to 35 % of a frame
+    did near a calyx. What remains are hairline cracks of a few pixels along chunk seams (MuJoCo
+    stores each chunk's float32 vertices about its own centre, so a shared ring differs in the last
+    bits), hence a bound of 0.2 % of the view rather than zero."""
+    from lerobot_env_endoscope.expert import Expert
+
+    env = EndoscopeEnv(task)
+    n = env.image_size
+    yy, xx = np.mgrid[0:n, 0:n]
+    fov = np.hypot(xx - (n - 1) / 2, yy - (n - 1) / 2) <= 0.95 * n / 2
+    far_plane = 0.9 * 2.0 * 200.0  # Scene: zfar 2 x extent 200 mm
+    for seed in (1003, 1013):  # ureteroscopy: into the calyx and up to the pelvis' end
+        env.reset(seed=seed)
+        ex = Expert(env)
+        worst, branch_seen = 0.0, False
+        while True:
+            seg, depth = env.scene.render_annotations()
+            worst = max(worst, float((depth[fov] > far_plane).mean()))
+            branch_seen |= bool((seg == SEG_BRANCH).any())
+            _, _, term, trunc, info = env.step(ex.act())
+            if term or trunc:
+                break
+        assert info["outcome"] == "success" and worst < 0.002, (seed, worst)
+        # Only the instructed calyx's wall is the branch class (the instruction names it).
+        assert branch_seen == env.spec_.target_in_branch, seed
+        scene = env.scene
+        tubes = {span[0] for g, span in zip(scene._chunk_geoms, scene.mesh.chunk_span) if g in scene._branch_geoms}
+        assert tubes == ({env.lumen.target.tube} if env.spec_.target_in_branch else set()), seed
+    env.close()
 
 
 @pytest.mark.parametrize("task", TASKS)

@@ -58,11 +58,16 @@ class Tube:
     binormal: np.ndarray = field(init=False)
     path_offset: float = 0.0  # arc length of the tube start along the whole path (deformation phase)
     parent_s: float | None = None  # where a branch leaves the main lumen
+    # Radius of each sample's ball in the contact model (the lumen is the union of the balls, see
+    # Lumen.wall_clearance); None: the drawn radius. They differ only on the domed ends (_domed).
+    balls: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         seg = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
         self.s = np.concatenate([[0.0], np.cumsum(seg)])
         self.tangent, self.normal, self.binormal = parallel_transport(self.points)
+        if self.balls is None:
+            self.balls = self.radius
         # Contiguous coordinate columns for point_at (np.interp copies a strided column each call).
         self._columns = tuple(np.ascontiguousarray(self.points[:, k]) for k in range(3))
 
@@ -142,9 +147,9 @@ class Lumen:
         return out
 
     def samples(self) -> tuple[np.ndarray, np.ndarray]:
-        """Centreline samples and radii of all tubes, concatenated (undeformed)."""
+        """Centreline samples and ball radii of all tubes, concatenated (undeformed)."""
         return (np.concatenate([t.points for t in self.tubes.values()]),
-                np.concatenate([t.radius for t in self.tubes.values()]))
+                np.concatenate([t.balls for t in self.tubes.values()]))
 
 
 # ----------------------------------------------------------------------------- construction
@@ -160,14 +165,24 @@ def _profile(s: np.ndarray, knots: list[tuple[float, float]]) -> np.ndarray:
     return out
 
 
-def _domed(s: np.ndarray, r: np.ndarray, start_dome: float | None, end_dome: float) -> np.ndarray:
-    """Close the tube ends with spherical caps of the given radius."""
+def _domed(s: np.ndarray, r: np.ndarray, start_dome: float | None, end_dome: float,
+           balls: bool = False) -> np.ndarray:
+    """Close the tube ends with spherical caps of the given radius R.
+
+    The drawn rings follow the cap: radius sqrt(R^2 - x^2) at x mm into it. The contact model's
+    balls (`balls=True`) shrink linearly instead, R - x: each is inside the cap's sphere and
+    touches it at the tip, so their union is that sphere. Balls of the ring radius would bulge
+    up to 0.41 R past the drawn cap, where the tip could go and see the wall from behind.
+    """
+    def cap(x: np.ndarray, radius: float) -> np.ndarray:
+        return radius - x if balls else np.sqrt(np.clip(radius**2 - x**2, 0.0, None))
+
     r = r.copy()
     if start_dome is not None:
         x = np.clip(start_dome - s, 0.0, start_dome)
-        r = np.minimum(r, np.sqrt(np.clip(start_dome**2 - x**2, 0.0, None)) + 1e-3)
+        r = np.minimum(r, cap(x, start_dome) + 1e-3)
     x = np.clip(s - (s[-1] - end_dome), 0.0, end_dome)
-    r = np.minimum(r, np.sqrt(np.clip(end_dome**2 - x**2, 0.0, None)) + 1e-3)
+    r = np.minimum(r, cap(x, end_dome) + 1e-3)
     return r
 
 
@@ -200,7 +215,9 @@ def build_lumen(spec: ProcedureSpec, rng: np.random.Generator) -> Lumen:
     # Fine samples: the contact check reads the radius at the nearest sample (the mesh uses a
     # subset of them as rings, see scene.LumenMesh).
     s = np.linspace(0.0, s_total, int(np.ceil(s_total / GEOMETRY_STEP_MM)) + 1)
-    radius = _domed(s, _profile(s, knots), start_dome=ante_r, end_dome=end_r)
+    profile = _profile(s, knots)
+    radius = _domed(s, profile, start_dome=ante_r, end_dome=end_r)
+    balls = _domed(s, profile, start_dome=ante_r, end_dome=end_r, balls=True)
 
     # Centreline: straight through the antechamber (the orifice lies ahead of the start), then
     # smooth random bends in two lateral directions, ramped in after the entrance.
@@ -216,7 +233,7 @@ def build_lumen(spec: ProcedureSpec, rng: np.random.Generator) -> Lumen:
     e2 = np.array([0.0, -np.sin(az), np.cos(az)])
     # Integrate a curve whose lateral offset is lat(s) while keeping arc length ~ s.
     pts = np.stack([s, np.zeros_like(s), np.zeros_like(s)], axis=1) + lat1[:, None] * e1 + lat2[:, None] * e2
-    main = Tube("main", pts, radius)
+    main = Tube("main", pts, radius, balls=balls)
     tubes = {"main": main}
 
     landmarks: list[Landmark] = []
@@ -234,7 +251,12 @@ def build_lumen(spec: ProcedureSpec, rng: np.random.Generator) -> Lumen:
 
     if spec.name == "ureteroscopy":
         # Calyces leave the renal pelvis; the instructed one holds the stone, another a look-alike.
-        s_branch = {"upper": s_total - 0.9 * end_r, "middle": s_end0 + 0.7 * end_r, "lower": s_end0 + 1.1 * end_r}
+        # The radius profile's knots are in the centreline's parameter s (its axial coordinate);
+        # _branch takes arc length, which the bends make longer: convert, or the calyces leave
+        # the ureter before the pelvis (wider than the ureter, they broke its wall open).
+        s_branch = {name: float(np.interp(at, s, main.s)) for name, at in
+                    (("upper", s_total - 0.9 * end_r), ("middle", s_end0 + 0.7 * end_r),
+                     ("lower", s_end0 + 1.1 * end_r))}
         base_az = rng.uniform(0, 2 * np.pi)
         az_of = {"upper": base_az, "middle": base_az + np.pi * 0.6, "lower": base_az + np.pi * 1.3}
         angle_of = {"upper": rng.uniform(15.0, 28.0)}
@@ -301,8 +323,8 @@ def _branch(main: Tube, name: str, s_at: float, azimuth: float, angle: float, ra
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     pts = start + np.concatenate([[np.zeros(3)], np.cumsum(dirs[1:] * np.diff(tt)[:, None], axis=0)])
     r = np.full(m, radius)
-    r = _domed(tt, r, start_dome=None, end_dome=radius)
-    tube = Tube(name, pts, r, path_offset=float(main.s[i]), parent_s=float(main.s[i]))
+    tube = Tube(name, pts, _domed(tt, r, start_dome=None, end_dome=radius), path_offset=float(main.s[i]),
+                parent_s=float(main.s[i]), balls=_domed(tt, r, start_dome=None, end_dome=radius, balls=True))
     return tube
 
 

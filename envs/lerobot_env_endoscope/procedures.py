@@ -58,6 +58,7 @@ class ProcedureSpec:
     appearance: Appearance
     max_steps: int = 300
     insertion_mm_per_step: float = 2.5
+    target_in_branch: bool = False  # the target lies in one of `branches`, named by the instruction
 
 
 _MUCOSA_PINK = ((0.72, 0.86), (0.38, 0.50), (0.34, 0.46))
@@ -92,6 +93,7 @@ SPECS: dict[str, ProcedureSpec] = {
             target_rgb=(0.82, 0.70, 0.32),
         ),
         max_steps=360,
+        target_in_branch=True,
     ),
     "esophagoscopy": ProcedureSpec(
         name="esophagoscopy",

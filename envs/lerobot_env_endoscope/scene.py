@@ -29,13 +29,15 @@ N_BUBBLES = 3
 N_DEBRIS = 2
 TEX_SIZE = 128
 CHUNK_RINGS = 3  # rings per wall chunk (drawn and re-uploaded as a unit)
+JOIN_MARGIN_MM = 0.3  # a face inside another tube by this much is dropped (LumenMesh)
 # Half-angle of a cone holding the whole square image (its corners): atan(sqrt(2) tan 55 deg)
 # = 63.7 deg, with a margin. A chunk whose bounding sphere misses this cone has no pixel.
 _CULL_HALF_ANGLE = np.radians(66.0)
 _HIDDEN_GROUP = 5  # a geom group the default mjvOption does not draw
 
-# Segmentation classes returned by `Scene.render_annotations` (per pixel).
-SEG_WALL, SEG_TARGET, SEG_DISTRACTOR, SEG_OCCLUDER, SEG_NONE = 0, 1, 2, 3, 255
+# Segmentation classes returned by `Scene.render_annotations` (per pixel). SEG_BRANCH: the wall of
+# the side branch that holds the instructed target (the "{where} calyx"); main-lumen targets have none.
+SEG_WALL, SEG_TARGET, SEG_DISTRACTOR, SEG_OCCLUDER, SEG_BRANCH, SEG_NONE = 0, 1, 2, 3, 4, 255
 
 
 def _value_noise(rng: np.random.Generator, n: int, cells: int) -> np.ndarray:
@@ -70,6 +72,12 @@ def mucosa_texture(app: Appearance, rng: np.random.Generator) -> np.ndarray:
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
 
 
+def _inside_tube(points: np.ndarray, tube: Tube, margin: float) -> np.ndarray:
+    """(N,) bool: the point is inside the tube (the union of balls along its centreline) by `margin` mm."""
+    d = np.linalg.norm(points[:, None, :] - tube.points[None, :, :], axis=2)
+    return (tube.balls[None, :] - d).max(axis=1) > margin
+
+
 def _ring_indices(tube: Tube) -> np.ndarray:
     """Subset of the fine centreline samples drawn as rings (always both ends)."""
     out, last = [0], 0.0
@@ -85,7 +93,7 @@ class LumenMesh:
     """Vertex data of the lumen as rings around every tube's centreline (faces point inward)."""
 
     def __init__(self, lumen: Lumen, segments_main: int = 18, segments_branch: int = 12, tex_repeat: float = 8.0,
-                 chunk_rings: int = CHUNK_RINGS):
+                 chunk_rings: int = CHUNK_RINGS, join_margin: float = JOIN_MARGIN_MM):
         centres, radials, radius, path_s, texc, faces, face_chunk = [], [], [], [], [], [], []
         n_chunks, chunk_info = 0, []
         self.portals = np.zeros(0, int)  # main-tube samples of the rings between main chunks
@@ -95,10 +103,6 @@ class LumenMesh:
         for name, tube in lumen.tubes.items():
             m = segments_main if name == "main" else segments_branch
             rings = _ring_indices(tube)
-            if name != "main":
-                # Only draw the branch outside the main lumen (inside it there is no wall).
-                d = np.array([main.nearest(p)[1] - main.radius[main.nearest(p)[0]] for p in tube.points[rings]])
-                rings = rings[int(np.argmax(d > -0.9 * tube.radius[0])):]
             ang = 2 * np.pi * np.arange(m) / m
             nr = len(rings)
             c = np.repeat(tube.points[rings], m, axis=0)
@@ -138,14 +142,15 @@ class LumenMesh:
         inward = -self.radial[faces[:, 0]]
         flip = np.einsum("ij,ij->i", n, inward) < 0
         faces[flip] = faces[flip][:, [0, 2, 1]]
-        # Cut the mouths of the branches out of the main wall.
-        centroid = verts[faces].mean(axis=1)
+        # Where tubes meet, drop the faces of one tube that lie inside another (the branch's start
+        # inside the main lumen, the main wall across a mouth): a face goes only when all three
+        # corners are inside the other tube by `join_margin`, so faces that straddle the joint stay
+        # and overlap a little. Nothing is left open: a ray that leaves one tube enters another.
+        tube_of = np.concatenate([np.full(len(c), k) for k, c in enumerate(centres)])[faces[:, 0]]
         keep = np.ones(len(faces), bool)
-        n_main = len(_ring_indices(main)) * segments_main
-        for br in branches:
-            on_main = faces[:, 0] < n_main
-            d = np.min(np.linalg.norm(centroid[:, None, :] - br.points[None, :, :], axis=2), axis=1)
-            keep &= ~(on_main & (d < br.radius.max() * 0.85))
+        for k, tube in enumerate(lumen.tubes.values()):
+            inside = _inside_tube(verts, tube, join_margin)
+            keep &= ~((tube_of != k) & inside[faces].all(axis=1))
         self.faces = faces[keep]
         # Chunks: (vertex indices, faces in those local indices). Vertices of a boundary ring
         # belong to both neighbours, so adjacent chunks meet without a seam.
@@ -290,6 +295,9 @@ class Scene:
         m, chunks = self.model, self.mesh.chunks
         ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_MESH, n) for n in self._chunk_names]
         self._chunk_geoms = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in self._chunk_names])
+        branch = self.lumen.target.tube
+        self._branch_geoms = np.array([g for g, (tube, _, _) in zip(self._chunk_geoms, self.mesh.chunk_span)
+                                       if tube == branch and branch != "main"], int)
         self._chunk_meshes = ids
         src, pos, rot = [], [], []
         for mid, (idx, _) in zip(ids, chunks):
@@ -347,6 +355,8 @@ class Scene:
         self._portal_i = mesh.portals
         self._portal_s = main.s[mesh.portals]
         self._portal_tan = main.tangent[mesh.portals]
+        # Drawn ring radii (the contact balls are smaller on a domed end, see anatomy._domed).
+        self._portal_rest_r, self._portal_ps = main.radius[mesh.portals], main.path_offset + self._portal_s
         self._cam_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "tip")
         zones = {}
         for name, tube in lumen.tubes.items():
@@ -506,6 +516,8 @@ class Scene:
         r.disable_depth_rendering()
         out = np.full(seg.shape, SEG_NONE, np.uint8)
         out[np.isin(seg, self._chunk_geoms)] = SEG_WALL
+        if len(self._branch_geoms):
+            out[np.isin(seg, self._branch_geoms)] = SEG_BRANCH
         for k, lm in enumerate(self.lumen.landmarks):
             out[seg == self._geom_ids[f"lm{k}"]] = SEG_TARGET if lm.is_target else SEG_DISTRACTOR
         for name, gid in self._geom_ids.items():
@@ -528,7 +540,7 @@ class Scene:
             self._wall_state_t = self.wall_t
             # The rings between main chunks as drawn now (padded a little), for `chunks_in_view`.
             self._portal_c = self._wall_state[0][self._portal_i]
-            self._portal_r = self._wall_state[1][self._portal_i] + 0.05
+            self._portal_r = self._portal_rest_r * self.deform.radius_scale(self._portal_ps, self.wall_t) + 0.05
             self._chunk_centre_t = self._chunk_centre + self.deform.offset(self._chunk_mid_s, self.wall_t)
         return self._wall_state
 
