@@ -96,6 +96,30 @@ def test_search_runs_out():
     assert kinds.count("search") == cfg.search_steps and kinds[-1] == "lumen"
 
 
+def _branch(hits, x=0.3):
+    return TrackStep(np.array([x, 0.5, 0.2, 0.2, 0.0]), True, True, 2, hits=hits)
+
+
+def test_the_instructed_branch_leads_where_there_is_room():
+    """In the wide pelvis a confirmed track of the named calyx's mouth is the region (ahead of the
+    lumen, which may be another calyx); in the narrow ureter the lumen keeps the lead; a confirmed
+    near target still wins over the branch."""
+    cfg = AnnotatorConfig()
+    wide, narrow = cfg.yield_radius_mm + 3.0, cfg.yield_radius_mm - 2.0
+    chooser = Chooser(cfg)
+    for _ in range(cfg.radius_window):
+        a = chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, narrow, _branch(10), _det(30.0))
+        assert a.kind == "lumen"
+    kinds = [chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, wide, _branch(10), _det(30.0)).kind
+             for _ in range(cfg.radius_window)]
+    assert kinds[-1] == "branch"
+    a = chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, wide, _branch(10, x=0.2), _det(30.0))
+    assert a.obb[0] == pytest.approx(0.2) and a.depth_mm == 30.0  # the branch's box and depth
+    # Tentative (one detection, perhaps an outlier): not chosen.
+    assert chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, wide, _branch(1), _det(30.0)).kind == "lumen"
+    assert chooser.choose(_step(9), _det(10.0), LUMEN, _det(40.0), 4.0, wide, _branch(10), _det(30.0)).kind == "target"
+
+
 def test_local_radius_reads_z_depth():
     """MuJoCo's depth is along the optical axis: in a tube of radius R seen along its axis, a rim
     pixel at view radius r has z = R / (r tan(half FOV)); the estimate must give R back."""

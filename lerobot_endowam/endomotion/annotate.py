@@ -1,6 +1,7 @@
 """The camera-side annotator: detector + Kalman tracks -> each frame's task-relevant box.
 
-Two tracks run side by side, one on the instructed target, one on the lumen/orifice ahead. The
+Two tracks run side by side, one on the instructed target, one on the lumen/orifice ahead (a third
+on the instructed branch, below). The
 task-relevant region is the target once it is tracked and near (its depth within `approach_mm`,
 the env's localization distance; once chosen it stays chosen up to `approach_mm + hysteresis_mm`
 so the choice does not flicker), else the lumen. This mirrors the paper's phases from what the
@@ -13,13 +14,18 @@ from the view alone:
   room, a running median of the local radius read from the depth at the rim of the view, is below
   `yield_radius_mm`): a stone seen past the end of the ureter cannot be turned to from inside it
   (bending sweeps the tip into a 2 mm clearance); the lumen carries the tip out first. A near
-  target (the final approach to a wall target) never yields. (The nearest-wall reading is not
-  used here: phantom wall pixels a fraction of a mm from the lens flicker in and out near the
-  calyx mouths and made the choice oscillate.)
+  target (the final approach to a wall target) never yields.
+
+The instructed branch: where the instruction names the side branch that holds the target (the
+"{where} calyx" of ureteroscopy), a third track follows that branch's wall, seen through its mouth
+(the detector's grounded branch class). Once confirmed it is the region, ahead of the lumen,
+wherever the room is at least `yield_radius_mm` (the renal pelvis, where the deepest part of the
+view is often another calyx or the pelvis' own end), so the tip turns into the named calyx. In the
+narrow ureter the lumen keeps the lead; in the calyx itself the lumen and the target take over.
 
 Search: when the view opens into a wide space after a narrow tube (the room exceeds
 `search_widening` x the median room of the last `tube_window` frames, e.g. ureter -> renal pelvis)
-and no target is confirmed, the region is "search" for up to `search_steps` frames, once per
+and no target or branch is confirmed, the region is "search" for up to `search_steps` frames, once per
 episode: the rule sweeps the view (labels.py: creep, roll, tip bent to `search_bend_deg`); a
 tentative target track (seen, not yet confirmed) is held still in view until it is confirmed
 (then it is the target) or lost. In a lumen that only narrows (esophagus, duodenum) it never starts.
@@ -33,13 +39,14 @@ from __future__ import annotations
 
 import collections
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
 from .detect import Detection, Detector, DetectorNoise, RegionRule
 from .kalman import OBBTracker, TrackerConfig, TrackStep, track
 
-KINDS = ("none", "lumen", "target", "search")
+KINDS = ("none", "lumen", "target", "search", "branch")
 
 
 @dataclass(frozen=True)
@@ -62,7 +69,7 @@ class AnnotatorConfig:
 class FrameAnnotation:
     """The annotation of one frame (all rotation-invariant except `obb`)."""
 
-    kind: str  # "target" | "lumen" | "none"
+    kind: str  # one of KINDS
     obb: np.ndarray  # (5,) box of the chosen region (zeros when kind == "none")
     detected: bool  # the chosen region was detected in this frame (-> target_valid)
     tracked: bool  # the chosen region has a live track (-> action labels valid)
@@ -93,7 +100,8 @@ class Chooser:
         return room
 
     def choose(self, t: TrackStep, t_det: Detection | None, lu: TrackStep, l_det: Detection | None,
-               near_mm: float, radius_mm: float = float("inf")) -> FrameAnnotation:
+               near_mm: float, radius_mm: float = float("inf"), br: TrackStep | None = None,
+               b_det: Detection | None = None) -> FrameAnnotation:
         if t.detected and t_det is not None:
             self._target_depth = t_det.depth_mm
         if not t.tracked:
@@ -106,6 +114,11 @@ class Chooser:
         if self._on_target and not (yielded and lu.tracked):
             self._search_left = 0  # found
             return FrameAnnotation("target", t.obb, t.detected, True, self._target_depth, near_mm)
+        # The instructed branch, once confirmed, leads the way where there is room to turn to it.
+        branch = br is not None and br.tracked and br.hits >= self.cfg.confirm_hits
+        if branch and (room >= self.cfg.yield_radius_mm or not lu.tracked):
+            self._search_left = 0
+            return FrameAnnotation("branch", br.obb, br.detected, True, b_det.depth_mm if b_det else 0.0, near_mm)
         if self._search_left > 0 and not confirmed:
             # Look around; a tentative target (seen, not yet confirmed) is held in view to confirm it.
             self._search_left -= 1
@@ -116,37 +129,59 @@ class Chooser:
         return FrameAnnotation("none", np.zeros(5), False, False, 0.0, near_mm)
 
 
-def _detect(detector: Detector, seg: np.ndarray, depth: np.ndarray
-            ) -> tuple[Detection | None, Detection | None, float, float]:
+class _Frame(NamedTuple):
+    """One frame's detections (None: missed) and wall readings."""
+
+    target: Detection | None
+    lumen: Detection | None
+    near_mm: float
+    radius_mm: float
+    branch: Detection | None
+
+
+def _detect(detector: Detector, seg: np.ndarray, depth: np.ndarray, branch: bool) -> _Frame:
     detector.next_frame()
-    return (detector.detect_target(seg, depth), detector.detect_lumen(seg, depth), detector.nearest_wall(seg, depth),
-            detector.local_radius(seg, depth))
+    return _Frame(detector.detect_target(seg, depth), detector.detect_lumen(seg, depth),
+                  detector.nearest_wall(seg, depth), detector.local_radius(seg, depth),
+                  detector.detect_branch(seg, depth) if branch else None)
 
 
-def annotate_sequence(segs, depths, rng: np.random.Generator, config: AnnotatorConfig = AnnotatorConfig()
-                      ) -> list[FrameAnnotation]:
-    """Annotate a recorded trajectory (T segmentations and depth maps) with smoothed tracks."""
+def _box(d: Detection | None) -> np.ndarray | None:
+    return None if d is None else d.obb
+
+
+def annotate_sequence(segs, depths, rng: np.random.Generator, config: AnnotatorConfig = AnnotatorConfig(),
+                      branch: bool = False) -> list[FrameAnnotation]:
+    """Annotate a recorded trajectory (T segmentations and depth maps) with smoothed tracks.
+
+    branch: the instruction names the side branch that holds the target (procedures.ProcedureSpec
+    .target_in_branch), so the detector also looks for that branch.
+    """
     detector = Detector(segs[0].shape[0], rng, config.noise, config.rule)
-    dets = [_detect(detector, s, d) for s, d in zip(segs, depths, strict=True)]
-    t_steps = track([None if d[0] is None else d[0].obb for d in dets], config.tracker, smooth=True)
-    l_steps = track([None if d[1] is None else d[1].obb for d in dets], config.tracker, smooth=True)
+    frames = [_detect(detector, s, d, branch) for s, d in zip(segs, depths, strict=True)]
+    t_steps = track([_box(f.target) for f in frames], config.tracker, smooth=True)
+    l_steps = track([_box(f.lumen) for f in frames], config.tracker, smooth=True)
+    b_steps = track([_box(f.branch) for f in frames], config.tracker, smooth=True) if branch else [None] * len(frames)
     chooser = Chooser(config)
-    return [chooser.choose(t, td, lu, ld, near, rad)
-            for t, lu, (td, ld, near, rad) in zip(t_steps, l_steps, dets, strict=True)]
+    return [chooser.choose(t, f.target, lu, f.lumen, f.near_mm, f.radius_mm, b, f.branch)
+            for t, lu, b, f in zip(t_steps, l_steps, b_steps, frames, strict=True)]
 
 
 class Annotator:
-    """Frame-by-frame (causal) annotator for a controller on live frames."""
+    """Frame-by-frame (causal) annotator for a controller on live frames (`branch`: see annotate_sequence)."""
 
-    def __init__(self, image_size: int, rng: np.random.Generator, config: AnnotatorConfig = AnnotatorConfig()):
+    def __init__(self, image_size: int, rng: np.random.Generator, config: AnnotatorConfig = AnnotatorConfig(),
+                 branch: bool = False):
         self.detector = Detector(image_size, rng, config.noise, config.rule)
         self.target = OBBTracker(config.tracker)
         self.lumen = OBBTracker(config.tracker)
+        self.branch = OBBTracker(config.tracker) if branch else None
         self.chooser = Chooser(config)
 
     def update(self, seg: np.ndarray, depth: np.ndarray) -> FrameAnnotation:
         """Annotate the next frame from its segmentation (SEG_* classes) and depth (mm)."""
-        t_det, l_det, near, radius = _detect(self.detector, seg, depth)
-        t = self.target.step(None if t_det is None else t_det.obb)
-        lu = self.lumen.step(None if l_det is None else l_det.obb)
-        return self.chooser.choose(t, t_det, lu, l_det, near, radius)
+        f = _detect(self.detector, seg, depth, self.branch is not None)
+        t = self.target.step(_box(f.target))
+        lu = self.lumen.step(_box(f.lumen))
+        b = None if self.branch is None else self.branch.step(_box(f.branch))
+        return self.chooser.choose(t, f.target, lu, f.lumen, f.near_mm, f.radius_mm, b, f.branch)

@@ -36,7 +36,8 @@ def run_episode(env: EndoscopeEnv, seed: int, rule: LabelRule | None = None, dis
                 config: AnnotatorConfig = AnnotatorConfig()) -> dict:
     rule = rule or LabelRule.for_task(env.task)
     obs, info = env.reset(seed=seed)
-    annotator = Annotator(env.image_size, np.random.default_rng([seed, 0xC105]), config)
+    annotator = Annotator(env.image_size, np.random.default_rng([seed, 0xC105]), config,
+                          branch=env.spec_.target_in_branch)
     detected = searched = 0
     while True:
         a = annotator.update(*env.scene.render_annotations())

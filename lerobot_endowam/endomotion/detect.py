@@ -28,7 +28,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from lerobot_env_endoscope.scene import HALF_FOV_DEG, SEG_DISTRACTOR, SEG_OCCLUDER, SEG_TARGET
+from lerobot_env_endoscope.scene import HALF_FOV_DEG, SEG_BRANCH, SEG_DISTRACTOR, SEG_OCCLUDER, SEG_TARGET
 
 from . import obb as obb_ops
 
@@ -39,12 +39,14 @@ class RegionRule:
 
     fov_radius: float = 0.95  # ignore the soft rim of the optics
     min_target_px: int = 4  # fewer target pixels: not a detection
+    min_branch_px: int = 20  # fewer pixels of the instructed branch's wall: not a detection
     min_contrast: float = 1.5  # max depth / median depth below this: no lumen in view
     lookahead_radii: float = 2.0  # L in local radii
     lookahead_mm: tuple[float, float] = (4.0, 40.0)  # clip of L
     min_lumen_px: int = 8  # fewer pixels beyond L: fall back to the deepest part
     rim: float = 0.85  # rim annulus (view radius) used to estimate the local radius
     near_quantile: float = 2.0  # percentile of the view's depth read as the nearest wall
+    top_percentile: float = 99.8  # ... and as the deepest: a hairline crack at a wall seam is a few far pixels
 
 
 @dataclass(frozen=True)
@@ -106,13 +108,23 @@ class Detector:
         box = obb_ops.from_pixels(self._rows[mask], self._cols[mask], self.size)
         return Detection(box, float(np.median(depth[mask])), n)
 
+    def branch_region(self, seg: np.ndarray, depth: np.ndarray) -> Detection | None:
+        """The instructed branch (the calyx named by the instruction) seen through its mouth: the
+        box of its wall's pixels, with their median depth."""
+        mask = self._fov & (seg == SEG_BRANCH)
+        n = int(mask.sum())
+        if n < self.rule.min_branch_px:
+            return None
+        box = obb_ops.from_pixels(self._rows[mask], self._cols[mask], self.size)
+        return Detection(box, float(np.median(depth[mask])), n)
+
     def lumen_region(self, seg: np.ndarray, depth: np.ndarray) -> Detection | None:
         rule = self.rule
         ok = self._fov & (seg != SEG_OCCLUDER)
         d = depth[ok]
         if d.size == 0:
             return None
-        top, med = float(d.max()), float(np.median(d))
+        top, med = float(np.percentile(d, rule.top_percentile)), float(np.median(d))
         if top < rule.min_contrast * med:
             return None
         radius = self.local_radius(seg, depth, med)
@@ -144,6 +156,9 @@ class Detector:
 
     def detect_lumen(self, seg: np.ndarray, depth: np.ndarray) -> Detection | None:
         return self._noisy(self.lumen_region(seg, depth), seg, depth, lookalike=None)
+
+    def detect_branch(self, seg: np.ndarray, depth: np.ndarray) -> Detection | None:
+        return self._noisy(self.branch_region(seg, depth), seg, depth, lookalike=None)
 
     def _noisy(self, region: Detection | None, seg, depth, lookalike: int | None) -> Detection | None:
         n, rng = self.noise, self.rng

@@ -13,7 +13,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
-from lerobot_env_endoscope.procedures import PROCEDURES
+from lerobot_env_endoscope.procedures import PROCEDURES, check_task
 
 from . import schema
 from .annotate import AnnotatorConfig, FrameAnnotation, annotate_sequence
@@ -41,7 +41,9 @@ class Annotations:
 
 def annotate(rec: Recording, config: AnnotatorConfig = AnnotatorConfig()) -> Annotations:
     """Annotate a recording; the detector noise is seeded by the recording's seed."""
-    return Annotations.stack(annotate_sequence(rec.seg, rec.depth, np.random.default_rng([rec.seed, 0xA770]), config))
+    rng = np.random.default_rng([rec.seed, 0xA770])
+    branch = check_task(rec.task).target_in_branch
+    return Annotations.stack(annotate_sequence(rec.seg, rec.depth, rng, config, branch=branch))
 
 
 def augment(rec: Recording, ann: Annotations, rolls: int, rule: LabelRule) -> Iterator[dict]:

@@ -8,11 +8,16 @@ lerobot_env_endoscope.steering.steer):
    (insertion, roll, bending): roll brings the offset onto the bending axis, bending centres it,
    insertion advances when centred. For the target, radius = half the box's longer side (a box
    wider than steer's close_radius retracts) and advance stops once the target is within
-   `hold_mm` (its camera-side depth); the lumen never counts as too close (radius 0).
+   `hold_mm` (its camera-side depth); the lumen and the instructed branch's mouth (annotate.py)
+   never count as too close (radius 0).
 3. Wall stop, the camera-side counterpart of the privileged expert's safety filter: advancing is
    capped at clip((near - a) / (b - a), 0, 1) where near is the nearest wall in view (depth) and
    (a, b) = `wall_stop_radii` x the instrument's tip radius; a narrow lumen and an oblique approach
    to a wall target otherwise drive the shaft into the wall while the view looks centred.
+   Deflecting further (a bending rate that adds to the current bend) is scaled the same way with
+   `bend_stop_radii`: bending in place sweeps the tip sideways (about 2.7 mm at 40 degrees), and a
+   box jittering in a 2 mm clearance otherwise bends it into the wall. Straightening is never
+   limited.
 4. Search (annotate.py: the view opened into a wide space, e.g. the renal pelvis, and no target is
    confirmed yet): creep in at `search_advance` (under the wall stop), roll at `search_roll` and
    bend the tip toward `search_bend_deg` (on the side it is bent to), so the view sweeps a cone
@@ -50,6 +55,7 @@ class LabelRule:
     search_advance: float = 0.15  # search (a wide space, no target yet): creep in at this rate ...
     search_roll: float = 1.0  # ... rolling at this rate ...
     search_bend_deg: float = 30.0  # ... with the tip bent this far: the view sweeps a cone
+    bend_stop_radii: tuple[float, float] = (0.6, 1.6)  # (a, b) of the wall stop on deflecting further
 
     def __post_init__(self):
         if not isinstance(self.n_bins, int) or self.n_bins < 2:
@@ -71,20 +77,27 @@ def command(kind: str, obb: np.ndarray, depth_mm: float, near_mm: float, tracked
             return np.zeros(3, dtype=np.float32)
         bend = (rule.search_bend_deg - np.degrees(abs(bend_rad))) / BEND_STEP_DEG * (1.0 if bend_rad >= 0 else -1.0)
         cmd = np.array([rule.search_advance, rule.search_roll, np.clip(bend, -1.0, 1.0)], dtype=np.float32)
-        return _wall_stop(cmd, near_mm, rule)
+        return _wall_stop(cmd, near_mm, rule, bend_rad)
     dx, dy = obb_ops.view_offset(obb)
     if kind == "target":
         radius, advance = obb_ops.view_radius(obb), depth_mm > rule.hold_mm
-    else:
+    else:  # the lumen, or the instructed branch's mouth: never too close
         radius, advance = 0.0, True
     cmd = steer(dx, dy, radius, half_fov_deg=HALF_FOV_DEG, roll_step_deg=ROLL_STEP_DEG, bend_step_deg=BEND_STEP_DEG,
                 advance=advance, bend_rad=float(bend_rad))
-    return _wall_stop(cmd, near_mm, rule)
+    return _wall_stop(cmd, near_mm, rule, bend_rad)
 
 
-def _wall_stop(cmd: np.ndarray, near_mm: float, rule: LabelRule) -> np.ndarray:
-    a, b = (r * rule.tip_radius_mm for r in rule.wall_stop_radii)
-    cmd[0] = min(cmd[0], float(np.clip((near_mm - a) / (b - a), 0.0, 1.0))) if cmd[0] > 0 else cmd[0]
+def _stop(near_mm: float, radii: tuple[float, float], tip_radius_mm: float) -> float:
+    a, b = (r * tip_radius_mm for r in radii)
+    return float(np.clip((near_mm - a) / (b - a), 0.0, 1.0))
+
+
+def _wall_stop(cmd: np.ndarray, near_mm: float, rule: LabelRule, bend_rad: float) -> np.ndarray:
+    if cmd[0] > 0:
+        cmd[0] = min(cmd[0], _stop(near_mm, rule.wall_stop_radii, rule.tip_radius_mm))
+    if cmd[2] * bend_rad > 0:  # deflecting further sweeps the tip sideways (8 mm bending section)
+        cmd[2] *= _stop(near_mm, rule.bend_stop_radii, rule.tip_radius_mm)
     return cmd
 
 
