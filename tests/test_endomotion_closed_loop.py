@@ -1,13 +1,10 @@
 """The labelling rule in closed loop: camera-side annotator + rule (no privileged state) drive the env.
 
 Target (issue 3): >= 90% success per procedure. Measured on protocol seeds 1000-1031, 128 px,
-continuous command, noisy detector (python -m lerobot_endowam.endomotion.closed_loop --continuous),
-with the z-depth radius fix, the room-based yield and the pelvis search: ureteroscopy 75.0 %,
-esophagoscopy 96.9 %, ERCP 90.6 % (dev seeds 3000-3063: ureteroscopy 81.3 %). Ureteroscopy is
-still below target: wall impactions in the ureter (a lumen track coasting through missed
-detections keeps bending the tip) and calyx choice from the renal pelvis. The floors guard the
-measured rates on the first 8 protocol seeds (6/8, 7/8, 8/8) so a regression of the labels shows
-up here.
+continuous command, noisy detector (python -m lerobot_endowam.endomotion.closed_loop --continuous):
+ureteroscopy 90.6 %, esophagoscopy 100 %, ERCP 93.8 % (dev seeds 3000-3063, the only ones tuned
+on: 96.9 / 96.9 / 98.4 %). The floors guard the first 8 protocol seeds (measured 7/8, 8/8, 8/8)
+with one episode of slack, so a regression of the labels shows up here.
 """
 
 import math
@@ -20,7 +17,7 @@ from lerobot_endowam.endomotion.closed_loop import evaluate
 from lerobot_endowam.endomotion.detect import Detection, Detector, DetectorNoise
 from lerobot_endowam.endomotion.kalman import TrackStep
 
-FLOORS = {"ureteroscopy": 0.625, "esophagoscopy": 0.875, "ercp": 0.875}
+FLOORS = {"ureteroscopy": 0.75, "esophagoscopy": 0.875, "ercp": 0.875}
 
 
 @pytest.mark.parametrize("task", list(FLOORS))
