@@ -219,7 +219,7 @@ def test_contact_balls_stay_inside_the_drawn_domes():
     env = EndoscopeEnv("ureteroscopy")
     env.reset(seed=1003)
     for tube in env.lumen.tubes.values():
-        end_r = float(tube.radius[np.searchsorted(tube.s, tube.s[-1] - tube.radius[-60:].max())])
+        end_r = float(tube.radius[-60:].max())  # the cap's radius: the end's (pelvis, calyx) widest
         centre = tube.point_at(tube.s[-1] - end_r)
         rng = np.random.default_rng(0)
         pts = centre + rng.uniform(-1.6 * end_r, 1.6 * end_r, (4000, 3))

@@ -97,8 +97,6 @@ class LumenMesh:
         centres, radials, radius, path_s, texc, faces, face_chunk = [], [], [], [], [], [], []
         n_chunks, chunk_info = 0, []
         self.portals = np.zeros(0, int)  # main-tube samples of the rings between main chunks
-        main = lumen.main
-        branches = [t for n, t in lumen.tubes.items() if n != "main"]
         base = 0
         for name, tube in lumen.tubes.items():
             m = segments_main if name == "main" else segments_branch
@@ -145,7 +143,7 @@ class LumenMesh:
         # Where tubes meet, drop the faces of one tube that lie inside another (the branch's start
         # inside the main lumen, the main wall across a mouth): a face goes only when all three
         # corners are inside the other tube by `join_margin`, so faces that straddle the joint stay
-        # and overlap a little. Nothing is left open: a ray that leaves one tube enters another.
+        # and overlap a little instead of leaving a gap to the far plane.
         tube_of = np.concatenate([np.full(len(c), k) for k, c in enumerate(centres)])[faces[:, 0]]
         keep = np.ones(len(faces), bool)
         for k, tube in enumerate(lumen.tubes.values()):
