@@ -117,6 +117,26 @@ def test_the_instructed_branch_leads_where_there_is_room():
     assert chooser.choose(_step(9), _det(10.0), LUMEN, _det(40.0), 4.0, wide, _branch(10), _det(30.0)).kind == "target"
 
 
+def test_branch_region_is_the_named_branch_wall_and_top_depth_ignores_a_crack():
+    """The branch detector boxes the pixels of the instructed branch's wall (SEG_BRANCH) only; the
+    lumen's top depth is a percentile, so a hairline crack of far-plane pixels does not decide it."""
+    from lerobot_env_endoscope.scene import SEG_BRANCH, SEG_WALL
+
+    n = 128
+    det = Detector(n, np.random.default_rng(0), DetectorNoise.off())
+    seg = np.full((n, n), SEG_WALL, np.uint8)
+    depth = np.full((n, n), 5.0)
+    assert det.branch_region(seg, depth) is None and det.lumen_region(seg, depth) is None
+    seg[20:40, 80:100] = SEG_BRANCH  # the calyx seen through its mouth, up and to the right
+    depth[20:40, 80:100] = 12.0
+    got = det.branch_region(seg, depth)
+    assert got.pixels == 400 and got.depth_mm == 12.0
+    assert got.obb[0] == pytest.approx(89.5 / n, abs=0.01) and got.obb[1] == pytest.approx(29.5 / n, abs=0.01)
+    crack = np.full((n, n), 5.0)
+    crack[60:66, 64] = 400.0  # six far-plane pixels along a chunk seam
+    assert det.lumen_region(np.full((n, n), SEG_WALL, np.uint8), crack) is None
+
+
 def test_local_radius_reads_z_depth():
     """MuJoCo's depth is along the optical axis: in a tube of radius R seen along its axis, a rim
     pixel at view radius r has z = R / (r tan(half FOV)); the estimate must give R back."""

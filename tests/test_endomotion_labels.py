@@ -79,6 +79,21 @@ def test_wall_stop_scales_insertion():
     assert command("target", box(0, 0, side=0.8), 5.0, 0.1, True, 0.0, RULE)[0] == pytest.approx(-1.0)
 
 
+def test_wall_stop_scales_deflecting_further_not_straightening():
+    """Bending that adds to the current bend (or starts one) is capped by the nearest wall like
+    advancing; bending back toward straight is not."""
+    a, b = (r * RULE.tip_radius_mm for r in RULE.bend_stop_radii)
+    up = box(0.0, 0.4)  # the region above: the rule bends up (+)
+    for bend in (0.0, 0.3):  # straight, or already bent up: bending up deflects further
+        free = command("lumen", up, FAR, FAR, True, bend, RULE)[2]
+        half = command("lumen", up, FAR, (a + b) / 2, True, bend, RULE)[2]
+        touching = command("lumen", up, FAR, a, True, bend, RULE)[2]
+        assert free > 0.5 and half == pytest.approx(free / 2, rel=1e-5) and touching == 0.0, bend
+    # Bent down, the same command straightens the tip: never capped.
+    assert command("lumen", up, FAR, a, True, -0.3, RULE)[2] == pytest.approx(
+        command("lumen", up, FAR, FAR, True, -0.3, RULE)[2])
+
+
 @pytest.mark.parametrize("n_bins", [2, 3, 5, 7])
 def test_number_of_bins_is_configurable(n_bins):
     rule = LabelRule.for_task("ercp", n_bins=n_bins)

@@ -126,7 +126,7 @@ class Lumen:
                        radii: np.ndarray | None = None) -> np.ndarray:
         """Signed distance from each point to the wall of the union of tubes (positive = inside).
 
-        A tube is the union of balls of its radius around its (finely sampled) centreline, so the
+        A tube is the union of balls (`Tube.balls`) around its (finely sampled) centreline, so the
         lumen is the union of all those balls: clearance = max_j (r_j - |p - c_j|).
         points: (K, 3) or (3,). centres / radii: all samples of all tubes at the current time
         (see `Lumen.samples` and the env's deformation); default: undeformed.
@@ -212,7 +212,7 @@ def build_lumen(spec: ProcedureSpec, rng: np.random.Generator) -> Lumen:
     knots = [(0.0, ante_r), (ante_len, ante_r), (s_orifice, orifice_r), (s_orifice + 2.0, orifice_r),
              (s_lumen + 4.0, lumen_r), (s_end0 - 6.0, lumen_r), (s_end0 + 4.0, end_r), (s_total, end_r)]
 
-    # Fine samples: the contact check reads the radius at the nearest sample (the mesh uses a
+    # Fine samples: the contact check takes the max over the samples' balls (the mesh uses a
     # subset of them as rings, see scene.LumenMesh).
     s = np.linspace(0.0, s_total, int(np.ceil(s_total / GEOMETRY_STEP_MM)) + 1)
     profile = _profile(s, knots)

@@ -530,7 +530,7 @@ class Scene:
 
     # ------------------------------------------------------------------ geometry at time t
     def wall_state(self) -> tuple[np.ndarray, np.ndarray]:
-        """Centreline samples (displaced) and radii of all tubes as currently drawn."""
+        """Centreline samples (displaced) and contact-ball radii (Tube.balls) of all tubes at the wall time."""
         if self._wall_state_t != self.wall_t:
             ps, (centres, radii) = self._samples_ps, self._samples
             self._wall_state = (centres + self.deform.offset(ps, self.wall_t),

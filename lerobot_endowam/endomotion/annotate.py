@@ -4,7 +4,8 @@ Two tracks run side by side, one on the instructed target, one on the lumen/orif
 on the instructed branch, below). The
 task-relevant region is the target once it is tracked and near (its depth within `approach_mm`,
 the env's localization distance; once chosen it stays chosen up to `approach_mm + hysteresis_mm`
-so the choice does not flicker), else the lumen. This mirrors the paper's phases from what the
+so the choice does not flicker), else the instructed branch where there is one (below), else the
+lumen. This mirrors the paper's phases from what the
 camera sees: cannulate the orifice, follow the lumen, then reach the target. Two guards, both
 from the view alone:
 - a target track counts only once confirmed (`confirm_hits` detections): a single outlier box
@@ -53,7 +54,7 @@ KINDS = ("none", "lumen", "target", "search", "branch")
 class AnnotatorConfig:
     approach_mm: float = 25.0
     hysteresis_mm: float = 10.0
-    confirm_hits: int = 3  # detections a target track needs before it is chosen (outliers never get there)
+    confirm_hits: int = 3  # detections a target (or branch) track needs before it is chosen (outliers never get there)
     yield_radius_mm: float = 5.0  # a far target yields to the lumen while the room (local radius) is below this ...
     yield_depth_mm: float = 12.0  # ... and the target is farther than this (seen past a narrow tube's end)
     radius_window: int = 5  # frames in the running median of the local radius ("room"; holes, phantom walls)
@@ -78,7 +79,7 @@ class FrameAnnotation:
 
 
 class Chooser:
-    """Picks the frame's region from the two tracks (stateful: the approach hysteresis)."""
+    """Picks the frame's region from the tracks (stateful: the approach hysteresis, the room, the search)."""
 
     def __init__(self, config: AnnotatorConfig):
         self.cfg = config

@@ -15,7 +15,7 @@ pose, no target position.
   axis (z, as MuJoCo renders it), so a rim pixel at view radius r sees the wall at lateral
   distance z * r * tan(half FOV) (the median over the rim annulus). When
   nothing is that deep (a turn, a wall ahead), or in the antechamber (all far), the deepest part
-  of the view is used: depth >= the geometric mean of its maximum and median.
+  of the view is used: depth >= the geometric mean of its top (the `top_percentile` depth) and median.
 
 `DetectorNoise` then makes the boxes realistic: centre, size and angle jitter, independent and
 burst misses (glare, blur), small targets missed more often, and rare outlier boxes (the tracker
@@ -40,7 +40,7 @@ class RegionRule:
     fov_radius: float = 0.95  # ignore the soft rim of the optics
     min_target_px: int = 4  # fewer target pixels: not a detection
     min_branch_px: int = 20  # fewer pixels of the instructed branch's wall: not a detection
-    min_contrast: float = 1.5  # max depth / median depth below this: no lumen in view
+    min_contrast: float = 1.5  # top depth / median depth below this: no lumen in view
     lookahead_radii: float = 2.0  # L in local radii
     lookahead_mm: tuple[float, float] = (4.0, 40.0)  # clip of L
     min_lumen_px: int = 8  # fewer pixels beyond L: fall back to the deepest part
@@ -76,7 +76,7 @@ class Detection:
 
 
 class Detector:
-    """Target and lumen detectors of one episode (holds the burst-miss state and the generator)."""
+    """Target, lumen and branch detectors of one episode (holds the burst-miss state and the generator)."""
 
     def __init__(self, image_size: int, rng: np.random.Generator, noise: DetectorNoise = DetectorNoise(),
                  rule: RegionRule = RegionRule()):

@@ -17,7 +17,7 @@ lerobot_env_endoscope.steering.steer):
    Deflecting further (a bending rate that adds to the current bend) is scaled the same way with
    `bend_stop_radii`: bending in place sweeps the tip sideways (about 2.7 mm at 40 degrees), and a
    box jittering in a 2 mm clearance otherwise bends it into the wall. Straightening is never
-   limited.
+   limited (nor is roll, which also swings a bent tip sideways, but no further from the shaft).
 4. Search (annotate.py: the view opened into a wide space, e.g. the renal pelvis, and no target is
    confirmed yet): creep in at `search_advance` (under the wall stop), roll at `search_roll` and
    bend the tip toward `search_bend_deg` (on the side it is bent to), so the view sweeps a cone
@@ -96,7 +96,7 @@ def _stop(near_mm: float, radii: tuple[float, float], tip_radius_mm: float) -> f
 def _wall_stop(cmd: np.ndarray, near_mm: float, rule: LabelRule, bend_rad: float) -> np.ndarray:
     if cmd[0] > 0:
         cmd[0] = min(cmd[0], _stop(near_mm, rule.wall_stop_radii, rule.tip_radius_mm))
-    if cmd[2] * bend_rad > 0:  # deflecting further sweeps the tip sideways (8 mm bending section)
+    if cmd[2] != 0 and cmd[2] * bend_rad >= 0:  # deflecting further (also from straight) sweeps the tip sideways
         cmd[2] *= _stop(near_mm, rule.bend_stop_radii, rule.tip_radius_mm)
     return cmd
 
