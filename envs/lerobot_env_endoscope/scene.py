@@ -72,12 +72,6 @@ def mucosa_texture(app: Appearance, rng: np.random.Generator) -> np.ndarray:
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
 
 
-def _inside_tube(points: np.ndarray, tube: Tube, margin: float) -> np.ndarray:
-    """(N,) bool: the point is inside the tube (the union of balls along its centreline) by `margin` mm."""
-    d = np.linalg.norm(points[:, None, :] - tube.points[None, :, :], axis=2)
-    return (tube.balls[None, :] - d).max(axis=1) > margin
-
-
 def _ring_indices(tube: Tube) -> np.ndarray:
     """Subset of the fine centreline samples drawn as rings (always both ends)."""
     out, last = [0], 0.0
@@ -147,7 +141,7 @@ class LumenMesh:
         tube_of = np.concatenate([np.full(len(c), k) for k, c in enumerate(centres)])[faces[:, 0]]
         keep = np.ones(len(faces), bool)
         for k, tube in enumerate(lumen.tubes.values()):
-            inside = _inside_tube(verts, tube, join_margin)
+            inside = lumen.wall_clearance(verts, tube.points, tube.balls) > join_margin  # this tube's balls
             keep &= ~((tube_of != k) & inside[faces].all(axis=1))
         self.faces = faces[keep]
         # Chunks: (vertex indices, faces in those local indices). Vertices of a boundary ring

@@ -100,23 +100,21 @@ class Detector:
         self._in_burst = (self.rng.random() >= n.burst_stop) if self._in_burst else (self.rng.random() < n.burst_start)
 
     # ------------------------------------------------------------------ regions (noise-free)
-    def target_region(self, seg: np.ndarray, depth: np.ndarray) -> Detection | None:
-        mask = self._fov & (seg == SEG_TARGET)
+    def _class_region(self, seg: np.ndarray, depth: np.ndarray, cls: int, min_px: int) -> Detection | None:
+        """Box of the FOV pixels of one segmentation class, with their median depth."""
+        mask = self._fov & (seg == cls)
         n = int(mask.sum())
-        if n < self.rule.min_target_px:
+        if n < min_px:
             return None
         box = obb_ops.from_pixels(self._rows[mask], self._cols[mask], self.size)
         return Detection(box, float(np.median(depth[mask])), n)
 
+    def target_region(self, seg: np.ndarray, depth: np.ndarray) -> Detection | None:
+        return self._class_region(seg, depth, SEG_TARGET, self.rule.min_target_px)
+
     def branch_region(self, seg: np.ndarray, depth: np.ndarray) -> Detection | None:
-        """The instructed branch (the calyx named by the instruction) seen through its mouth: the
-        box of its wall's pixels, with their median depth."""
-        mask = self._fov & (seg == SEG_BRANCH)
-        n = int(mask.sum())
-        if n < self.rule.min_branch_px:
-            return None
-        box = obb_ops.from_pixels(self._rows[mask], self._cols[mask], self.size)
-        return Detection(box, float(np.median(depth[mask])), n)
+        """The instructed branch (the calyx named by the instruction) seen through its mouth."""
+        return self._class_region(seg, depth, SEG_BRANCH, self.rule.min_branch_px)
 
     def lumen_region(self, seg: np.ndarray, depth: np.ndarray) -> Detection | None:
         rule = self.rule

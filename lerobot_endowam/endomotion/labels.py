@@ -14,10 +14,11 @@ lerobot_env_endoscope.steering.steer):
    capped at clip((near - a) / (b - a), 0, 1) where near is the nearest wall in view (depth) and
    (a, b) = `wall_stop_radii` x the instrument's tip radius; a narrow lumen and an oblique approach
    to a wall target otherwise drive the shaft into the wall while the view looks centred.
-   Deflecting further (a bending rate that adds to the current bend) is scaled the same way with
-   `bend_stop_radii`: bending in place sweeps the tip sideways (about 2.7 mm at 40 degrees), and a
-   box jittering in a 2 mm clearance otherwise bends it into the wall. Straightening is never
-   limited (nor is roll, which also swings a bent tip sideways, but no further from the shaft).
+   Deflecting further (a bending rate that adds to the current bend, or starts one) is scaled
+   the same way with `bend_stop_radii`: bending in place sweeps the tip sideways (about 2.7 mm at
+   40 degrees), and a box jittering in a 2 mm clearance otherwise bends it into the wall.
+   Straightening is never limited (nor is roll, which also swings a bent tip sideways, but no
+   further from the shaft).
 4. Search (annotate.py: the view opened into a wide space, e.g. the renal pelvis, and no target is
    confirmed yet): creep in at `search_advance` (under the wall stop), roll at `search_roll` and
    bend the tip toward `search_bend_deg` (on the side it is bent to), so the view sweeps a cone
