@@ -5,12 +5,16 @@ Every field is a `--policy.<field>` flag of `lerobot-train` / `lerobot-eval`. A 
 None take the preset's value in `__post_init__`, so a saved `config.json` states every number.
 
 What the policy reads from an EndoMotion batch (`lerobot_endowam.endomotion.schema`): the camera
-image, the task string, optionally `observation.state`, and for training only the supervision
-features (action bins and validity, target OBB and flag). LeRobot loads all `observation.*` keys at
-the same delta indices, `observation_delta_indices` = the action chunk (bins at t..t+K-1) united with
-the future frames (video latents, grounding crops); `observation.<x>_is_pad` masks what lies past
-an episode's end. The supervision keys are removed from `input_features` as soon as the dataset is
-known (`set_dataset_feature_metadata`), so they are neither model inputs nor normalised.
+image, the task string, optionally `observation.state`, and for training the continuous `action`
+chunk (t..t+K-1, `action_delta_indices`) plus the target OBB and flag. The per-axis action labels
+are derived from that chunk (`to_bins` at this config's n_bins, validity from
+`endomotion.labels.is_lost`), exactly what EndoMotion stores as `observation.action_bins`. LeRobot
+loads every `observation.*` key, the camera included, at the same `observation_delta_indices`;
+they are only the frames the model uses (the current one and the future frames of the video
+latents and grounding crops), so a sample decodes 2 frames, not the K of the chunk.
+`observation.<x>_is_pad` / `action_is_pad` mask what lies past an episode's end. The
+supervision keys are removed from `input_features` as soon as the dataset is known
+(`set_dataset_feature_metadata`), so they are neither model inputs nor normalised.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import OBS_STATE
 
-from .endomotion.schema import ACTION_BINS, ACTION_VALID, IMAGE, SUPERVISION_KEYS, TARGET_OBB, TARGET_VALID
+from .endomotion.schema import ACTION, IMAGE, SUPERVISION_KEYS, TARGET_OBB, TARGET_VALID
 
 PRESET_SMALL = "small"
 PRESET_COSMOS = "cosmos-predict2.5-2b"
@@ -169,6 +173,9 @@ class EndoWAMConfig(PreTrainedConfig):
 
     Losses: L = L_action + lambda_video L_video + lambda_ground L_ground (L_ground is the Grounding
     DiT's loss for "fg", the OBB regression for "cg"; "fg_gen" puts its crops in L_video).
+    video_batch_fraction: L_video is estimated on this fraction of each batch (a random subset, at
+    least one sample). Its pass runs every block, so on a CPU this is the cheapest way to spend
+    more of a step on the action loss; 1.0 = the whole batch.
     """
 
     n_obs_steps: int = 1
@@ -208,6 +215,7 @@ class EndoWAMConfig(PreTrainedConfig):
     lambda_video: float = 0.5
     lambda_ground: float = 0.5
     video_tau_sampling: str = "logit_normal"  # "logit_normal" | "uniform"
+    video_batch_fraction: float = 1.0
 
     # --- action expert
     expert_dim: int = 256
@@ -296,6 +304,10 @@ class EndoWAMConfig(PreTrainedConfig):
         )
         need(self.crop_size % 8 == 0, f"crop_size must be a multiple of 8, got {self.crop_size}")
         need(self.lambda_video >= 0 and self.lambda_ground >= 0, "loss weights must be >= 0")
+        need(
+            0.0 < self.video_batch_fraction <= 1.0,
+            f"video_batch_fraction must be in (0, 1], got {self.video_batch_fraction}",
+        )
         need(self.video_tau_sampling in ("logit_normal", "uniform"), f"video_tau_sampling: {self.video_tau_sampling!r}")
         need(
             self.eg_source in ("detector", "annotation"),
@@ -358,7 +370,8 @@ class EndoWAMConfig(PreTrainedConfig):
     # --- PreTrainedConfig interface ----------------------------------------------------------
     @property
     def observation_delta_indices(self) -> list[int]:
-        return sorted(set(range(self.chunk_size)) | set(self.frame_offsets) | set(self.target_offsets))
+        # Only frames the model reads: the labels come from the action chunk, not from here.
+        return sorted({0} | set(self.frame_offsets) | set(self.target_offsets))
 
     @property
     def action_delta_indices(self) -> list[int]:
@@ -380,7 +393,7 @@ class EndoWAMConfig(PreTrainedConfig):
         """Called by `make_policy` with the dataset's features: drop the supervision labels from
         the model inputs and check the dataset has what this variant trains on."""
         self.input_features = {k: v for k, v in (self.input_features or {}).items() if k not in SUPERVISION_KEYS}
-        missing = [k for k in (ACTION_BINS, ACTION_VALID) if k not in dataset_features]
+        missing = [k for k in (ACTION,) if k not in dataset_features]
         if self.uses_target_annotations:
             missing += [k for k in (TARGET_OBB, TARGET_VALID) if k not in dataset_features]
         if missing:

@@ -16,6 +16,7 @@ a clear error, because LeRobot's `from_pretrained` loads non-strictly.
 from __future__ import annotations
 
 import json
+import math
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -28,7 +29,8 @@ from torch import Tensor
 
 from .action_expert import AXES, ActionExpert, action_loss, axis_accuracy
 from .configuration_endowam import EndoWAMConfig
-from .endomotion.schema import ACTION_BINS, ACTION_VALID, TARGET_OBB, TARGET_VALID
+from .endomotion.labels import LOST_COMMAND
+from .endomotion.schema import ACTION, TARGET_OBB, TARGET_VALID
 from .grounding import GroundingDiT, OBBHead, crop_obb, detector_boxes
 from .world_model import (
     BlockDCTEncoder,
@@ -73,6 +75,37 @@ def build_world_model(cfg: EndoWAMConfig) -> WorldModel:
     return WorldModel(encoder, backbone, text, cfg.feature_block, cfg.tau_v, cfg.cond_timestep)
 
 
+def action_labels(action: Tensor, n_bins: int) -> tuple[Tensor, Tensor]:
+    """Continuous commands (..., 3) -> per-axis bin indices (..., 3) long and validity (..., 3) float.
+
+    The same numbers as EndoMotion's stored `observation.action_bins` / `action_valid`
+    (`steering.to_bins`, `labels.is_lost`), computed from the `action` chunk so that training needs
+    no label feature at every chunk index."""
+    from lerobot_env_endoscope.steering import bin_edges
+
+    # In float64 like np.digitize: a float32 command at an edge (-1/3) then lands where to_bins put it.
+    edges = torch.as_tensor(bin_edges(n_bins), dtype=torch.float64, device=action.device)
+    bins = torch.bucketize(action.double().contiguous(), edges, right=True)
+    lost = (action == torch.as_tensor(LOST_COMMAND, dtype=action.dtype, device=action.device)).all(-1)
+    return bins, (~lost)[..., None].expand_as(bins).float()
+
+
+def check_dataset_bins(dataset_meta: Any, n_bins: int) -> None:
+    """An EndoMotion build records its n_bins (meta/endomotion_build.json); the labelling rule was
+    measured executed at that many bins, so training another n_bins on it is refused."""
+    root = getattr(dataset_meta, "root", None)
+    build = Path(root) / "meta" / "endomotion_build.json" if root else None
+    if build is None or not build.is_file():
+        return
+    built = json.loads(build.read_text()).get("plan", {}).get("bins")
+    if built is not None and int(built) != n_bins:
+        raise ValueError(
+            f"This EndoMotion dataset ({root}) was built with {built} action bins per axis but the policy has "
+            f"n_bins={n_bins}. Train with --policy.n_bins={built}, or rebuild the dataset with "
+            f"endowam-build-dataset --bins {n_bins}."
+        )
+
+
 def balanced_class_weights(dataset_meta: Any, n_bins: int) -> list[list[float]] | None:
     """Inverse bin frequencies per axis over the valid labels of a LeRobotDataset's parquet files,
     normalised so that the average label weighs 1, clipped to CLASS_WEIGHT_RANGE."""
@@ -84,11 +117,11 @@ def balanced_class_weights(dataset_meta: Any, n_bins: int) -> list[list[float]] 
 
     counts = np.zeros((len(AXES), n_bins))
     for f in files:
-        table = pq.read_table(f, columns=[ACTION_BINS, ACTION_VALID])
-        bins = table.column(ACTION_BINS).combine_chunks().flatten().to_numpy().reshape(-1, len(AXES))
-        valid = table.column(ACTION_VALID).combine_chunks().flatten().to_numpy().reshape(-1, len(AXES)) > 0.5
+        column = pq.read_table(f, columns=[ACTION]).column(ACTION).combine_chunks()
+        action = torch.from_numpy(column.flatten().to_numpy().reshape(-1, len(AXES)).astype(np.float32))
+        bins, valid = (t.numpy() for t in action_labels(action, n_bins))
         for a in range(len(AXES)):
-            counts[a] += np.bincount(bins[valid[:, a], a].astype(np.int64), minlength=n_bins)[:n_bins]
+            counts[a] += np.bincount(bins[valid[:, a] > 0.5, a], minlength=n_bins)[:n_bins]
     total = counts.sum(axis=1, keepdims=True)
     weights = total / (n_bins * np.maximum(counts, 1.0))
     return np.clip(weights, *CLASS_WEIGHT_RANGE).round(4).tolist()
@@ -115,6 +148,8 @@ class EndoWAMPolicy(PreTrainedPolicy):
             config.expert_heads, config.expert_dropout, state_dim,
         )  # fmt: skip
         self.grounding = self._build_grounding()
+        if dataset_meta is not None:
+            check_dataset_bins(dataset_meta, config.n_bins)
         if config.action_class_weights is None and config.balance_action_classes and dataset_meta is not None:
             config.action_class_weights = balanced_class_weights(dataset_meta, config.n_bins)
         weights = config.action_class_weights or [[1.0] * config.n_bins for _ in AXES]
@@ -186,20 +221,21 @@ class EndoWAMPolicy(PreTrainedPolicy):
                 "a (B, T, 3, H, W) batch from a LeRobotDataset loaded with the policy's delta timestamps "
                 "(lerobot-train does this)."
             )
-        self._require(
-            batch, [ACTION_BINS, ACTION_VALID] + ([TARGET_OBB, TARGET_VALID] if cfg.uses_target_annotations else [])
-        )
+        self._require(batch, [ACTION] + ([TARGET_OBB, TARGET_VALID] if cfg.uses_target_annotations else []))
+        action = batch[ACTION]
+        if action.ndim != 3 or tuple(action.shape[1:]) != (cfg.chunk_size, 3):
+            raise ValueError(
+                f"Training needs the action chunk {ACTION} as (B, chunk_size={cfg.chunk_size}, 3), loaded at "
+                f"action_delta_indices; got shape {tuple(action.shape)}."
+            )
         pad = self._pad_mask(batch, frames)
         feats, conditioning = self._features(batch, training=True)
 
-        k = cfg.chunk_size
-        chunk = [self._delta.index(i) for i in range(k)]
-        labels = batch[ACTION_BINS][:, chunk].round().long()
-        if labels.min() < 0 or labels.max() >= cfg.n_bins:
-            raise ValueError(
-                f"{ACTION_BINS} must hold bin indices 0..{cfg.n_bins - 1}; got {labels.min()}..{labels.max()}"
-            )
-        mask = batch[ACTION_VALID][:, chunk].float() * (~pad[:, chunk])[..., None].float()
+        labels, valid = action_labels(action.float(), cfg.n_bins)
+        action_pad = batch.get(f"{ACTION}_is_pad")
+        if action_pad is not None:
+            valid = valid * (~action_pad.bool())[..., None].float()
+        mask = valid
         logits = self.action_expert(feats, self._state(batch))
         loss_action = action_loss(logits, labels, mask, self.class_weights)
 
@@ -266,8 +302,16 @@ class EndoWAMPolicy(PreTrainedPolicy):
     def _video_loss(
         self, frames: Tensor, pad: Tensor, conditioning: tuple, targets: tuple | None
     ) -> tuple[Tensor, Tensor]:
-        """L_video over the generated latents, and its part on the target crops (fg_gen's grounding)."""
+        """L_video over the generated latents, and its part on the target crops (fg_gen's grounding).
+
+        Estimated on the first ceil(video_batch_fraction * B) samples (a random subset: the loader
+        shuffles): the full pass through every block is the most expensive part of a step."""
         cfg = self.config
+        n = math.ceil(cfg.video_batch_fraction * frames.shape[0])
+        if n < frames.shape[0]:
+            frames, pad = frames[:n], pad[:n]
+            conditioning = tuple(None if c is None else c[:n] for c in conditioning)
+            targets = None if targets is None else tuple(t[:n] for t in targets)
         frame_idx = [self._delta.index(o) for o in cfg.frame_offsets]
         with torch.no_grad():
             x0 = self.world_model.encoder.encode_future(frames[:, 0], frames[:, frame_idx])
@@ -348,7 +392,7 @@ class EndoWAMPolicy(PreTrainedPolicy):
 
     def _pad_mask(self, batch: dict[str, Any], frames: Tensor) -> Tensor:
         """(B, T) True where the delta index lies past the episode (all observation keys share it)."""
-        for key in (f"{self.config.image_key}_is_pad", f"{ACTION_BINS}_is_pad"):
+        for key in (f"{self.config.image_key}_is_pad", f"{TARGET_VALID}_is_pad"):
             if key in batch:
                 return batch[key].bool()
         return torch.zeros(frames.shape[:2], dtype=torch.bool, device=frames.device)

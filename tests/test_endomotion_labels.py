@@ -8,7 +8,7 @@ from lerobot_env_endoscope.scene import HALF_FOV_DEG
 from lerobot_env_endoscope.scope import BEND_STEP_DEG, ROLL_STEP_DEG
 from lerobot_env_endoscope.steering import from_bins, steer, to_bins
 
-from lerobot_endowam.endomotion.labels import LabelRule, command, label_frames
+from lerobot_endowam.endomotion.labels import LOST_COMMAND, LabelRule, command, is_lost, label_frames
 
 RULE = LabelRule.for_task("esophagoscopy")
 FAR = 50.0  # mm: no wall near, target far
@@ -111,9 +111,42 @@ def test_untracked_frames_are_invalid_and_back_off():
     lab = label_frames(["lumen", "none"], obbs, np.full(2, FAR), np.full(2, FAR), np.array([True, False]),
                        np.zeros(2), RULE)
     np.testing.assert_array_equal(lab.valid, [[1, 1, 1], [0, 0, 0]])
-    np.testing.assert_allclose(lab.action[1], RULE.lost_command)
+    np.testing.assert_allclose(lab.action[1], LOST_COMMAND)
+
+
+def test_lost_frames_are_recognised_from_the_command_alone():
+    """Policies train on `action` and derive validity with is_lost: no tracked command may equal
+    the recovery command, whatever the box, depth, wall distance and bend."""
+    rng = np.random.default_rng(0)
+    for task in ("ureteroscopy", "esophagoscopy", "ercp"):
+        rule = LabelRule.for_task(task)
+        for _ in range(400):
+            kind = rng.choice(["lumen", "target", "branch", "search"])
+            obb = box(rng.uniform(-0.9, 0.9), rng.uniform(-0.9, 0.9), side=rng.choice([0.0, 0.05, 0.3, 1.2]))
+            cmd = command(kind, obb, rng.uniform(0, 40), rng.uniform(0, 5), True, rng.uniform(-1.2, 1.2), rule)
+            assert not is_lost(cmd), (kind, obb, cmd)
+        assert is_lost(command("none", np.zeros(5), FAR, FAR, False, 0.3, rule))
+    np.testing.assert_array_equal(is_lost(np.array([LOST_COMMAND, [-0.5, 0.1, 0.0]], np.float32)), [True, False])
 
 
 def test_bad_bins_fail():
     with pytest.raises(ValueError, match="n_bins"):
         LabelRule(n_bins=1)
+
+
+def test_default_bins_keep_a_wall_capped_bend():
+    """5 bins (LabelRule.n_bins, which the builder and closed_loop read): near a wall, with the
+    lumen above and so no advancing, the bend stop caps deflecting to about 0.3. Executed as 5
+    bins that is a half bend step; 3 bins (edges +/-1/3) make it "hold" on every axis, and the
+    tip stalls there until the episode times out (the ureteroscopy timeouts of the 3-bin ceiling)."""
+    from dataclasses import fields
+
+    from lerobot_endowam.endomotion.build import BuildConfig
+
+    rule = LabelRule.for_task("ureteroscopy")
+    assert rule.n_bins == 5 and {f.name: f.default for f in fields(BuildConfig)}["bins"] == rule.n_bins
+    a, b = (r * rule.tip_radius_mm for r in rule.bend_stop_radii)
+    cmd = command("lumen", box(0.0, 0.32), FAR, a + 0.31 * (b - a), True, 0.0, rule)
+    assert cmd[0] == 0.0 and cmd[1] == 0.0 and cmd[2] == pytest.approx(0.31, abs=1e-3)
+    np.testing.assert_array_equal(from_bins(to_bins(cmd, rule.n_bins), rule.n_bins), [0.0, 0.0, 0.5])
+    np.testing.assert_array_equal(from_bins(to_bins(cmd, 3), 3), [0.0, 0.0, 0.0])  # 3 bins: stalled

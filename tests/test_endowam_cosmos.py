@@ -98,8 +98,8 @@ def synthetic_batch(cfg: EndoWAMConfig, b: int = 2) -> dict:
     return {
         schema.IMAGE: torch.rand(b, t, 3, SIZE, SIZE, generator=g),
         schema.STATE: torch.randn(b, t, 3, generator=g),
-        schema.ACTION_BINS: torch.randint(0, 3, (b, t, 3), generator=g).float(),
-        schema.ACTION_VALID: torch.ones(b, t, 3),
+        schema.ACTION: torch.rand(b, cfg.chunk_size, 3, generator=g) * 2 - 1,
+        f"{schema.ACTION}_is_pad": torch.zeros(b, cfg.chunk_size, dtype=torch.bool),
         schema.TARGET_OBB: torch.tensor([0.5, 0.4, 0.3, 0.2, 0.3]).expand(b, t, 5).clone(),
         schema.TARGET_VALID: torch.ones(b, t),
         f"{schema.IMAGE}_is_pad": torch.zeros(b, t, dtype=torch.bool),
@@ -110,7 +110,7 @@ def synthetic_batch(cfg: EndoWAMConfig, b: int = 2) -> dict:
 def test_2b_preset_is_the_cosmos_predict_2_5_2b_transformer():
     cfg = EndoWAMConfig(device="cpu", preset=PRESET_COSMOS)
     assert (cfg.feature_block, cfg.encoder, cfg.text_encoder, cfg.lora_rank) == (17, "wan-vae", "cosmos", 16)
-    assert cfg.text_dim == 100352 and cfg.observation_delta_indices == list(range(8))
+    assert cfg.text_dim == 100352 and cfg.observation_delta_indices == list(range(5))  # now + a Wan latent's 4 frames
     with torch.device("meta"):
         model = CosmosTransformer3DModel(**cfg.transformer_kwargs)
     n = sum(p.numel() for p in model.parameters())

@@ -7,8 +7,10 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
+from lerobot_env_endoscope.steering import to_bins
 
 sys.path.insert(0, str(Path(__file__).parent))  # the shared helpers (no tests/__init__.py by design)
 
@@ -94,9 +96,8 @@ def test_overfits_a_handful_of_frames(root):
     policy.eval()
     chunk = policy.predict_action_chunk(_observation(batch))  # (B, K, 3) bin centres
     pred = torch.round((chunk + 1.0) * (policy.config.n_bins - 1) / 2.0).long()
-    k = policy.config.chunk_size
-    labels = batch[schema.ACTION_BINS][:, :k].long()
-    valid = batch[schema.ACTION_VALID][:, :k].bool() & ~batch[f"{schema.IMAGE}_is_pad"][:, :k, None]
+    labels = torch.from_numpy(to_bins(batch[schema.ACTION].numpy(), policy.config.n_bins))
+    valid = ~batch[f"{schema.ACTION}_is_pad"][..., None].expand_as(labels)
     acc = ((pred == labels) & valid).sum((0, 1)).float() / valid.sum((0, 1))
     assert (acc >= 0.95).all(), acc
 
@@ -251,3 +252,37 @@ def test_rotated_box_crop():
     assert crop_obb(img, box, 16)[0, 0].mean() > 0.95
     # A box elsewhere sees none of it.
     assert crop_obb(img, torch.tensor([[0.25, 0.75, 0.2, 0.2, 0.3]]), 16).abs().max() == 0
+
+
+@pytest.mark.parametrize("n_bins", [3, 5])
+def test_labels_derived_from_the_action_chunk_equal_the_stored_ones(n_bins):
+    from lerobot_endowam.endomotion.labels import LOST_COMMAND, is_lost
+    from lerobot_endowam.modeling_endowam import action_labels
+    from lerobot_env_endoscope.steering import bin_edges
+
+    g = torch.Generator().manual_seed(0)
+    action = torch.rand(64, 8, 3, generator=g) * 2 - 1
+    action[0, :4] = torch.tensor(bin_edges(n_bins)[0])  # exactly on an edge: digitize puts it in the upper bin
+    action[1, 2] = torch.tensor(LOST_COMMAND)
+    bins, valid = action_labels(action, n_bins)
+    np.testing.assert_array_equal(bins.numpy(), to_bins(action.numpy(), n_bins))
+    np.testing.assert_array_equal(valid.numpy(), np.repeat(~is_lost(action.numpy())[..., None], 3, -1))
+    assert valid[1, 2].sum() == 0 and valid.sum() == valid.numel() - 3
+
+
+def test_dataset_built_with_other_bins_is_refused_before_training(tmp_path):
+    from types import SimpleNamespace
+
+    from lerobot_endowam.modeling_endowam import check_dataset_bins
+
+    (tmp_path / "meta").mkdir()
+    (tmp_path / "meta" / "endomotion_build.json").write_text('{"plan": {"bins": 5}}')
+    check_dataset_bins(SimpleNamespace(root=tmp_path), 5)
+    with pytest.raises(ValueError, match=r"built with 5 action bins.*n_bins=3"):
+        check_dataset_bins(SimpleNamespace(root=tmp_path), 3)
+
+
+def test_a_sample_decodes_only_the_frames_the_model_reads():
+    cfg = small_config(64)
+    assert cfg.observation_delta_indices == [0, cfg.future_stride]
+    assert cfg.action_delta_indices == list(range(cfg.chunk_size))

@@ -16,6 +16,12 @@ A chunk inference yields chunk_size actions, of which n_action_steps are execute
 chunks/s x n_action_steps, the control rate the policy sustains. Weights are random (speed does not
 depend on them). On a CPU one torch thread is used unless --threads says otherwise. Pass --json to
 write the numbers.
+
+    endowam-speed --train --dataset-root data/endomotion   # training samples/s, before vs after
+
+--train measures training throughput instead (lerobot_endowam.benchmark.train_speed): full training
+steps of the small preset on an EndoMotion dataset, the old data layout and thread settings against
+the current ones, in alternating rounds of one run, and prints both and their ratio.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ import json
 import os
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -40,6 +47,13 @@ def _features(image_size: int) -> tuple[dict, dict]:
     state = PolicyFeature(type=FeatureType.STATE, shape=(3,))
     action = PolicyFeature(type=FeatureType.ACTION, shape=(3,))
     return {"observation.images.endoscope": image, "observation.state": state}, {"action": action}
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
 
 
 def _rate(fn: Callable[[], object], iters: int, warmup: int, device: str) -> float:
@@ -192,10 +206,28 @@ def main(argv: list[str] | None = None) -> None:
         "threads, and on a shared CPU contended threads are several times slower than one.",
     )  # fmt: skip
     p.add_argument("--skip-diffusion", action="store_true")
+    train = p.add_argument_group("training throughput (--train)")
+    train.add_argument("--train", action="store_true", help="measure training samples/s, before vs after")
+    train.add_argument("--dataset-root", type=Path, help="an EndoMotion LeRobotDataset folder (128x128)")
+    train.add_argument("--repo-id", default="local/endomotion", help="its repo id (only a name here)")
+    train.add_argument("--batch-size", type=_positive, default=16)
+    train.add_argument("--train-steps", type=_positive, default=8, help="timed steps per round and set-up")
+    train.add_argument("--rounds", type=_positive, default=2, help="alternating rounds per set-up")
     p.add_argument("--json", default=None, help="also write the numbers to this file")
     args = p.parse_args(argv)
-    result = run(args)
-    print(report(result))
+    if args.train:
+        from lerobot_endowam.benchmark import train_speed
+
+        if args.dataset_root is None:
+            p.error("--train needs --dataset-root (build one with endowam-build-dataset)")
+        if not (args.dataset_root / "meta" / "info.json").is_file():
+            p.error(f"--dataset-root {args.dataset_root} is not a LeRobotDataset (no meta/info.json)")
+        result = train_speed.measure(args.dataset_root, args.repo_id, batch_size=args.batch_size,
+                                     steps=args.train_steps, rounds=args.rounds)
+        print(train_speed.report(result))
+    else:
+        result = run(args)
+        print(report(result))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=2)

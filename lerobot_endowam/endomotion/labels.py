@@ -24,10 +24,15 @@ lerobot_env_endoscope.steering.steer):
    bend the tip toward `search_bend_deg` (on the side it is bent to), so the view sweeps a cone
    around the shaft; when the frame carries a tentative target's box, hold still (all zeros) so
    the detector can confirm it. A constant of the state, so roll augmentation leaves it unchanged.
-5. No live track (nothing seen for a while): the recovery command `lost_command` (back off
-   slowly, hold roll and bending), with the labels marked invalid.
-6. `steering.to_bins(command, n_bins)`: n_bins equal bins over [-1, 1] per axis; with the
-   default 3 bins, 0 = negative (retract / roll one way / bend down), 1 = hold, 2 = positive.
+5. No live track (nothing seen for a while): the recovery command `LOST_COMMAND` (back off
+   slowly, hold roll and bending), with the labels marked invalid. No tracked command retracts
+   at -0.5 (steer retracts at -1 or not at all), so `is_lost(action)` recovers the validity from
+   the command alone: a policy can train on `action` and need no label at every chunk index.
+6. `steering.to_bins(command, n_bins)`: n_bins equal bins over [-1, 1] per axis, executed as the
+   bin centres linspace(-1, 1, n_bins). The default is 5 bins (`LabelRule.n_bins`, which the
+   builder and closed_loop read): 0/1 = full/half negative (retract / roll one way / bend down),
+   2 = hold, 3/4 = half/full positive. With 3 bins (edges +/-1/3) a wall-capped bend (about 0.3)
+   or a slow creep falls into "hold" and the tip stalls near a wall; 5 bins execute it as a half step.
 
 The continuous command is the dataset's `action` (continuous baselines train on it); the bins are
 `observation.action_bins`; `observation.action_valid` is 1 on all axes where a track exists.
@@ -45,14 +50,22 @@ from lerobot_env_endoscope.steering import steer, to_bins
 
 from . import obb as obb_ops
 
+# The recovery command when nothing is tracked. Its insertion (-0.5) is one no tracked command
+# has, which makes a lost frame recognisable from its `action` alone (`is_lost`).
+LOST_COMMAND = (-0.5, 0.0, 0.0)
+
+
+def is_lost(action: np.ndarray) -> np.ndarray:
+    """(..., 3) commands -> (...,) True where the command is LOST_COMMAND (labels invalid there)."""
+    return np.all(np.asarray(action) == np.asarray(LOST_COMMAND, dtype=np.float32), axis=-1)
+
 
 @dataclass(frozen=True)
 class LabelRule:
-    n_bins: int = 3
+    n_bins: int = 3  # the one default: BuildConfig.bins, the build CLI and closed_loop read it
     hold_mm: float = 7.0  # stop advancing when the target is this close (camera-side depth)
     tip_radius_mm: float = 1.05  # the instrument's (ProcedureSpec.scope_radius; see for_task)
     wall_stop_radii: tuple[float, float] = (0.6, 1.2)  # (a, b) of the wall stop, in tip radii
-    lost_command: tuple[float, float, float] = (-0.5, 0.0, 0.0)
     search_advance: float = 0.15  # search (a wide space, no target yet): creep in at this rate ...
     search_roll: float = 1.0  # ... rolling at this rate ...
     search_bend_deg: float = 30.0  # ... with the tip bent this far: the view sweeps a cone
@@ -63,16 +76,16 @@ class LabelRule:
             raise ValueError(f"n_bins must be an int >= 2, got {self.n_bins!r}")
 
     @classmethod
-    def for_task(cls, task: str, n_bins: int = 3, **kw) -> LabelRule:
+    def for_task(cls, task: str, n_bins: int | None = None, **kw) -> LabelRule:
         """The rule with the instrument of that procedure (its tip radius is a device constant)."""
-        return cls(n_bins=n_bins, tip_radius_mm=check_task(task).scope_radius, **kw)
+        return cls(n_bins=cls.n_bins if n_bins is None else n_bins, tip_radius_mm=check_task(task).scope_radius, **kw)
 
 
 def command(kind: str, obb: np.ndarray, depth_mm: float, near_mm: float, tracked: bool, bend_rad: float,
             rule: LabelRule = LabelRule()) -> np.ndarray:
     """Continuous command (3,) float32 for one frame's annotation."""
     if not tracked or kind == "none":
-        return np.asarray(rule.lost_command, dtype=np.float32)
+        return np.asarray(LOST_COMMAND, dtype=np.float32)
     if kind == "search":
         if obb[2] > 0:  # a tentative target in view: hold still until it is confirmed (or lost)
             return np.zeros(3, dtype=np.float32)

@@ -1,0 +1,169 @@
+"""Training throughput of EndoWAM: samples/s of a full `lerobot-train` step, two set-ups side by side.
+
+A step here is what `lerobot-train` does per batch: wait for the DataLoader (LeRobotDataset with
+the policy's delta timestamps, video decoded by the workers), the policy pre-processor, forward,
+backward, gradient clipping, AdamW. Two `TrainSetup`s are measured in alternating rounds in one
+process, on one model and one dataset, so both see the same machine in the same minutes:
+
+- `BEFORE`: the data layout and settings the project trained with until the labels were derived
+  from the action chunk: every `observation.*` key, the camera included, loaded at the whole
+  chunk (8 decoded frames a sample, of which the model reads 2), 2 torch threads with 4
+  data-loader workers, and the video loss on the whole batch.
+- the set-up under test (default `AFTER`): only the frames the model reads, 1 torch thread with 1
+  worker (on 2 cores, threads that share a core with the workers or another job stall at every
+  parallel region), and the video loss on a quarter of the batch.
+
+`endowam-speed --train --dataset-root <EndoMotion>` prints both and their ratio.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from lerobot_endowam.endomotion.schema import IMAGE
+
+
+@dataclass(frozen=True)
+class TrainSetup:
+    name: str
+    threads: int  # torch intra-op threads of the training process
+    workers: int  # DataLoader worker processes
+    video_batch_fraction: float  # EndoWAMConfig.video_batch_fraction
+    decode_chunk: bool  # load every observation key at the whole action chunk (the old layout)
+
+    def __post_init__(self) -> None:
+        if self.threads < 1 or self.workers < 0 or not 0.0 < self.video_batch_fraction <= 1.0:
+            raise ValueError(f"bad TrainSetup {self}: threads >= 1, workers >= 0, fraction in (0, 1]")
+
+
+BEFORE = TrainSetup("before", threads=2, workers=4, video_batch_fraction=1.0, decode_chunk=True)
+AFTER = TrainSetup("after", threads=1, workers=1, video_batch_fraction=0.25, decode_chunk=False)
+
+
+def _dataset(root: Path, repo_id: str, cfg: Any, decode_chunk: bool):
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    delta = resolve_delta_timestamps(cfg, meta)
+    if decode_chunk:
+        old = sorted(set(range(cfg.chunk_size)) | set(cfg.observation_delta_indices))
+        delta = {k: ([i / meta.fps for i in old] if k.startswith("observation.") else v) for k, v in delta.items()}
+    return LeRobotDataset(repo_id, root=root, delta_timestamps=delta), meta
+
+
+def _select(batch: dict, positions: list[int]) -> dict:
+    """Keep the policy's observation indices of a batch loaded at the whole chunk."""
+    out = {}
+    for k, v in batch.items():
+        if k.startswith("observation.") and isinstance(v, torch.Tensor) and v.ndim >= 2:
+            out[k] = v[:, positions]
+        else:
+            out[k] = v
+    return out
+
+
+def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[TrainSetup, ...] = (BEFORE, AFTER),
+            batch_size: int = 16, steps: int = 8, warmup: int = 2, rounds: int = 2, seed: int = 0,
+            progress: bool = True) -> dict:
+    """samples/s per set-up and round (rounds alternate between the set-ups)."""
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    from lerobot_endowam.configuration_endowam import EndoWAMConfig
+
+    if batch_size < 1 or steps < 1 or warmup < 0 or rounds < 1:
+        raise ValueError("batch_size, steps and rounds must be >= 1, warmup >= 0")
+    root = Path(root)
+    if not (root / "meta" / "info.json").is_file():
+        raise FileNotFoundError(f"{root} is not a LeRobotDataset (no meta/info.json); build one with "
+                                "endowam-build-dataset --root <dir> ...")
+    torch.manual_seed(seed)
+    cfg = EndoWAMConfig(device="cpu", push_to_hub=False)
+    data = {}
+    for s in setups:
+        if s.decode_chunk not in data:
+            data[s.decode_chunk] = _dataset(root, repo_id, cfg, s.decode_chunk)
+    ds, meta = data[setups[0].decode_chunk]
+    if tuple(meta.features[IMAGE]["shape"][:2]) != (cfg.image_size, cfg.image_size):
+        raise ValueError(f"the dataset's frames are {meta.features[IMAGE]['shape'][:2]}, the small preset reads "
+                         f"{cfg.image_size}x{cfg.image_size}")
+    policy = make_policy(cfg, ds_meta=meta)
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
+    opt = torch.optim.AdamW(policy.get_optim_params(), lr=cfg.optimizer_lr)
+    positions = cfg.observation_delta_indices
+    old_positions = [sorted(set(range(cfg.chunk_size)) | set(positions)).index(i) for i in positions]
+    policy.train()
+    results: dict[str, dict] = {s.name: {"setup": asdict(s), "samples_per_s": [], "data_wait_s": []} for s in setups}
+    threads_before = torch.get_num_threads()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=rounds * len(setups) * (steps + warmup), desc="train steps", unit="step")
+    try:
+        for _ in range(rounds):
+            for s in setups:
+                torch.set_num_threads(s.threads)
+                policy.config.video_batch_fraction = s.video_batch_fraction
+                dataset = data[s.decode_chunk][0]
+                loader = torch.utils.data.DataLoader(
+                    dataset, batch_size=batch_size, shuffle=True, num_workers=s.workers, drop_last=True,
+                    generator=torch.Generator().manual_seed(seed), prefetch_factor=2 if s.workers else None,
+                )
+                it = iter(loader)
+                wait = 0.0
+                for i in range(warmup + steps):
+                    if i == warmup:
+                        t0, wait = time.perf_counter(), 0.0
+                    tw = time.perf_counter()
+                    batch = next(it)
+                    wait += time.perf_counter() - tw
+                    if s.decode_chunk:
+                        batch = _select(batch, old_positions)
+                    loss, _ = policy.forward(pre(batch))
+                    loss.backward()
+                    torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optimizer_grad_clip_norm)
+                    opt.step()
+                    opt.zero_grad(set_to_none=True)
+                    if bar is not None:
+                        bar.update(1)
+                elapsed = time.perf_counter() - t0
+                del it, loader
+                results[s.name]["samples_per_s"].append(steps * batch_size / elapsed)
+                results[s.name]["data_wait_s"].append(wait / steps)
+    finally:
+        torch.set_num_threads(threads_before)
+        if bar is not None:
+            bar.close()
+    for r in results.values():
+        r["median_samples_per_s"] = statistics.median(r["samples_per_s"])
+    names = [s.name for s in setups]
+    out = {"batch_size": batch_size, "steps_per_round": steps, "rounds": rounds, "frames_per_sample": {
+        s.name: len(data[s.decode_chunk][0].delta_timestamps[IMAGE]) for s in setups}, "setups": results}
+    if len(names) == 2:
+        out["ratio"] = results[names[1]]["median_samples_per_s"] / results[names[0]]["median_samples_per_s"]
+    return out
+
+
+def report(result: dict) -> str:
+    lines = [f"EndoWAM small training step, batch {result['batch_size']}, {result['rounds']} alternating rounds "
+             f"of {result['steps_per_round']} steps"]
+    for name, r in result["setups"].items():
+        s = r["setup"]
+        rates = " ".join(f"{x:.1f}" for x in r["samples_per_s"])
+        lines.append(
+            f"  {name:7s} {r['median_samples_per_s']:6.1f} samples/s (rounds: {rates})  "
+            f"{result['frames_per_sample'][name]} frames/sample, {s['threads']} threads, {s['workers']} workers, "
+            f"video loss on {s['video_batch_fraction']:.2f} of the batch, data wait "
+            f"{statistics.median(r['data_wait_s']) * 1e3:.0f} ms/step"
+        )
+    if "ratio" in result:
+        lines.append(f"  ratio: {result['ratio']:.2f}x")
+    return "\n".join(lines)
+
