@@ -25,6 +25,7 @@ from typing import Any
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import OBS_STATE
 
 from .endomotion.schema import ACTION, IMAGE, SUPERVISION_KEYS, TARGET_OBB, TARGET_VALID
@@ -173,6 +174,9 @@ class EndoWAMConfig(PreTrainedConfig):
 
     Losses: L = L_action + lambda_video L_video + lambda_ground L_ground (L_ground is the Grounding
     DiT's loss for "fg", the OBB regression for "cg"; "fg_gen" puts its crops in L_video).
+    Optimizer: AdamW (optimizer_lr, optimizer_weight_decay, optimizer_grad_clip_norm) with a
+    linear warm-up over scheduler_warmup_steps and a cosine decay to scheduler_decay_lr at
+    scheduler_decay_steps; LeRobot shrinks both to --steps for a shorter run.
     video_batch_fraction: L_video is estimated on this fraction of each batch (a random subset, at
     least one sample). Its pass runs every block, so on a CPU this is the cheapest way to spend
     more of a step on the action loss; 1.0 = the whole batch.
@@ -185,7 +189,7 @@ class EndoWAMConfig(PreTrainedConfig):
     image_size: int = 128
     chunk_size: int = 8
     n_action_steps: int = 4
-    n_bins: int = 3
+    n_bins: int = 5  # = LabelRule.n_bins, what EndoMotion is built with (a test keeps them equal)
     use_state: bool = False
     action_class_weights: list[list[float]] | None = None
     balance_action_classes: bool = True
@@ -234,6 +238,9 @@ class EndoWAMConfig(PreTrainedConfig):
     optimizer_lr: float = 3e-4
     optimizer_weight_decay: float = 1e-4
     optimizer_grad_clip_norm: float = 10.0
+    scheduler_warmup_steps: int = 1000
+    scheduler_decay_steps: int = 30000
+    scheduler_decay_lr: float = 3e-5
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -304,6 +311,15 @@ class EndoWAMConfig(PreTrainedConfig):
         )
         need(self.crop_size % 8 == 0, f"crop_size must be a multiple of 8, got {self.crop_size}")
         need(self.lambda_video >= 0 and self.lambda_ground >= 0, "loss weights must be >= 0")
+        need(
+            0 <= self.scheduler_warmup_steps < self.scheduler_decay_steps,
+            f"need 0 <= scheduler_warmup_steps < scheduler_decay_steps, got {self.scheduler_warmup_steps}, "
+            f"{self.scheduler_decay_steps}",
+        )
+        need(
+            0 < self.scheduler_decay_lr <= self.optimizer_lr,
+            f"scheduler_decay_lr must be in (0, optimizer_lr={self.optimizer_lr}], got {self.scheduler_decay_lr}",
+        )
         need(
             0.0 < self.video_batch_fraction <= 1.0,
             f"video_batch_fraction must be in (0, 1], got {self.video_batch_fraction}",
@@ -386,8 +402,12 @@ class EndoWAMConfig(PreTrainedConfig):
             lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay, grad_clip_norm=self.optimizer_grad_clip_norm
         )
 
-    def get_scheduler_preset(self) -> None:
-        return None
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        # LeRobot scales warmup and decay down to --steps when a run is shorter than the decay.
+        return CosineDecayWithWarmupSchedulerConfig(
+            num_warmup_steps=self.scheduler_warmup_steps, num_decay_steps=self.scheduler_decay_steps,
+            peak_lr=self.optimizer_lr, decay_lr=self.scheduler_decay_lr,
+        )
 
     def set_dataset_feature_metadata(self, dataset_features: dict[str, dict]) -> None:
         """Called by `make_policy` with the dataset's features: drop the supervision labels from

@@ -193,8 +193,13 @@ class EndoWAMPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Any], **kwargs: Any) -> Tensor:
         """(B, chunk_size, 3) continuous commands: the argmax bin's centre per axis."""
+        return self.bin_centres[self.predict_logits(batch).argmax(-1)]
+
+    @torch.no_grad()
+    def predict_logits(self, batch: dict[str, Any]) -> Tensor:
+        """The inference path up to the bins: (B, chunk_size, 3, n_bins) logits of a (preprocessed) batch."""
         feats, _ = self._features(batch, training=False)
-        return self.actions(feats, self._state(batch))
+        return self.action_expert(feats, self._state(batch))
 
     def actions(self, feats: Features, state: Tensor | None = None) -> Tensor:
         """Action expert on H -> (B, chunk_size, 3) continuous commands (argmax bins' centres)."""

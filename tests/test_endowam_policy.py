@@ -286,3 +286,10 @@ def test_a_sample_decodes_only_the_frames_the_model_reads():
     cfg = small_config(64)
     assert cfg.observation_delta_indices == [0, cfg.future_stride]
     assert cfg.action_delta_indices == list(range(cfg.chunk_size))
+
+
+def test_policy_bins_default_to_the_label_rule_s():
+    from lerobot_endowam.endomotion.build import BuildConfig
+    from lerobot_endowam.endomotion.labels import LabelRule
+
+    assert EndoWAMConfig().n_bins == LabelRule().n_bins == BuildConfig(Path("x"), "a/b", 1).bins

@@ -196,6 +196,8 @@ class EvalRun:
     out_dir: Path
     trials: int
     tasks: tuple[str, ...]
+    seed: int = EVAL_SEED  # lerobot-eval --seed: the protocol's 1000, or development seeds (3000+)
+    batch_size: int = 1  # lerobot-eval --eval.batch_size (envs stepped together, one batched inference)
 
     @property
     def outcomes(self) -> Path:
@@ -212,8 +214,8 @@ def eval_job(run: EvalRun, spec: PolicySpec, checkpoint: Path | None, device: st
     cmd = [
         cli("lerobot-eval"), *policy, f"--policy.device={device}", "--env.type=endoscope",
         f"--env.task={','.join(run.tasks)}", f"--env.outcome_log={run.outcomes}",
-        f"--eval.n_episodes={run.trials}", "--eval.batch_size=1", "--eval.use_async_envs=false",
-        f"--seed={EVAL_SEED}", f"--output_dir={run.out_dir}",
+        f"--eval.n_episodes={run.trials}", f"--eval.batch_size={run.batch_size}", "--eval.use_async_envs=false",
+        f"--seed={run.seed}", f"--output_dir={run.out_dir}",
     ]
     if run.shift is not None:
         cmd.append(f"--env.shift={run.shift}")

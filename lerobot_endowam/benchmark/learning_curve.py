@@ -1,0 +1,148 @@
+"""The learning curve of a `lerobot-train` run: offline accuracy and closed-loop success per checkpoint.
+
+For every checkpoint `<train_dir>/checkpoints/<step>/pretrained_model` of an EndoWAM run:
+
+- offline: per-axis accuracy of the executed action (chunk position 0) and of the whole chunk
+  against the labels of held-out EndoMotion episodes (a build from seeds the training never saw),
+  through LeRobot's pre-processor and the policy's own inference path;
+- closed loop: `lerobot-eval` on development seeds (3000+, never the protocol's 1000-1999), all
+  procedures in one call, success and failure kind per procedure from `--env.outcome_log`.
+
+Results are cached per checkpoint in `<out>.json`, so a rerun evaluates only new checkpoints;
+`<out>.png` draws both curves. `endowam-learning-curve --help` has the flags.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+import numpy as np
+import torch
+
+from .plan import PROCEDURES
+from .runner import EvalRun, eval_job, read_eval, run_jobs
+
+DEV_SEED = 3000  # development seeds: every choice is made on these, never on the protocol's
+
+
+def checkpoints(train_dir: Path) -> list[tuple[int, Path]]:
+    """(step, pretrained_model dir) of a lerobot-train output folder, by step."""
+    found = []
+    for d in sorted((Path(train_dir) / "checkpoints").glob("[0-9]*")):
+        model = d / "pretrained_model"
+        if (model / "model.safetensors").is_file():
+            found.append((int(d.name), model))
+    if not found:
+        raise FileNotFoundError(f"no checkpoints/<step>/pretrained_model with weights under {train_dir}")
+    return found
+
+
+def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 1024, batch_size: int = 64) -> dict:
+    """Per-axis accuracy of the predicted bins on held-out frames (evenly spaced over the dataset)."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_endowam.action_expert import AXES
+    from lerobot_endowam.modeling_endowam import EndoWAMPolicy, action_labels
+
+    policy = EndoWAMPolicy.from_pretrained(checkpoint).eval()
+    cfg = policy.config
+    pre, _ = make_pre_post_processors(cfg, pretrained_path=str(checkpoint))
+    meta = LeRobotDatasetMetadata("local/heldout", root=heldout_root)
+    ds = LeRobotDataset("local/heldout", root=heldout_root, delta_timestamps=resolve_delta_timestamps(cfg, meta))
+    idx = np.linspace(0, len(ds) - 1, min(max_samples, len(ds))).round().astype(int)
+    hits = np.zeros((cfg.chunk_size, len(AXES)))
+    counts = np.zeros((cfg.chunk_size, len(AXES)))
+    with torch.inference_mode():
+        for start in range(0, len(idx), batch_size):
+            batch = torch.utils.data.default_collate([ds[int(i)] for i in idx[start:start + batch_size]])
+            labels, valid = action_labels(batch["action"].float(), cfg.n_bins)
+            valid = valid * (~batch["action_is_pad"])[..., None].float()
+            pred = policy.predict_logits(pre(batch)).argmax(-1)
+            hits += ((pred == labels).float() * valid).sum(0).numpy()
+            counts += valid.sum(0).numpy()
+    first = hits[0] / np.maximum(counts[0], 1)
+    chunk = hits.sum(0) / np.maximum(counts.sum(0), 1)
+    return {"samples": int(len(idx)), **{f"acc_{a}": float(first[i]) for i, a in enumerate(AXES)},
+            **{f"acc_{a}_chunk": float(chunk[i]) for i, a in enumerate(AXES)}}
+
+
+def closed_loop(checkpoint: Path, out_dir: Path, episodes: int, seed: int = DEV_SEED,
+                tasks: tuple[str, ...] = PROCEDURES, batch_size: int = 8) -> dict:
+    """lerobot-eval on `episodes` seeds per procedure from `seed`; per procedure success and outcomes."""
+    if seed < 2000 and seed + episodes > 1000:
+        raise ValueError(f"seeds {seed}..{seed + episodes - 1} overlap the evaluation protocol's 1000-1999; "
+                         f"the learning curve uses development seeds ({DEV_SEED}+)")
+    run = EvalRun("endowam", None, out_dir, episodes, tasks, seed=seed, batch_size=min(batch_size, episodes))
+    job = eval_job(run, None, checkpoint, "cpu", out_dir.parent)
+    job.log = out_dir.parent / f"{out_dir.name}.log"
+    run_jobs([job], parallel=1, desc=f"eval {checkpoint.parent.name}", cpus=1)
+    if job.status not in ("ok", "skipped"):
+        raise RuntimeError(f"lerobot-eval failed for {checkpoint}; see {job.log}")
+    per_task = read_eval(run)
+    total = sum(r["success"] for r in per_task.values())
+    return {"seeds": [seed, seed + episodes - 1], "per_task": per_task,
+            "success_rate": {t: r["success"] / r["trials"] for t, r in per_task.items()},
+            "average": total / (episodes * len(tasks))}
+
+
+def curve(train_dir: Path, heldout_root: Path, out: Path, episodes: int = 8, seed: int = DEV_SEED,
+          max_samples: int = 1024, label: str = "endowam") -> dict:
+    """Evaluate every checkpoint not in `<out>.json` yet; write the JSON and the PNG."""
+    out_json, work = out.with_suffix(".json"), out.parent / f"{out.name}_work"
+    result = json.loads(out_json.read_text()) if out_json.exists() else {}
+    rows = result.setdefault(label, {"train_dir": _rel(train_dir), "heldout": _rel(heldout_root),
+                                     "dev_seeds": [seed, seed + episodes - 1], "checkpoints": {}})["checkpoints"]
+    for step, ckpt in checkpoints(train_dir):
+        key = str(step)
+        if key in rows and rows[key].get("closed_loop", {}).get("seeds") == [seed, seed + episodes - 1]:
+            continue
+        row = {"offline": offline_accuracy(ckpt, heldout_root, max_samples)}
+        row["closed_loop"] = closed_loop(ckpt, work / label / f"step{step:06d}", episodes, seed)
+        rows[key] = row
+        out_json.parent.mkdir(parents=True, exist_ok=True)
+        out_json.write_text(json.dumps(result, indent=2) + "\n")  # after every checkpoint: resumable
+    plot(result, out.with_suffix(".png"))
+    return result
+
+
+def plot(result: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    for label, run in result.items():
+        steps = sorted(int(s) for s in run["checkpoints"])
+        rows = [run["checkpoints"][str(s)] for s in steps]
+        for axis, style in (("insertion", "-"), ("roll", "--"), ("bending", ":")):
+            ax1.plot(steps, [r["offline"][f"acc_{axis}"] for r in rows], style, marker="o", label=f"{label} {axis}")
+        for task in PROCEDURES:
+            ax2.plot(steps, [100 * r["closed_loop"]["success_rate"].get(task, np.nan) for r in rows], marker="o",
+                     label=f"{label} {task}")
+        ax2.plot(steps, [100 * r["closed_loop"]["average"] for r in rows], "k-", lw=2, label=f"{label} average")
+    ax1.set(xlabel="training step", ylabel="accuracy (held-out episodes)", title="offline, executed action",
+            ylim=(0, 1))
+    ax2.set(xlabel="training step", ylabel="success %", title="closed loop, development seeds", ylim=(0, 100))
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _rel(path: Path) -> str:
+    """Repo- or cwd-relative path for the results (never this machine's absolute path)."""
+    path = Path(path).resolve()
+    for base in (Path(__file__).resolve().parents[2], Path.cwd()):
+        try:
+            return str(path.relative_to(base))
+        except ValueError:
+            continue
+    return path.name
+
