@@ -1,7 +1,7 @@
 """endowam-build-dataset: build EndoMotion (LeRobotDataset v3) from noisy expert rollouts in the env.
 
     endowam-build-dataset --root DIR --repo-id ID --episodes-per-task N --seed S [--tasks ...]
-        [--rolls 8] [--num-workers W] [--shard I/N] [--push-to-hub] [--image-size 128] [--bins 3]
+        [--rolls 8] [--num-workers W] [--shard I/N] [--push-to-hub] [--image-size 128] [--bins 5]
     endowam-build-dataset --benchmark        # the README's demo size in a temporary folder, timed
 
 Resumable: rerun the same command after an interruption. Env seeds 1000-1999 belong to the
@@ -25,6 +25,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 def main(argv: list[str] | None = None) -> int:
     from lerobot_endowam.endomotion.build import quiet_logs
+    from lerobot_endowam.endomotion.labels import LabelRule
 
     quiet_logs()
     from lerobot_env_endoscope.procedures import PROCEDURES
@@ -42,7 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--shard", default=None, metavar="I/N", help="build only shard I of N (0 <= I < N)")
     p.add_argument("--push-to-hub", action="store_true", help="upload with LeRobotDataset.push_to_hub when done")
     p.add_argument("--image-size", type=int, default=128)
-    p.add_argument("--bins", type=int, default=3, help="action bins per axis (default 3: negative, hold, positive)")
+    p.add_argument("--bins", type=int, default=LabelRule.n_bins,
+                   help=f"action bins per axis (default {LabelRule.n_bins}, LabelRule.n_bins; bin centres linspace(-1, 1, n))")
     p.add_argument("--benchmark", action="store_true",
                    help="build the demo-size dataset (all procedures, 8 rolls) in a temporary folder and time it")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -46,7 +46,7 @@ class BuildConfig:
     tasks: tuple[str, ...] = PROCEDURES
     rolls: int = 8
     image_size: int = 128
-    bins: int = 3
+    bins: int = LabelRule.n_bins
     shard: tuple[int, int] = (0, 1)
     num_workers: int = 1
     push_to_hub: bool = False

@@ -6,7 +6,7 @@ what the annotator sees (frame segmentation and depth), annotates it (detector n
 and executes the rule's command (continuous, or its bins mapped back with steering.from_bins,
 as a discrete policy such as EndoWAM executes them).
 
-    python -m lerobot_endowam.endomotion.closed_loop --episodes 32 --seed 1000 [--bins 3]
+    python -m lerobot_endowam.endomotion.closed_loop --episodes 32 --seed 1000 [--bins N]
 
 The default seeds are the evaluation protocol's (1000...), with its roll offsets: the rule must
 also work for viewpoints the 8 augmentation angles never show.
@@ -53,7 +53,7 @@ def run_episode(env: EndoscopeEnv, seed: int, rule: LabelRule | None = None, dis
             "detection_rate": detected / env.steps, "search_steps": searched}
 
 
-def evaluate(task: str, seeds: list[int], n_bins: int = 3, discrete: bool = False, image_size: int = 128,
+def evaluate(task: str, seeds: list[int], n_bins: int | None = None, discrete: bool = False, image_size: int = 128,
              config: AnnotatorConfig = AnnotatorConfig()) -> dict:
     rule = LabelRule.for_task(task, n_bins)
     env = EndoscopeEnv(task, image_size=image_size)
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tasks", nargs="+", default=list(PROCEDURES))
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--seed", type=int, default=1000)
-    p.add_argument("--bins", type=int, default=3)
+    p.add_argument("--bins", type=int, default=LabelRule.n_bins)
     p.add_argument("--continuous", action="store_true", help="execute the continuous command, not its bins")
     args = p.parse_args(argv)
     seeds = list(range(args.seed, args.seed + args.episodes))

@@ -62,7 +62,7 @@ def is_lost(action: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class LabelRule:
-    n_bins: int = 3  # the one default: BuildConfig.bins, the build CLI and closed_loop read it
+    n_bins: int = 5  # the one default: BuildConfig.bins, the build CLI and closed_loop read it
     hold_mm: float = 7.0  # stop advancing when the target is this close (camera-side depth)
     tip_radius_mm: float = 1.05  # the instrument's (ProcedureSpec.scope_radius; see for_task)
     wall_stop_radii: tuple[float, float] = (0.6, 1.2)  # (a, b) of the wall stop, in tip radii
