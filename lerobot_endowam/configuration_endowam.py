@@ -177,6 +177,11 @@ class EndoWAMConfig(PreTrainedConfig):
     Optimizer: AdamW (optimizer_lr, optimizer_weight_decay, optimizer_grad_clip_norm) with a
     linear warm-up over scheduler_warmup_steps and a cosine decay to scheduler_decay_lr at
     scheduler_decay_steps; LeRobot shrinks both to --steps for a shorter run.
+    lambda_box: weight of a training-only loss that regresses the current frame's task-relevant
+    box (`observation.target_obb` at t, where detected) from H with a small resampler head; 0 (the
+    paper) builds no head. The labels are nearly a function of that box and the state (an MLP on
+    them predicts the 5-bin labels of held-out episodes at 96 / 96 / 94 %), so this teaches H where
+    to look long before the action loss alone does.
     video_batch_fraction: L_video is estimated on this fraction of each batch (a random subset, at
     least one sample). Its pass runs every block, so on a CPU this is the cheapest way to spend
     more of a step on the action loss; 1.0 = the whole batch.
@@ -218,6 +223,7 @@ class EndoWAMConfig(PreTrainedConfig):
     # --- losses
     lambda_video: float = 0.5
     lambda_ground: float = 0.5
+    lambda_box: float = 0.0
     video_tau_sampling: str = "logit_normal"  # "logit_normal" | "uniform"
     video_batch_fraction: float = 1.0
 
@@ -310,7 +316,7 @@ class EndoWAMConfig(PreTrainedConfig):
             f"image_size must be a multiple of {factor} (encoder x patch), got {self.image_size}",
         )
         need(self.crop_size % 8 == 0, f"crop_size must be a multiple of 8, got {self.crop_size}")
-        need(self.lambda_video >= 0 and self.lambda_ground >= 0, "loss weights must be >= 0")
+        need(self.lambda_video >= 0 and self.lambda_ground >= 0 and self.lambda_box >= 0, "loss weights must be >= 0")
         need(
             0 <= self.scheduler_warmup_steps < self.scheduler_decay_steps,
             f"need 0 <= scheduler_warmup_steps < scheduler_decay_steps, got {self.scheduler_warmup_steps}, "
@@ -370,7 +376,8 @@ class EndoWAMConfig(PreTrainedConfig):
 
     @property
     def uses_target_annotations(self) -> bool:
-        return self.variant in VARIANTS_NEEDING_TARGETS or (self.variant == "eg" and self.eg_source == "annotation")
+        return (self.variant in VARIANTS_NEEDING_TARGETS or (self.variant == "eg" and self.eg_source == "annotation")
+                or self.lambda_box > 0)
 
     def architecture(self) -> dict[str, str]:
         """What the weights' meaning depends on; stored in model.safetensors and checked on load."""
@@ -381,6 +388,7 @@ class EndoWAMConfig(PreTrainedConfig):
         arch = {name: json.dumps(getattr(self, name)) for name in fields}
         arch["transformer"] = json.dumps(self.transformer_kwargs, sort_keys=True)
         arch["input_features"] = json.dumps(inputs, sort_keys=True)
+        arch["box_head"] = json.dumps(self.lambda_box > 0)
         return arch
 
     # --- PreTrainedConfig interface ----------------------------------------------------------

@@ -46,6 +46,9 @@ from .world_model import (
 )
 
 ARCH_PREFIX = "endowam."
+# Version of the checkpoint layout (state-dict keys and what the weights were trained to read).
+# 2: labels from the action chunk, 5 bins by default, state input; written as endowam.format.
+CHECKPOINT_FORMAT = "2"
 CLASS_WEIGHT_RANGE = (0.25, 4.0)
 
 
@@ -148,6 +151,8 @@ class EndoWAMPolicy(PreTrainedPolicy):
             config.expert_heads, config.expert_dropout, state_dim,
         )  # fmt: skip
         self.grounding = self._build_grounding()
+        # Training only, like the grounding branch: the current task region's box regressed from H.
+        self.box_head = OBBHead(self.world_model.dim, 1) if config.lambda_box > 0 else None
         if dataset_meta is not None:
             check_dataset_bins(dataset_meta, config.n_bins)
         if config.action_class_weights is None and config.balance_action_classes and dataset_meta is not None:
@@ -253,10 +258,16 @@ class EndoWAMPolicy(PreTrainedPolicy):
         if cfg.variant in ("fg", "cg"):
             loss_ground = self._grounding_loss(feats, targets)
             loss = loss + cfg.lambda_ground * loss_ground
+        loss_box = zero
+        if self.box_head is not None:
+            seen = (self._flag(batch, TARGET_VALID)[:, :1] > 0.5) & ~pad[:, :1]
+            loss_box = self.box_head(feats, batch[TARGET_OBB][:, :1].float(), seen.float())
+            loss = loss + cfg.lambda_box * loss_box
         info = {
             "action_loss": float(loss_action.detach()),
             "video_loss": float(loss_video.detach()),
             "ground_loss": float(loss_ground.detach()),
+            "box_loss": float(loss_box.detach()),
             **axis_accuracy(logits.detach(), labels, mask),
         }
         return loss, info
@@ -423,6 +434,7 @@ class EndoWAMPolicy(PreTrainedPolicy):
         state = state_dict if state_dict is not None else model.state_dict()
         state = {k: v for k, v in state.items() if k not in self._frozen_keys}
         metadata = {ARCH_PREFIX + k: v for k, v in self.config.architecture().items()}
+        metadata[ARCH_PREFIX + "format"] = CHECKPOINT_FORMAT
         total = sum(t.numel() * t.element_size() for t in state.values())
         save_torch_state_dict(state, str(save_directory), metadata=metadata, max_shard_size=max(total, 1))
 
@@ -454,6 +466,13 @@ class EndoWAMPolicy(PreTrainedPolicy):
         saved = {k[len(ARCH_PREFIX) :]: v for k, v in metadata.items() if k.startswith(ARCH_PREFIX)}
         if not saved:
             raise RuntimeError(f"{model_file} is not an EndoWAM checkpoint (no {ARCH_PREFIX}* metadata).")
+        fmt = saved.pop("format", "1")
+        if fmt != CHECKPOINT_FORMAT:
+            raise RuntimeError(
+                f"{model_file} was saved by an older lerobot-endowam (checkpoint format {fmt}, this version reads "
+                f"{CHECKPOINT_FORMAT}); its weights cannot be converted (other labels and inputs). Retrain it with "
+                "scripts/train_endowam.sh, or use the shipped checkpoints/endowam_small."
+            )
         ours = self.config.architecture()
         diff = [name for name in sorted(set(saved) | set(ours)) if saved.get(name) != ours.get(name)]
         if diff:

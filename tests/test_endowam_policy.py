@@ -23,7 +23,7 @@ from safetensors.torch import save_file  # noqa: E402
 from lerobot_endowam.configuration_endowam import EndoWAMConfig  # noqa: E402
 from lerobot_endowam.endomotion import schema  # noqa: E402
 from lerobot_endowam.grounding import GroundingDiT, OBBHead, crop_obb  # noqa: E402
-from lerobot_endowam.modeling_endowam import EndoWAMPolicy  # noqa: E402
+from lerobot_endowam.modeling_endowam import CHECKPOINT_FORMAT, EndoWAMPolicy  # noqa: E402
 
 SIZE = 64
 FRAMES = [0, 6, 12, 18, 24, 36, 42, 48, 54, 60]  # a handful of frames from both episodes
@@ -73,7 +73,7 @@ def test_supervision_is_neither_input_nor_normalised(root):
     assert not torch.equal(batch[schema.STATE], raw[schema.STATE])  # the state input is normalised
     # Dataset-derived class weights were written back into the config (so checkpoints keep them).
     w = torch.tensor(cfg.action_class_weights)
-    assert w.shape == (3, 3) and (w >= 0.25).all() and (w <= 4.0).all()
+    assert w.shape == (3, cfg.n_bins) and (w >= 0.25).all() and (w <= 4.0).all()
 
 
 def test_overfits_a_handful_of_frames(root):
@@ -177,11 +177,11 @@ def test_foreign_or_partial_checkpoint_fails_clearly(tmp_path):
     with pytest.raises(RuntimeError, match="not an EndoWAM checkpoint"):
         EndoWAMPolicy.from_pretrained(tmp_path)
     state = {k: v for k, v in policy.state_dict().items() if not k.startswith("action_expert.")}
-    save_file(
-        state,
-        str(tmp_path / "model.safetensors"),
-        metadata={f"endowam.{k}": v for k, v in policy.config.architecture().items()},
-    )
+    arch = {f"endowam.{k}": v for k, v in policy.config.architecture().items()}
+    save_file(state, str(tmp_path / "model.safetensors"), metadata=arch)  # no format: an older layout
+    with pytest.raises(RuntimeError, match="older lerobot-endowam.*format 1.*Retrain it with scripts/train_endowam.sh"):
+        EndoWAMPolicy.from_pretrained(tmp_path)
+    save_file(state, str(tmp_path / "model.safetensors"), metadata={**arch, "endowam.format": CHECKPOINT_FORMAT})
     with pytest.raises(RuntimeError, match="missing keys"):
         EndoWAMPolicy.from_pretrained(tmp_path)
 
@@ -293,3 +293,16 @@ def test_policy_bins_default_to_the_label_rule_s():
     from lerobot_endowam.endomotion.labels import LabelRule
 
     assert EndoWAMConfig().n_bins == LabelRule().n_bins == BuildConfig(Path("x"), "a/b", 1).bins
+
+
+def test_box_loss_trains_a_head_on_the_current_region_only_when_asked(root):
+    policy, pre, _, ds = _trained_setup(root, lambda_box=1.0)
+    assert policy.box_head is not None and _trained_setup(root)[0].box_head is None
+    batch = batch_from(ds, FRAMES[:4], pre)
+    policy.train()
+    loss, info = policy(batch)
+    assert info["box_loss"] > 0
+    loss.backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.box_head.parameters())
+    # Its weights are part of the architecture: a checkpoint with the head does not load without it.
+    assert policy.config.architecture()["box_head"] == "true"

@@ -88,9 +88,10 @@ def closed_loop(checkpoint: Path, out_dir: Path, episodes: int, seed: int = DEV_
 
 
 def curve(train_dir: Path, heldout_root: Path, out: Path, episodes: int = 8, seed: int = DEV_SEED,
-          max_samples: int = 1024, label: str = "endowam") -> dict:
-    """Evaluate every checkpoint not in `<out>.json` yet; write the JSON and the PNG."""
-    out_json, work = out.with_suffix(".json"), out.parent / f"{out.name}_work"
+          max_samples: int = 1024, label: str = "endowam", work: Path = Path("outputs/learning_curve")) -> dict:
+    """Evaluate every checkpoint not in `<out>.json` yet; write the JSON and the PNG (lerobot-eval's
+    folders and logs go to `work`)."""
+    out_json = out.with_suffix(".json")
     result = json.loads(out_json.read_text()) if out_json.exists() else {}
     rows = result.setdefault(label, {"train_dir": _rel(train_dir), "heldout": _rel(heldout_root),
                                      "dev_seeds": [seed, seed + episodes - 1], "checkpoints": {}})["checkpoints"]

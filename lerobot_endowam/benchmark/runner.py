@@ -180,7 +180,11 @@ def train_job(spec: PolicySpec, profile: Profile, data: DatasetBuild, work: Path
             job.cmd = [cli("lerobot-train"), f"--config_path={last / 'train_config.json'}", "--resume=true",
                        f"--steps={profile.steps}", f"--save_freq={max(1, profile.steps // 4)}"]
         elif out_dir.exists():
-            shutil.rmtree(out_dir)
+            kept = sorted((out_dir / "checkpoints").glob("*/pretrained_model/model.safetensors"))
+            if kept:
+                raise RuntimeError(f"{out_dir} holds checkpoints ({kept[-1].parent.parent.name}) but no 'last' link "
+                                   "to resume from; move the folder away (nothing is deleted) and rerun")
+            shutil.rmtree(out_dir)  # a run that died before its first checkpoint: nothing to keep
 
     job.prepare = prepare
     return job

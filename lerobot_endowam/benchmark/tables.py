@@ -58,27 +58,60 @@ def _fmt(value: float | None) -> str:
     return "—" if value is None else f"{value:.1f}"
 
 
+def merge(previous: dict, new: dict) -> dict:
+    """`new` results on top of `previous` ones: the rows of the policies `new` ran replace theirs,
+    every other row stays (with its own `meta.rows` entry: commit, dataset, budget, commands)."""
+    if not previous:
+        return new
+    out = dict(new)
+    for key in ("table1", "per_policy", "table3", "table4"):
+        out[key] = {**previous.get(key, {}), **new.get(key, {})}
+    out["table2"] = table2(out["table1"])
+    out["reference"] = {**previous.get("reference", {}), **{k: v for k, v in new.get("reference", {}).items() if v}}
+    out["meta"] = {**new["meta"], "rows": {**_rows_of(previous), **new["meta"].get("rows", {})}}
+    return out
+
+
+def _rows_of(results: dict) -> dict:
+    """`meta.rows` of a results file; one written before rows existed gets them from its run's meta."""
+    meta = results.get("meta", {})
+    rows = dict(meta.get("rows", {}))
+    for name in results.get("table1", {}):
+        if name not in rows:
+            commands = [c for job, c in meta.get("commands", {}).items() if job in (f"train {name}", f"eval {name}")]
+            rows[name] = {k: meta.get(k) for k in ("commit", "date", "profile", "steps", "batch_size", "trials")}
+            rows[name].update(commands=commands, dataset=meta.get("dataset"))
+    return rows
+
+
+def _budget(results: dict, name: str) -> str:
+    row = results["meta"].get("rows", {}).get(name, {})
+    if not row.get("steps"):
+        return "—"
+    return f"{row['steps']} x {row['batch_size']}" + (" (shipped)" if row.get("checkpoint") else "")
+
+
 def markdown(results: dict) -> str:
     """results/benchmark.json as the paper's tables (GitHub Markdown)."""
     meta, tasks = results["meta"], tuple(results["meta"]["tasks"])
     lines = [f"# EndoWAM benchmark ({meta['profile']} profile)", "", _meta_lines(meta), ""]
     t1 = results["table1"]
     lines += ["## Table 1: success (%) under unseen roll offsets (viewpoint protocol)", "",
-              "| policy | " + " | ".join(tasks) + " | average | lumen loss | wall impaction | timeout | trials |",
-              "|---|" + "---:|" * (len(tasks) + 5)]
+              "| policy | " + " | ".join(tasks) + " | average | lumen loss | wall impaction | timeout | trials "
+              "| steps x batch |", "|---|" + "---:|" * (len(tasks) + 6)]
     for block in ("baseline", "endowam", "ablation"):
         for name, row in t1.items():
             if BY_NAME.get(name) and BY_NAME[name].block == block:
                 f = row["failures"]
                 lines.append(f"| {_label(name)} | " + " | ".join(_fmt(row[t]) for t in tasks)
                              + f" | **{_fmt(row['average'])}** | {f['lumen_loss']} | {f['wall_impaction']} | "
-                             f"{f['timeout']} | {row['trials']} |")
+                             f"{f['timeout']} | {row['trials']} | {_budget(results, name)} |")
     if "expert" in results.get("reference", {}):
         ex = results["reference"]["expert"]
         lines.append("| *privileged expert (reference)* | " + " | ".join(_fmt(ex[t]) for t in tasks)
-                     + f" | {_fmt(ex['average'])} | | | | {ex['trials']} |")
+                     + f" | {_fmt(ex['average'])} | | | | {ex['trials']} | |")
     for name, why in meta.get("not_run", {}).items():
-        lines.append(f"| {_label(name)} | not run here: needs {why} |" + " |" * (len(tasks) + 4))
+        lines.append(f"| {_label(name)} | not run here: needs {why} |" + " |" * (len(tasks) + 5))
     if results["table2"]:
         lines += ["", "## Table 2: ablations (average success %, change against the full model)", "",
                   "| model | " + " | ".join(tasks) + " | average | change |", "|---|" + "---:|" * (len(tasks) + 2)]

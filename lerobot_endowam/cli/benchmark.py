@@ -22,6 +22,7 @@ import dataclasses
 import json
 import os
 import platform
+import re
 import shutil
 import sys
 import time
@@ -45,6 +46,11 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--jobs", type=int, default=2, help="subprocesses at a time (CPU threads are split among them)")
     p.add_argument("--dataset-root", type=Path, help="an EndoMotion build to use instead of building one")
     p.add_argument("--dataset-repo-id", default=None, help="its repo id (with --dataset-root)")
+    p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
+                   help="evaluate this pretrained_model folder as policy NAME instead of training it "
+                        "(e.g. endowam=checkpoints/endowam_small); repeatable")
+    p.add_argument("--eval-batch-size", type=int, default=8,
+                   help="lerobot-eval --eval.batch_size: envs stepped together, one batched inference (default 8)")
     p.add_argument("--no-zero-shot", action="store_true", help="skip Table 3")
     p.add_argument("--tasks", nargs="+", metavar="TASK", help="procedures (default all three)")
     p.add_argument("--shifts", nargs="+", metavar="SHIFT", help="zero-shot shifts (default all six)")
@@ -58,6 +64,17 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     args.profile = "quick" if args.quick else (args.profile or "cpu")
     if args.dataset_root is not None and not args.dataset_repo_id:
         p.error("--dataset-root needs --dataset-repo-id (the id the dataset was built with)")
+    if args.eval_batch_size < 1:
+        p.error(f"--eval-batch-size must be >= 1, got {args.eval_batch_size}")
+    args.checkpoints = {}
+    for item in args.checkpoint:
+        name, sep, path = item.partition("=")
+        if not sep or name not in BY_NAME or BY_NAME[name].config is None:
+            learned = " ".join(n for n, s in BY_NAME.items() if s.config is not None)
+            p.error(f"--checkpoint {item!r}: expected NAME=PATH with NAME one of the learned policies: {learned}")
+        if not (Path(path) / "model.safetensors").is_file() or not (Path(path) / "config.json").is_file():
+            p.error(f"--checkpoint {item!r}: {path} is not a pretrained_model folder (config.json, model.safetensors)")
+        args.checkpoints[name] = Path(path).resolve()
     return args
 
 
@@ -98,8 +115,9 @@ def main(argv: list[str] | None = None) -> int:
     else:
         augmented = runner.DatasetBuild("local/endomotion_benchmark", work / "data" / "endomotion", 8)
     unaugmented = runner.DatasetBuild("local/endomotion_benchmark_rolls1", work / "data" / "endomotion_rolls1", 1)
-    builds = [augmented] if args.dataset_root is None else []
-    if any(s.dataset == "unaugmented" for s in learned):
+    to_train = [s for s in learned if s.name not in args.checkpoints]
+    builds = [augmented] if args.dataset_root is None and to_train else []
+    if any(s.dataset == "unaugmented" for s in to_train):
         builds.append(unaugmented)
     data_jobs = [runner.dataset_job(b, profile, logs) for b in builds]
     failed += _failed(runner.run_jobs(data_jobs, 1, "datasets", cpus))
@@ -108,19 +126,24 @@ def main(argv: list[str] | None = None) -> int:
 
     # 2. training (matched: same steps and batch for every learned policy)
     train = {s.name: runner.train_job(s, profile, unaugmented if s.dataset == "unaugmented" else augmented,
-                                      work, device) for s in learned}
+                                      work, device) for s in to_train}
     failed += _failed(runner.run_jobs(list(train.values()), args.jobs, "training", cpus))
     checkpoints = {name: runner.final_checkpoint(work / "train" / name, profile.steps) for name in train
                    if train[name].status != "failed"}
+    checkpoints.update(args.checkpoints)
 
     # 3. evaluation with lerobot-eval (+ zero-shot, + the expert as a reference)
     # A learned policy's evaluations are kept per training length, so extending --steps re-evaluates.
+    # A given checkpoint's are kept per weights file, so another checkpoint is evaluated anew.
     tag = {s.name: s.name if s.config is None else f"{s.name}/step_{profile.steps:06d}" for s in specs}
-    evals = {s.name: runner.EvalRun(s.name, None, work / "eval" / tag[s.name], profile.trials, profile.tasks)
+    tag.update({name: f"{name}/checkpoint_{_digest(path)}" for name, path in args.checkpoints.items()})
+    bs = args.eval_batch_size
+    evals = {s.name: runner.EvalRun(s.name, None, work / "eval" / tag[s.name], profile.trials, profile.tasks,
+                                    batch_size=min(bs, profile.trials))
              for s in specs if s.config is None or s.name in checkpoints}
     zero = {} if args.no_zero_shot else {
         (p, shift): runner.EvalRun(p, shift, work / "eval_zero_shot" / tag[p] / shift, profile.zero_shot_trials,
-                                   profile.tasks)
+                                   profile.tasks, batch_size=min(bs, profile.zero_shot_trials))
         for p in plan.ZERO_SHOT_POLICIES if p in evals for shift in profile.shifts}
     eval_jobs = [runner.eval_job(r, plan.BY_NAME[r.policy], checkpoints.get(r.policy), device, work)
                  for r in [*evals.values(), *zero.values()]]
@@ -138,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         if run.complete():
             zero_rows.setdefault(policy, {})[shift] = runner.read_eval(run)
     torch.set_num_threads(args.speed_threads)
-    table4 = _speed(specs, checkpoints, profile, device, work)
+    table4 = _speed(specs, checkpoints, profile, device, work, tag)
     results = {
         "table1": table1, "table2": tables.table2(table1), "table3": tables.table3(zero_rows, profile.tasks),
         "table4": table4, "reference": {"expert": _expert(profile, work)},
@@ -150,7 +173,10 @@ def main(argv: list[str] | None = None) -> int:
     artefacts = _artefacts(out, results, evals, checkpoints, profile)
     results["meta"]["files"] = artefacts
     results["meta"]["seconds"] = round(time.perf_counter() - t_start, 1)
-    (out / "benchmark.json").write_text(json.dumps(results, indent=2) + "\n")
+    results["meta"]["rows"] = _rows(results, args, profile, augmented, train, eval_jobs)
+    previous = out / "benchmark.json"
+    results = tables.merge(json.loads(previous.read_text()) if previous.exists() else {}, _repo_relative(results))
+    previous.write_text(json.dumps(results, indent=2) + "\n")
     md = tables.markdown(results)
     (out / "tables.md").write_text(md)
     print(md)
@@ -184,7 +210,18 @@ def _abort(failed: list) -> int:
     return 1
 
 
-def _speed(specs, checkpoints: dict, profile, device: str, work: Path) -> dict:
+def _digest(path: Path) -> str:
+    """First 12 hex digits of the sha256 of a checkpoint's weights."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path / "model.safetensors", "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:12]
+
+
+def _speed(specs, checkpoints: dict, profile, device: str, work: Path, tag: dict) -> dict:
     """Table 4, every policy measured here, one after the other (cached per policy in the work dir)."""
     from lerobot_endowam.benchmark.speed import policy_speed
 
@@ -192,7 +229,7 @@ def _speed(specs, checkpoints: dict, profile, device: str, work: Path) -> dict:
     for s in specs:
         if s.config is not None and s.name not in checkpoints:
             continue
-        cache = work / "speed" / (f"{s.name}.json" if s.config is None else f"{s.name}_step{profile.steps}.json")
+        cache = work / "speed" / f"{tag[s.name].replace('/', '_')}.json"
         if not cache.exists():
             row = policy_speed(s.policy_type, checkpoints.get(s.name), task=profile.tasks[0],
                                steps=profile.speed_steps, device=device, rounds=3)
@@ -223,8 +260,7 @@ def _artefacts(out: Path, results: dict, evals: dict, checkpoints: dict, profile
     files = {}
     if results["table1"]:
         files["bar_chart"] = str(tables.bar_chart(results["table1"], profile.tasks, out / "table1.png"))
-    videos = out / "videos"
-    shutil.rmtree(videos, ignore_errors=True)
+    videos = out / "videos"  # only this run's files are (re)written; others stay
     for name in ("endowam", "lumen_servo"):  # lerobot-eval's first rollout of each procedure (task id i)
         for i, task in enumerate(profile.tasks):
             src = evals[name].out_dir / "videos" / f"endoscope_{i}" / "eval_episode_0.mp4" if name in evals else None
@@ -240,6 +276,51 @@ def _artefacts(out: Path, results: dict, evals: dict, checkpoints: dict, profile
         files["attention"] = str(attention_overlays({k: checkpoints[v] for k, v in pair.items()},
                                                     out / "attention.png", task=profile.tasks[0]))
     return files
+
+
+def _rows(results: dict, args, profile, data, train: dict, eval_jobs: list) -> dict:
+    """Per Table 1 row of this run: what produced it (so rows of other runs can sit beside it)."""
+    from lerobot_endowam.endomotion.fingerprint import dataset_fingerprint
+
+    fingerprint = dataset_fingerprint(data.root) if (data.root / "meta" / "info.json").exists() else None
+    rows = {}
+    for name in results["table1"]:
+        given = args.checkpoints.get(name)
+        row = {"commit": results["meta"]["commit"], "date": results["meta"]["date"], "profile": profile.name,
+               "trials": profile.trials, "commands": [j.command_line() for j in eval_jobs if
+                                                      j.name in (f"eval {name}", f"train {name}")]}
+        if name in train:
+            row.update(steps=profile.steps, batch_size=profile.batch_size, commands=[train[name].command_line(),
+                       *row["commands"]], dataset={"repo_id": data.repo_id, "fingerprint": fingerprint})
+        elif given is not None:
+            row["checkpoint"] = str(given)
+            cfg = given / "train_config.json"
+            if cfg.exists():
+                trained = json.loads(cfg.read_text())
+                row.update(steps=trained.get("steps"), batch_size=trained.get("batch_size"),
+                           dataset={"repo_id": trained.get("dataset", {}).get("repo_id")})
+            card = given / "endowam_recipe.json"
+            if card.exists():
+                row["recipe"] = json.loads(card.read_text())
+        rows[name] = row
+    return rows
+
+
+def _repo_relative(obj):
+    """Every string of the results with this checkout's absolute path made repo-relative."""
+    from lerobot_endowam.benchmark.runner import REPO
+
+    if isinstance(obj, dict):
+        return {k: _repo_relative(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_repo_relative(v) for v in obj]
+    if isinstance(obj, str):
+        # Also another checkout's paths in rows kept from an earlier run (.../<checkout>/configs/...).
+        return _FOREIGN_CHECKOUT.sub("", obj.replace(f"{REPO}/", "").replace(str(REPO), "."))
+    return obj
+
+
+_FOREIGN_CHECKOUT = re.compile(r"(?<![\w.])/[^\s\"'=]*?/(?=(?:\.venv|configs|outputs|results|checkpoints)/)")
 
 
 def _commit() -> str | None:
@@ -265,7 +346,7 @@ def _meta(args, profile, device, data, specs, not_run, train, jobs, failed, seco
     built = json.loads(summary.read_text()) if summary.exists() else {}
     return {
         "profile": profile.name, "commit": _commit(), "date": time.strftime("%Y-%m-%d %H:%M:%S"), "seconds": round(seconds, 1),
-        "machine": f"{platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, "
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, "
                    f"device {device}" + (f" ({torch.cuda.get_device_name()})" if device == "cuda" else ""),
         "tasks": list(profile.tasks), "shifts": list(profile.shifts), "steps": profile.steps,
         "batch_size": profile.batch_size, "trials": profile.trials, "zero_shot_trials": profile.zero_shot_trials,

@@ -27,6 +27,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--train-dir", type=Path, required=True, help="a lerobot-train --output_dir")
     p.add_argument("--heldout", type=Path, required=True, help="an EndoMotion build from seeds not trained on")
     p.add_argument("--out", type=Path, default=Path("results/learning_curve"), help="writes <out>.json and <out>.png")
+    p.add_argument("--work-dir", type=Path, default=Path("outputs/learning_curve"),
+                   help="lerobot-eval folders, videos and logs (not results)")
     p.add_argument("--label", default="endowam", help="the run's key in the JSON (several runs share one file)")
     p.add_argument("--episodes", type=_positive, default=8, help="closed-loop episodes per procedure")
     p.add_argument("--seed", type=int, default=3000, help="first development seed (3000+)")
@@ -42,7 +44,8 @@ def main(argv: list[str] | None = None) -> int:
         checkpoints(args.train_dir)
     except FileNotFoundError as e:
         p.error(str(e))
-    result = curve(args.train_dir, args.heldout, args.out, args.episodes, args.seed, args.max_samples, args.label)
+    result = curve(args.train_dir, args.heldout, args.out, args.episodes, args.seed, args.max_samples, args.label,
+                   args.work_dir)
     for label, run in result.items():
         for step in sorted(run["checkpoints"], key=int):
             r = run["checkpoints"][step]

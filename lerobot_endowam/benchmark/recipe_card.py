@@ -1,0 +1,55 @@
+"""`endowam_recipe.json` beside a shipped checkpoint: the data it was trained on and what it cost.
+
+Written by scripts/train_endowam.sh; endowam-benchmark copies it into the checkpoint's row of
+results/benchmark.json (`meta.rows.<name>.recipe`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from lerobot_endowam.endomotion.fingerprint import dataset_fingerprint
+
+
+def card(dataset: Path, heldout: Path, steps: int, episodes: int, train_seconds: int) -> dict:
+    """The builds' own durations come from their summaries, so a resumed recipe reports what the
+    data cost when it was built, not the seconds it took to find it complete."""
+    def build(root: Path) -> dict:
+        info = json.loads((root / "meta" / "endomotion_build.json").read_text())
+        plan, summary = info["plan"], info["summary"]
+        return {"fingerprint": dataset_fingerprint(root), "episodes": summary["episodes"], "frames": summary["frames"],
+                "episodes_per_task": plan["episodes_per_task"], "seed": plan["seed"], "rolls": plan["rolls"],
+                "bins": plan["bins"], "build_seconds": summary["seconds"]}
+
+    data, held = build(dataset), build(heldout)
+    data_seconds = round(data["build_seconds"] + held["build_seconds"])
+    return {
+        "dataset": data, "heldout": held,
+        "commands": [f"RECIPE_STEPS={steps} RECIPE_EPISODES={episodes} ./scripts/train_endowam.sh"],
+        "steps": steps, "batch_size": 16, "wall_seconds": {"data": data_seconds, "train": train_seconds,
+                                                           "total": data_seconds + train_seconds},
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--dataset", type=Path, required=True)
+    p.add_argument("--heldout", type=Path, required=True)
+    p.add_argument("--steps", type=int, required=True)
+    p.add_argument("--episodes", type=int, required=True)
+    p.add_argument("--train-seconds", type=int, required=True)
+    p.add_argument("--data-seconds", type=int, default=None,
+                   help="the data stage of this invocation (seconds, when the builds were already complete)")
+    a = p.parse_args(argv)
+    result = card(a.dataset, a.heldout, a.steps, a.episodes, a.train_seconds)
+    if a.data_seconds is not None:
+        result["wall_seconds"]["data_stage_this_run"] = a.data_seconds
+    a.out.write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

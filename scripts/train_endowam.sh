@@ -1,0 +1,63 @@
+#!/usr/bin/env bash
+# The recipe of the shipped checkpoint (checkpoints/endowam_small), from scratch on a CPU:
+#   1. EndoMotion: 20 expert trajectories per procedure x 8 rolls (training seeds from 0), and a
+#      held-out build of 2 per procedure from seed 5000 for the offline accuracy;
+#   2. lerobot-train of configs/endowam_small.json, RECIPE_STEPS steps x batch 16, one torch thread
+#      and one data-loader worker, a checkpoint every RECIPE_STEPS/6 steps;
+#   3. endowam-learning-curve over those checkpoints (held-out accuracy, dev-seed lerobot-eval);
+#   4. copy the last checkpoint's pretrained_model (no optimizer state) to checkpoints/endowam_small.
+# Every stage resumes: the builds continue from their finished parts, training from its last
+# checkpoint, the learning curve from its JSON. Work files go to RECIPE_DIR (outputs/recipe).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+./scripts/setup.sh
+export MUJOCO_GL=egl HF_HUB_OFFLINE=1 WANDB_MODE=disabled
+W=${RECIPE_DIR:-outputs/recipe}
+EPISODES=${RECIPE_EPISODES:-20}
+STEPS=${RECIPE_STEPS:-6000}
+SHIP=${RECIPE_SHIP:-checkpoints/endowam_small}
+mkdir -p "$W"
+stamp() { echo "[recipe $(date -u +%H:%M:%S)] $*"; }
+t0=$(date +%s)
+
+stamp "dataset: $EPISODES trajectories per procedure x 8 rolls"
+.venv/bin/endowam-build-dataset --root "$W/endomotion" --repo-id local/endomotion \
+  --episodes-per-task "$EPISODES" --seed 0 --num-workers 2
+stamp "held-out dataset: 2 trajectories per procedure from seed 5000"
+.venv/bin/endowam-build-dataset --root "$W/heldout" --repo-id local/heldout \
+  --episodes-per-task 2 --seed 5000 --num-workers 2
+
+t_data=$(date +%s)
+last="$W/train/checkpoints/last/pretrained_model/train_config.json"
+if [ -f "$last" ]; then
+  stamp "training: resuming from $(readlink "$W/train/checkpoints/last" || echo last)"
+  OMP_NUM_THREADS=1 .venv/bin/lerobot-train --config_path="$last" --resume=true --steps="$STEPS"
+elif [ -e "$W/train" ]; then
+  echo "error: $W/train exists but holds no checkpoint to resume from; move it away (nothing is deleted)" >&2
+  exit 1
+else
+  stamp "training: $STEPS steps x batch 16"
+  OMP_NUM_THREADS=1 .venv/bin/lerobot-train --config_path=configs/endowam_small.json \
+    --dataset.repo_id=local/endomotion --dataset.root="$W/endomotion" \
+    --steps="$STEPS" --batch_size=16 --num_workers=1 --save_freq=$((STEPS / 6)) --log_freq=100 \
+    --env_eval_freq=0 --policy.device=cpu --output_dir="$W/train" --job_name=endowam_small_recipe
+fi
+
+t_train=$(date +%s)
+stamp "learning curve"
+OMP_NUM_THREADS=1 .venv/bin/endowam-learning-curve --train-dir "$W/train" --heldout "$W/heldout" \
+  --out results/learning_curve --episodes 8 --seed 3000 --work-dir "$W/learning_curve"
+
+final="$W/train/checkpoints/$(printf %06d "$STEPS")/pretrained_model"
+if [ -e "$SHIP/model.safetensors" ] && ! cmp -s "$final/model.safetensors" "$SHIP/model.safetensors"; then
+  echo "error: $SHIP already holds another checkpoint; remove it or set RECIPE_SHIP=<dir> (nothing is overwritten)" >&2
+  exit 1
+fi
+stamp "shipping $final -> $SHIP (weights, config, processors; no optimizer state)"
+mkdir -p "$SHIP"
+cp "$final"/config.json "$final"/model.safetensors "$final"/policy_*processor* "$final"/train_config.json "$SHIP"/
+# What the shipped weights came from (read into results/benchmark.json's row by endowam-benchmark).
+.venv/bin/python -m lerobot_endowam.benchmark.recipe_card --out "$SHIP/endowam_recipe.json" \
+  --dataset "$W/endomotion" --heldout "$W/heldout" --steps "$STEPS" --episodes "$EPISODES" \
+  --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data))
+stamp "done"

@@ -1,0 +1,175 @@
+"""The shipped checkpoint (checkpoints/endowam_small): it loads as LeRobot loads it, and it steers by the image.
+
+A policy whose actions ignore the image (the label prior of each chunk position) passes every
+shape test and fails in closed loop. Here the trained policy sees frames on which the labelling
+rule bends the tip hard one way with the roll held, and the same frames turned by 180 degrees:
+rotating the view puts the lumen on the other side of the bending axis, so the rule (and a policy
+that reads the image) bends the other way, with the same roll.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED = REPO / "checkpoints" / "endowam_small"
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_endowam.modeling_endowam import EndoWAMPolicy
+
+    policy = EndoWAMPolicy.from_pretrained(SHIPPED).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(SHIPPED))
+    return policy, pre, post
+
+
+def test_shipped_checkpoint_is_a_small_lerobot_pretrained_model(shipped):
+    policy, _, _ = shipped
+    files = {p.name for p in SHIPPED.iterdir()}
+    assert {"config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"} <= files
+    assert not any("optimizer" in f or f == "training_state" for f in files)
+    assert sum(p.stat().st_size for p in SHIPPED.iterdir()) <= 25 * 2**20
+    cfg = policy.config
+    assert (cfg.preset, cfg.variant, cfg.use_state, cfg.n_bins, cfg.n_action_steps) == ("small", "fg", True, 5, 1)
+
+
+def _teacher_frames(task: str, seeds: list[int]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, str]]:
+    """(frame, state, rule command, instruction) along closed-loop runs of the labelling rule
+    (development seeds)."""
+    from lerobot_env_endoscope.env import EndoscopeEnv
+
+    from lerobot_endowam.endomotion.annotate import Annotator
+    from lerobot_endowam.endomotion.labels import LabelRule, command
+
+    env = EndoscopeEnv(task, image_size=128)
+    rule = LabelRule.for_task(task)
+    out = []
+    try:
+        for seed in seeds:
+            obs, _ = env.reset(seed=seed)
+            annotator = Annotator(env.image_size, np.random.default_rng([seed, 0xC105]),
+                                  branch=env.spec_.target_in_branch)
+            for _ in range(80):
+                a = annotator.update(*env.scene.render_annotations())
+                cmd = command(a.kind, a.obb, a.depth_mm, a.near_mm, a.tracked, float(obs["agent_pos"][2]), rule)
+                out.append((obs["pixels"].copy(), obs["agent_pos"].astype(np.float32), cmd, env.task_description))
+                obs, _, term, trunc, _ = env.step(cmd)
+                if term or trunc:
+                    break
+    finally:
+        env.close()
+    return out
+
+
+def _bending(policy, pre, frames: np.ndarray, states: np.ndarray, tasks: list[str]) -> np.ndarray:
+    """The executed (first) bending command of each frame, through LeRobot's pre-processor."""
+    batch = {
+        "observation.images.endoscope": torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0,
+        "observation.state": torch.from_numpy(states),
+        "task": tasks,
+    }
+    with torch.no_grad():
+        return policy.predict_action_chunk(pre(batch))[:, 0, 2].numpy()
+
+
+def test_actions_follow_the_image_rotated_by_180_degrees(shipped):
+    from lerobot_env_endoscope.steering import to_bins
+
+    policy, pre, _ = shipped
+    task = "esophagoscopy"
+    n = policy.config.n_bins
+    picked = [(f, s, c, t) for f, s, c, t in _teacher_frames(task, [3100, 3101, 3102, 3103])
+              if to_bins(c, n)[2] in (0, n - 1) and to_bins(c, n)[1] == n // 2 and abs(s[2]) < 0.15]
+    assert len(picked) >= 6, f"only {len(picked)} frames with a hard bend and the roll held"
+    frames = np.stack([p[0] for p in picked])
+    states = np.stack([p[1] for p in picked])
+    want = np.sign([p[2][2] for p in picked])
+    tasks = [p[3] for p in picked]
+    bend = _bending(policy, pre, frames, states, tasks)
+    turned = _bending(policy, pre, np.ascontiguousarray(frames[:, ::-1, ::-1]), states, tasks)
+    agree = np.mean(np.sign(bend) == want)
+    flipped = np.mean(np.sign(turned) == -want)
+    assert agree >= 0.75 and flipped >= 0.75, (agree, flipped, len(picked))
+
+
+class _FakeHub:
+    """huggingface_hub.HfApi stand-in: repos are folders under `root` (nothing leaves the machine)."""
+
+    def __init__(self, root: Path):
+        self.root = root
+
+    def __call__(self, *args, **kwargs):  # HfApi(token=...) -> this
+        return self
+
+    def create_repo(self, repo_id: str, **kwargs):
+        from types import SimpleNamespace
+
+        (self.root / repo_id).mkdir(parents=True, exist_ok=True)
+        return SimpleNamespace(repo_id=repo_id)
+
+    def upload_folder(self, *, repo_id: str, folder_path, allow_patterns=None, **kwargs):
+        import fnmatch
+        import shutil
+        from types import SimpleNamespace
+
+        for f in Path(folder_path).rglob("*"):
+            if f.is_file() and (allow_patterns is None or any(fnmatch.fnmatch(f.name, p) for p in allow_patterns)):
+                dest = self.root / repo_id / f.relative_to(folder_path)
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy(f, dest)
+        return SimpleNamespace(repo_url=SimpleNamespace(url=f"https://huggingface.co/{repo_id}"), oid="0" * 40,
+                               commit_url=f"https://huggingface.co/{repo_id}/commit/0")
+
+
+def _populate_hub_cache(cache: Path, repo_id: str, files: Path) -> None:
+    """huggingface_hub's cache layout (models--<org>--<name>/snapshots/<rev>, refs/main) holding `files`."""
+    import shutil
+
+    rev = "0" * 40
+    repo = cache / f"models--{repo_id.replace('/', '--')}"
+    (repo / "refs").mkdir(parents=True)
+    (repo / "refs" / "main").write_text(rev)
+    shutil.copytree(files, repo / "snapshots" / rev)
+
+
+def test_push_then_pull_by_repo_id_offline(tmp_path, monkeypatch):
+    """endowam-push-checkpoint goes through LeRobot's push_model_to_hub and the processors' push_to_hub;
+    what it uploads loads back by repo id from a Hub cache with HF_HUB_OFFLINE=1."""
+    import huggingface_hub.hub_mixin
+    import lerobot.policies.pretrained
+
+    from lerobot_endowam.cli import push_checkpoint
+    from lerobot_endowam.modeling_endowam import EndoWAMPolicy
+
+    hub = _FakeHub(tmp_path / "hub")
+    monkeypatch.setattr(lerobot.policies.pretrained, "HfApi", hub)
+    monkeypatch.setattr(huggingface_hub.hub_mixin, "HfApi", hub)
+    assert push_checkpoint.main(["--checkpoint", str(SHIPPED), "--repo-id", "someone/endowam_small"]) == 0
+    pushed = tmp_path / "hub" / "someone" / "endowam_small"
+    assert {"config.json", "model.safetensors", "train_config.json", "README.md", "policy_preprocessor.json",
+            "policy_postprocessor.json"} <= {p.name for p in pushed.iterdir()}
+
+    cache = tmp_path / "cache"
+    _populate_hub_cache(cache, "someone/endowam_small", pushed)
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(cache))
+    pulled = EndoWAMPolicy.from_pretrained("someone/endowam_small", cache_dir=cache)
+    ours = EndoWAMPolicy.from_pretrained(SHIPPED)
+    for (k, a), (_, b) in zip(sorted(pulled.state_dict().items()), sorted(ours.state_dict().items()), strict=True):
+        assert torch.equal(a, b), k
+
+
+def test_push_refuses_a_folder_without_train_config(tmp_path):
+    from lerobot_endowam.cli import push_checkpoint
+
+    (tmp_path / "config.json").write_text("{}")
+    with pytest.raises(SystemExit):
+        push_checkpoint.main(["--checkpoint", str(tmp_path), "--repo-id", "someone/x"])
