@@ -129,7 +129,46 @@ def test_read_eval_refuses_an_inconsistent_folder(tmp_path):
     run.outcomes.write_text("".join(json.dumps(x) + "\n" for x in lines))
     got = runner.read_eval(run)["ercp"]
     assert got["success"] == 1 and got["outcomes"]["timeout"] == 1 and got["seeds"] == [1000, 1001]
+    # Batched envs log episodes in the order they end: matched to eval_info.json by seed.
+    run.outcomes.write_text("".join(json.dumps(x) + "\n" for x in reversed(lines)))
+    assert runner.read_eval(run)["ercp"] == got
     lines[1] = {**lines[1], "outcome": "success", "is_success": True}
     run.outcomes.write_text("".join(json.dumps(x) + "\n" for x in lines))
     with pytest.raises(ValueError, match="disagree"):
         runner.read_eval(run)
+
+
+def test_a_given_checkpoint_is_evaluated_and_merged_without_losing_other_rows(bench, tmp_path):
+    """--checkpoint NAME=PATH: no data build, no training; the run's rows join the existing
+    benchmark.json (the other policies' rows stay, each with its own provenance) and files in
+    videos/ that this run did not write stay."""
+    work, out, _ = bench
+    ckpt = runner.final_checkpoint(work / "train" / "endowam", 4)
+    keep = out / "videos" / "someone_elses.mp4"
+    keep.write_bytes(b"not ours")
+    before = json.loads((out / "benchmark.json").read_text())
+    res = _bench(tmp_path / "work", out, "--policies", "endowam", "--no-zero-shot", "--checkpoint", f"endowam={ckpt}")
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert not (tmp_path / "work" / "data").exists() and not (tmp_path / "work" / "train").exists()
+    results = json.loads((out / "benchmark.json").read_text())
+    assert set(results["table1"]) == set(before["table1"])  # lumen_servo and endowam_none kept
+    assert results["table1"]["lumen_servo"] == before["table1"]["lumen_servo"]
+    rows = results["meta"]["rows"]
+    assert rows["endowam"]["checkpoint"].endswith("pretrained_model") and rows["endowam"]["steps"] == 4
+    assert rows["lumen_servo"]["commit"] == before["meta"]["commit"]
+    assert keep.read_bytes() == b"not ours" and (out / "videos" / "endowam_ercp.mp4").is_file()
+    res = _bench(tmp_path / "work", out, "--checkpoint", "endowam=/nonexistent")
+    assert res.returncode != 0 and "is not a pretrained_model folder" in res.stderr
+    res = _bench(tmp_path / "work", out, "--policies", "lumen_servo", "--checkpoint", f"endowam={ckpt}")
+    assert res.returncode != 0 and "not among the selected --policies" in res.stderr
+    res = _bench(tmp_path / "work", out, "--policies", "endowam_none", "--checkpoint", f"endowam_none={ckpt}")
+    assert res.returncode != 0 and "its variant is 'fg', endowam_none is 'none'" in res.stderr
+
+
+def test_results_carry_repo_relative_paths_only():
+    from lerobot_endowam.cli.benchmark import _repo_relative
+
+    got = _repo_relative({"c": [f"{runner.REPO}/.venv/bin/lerobot-eval --policy.path={runner.REPO}/checkpoints/e "
+                                "--config_path=/elsewhere/checkout/configs/a.json --x=/tmp/y/checkpoints/z"]})
+    assert got == {"c": [".venv/bin/lerobot-eval --policy.path=checkpoints/e --config_path=configs/a.json "
+                         "--x=/tmp/y/checkpoints/z"]}  # a path outside any checkout stays as it is

@@ -246,3 +246,18 @@ def test_existing_non_dataset_folder_and_offline_push_fail_fast(tmp_path, capsys
         build_dataset.main(["--root", str(tmp_path / "new"), "--repo-id", "local/x", "--episodes-per-task", "1",
                             "--push-to-hub"])
     assert e.value.code == 2 and "--push-to-hub needs the network" in capsys.readouterr().err
+
+
+def test_same_command_and_seed_give_the_same_fingerprint(tmp_path):
+    """The build is deterministic (results record the fingerprint of the data they were trained on)."""
+    from lerobot_endowam.endomotion.fingerprint import dataset_fingerprint
+
+    def build(name: str, seed: int) -> str:
+        root = tmp_path / name
+        argv = ["--root", str(root), "--repo-id", f"local/{name}", "--episodes-per-task", "1", "--seed", str(seed),
+                "--tasks", "ercp", "--rolls", "1", "--image-size", str(SIZE), "--no-progress"]
+        assert build_dataset.main(argv) == 0
+        return dataset_fingerprint(root)
+
+    first, again, other = build("a", 0), build("b", 0), build("c", 7)
+    assert first == again and first != other and len(first) == 16

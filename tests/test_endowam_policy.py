@@ -239,7 +239,8 @@ def test_variants_train_and_act(root, variant):
     n_cond, n_gen = (2 if variant == "eg" else 1), (2 if variant == "fg_gen" else 1)
     assert cond.shape[2] == n_cond and feats.grid[0] == n_cond + n_gen
     chunk = policy.predict_action_chunk(_observation(batch))
-    assert chunk.shape == (4, policy.config.chunk_size, 3) and set(chunk.unique().tolist()) <= {-1.0, 0.0, 1.0}
+    centres = set(torch.linspace(-1, 1, policy.config.n_bins).tolist())
+    assert chunk.shape == (4, policy.config.chunk_size, 3) and set(chunk.unique().tolist()) <= centres
 
 
 def test_rotated_box_crop():
@@ -298,7 +299,8 @@ def test_policy_bins_default_to_the_label_rule_s():
 def test_box_loss_trains_a_head_on_the_current_region_only_when_asked(root):
     policy, pre, _, ds = _trained_setup(root, lambda_box=1.0)
     assert policy.box_head is not None and _trained_setup(root)[0].box_head is None
-    batch = batch_from(ds, FRAMES[:4], pre)
+    batch = batch_from(ds, FRAMES, pre)
+    assert batch[schema.TARGET_VALID][:, 0].sum() > 0  # some current frames have a detected region
     policy.train()
     loss, info = policy(batch)
     assert info["box_loss"] > 0
@@ -306,3 +308,17 @@ def test_box_loss_trains_a_head_on_the_current_region_only_when_asked(root):
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.box_head.parameters())
     # Its weights are part of the architecture: a checkpoint with the head does not load without it.
     assert policy.config.architecture()["box_head"] == "true"
+
+
+@pytest.mark.parametrize("variant", ["fg", "fg_gen", "eg"])
+def test_video_loss_on_a_batch_fraction(root, variant):
+    """video_batch_fraction < 1: the video pass sees only the first ceil(fraction * B) samples, with
+    their conditioning (the EG crop, fg_gen's target crops) cut to match."""
+    policy, pre, _, ds = _trained_setup(root, variant=variant, video_batch_fraction=0.5)
+    batch = batch_from(ds, FRAMES[:4], pre)
+    policy.train()
+    seen = []
+    real = policy._velocity_error
+    policy._velocity_error = lambda x0, *c: seen.append(x0.shape[0]) or real(x0, *c)
+    loss, info = policy(batch)
+    assert seen == [2] and torch.isfinite(loss) and info["video_loss"] > 0

@@ -142,15 +142,18 @@ def _populate_hub_cache(cache: Path, repo_id: str, files: Path) -> None:
 def test_push_then_pull_by_repo_id_offline(tmp_path, monkeypatch):
     """endowam-push-checkpoint goes through LeRobot's push_model_to_hub and the processors' push_to_hub;
     what it uploads loads back by repo id from a Hub cache with HF_HUB_OFFLINE=1."""
-    import huggingface_hub.hub_mixin
+    import huggingface_hub.repocard
     import lerobot.policies.pretrained
+    import lerobot.utils.hub
 
     from lerobot_endowam.cli import push_checkpoint
     from lerobot_endowam.modeling_endowam import EndoWAMPolicy
 
     hub = _FakeHub(tmp_path / "hub")
-    monkeypatch.setattr(lerobot.policies.pretrained, "HfApi", hub)
-    monkeypatch.setattr(huggingface_hub.hub_mixin, "HfApi", hub)
+    monkeypatch.setattr(lerobot.policies.pretrained, "HfApi", hub)  # the policy's push_model_to_hub
+    monkeypatch.setattr(lerobot.utils.hub, "HfApi", hub)  # the processors' push_to_hub (LeRobot's HubMixin)
+    # LeRobot's generate_model_card validates the card against huggingface.co: not here.
+    monkeypatch.setattr(huggingface_hub.repocard.RepoCard, "validate", lambda self, *a, **k: None)
     assert push_checkpoint.main(["--checkpoint", str(SHIPPED), "--repo-id", "someone/endowam_small"]) == 0
     pushed = tmp_path / "hub" / "someone" / "endowam_small"
     assert {"config.json", "model.safetensors", "train_config.json", "README.md", "policy_preprocessor.json",

@@ -96,10 +96,11 @@ def curve(train_dir: Path, heldout_root: Path, out: Path, episodes: int = 8, see
     rows = result.setdefault(label, {"train_dir": _rel(train_dir), "heldout": _rel(heldout_root),
                                      "dev_seeds": [seed, seed + episodes - 1], "checkpoints": {}})["checkpoints"]
     for step, ckpt in checkpoints(train_dir):
-        key = str(step)
-        if key in rows and rows[key].get("closed_loop", {}).get("seeds") == [seed, seed + episodes - 1]:
+        key, weights = str(step), _digest(ckpt / "model.safetensors")
+        cached = rows.get(key, {})
+        if cached.get("weights") == weights and cached.get("closed_loop", {}).get("seeds") == [seed, seed + episodes - 1]:
             continue
-        row = {"offline": offline_accuracy(ckpt, heldout_root, max_samples)}
+        row = {"weights": weights, "offline": offline_accuracy(ckpt, heldout_root, max_samples)}
         row["closed_loop"] = closed_loop(ckpt, work / label / f"step{step:06d}", episodes, seed)
         rows[key] = row
         out_json.parent.mkdir(parents=True, exist_ok=True)
@@ -135,6 +136,16 @@ def plot(result: dict, path: Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def _digest(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:12]
 
 
 def _rel(path: Path) -> str:

@@ -210,7 +210,8 @@ class EvalRun:
     def complete(self) -> bool:
         if not (self.out_dir / "eval_info.json").exists() or not self.outcomes.exists():
             return False
-        return len(self.outcomes.read_text().splitlines()) == self.trials * len(self.tasks)
+        seeded = [line for line in self.outcomes.read_text().splitlines() if '"seed": null' not in line]
+        return len(seeded) == self.trials * len(self.tasks)
 
 
 def eval_job(run: EvalRun, spec: PolicySpec, checkpoint: Path | None, device: str, work: Path) -> Job:
@@ -239,7 +240,11 @@ def read_eval(run: EvalRun) -> dict:
     outcome log (failure kind). The two must agree episode by episode; otherwise the folder is corrupt."""
     info = json.loads((run.out_dir / "eval_info.json").read_text())
     successes = {run.tasks[t["task_id"]]: [bool(s) for s in t["metrics"]["successes"]] for t in info["per_task"]}
+    # With several envs per batch, episodes are logged in the order they end; eval_info.json lists
+    # them in env order, which is seed order. Episodes an env starts after its own (no seed) are
+    # not evaluation episodes.
     records = [json.loads(line) for line in run.outcomes.read_text().splitlines()]
+    records = sorted((r for r in records if r.get("seed") is not None), key=lambda r: r["seed"])
     result = {}
     for task in run.tasks:
         mine = [r for r in records if r["task"] == task]

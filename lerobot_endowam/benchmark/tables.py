@@ -63,12 +63,22 @@ def merge(previous: dict, new: dict) -> dict:
     every other row stays (with its own `meta.rows` entry: commit, dataset, budget, commands)."""
     if not previous:
         return new
+    old_tasks, new_tasks = previous.get("meta", {}).get("tasks"), new["meta"]["tasks"]
+    if old_tasks is not None and list(old_tasks) != list(new_tasks):
+        raise ValueError(f"it holds rows for the procedures {old_tasks}, this run has {new_tasks}; "
+                         "write this run to another --output-dir")
     out = dict(new)
     for key in ("table1", "per_policy", "table3", "table4"):
         out[key] = {**previous.get(key, {}), **new.get(key, {})}
-    out["table2"] = table2(out["table1"])
+    for name in new.get("table1", {}):  # a re-evaluated policy's old zero-shot row was another checkpoint's
+        if name not in new.get("table3", {}):
+            out["table3"].pop(name, None)
+    rows = {**_rows_of(previous), **new["meta"].get("rows", {})}
+    # Table 2 compares the ablations with the full model at the same budget only.
+    budget = {n: (r.get("steps"), r.get("batch_size")) for n, r in rows.items()}
+    out["table2"] = {n: r for n, r in table2(out["table1"]).items() if n == FLOOR or budget.get(n) == budget.get(FULL)}
     out["reference"] = {**previous.get("reference", {}), **{k: v for k, v in new.get("reference", {}).items() if v}}
-    out["meta"] = {**new["meta"], "rows": {**_rows_of(previous), **new["meta"].get("rows", {})}}
+    out["meta"] = {**new["meta"], "rows": rows}
     return out
 
 

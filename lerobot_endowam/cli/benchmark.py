@@ -100,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         specs = plan.select(args.policies)
     except ValueError as e:
         raise SystemExit(str(e)) from None
+    _check_checkpoints(args.checkpoints, specs)
     not_run = {s.name: s.needs for s in specs if s.needs and device != "cuda"}
     specs = [s for s in specs if s.name not in not_run]
     learned = [s for s in specs if s.config is not None]
@@ -173,9 +174,15 @@ def main(argv: list[str] | None = None) -> int:
     artefacts = _artefacts(out, results, evals, checkpoints, profile)
     results["meta"]["files"] = artefacts
     results["meta"]["seconds"] = round(time.perf_counter() - t_start, 1)
-    results["meta"]["rows"] = _rows(results, args, profile, augmented, train, eval_jobs)
+    results["meta"]["rows"] = _rows(results, args, profile, {"augmented": augmented, "unaugmented": unaugmented},
+                                    train, eval_jobs)
     previous = out / "benchmark.json"
-    results = tables.merge(json.loads(previous.read_text()) if previous.exists() else {}, _repo_relative(results))
+    try:
+        results = tables.merge(json.loads(previous.read_text()) if previous.exists() else {}, results)
+    except ValueError as e:
+        raise SystemExit(f"{previous}: {e}") from None
+    results = _repo_relative(results)
+    results["meta"]["files"].update(_chart(out, results, profile))
     previous.write_text(json.dumps(results, indent=2) + "\n")
     md = tables.markdown(results)
     (out / "tables.md").write_text(md)
@@ -185,6 +192,24 @@ def main(argv: list[str] | None = None) -> int:
                "failed_jobs": [j.name for j in failed]}
     print(json.dumps(summary))
     return 1 if failed else 0
+
+
+def _check_checkpoints(given: dict, specs: list) -> None:
+    """A --checkpoint must name a selected policy and hold that policy's type (and variant)."""
+    from lerobot_endowam.benchmark.runner import CONFIGS
+
+    selected = {s.name: s for s in specs}
+    for name, path in given.items():
+        if name not in selected:
+            raise SystemExit(f"--checkpoint {name}=...: {name} is not among the selected --policies "
+                             f"({' '.join(selected)}).")
+        spec = selected[name]
+        ours = json.loads((path / "config.json").read_text())
+        want = json.loads((CONFIGS / spec.config).read_text())["policy"]
+        for key in ("type", "variant"):
+            if key in want and ours.get(key) != want[key]:
+                raise SystemExit(f"--checkpoint {name}={path}: its {key} is {ours.get(key)!r}, {name} is "
+                                 f"{want[key]!r} (configs/{spec.config}).")
 
 
 def _check_names(profile) -> None:
@@ -208,6 +233,15 @@ def _abort(failed: list) -> int:
               file=sys.stderr)
     print(json.dumps({"failed_jobs": [j.name for j in failed]}))
     return 1
+
+
+def _chart(out: Path, results: dict, profile) -> dict:
+    """Table 1's bar chart, drawn from the merged rows (every policy the file holds)."""
+    from lerobot_endowam.benchmark import tables
+
+    if not results["table1"]:
+        return {}
+    return {"bar_chart": _repo_relative(str(tables.bar_chart(results["table1"], profile.tasks, out / "table1.png")))}
 
 
 def _digest(path: Path) -> str:
@@ -258,8 +292,6 @@ def _artefacts(out: Path, results: dict, evals: dict, checkpoints: dict, profile
     from lerobot_endowam.benchmark import plan, tables
 
     files = {}
-    if results["table1"]:
-        files["bar_chart"] = str(tables.bar_chart(results["table1"], profile.tasks, out / "table1.png"))
     videos = out / "videos"  # only this run's files are (re)written; others stay
     for name in ("endowam", "lumen_servo"):  # lerobot-eval's first rollout of each procedure (task id i)
         for i, task in enumerate(profile.tasks):
@@ -278,11 +310,14 @@ def _artefacts(out: Path, results: dict, evals: dict, checkpoints: dict, profile
     return files
 
 
-def _rows(results: dict, args, profile, data, train: dict, eval_jobs: list) -> dict:
+def _rows(results: dict, args, profile, builds: dict, train: dict, eval_jobs: list) -> dict:
     """Per Table 1 row of this run: what produced it (so rows of other runs can sit beside it)."""
+    from lerobot_endowam.benchmark.plan import BY_NAME
     from lerobot_endowam.endomotion.fingerprint import dataset_fingerprint
 
-    fingerprint = dataset_fingerprint(data.root) if (data.root / "meta" / "info.json").exists() else None
+    def fingerprint(build) -> str | None:
+        return dataset_fingerprint(build.root) if (build.root / "meta" / "info.json").exists() else None
+
     rows = {}
     for name in results["table1"]:
         given = args.checkpoints.get(name)
@@ -290,8 +325,9 @@ def _rows(results: dict, args, profile, data, train: dict, eval_jobs: list) -> d
                "trials": profile.trials, "commands": [j.command_line() for j in eval_jobs if
                                                       j.name in (f"eval {name}", f"train {name}")]}
         if name in train:
+            data = builds[BY_NAME[name].dataset]
             row.update(steps=profile.steps, batch_size=profile.batch_size, commands=[train[name].command_line(),
-                       *row["commands"]], dataset={"repo_id": data.repo_id, "fingerprint": fingerprint})
+                       *row["commands"]], dataset={"repo_id": data.repo_id, "fingerprint": fingerprint(data)})
         elif given is not None:
             row["checkpoint"] = str(given)
             cfg = given / "train_config.json"
@@ -316,11 +352,11 @@ def _repo_relative(obj):
         return [_repo_relative(v) for v in obj]
     if isinstance(obj, str):
         # Also another checkout's paths in rows kept from an earlier run (.../<checkout>/configs/...).
-        return _FOREIGN_CHECKOUT.sub("", obj.replace(f"{REPO}/", "").replace(str(REPO), "."))
+        return _FOREIGN_CHECKOUT.sub("", "." if obj == str(REPO) else obj.replace(f"{REPO}/", ""))
     return obj
 
 
-_FOREIGN_CHECKOUT = re.compile(r"(?<![\w.])/[^\s\"'=]*?/(?=(?:\.venv|configs|outputs|results|checkpoints)/)")
+_FOREIGN_CHECKOUT = re.compile(r"(?<![\w.])/[^\s\"'=]*?/(?=(?:\.venv|configs|outputs|results)/)")
 
 
 def _commit() -> str | None:
