@@ -190,6 +190,7 @@ def test_lerobot_eval_several_procedures_with_outcome_log(tmp_path):
     for r, success in zip(records, per_task[0] + per_task[1], strict=True):
         assert r["is_success"] == success and (r["outcome"] == "success") == success
         assert r["outcome"] in ("success", "lumen_loss", "wall_impaction", "timeout") and 1 <= r["steps"] <= 15
+        assert r["phase"] in ("entrance", "traversal", "localization")  # where the episode ended
 
 
 def test_task_list_validation():

@@ -63,7 +63,7 @@ class EndoscopeEnvConfig(EnvConfig):
     roll_offset_deg: fixed initial roll offset; None = the viewpoint protocol derives it from the
         episode seed (lerobot-eval seeds episode k with `--seed` + k).
     outcome_log: a JSONL file that every finished episode appends one line to (procedure, seed,
-        shift, roll offset, outcome, steps). lerobot-eval's eval_info.json keeps only success per
+        shift, roll offset, outcome, steps, final phase). lerobot-eval's eval_info.json keeps only success per
         episode; this is where the failure breakdown (lumen loss, wall impaction, timeout) of a
         lerobot-eval run is read from. None = no log.
     """
@@ -252,7 +252,7 @@ class OutcomeLog(gym.Wrapper):
             record = {
                 "task": base.task, "seed": self._seed, "shift": base.shift,
                 "roll_offset_deg": float(base.roll_offset_deg), "outcome": info["outcome"],
-                "is_success": bool(info["is_success"]), "steps": self._steps,
+                "is_success": bool(info["is_success"]), "steps": self._steps, "phase": info.get("phase"),
             }
             with open(self.path, "a", encoding="utf-8") as f:
                 f.write(json.dumps(record) + "\n")

@@ -259,6 +259,9 @@ def read_eval(run: EvalRun) -> dict:
             "outcomes": {k: sum(r["outcome"] == k for r in mine) for k in
                          ("success", "lumen_loss", "wall_impaction", "timeout")},
             "mean_steps": sum(r["steps"] for r in mine) / max(1, len(mine)),
+            # Where the failures ended (entrance / traversal / localization): how far a policy got.
+            "failed_in_phase": {p: sum(not r["is_success"] and r.get("phase") == p for r in mine)
+                                for p in ("entrance", "traversal", "localization")},
         }
     return result
 
