@@ -115,7 +115,7 @@ def plot(result: dict, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(16, 4))
     for label, run in result.items():
         steps = sorted(int(s) for s in run["checkpoints"])
         rows = [run["checkpoints"][str(s)] for s in steps]
@@ -125,10 +125,20 @@ def plot(result: dict, path: Path) -> Path:
             ax2.plot(steps, [100 * r["closed_loop"]["success_rate"].get(task, np.nan) for r in rows], marker="o",
                      label=f"{label} {task}")
         ax2.plot(steps, [100 * r["closed_loop"]["average"] for r in rows], "k-", lw=2, label=f"{label} average")
+    # How the dev-seed episodes of the main run ended: why a target is missed.
+    main = result.get("endowam") or next(iter(result.values()))
+    steps = sorted(int(s) for s in main["checkpoints"])
+    bottom = np.zeros(len(steps))
+    for kind in ("success", "wall_impaction", "lumen_loss", "timeout"):
+        n = np.array([sum(t["outcomes"][kind] for t in main["checkpoints"][str(s)]["closed_loop"]["per_task"].values())
+                      for s in steps], dtype=float)
+        ax3.bar(steps, n, width=0.6 * (steps[1] - steps[0] if len(steps) > 1 else 1), bottom=bottom, label=kind)
+        bottom += n
     ax1.set(xlabel="training step", ylabel="accuracy (held-out episodes)", title="offline, executed action",
             ylim=(0, 1))
     ax2.set(xlabel="training step", ylabel="success %", title="closed loop, development seeds", ylim=(0, 100))
-    for ax in (ax1, ax2):
+    ax3.set(xlabel="training step", ylabel="episodes (all procedures)", title="how the dev-seed episodes ended")
+    for ax in (ax1, ax2, ax3):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
