@@ -15,7 +15,16 @@ export MUJOCO_GL=egl HF_HUB_OFFLINE=1 WANDB_MODE=disabled
 W=${RECIPE_DIR:-outputs/recipe}
 EPISODES=${RECIPE_EPISODES:-20}
 STEPS=${RECIPE_STEPS:-6000}
+BATCH=${RECIPE_BATCH:-16}
 SHIP=${RECIPE_SHIP:-checkpoints/endowam_small}
+for v in EPISODES STEPS BATCH; do
+  case "${!v}" in ''|*[!0-9]*) echo "error: RECIPE_$v must be a positive integer, got '${!v}'" >&2; exit 2 ;; esac
+done
+if [ "$STEPS" -lt 6 ] || [ "$BATCH" -lt 1 ] || [ "$EPISODES" -lt 1 ]; then
+  echo "error: need RECIPE_STEPS >= 6 (a checkpoint every STEPS/6), RECIPE_BATCH >= 1, RECIPE_EPISODES >= 1" >&2
+  exit 2
+fi
+case "$W" in /*) echo "error: RECIPE_DIR must be relative to the checkout (it is written into the shipped train config)" >&2; exit 2 ;; esac
 mkdir -p "$W"
 stamp() { echo "[recipe $(date -u +%H:%M:%S)] $*"; }
 t0=$(date +%s)
@@ -36,10 +45,10 @@ elif [ -e "$W/train" ]; then
   echo "error: $W/train exists but holds no checkpoint to resume from; move it away (nothing is deleted)" >&2
   exit 1
 else
-  stamp "training: $STEPS steps x batch 16"
+  stamp "training: $STEPS steps x batch $BATCH"
   OMP_NUM_THREADS=1 .venv/bin/lerobot-train --config_path=configs/endowam_small.json \
     --dataset.repo_id=local/endomotion --dataset.root="$W/endomotion" \
-    --steps="$STEPS" --batch_size=16 --num_workers=1 --save_freq=$((STEPS / 6)) --log_freq=100 \
+    --steps="$STEPS" --batch_size="$BATCH" --num_workers=1 --save_freq=$((STEPS / 6)) --log_freq=100 \
     --env_eval_freq=0 --policy.device=cpu --output_dir="$W/train" --job_name=endowam_small_recipe
 fi
 
@@ -49,7 +58,10 @@ OMP_NUM_THREADS=1 .venv/bin/endowam-learning-curve --train-dir "$W/train" --held
   --out results/learning_curve --episodes 8 --seed 3000 --work-dir "$W/learning_curve"
 
 final="$W/train/checkpoints/$(printf %06d "$STEPS")/pretrained_model"
-if [ -e "$SHIP/model.safetensors" ] && ! cmp -s "$final/model.safetensors" "$SHIP/model.safetensors"; then
+if [ -e "$SHIP/model.safetensors" ]; then
+  if cmp -s "$final/model.safetensors" "$SHIP/model.safetensors"; then
+    stamp "$SHIP already holds these weights"; exit 0
+  fi
   echo "error: $SHIP already holds another checkpoint; remove it or set RECIPE_SHIP=<dir> (nothing is overwritten)" >&2
   exit 1
 fi
@@ -58,6 +70,6 @@ mkdir -p "$SHIP"
 cp "$final"/config.json "$final"/model.safetensors "$final"/policy_*processor* "$final"/train_config.json "$SHIP"/
 # What the shipped weights came from (read into results/benchmark.json's row by endowam-benchmark).
 .venv/bin/python -m lerobot_endowam.benchmark.recipe_card --out "$SHIP/endowam_recipe.json" \
-  --dataset "$W/endomotion" --heldout "$W/heldout" --steps "$STEPS" --episodes "$EPISODES" \
+  --dataset "$W/endomotion" --heldout "$W/heldout" --steps "$STEPS" --episodes "$EPISODES" --batch-size "$BATCH" \
   --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data))
 stamp "done"

@@ -94,9 +94,11 @@ def test_actions_follow_the_image_rotated_by_180_degrees(shipped):
     tasks = [p[3] for p in picked]
     bend = _bending(policy, pre, frames, states, tasks)
     turned = _bending(policy, pre, np.ascontiguousarray(frames[:, ::-1, ::-1]), states, tasks)
-    agree = np.mean(np.sign(bend) == want)
-    flipped = np.mean(np.sign(turned) == -want)
-    assert agree >= 0.75 and flipped >= 0.75, (agree, flipped, len(picked))
+    # A frame counts when the policy bends the rule's way on it AND the other way on its 180-degree
+    # turn. A policy blind to the image sends the same command for both (same state and task), so
+    # it scores 0 here whatever its prior; the shipped checkpoint scores 0.70 on these 37 frames.
+    both = (np.sign(bend) == want) & (np.sign(turned) == -want)
+    assert both.mean() >= 0.6, (both.mean(), np.mean(np.sign(bend) == want), np.mean(np.sign(turned) == -want))
 
 
 class _FakeHub:

@@ -197,7 +197,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
     p.add_argument("--iters", type=int, default=60, help="timed single-pass inferences (others scale down)")
-    p.add_argument("--warmup", type=int, default=5)
+    p.add_argument("--warmup", type=int, default=10, help="untimed calls (inference) or steps (--train) first")
     p.add_argument("--diffusion-iters", type=int, default=3, help="timed diffusion-policy inferences (slow on CPU)")
     p.add_argument("--denoise-steps", type=int, default=10, help="Euler steps of the iterative baseline")
     p.add_argument(
@@ -211,7 +211,8 @@ def main(argv: list[str] | None = None) -> None:
     train.add_argument("--dataset-root", type=Path, help="an EndoMotion LeRobotDataset folder (128x128)")
     train.add_argument("--repo-id", default="local/endomotion", help="its repo id (only a name here)")
     train.add_argument("--batch-size", type=_positive, default=16)
-    train.add_argument("--train-steps", type=_positive, default=8, help="timed steps per round and set-up")
+    train.add_argument("--train-steps", type=_positive, default=30,
+                       help="timed steps per round and set-up (after --warmup steps that drain the prefetch)")
     train.add_argument("--rounds", type=_positive, default=2, help="alternating rounds per set-up")
     p.add_argument("--json", default=None, help="also write the numbers to this file")
     args = p.parse_args(argv)
@@ -223,7 +224,7 @@ def main(argv: list[str] | None = None) -> None:
         if not (args.dataset_root / "meta" / "info.json").is_file():
             p.error(f"--dataset-root {args.dataset_root} is not a LeRobotDataset (no meta/info.json)")
         result = train_speed.measure(args.dataset_root, args.repo_id, batch_size=args.batch_size,
-                                     steps=args.train_steps, rounds=args.rounds)
+                                     steps=args.train_steps, warmup=args.warmup, rounds=args.rounds)
         print(train_speed.report(result))
     else:
         result = run(args)
