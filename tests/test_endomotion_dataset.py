@@ -16,6 +16,7 @@ from lerobot_env_endoscope.procedures import PROCEDURES
 
 from lerobot_endowam.cli import build_dataset
 from lerobot_endowam.endomotion import card, schema
+from lerobot_endowam.endomotion.labels import LabelRule
 from lerobot_endowam.endomotion.export import BUILD_INFO, dataset_features
 
 BIN = Path(sys.executable).parent
@@ -82,7 +83,9 @@ def test_mini_dataset_reloads_with_declared_features(mini):
     assert 0.5 < valid.mean() < 0.995, valid.mean()  # missed detections exist, most frames are detected
     assert 0.8 < label_valid.mean() <= 1.0
     bins = np.asarray(data[schema.ACTION_BINS])
-    assert set(np.unique(bins)) <= {0.0, 1.0, 2.0} and len(np.unique(bins[:, 1])) == 3  # every roll bin is used
+    n_bins = LabelRule().n_bins
+    assert set(np.unique(bins)) <= set(map(float, range(n_bins)))
+    assert {0.0, n_bins // 2, n_bins - 1.0} <= set(np.unique(bins[:, 1]))  # rolls both ways and holds
     obb = np.asarray(data[schema.TARGET_OBB])
     assert np.all(obb[valid > 0, 2:4] > 0)
     act = np.asarray(data[schema.ACTION])
