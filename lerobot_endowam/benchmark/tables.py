@@ -70,8 +70,9 @@ def merge(previous: dict, new: dict) -> dict:
     out = dict(new)
     for key in ("table1", "per_policy", "table3", "table4"):
         out[key] = {**previous.get(key, {}), **new.get(key, {})}
-    for name in new.get("table1", {}):  # a re-evaluated policy's old zero-shot row was another checkpoint's
-        if name not in new.get("table3", {}):
+    for name in new.get("table1", {}):  # a re-evaluated learned policy's old zero-shot row was another checkpoint's
+        learned = BY_NAME.get(name) is not None and BY_NAME[name].config is not None
+        if learned and name not in new.get("table3", {}):
             out["table3"].pop(name, None)
     rows = {**_rows_of(previous), **new["meta"].get("rows", {})}
     # Table 2 compares the ablations with the full model at the same budget only.
@@ -153,9 +154,10 @@ def _meta_lines(meta: dict) -> str:
         f"- data: {meta['dataset']['repo_id']} at {meta['dataset']['root']} ({meta['dataset'].get('episodes', '?')} "
         f"episodes, {meta['dataset'].get('frames', '?')} frames); trajectories from env seeds "
         f"{meta['train_seed']}+, {meta['episodes_per_task']} per procedure",
-        f"- training: {meta['steps']} steps x batch {meta['batch_size']} for every learned policy; "
-        f"evaluation: lerobot-eval, seeds {meta['eval_seed']}..{meta['eval_seed'] + meta['trials'] - 1} "
-        f"per procedure (roll offset from the seed)",
+        "- training: the `steps x batch` column; every row keeps the commit, dataset, budget and commands of "
+        "the run that produced it in `meta.rows`",
+        f"- evaluation: lerobot-eval, seeds from {meta['eval_seed']} per procedure (roll offset from the seed), "
+        "the `trials` column",
         "- commands: `commands` in benchmark.json",
     ])
 
