@@ -93,6 +93,15 @@ def action_labels(action: Tensor, n_bins: int) -> tuple[Tensor, Tensor]:
     return bins, (~lost)[..., None].expand_as(bins).float()
 
 
+def chunk_labels(batch: dict[str, Any], n_bins: int) -> tuple[Tensor, Tensor]:
+    """`action_labels` of a batch's action chunk, masked where the chunk runs past the episode."""
+    labels, valid = action_labels(batch[ACTION].float(), n_bins)
+    pad = batch.get(f"{ACTION}_is_pad")
+    if pad is not None:
+        valid = valid * (~pad.bool())[..., None].float()
+    return labels, valid
+
+
 def check_dataset_bins(dataset_meta: Any, n_bins: int) -> None:
     """An EndoMotion build records its n_bins (meta/endomotion_build.json); the labelling rule was
     measured executed at that many bins, so training another n_bins on it is refused."""
@@ -241,11 +250,7 @@ class EndoWAMPolicy(PreTrainedPolicy):
         pad = self._pad_mask(batch, frames)
         feats, conditioning = self._features(batch, training=True)
 
-        labels, valid = action_labels(action.float(), cfg.n_bins)
-        action_pad = batch.get(f"{ACTION}_is_pad")
-        if action_pad is not None:
-            valid = valid * (~action_pad.bool())[..., None].float()
-        mask = valid
+        labels, mask = chunk_labels(batch, cfg.n_bins)
         logits = self.action_expert(feats, self._state(batch))
         loss_action = action_loss(logits, labels, mask, self.class_weights)
 

@@ -16,11 +16,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+
 import numpy as np
 import torch
 
 from .plan import PROCEDURES
-from .runner import EvalRun, eval_job, read_eval, run_jobs
+from .runner import EvalRun, eval_job, file_digest, read_eval, run_jobs
 
 DEV_SEED = 3000  # development seeds: every choice is made on these, never on the protocol's
 
@@ -44,7 +45,7 @@ def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 10
     from lerobot.policies.factory import make_pre_post_processors
 
     from lerobot_endowam.action_expert import AXES
-    from lerobot_endowam.modeling_endowam import EndoWAMPolicy, action_labels
+    from lerobot_endowam.modeling_endowam import EndoWAMPolicy, chunk_labels
 
     policy = EndoWAMPolicy.from_pretrained(checkpoint).eval()
     cfg = policy.config
@@ -57,8 +58,7 @@ def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 10
     with torch.inference_mode():
         for start in range(0, len(idx), batch_size):
             batch = torch.utils.data.default_collate([ds[int(i)] for i in idx[start:start + batch_size]])
-            labels, valid = action_labels(batch["action"].float(), cfg.n_bins)
-            valid = valid * (~batch["action_is_pad"])[..., None].float()
+            labels, valid = chunk_labels(batch, cfg.n_bins)
             pred = policy.predict_logits(pre(batch)).argmax(-1)
             hits += ((pred == labels).float() * valid).sum(0).numpy()
             counts += valid.sum(0).numpy()
@@ -96,7 +96,7 @@ def curve(train_dir: Path, heldout_root: Path, out: Path, episodes: int = 8, see
     rows = result.setdefault(label, {"train_dir": _rel(train_dir), "heldout": _rel(heldout_root),
                                      "dev_seeds": [seed, seed + episodes - 1], "checkpoints": {}})["checkpoints"]
     for step, ckpt in checkpoints(train_dir):
-        key, weights = str(step), _digest(ckpt / "model.safetensors")
+        key, weights = str(step), file_digest(ckpt / "model.safetensors")
         cached = rows.get(key, {})
         if cached.get("weights") == weights and cached.get("closed_loop", {}).get("seeds") == [seed, seed + episodes - 1]:
             continue
@@ -146,16 +146,6 @@ def plot(result: dict, path: Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
-
-
-def _digest(path: Path) -> str:
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:12]
 
 
 def _rel(path: Path) -> str:

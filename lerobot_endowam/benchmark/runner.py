@@ -28,6 +28,17 @@ CONFIGS = REPO / "configs"
 BIN = Path(sys.executable).parent
 
 
+def file_digest(path: Path) -> str:
+    """First 12 hex digits of a file's sha256 (a checkpoint's weights: which evaluation belongs to it)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:12]
+
+
 def cli(name: str) -> str:
     """Path of a console script of this venv (lerobot-train, endowam-expert, ...)."""
     path = BIN / name
@@ -207,11 +218,17 @@ class EvalRun:
     def outcomes(self) -> Path:
         return self.out_dir / "outcomes.jsonl"
 
+    def episodes(self) -> list[dict]:
+        """The outcome log's evaluation episodes, by seed. With several envs per batch, episodes are
+        logged in the order they end, while eval_info.json lists them in env order, which is seed
+        order; episodes an env starts after its own (no seed) are not evaluation episodes."""
+        records = [json.loads(line) for line in self.outcomes.read_text().splitlines()]
+        return sorted((r for r in records if r.get("seed") is not None), key=lambda r: r["seed"])
+
     def complete(self) -> bool:
         if not (self.out_dir / "eval_info.json").exists() or not self.outcomes.exists():
             return False
-        seeded = [line for line in self.outcomes.read_text().splitlines() if '"seed": null' not in line]
-        return len(seeded) == self.trials * len(self.tasks)
+        return len(self.episodes()) == self.trials * len(self.tasks)
 
 
 def eval_job(run: EvalRun, spec: PolicySpec, checkpoint: Path | None, device: str, work: Path) -> Job:
@@ -240,11 +257,7 @@ def read_eval(run: EvalRun) -> dict:
     outcome log (failure kind). The two must agree episode by episode; otherwise the folder is corrupt."""
     info = json.loads((run.out_dir / "eval_info.json").read_text())
     successes = {run.tasks[t["task_id"]]: [bool(s) for s in t["metrics"]["successes"]] for t in info["per_task"]}
-    # With several envs per batch, episodes are logged in the order they end; eval_info.json lists
-    # them in env order, which is seed order. Episodes an env starts after its own (no seed) are
-    # not evaluation episodes.
-    records = [json.loads(line) for line in run.outcomes.read_text().splitlines()]
-    records = sorted((r for r in records if r.get("seed") is not None), key=lambda r: r["seed"])
+    records = run.episodes()
     result = {}
     for task in run.tasks:
         mine = [r for r in records if r["task"] == task]

@@ -137,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     # A learned policy's evaluations are kept per training length, so extending --steps re-evaluates.
     # A given checkpoint's are kept per weights file, so another checkpoint is evaluated anew.
     tag = {s.name: s.name if s.config is None else f"{s.name}/step_{profile.steps:06d}" for s in specs}
-    tag.update({name: f"{name}/checkpoint_{_digest(path)}" for name, path in args.checkpoints.items()})
+    tag.update({name: f"{name}/checkpoint_{runner.file_digest(path / 'model.safetensors')}"
+                for name, path in args.checkpoints.items()})
     bs = args.eval_batch_size
     evals = {s.name: runner.EvalRun(s.name, None, work / "eval" / tag[s.name], profile.trials, profile.tasks,
                                     batch_size=min(bs, profile.trials))
@@ -242,17 +243,6 @@ def _chart(out: Path, results: dict, profile) -> dict:
     if not results["table1"]:
         return {}
     return {"bar_chart": _repo_relative(str(tables.bar_chart(results["table1"], profile.tasks, out / "table1.png")))}
-
-
-def _digest(path: Path) -> str:
-    """First 12 hex digits of the sha256 of a checkpoint's weights."""
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path / "model.safetensors", "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:12]
 
 
 def _speed(specs, checkpoints: dict, profile, device: str, work: Path, tag: dict) -> dict:

@@ -13,12 +13,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
+from lerobot_endowam.cli.args import positive_int
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -30,9 +25,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--work-dir", type=Path, default=Path("outputs/learning_curve"),
                    help="lerobot-eval folders, videos and logs (not results)")
     p.add_argument("--label", default="endowam", help="the run's key in the JSON (several runs share one file)")
-    p.add_argument("--episodes", type=_positive, default=8, help="closed-loop episodes per procedure")
+    p.add_argument("--episodes", type=positive_int, default=8, help="closed-loop episodes per procedure")
     p.add_argument("--seed", type=int, default=3000, help="first development seed (3000+)")
-    p.add_argument("--max-samples", type=_positive, default=1024, help="held-out frames for the offline accuracy")
+    p.add_argument("--max-samples", type=positive_int, default=1024, help="held-out frames for the offline accuracy")
     args = p.parse_args(argv)
     if args.seed < 2000 and args.seed + args.episodes > 1000:
         p.error(f"--seed {args.seed}: seeds 1000-1999 are the evaluation protocol's; use development seeds (3000+)")

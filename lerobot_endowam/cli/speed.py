@@ -37,6 +37,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch  # noqa: E402
 
+from lerobot_endowam.cli.args import positive_int  # noqa: E402
+
 TASK = "Navigate the ureteroscope up the ureter into the renal pelvis and reach the kidney stone in the upper calyx."
 
 
@@ -47,13 +49,6 @@ def _features(image_size: int) -> tuple[dict, dict]:
     state = PolicyFeature(type=FeatureType.STATE, shape=(3,))
     action = PolicyFeature(type=FeatureType.ACTION, shape=(3,))
     return {"observation.images.endoscope": image, "observation.state": state}, {"action": action}
-
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def _rate(fn: Callable[[], object], iters: int, warmup: int, device: str) -> float:
@@ -210,10 +205,10 @@ def main(argv: list[str] | None = None) -> None:
     train.add_argument("--train", action="store_true", help="measure training samples/s, before vs after")
     train.add_argument("--dataset-root", type=Path, help="an EndoMotion LeRobotDataset folder (128x128)")
     train.add_argument("--repo-id", default="local/endomotion", help="its repo id (only a name here)")
-    train.add_argument("--batch-size", type=_positive, default=16)
-    train.add_argument("--train-steps", type=_positive, default=30,
+    train.add_argument("--batch-size", type=positive_int, default=16)
+    train.add_argument("--train-steps", type=positive_int, default=30,
                        help="timed steps per round and set-up (after --warmup steps that drain the prefetch)")
-    train.add_argument("--rounds", type=_positive, default=2, help="alternating rounds per set-up")
+    train.add_argument("--rounds", type=positive_int, default=2, help="alternating rounds per set-up")
     p.add_argument("--json", default=None, help="also write the numbers to this file")
     args = p.parse_args(argv)
     if args.train:
