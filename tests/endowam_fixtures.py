@@ -123,6 +123,19 @@ def small_config(image_size: int = 64, **kw) -> EndoWAMConfig:
     return EndoWAMConfig(device="cpu", image_size=image_size, input_features=inputs, output_features=outputs, **kw)
 
 
+def save_tiny_endowam(out: Path, image_size: int = 64, **kw) -> Path:
+    """A random-weight small EndoWAM saved as lerobot-train saves it: weights, config, processors."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_endowam.modeling_endowam import EndoWAMPolicy
+
+    cfg = small_config(image_size, **kw)
+    EndoWAMPolicy(cfg).save_pretrained(out)
+    for processor in make_pre_post_processors(cfg):
+        processor.save_pretrained(out)
+    return out
+
+
 def batch_from(dataset, indices, preprocessor=None) -> dict:
     """Collate dataset items like LeRobot's DataLoader (default collate) and preprocess them."""
     items = [dataset[int(i)] for i in indices]

@@ -12,27 +12,16 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))  # the shared helpers (no tests/__init__.py by design)
 
-from endowam_fixtures import small_config  # noqa: E402
-from lerobot.policies.factory import make_pre_post_processors  # noqa: E402
+from endowam_fixtures import save_tiny_endowam, small_config  # noqa: E402
 from PIL import Image  # noqa: E402
 
 from lerobot_endowam.action_expert import ActionExpert  # noqa: E402
 from lerobot_endowam.benchmark.attention import attention_overlays, png_size  # noqa: E402
-from lerobot_endowam.modeling_endowam import EndoWAMPolicy  # noqa: E402
 from lerobot_endowam.world_model import Features  # noqa: E402
 
 SIZE = 64
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
-def save_tiny_endowam(out: Path, variant: str) -> Path:
-    """A random-weight small EndoWAM saved as lerobot-train saves it: weights, config, processors."""
-    cfg = small_config(SIZE, variant=variant)
-    EndoWAMPolicy(cfg).save_pretrained(out)
-    for processor in make_pre_post_processors(cfg):
-        processor.save_pretrained(out)
-    return out
 
 
 @pytest.mark.parametrize("state_dim", [None, 3])
@@ -51,8 +40,8 @@ def test_cross_attention_reproduces_forward(state_dim):
 
 def test_attention_overlays_writes_grid_and_maps(tmp_path):
     torch.manual_seed(0)
-    ckpts = {"EndoWAM": save_tiny_endowam(tmp_path / "fg", "fg"),
-             "w/o Grounding DiT": save_tiny_endowam(tmp_path / "none", "none")}  # fmt: skip
+    ckpts = {"EndoWAM": save_tiny_endowam(tmp_path / "fg", SIZE, variant="fg"),
+             "w/o Grounding DiT": save_tiny_endowam(tmp_path / "none", SIZE, variant="none")}  # fmt: skip
     out = attention_overlays(ckpts, tmp_path / "fig" / "attention.png", seed=1000, frames=3, image_size=SIZE)
     assert out == tmp_path / "fig" / "attention.png"
     with Image.open(out) as im:
@@ -82,7 +71,7 @@ def test_attention_overlays_rejects_bad_input(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match="no config.json"):
         attention_overlays({"x": tmp_path / "empty"}, tmp_path / "a.png")
-    ckpt = save_tiny_endowam(tmp_path / "fg", "fg")
+    ckpt = save_tiny_endowam(tmp_path / "fg", SIZE, variant="fg")
     with pytest.raises(ValueError, match="takes 64x64 images"):
         attention_overlays({"x": ckpt}, tmp_path / "a.png", image_size=128)
     with pytest.raises(ValueError, match=r"\.png"):

@@ -88,20 +88,29 @@ def closed_loop(checkpoint: Path, out_dir: Path, episodes: int, seed: int = DEV_
 
 
 def curve(train_dir: Path, heldout_root: Path, out: Path, episodes: int = 8, seed: int = DEV_SEED,
-          max_samples: int = 1024, label: str = "endowam", work: Path = Path("outputs/learning_curve")) -> dict:
+          max_samples: int = 1024, label: str = "endowam", work: Path = Path("outputs/learning_curve"),
+          step_offset: int = 0) -> dict:
     """Evaluate every checkpoint not in `<out>.json` yet; write the JSON and the PNG (lerobot-eval's
-    folders and logs go to `work`)."""
+    folders and logs go to `work`). `step_offset`: the steps the run started from (a fine-tune, e.g.
+    DAgger from a 6000-step checkpoint, is drawn where it continues that curve)."""
+    if step_offset < 0:
+        raise ValueError(f"step_offset must be >= 0, got {step_offset}")
     out_json = out.with_suffix(".json")
     result = json.loads(out_json.read_text()) if out_json.exists() else {}
-    rows = result.setdefault(label, {"train_dir": _rel(train_dir), "heldout": _rel(heldout_root),
-                                     "dev_seeds": [seed, seed + episodes - 1], "checkpoints": {}})["checkpoints"]
+    run = result.setdefault(label, {"train_dir": _rel(train_dir), "heldout": _rel(heldout_root),
+                                    "dev_seeds": [seed, seed + episodes - 1], "checkpoints": {},
+                                    **({"step_offset": step_offset} if step_offset else {})})
+    if run.get("step_offset", 0) != step_offset:
+        raise ValueError(f"{out_json} holds {label!r} with step_offset {run.get('step_offset', 0)}, not {step_offset}; "
+                         "use another --label")
+    rows = run["checkpoints"]
     for step, ckpt in checkpoints(train_dir):
-        key, weights = str(step), file_digest(ckpt / "model.safetensors")
+        key, weights = str(step + step_offset), file_digest(ckpt / "model.safetensors")
         cached = rows.get(key, {})
         if cached.get("weights") == weights and cached.get("closed_loop", {}).get("seeds") == [seed, seed + episodes - 1]:
             continue
         row = {"weights": weights, "offline": offline_accuracy(ckpt, heldout_root, max_samples)}
-        row["closed_loop"] = closed_loop(ckpt, work / label / f"step{step:06d}", episodes, seed)
+        row["closed_loop"] = closed_loop(ckpt, work / label / f"step{step + step_offset:06d}", episodes, seed)
         rows[key] = row
         out_json.parent.mkdir(parents=True, exist_ok=True)
         out_json.write_text(json.dumps(result, indent=2) + "\n")  # after every checkpoint: resumable

@@ -13,7 +13,8 @@ from pathlib import Path
 from lerobot_endowam.endomotion.fingerprint import dataset_fingerprint
 
 
-def card(dataset: Path, heldout: Path, steps: int, episodes: int, train_seconds: int, batch_size: int = 16) -> dict:
+def card(dataset: Path, heldout: Path, steps: int, episodes: int, train_seconds: int, batch_size: int = 16,
+         command: str | None = None) -> dict:
     """The builds' own durations come from their summaries, so a resumed recipe reports what the
     data cost when it was built, not the seconds it took to find it complete."""
     def build(root: Path) -> dict:
@@ -27,8 +28,8 @@ def card(dataset: Path, heldout: Path, steps: int, episodes: int, train_seconds:
     data_seconds = round(data["build_seconds"] + held["build_seconds"])
     return {
         "dataset": data, "heldout": held,
-        "commands": [f"RECIPE_STEPS={steps} RECIPE_EPISODES={episodes} RECIPE_BATCH={batch_size} "
-                     "./scripts/train_endowam.sh"],
+        "commands": [command or f"RECIPE_STEPS={steps} RECIPE_EPISODES={episodes} RECIPE_BATCH={batch_size} "
+                                "./scripts/train_endowam.sh"],
         "steps": steps, "batch_size": batch_size, "wall_seconds": {"data": data_seconds, "train": train_seconds,
                                                            "total": data_seconds + train_seconds},
     }
@@ -45,8 +46,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--train-seconds", type=int, required=True)
     p.add_argument("--data-seconds", type=int, default=None,
                    help="the data stage of this invocation (seconds, when the builds were already complete)")
+    p.add_argument("--command", default=None, help="the command that reproduces the checkpoint (default: the BC recipe)")
+    p.add_argument("--base", type=Path, default=None, help="the checkpoint this one was fine-tuned from (DAgger)")
     a = p.parse_args(argv)
-    result = card(a.dataset, a.heldout, a.steps, a.episodes, a.train_seconds, a.batch_size)
+    result = card(a.dataset, a.heldout, a.steps, a.episodes, a.train_seconds, a.batch_size, a.command)
+    if a.base is not None:
+        result["fine_tuned_from"] = {"path": str(a.base), "recipe": json.loads((a.base / "endowam_recipe.json").read_text())}
     if a.data_seconds is not None:
         result["wall_seconds"]["data_stage_this_run"] = a.data_seconds
     a.out.write_text(json.dumps(result, indent=2) + "\n")

@@ -3,6 +3,8 @@
     endowam-build-dataset --root DIR --repo-id ID --episodes-per-task N --seed S [--tasks ...]
         [--rolls 8] [--num-workers W] [--shard I/N] [--push-to-hub] [--image-size 128] [--bins 5]
     endowam-build-dataset --benchmark        # the README's demo size in a temporary folder, timed
+    endowam-build-dataset --root DIR --repo-id ID --episodes-per-task N --seed S \
+        --driver-policy CKPT [--driver-beta 0.5] [--base-dataset ROOT]   # DAgger (endomotion/dagger.py)
 
 Resumable: rerun the same command after an interruption. Env seeds 1000-1999 belong to the
 evaluation protocol and are refused (see lerobot_endowam.endomotion.plan). The per-procedure table
@@ -45,6 +47,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--bins", type=int, default=LabelRule.n_bins,
                    help=f"action bins per axis (default {LabelRule.n_bins}, LabelRule.n_bins; bin centres linspace(-1, 1, n))")
+    p.add_argument("--driver-policy", type=Path, default=None, metavar="CKPT",
+                   help="DAgger: a saved policy (pretrained_model dir) drives the rollouts instead of the expert; "
+                        "every outcome is kept and labelled by the annotator + rule")
+    p.add_argument("--driver-beta", type=float, default=0.5,
+                   help="DAgger: chance per step that the expert's command is executed instead (default 0.5)")
+    p.add_argument("--base-dataset", type=Path, default=None, metavar="ROOT",
+                   help="DAgger: an EndoMotion dataset whose episodes come first in the new dataset (the aggregate)")
     p.add_argument("--benchmark", action="store_true",
                    help="build the demo-size dataset (all procedures, 8 rolls) in a temporary folder and time it")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -70,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
             root=args.root.resolve(), repo_id=args.repo_id, episodes_per_task=args.episodes_per_task, seed=args.seed,
             tasks=tuple(args.tasks), rolls=args.rolls, image_size=args.image_size, bins=args.bins,
             shard=parse_shard(args.shard), num_workers=args.num_workers, push_to_hub=args.push_to_hub,
+            driver_policy=args.driver_policy, driver_beta=args.driver_beta, base_dataset=args.base_dataset,
         )
         check(config)  # bad input fails here, before any work
     except ValueError as e:

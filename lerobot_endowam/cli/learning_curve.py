@@ -28,7 +28,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=positive_int, default=8, help="closed-loop episodes per procedure")
     p.add_argument("--seed", type=int, default=3000, help="first development seed (3000+)")
     p.add_argument("--max-samples", type=positive_int, default=1024, help="held-out frames for the offline accuracy")
+    p.add_argument("--step-offset", type=int, default=0,
+                   help="steps the run started from (a fine-tune such as DAgger continues the curve there)")
     args = p.parse_args(argv)
+    if args.step_offset < 0:
+        p.error(f"--step-offset must be >= 0, got {args.step_offset}")
     if args.seed < 2000 and args.seed + args.episodes > 1000:
         p.error(f"--seed {args.seed}: seeds 1000-1999 are the evaluation protocol's; use development seeds (3000+)")
     if not (args.heldout / "meta" / "info.json").is_file():
@@ -39,8 +43,11 @@ def main(argv: list[str] | None = None) -> int:
         checkpoints(args.train_dir)
     except FileNotFoundError as e:
         p.error(str(e))
-    result = curve(args.train_dir, args.heldout, args.out, args.episodes, args.seed, args.max_samples, args.label,
-                   args.work_dir)
+    try:
+        result = curve(args.train_dir, args.heldout, args.out, args.episodes, args.seed, args.max_samples, args.label,
+                       args.work_dir, args.step_offset)
+    except ValueError as e:
+        p.error(str(e))
     for label, run in result.items():
         for step in sorted(run["checkpoints"], key=int):
             r = run["checkpoints"][step]

@@ -9,6 +9,10 @@
 
 `<root>` only ever appears complete. Rerunning an interrupted build continues from the finished
 parts; rerunning a finished one reports it and does nothing.
+
+DAgger (dagger.py): with `driver_policy`, a trained policy drives each slot's single rollout
+(mixed with the expert at `driver_beta`), every outcome is kept, and with `base_dataset` the
+merge puts that dataset's episodes first, so `<root>` is the aggregate to train on.
 """
 
 from __future__ import annotations
@@ -52,6 +56,9 @@ class BuildConfig:
     push_to_hub: bool = False
     noise: ActionNoise = field(default_factory=ActionNoise)
     annotator: AnnotatorConfig = field(default_factory=AnnotatorConfig)
+    driver_policy: Path | None = None  # DAgger: a saved policy drives the rollouts
+    driver_beta: float = 0.5  # chance per step that the expert's command is executed instead
+    base_dataset: Path | None = None  # DAgger: an EndoMotion dataset merged first (the aggregate)
 
     def label_rule(self, task: str) -> LabelRule:
         return LabelRule.for_task(task, self.bins)
@@ -67,7 +74,23 @@ class BuildConfig:
             "seed": self.seed, "rolls": self.rolls, "image_size": self.image_size, "bins": self.bins,
             "shard": f"{self.shard[0]}/{self.shard[1]}", "fps": export.FPS, "noise": asdict(self.noise),
             "annotator": asdict(self.annotator), "labels": {t: asdict(self.label_rule(t)) for t in self.tasks},
+            **self._dagger_plan(),
         }))
+
+    def _dagger_plan(self) -> dict:
+        """What the on-policy part depends on: the driver's weights (not where they lie), beta, the base."""
+        out = {}
+        if self.driver_policy is not None:
+            from ..benchmark.runner import file_digest
+
+            out["driver"] = {"weights": file_digest(Path(self.driver_policy) / "model.safetensors"),
+                             "beta": self.driver_beta}
+        if self.base_dataset is not None:
+            from .fingerprint import dataset_fingerprint
+
+            out["base"] = {"fingerprint": dataset_fingerprint(self.base_dataset),
+                           "plan": json.loads((Path(self.base_dataset) / export.BUILD_INFO).read_text())["plan"]}
+        return out
 
     def slots(self) -> list[plan.Slot]:
         return plan.slots(list(self.tasks), self.episodes_per_task, self.seed, self.shard)
@@ -82,6 +105,7 @@ def check(config: BuildConfig) -> str:
         raise ValueError(f"--image-size must be an int in [32, 1024], got {config.image_size!r}")
     if config.num_workers < 1:
         raise ValueError(f"--num-workers must be >= 1, got {config.num_workers}")
+    _check_dagger(config)
     if "/" not in config.repo_id or config.repo_id.startswith("/") or config.repo_id.endswith("/"):
         raise ValueError(f"--repo-id must look like owner/name, got {config.repo_id!r}")
     if config.push_to_hub:
@@ -110,6 +134,34 @@ def check(config: BuildConfig) -> str:
     return "new"
 
 
+def _check_dagger(config: BuildConfig) -> None:
+    if config.base_dataset is not None and config.driver_policy is None:
+        raise ValueError("--base-dataset aggregates on-policy data: it needs --driver-policy")
+    if config.driver_policy is None:
+        return
+    from ..benchmark.speed import checkpoint_dir
+
+    try:
+        checkpoint_dir(config.driver_policy)
+    except FileNotFoundError as e:
+        raise ValueError(f"--driver-policy: {e}") from None
+    if not isinstance(config.driver_beta, int | float) or not 0.0 <= config.driver_beta <= 1.0:
+        raise ValueError(f"--driver-beta must be in [0, 1] (the chance of the expert's command), got {config.driver_beta!r}")
+    base = config.base_dataset
+    if base is None:
+        return
+    info = Path(base) / export.BUILD_INFO
+    if not export.is_dataset(Path(base)) or not info.is_file():
+        raise ValueError(f"--base-dataset {base} is not an EndoMotion dataset (no {export.BUILD_INFO})")
+    if Path(base).resolve() == Path(config.root).resolve():
+        raise ValueError("--base-dataset must differ from --root (the aggregate is a new dataset)")
+    base_plan = json.loads(info.read_text())["plan"]
+    for key, mine in (("bins", config.bins), ("image_size", config.image_size), ("fps", export.FPS)):
+        if base_plan.get(key) != mine:
+            raise ValueError(f"--base-dataset {base} was built with {key}={base_plan.get(key)}, this build "
+                             f"uses {key}={mine}; aggregate only datasets with the same {key}")
+
+
 def quiet_logs() -> None:
     """The builder encodes and never decodes video: LeRobot's torchcodec probe (a long traceback
     where no system FFmpeg exists) and the AV1 encoder's banner per episode are noise here."""
@@ -122,6 +174,18 @@ def quiet_logs() -> None:
 
 # ---------------------------------------------------------------------- one slot (runs in a worker)
 _ENVS: dict = {}
+_DRIVERS: dict = {}
+
+
+def _driver(path: Path):
+    if path not in _DRIVERS:
+        import torch
+
+        from .dagger import PolicyDriver
+
+        torch.set_num_threads(1)  # a build worker process: one core each
+        _DRIVERS[path] = PolicyDriver(path)
+    return _DRIVERS[path]
 
 
 def _env(task: str, image_size: int):
@@ -143,8 +207,13 @@ def build_slot(config: BuildConfig, slot: plan.Slot) -> dict:
     env = _env(slot.task, config.image_size)
     attempts, seconds, sim_frames = [], dict.fromkeys(STAGES, 0.0), 0
     rec = None
-    for seed in slot.seeds:
-        rec = record(env, seed, config.noise)
+    # On-policy slots record once and keep any outcome: the failure is what DAgger learns from.
+    driver = None if config.driver_policy is None else _driver(Path(config.driver_policy))
+    for seed in slot.seeds[:1] if driver else slot.seeds:
+        if driver:
+            rec = record(env, seed, ActionNoise(burst_rate=0.0), driver=driver, beta=config.driver_beta)
+        else:
+            rec = record(env, seed, config.noise)
         attempts.append({"seed": seed, "outcome": rec.outcome, "frames": len(rec)})
         seconds["simulation"] += rec.seconds["simulation"]
         seconds["annotation"] += rec.seconds["annotation"]
@@ -152,7 +221,7 @@ def build_slot(config: BuildConfig, slot: plan.Slot) -> dict:
         if rec.outcome == "success":
             break
     info = {"slot": slot.name, "task": slot.task, "attempts": attempts, "sim_frames": sim_frames}
-    if rec is None or rec.outcome != "success":
+    if rec is None or (rec.outcome != "success" and driver is None):
         export.write_empty_part(part_dir, {**info, "episodes": 0, "frames": 0, "seconds": seconds})
         return export.read_part(part_dir)
     t0 = time.perf_counter()
@@ -189,7 +258,8 @@ def build(config: BuildConfig, progress: bool = True) -> dict:
     merged = config.work / "merged"
     if merged.exists():
         shutil.rmtree(merged)
-    export.merge([parts_dir / i["slot"] for i in infos if i["episodes"] > 0], config.repo_id, merged)
+    base = [Path(config.base_dataset)] if config.base_dataset is not None else []
+    export.merge(base + [parts_dir / i["slot"] for i in infos if i["episodes"] > 0], config.repo_id, merged)
     summary = _summary(config, infos, new_infos, resumed=len(done))
     summary["stages"]["finalize"] = {"what": "merge parts, card, rename"}
     build_info = {"plan": config.plan(), "summary": summary, "parts": infos}

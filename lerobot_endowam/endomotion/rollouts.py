@@ -9,12 +9,18 @@ frames afterwards (annotate.py, labels.py), so they stay correct under the noise
 
 Recorded per frame, before the step's command: the frame, the segmentation and depth an
 annotator could have (Scene.render_annotations), agent_pos and the env's phase.
+
+On-policy data (DAgger, dagger.py): with a `driver` (a trained policy), each step executes the
+driver's command, or with probability `beta` the expert's, and no noise bursts are added (the
+driver is the perturbation). The labels still come from the frames afterwards, so the states the
+policy itself visits (drifting toward a wall, passing a target by) get the rule's correction.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 from lerobot_env_endoscope.env import PHASES, EndoscopeEnv
@@ -45,19 +51,35 @@ class Recording:
     depth: np.ndarray  # (T, H, W) float32 mm
     states: np.ndarray  # (T, 3) float32 agent_pos
     phases: np.ndarray  # (T,) int64 index into env.PHASES
-    noisy: np.ndarray  # (T,) bool: the command executed after this frame was perturbed
+    noisy: np.ndarray  # (T,) bool: the command executed after this frame was not the expert's own
     seconds: dict = field(default_factory=dict)  # "simulation", "annotation" (rendering its inputs)
 
     def __len__(self) -> int:
         return len(self.frames)
 
 
-def record(env: EndoscopeEnv, seed: int, noise: ActionNoise = ActionNoise()) -> Recording:
-    """Run the noisy expert for one episode (env at its configured roll) and record it."""
+class Driver(Protocol):
+    """A controller that drives the recording instead of the expert (dagger.PolicyDriver)."""
+
+    def reset(self) -> None:
+        """Start a new episode (clear any action queue)."""
+
+    def __call__(self, obs: dict, task: str) -> np.ndarray:
+        """The env's observation and task description -> a command in [-1, 1]^3."""
+
+
+def record(env: EndoscopeEnv, seed: int, noise: ActionNoise = ActionNoise(), driver: Driver | None = None,
+           beta: float = 0.0) -> Recording:
+    """Run the noisy expert (or, with `driver`, the driver mixed with the expert at rate `beta`) for
+    one episode (env at its configured roll) and record it."""
+    if not 0.0 <= beta <= 1.0:
+        raise ValueError(f"beta (the chance per step of executing the expert's command) must be in [0, 1], got {beta}")
     rng = np.random.default_rng([seed, 0x5E1F])  # noise stream apart from the env's own seed use
     t0 = time.perf_counter()
     obs, info = env.reset(seed=seed)
     expert = Expert(env)
+    if driver is not None:
+        driver.reset()
     frames, segs, depths, states, phases, noisy = [], [], [], [], [], []
     sim = 0.0
     ann = 0.0
@@ -73,7 +95,17 @@ def record(env: EndoscopeEnv, seed: int, noise: ActionNoise = ActionNoise()) -> 
         depths.append(depth.astype(np.float32))
         states.append(obs["agent_pos"].astype(np.float32))
         phases.append(PHASES.index(info["phase"]))
-        cmd = expert.act().astype(np.float64)
+        cmd = expert.act().astype(np.float64)  # every step: the expert keeps its own plan in sync
+        if driver is not None:
+            driven = rng.random() >= beta
+            noisy.append(driven)
+            if driven:
+                cmd = np.asarray(driver(obs, env.task_description), dtype=np.float64)
+            obs, _, term, trunc, info = env.step(np.clip(cmd, -1.0, 1.0).astype(np.float32))
+            sim += time.perf_counter() - t1
+            if term or trunc:
+                break
+            continue
         if left == 0 and rng.random() < noise.burst_rate:
             left = int(rng.integers(noise.burst_steps[0], noise.burst_steps[1], endpoint=True))
             offset = np.array([0.0, *rng.uniform(-noise.magnitude, noise.magnitude, 2)])

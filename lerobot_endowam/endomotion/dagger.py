@@ -1,0 +1,56 @@
+"""On-policy data for DAgger: a trained policy drives the recording, the labelling rule labels it.
+
+Behaviour cloning only sees the states the expert visits; a policy that drifts (toward a wall, past
+a target) meets states it never saw labelled. DAgger (Ross et al., 2011) rolls the policy out,
+labels the frames it visited with the teacher, aggregates them with the data so far and retrains.
+Here the teacher is the same camera-side annotator + labelling rule that labels the expert's
+recordings (episodes.py), so aggregated data has one labelling; the privileged expert only takes
+over a step with probability beta (rollouts.record), which keeps episodes going long enough to
+visit the later phases.
+
+`endowam-build-dataset --driver-policy CKPT --driver-beta B --base-dataset ROOT` builds it: the
+policy's rollouts (kept whatever their outcome: a failure is what DAgger learns from), annotated
+and roll-augmented like the expert's, merged after the base dataset into one new dataset.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+class PolicyDriver:
+    """A saved LeRobot policy (EndoWAM or any other) as a `rollouts.Driver`, fed exactly as
+    lerobot-eval feeds it: the vector env's observation layout, `preprocess_observation`, the task
+    string, the checkpoint's own pre- and post-processors, `select_action`."""
+
+    def __init__(self, path: str | Path, device: str = "cpu") -> None:
+        import torch
+        from lerobot.configs.policies import PreTrainedConfig
+        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+        from ..benchmark.speed import checkpoint_dir
+
+        d = checkpoint_dir(path)
+        cfg = PreTrainedConfig.from_pretrained(d)
+        cfg.device = device
+        self.policy = get_policy_class(cfg.type).from_pretrained(d, config=cfg).eval()
+        self.pre, self.post = make_pre_post_processors(
+            cfg, pretrained_path=str(d), preprocessor_overrides={"device_processor": {"device": device}}
+        )
+        self._torch = torch
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def __call__(self, obs: dict, task: str) -> np.ndarray:
+        from lerobot.envs.utils import preprocess_observation
+        from lerobot_env_endoscope.config import CAMERA
+
+        # The registered env's layout (config.NestPixels): one named camera, a batch of one.
+        batch = preprocess_observation({"pixels": {CAMERA: obs["pixels"][None]}, "agent_pos": obs["agent_pos"][None]})
+        batch["task"] = [task]
+        with self._torch.inference_mode():
+            action = self.post(self.policy.select_action(self.pre(batch)))
+        return np.asarray(action[0].cpu().numpy(), dtype=np.float64)

@@ -1,0 +1,89 @@
+#!/usr/bin/env bash
+# One DAgger iteration on top of the behaviour-cloning recipe (scripts/train_endowam.sh), on a CPU:
+#   1. the BC recipe's datasets (the same commands: a finished build is found and left alone);
+#   2. on-policy data: DAGGER_EPISODES rollouts per procedure (training seeds from 100) driven by
+#      DAGGER_DRIVER (default: the shipped BC checkpoint), the expert's command executed instead at
+#      rate DAGGER_BETA, labelled by the annotator + rule, 8 rolls, merged after the BC dataset;
+#   3. lerobot-train fine-tunes the driver on the aggregate, DAGGER_STEPS x batch 16, one torch
+#      thread and one data-loader worker, a checkpoint every DAGGER_STEPS/4 steps;
+#   4. endowam-learning-curve (label endowam_dagger, drawn after the BC run's steps);
+#   5. the last checkpoint's pretrained_model (no optimizer state) to DAGGER_SHIP.
+# Every stage resumes. Work files go to DAGGER_DIR (outputs/dagger), the BC data to RECIPE_DIR.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+./scripts/setup.sh
+export MUJOCO_GL=egl HF_HUB_OFFLINE=1 WANDB_MODE=disabled
+R=${RECIPE_DIR:-outputs/recipe}
+W=${DAGGER_DIR:-outputs/dagger}
+DRIVER=${DAGGER_DRIVER:-checkpoints/endowam_small}
+EPISODES=${DAGGER_EPISODES:-20}
+STEPS=${DAGGER_STEPS:-2400}
+BETA=${DAGGER_BETA:-0.5}
+BC_STEPS=${DAGGER_BC_STEPS:-6000}
+SHIP=${DAGGER_SHIP:-checkpoints/endowam_small_dagger}
+for v in EPISODES STEPS BC_STEPS; do
+  case "${!v}" in ''|*[!0-9]*) echo "error: DAGGER_$v must be a non-negative integer, got '${!v}'" >&2; exit 2 ;; esac
+done
+if [ "$STEPS" -lt 4 ] || [ "$EPISODES" -lt 1 ]; then
+  echo "error: need DAGGER_STEPS >= 4 (a checkpoint every STEPS/4) and DAGGER_EPISODES >= 1" >&2; exit 2
+fi
+for d in "$R" "$W"; do
+  case "$d" in /*) echo "error: RECIPE_DIR and DAGGER_DIR must be relative to the checkout" >&2; exit 2 ;; esac
+done
+if [ ! -f "$DRIVER/model.safetensors" ]; then
+  echo "error: DAGGER_DRIVER=$DRIVER holds no model.safetensors (a pretrained_model dir, e.g. checkpoints/endowam_small)" >&2
+  exit 2
+fi
+mkdir -p "$W"
+stamp() { echo "[dagger $(date -u +%H:%M:%S)] $*"; }
+t0=$(date +%s)
+
+stamp "BC datasets (as scripts/train_endowam.sh builds them)"
+.venv/bin/endowam-build-dataset --root "$R/endomotion" --repo-id local/endomotion \
+  --episodes-per-task "${RECIPE_EPISODES:-20}" --seed 0 --num-workers 2
+.venv/bin/endowam-build-dataset --root "$R/heldout" --repo-id local/heldout \
+  --episodes-per-task 2 --seed 5000 --num-workers 2
+stamp "on-policy data: $EPISODES rollouts per procedure driven by $DRIVER (beta $BETA), merged after the BC data"
+.venv/bin/endowam-build-dataset --root "$W/aggregate" --repo-id local/endomotion_dagger \
+  --episodes-per-task "$EPISODES" --seed 100 --num-workers 2 \
+  --driver-policy "$DRIVER" --driver-beta "$BETA" --base-dataset "$R/endomotion"
+
+t_data=$(date +%s)
+last="$W/train/checkpoints/last/pretrained_model/train_config.json"
+if [ -f "$last" ]; then
+  stamp "fine-tuning: resuming from $(readlink "$W/train/checkpoints/last" || echo last)"
+  OMP_NUM_THREADS=1 .venv/bin/lerobot-train --config_path="$last" --resume=true --steps="$STEPS"
+elif [ -e "$W/train" ]; then
+  echo "error: $W/train exists but holds no checkpoint to resume from; move it away (nothing is deleted)" >&2
+  exit 1
+else
+  stamp "fine-tuning $DRIVER on the aggregate: $STEPS steps x batch 16"
+  OMP_NUM_THREADS=1 .venv/bin/lerobot-train --policy.path="$DRIVER" \
+    --dataset.repo_id=local/endomotion_dagger --dataset.root="$W/aggregate" \
+    --steps="$STEPS" --batch_size=16 --num_workers=1 --save_freq=$((STEPS / 4)) --log_freq=100 \
+    --env_eval_freq=0 --policy.device=cpu --policy.push_to_hub=false --seed=2001 \
+    --output_dir="$W/train" --job_name=endowam_small_dagger
+fi
+
+t_train=$(date +%s)
+stamp "learning curve"
+OMP_NUM_THREADS=1 .venv/bin/endowam-learning-curve --train-dir "$W/train" --heldout "$R/heldout" \
+  --out results/learning_curve --episodes 8 --seed 3000 --work-dir "$W/learning_curve" \
+  --label endowam_dagger --step-offset "$BC_STEPS"
+
+final="$W/train/checkpoints/$(printf %06d "$STEPS")/pretrained_model"
+if [ -e "$SHIP/model.safetensors" ]; then
+  if cmp -s "$final/model.safetensors" "$SHIP/model.safetensors"; then
+    stamp "$SHIP already holds these weights"; exit 0
+  fi
+  echo "error: $SHIP already holds another checkpoint; remove it or set DAGGER_SHIP=<dir> (nothing is overwritten)" >&2
+  exit 1
+fi
+stamp "shipping $final -> $SHIP (weights, config, processors; no optimizer state)"
+mkdir -p "$SHIP"
+cp "$final"/config.json "$final"/model.safetensors "$final"/policy_*processor* "$final"/train_config.json "$SHIP"/
+.venv/bin/python -m lerobot_endowam.benchmark.recipe_card --out "$SHIP/endowam_recipe.json" \
+  --dataset "$W/aggregate" --heldout "$R/heldout" --steps "$STEPS" --episodes "$EPISODES" --batch-size 16 \
+  --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) --base "$DRIVER" \
+  --command "DAGGER_STEPS=$STEPS DAGGER_EPISODES=$EPISODES DAGGER_BETA=$BETA ./scripts/dagger_endowam.sh"
+stamp "done"

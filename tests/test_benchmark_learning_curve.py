@@ -1,0 +1,77 @@
+"""endowam-learning-curve's bookkeeping: one row per checkpoint, cached by weights, fine-tunes offset."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from lerobot_endowam.benchmark import learning_curve as lc
+from lerobot_endowam.cli import learning_curve as lc_cli
+
+
+def fake_run(root: Path, steps: list[int]) -> Path:
+    for s in steps:
+        d = root / "checkpoints" / f"{s:06d}" / "pretrained_model"
+        d.mkdir(parents=True)
+        (d / "model.safetensors").write_bytes(f"weights {s}".encode())
+    return root
+
+
+@pytest.fixture
+def calls(monkeypatch):
+    """Replace the two evaluations by fakes that record which checkpoints they saw."""
+    seen = {"offline": [], "closed_loop": []}
+
+    def offline(ckpt, heldout, max_samples):
+        seen["offline"].append(ckpt.parent.name)
+        return {"samples": 1, "acc_insertion": 0.5, "acc_roll": 0.5, "acc_bending": 0.5}
+
+    def closed(ckpt, out_dir, episodes, seed):
+        seen["closed_loop"].append(out_dir.name)
+        per_task = {t: {"success": 1, "trials": episodes, "outcomes": {"success": 1, "wall_impaction": episodes - 1,
+                                                                       "lumen_loss": 0, "timeout": 0}}
+                    for t in lc.PROCEDURES}
+        return {"seeds": [seed, seed + episodes - 1], "per_task": per_task,
+                "success_rate": {t: 1 / episodes for t in lc.PROCEDURES}, "average": 1 / episodes}
+
+    monkeypatch.setattr(lc, "offline_accuracy", offline)
+    monkeypatch.setattr(lc, "closed_loop", closed)
+    return seen
+
+
+def test_fine_tune_continues_the_curve_and_cached_rows_are_not_rerun(tmp_path, calls):
+    out = tmp_path / "curve"
+    bc = fake_run(tmp_path / "bc", [1000, 2000])
+    dagger = fake_run(tmp_path / "dagger", [500, 1000])
+    lc.curve(bc, tmp_path, out, episodes=4, label="endowam", work=tmp_path / "work")
+    lc.curve(dagger, tmp_path, out, episodes=4, label="endowam_dagger", work=tmp_path / "work", step_offset=2000)
+    result = json.loads(out.with_suffix(".json").read_text())
+    assert sorted(result["endowam"]["checkpoints"], key=int) == ["1000", "2000"]
+    assert sorted(result["endowam_dagger"]["checkpoints"], key=int) == ["2500", "3000"]
+    assert result["endowam_dagger"]["step_offset"] == 2000 and "step_offset" not in result["endowam"]
+    assert calls["closed_loop"] == ["step001000", "step002000", "step002500", "step003000"]
+    assert out.with_suffix(".png").stat().st_size > 0
+
+    # A rerun evaluates only what is new or changed.
+    (dagger / "checkpoints" / "001000" / "pretrained_model" / "model.safetensors").write_bytes(b"retrained")
+    lc.curve(dagger, tmp_path, out, episodes=4, label="endowam_dagger", work=tmp_path / "work", step_offset=2000)
+    assert calls["closed_loop"][4:] == ["step003000"] and calls["offline"][4:] == ["001000"]
+
+    with pytest.raises(ValueError, match="holds 'endowam_dagger' with step_offset 2000, not 1000"):
+        lc.curve(dagger, tmp_path, out, episodes=4, label="endowam_dagger", work=tmp_path / "work", step_offset=1000)
+
+
+def test_cli_refuses_a_negative_offset_and_protocol_seeds(tmp_path, capsys):
+    run = fake_run(tmp_path / "run", [10])
+    held = tmp_path / "held" / "meta"
+    held.mkdir(parents=True)
+    (held / "info.json").write_text("{}")
+    base = ["--train-dir", str(run), "--heldout", str(held.parent), "--out", str(tmp_path / "c")]
+    for extra, message in ((["--step-offset", "-1"], "--step-offset must be >= 0"),
+                           (["--seed", "990", "--episodes", "16"], "seeds 1000-1999 are the evaluation protocol's")):
+        with pytest.raises(SystemExit) as e:
+            lc_cli.main([*base, *extra])
+        assert e.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "c.json").exists()

@@ -1,0 +1,129 @@
+"""DAgger data: a policy drives the recording, the annotator + rule label it, the base comes first."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot_env_endoscope.env import EndoscopeEnv
+from lerobot_env_endoscope.scope import ROLL_STEP_DEG
+
+sys.path.insert(0, str(Path(__file__).parent))  # the shared helpers (no tests/__init__.py by design)
+
+from endowam_fixtures import save_tiny_endowam  # noqa: E402
+
+from lerobot_endowam.benchmark.runner import file_digest  # noqa: E402
+from lerobot_endowam.cli import build_dataset  # noqa: E402
+from lerobot_endowam.endomotion import schema  # noqa: E402
+from lerobot_endowam.endomotion.export import BUILD_INFO  # noqa: E402
+from lerobot_endowam.endomotion.rollouts import ActionNoise, record  # noqa: E402
+
+SIZE = 64
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+class FixedDriver:
+    """Always the same command; counts its calls and resets."""
+
+    def __init__(self, command):
+        self.command, self.calls, self.resets = np.asarray(command, dtype=np.float64), 0, 0
+
+    def reset(self):
+        self.resets += 1
+
+    def __call__(self, obs, task):
+        assert obs["pixels"].shape == (SIZE, SIZE, 3) and isinstance(task, str) and task
+        self.calls += 1
+        return self.command
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = EndoscopeEnv("ercp", image_size=SIZE, roll_offset_deg=0.0)
+    yield e
+    e.close()
+
+
+def test_beta_zero_executes_only_the_driver(env):
+    # Pure roll: the insertion never moves, the roll encoder turns every step.
+    driver = FixedDriver([0.0, 1.0, 0.0])
+    rec = record(env, seed=100, driver=driver, beta=0.0)
+    assert driver.resets == 1 and driver.calls == len(rec) and rec.noisy.all()
+    assert np.allclose(rec.states[:, 0], rec.states[0, 0])
+    turned = np.angle(np.exp(1j * np.diff(rec.states[:, 1].astype(np.float64))))  # roll reads wrap at +/-pi
+    assert np.allclose(turned, np.radians(ROLL_STEP_DEG), atol=1e-5)
+
+
+def test_beta_one_is_the_noise_free_expert(env):
+    driver = FixedDriver([1.0, 1.0, 1.0])
+    mixed = record(env, seed=100, driver=driver, beta=1.0)
+    expert = record(env, seed=100, noise=ActionNoise(burst_rate=0.0))
+    assert driver.calls == 0 and not mixed.noisy.any()
+    assert mixed.outcome == expert.outcome and np.array_equal(mixed.states, expert.states)
+
+
+def test_beta_mixes_at_its_rate(env):
+    driver = FixedDriver([0.0, 0.0, 0.0])
+    rec = record(env, seed=101, driver=driver, beta=0.5)
+    assert driver.calls == int(rec.noisy.sum())
+    assert 0.3 < rec.noisy.mean() < 0.7, rec.noisy.mean()
+    with pytest.raises(ValueError, match=r"beta .* must be in \[0, 1\]"):
+        record(env, seed=101, driver=driver, beta=1.5)
+
+
+def _build(argv, capsys):
+    assert build_dataset.main([*argv, "--no-progress"]) == 0
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+def test_aggregate_keeps_the_base_first_and_every_on_policy_outcome(tmp_path, capsys):
+    common = ["--tasks", "ercp", "--rolls", "2", "--image-size", str(SIZE), "--episodes-per-task", "1"]
+    base = tmp_path / "base"
+    _build(["--root", str(base), "--repo-id", "local/base", "--seed", "0", *common], capsys)
+    policy = save_tiny_endowam(tmp_path / "policy", SIZE, use_state=True)
+    agg = tmp_path / "agg"
+    summary = _build(["--root", str(agg), "--repo-id", "local/agg", "--seed", "100", *common,
+                      "--driver-policy", str(policy), "--driver-beta", "0.25", "--base-dataset", str(base)], capsys)
+    assert summary["trajectories"] == 1 and summary["episodes"] == 2
+    plan = json.loads((agg / BUILD_INFO).read_text())["plan"]
+    assert plan["driver"] == {"weights": file_digest(policy / "model.safetensors"), "beta": 0.25}
+    assert plan["base"]["plan"] == json.loads((base / BUILD_INFO).read_text())["plan"]
+
+    ds_base = LeRobotDataset("local/base", root=base, video_backend="pyav")
+    ds = LeRobotDataset("local/agg", root=agg, video_backend="pyav")
+    seeds = ds.hf_dataset.select_columns([schema.SOURCE_SEED])[schema.SOURCE_SEED]
+    n_base = len(ds_base)
+    assert len(ds) > n_base  # base first, then the two rolls of the policy's rollout
+    assert {int(s[0] if np.ndim(s) else s) for s in seeds[:n_base]} == {0}
+    assert {int(s[0] if np.ndim(s) else s) for s in seeds[n_base:]} == {100}
+    # The random policy rarely succeeds: its rollout is kept anyway (an expert build would retry).
+    attempts = json.loads((agg / BUILD_INFO).read_text())["parts"][0]["attempts"]
+    assert [a["seed"] for a in attempts] == [100]
+    labels = np.stack(ds.hf_dataset.select_columns([schema.ACTION_BINS])[schema.ACTION_BINS][n_base:])
+    assert labels.min() >= 0 and labels.max() <= 4
+    # A base labelled with other bins cannot be aggregated: refused before any rollout.
+    with pytest.raises(SystemExit) as e:
+        build_dataset.main(["--root", str(tmp_path / "agg3"), "--repo-id", "local/agg3", "--seed", "100", *common,
+                            "--bins", "3", "--driver-policy", str(policy), "--base-dataset", str(base), "--no-progress"])
+    assert e.value.code == 2 and "was built with bins=5, this build uses bins=3" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra,message", [
+    (["--base-dataset", "BASE"], "--base-dataset aggregates on-policy data: it needs --driver-policy"),
+    (["--driver-policy", "MISSING"], "--driver-policy: Pretrained policy dir"),
+    (["--driver-policy", "POLICY", "--driver-beta", "1.5"], "--driver-beta must be in [0, 1]"),
+    (["--driver-policy", "POLICY", "--base-dataset", "POLICY"], "is not an EndoMotion dataset"),
+])
+def test_bad_dagger_input_fails_before_any_work(tmp_path, capsys, extra, message):
+    policy = save_tiny_endowam(tmp_path / "policy", SIZE)
+    subst = {"BASE": str(tmp_path / "base"), "MISSING": str(tmp_path / "missing"), "POLICY": str(policy)}
+    root = tmp_path / "ds"
+    with pytest.raises(SystemExit) as e:
+        build_dataset.main(["--root", str(root), "--repo-id", "local/x", "--episodes-per-task", "1",
+                            *[subst.get(x, x) for x in extra], "--no-progress"])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+    assert not root.exists() and not root.with_name("ds.partial").exists()
