@@ -9,7 +9,7 @@ from gymnasium.utils.env_checker import check_env
 from lerobot_env_endoscope import protocol
 from lerobot_env_endoscope.env import EndoscopeEnv
 from lerobot_env_endoscope.expert import run_episode
-from lerobot_env_endoscope.procedures import PROCEDURES, SHIFTS
+from lerobot_env_endoscope.procedures import PROCEDURES, SHIFTS, SPECS
 from lerobot_env_endoscope.scene import SEG_BRANCH, SEG_TARGET
 
 TASKS = list(PROCEDURES)
@@ -474,3 +474,30 @@ def test_line_of_sight_and_clearance_match_brute_force(monkeypatch):
     brute = (r[None] - np.linalg.norm(pts[:, None] - c[None], axis=2)).max(1)
     np.testing.assert_allclose(fast.lumen.wall_clearance(pts), brute, atol=1e-9)
     assert np.all(fast.lumen.wall_clearance(pts, c[:0], r[:0]) == -np.inf)
+
+
+def test_gym_make_runs_each_procedure_to_its_own_step_limit():
+    """The registration adds no TimeLimit: ureteroscopy's 360 steps are not cut at another number."""
+    import gymnasium
+
+    import lerobot_env_endoscope  # noqa: F401  (registers the id)
+
+    env = gymnasium.make("lerobot_env_endoscope/Endoscope-v0", task="ureteroscopy", image_size=32)
+    try:
+        assert env.spec.max_episode_steps is None
+        env.reset(seed=3)
+        hold = np.zeros(3, np.float32)  # standing still: only the step limit can end the episode
+        for step in range(1, 1000):
+            _, _, term, trunc, info = env.step(hold)
+            if term or trunc:
+                break
+        assert (step, term, trunc, info["outcome"]) == (SPECS["ureteroscopy"].max_steps, False, True, "timeout")
+        assert SPECS["ureteroscopy"].max_steps == 360
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("bad", [0, -5, 2.5])
+def test_max_episode_steps_must_be_a_positive_int(bad):
+    with pytest.raises(ValueError, match=r"max_episode_steps must be an int >= 1"):
+        EndoscopeEnv("ercp", image_size=32, max_episode_steps=bad)

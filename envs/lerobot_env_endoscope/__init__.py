@@ -2,8 +2,10 @@
 
 import gymnasium
 
+# No max_episode_steps here: each procedure has its own limit (procedures.py, 300-360 steps) and
+# the env ends its episodes there itself (truncated, outcome "timeout"); a registration-wide
+# TimeLimit would cut the longer procedures short.
 gymnasium.register(
     id="lerobot_env_endoscope/Endoscope-v0",
     entry_point="lerobot_env_endoscope.env:EndoscopeEnv",
-    max_episode_steps=300,
 )

@@ -72,7 +72,10 @@ class EndoscopeEnv(gym.Env):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
         self.task = task
         self.image_size = image_size
-        self.max_episode_steps = int(max_episode_steps or self.spec_.max_steps)
+        if max_episode_steps is not None and (not isinstance(max_episode_steps, int) or max_episode_steps < 1):
+            raise ValueError(f"max_episode_steps must be an int >= 1 (None: the procedure's own "
+                             f"{self.spec_.max_steps}), got {max_episode_steps!r}")
+        self.max_episode_steps = self.spec_.max_steps if max_episode_steps is None else max_episode_steps
         self.fixed_roll_deg = roll_offset_deg
         self.render_mode = render_mode
         self.rules, self.hard = rules, hard
