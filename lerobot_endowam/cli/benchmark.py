@@ -28,6 +28,8 @@ import sys
 import time
 from pathlib import Path
 
+from .args import positive_int
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -54,7 +56,7 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--no-zero-shot", action="store_true", help="skip Table 3")
     p.add_argument("--tasks", nargs="+", metavar="TASK", help="procedures (default all three)")
     p.add_argument("--shifts", nargs="+", metavar="SHIFT", help="zero-shot shifts (default all six)")
-    p.add_argument("--speed-threads", type=int, default=1,
+    p.add_argument("--speed-threads", type=positive_int, default=1,
                    help="torch threads for Table 4 (default 1: the same for every policy, robust to a busy machine)")
     for name in ("episodes_per_task", "steps", "batch_size", "trials", "zero_shot_trials", "speed_steps"):
         p.add_argument(f"--{name.replace('_', '-')}", type=int, default=None, help="override the profile")

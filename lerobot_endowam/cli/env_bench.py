@@ -12,6 +12,8 @@ import numpy as np
 from lerobot_env_endoscope.env import EndoscopeEnv
 from lerobot_env_endoscope.procedures import PROCEDURES
 
+from .args import image_size, positive_int
+
 
 def bench(task: str, size: int, steps: int, seed: int = 0) -> tuple[float, float]:
     """(steps/s of env.step with its frame, ms per reset). Roll-only commands keep the episode
@@ -37,8 +39,8 @@ def bench(task: str, size: int, steps: int, seed: int = 0) -> tuple[float, float
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--sizes", type=int, nargs="+", default=[128, 224])
-    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--sizes", type=image_size, nargs="+", default=[128, 224])
+    p.add_argument("--steps", type=positive_int, default=1000)
     p.add_argument("--tasks", nargs="+", default=list(PROCEDURES), choices=PROCEDURES)
     args = p.parse_args(argv)
     rows, resets = {}, {}

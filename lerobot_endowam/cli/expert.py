@@ -13,18 +13,19 @@ from lerobot_env_endoscope.env import OUTCOMES, EndoscopeEnv
 from lerobot_env_endoscope.expert import run_episode
 from lerobot_env_endoscope.procedures import PROCEDURES, SHIFTS
 
+from .args import image_size, non_negative_int, positive_int
+
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--task", required=True, choices=PROCEDURES)
-    p.add_argument("--episodes", type=int, default=32)
-    p.add_argument("--seed", type=int, default=1000, help="first episode seed (viewpoint protocol: seed mod 32)")
+    p.add_argument("--episodes", type=positive_int, default=32)
+    p.add_argument("--seed", type=non_negative_int, default=1000,
+                   help="first episode seed (viewpoint protocol: seed mod 32)")
     p.add_argument("--shift", default=None, choices=[None, "none", *SHIFTS])
-    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--image-size", type=image_size, default=128)
     p.add_argument("--video", default=None, help="write the rollouts as one mp4")
     args = p.parse_args(argv)
-    if args.episodes < 1:
-        p.error("--episodes must be >= 1")
     env = EndoscopeEnv(args.task, image_size=args.image_size, shift=args.shift)
     frames: list | None = [] if args.video else None
     results = []
