@@ -10,15 +10,31 @@ view cone, so what is drawn is exactly the full deformed wall at the current tim
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 
 import numpy as np
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-# Mesa llvmpipe: rasterise in the calling thread. At 128x128 its worker threads cost more in
-# synchronisation than they save (measured: 0.8 ms vs 1.8 ms a frame on 2 cores).
-os.environ.setdefault("LP_NUM_THREADS", "0")
-import mujoco  # noqa: E402
+
+@contextlib.contextmanager
+def _defaults_while(**defaults: str) -> Iterator[None]:
+    """Set the unset environment variables among `defaults` for the block only: the library that
+    reads them inside sees them, the process environment (and every child process) is left as it
+    was. A value the user set is never touched."""
+    added = [k for k in defaults if k not in os.environ]
+    os.environ.update({k: defaults[k] for k in added})
+    try:
+        yield
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
+
+
+# MuJoCo picks its GL backend once, on first import: EGL renders headless on a CPU (Mesa) and a
+# GPU alike. Set MUJOCO_GL yourself to choose another (and import this module before mujoco).
+with _defaults_while(MUJOCO_GL="egl"):
+    import mujoco
 
 from .anatomy import Lumen, Tube, ring_spacing  # noqa: E402
 from .deformation import Deformation  # noqa: E402
@@ -411,8 +427,12 @@ class Scene:
         # Created on first use so vector-env workers each open their own GL context.
         if self._renderer is None:
             # max_geom: MjvScene preallocates per geom; the default 10000 costs ~40 ms a reset.
-            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size,
-                                             max_geom=self.model.ngeom + 8)
+            # LP_NUM_THREADS=0 (read by Mesa's llvmpipe when the first context opens the display):
+            # rasterise in the calling thread. At 128x128 its worker threads cost more in
+            # synchronisation than they save (measured: 0.8 ms vs 1.8 ms a frame on 2 cores).
+            with _defaults_while(LP_NUM_THREADS="0"):
+                self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size,
+                                                 max_geom=self.model.ngeom + 8)
         return self._renderer
 
     def chunks_in_view(self, portals: bool = True) -> np.ndarray:

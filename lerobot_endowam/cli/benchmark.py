@@ -30,9 +30,6 @@ from pathlib import Path
 
 from .args import positive_int
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-
 
 def _args(argv: list[str] | None) -> argparse.Namespace:
     from lerobot_endowam.benchmark.plan import BY_NAME, PROFILES

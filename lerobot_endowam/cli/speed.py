@@ -33,11 +33,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
+import torch
 
-import torch  # noqa: E402
-
-from lerobot_endowam.cli.args import positive_int  # noqa: E402
+from lerobot_endowam.cli.args import positive_int
 
 TASK = "Navigate the ureteroscope up the ureter into the renal pelvis and reach the kidney stone in the upper calyx."
 
@@ -184,6 +182,9 @@ def report(result: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
+    # Nothing is ever downloaded here: every policy is built from a config or a local folder.
+    # Set before LeRobot (and huggingface_hub) are imported below, so a stray Hub call fails at once.
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
     p = argparse.ArgumentParser(
         description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )

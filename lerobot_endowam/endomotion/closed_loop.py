@@ -17,19 +17,17 @@ from __future__ import annotations
 import argparse
 import collections
 import json
-import os
 import sys
 
 import numpy as np
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
-from lerobot_env_endoscope.env import OUTCOMES, EndoscopeEnv  # noqa: E402
-from lerobot_env_endoscope.procedures import PROCEDURES  # noqa: E402
-from lerobot_env_endoscope.steering import from_bins, to_bins  # noqa: E402
+from lerobot_env_endoscope.env import OUTCOMES, EndoscopeEnv
+from lerobot_env_endoscope.procedures import PROCEDURES
+from lerobot_env_endoscope.steering import from_bins, to_bins
 
-from .annotate import Annotator, AnnotatorConfig  # noqa: E402
-from .labels import LabelRule, command  # noqa: E402
+from .annotate import Annotator, AnnotatorConfig
+from .labels import LabelRule, command
 
 
 def run_episode(env: EndoscopeEnv, seed: int, rule: LabelRule | None = None, discrete: bool = False,

@@ -1,0 +1,54 @@
+"""Importing the plugin changes no process-wide setting; the env's rendering defaults stay scoped."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+# Run in a fresh interpreter: this process has long imported everything.
+PROBE = r"""
+import json, os
+# Third-party libraries first: what they set on import (torch, gymnasium) is theirs, not ours.
+import torch, gymnasium, lerobot.configs.policies, lerobot.envs.configs, lerobot.policies.pretrained
+before = dict(os.environ)
+import lerobot_policy_endowam  # the plugin entry module LeRobot discovers
+import lerobot_endowam.modeling_endowam, lerobot_endowam.cli.benchmark, lerobot_endowam.cli.build_dataset
+import lerobot_endowam.cli.speed, lerobot_endowam.endomotion.closed_loop
+from lerobot_env_endoscope.env import EndoscopeEnv
+after_import = dict(os.environ)
+env = EndoscopeEnv("ercp", image_size=64)
+env.reset(seed=0)
+frame = env.render()
+after_render = dict(os.environ)
+env.close()
+def diff(a, b):
+    # PYOPENGL_PLATFORM is MuJoCo's own: mujoco.egl sets it when it loads (not ours to undo).
+    keys = (set(a) | set(b)) - {"PYOPENGL_PLATFORM"}
+    return sorted(k for k in keys if a.get(k) != b.get(k))
+print(json.dumps({"import": diff(before, after_import), "render": diff(before, after_render),
+                  "threads": len(os.listdir("/proc/self/task")), "mean": float(frame.mean())}))
+"""
+
+
+def probe(**extra: str) -> dict:
+    clean = {k: v for k, v in os.environ.items()
+             if k not in ("MUJOCO_GL", "LP_NUM_THREADS", "HF_HUB_OFFLINE", "PYOPENGL_PLATFORM")}
+    res = subprocess.run([sys.executable, "-c", PROBE], env={**clean, **extra}, capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def test_import_and_render_leave_the_environment_unchanged():
+    got = probe()
+    assert got["import"] == [] and got["render"] == []
+    assert got["mean"] > 5.0  # the frame was rendered (headless EGL chosen without MUJOCO_GL set)
+
+
+def test_the_scoped_llvmpipe_default_reaches_mesa_and_a_user_value_wins():
+    # LP_NUM_THREADS=0: llvmpipe rasterises in the calling thread; a user's 2 adds its worker threads.
+    default, user = probe(), probe(LP_NUM_THREADS="2")
+    assert user["render"] == [] and default["render"] == []
+    assert user["threads"] >= default["threads"] + 2, (default["threads"], user["threads"])
