@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -203,3 +204,23 @@ def test_task_list_validation():
         EndoscopeEnvConfig(task="ercp,ercp")
     with pytest.raises(ValueError, match="Unknown endoscope task"):
         EndoscopeEnvConfig(task="ercp,colon")
+
+
+def test_outcome_log_of_an_earlier_run_is_refused_not_appended_to(tmp_path):
+    log = tmp_path / "logs" / "outcomes.jsonl"
+    cfg = EndoscopeEnvConfig(task="ercp", image_size=32, episode_length=3, outcome_log=str(log))
+    envs = cfg.create_envs(n_envs=1)  # a new path: its folder is made, the run may log
+    try:
+        vec = envs["endoscope"][0]
+        vec.reset(seed=[5])
+        for _ in range(3):
+            vec.step(np.zeros((1, 3), np.float32))
+    finally:
+        vec.close()
+    lines = log.read_text().splitlines()
+    assert len(lines) == 1 and json.loads(lines[0])["seed"] == 5
+    with pytest.raises(ValueError, match=r"already holds 1 episode\(s\) of an earlier run"):
+        cfg.create_envs(n_envs=1)
+    assert log.read_text().splitlines() == lines  # untouched
+    with pytest.raises(ValueError, match="is a folder"):
+        dataclasses.replace(cfg, outcome_log=str(tmp_path)).create_envs(n_envs=1)

@@ -29,6 +29,7 @@ import dataclasses
 import importlib
 import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import gymnasium as gym
 from gymnasium.envs.registration import registry as gym_registry
@@ -65,7 +66,8 @@ class EndoscopeEnvConfig(EnvConfig):
     outcome_log: a JSONL file that every finished episode appends one line to (procedure, seed,
         shift, roll offset, outcome, steps, final phase). lerobot-eval's eval_info.json keeps only success per
         episode; this is where the failure breakdown (lumen loss, wall impaction, timeout) of a
-        lerobot-eval run is read from. None = no log.
+        lerobot-eval run is read from. It must be new or empty: a file holding episodes of an
+        earlier run is refused when the envs are made, so two evaluations never mix. None = no log.
     """
 
     # Procedure: ureteroscopy | esophagoscopy | ercp, or a comma-separated list of them.
@@ -180,6 +182,7 @@ class EndoscopeEnvConfig(EnvConfig):
         n_envs > 1 with use_async_envs: AsyncVectorEnv with the forkserver context (each worker
         builds its own env and GL context); otherwise SyncVectorEnv.
         """
+        self._check_outcome_log()
         if self.gym_id not in gym_registry:
             importlib.import_module(self.package_name)
             if self.gym_id not in gym_registry:
@@ -187,6 +190,21 @@ class EndoscopeEnvConfig(EnvConfig):
                     f"Environment '{self.gym_id}' not registered after importing '{self.package_name}'."
                 )
         return {self.type: {i: self._vector_env(task, n_envs, use_async_envs) for i, task in enumerate(self.tasks)}}
+
+    def _check_outcome_log(self) -> None:
+        """One outcome log per run: episodes of two evaluations must never mix in one file."""
+        if self.outcome_log is None:
+            return
+        path = Path(self.outcome_log)
+        if path.is_dir():
+            raise ValueError(f"--env.outcome_log={path} is a folder; give a file path (e.g. {path}/outcomes.jsonl).")
+        if path.exists() and path.stat().st_size > 0:
+            n = sum(1 for line in path.read_text(encoding="utf-8").splitlines() if line.strip())
+            raise ValueError(
+                f"--env.outcome_log={path} already holds {n} episode(s) of an earlier run; give a new path or "
+                "move that file away (it is neither appended to nor overwritten)."
+            )
+        path.parent.mkdir(parents=True, exist_ok=True)
 
     def _vector_env(self, task: str, n_envs: int, use_async_envs: bool) -> gym.vector.VectorEnv:
         from gymnasium.vector import AutoresetMode
