@@ -15,6 +15,7 @@ a clear error, because LeRobot's `from_pretrained` loads non-strictly.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from collections import deque
@@ -492,8 +493,6 @@ class EndoWAMPolicy(PreTrainedPolicy):
 def _short(value: str | None, limit: int = 120) -> str:
     if value is None:
         return "<absent>"
-    try:
+    with contextlib.suppress(ValueError):  # not JSON: shown as it is
         value = json.dumps(json.loads(value))
-    except ValueError:
-        pass
     return value if len(value) <= limit else value[: limit - 3] + "..."

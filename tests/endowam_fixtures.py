@@ -50,6 +50,7 @@ def region_obb(region: dict) -> tuple[np.ndarray, float]:
 def build_mini_endomotion(root: Path, image_size: int = 64, frames_per_episode: int = 36, episodes=EPISODES):
     """LeRobotDataset v3 at `root` (created; must not exist) from expert rollouts."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
     from lerobot_env_endoscope.env import EndoscopeEnv
     from lerobot_env_endoscope.expert import Expert
     from lerobot_env_endoscope.steering import to_bins

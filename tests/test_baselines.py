@@ -227,9 +227,8 @@ def paligemma_resolves_locally(monkeypatch, local_tokenizer_dir):
     """Where pi0.5's factory loads `AutoTokenizer.from_pretrained("google/paligemma-3b-pt-224")`
     (`lerobot.processor.tokenizer_processor`), resolve that id to the local tokenizer instead.
     Records the ids asked for; any other id fails."""
-    from transformers import AutoTokenizer
-
     from lerobot.processor import tokenizer_processor
+    from transformers import AutoTokenizer
 
     asked: list[str] = []
 
@@ -445,11 +444,11 @@ def _check_model_inputs(cfg, out: dict, tokenizer, tasks: list[str], raw_state: 
     # Images: the model's own preparation resizes to image_resolution and maps [0, 1] -> [-1, 1].
     assert out[schema.IMAGE].shape == (batch, 3, IMAGE_SIZE, IMAGE_SIZE)
     assert out[schema.IMAGE].dtype == torch.float32
-    assert 0.0 <= float(out[schema.IMAGE].min()) and float(out[schema.IMAGE].max()) <= 1.0
+    assert float(out[schema.IMAGE].min()) >= 0.0 and float(out[schema.IMAGE].max()) <= 1.0
     images, img_masks = PI05Policy._preprocess_images(_config_only_policy(policy_cfg), out)
     assert len(images) == len(img_masks) == len(policy_cfg.image_features) == 1
     assert images[0].shape == (batch, 3, *policy_cfg.image_resolution) == (batch, 3, 224, 224)
-    assert -1.0 <= float(images[0].min()) and float(images[0].max()) <= 1.0
+    assert float(images[0].min()) >= -1.0 and float(images[0].max()) <= 1.0
     assert img_masks[0].dtype == torch.bool and img_masks[0].all()
 
 

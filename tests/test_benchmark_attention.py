@@ -12,7 +12,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))  # the shared helpers (no tests/__init__.py by design)
 
-from endowam_fixtures import save_tiny_endowam, small_config  # noqa: E402
+from endowam_fixtures import save_tiny_endowam  # noqa: E402
 from PIL import Image  # noqa: E402
 
 from lerobot_endowam.action_expert import ActionExpert  # noqa: E402

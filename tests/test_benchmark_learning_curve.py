@@ -34,7 +34,7 @@ def calls(monkeypatch):
                                                                        "lumen_loss": 0, "timeout": 0}}
                     for t in lc.PROCEDURES}
         return {"seeds": [seed, seed + episodes - 1], "per_task": per_task,
-                "success_rate": {t: 1 / episodes for t in lc.PROCEDURES}, "average": 1 / episodes}
+                "success_rate": dict.fromkeys(lc.PROCEDURES, 1 / episodes), "average": 1 / episodes}
 
     monkeypatch.setattr(lc, "offline_accuracy", offline)
     monkeypatch.setattr(lc, "closed_loop", closed)

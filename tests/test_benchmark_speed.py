@@ -37,7 +37,7 @@ def endowam_dir(tmp_path_factory) -> tuple[Path, int]:
 
 
 def _check_rates(r: dict, steps: int) -> None:
-    assert KEYS <= set(r)
+    assert set(r) >= KEYS
     assert r["device"] == "cpu" and r["threads"] == torch.get_num_threads() == 1
     assert math.isfinite(r["actions_per_s"]) and r["actions_per_s"] > 0
     assert math.isfinite(r["inference_ms"]) and r["inference_ms"] > 0

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
 from lerobot_env_endoscope.env import EndoscopeEnv
 from lerobot_env_endoscope.scope import ROLL_STEP_DEG
 

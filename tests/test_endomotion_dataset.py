@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from lerobot_env_endoscope.procedures import PROCEDURES
 
 from lerobot_endowam.cli import build_dataset
 from lerobot_endowam.endomotion import card, schema
-from lerobot_endowam.endomotion.labels import LabelRule
 from lerobot_endowam.endomotion.export import BUILD_INFO, dataset_features
+from lerobot_endowam.endomotion.labels import LabelRule
+from lerobot_env_endoscope.procedures import PROCEDURES
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "SVT_LOG": "1"}

@@ -4,13 +4,13 @@ import math
 
 import numpy as np
 import pytest
-from lerobot_env_endoscope.env import EndoscopeEnv
 
 from lerobot_endowam.endomotion import obb as obb_ops
 from lerobot_endowam.endomotion.annotate import Annotator, AnnotatorConfig
 from lerobot_endowam.endomotion.detect import DetectorNoise
 from lerobot_endowam.endomotion.labels import LabelRule, command, label_frames
 from lerobot_endowam.endomotion.rotate import roll_angles, rotate_frames, rotate_obbs
+from lerobot_env_endoscope.env import EndoscopeEnv
 
 ANGLES = roll_angles(8)
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
 from lerobot_env_endoscope.steering import to_bins
 
 sys.path.insert(0, str(Path(__file__).parent))  # the shared helpers (no tests/__init__.py by design)

@@ -262,7 +262,7 @@ def test_the_wall_is_closed_along_expert_runs(task):
         # Only the instructed calyx's wall is the branch class (the instruction names it).
         assert branch_seen == env.spec_.target_in_branch, seed
         scene = env.scene
-        tubes = {span[0] for g, span in zip(scene._chunk_geoms, scene.mesh.chunk_span) if g in scene._branch_geoms}
+        tubes = {span[0] for g, span in zip(scene._chunk_geoms, scene.mesh.chunk_span, strict=True) if g in scene._branch_geoms}
         assert tubes == ({env.lumen.target.tube} if env.spec_.target_in_branch else set()), seed
     env.close()
 
@@ -487,10 +487,10 @@ def test_gym_make_runs_each_procedure_to_its_own_step_limit():
         assert env.spec.max_episode_steps is None
         env.reset(seed=3)
         hold = np.zeros(3, np.float32)  # standing still: only the step limit can end the episode
-        for step in range(1, 1000):
+        step, term, trunc = 0, False, False
+        while not (term or trunc) and step < 1000:
             _, _, term, trunc, info = env.step(hold)
-            if term or trunc:
-                break
+            step += 1
         assert (step, term, trunc, info["outcome"]) == (SPECS["ureteroscopy"].max_steps, False, True, "timeout")
         assert SPECS["ureteroscopy"].max_steps == 360
     finally:

@@ -15,11 +15,12 @@ import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import lerobot_policy_endowam  # noqa: E402,F401  (the plugin entry module LeRobot imports)
 from lerobot.configs import FeatureType  # noqa: E402
 from lerobot.envs.configs import EnvConfig  # noqa: E402
 from lerobot.envs.factory import make_env, make_env_config  # noqa: E402
 from lerobot.envs.utils import NEW_ROLLOUT_OPTION, env_to_policy_features, preprocess_observation  # noqa: E402
+
+import lerobot_policy_endowam  # noqa: E402,F401  (the plugin entry module LeRobot imports)
 from lerobot_env_endoscope.config import IMAGE_KEY, EndoscopeEnvConfig  # noqa: E402
 from lerobot_env_endoscope.procedures import PROCEDURES, SHIFTS, SPECS  # noqa: E402
 
@@ -87,7 +88,7 @@ def _check_batch(cfg: EndoscopeEnvConfig, vec, n: int) -> None:
         assert tuple(batch[key].shape) == (n, *ft.shape), key
         assert batch[key].dtype == torch.float32
     img = batch[IMAGE_KEY]
-    assert 0.0 <= float(img.min()) and float(img.max()) <= 1.0 and float(img.max()) > 0.05
+    assert float(img.min()) >= 0.0 and float(img.max()) <= 1.0 and float(img.max()) > 0.05
     tasks = list(vec.call("task_description"))
     assert len(tasks) == n and all(isinstance(t, str) and len(t) > 10 for t in tasks)
     assert vec.call("_max_episode_steps")[0] == cfg.max_episode_steps

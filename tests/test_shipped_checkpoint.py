@@ -43,10 +43,9 @@ def test_shipped_checkpoint_is_a_small_lerobot_pretrained_model(shipped):
 def _teacher_frames(task: str, seeds: list[int]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, str]]:
     """(frame, state, rule command, instruction) along closed-loop runs of the labelling rule
     (development seeds)."""
-    from lerobot_env_endoscope.env import EndoscopeEnv
-
     from lerobot_endowam.endomotion.annotate import Annotator
     from lerobot_endowam.endomotion.labels import LabelRule, command
+    from lerobot_env_endoscope.env import EndoscopeEnv
 
     env = EndoscopeEnv(task, image_size=128)
     rule = LabelRule.for_task(task)

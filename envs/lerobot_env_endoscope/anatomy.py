@@ -12,6 +12,7 @@ Lengths are millimetres.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -158,7 +159,7 @@ class Lumen:
 def _profile(s: np.ndarray, knots: list[tuple[float, float]]) -> np.ndarray:
     """Piecewise smooth radius profile through (s, r) knots."""
     out = np.full_like(s, knots[0][1])
-    for (s0, r0), (s1, r1) in zip(knots[:-1], knots[1:]):
+    for (s0, r0), (s1, r1) in itertools.pairwise(knots):
         m = (s >= s0) & (s <= s1)
         out[m] = r0 + (r1 - r0) * _smoothstep((s[m] - s0) / max(s1 - s0, 1e-6))
     out[s > knots[-1][0]] = knots[-1][1]

@@ -11,6 +11,7 @@ view cone, so what is drawn is exactly the full deformed wall at the current tim
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 from collections.abc import Iterator
 
@@ -133,7 +134,7 @@ class LumenMesh:
             nc = max(1, int(round((nr - 1) / chunk_rings)))
             face_chunk.append(n_chunks + np.repeat(np.minimum(i.ravel() // chunk_rings, nc - 1), 2))
             bounds = [0] + [k * chunk_rings for k in range(1, nc)] + [nr - 1]
-            chunk_info += [(name, int(rings[a]), int(rings[b])) for a, b in zip(bounds[:-1], bounds[1:])]
+            chunk_info += [(name, int(rings[a]), int(rings[b])) for a, b in itertools.pairwise(bounds)]
             if name == "main":
                 self.portals = rings[bounds[1:-1]]
             n_chunks += nc
@@ -240,7 +241,7 @@ class Scene:
 
         verts = self.mesh.vertices(deform, 0.0)
         self._chunk_names = [f"lumen{c}" for c in range(len(self.mesh.chunks))]
-        for name, (idx, faces) in zip(self._chunk_names, self.mesh.chunks):
+        for name, (idx, faces) in zip(self._chunk_names, self.mesh.chunks, strict=True):
             spec.add_mesh(name=name, uservert=verts[idx].reshape(-1).tolist(),
                           usernormal=(-self.mesh.radial[idx]).reshape(-1).tolist(),
                           usertexcoord=self.mesh.texcoord[idx].reshape(-1).tolist(),
@@ -304,11 +305,11 @@ class Scene:
         ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_MESH, n) for n in self._chunk_names]
         self._chunk_geoms = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in self._chunk_names])
         branch = self.lumen.target.tube
-        self._branch_geoms = np.array([g for g, (tube, _, _) in zip(self._chunk_geoms, self.mesh.chunk_span)
+        self._branch_geoms = np.array([g for g, (tube, _, _) in zip(self._chunk_geoms, self.mesh.chunk_span, strict=True)
                                        if tube == branch and branch != "main"], int)
         self._chunk_meshes = ids
         src, pos, rot = [], [], []
-        for mid, (idx, _) in zip(ids, chunks):
+        for mid, (idx, _) in zip(ids, chunks, strict=True):
             nv = int(m.mesh_vertnum[mid])
             if nv != len(idx) or m.mesh_vertadr[mid] != sum(len(x) for x in src):
                 raise RuntimeError(f"MuJoCo changed the lumen mesh ({nv} != {len(idx)} vertices)")

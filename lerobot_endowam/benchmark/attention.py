@@ -65,6 +65,7 @@ def expert_frames(task: str, seed: int, frames: int, image_size: int) -> list[di
     Each item: {"step", "obs" (the vector env's batched observation), "task" (list[str])}. The
     last frame is the episode's end: after a success, the target centred in view."""
     from lerobot.envs.utils import NEW_ROLLOUT_OPTION
+
     from lerobot_env_endoscope.expert import Expert
 
     env_cfg = env_config(task, image_size)

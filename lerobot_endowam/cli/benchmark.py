@@ -278,7 +278,7 @@ def _expert(profile, work: Path) -> dict:
 
 
 def _artefacts(out: Path, results: dict, evals: dict, checkpoints: dict, profile) -> dict:
-    from lerobot_endowam.benchmark import plan, tables
+    from lerobot_endowam.benchmark import plan
 
     files = {}
     videos = out / "videos"  # only this run's files are (re)written; others stay

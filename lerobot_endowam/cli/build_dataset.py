@@ -22,7 +22,6 @@ import tempfile
 from pathlib import Path
 
 
-
 def main(argv: list[str] | None = None) -> int:
     from lerobot_endowam.endomotion.build import quiet_logs
     from lerobot_endowam.endomotion.labels import LabelRule

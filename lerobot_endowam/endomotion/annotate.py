@@ -94,9 +94,9 @@ class Chooser:
         """Running median of the local radius; starts the search when the view opens into a wide space."""
         self._radii.append(radius_mm)
         room = float(np.median(self._radii))
-        if len(self._tube) == self._tube.maxlen and not self._searched:
-            if room > self.cfg.search_widening * float(np.median(self._tube)):
-                self._searched, self._search_left = True, self.cfg.search_steps
+        widened = len(self._tube) == self._tube.maxlen and room > self.cfg.search_widening * float(np.median(self._tube))
+        if widened and not self._searched:
+            self._searched, self._search_left = True, self.cfg.search_steps
         self._tube.append(room)
         return room
 

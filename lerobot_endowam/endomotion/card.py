@@ -16,6 +16,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+
 from lerobot_env_endoscope.procedures import PROCEDURES
 
 from . import schema

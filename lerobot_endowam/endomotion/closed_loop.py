@@ -21,7 +21,6 @@ import sys
 
 import numpy as np
 
-
 from lerobot_env_endoscope.env import OUTCOMES, EndoscopeEnv
 from lerobot_env_endoscope.procedures import PROCEDURES
 from lerobot_env_endoscope.steering import from_bins, to_bins

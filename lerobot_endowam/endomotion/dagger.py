@@ -46,6 +46,7 @@ class PolicyDriver:
 
     def __call__(self, obs: dict, task: str) -> np.ndarray:
         from lerobot.envs.utils import preprocess_observation
+
         from lerobot_env_endoscope.config import CAMERA
 
         # The registered env's layout (config.NestPixels): one named camera, a batch of one.

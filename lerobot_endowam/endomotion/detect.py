@@ -28,6 +28,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
 from lerobot_env_endoscope.scene import HALF_FOV_DEG, SEG_BRANCH, SEG_DISTRACTOR, SEG_OCCLUDER, SEG_TARGET
 
 from . import obb as obb_ops

@@ -13,6 +13,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
+
 from lerobot_env_endoscope.procedures import PROCEDURES, check_task
 
 from . import schema

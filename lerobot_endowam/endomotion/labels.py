@@ -43,6 +43,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from lerobot_env_endoscope.procedures import check_task
 from lerobot_env_endoscope.scene import HALF_FOV_DEG
 from lerobot_env_endoscope.scope import BEND_STEP_DEG, ROLL_STEP_DEG

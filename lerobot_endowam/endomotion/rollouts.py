@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
+
 from lerobot_env_endoscope.env import PHASES, EndoscopeEnv
 from lerobot_env_endoscope.expert import Expert
 

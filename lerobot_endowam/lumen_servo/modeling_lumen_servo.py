@@ -20,13 +20,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_STATE
+from torch import Tensor
+
 from lerobot_env_endoscope.scene import HALF_FOV_DEG
 from lerobot_env_endoscope.scope import BEND_STEP_DEG, ROLL_STEP_DEG
 from lerobot_env_endoscope.steering import steer
-from torch import Tensor
-
-from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION, OBS_STATE
 
 from .configuration_lumen_servo import LumenServoConfig
 
