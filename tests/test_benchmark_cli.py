@@ -172,3 +172,13 @@ def test_results_carry_repo_relative_paths_only():
                                 "--config_path=/elsewhere/checkout/configs/a.json --x=/tmp/y/checkpoints/z"]})
     assert got == {"c": [".venv/bin/lerobot-eval --policy.path=checkpoints/e --config_path=configs/a.json "
                          "--x=/tmp/y/checkpoints/z"]}  # a path outside any checkout stays as it is
+
+
+def test_a_row_made_outside_the_benchmark_is_only_evaluated_from_its_checkpoint():
+    dagger = plan.BY_NAME["endowam_dagger"]
+    assert dagger.made_by == "scripts/dagger_endowam.sh" and dagger.policy_type == "endowam"
+    assert "endowam_dagger" not in [s.name for s in plan.select(None)]  # a default run cannot make it
+    assert "endowam_dagger" in [s.name for s in plan.select(None, ("endowam_dagger",))]
+    with pytest.raises(ValueError, match=r"endowam_dagger is made by scripts/dagger_endowam.sh.*--checkpoint"):
+        plan.select(["lumen_servo", "endowam_dagger"])
+    assert [s.name for s in plan.select(["endowam_dagger"], ("endowam_dagger",))] == ["endowam_dagger"]

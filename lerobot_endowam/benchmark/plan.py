@@ -27,6 +27,8 @@ class PolicySpec:
     block: "baseline" (Table 1's upper block) or "endowam" (the lower block).
     needs: what the machine must have to run it ("" = a CPU is enough).
     cpu_overrides: extra lerobot-train flags on a CPU-only machine (recorded in the results).
+    made_by: a command outside the benchmark that makes its checkpoint ("" = lerobot-train of
+        `config`); such a row is only evaluated, from `--checkpoint NAME=PATH`.
     """
 
     name: str
@@ -37,6 +39,7 @@ class PolicySpec:
     dataset: str = "augmented"
     needs: str = ""
     cpu_overrides: tuple[str, ...] = ()
+    made_by: str = ""
 
 
 POLICIES: tuple[PolicySpec, ...] = (
@@ -59,6 +62,8 @@ POLICIES: tuple[PolicySpec, ...] = (
                "endowam", "endowam"),
     PolicySpec("endowam_eg", "EndoWAM-EG (explicit input grounding)", "endowam_eg.json", "endowam", "endowam"),
     PolicySpec("endowam", "EndoWAM (future grounding, Grounding DiT)", "endowam_small.json", "endowam", "endowam"),
+    PolicySpec("endowam_dagger", "EndoWAM + DAgger (1 on-policy iteration)", "endowam_small.json", "endowam",
+               "endowam", made_by="scripts/dagger_endowam.sh"),
     PolicySpec("endowam_none", "EndoWAM w/o Grounding DiT", "endowam_none.json", "endowam", "ablation"),
     PolicySpec("endowam_noaug", "EndoWAM w/o viewpoint augmentation", "endowam_noaug.json", "endowam",
                "ablation", dataset="unaugmented"),
@@ -104,10 +109,17 @@ PROFILES = {
 }
 
 
-def select(names: list[str] | None) -> list[PolicySpec]:
-    """The PolicySpecs named (all when None), in table order; unknown names fail clearly."""
+def select(names: list[str] | None, checkpoints: tuple[str, ...] = ()) -> list[PolicySpec]:
+    """The PolicySpecs named (when None: all the benchmark can make, plus the `made_by` rows given
+    in `checkpoints`), in table order; unknown names, and a named `made_by` row without its
+    checkpoint, fail clearly."""
     if not names:
-        return list(POLICIES)
+        return [p for p in POLICIES if not p.made_by or p.name in checkpoints]
+    missing = [n for n in names if n in BY_NAME and BY_NAME[n].made_by and n not in checkpoints]
+    if missing:
+        n = missing[0]
+        raise ValueError(f"{n} is made by {BY_NAME[n].made_by}, not by the benchmark: evaluate it with "
+                         f"--checkpoint {n}=<its pretrained_model folder>.")
     unknown = [n for n in names if n not in BY_NAME]
     if unknown:
         raise ValueError(f"Unknown policy {unknown}; choose from {', '.join(BY_NAME)}.")

@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     work = (args.work_dir or Path("outputs/benchmark") / args.profile).resolve()
     out, logs = out.resolve(), work / "logs"
     try:
-        specs = plan.select(args.policies)
+        specs = plan.select(args.policies, tuple(args.checkpoints))
     except ValueError as e:
         raise SystemExit(str(e)) from None
     _check_checkpoints(args.checkpoints, specs)
