@@ -23,8 +23,11 @@ from tqdm import tqdm
 
 from .plan import EVAL_SEED, TRAIN_SEED, PolicySpec, Profile
 
-REPO = Path(__file__).resolve().parents[2]
-CONFIGS = REPO / "configs"
+_SOURCE = Path(__file__).resolve().parents[2]
+# A source checkout runs its jobs from its root; an installed package from where it is called.
+REPO = _SOURCE if (_SOURCE / "pyproject.toml").is_file() else Path.cwd()
+# The training configs: package data (lerobot_endowam/configs links to the checkout's configs/).
+CONFIGS = (Path(__file__).resolve().parents[1] / "configs").resolve()
 BIN = Path(sys.executable).parent
 
 
