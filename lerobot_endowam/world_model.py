@@ -535,11 +535,13 @@ class WorldModel(nn.Module):
 # ----------------------------------------------------------------------------------------------
 
 
-def _require_diffusers() -> Any:
-    try:
-        import diffusers
-    except ImportError as e:  # pragma: no cover - a dependency of the plugin
-        raise ImportError("EndoWAM needs diffusers>=0.39 (pip install 'diffusers>=0.39').") from e
+def _diffusers() -> Any:
+    """diffusers, imported on first use (LeRobot's own check names the extra that installs it)."""
+    from lerobot.utils.import_utils import require_package
+
+    require_package("diffusers", extra="diffusion")
+    import diffusers
+
     return diffusers
 
 
@@ -550,7 +552,7 @@ def _is_local(path: str) -> bool:
 def load_transformer(kwargs: dict, path: str | None, revision: str | None, dtype: torch.dtype) -> nn.Module:
     """The preset's `CosmosTransformer3DModel`: pretrained from `<path>/transformer` (a local folder
     or a Hub id; nothing is downloaded unless the user set the path), else randomly initialised."""
-    diffusers = _require_diffusers()
+    diffusers = _diffusers()
     cls = diffusers.CosmosTransformer3DModel
     if path is None:
         return _cast(cls(**kwargs), dtype)
@@ -562,7 +564,7 @@ def load_transformer(kwargs: dict, path: str | None, revision: str | None, dtype
 
 
 def load_vae(kwargs: dict, path: str | None, revision: str | None, dtype: torch.dtype) -> nn.Module:
-    diffusers = _require_diffusers()
+    diffusers = _diffusers()
     cls = diffusers.AutoencoderKLWan
     if path is None:
         return _cast(cls(**kwargs), dtype)
