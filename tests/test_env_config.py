@@ -225,3 +225,21 @@ def test_outcome_log_of_an_earlier_run_is_refused_not_appended_to(tmp_path):
     assert log.read_text().splitlines() == lines  # untouched
     with pytest.raises(ValueError, match="is a folder"):
         dataclasses.replace(cfg, outcome_log=str(tmp_path)).create_envs(n_envs=1)
+
+
+@pytest.mark.parametrize("kw,message", [
+    ({"image_size": 16}, r"--env.image_size must be an int in \[32, 1024\] pixels, got 16"),
+    ({"image_size": 2048}, r"--env.image_size must be an int in \[32, 1024\] pixels, got 2048"),
+    ({"roll_offset_deg": float("nan")}, r"--env.roll_offset_deg must be a finite angle"),
+    ({"roll_offset_deg": float("inf")}, r"--env.roll_offset_deg must be a finite angle"),
+    ({"episode_length": 0}, r"--env.episode_length must be >= 1 or None, got 0"),
+])
+def test_config_refuses_what_the_env_refuses(kw, message):
+    from lerobot_env_endoscope.env import EndoscopeEnv
+
+    with pytest.raises(ValueError, match=message):
+        EndoscopeEnvConfig(task="ercp", **kw)
+    env_kw = {"image_size": kw["image_size"]} if "image_size" in kw else {
+        "roll_offset_deg": kw["roll_offset_deg"]} if "roll_offset_deg" in kw else {"max_episode_steps": 0}
+    with pytest.raises(ValueError, match=r"image_size must be an int|roll_offset_deg must be a finite|max_episode_steps"):
+        EndoscopeEnv("ercp", **env_kw)

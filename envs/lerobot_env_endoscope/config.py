@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,6 +38,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
+from .optics import IMAGE_SIZE_RANGE
 from .procedures import PROCEDURES, SHIFTS, SPECS
 
 GYM_ID = "lerobot_env_endoscope/Endoscope-v0"
@@ -116,8 +118,12 @@ class EndoscopeEnvConfig(EnvConfig):
             )
         if self.fps != ENV_FPS:
             raise ValueError(f"The endoscope env runs at {ENV_FPS} Hz; got --env.fps={self.fps}.")
-        if self.image_size < 16:
-            raise ValueError(f"--env.image_size must be >= 16, got {self.image_size}.")
+        lo, hi = IMAGE_SIZE_RANGE
+        if not isinstance(self.image_size, int) or not lo <= self.image_size <= hi:
+            raise ValueError(f"--env.image_size must be an int in [{lo}, {hi}] pixels, got {self.image_size!r}.")
+        if self.roll_offset_deg is not None and not math.isfinite(self.roll_offset_deg):
+            raise ValueError(f"--env.roll_offset_deg must be a finite angle in degrees or None (the viewpoint "
+                             f"protocol's offsets), got {self.roll_offset_deg!r}.")
         if self.episode_length is not None and self.episode_length < 1:
             raise ValueError(f"--env.episode_length must be >= 1 or None, got {self.episode_length}.")
         if self.render_mode != "rgb_array":

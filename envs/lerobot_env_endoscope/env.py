@@ -66,8 +66,12 @@ class EndoscopeEnv(gym.Env):
         self.base_spec = check_task(task)
         self.shift = check_shift(shift)
         self.spec_ = apply_shift(self.base_spec, self.shift)
-        if not isinstance(image_size, int) or image_size < 32 or image_size > 1024:
-            raise ValueError(f"image_size must be an int in [32, 1024], got {image_size!r}")
+        lo, hi = optics.IMAGE_SIZE_RANGE
+        if not isinstance(image_size, int) or not lo <= image_size <= hi:
+            raise ValueError(f"image_size must be an int in [{lo}, {hi}], got {image_size!r}")
+        if roll_offset_deg is not None and not math.isfinite(roll_offset_deg):
+            raise ValueError(f"roll_offset_deg must be a finite angle in degrees or None (the protocol's), "
+                             f"got {roll_offset_deg!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
         self.task = task

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+# Side of the square tip-camera image the env renders, in pixels (inclusive range).
+IMAGE_SIZE_RANGE = (32, 1024)
+
 
 def fov_mask(size: int) -> np.ndarray:
     """Circular field of view with a slight vignette (HxWx1 float32, 0 outside the circle)."""

@@ -20,8 +20,10 @@ def non_negative_int(text: str) -> int:
 
 
 def image_size(text: str) -> int:
-    """The env's image side: an int in [32, 1024] (EndoscopeEnv's range)."""
-    value = int(text)
-    if not 32 <= value <= 1024:
-        raise argparse.ArgumentTypeError(f"must be an image side in [32, 1024] pixels, got {value}")
+    """The env's image side: an int in optics.IMAGE_SIZE_RANGE (EndoscopeEnv's range)."""
+    from lerobot_env_endoscope.optics import IMAGE_SIZE_RANGE
+
+    value, (lo, hi) = int(text), IMAGE_SIZE_RANGE
+    if not lo <= value <= hi:
+        raise argparse.ArgumentTypeError(f"must be an image side in [{lo}, {hi}] pixels, got {value}")
     return value

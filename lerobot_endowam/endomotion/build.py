@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
+from lerobot_env_endoscope.optics import IMAGE_SIZE_RANGE
 from lerobot_env_endoscope.procedures import PROCEDURES
 
 from . import card, export, plan
@@ -101,8 +102,9 @@ def check(config: BuildConfig) -> str:
     config.slots()  # tasks, seeds, episodes, shard
     roll_angles(config.rolls)
     LabelRule(n_bins=config.bins)
-    if not isinstance(config.image_size, int) or not 32 <= config.image_size <= 1024:
-        raise ValueError(f"--image-size must be an int in [32, 1024], got {config.image_size!r}")
+    lo, hi = IMAGE_SIZE_RANGE
+    if not isinstance(config.image_size, int) or not lo <= config.image_size <= hi:
+        raise ValueError(f"--image-size must be an int in [{lo}, {hi}], got {config.image_size!r}")
     if config.num_workers < 1:
         raise ValueError(f"--num-workers must be >= 1, got {config.num_workers}")
     _check_dagger(config)
