@@ -21,3 +21,14 @@ def test_bad_argument_is_a_usage_error(main, argv, message, capsys, tmp_path, mo
         main(argv)
     assert e.value.code == 2 and message in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_rule_closed_loop_arguments(capsys):
+    from lerobot_endowam.cli import rule_closed_loop
+
+    for argv, message in ((["--bins", "1"], "--bins: n_bins must be an int >= 2"),
+                          (["--tasks", "colonoscopy"], "invalid choice: 'colonoscopy'"),
+                          (["--episodes", "0"], "must be >= 1, got 0")):
+        with pytest.raises(SystemExit) as e:
+            rule_closed_loop.main(argv)
+        assert e.value.code == 2 and message in capsys.readouterr().err

@@ -1,7 +1,7 @@
 """The labelling rule in closed loop: camera-side annotator + rule (no privileged state) drive the env.
 
 Target (issue 3): >= 90% success per procedure. Measured on protocol seeds 1000-1031, 128 px,
-continuous command, noisy detector (python -m lerobot_endowam.endomotion.closed_loop --continuous):
+continuous command, noisy detector (endowam-rule-closed-loop --continuous):
 ureteroscopy 90.6 %, esophagoscopy 100 %, ERCP 93.8 % (dev seeds 3000-3063, the only ones tuned
 on: 96.9 / 96.9 / 98.4 %). The floors guard the first 8 protocol seeds (measured 7/8, 8/8, 8/8)
 with one episode of slack, so a regression of the labels shows up here.

@@ -6,7 +6,7 @@ what the annotator sees (frame segmentation and depth), annotates it (detector n
 and executes the rule's command (continuous, or its bins mapped back with steering.from_bins,
 as a discrete policy such as EndoWAM executes them).
 
-    python -m lerobot_endowam.endomotion.closed_loop --episodes 32 --seed 1000 [--bins N]
+    endowam-rule-closed-loop --episodes 32 --seed 1000 [--bins N] [--continuous]   (cli/rule_closed_loop.py)
 
 The default seeds are the evaluation protocol's (1000...), with its roll offsets: the rule must
 also work for viewpoints the 8 augmentation angles never show.
@@ -14,15 +14,11 @@ also work for viewpoints the 8 augmentation angles never show.
 
 from __future__ import annotations
 
-import argparse
 import collections
-import json
-import sys
 
 import numpy as np
 
 from lerobot_env_endoscope.env import OUTCOMES, EndoscopeEnv
-from lerobot_env_endoscope.procedures import PROCEDURES
 from lerobot_env_endoscope.steering import from_bins, to_bins
 
 from .annotate import Annotator, AnnotatorConfig
@@ -68,23 +64,3 @@ def evaluate(task: str, seeds: list[int], n_bins: int | None = None, discrete: b
         "mean_steps": float(np.mean([r["steps"] for r in results])),
         "episodes_searched": sum(r["search_steps"] > 0 for r in results),
     }
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description="Closed-loop success of the labelling rule (annotator + rule).")
-    p.add_argument("--tasks", nargs="+", default=list(PROCEDURES))
-    p.add_argument("--episodes", type=int, default=32)
-    p.add_argument("--seed", type=int, default=1000)
-    p.add_argument("--bins", type=int, default=LabelRule.n_bins)
-    p.add_argument("--continuous", action="store_true", help="execute the continuous command, not its bins")
-    args = p.parse_args(argv)
-    seeds = list(range(args.seed, args.seed + args.episodes))
-    for task in args.tasks:
-        r = evaluate(task, seeds, args.bins, discrete=not args.continuous)
-        print(json.dumps(r), flush=True)
-    sys.stdout.flush()
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
