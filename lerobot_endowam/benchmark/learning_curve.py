@@ -14,6 +14,7 @@ Results are cached per checkpoint in `<out>.json`, so a rerun evaluates only new
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -134,14 +135,21 @@ def plot(result: dict, path: Path) -> Path:
             ax2.plot(steps, [100 * r["closed_loop"]["success_rate"].get(task, np.nan) for r in rows], marker="o",
                      label=f"{label} {task}")
         ax2.plot(steps, [100 * r["closed_loop"]["average"] for r in rows], "k-", lw=2, label=f"{label} average")
-    # How the dev-seed episodes of the main run ended: why a target is missed.
-    main = result.get("endowam") or next(iter(result.values()))
-    steps = sorted(int(s) for s in main["checkpoints"])
+    # How the dev-seed episodes ended, checkpoint by checkpoint: why a target is missed. Every run
+    # whose steps do not repeat an earlier run's (a fine-tune continues the curve; a side run
+    # stopped at a step the main run also has is left to the other panels).
+    steps, rows = [], []
+    for _, run in sorted(result.items(), key=lambda kv: kv[0] != "endowam"):  # the main run first
+        for s in sorted(int(k) for k in run["checkpoints"]):
+            if s not in steps:
+                steps.append(s)
+                rows.append(run["checkpoints"][str(s)]["closed_loop"]["per_task"].values())
+    gap = min((b - a for a, b in itertools.pairwise(sorted(steps))), default=1)
     bottom = np.zeros(len(steps))
-    for kind in ("success", "wall_impaction", "lumen_loss", "timeout"):
-        n = np.array([sum(t["outcomes"][kind] for t in main["checkpoints"][str(s)]["closed_loop"]["per_task"].values())
-                      for s in steps], dtype=float)
-        ax3.bar(steps, n, width=0.6 * (steps[1] - steps[0] if len(steps) > 1 else 1), bottom=bottom, label=kind)
+    colors = {"success": "tab:green", "wall_impaction": "tab:orange", "lumen_loss": "tab:purple", "timeout": "tab:red"}
+    for kind, color in colors.items():
+        n = np.array([sum(t["outcomes"][kind] for t in row) for row in rows], dtype=float)
+        ax3.bar(steps, n, width=0.6 * gap, bottom=bottom, label=kind, color=color)
         bottom += n
     ax1.set(xlabel="training step", ylabel="accuracy (held-out episodes)", title="offline, executed action",
             ylim=(0, 1))
