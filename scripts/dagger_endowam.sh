@@ -35,7 +35,8 @@ if [ ! -f "$DRIVER/model.safetensors" ]; then
   exit 2
 fi
 mkdir -p "$W"
-stamp() { echo "[dagger $(date -u +%H:%M:%S)] $*"; }
+RECIPE_TAG=dagger
+source scripts/recipe_lib.sh
 t0=$(date +%s)
 
 stamp "BC datasets (as scripts/train_endowam.sh builds them)"
@@ -49,21 +50,11 @@ stamp "on-policy data: $EPISODES rollouts per procedure driven by $DRIVER (beta 
   --driver-policy "$DRIVER" --driver-beta "$BETA" --base-dataset "$R/endomotion"
 
 t_data=$(date +%s)
-last="$W/train/checkpoints/last/pretrained_model/train_config.json"
-if [ -f "$last" ]; then
-  stamp "fine-tuning: resuming from $(readlink "$W/train/checkpoints/last" || echo last)"
-  OMP_NUM_THREADS=1 .venv/bin/lerobot-train --config_path="$last" --resume=true --steps="$STEPS"
-elif [ -e "$W/train" ]; then
-  echo "error: $W/train exists but holds no checkpoint to resume from; move it away (nothing is deleted)" >&2
-  exit 1
-else
-  stamp "fine-tuning $DRIVER on the aggregate: $STEPS steps x batch 16"
-  OMP_NUM_THREADS=1 .venv/bin/lerobot-train --policy.path="$DRIVER" \
-    --dataset.repo_id=local/endomotion_dagger --dataset.root="$W/aggregate" \
-    --steps="$STEPS" --batch_size=16 --num_workers=1 --save_freq=$((STEPS / 4)) --log_freq=100 \
-    --env_eval_freq=0 --policy.device=cpu --policy.push_to_hub=false --seed=2001 \
-    --output_dir="$W/train" --job_name=endowam_small_dagger
-fi
+stamp "fine-tuning $DRIVER on the aggregate (batch 16)"
+train_or_resume "$W/train" "$STEPS" --policy.path="$DRIVER" \
+  --dataset.repo_id=local/endomotion_dagger --dataset.root="$W/aggregate" \
+  --batch_size=16 --num_workers=1 --save_freq=$((STEPS / 4)) --log_freq=100 \
+  --env_eval_freq=0 --policy.device=cpu --policy.push_to_hub=false --seed=2001 --job_name=endowam_small_dagger
 
 t_train=$(date +%s)
 stamp "learning curve"
@@ -72,16 +63,7 @@ OMP_NUM_THREADS=1 .venv/bin/endowam-learning-curve --train-dir "$W/train" --held
   --label endowam_dagger --step-offset "$BC_STEPS"
 
 final="$W/train/checkpoints/$(printf %06d "$STEPS")/pretrained_model"
-if [ -e "$SHIP/model.safetensors" ]; then
-  if cmp -s "$final/model.safetensors" "$SHIP/model.safetensors"; then
-    stamp "$SHIP already holds these weights"; exit 0
-  fi
-  echo "error: $SHIP already holds another checkpoint; remove it or set DAGGER_SHIP=<dir> (nothing is overwritten)" >&2
-  exit 1
-fi
-stamp "shipping $final -> $SHIP (weights, config, processors; no optimizer state)"
-mkdir -p "$SHIP"
-cp "$final"/config.json "$final"/model.safetensors "$final"/policy_*processor* "$final"/train_config.json "$SHIP"/
+ship "$final" "$SHIP" DAGGER_SHIP || exit 0
 .venv/bin/python -m lerobot_endowam.benchmark.recipe_card --out "$SHIP/endowam_recipe.json" \
   --dataset "$W/aggregate" --heldout "$R/heldout" --steps "$STEPS" --episodes "$EPISODES" --batch-size 16 \
   --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) --base "$DRIVER" \

@@ -26,7 +26,7 @@ if [ "$STEPS" -lt 6 ] || [ "$BATCH" -lt 1 ] || [ "$EPISODES" -lt 1 ]; then
 fi
 case "$W" in /*) echo "error: RECIPE_DIR must be relative to the checkout (it is written into the shipped train config)" >&2; exit 2 ;; esac
 mkdir -p "$W"
-stamp() { echo "[recipe $(date -u +%H:%M:%S)] $*"; }
+source scripts/recipe_lib.sh
 t0=$(date +%s)
 
 stamp "dataset: $EPISODES trajectories per procedure x 8 rolls"
@@ -37,20 +37,10 @@ stamp "held-out dataset: 2 trajectories per procedure from seed 5000"
   --episodes-per-task 2 --seed 5000 --num-workers 2
 
 t_data=$(date +%s)
-last="$W/train/checkpoints/last/pretrained_model/train_config.json"
-if [ -f "$last" ]; then
-  stamp "training: resuming from $(readlink "$W/train/checkpoints/last" || echo last)"
-  OMP_NUM_THREADS=1 .venv/bin/lerobot-train --config_path="$last" --resume=true --steps="$STEPS"
-elif [ -e "$W/train" ]; then
-  echo "error: $W/train exists but holds no checkpoint to resume from; move it away (nothing is deleted)" >&2
-  exit 1
-else
-  stamp "training: $STEPS steps x batch $BATCH"
-  OMP_NUM_THREADS=1 .venv/bin/lerobot-train --config_path=configs/endowam_small.json \
-    --dataset.repo_id=local/endomotion --dataset.root="$W/endomotion" \
-    --steps="$STEPS" --batch_size="$BATCH" --num_workers=1 --save_freq=$((STEPS / 6)) --log_freq=100 \
-    --env_eval_freq=0 --policy.device=cpu --output_dir="$W/train" --job_name=endowam_small_recipe
-fi
+train_or_resume "$W/train" "$STEPS" --config_path=configs/endowam_small.json \
+  --dataset.repo_id=local/endomotion --dataset.root="$W/endomotion" \
+  --batch_size="$BATCH" --num_workers=1 --save_freq=$((STEPS / 6)) --log_freq=100 \
+  --env_eval_freq=0 --policy.device=cpu --job_name=endowam_small_recipe
 
 t_train=$(date +%s)
 stamp "learning curve"
@@ -58,16 +48,7 @@ OMP_NUM_THREADS=1 .venv/bin/endowam-learning-curve --train-dir "$W/train" --held
   --out results/learning_curve --episodes 8 --seed 3000 --work-dir "$W/learning_curve"
 
 final="$W/train/checkpoints/$(printf %06d "$STEPS")/pretrained_model"
-if [ -e "$SHIP/model.safetensors" ]; then
-  if cmp -s "$final/model.safetensors" "$SHIP/model.safetensors"; then
-    stamp "$SHIP already holds these weights"; exit 0
-  fi
-  echo "error: $SHIP already holds another checkpoint; remove it or set RECIPE_SHIP=<dir> (nothing is overwritten)" >&2
-  exit 1
-fi
-stamp "shipping $final -> $SHIP (weights, config, processors; no optimizer state)"
-mkdir -p "$SHIP"
-cp "$final"/config.json "$final"/model.safetensors "$final"/policy_*processor* "$final"/train_config.json "$SHIP"/
+ship "$final" "$SHIP" RECIPE_SHIP || exit 0
 # What the shipped weights came from (read into results/benchmark.json's row by endowam-benchmark).
 .venv/bin/python -m lerobot_endowam.benchmark.recipe_card --out "$SHIP/endowam_recipe.json" \
   --dataset "$W/endomotion" --heldout "$W/heldout" --steps "$STEPS" --episodes "$EPISODES" --batch-size "$BATCH" \

@@ -20,7 +20,10 @@ def card(dataset: Path, heldout: Path, steps: int, episodes: int, train_seconds:
     def build(root: Path) -> dict:
         info = json.loads((root / "meta" / "endomotion_build.json").read_text())
         plan, summary = info["plan"], info["summary"]
-        return {"fingerprint": dataset_fingerprint(root), "episodes": summary["episodes"], "frames": summary["frames"],
+        # The dataset's own totals: an aggregate (DAgger) holds its base's episodes too.
+        totals = json.loads((root / "meta" / "info.json").read_text())
+        return {"fingerprint": dataset_fingerprint(root), "episodes": totals["total_episodes"],
+                "frames": totals["total_frames"],
                 "episodes_per_task": plan["episodes_per_task"], "seed": plan["seed"], "rolls": plan["rolls"],
                 "bins": plan["bins"], "build_seconds": summary["seconds"]}
 

@@ -99,7 +99,11 @@ def _budget(results: dict, name: str) -> str:
     row = results["meta"].get("rows", {}).get(name, {})
     if not row.get("steps"):
         return "—"
-    return f"{row['steps']} x {row['batch_size']}" + (" (shipped)" if row.get("checkpoint") else "")
+    budget = f"{row['steps']} x {row['batch_size']}"
+    base = row.get("recipe", {}).get("fine_tuned_from", {}).get("recipe")
+    if base:  # a fine-tune (DAgger): its base's training counts too
+        budget = f"{base['steps']} x {base['batch_size']} + {budget}"
+    return budget + (" (shipped)" if row.get("checkpoint") else "")
 
 
 def markdown(results: dict) -> str:
