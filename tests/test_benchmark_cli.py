@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_endowam.benchmark import plan, runner, tables
+from lerobot_endowam.benchmark import catalog, runner, tables
 
 BIN = Path(sys.executable).parent
 CLI_ENV = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
@@ -54,9 +54,9 @@ def test_benchmark_writes_the_tables_and_files(bench):
     assert t4["lumen_servo"]["params"] == 0 and t4["endowam"]["params"] > t4["endowam_none"]["params"] > 0
     assert all(r["actions_per_s"] > 0 and r["threads"] == 1 for r in t4.values())
     meta = results["meta"]
-    assert meta["steps"] == 4 and meta["eval_seed"] == plan.EVAL_SEED and meta["not_run"] == {}
+    assert meta["steps"] == 4 and meta["eval_seed"] == catalog.EVAL_SEED and meta["not_run"] == {}
     assert "--steps=4" in meta["commands"]["train endowam"] and "lerobot-eval" in meta["commands"]["eval endowam"]
-    assert results["per_policy"]["endowam"]["ercp"]["seeds"] == [plan.EVAL_SEED]
+    assert results["per_policy"]["endowam"]["ercp"]["seeds"] == [catalog.EVAL_SEED]
     for name in ("table1.png", "attention.png", "attention.npz", "tables.md"):
         assert (out / name).stat().st_size > 1000, name
     assert (out / "videos" / "endowam_ercp.mp4").is_file() and (out / "videos" / "lumen_servo_ercp.mp4").is_file()
@@ -166,7 +166,7 @@ def test_a_given_checkpoint_is_evaluated_and_merged_without_losing_other_rows(be
 
 
 def test_results_carry_repo_relative_paths_only():
-    from lerobot_endowam.cli.benchmark import _repo_relative
+    from lerobot_endowam.cli.endowam_benchmark import _repo_relative
 
     got = _repo_relative({"c": [f"{runner.REPO}/.venv/bin/lerobot-eval --policy.path={runner.REPO}/checkpoints/e "
                                 "--config_path=/elsewhere/checkout/configs/a.json --x=/tmp/y/checkpoints/z"]})
@@ -175,10 +175,10 @@ def test_results_carry_repo_relative_paths_only():
 
 
 def test_a_row_made_outside_the_benchmark_is_only_evaluated_from_its_checkpoint():
-    dagger = plan.BY_NAME["endowam_dagger"]
+    dagger = catalog.BY_NAME["endowam_dagger"]
     assert dagger.made_by == "scripts/dagger_endowam.sh" and dagger.policy_type == "endowam"
-    assert "endowam_dagger" not in [s.name for s in plan.select(None)]  # a default run cannot make it
-    assert "endowam_dagger" in [s.name for s in plan.select(None, ("endowam_dagger",))]
+    assert "endowam_dagger" not in [s.name for s in catalog.select(None)]  # a default run cannot make it
+    assert "endowam_dagger" in [s.name for s in catalog.select(None, ("endowam_dagger",))]
     with pytest.raises(ValueError, match=r"endowam_dagger is made by scripts/dagger_endowam.sh.*--checkpoint"):
-        plan.select(["lumen_servo", "endowam_dagger"])
-    assert [s.name for s in plan.select(["endowam_dagger"], ("endowam_dagger",))] == ["endowam_dagger"]
+        catalog.select(["lumen_servo", "endowam_dagger"])
+    assert [s.name for s in catalog.select(["endowam_dagger"], ("endowam_dagger",))] == ["endowam_dagger"]

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from lerobot_endowam.benchmark import learning_curve as lc
-from lerobot_endowam.cli import learning_curve as lc_cli
+from lerobot_endowam.cli import endowam_learning_curve as lc_cli
 
 
 def fake_run(root: Path, steps: list[int]) -> Path:

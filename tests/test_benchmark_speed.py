@@ -15,7 +15,7 @@ sys.path.insert(0, str(Path(__file__).parent))  # the shared helpers (no tests/_
 from endowam_fixtures import small_config  # noqa: E402
 from lerobot.policies.factory import make_pre_post_processors  # noqa: E402
 
-from lerobot_endowam.benchmark.speed import policy_speed  # noqa: E402
+from lerobot_endowam.benchmark.policy_speed import policy_speed  # noqa: E402
 from lerobot_endowam.modeling_endowam import EndoWAMPolicy  # noqa: E402
 
 SIZE = 64

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from lerobot_endowam.cli import benchmark, env_bench, expert
+from lerobot_endowam.cli import endowam_benchmark as benchmark
+from lerobot_endowam.cli import endowam_env_bench as env_bench
+from lerobot_endowam.cli import endowam_expert as expert
 
 
 @pytest.mark.parametrize("main,argv,message", [
@@ -24,7 +26,7 @@ def test_bad_argument_is_a_usage_error(main, argv, message, capsys, tmp_path, mo
 
 
 def test_rule_closed_loop_arguments(capsys):
-    from lerobot_endowam.cli import rule_closed_loop
+    from lerobot_endowam.cli import endowam_rule_closed_loop as rule_closed_loop
 
     for argv, message in ((["--bins", "1"], "--bins: n_bins must be an int >= 2"),
                           (["--tasks", "colonoscopy"], "invalid choice: 'colonoscopy'"),

@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).parent))  # the shared helpers (no tests/_
 from endowam_fixtures import save_tiny_endowam  # noqa: E402
 
 from lerobot_endowam.benchmark.runner import file_digest  # noqa: E402
-from lerobot_endowam.cli import build_dataset  # noqa: E402
+from lerobot_endowam.cli import endowam_build_dataset as build_dataset  # noqa: E402
 from lerobot_endowam.endomotion import schema  # noqa: E402
 from lerobot_endowam.endomotion.export import BUILD_INFO  # noqa: E402
 from lerobot_endowam.endomotion.rollouts import ActionNoise, record  # noqa: E402

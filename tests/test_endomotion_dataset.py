@@ -13,7 +13,7 @@ import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_endowam.cli import build_dataset
+from lerobot_endowam.cli import endowam_build_dataset as build_dataset
 from lerobot_endowam.endomotion import card, schema
 from lerobot_endowam.endomotion.export import BUILD_INFO, dataset_features
 from lerobot_endowam.endomotion.labels import LabelRule

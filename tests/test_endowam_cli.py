@@ -11,7 +11,7 @@ import torch
 from lerobot.configs.train import TrainPipelineConfig
 
 import lerobot_policy_endowam  # noqa: F401  (registers the endowam policy and endoscope env configs)
-from lerobot_endowam.cli import speed
+from lerobot_endowam.cli import endowam_speed as speed
 from lerobot_endowam.configuration_endowam import EndoWAMConfig
 
 CONFIGS = Path(__file__).parents[1] / "configs"

@@ -147,7 +147,7 @@ def test_push_then_pull_by_repo_id_offline(tmp_path, monkeypatch):
     import lerobot.policies.pretrained
     import lerobot.utils.hub
 
-    from lerobot_endowam.cli import push_checkpoint
+    from lerobot_endowam.cli import endowam_push_checkpoint as push_checkpoint
     from lerobot_endowam.modeling_endowam import EndoWAMPolicy
 
     hub = _FakeHub(tmp_path / "hub")
@@ -172,7 +172,7 @@ def test_push_then_pull_by_repo_id_offline(tmp_path, monkeypatch):
 
 
 def test_push_refuses_a_folder_without_train_config(tmp_path):
-    from lerobot_endowam.cli import push_checkpoint
+    from lerobot_endowam.cli import endowam_push_checkpoint as push_checkpoint
 
     (tmp_path / "config.json").write_text("{}")
     with pytest.raises(SystemExit):

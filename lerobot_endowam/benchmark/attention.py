@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .speed import checkpoint_dir, env_config
+from .policy_speed import checkpoint_dir, env_config
 
 # Exact PNG geometry (pixels): every size is a whole number of inches at DPI, so savefig's
 # pixel size is exactly LABEL_PX + cols * PANEL_PX by TITLE_PX + rows * PANEL_PX.

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .plan import PROCEDURES
+from .catalog import PROCEDURES
 from .runner import EvalRun, eval_job, file_digest, read_eval, run_jobs
 
 DEV_SEED = 3000  # development seeds: every choice is made on these, never on the protocol's

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from .plan import EVAL_SEED, TRAIN_SEED, PolicySpec, Profile
+from .catalog import EVAL_SEED, TRAIN_SEED, PolicySpec, Profile
 
 _SOURCE = Path(__file__).resolve().parents[2]
 # A source checkout runs its jobs from its root; an installed package from where it is called.

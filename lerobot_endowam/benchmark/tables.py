@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .plan import BY_NAME, FLOOR, FULL, NO_AUGMENTATION, NO_GROUNDING
+from .catalog import BY_NAME, FLOOR, FULL, NO_AUGMENTATION, NO_GROUNDING
 
 FAILURES = ("lumen_loss", "wall_impaction", "timeout")
 

@@ -31,7 +31,7 @@ from pathlib import Path
 from lerobot_env_endoscope.optics import IMAGE_SIZE_RANGE
 from lerobot_env_endoscope.procedures import PROCEDURES
 
-from . import card, export, plan
+from . import card, export, trajectory_plan
 from .annotate import AnnotatorConfig
 from .episodes import annotate, augment
 from .labels import LabelRule
@@ -93,8 +93,8 @@ class BuildConfig:
                            "plan": json.loads((Path(self.base_dataset) / export.BUILD_INFO).read_text())["plan"]}
         return out
 
-    def slots(self) -> list[plan.Slot]:
-        return plan.slots(list(self.tasks), self.episodes_per_task, self.seed, self.shard)
+    def slots(self) -> list[trajectory_plan.Slot]:
+        return trajectory_plan.slots(list(self.tasks), self.episodes_per_task, self.seed, self.shard)
 
 
 def check(config: BuildConfig) -> str:
@@ -200,7 +200,7 @@ def _env(task: str, image_size: int):
     return _ENVS[key]
 
 
-def build_slot(config: BuildConfig, slot: plan.Slot) -> dict:
+def build_slot(config: BuildConfig, slot: trajectory_plan.Slot) -> dict:
     """Record (retrying seeds), annotate, augment and write one slot's part. Returns its part info."""
     import datasets
 
@@ -284,7 +284,7 @@ def build(config: BuildConfig, progress: bool = True) -> dict:
     return summary
 
 
-def _run(config: BuildConfig, todo: list[plan.Slot], progress: bool) -> list[dict]:
+def _run(config: BuildConfig, todo: list[trajectory_plan.Slot], progress: bool) -> list[dict]:
     from tqdm import tqdm
 
     bar = tqdm(total=len(todo), desc="endomotion", unit="traj", file=sys.stderr, disable=not progress)

@@ -6,7 +6,7 @@ what the annotator sees (frame segmentation and depth), annotates it (detector n
 and executes the rule's command (continuous, or its bins mapped back with steering.from_bins,
 as a discrete policy such as EndoWAM executes them).
 
-    endowam-rule-closed-loop --episodes 32 --seed 1000 [--bins N] [--continuous]   (cli/rule_closed_loop.py)
+    endowam-rule-closed-loop --episodes 32 --seed 1000 [--bins N] [--continuous]   (cli/endowam_rule_closed_loop.py)
 
 The default seeds are the evaluation protocol's (1000...), with its roll offsets: the rule must
 also work for viewpoints the 8 augmentation angles never show.

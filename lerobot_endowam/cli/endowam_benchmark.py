@@ -4,7 +4,7 @@
     endowam-benchmark --profile cpu            # what the README's tables come from (about 1 h on 2 cores)
     endowam-benchmark --profile full --device cuda   # the matched protocol of configs/README.md
 
-For every policy the machine can run (see `lerobot_endowam.benchmark.plan`): build EndoMotion
+For every policy the machine can run (see `lerobot_endowam.benchmark.catalog`): build EndoMotion
 (8-roll and, for the ablation, 1-roll) with endowam-build-dataset, train with `lerobot-train
 --config_path=configs/<policy>.json`, evaluate with `lerobot-eval` under the viewpoint protocol
 (seeds 1000.., all procedures in one call, `--env.outcome_log` for the failure breakdown), the
@@ -32,7 +32,7 @@ from .args import positive_int
 
 
 def _args(argv: list[str] | None) -> argparse.Namespace:
-    from lerobot_endowam.benchmark.plan import BY_NAME, PROFILES
+    from lerobot_endowam.benchmark.catalog import BY_NAME, PROFILES
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="same as --profile quick")
@@ -81,9 +81,9 @@ def main(argv: list[str] | None = None) -> int:
     args = _args(argv)
     import torch
 
-    from lerobot_endowam.benchmark import plan, runner, tables
+    from lerobot_endowam.benchmark import catalog, runner, tables
 
-    profile = plan.PROFILES[args.profile]
+    profile = catalog.PROFILES[args.profile]
     profile = dataclasses.replace(profile, **{k: getattr(args, k) for k in (
         "episodes_per_task", "steps", "batch_size", "trials", "zero_shot_trials", "speed_steps")
         if getattr(args, k) is not None})
@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     work = (args.work_dir or Path("outputs/benchmark") / args.profile).resolve()
     out, logs = out.resolve(), work / "logs"
     try:
-        specs = plan.select(args.policies, tuple(args.checkpoints))
+        specs = catalog.select(args.policies, tuple(args.checkpoints))
     except ValueError as e:
         raise SystemExit(str(e)) from None
     _check_checkpoints(args.checkpoints, specs)
@@ -145,8 +145,8 @@ def main(argv: list[str] | None = None) -> int:
     zero = {} if args.no_zero_shot else {
         (p, shift): runner.EvalRun(p, shift, work / "eval_zero_shot" / tag[p] / shift, profile.zero_shot_trials,
                                    profile.tasks, batch_size=min(bs, profile.zero_shot_trials))
-        for p in plan.ZERO_SHOT_POLICIES if p in evals for shift in profile.shifts}
-    eval_jobs = [runner.eval_job(r, plan.BY_NAME[r.policy], checkpoints.get(r.policy), device, work)
+        for p in catalog.ZERO_SHOT_POLICIES if p in evals for shift in profile.shifts}
+    eval_jobs = [runner.eval_job(r, catalog.BY_NAME[r.policy], checkpoints.get(r.policy), device, work)
                  for r in [*evals.values(), *zero.values()]]
     expert_jobs = [runner.expert_job(t, profile.trials, work) for t in profile.tasks]
     failed += _failed(runner.run_jobs([*eval_jobs, *expert_jobs], args.jobs, "evaluation", cpus))
@@ -246,7 +246,7 @@ def _chart(out: Path, results: dict, profile) -> dict:
 
 def _speed(specs, checkpoints: dict, profile, device: str, work: Path, tag: dict) -> dict:
     """Table 4, every policy measured here, one after the other (cached per policy in the work dir)."""
-    from lerobot_endowam.benchmark.speed import policy_speed
+    from lerobot_endowam.benchmark.policy_speed import policy_speed
 
     out = {}
     for s in specs:
@@ -278,7 +278,7 @@ def _expert(profile, work: Path) -> dict:
 
 
 def _artefacts(out: Path, results: dict, evals: dict, checkpoints: dict, profile) -> dict:
-    from lerobot_endowam.benchmark import plan
+    from lerobot_endowam.benchmark import catalog
 
     files = {}
     videos = out / "videos"  # only this run's files are (re)written; others stay
@@ -290,7 +290,7 @@ def _artefacts(out: Path, results: dict, evals: dict, checkpoints: dict, profile
                 shutil.copy(src, videos / f"{name}_{task}.mp4")
     if videos.exists():
         files["videos"] = sorted(str(p) for p in videos.iterdir())
-    pair = {"EndoWAM": plan.FULL, "w/o Grounding DiT": plan.NO_GROUNDING}
+    pair = {"EndoWAM": catalog.FULL, "w/o Grounding DiT": catalog.NO_GROUNDING}
     if all(n in checkpoints for n in pair.values()):
         from lerobot_endowam.benchmark.attention import attention_overlays
 
@@ -301,7 +301,7 @@ def _artefacts(out: Path, results: dict, evals: dict, checkpoints: dict, profile
 
 def _rows(results: dict, args, profile, builds: dict, train: dict, eval_jobs: list) -> dict:
     """Per Table 1 row of this run: what produced it (so rows of other runs can sit beside it)."""
-    from lerobot_endowam.benchmark.plan import BY_NAME
+    from lerobot_endowam.benchmark.catalog import BY_NAME
     from lerobot_endowam.endomotion.fingerprint import dataset_fingerprint
 
     def fingerprint(build) -> str | None:
@@ -365,7 +365,7 @@ def _commit() -> str | None:
 def _meta(args, profile, device, data, specs, not_run, train, jobs, failed, seconds) -> dict:
     import torch
 
-    from lerobot_endowam.benchmark.plan import EVAL_SEED, TRAIN_SEED
+    from lerobot_endowam.benchmark.catalog import EVAL_SEED, TRAIN_SEED
 
     summary = data.summary
     built = json.loads(summary.read_text()) if summary.exists() else {}

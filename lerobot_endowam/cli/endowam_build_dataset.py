@@ -7,7 +7,7 @@
         --driver-policy CKPT [--driver-beta 0.5] [--base-dataset ROOT]   # DAgger (endomotion/dagger.py)
 
 Resumable: rerun the same command after an interruption. Env seeds 1000-1999 belong to the
-evaluation protocol and are refused (see lerobot_endowam.endomotion.plan). The per-procedure table
+evaluation protocol and are refused (see lerobot_endowam.endomotion.trajectory_plan). The per-procedure table
 goes to stdout; the last stdout line is one JSON object (episodes, frames, frames_per_s, root,
 per-stage frames/s, ...).
 """
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from lerobot_endowam.endomotion import card
     from lerobot_endowam.endomotion.build import DEMO_EPISODES_PER_TASK, BuildConfig, build, check
-    from lerobot_endowam.endomotion.plan import parse_shard
+    from lerobot_endowam.endomotion.trajectory_plan import parse_shard
 
     tmp = None
     if args.benchmark:
