@@ -213,8 +213,7 @@ class EndoWAMPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def predict_logits(self, batch: dict[str, Any]) -> Tensor:
         """The inference path up to the bins: (B, chunk_size, 3, n_bins) logits of a (preprocessed) batch."""
-        feats, _ = self._features(batch, training=False)
-        return self.action_expert(feats, self._state(batch))
+        return self.action_expert(*self.features(batch))
 
     def actions(self, feats: Features, state: Tensor | None = None) -> Tensor:
         """Action expert on H -> (B, chunk_size, 3) continuous commands (argmax bins' centres)."""
@@ -290,6 +289,13 @@ class EndoWAMPolicy(PreTrainedPolicy):
             cond = torch.cat([wm.encoder.encode_images(crop)[:, :, None], cond], dim=2)
         context, context_mask = wm.text_context(self._tasks(batch, current.shape[0]), current.device)
         return cond, context, context_mask
+
+    def features(self, batch: dict[str, Any]) -> tuple[Features, Tensor | None]:
+        """The inference pass's H (fixed noise seed) and the normalised state the action expert
+        reads with it (None without `use_state`), for a preprocessed batch: what attention maps
+        and probes read. `predict_logits` is the action expert on exactly these."""
+        feats, _ = self._features(batch, training=False)
+        return feats, self._state(batch)
 
     def _features(self, batch: dict[str, Any], training: bool) -> tuple[Features, tuple]:
         """H from the single pass, identical in training and inference except for the noise:

@@ -12,7 +12,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))  # the shared helpers (no tests/__init__.py by design)
 
-from endowam_fixtures import save_tiny_endowam  # noqa: E402
+from endowam_fixtures import save_tiny_endowam, small_config  # noqa: E402
 from PIL import Image  # noqa: E402
 
 from lerobot_endowam.action_expert import ActionExpert  # noqa: E402
@@ -78,3 +78,17 @@ def test_attention_overlays_rejects_bad_input(tmp_path):
         attention_overlays({"x": ckpt}, tmp_path / "a.jpg", image_size=SIZE)
     with pytest.raises(ValueError, match="Unknown endoscope task"):
         attention_overlays({"x": ckpt}, tmp_path / "a.png", task="colonoscopy", image_size=SIZE)
+
+
+def test_public_features_are_what_the_action_expert_reads(tmp_path):
+    """`EndoWAMPolicy.features` (what the attention maps read) gives exactly `predict_logits`."""
+    from lerobot_endowam.modeling_endowam import EndoWAMPolicy
+
+    torch.manual_seed(0)
+    policy = EndoWAMPolicy(small_config(SIZE, use_state=True)).eval()
+    batch = {"observation.images.endoscope": torch.rand(2, 3, SIZE, SIZE), "observation.state": torch.randn(2, 3),
+             "task": ["reach the stone", "reach the papilla"]}
+    feats, state = policy.features(batch)
+    assert state is not None and state.shape == (2, 3)
+    with torch.no_grad():
+        assert torch.equal(policy.action_expert(feats, state), policy.predict_logits(batch))

@@ -108,8 +108,8 @@ def current_frame(policy: Any) -> int:
 def attention_map(policy: Any, batch: dict) -> tuple[np.ndarray, float]:
     """(h, w) last-layer cross-attention on the current frame's tokens (sums to 1), and the
     share of the attention those tokens got before renormalising."""
-    feats, _ = policy._features(batch, training=False)  # the inference pass, fixed noise seed
-    _, maps = policy.action_expert.cross_attention(feats, policy._state(batch))
+    feats, state = policy.features(batch)  # the inference pass, fixed noise seed
+    _, maps = policy.action_expert.cross_attention(feats, state)
     weights = maps[-1][0].mean(dim=(0, 1))  # (N,): heads and queries averaged
     _, h, w = feats.grid
     i = current_frame(policy)
