@@ -58,6 +58,68 @@ class HardParts:
 
 
 class EndoscopeEnv(gym.Env):
+    """
+    ## Description
+    A flexible endoscope (insertion, roll, tip bending) is driven through a procedural lumen that
+    deforms with breathing and peristalsis, from the orifice to an instructed target: a kidney
+    stone in an upper calyx (ureteroscopy), a lesion on the oesophageal wall (esophagoscopy) or
+    the papilla in the duodenum (ERCP). The only sensor is the tip camera. Each reset draws a new
+    lumen, target and camera roll from the seed (`protocol.py`: seed n of the evaluation protocol
+    gets the roll offset of n mod 32); `shift` applies one zero-shot change of appearance or
+    geometry (`procedures.SHIFTS`).
+
+    ## Action Space
+    `Box(-1, 1, (3,), float32)`, rates scaled to per-step limits (`scope.py`):
+
+    | Num | Action    | Unit at 1.0                                        |
+    |-----|-----------|----------------------------------------------------|
+    | 0   | insertion | the procedure's insertion step (default 2.5 mm)    |
+    | 1   | roll      | 10 degrees of shaft roll                           |
+    | 2   | bending   | 6 degrees of tip bending (limited to +/-120 deg)   |
+
+    ## Observation Space
+    `Dict`:
+
+    | Key         | Space                                    | Meaning                                                |
+    |-------------|------------------------------------------|--------------------------------------------------------|
+    | `pixels`    | `Box(0, 255, (S, S, 3), uint8)`          | tip camera, 110 degree circular field of view          |
+    | `agent_pos` | `Box(-inf, inf, (3,), float32)`          | insertion mm, roll rad, bending rad (encoders, relative to the episode start) |
+
+    ## Rewards
+    Sparse: 1.0 on the step that ends the episode in success, else 0.0.
+
+    ## Starting State
+    The tip at the orifice, straight, looking along the entry axis, at the seed's roll offset.
+
+    ## Episode End
+    Terminated (`info["outcome"]`):
+    - `success`: the target reached (`Rules.reach_distance` from its surface) and centred
+      (`Rules.centred_radius`) in sight for `Rules.hold_steps` consecutive steps;
+    - `wall_impaction`: the tip pressed `Rules.impaction_margin` past the wall;
+    - `lumen_loss`: neither lumen nor target in view for `Rules.lost_steps` steps.
+    Truncated: `timeout` after `max_episode_steps` (the procedure's own: 360 ureteroscopy, 320
+    esophagoscopy and ERCP). `info["phase"]` is entrance, traversal or localization.
+
+    ## Arguments
+    `gymnasium.make("lerobot_env_endoscope/Endoscope-v0", task="ercp", image_size=128)` or
+    `EndoscopeEnv(...)`:
+
+    | Parameter           | Default          | Meaning                                                   |
+    |---------------------|------------------|-----------------------------------------------------------|
+    | `task`              | `"ureteroscopy"` | `ureteroscopy`, `esophagoscopy` or `ercp`                 |
+    | `image_size`        | 128              | side S of the square camera image, 32 to 1024             |
+    | `shift`             | None             | a zero-shot shift (`procedures.SHIFTS`)                   |
+    | `max_episode_steps` | None             | step limit (None: the procedure's)                        |
+    | `roll_offset_deg`   | None             | fixed camera roll (None: the protocol's, from the seed)   |
+    | `render_mode`       | `"rgb_array"`    | `render()` returns the current frame                      |
+    | `rules`, `hard`     | defaults         | success/failure criteria, disturbance strengths           |
+
+    LeRobot: `--env.type=endoscope` (`config.EndoscopeEnvConfig`) builds vector envs of this id.
+
+    ## Version History
+    - v0: initial version (procedures, shifts and the viewpoint protocol of the EndoWAM paper).
+    """
+
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, task: str = "ureteroscopy", image_size: int = 128, shift: str | None = None,
