@@ -43,5 +43,9 @@ def test_speed_cli_reports_single_pass_and_iterative(tmp_path, capsys):
     e = result["endowam"]
     assert e["params_total"] > e["params_inference"] > 0  # the Grounding DiT is training-only
     assert e["chunks_per_s"] > 0 and e["actions_per_s"] == pytest.approx(e["chunks_per_s"] * e["n_action_steps"])
-    assert e["single_vs_iterative"] > 1.5  # 4 full-network passes + a feature pass vs one feature pass
+    # The work, not the wall clock (a loaded machine can invert a timing): the single pass runs
+    # blocks 0..k once; 4 denoising steps run every block 4 times, then the same feature pass.
+    assert e["blocks_single"] == e["feature_block"] + 1
+    assert e["blocks_iterative"] == 4 * e["num_blocks"] + e["blocks_single"]
+    assert e["single_vs_iterative"] > 0
     assert "single / iterative" in capsys.readouterr().out

@@ -99,6 +99,8 @@ def endowam_rates(policy, args: argparse.Namespace) -> dict:
     with torch.inference_mode():
         single_hz = _rate(single, args.iters, args.warmup, device)
         iter_hz = _rate(iterative, max(2, args.iters // args.denoise_steps), 1, device)
+        blocks = wm.backbone.transformer.transformer_blocks
+        work = {"single": _blocks_run(single, blocks), "iterative": _blocks_run(iterative, blocks)}
     # What runs at inference: world model (encoder has no weights in the small preset) + action expert.
     deploy = _params(policy) - (_params(policy.grounding) if policy.grounding is not None else 0)
     return {
@@ -115,7 +117,26 @@ def endowam_rates(policy, args: argparse.Namespace) -> dict:
         "iterative_steps": args.denoise_steps,
         "iterative_chunks_per_s": iter_hz,
         "single_vs_iterative": single_hz / iter_hz,
+        # The work behind that ratio, independent of the machine's load: transformer blocks per chunk.
+        "blocks_single": work["single"],
+        "blocks_iterative": work["iterative"],
     }
+
+
+def _blocks_run(fn: Callable[[], object], blocks: torch.nn.ModuleList) -> int:
+    """How many transformer blocks one call of `fn` runs (counted with forward hooks)."""
+    count = [0]
+
+    def hook(*_: object) -> None:
+        count[0] += 1
+
+    handles = [b.register_forward_hook(hook) for b in blocks]
+    try:
+        fn()
+    finally:
+        for h in handles:
+            h.remove()
+    return count[0]
 
 
 def diffusion_rates(args: argparse.Namespace) -> dict:

@@ -141,7 +141,7 @@ def _check_dagger(config: BuildConfig) -> None:
         raise ValueError("--base-dataset aggregates on-policy data: it needs --driver-policy")
     if config.driver_policy is None:
         return
-    from ..benchmark.speed import checkpoint_dir
+    from ..benchmark.policy_speed import checkpoint_dir
 
     try:
         checkpoint_dir(config.driver_policy)

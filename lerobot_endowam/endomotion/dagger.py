@@ -30,7 +30,7 @@ class PolicyDriver:
         from lerobot.configs.policies import PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-        from ..benchmark.speed import checkpoint_dir
+        from ..benchmark.policy_speed import checkpoint_dir
 
         d = checkpoint_dir(path)
         cfg = PreTrainedConfig.from_pretrained(d)
