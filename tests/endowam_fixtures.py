@@ -6,8 +6,8 @@ steering.to_bins(expert command), the target box = the env's task region project
 (axis-aligned, side = its apparent diameter), valid when the region is visible. It follows
 `lerobot_endowam.endomotion.schema` exactly, which is what the policy depends on.
 
-Imported by the test modules (not a conftest): `sys.path.insert(0, tests/)` then
-`from endowam_fixtures import ...`.
+Imported by the test modules as `from endowam_fixtures import ...`: pytest puts tests/ on the
+import path (`pythonpath` in pyproject's [tool.pytest.ini_options]); there is no tests/__init__.py.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ import lerobot_policy_endowam  # noqa: E402,F401  (registers the policy and env 
 from lerobot_endowam.configuration_endowam import EndoWAMConfig  # noqa: E402
 from lerobot_endowam.endomotion import schema  # noqa: E402
 
+REPO = Path(__file__).resolve().parents[1]  # the checkout (tests/ sits at its top level)
 BIN = Path(sys.executable).parent
 # One thread per process: the test machine's two cores are shared, and contended threads are slower.
 CLI_ENV = {"OMP_NUM_THREADS": "1", **os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}

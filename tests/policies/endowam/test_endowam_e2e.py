@@ -10,10 +10,9 @@ import sys
 from pathlib import Path
 
 import pytest
-
-sys.path.insert(0, str(Path(__file__).parent))  # the shared helpers (no tests/__init__.py by design)
-
 from endowam_fixtures import mini_endomotion_root, run_cli  # noqa: E402
+
+pytestmark = pytest.mark.slow  # subprocess end-to-end runs
 
 SIZE = 64
 

@@ -138,6 +138,7 @@ def test_rerun_of_a_finished_build_does_nothing(mini, capsys):
     assert sorted(p.relative_to(mini) for p in mini.rglob("*")) == before
 
 
+@pytest.mark.slow
 def test_lerobot_train_diffusion_runs_on_the_dataset(mini, tmp_path):
     out = tmp_path / "train"
     cmd = [str(BIN / "lerobot-train"), "--policy.type=diffusion", "--dataset.repo_id=local/endomotion_mini",
@@ -156,6 +157,7 @@ def _build_cli(args, **kw):
                           text=True, timeout=600, **kw)
 
 
+@pytest.mark.slow
 def test_two_shards_merge_with_lerobot_edit_dataset(tmp_path, capsys):
     common = ["--repo-id", "local/endomotion_shards", "--episodes-per-task", "2", "--seed", "10", "--tasks", "ercp",
               "--rolls", "2", "--image-size", str(SIZE), "--no-progress"]
@@ -182,6 +184,7 @@ def test_two_shards_merge_with_lerobot_edit_dataset(tmp_path, capsys):
     assert "| ercp | 2 | 4 |" in (merged / "README.md").read_text()
 
 
+@pytest.mark.slow
 def test_interrupted_build_resumes_without_duplicates(tmp_path):
     root = tmp_path / "resume"
     args = ["--root", str(root), "--repo-id", "local/endomotion_resume", "--episodes-per-task", "3", "--seed", "20",

@@ -35,6 +35,7 @@ def bench(tmp_path_factory):
     return work, out, res
 
 
+@pytest.mark.slow
 def test_benchmark_writes_the_tables_and_files(bench):
     work, out, res = bench
     summary = json.loads(res.stdout.strip().splitlines()[-1])
@@ -66,6 +67,7 @@ def test_benchmark_writes_the_tables_and_files(bench):
     assert runner.final_checkpoint(work / "train" / "endowam", 4).joinpath("model.safetensors").is_file()
 
 
+@pytest.mark.slow
 def test_benchmark_rerun_skips_finished_jobs(bench):
     work, out, _ = bench
     outcomes = work / "eval" / "endowam" / "step_000004" / "outcomes.jsonl"
@@ -76,6 +78,7 @@ def test_benchmark_rerun_skips_finished_jobs(bench):
     assert outcomes.stat().st_mtime_ns == before
 
 
+@pytest.mark.slow
 def test_benchmark_extends_a_finished_training(bench):
     """More --steps on the same work dir: lerobot-train resumes from the last checkpoint (its own
     --resume) instead of starting over, and the longer run is evaluated afresh."""
@@ -138,6 +141,7 @@ def test_read_eval_refuses_an_inconsistent_folder(tmp_path):
         runner.read_eval(run)
 
 
+@pytest.mark.slow
 def test_a_given_checkpoint_is_evaluated_and_merged_without_losing_other_rows(bench, tmp_path):
     """--checkpoint NAME=PATH: no data build, no training; the run's rows join the existing
     benchmark.json (the other policies' rows stay, each with its own provenance) and files in

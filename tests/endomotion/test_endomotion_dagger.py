@@ -3,25 +3,19 @@
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-from lerobot_env_endoscope.env import EndoscopeEnv
-from lerobot_env_endoscope.scope import ROLL_STEP_DEG
-
-sys.path.insert(0, str(Path(__file__).parent))  # the shared helpers (no tests/__init__.py by design)
-
 from endowam_fixtures import save_tiny_endowam  # noqa: E402
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_endowam.benchmark.runner import file_digest  # noqa: E402
 from lerobot_endowam.cli import endowam_build_dataset as build_dataset  # noqa: E402
 from lerobot_endowam.endomotion import schema  # noqa: E402
 from lerobot_endowam.endomotion.export import BUILD_INFO  # noqa: E402
 from lerobot_endowam.endomotion.rollouts import ActionNoise, record  # noqa: E402
+from lerobot_env_endoscope.env import EndoscopeEnv
+from lerobot_env_endoscope.scope import ROLL_STEP_DEG
 
 SIZE = 64
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

@@ -3,15 +3,9 @@ explicit cross-attention pass that they read (it must reproduce `forward` exactl
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
-
-sys.path.insert(0, str(Path(__file__).parent))  # the shared helpers (no tests/__init__.py by design)
-
 from endowam_fixtures import save_tiny_endowam, small_config  # noqa: E402
 from PIL import Image  # noqa: E402
 

@@ -6,17 +6,13 @@ and checkpoints without the frozen weights."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 from diffusers import AutoencoderKLWan, CosmosTransformer3DModel
-from safetensors import safe_open
-
-sys.path.insert(0, str(Path(__file__).parent))  # the shared helpers (no tests/__init__.py by design)
-
 from endowam_fixtures import small_config  # noqa: E402
+from safetensors import safe_open
 
 from lerobot_endowam.configuration_endowam import LORA_TARGETS, PRESET_COSMOS, PRESETS, EndoWAMConfig  # noqa: E402
 from lerobot_endowam.endomotion import schema  # noqa: E402

@@ -3,18 +3,18 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import draccus
 import pytest
 import torch
+from endowam_fixtures import REPO
 from lerobot.configs.train import TrainPipelineConfig
 
 import lerobot_policy_endowam  # noqa: F401  (registers the endowam policy and endoscope env configs)
 from lerobot_endowam.cli import endowam_speed as speed
 from lerobot_endowam.configuration_endowam import EndoWAMConfig
 
-CONFIGS = Path(__file__).parents[1] / "configs"
+CONFIGS = REPO / "configs"
 
 
 @pytest.mark.parametrize(

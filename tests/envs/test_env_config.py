@@ -170,6 +170,7 @@ def test_lerobot_eval_lumen_servo_writes_info_and_video(tmp_path):
     assert str(video) in overall["video_paths"]
 
 
+@pytest.mark.slow
 def test_lerobot_eval_several_procedures_with_outcome_log(tmp_path):
     """--env.task=a,b runs both procedures in one lerobot-eval call (task id i = i-th procedure,
     each from --seed), and --env.outcome_log records every episode's outcome, which is what the

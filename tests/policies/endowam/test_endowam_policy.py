@@ -4,17 +4,11 @@ bad input, variants."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-
-from lerobot_env_endoscope.steering import to_bins
-
-sys.path.insert(0, str(Path(__file__).parent))  # the shared helpers (no tests/__init__.py by design)
-
 from endowam_fixtures import batch_from, load_dataset, mini_endomotion_root, small_config  # noqa: E402
 from lerobot.configs import PreTrainedConfig  # noqa: E402
 from lerobot.policies.factory import get_policy_class, make_policy, make_pre_post_processors  # noqa: E402
@@ -25,6 +19,7 @@ from lerobot_endowam.configuration_endowam import EndoWAMConfig  # noqa: E402
 from lerobot_endowam.endomotion import schema  # noqa: E402
 from lerobot_endowam.grounding import GroundingDiT, OBBHead, crop_obb  # noqa: E402
 from lerobot_endowam.modeling_endowam import CHECKPOINT_FORMAT, EndoWAMPolicy  # noqa: E402
+from lerobot_env_endoscope.steering import to_bins
 
 SIZE = 64
 FRAMES = [0, 6, 12, 18, 24, 36, 42, 48, 54, 60]  # a handful of frames from both episodes

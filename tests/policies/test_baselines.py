@@ -36,6 +36,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import lerobot.policies  # noqa: E402,F401  (registers LeRobot's policy configs, as lerobot-train's imports do)
+from endowam_fixtures import REPO  # noqa: E402
 from lerobot.configs import FeatureType, parser  # noqa: E402
 from lerobot.configs.train import TrainPipelineConfig  # noqa: E402
 from lerobot.utils.constants import (  # noqa: E402
@@ -48,7 +49,6 @@ from lerobot.utils.constants import (  # noqa: E402
 import lerobot_policy_endowam  # noqa: E402,F401  (our plugin: the endoscope env config)
 from lerobot_endowam.endomotion import schema  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
 BIN = Path(sys.executable).parent
 IMAGE_SIZE = 128  # the configs declare 3x128x128 images: the env's and EndoMotion's default
@@ -341,6 +341,7 @@ def test_processor_leaves_labels_out_of_normalisation(name, endomotion_root, met
 # ------------------------------------------------------------------ (b) diffusion through lerobot-train
 
 
+@pytest.mark.slow
 def test_diffusion_trains_two_steps_with_lerobot_train(endomotion_root, tmp_path):
     out = tmp_path / "train"
     proc = run_cli(

@@ -4,14 +4,10 @@ the same code for a weightless baseline built from its config and a saved EndoWA
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 
 import pytest
 import torch
-
-sys.path.insert(0, str(Path(__file__).parent))  # the shared helpers (no tests/__init__.py by design)
-
 from endowam_fixtures import small_config  # noqa: E402
 from lerobot.policies.factory import make_pre_post_processors  # noqa: E402
 
