@@ -162,7 +162,9 @@ def test_lerobot_eval_lumen_servo_writes_info_and_video(tmp_path):
     info = json.loads((out / "eval_info.json").read_text())
     overall = info["overall"]
     assert overall["n_episodes"] == 2
-    assert 0.0 <= overall["pc_success"] <= 100.0
+    # The headline rate is the episodes' own successes (2 episodes: 0, 50 or 100), not any number in range.
+    (successes,) = [t["metrics"]["successes"] for t in info["per_task"]]
+    assert len(successes) == 2 and overall["pc_success"] == pytest.approx(100.0 * sum(successes) / 2)
     assert info["per_group"]["endoscope"]["n_episodes"] == 2
     # lerobot-eval renders up to 10 episodes to <output_dir>/videos/<suite>_<task_id>/eval_episode_<i>.mp4
     video = out / "videos" / "endoscope_0" / "eval_episode_0.mp4"
