@@ -214,8 +214,12 @@ def test_config_rejects_unusable_setups():
         small_config(128).set_dataset_feature_metadata(features)
     with pytest.raises(ValueError, match="needs the camera"):
         EndoWAMConfig(device="cpu", image_size=SIZE, input_features={}, output_features={}).validate_features()
-    for bad in ({"variant": "xg"}, {"n_action_steps": 9}, {"feature_block": 6}, {"tau_v": 0.0}, {"preset": "big"}):
-        with pytest.raises(ValueError):
+    for bad, message in (({"variant": "xg"}, r"variant must be one of .*got 'xg'"),
+                         ({"n_action_steps": 9}, r"n_action_steps must be in \[1, chunk_size=8\], got 9"),
+                         ({"feature_block": 6}, r"feature_block must be in \[0, 5\], got 6"),
+                         ({"tau_v": 0.0}, r"tau_v must be in \(0, 1\], got 0.0"),
+                         ({"preset": "big"}, r"Unknown EndoWAM preset 'big'")):
+        with pytest.raises(ValueError, match=message):
             small_config(SIZE, **bad)
 
 
