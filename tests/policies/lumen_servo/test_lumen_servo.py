@@ -154,8 +154,11 @@ def test_make_policy_without_checkpoint_or_dataset_runs_on_env_batch(policy):
         vec.step(action.numpy())
         chunk = policy.predict_action_chunk(pre(batch))
         assert tuple(chunk.shape) == (2, 1, 3)
-        loss, out = policy.forward({**pre(batch), "action": action})
-        assert loss.ndim == 0 and "l1_to_actions" in out
+        # The diagnostic loss is the L1 gap to the given actions: 0 to its own, the offset to shifted ones.
+        loss, out = policy.forward({**pre(batch), "action": chunk[:, 0]})
+        assert loss.ndim == 0 and float(loss) == 0.0 and out["l1_to_actions"] == 0.0
+        loss, out = policy.forward({**pre(batch), "action": chunk[:, 0] + 0.5})
+        assert float(loss) == pytest.approx(0.5) and out["l1_to_actions"] == pytest.approx(0.5)
     finally:
         vec.close()
 
