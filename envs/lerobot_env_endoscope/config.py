@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,9 +39,9 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from .optics import IMAGE_SIZE_RANGE
 from .procedures import PROCEDURES, SHIFTS, SPECS
+from .wrappers import CAMERA, EnvFactory, NestPixels, OutcomeLog
 
 GYM_ID = "lerobot_env_endoscope/Endoscope-v0"
-CAMERA = "endoscope"
 IMAGE_KEY = f"{OBS_IMAGES}.{CAMERA}"  # "observation.images.endoscope"
 ENV_FPS = 10  # the simulator's control rate (metadata["render_fps"])
 ACTION_DIM = 3  # insertion, roll, bending
@@ -221,83 +220,10 @@ class EndoscopeEnvConfig(EnvConfig):
         spec = dataclasses.replace(
             base, kwargs={**base.kwargs, **self.gym_kwargs_for(task)}, max_episode_steps=self.max_steps_for(task)
         )
-        env_fns = [_EnvFactory(spec, self.disable_env_checker, self.outcome_log)] * n_envs
+        env_fns = [EnvFactory(spec, self.disable_env_checker, self.outcome_log)] * n_envs
         if use_async_envs and n_envs > 1:
             return gym.vector.AsyncVectorEnv(env_fns, context="forkserver", autoreset_mode=AutoresetMode.SAME_STEP)
         return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
 
 
-class NestPixels(gym.ObservationWrapper):
-    """`pixels` (HxWx3) -> `pixels={"endoscope": HxWx3}`, LeRobot's multi-camera layout.
-
-    `preprocess_observation` maps a flat `pixels` array to `observation.image`, and a dict to
-    `observation.images.<camera>`; the dict gives the EndoMotion key `observation.images.endoscope`.
-    A no-op when the env already returns the nested form.
-    """
-
-    def __init__(self, env: gym.Env):
-        super().__init__(env)
-        space = env.observation_space
-        self._nest = not isinstance(space["pixels"], gym.spaces.Dict)
-        if self._nest:
-            self.observation_space = gym.spaces.Dict(
-                {**space.spaces, "pixels": gym.spaces.Dict({CAMERA: space["pixels"]})}
-            )
-
-    def observation(self, observation: dict) -> dict:
-        if not self._nest:
-            return observation
-        return {**observation, "pixels": {CAMERA: observation["pixels"]}}
-
-
-class OutcomeLog(gym.Wrapper):
-    """Appends one JSON line per finished episode to `path` (see `EndoscopeEnvConfig.outcome_log`).
-
-    The line carries the seed of the reset that started the episode, so a reader can match it to
-    lerobot-eval's episode order (`--seed` + k). One `write` of one line in append mode, so
-    AsyncVectorEnv workers appending to the same file do not interleave within a line.
-    """
-
-    def __init__(self, env: gym.Env, path: str):
-        super().__init__(env)
-        self.path = path
-        self._seed: int | None = None
-        self._steps = 0
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        self._seed, self._steps = seed, 0
-        return self.env.reset(seed=seed, options=options)
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        self._steps += 1
-        if terminated or truncated:
-            base = self.env.unwrapped
-            record = {
-                "task": base.task, "seed": self._seed, "shift": base.shift,
-                "roll_offset_deg": float(base.roll_offset_deg), "outcome": info["outcome"],
-                "is_success": bool(info["is_success"]), "steps": self._steps, "phase": info.get("phase"),
-            }
-            with open(self.path, "a", encoding="utf-8") as f:
-                f.write(json.dumps(record) + "\n")
-        return obs, reward, terminated, truncated, info
-
-
-class _EnvFactory:
-    """Picklable env constructor (AsyncVectorEnv sends it to forkserver workers)."""
-
-    def __init__(self, spec: gym.envs.registration.EnvSpec, disable_env_checker: bool, outcome_log: str | None = None):
-        self.spec = spec
-        self.disable_env_checker = disable_env_checker
-        self.outcome_log = outcome_log
-
-    def __call__(self) -> gym.Env:
-        from lerobot.envs.utils import FreezeAfterEpisodeEnd
-
-        env = gym.make(self.spec, disable_env_checker=self.disable_env_checker)
-        if self.outcome_log is not None:
-            env = OutcomeLog(env, self.outcome_log)
-        return FreezeAfterEpisodeEnd(NestPixels(env))
-
-
-__all__ = ["EndoscopeEnvConfig", "NestPixels", "OutcomeLog", "GYM_ID", "IMAGE_KEY", "CAMERA", "ENV_FPS"]
+__all__ = ["EndoscopeEnvConfig", "NestPixels", "OutcomeLog", "GYM_ID", "IMAGE_KEY", "CAMERA", "ENV_FPS"]  # wrappers re-exported
