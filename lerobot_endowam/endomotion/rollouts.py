@@ -102,19 +102,15 @@ def record(env: EndoscopeEnv, seed: int, noise: ActionNoise = ActionNoise(), dri
             noisy.append(driven)
             if driven:
                 cmd = np.asarray(driver(obs, env.task_description), dtype=np.float64)
-            obs, _, term, trunc, info = env.step(np.clip(cmd, -1.0, 1.0).astype(np.float32))
-            sim += time.perf_counter() - t1
-            if term or trunc:
-                break
-            continue
-        if left == 0 and rng.random() < noise.burst_rate:
-            left = int(rng.integers(noise.burst_steps[0], noise.burst_steps[1], endpoint=True))
-            offset = np.array([0.0, *rng.uniform(-noise.magnitude, noise.magnitude, 2)])
-        noisy.append(left > 0)
-        if left > 0:
-            left -= 1
-            cmd = cmd + offset
-            cmd[0] = min(cmd[0], 0.0)
+        else:
+            if left == 0 and rng.random() < noise.burst_rate:
+                left = int(rng.integers(noise.burst_steps[0], noise.burst_steps[1], endpoint=True))
+                offset = np.array([0.0, *rng.uniform(-noise.magnitude, noise.magnitude, 2)])
+            noisy.append(left > 0)
+            if left > 0:
+                left -= 1
+                cmd = cmd + offset
+                cmd[0] = min(cmd[0], 0.0)
         obs, _, term, trunc, info = env.step(np.clip(cmd, -1.0, 1.0).astype(np.float32))
         sim += time.perf_counter() - t1
         if term or trunc:
