@@ -21,8 +21,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..endomotion.fingerprint import file_digest
 from .catalog import PROCEDURES
-from .runner import EvalRun, eval_job, file_digest, read_eval, run_jobs
+from .runner import EvalRun, eval_job, read_eval, run_jobs
 
 DEV_SEED = 3000  # development seeds: every choice is made on these, never on the protocol's
 

@@ -31,17 +31,6 @@ CONFIGS = (Path(__file__).resolve().parents[1] / "configs").resolve()
 BIN = Path(sys.executable).parent
 
 
-def file_digest(path: Path) -> str:
-    """First 12 hex digits of a file's sha256 (a checkpoint's weights: which evaluation belongs to it)."""
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:12]
-
-
 def cli(name: str) -> str:
     """Path of a console script of this venv (lerobot-train, endowam-expert, ...)."""
     path = BIN / name

@@ -82,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from lerobot_endowam.benchmark import catalog, runner, tables
+    from lerobot_endowam.endomotion.fingerprint import file_digest
 
     profile = catalog.PROFILES[args.profile]
     profile = dataclasses.replace(profile, **{k: getattr(args, k) for k in (
@@ -136,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     # A learned policy's evaluations are kept per training length, so extending --steps re-evaluates.
     # A given checkpoint's are kept per weights file, so another checkpoint is evaluated anew.
     tag = {s.name: s.name if s.config is None else f"{s.name}/step_{profile.steps:06d}" for s in specs}
-    tag.update({name: f"{name}/checkpoint_{runner.file_digest(path / 'model.safetensors')}"
+    tag.update({name: f"{name}/checkpoint_{file_digest(path / 'model.safetensors')}"
                 for name, path in args.checkpoints.items()})
     bs = args.eval_batch_size
     evals = {s.name: runner.EvalRun(s.name, None, work / "eval" / tag[s.name], profile.trials, profile.tasks,

@@ -17,6 +17,7 @@ merge puts that dataset's episodes first, so `<root>` is the aggregate to train 
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -34,6 +35,7 @@ from lerobot_env_endoscope.procedures import PROCEDURES
 from . import card, export, trajectory_plan
 from .annotate import AnnotatorConfig
 from .episodes import annotate, augment
+from .fingerprint import dataset_fingerprint, file_digest
 from .labels import LabelRule
 from .rollouts import ActionNoise, record
 from .rotate import roll_angles
@@ -75,20 +77,19 @@ class BuildConfig:
             "seed": self.seed, "rolls": self.rolls, "image_size": self.image_size, "bins": self.bins,
             "shard": f"{self.shard[0]}/{self.shard[1]}", "fps": export.FPS, "noise": asdict(self.noise),
             "annotator": asdict(self.annotator), "labels": {t: asdict(self.label_rule(t)) for t in self.tasks},
-            **self._dagger_plan(),
+            **self._dagger_plan,
         }))
 
+    @functools.cached_property
     def _dagger_plan(self) -> dict:
-        """What the on-policy part depends on: the driver's weights (not where they lie), beta, the base."""
+        """What the on-policy part depends on: the driver's weights (not where they lie), beta, the base.
+        Computed once per config: `plan()` is asked several times a build, and the base's
+        fingerprint reads its whole frame table."""
         out = {}
         if self.driver_policy is not None:
-            from ..benchmark.runner import file_digest
-
             out["driver"] = {"weights": file_digest(Path(self.driver_policy) / "model.safetensors"),
                              "beta": self.driver_beta}
         if self.base_dataset is not None:
-            from .fingerprint import dataset_fingerprint
-
             out["base"] = {"fingerprint": dataset_fingerprint(self.base_dataset),
                            "plan": json.loads((Path(self.base_dataset) / export.BUILD_INFO).read_text())["plan"]}
         return out

@@ -1,4 +1,5 @@
-"""A dataset's fingerprint: what a build produced, comparable across machines.
+"""Content digests: a dataset's fingerprint (what a build produced, comparable across machines) and
+a file's digest (a checkpoint's weights: which evaluation or build belongs to it).
 
 The hash covers every frame's numbers (state, action, labels, boxes, indices), read column by
 column in episode order, not the parquet bytes (their layout depends on the pyarrow version) nor
@@ -12,6 +13,15 @@ import hashlib
 from pathlib import Path
 
 import numpy as np
+
+
+def file_digest(path: str | Path) -> str:
+    """First 12 hex digits of a file's sha256."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:12]
 
 
 def dataset_fingerprint(root: str | Path) -> str:

@@ -9,10 +9,10 @@ import pytest
 from endowam_fixtures import save_tiny_endowam  # noqa: E402
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_endowam.benchmark.runner import file_digest  # noqa: E402
 from lerobot_endowam.cli import endowam_build_dataset as build_dataset  # noqa: E402
 from lerobot_endowam.endomotion import schema  # noqa: E402
 from lerobot_endowam.endomotion.export import BUILD_INFO  # noqa: E402
+from lerobot_endowam.endomotion.fingerprint import file_digest  # noqa: E402
 from lerobot_endowam.endomotion.rollouts import ActionNoise, record  # noqa: E402
 from lerobot_env_endoscope.env import EndoscopeEnv
 from lerobot_env_endoscope.scope import ROLL_STEP_DEG
