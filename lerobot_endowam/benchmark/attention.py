@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .policy_speed import checkpoint_dir, env_config
+from .policy_speed import checkpoint_dir, env_config, load_saved_policy
 
 # Exact PNG geometry (pixels): every size is a whole number of inches at DPI, so savefig's
 # pixel size is exactly LABEL_PX + cols * PANEL_PX by TITLE_PX + rows * PANEL_PX.
@@ -40,7 +40,6 @@ def png_size(rows: int, cols: int) -> tuple[int, int]:
 def load_endowam(path: str | Path, device: str = "cpu") -> tuple[Any, Any]:
     """(policy in eval mode, preprocessor) of a saved EndoWAM dir, on `device`."""
     from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
     d = checkpoint_dir(path)
     cfg = PreTrainedConfig.from_pretrained(d)
@@ -51,11 +50,7 @@ def load_endowam(path: str | Path, device: str = "cpu") -> tuple[Any, Any]:
             f"{d} has no policy_preprocessor.json: save the processors next to the weights "
             "(lerobot-train does; or make_pre_post_processors(cfg)[i].save_pretrained(dir))."
         )
-    cfg.device = device  # a GPU-trained checkpoint would otherwise load onto its training device
-    policy = get_policy_class(cfg.type).from_pretrained(d, config=cfg).eval()
-    pre, _ = make_pre_post_processors(
-        cfg, pretrained_path=str(d), preprocessor_overrides={"device_processor": {"device": device}}
-    )
+    policy, pre, _ = load_saved_policy(d, device)
     return policy, pre
 
 

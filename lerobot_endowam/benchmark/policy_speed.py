@@ -53,6 +53,22 @@ def checkpoint_dir(path: str | Path) -> Path:
     return d
 
 
+def load_saved_policy(path: str | Path, device: str = "cpu") -> tuple[Any, Any, Any]:
+    """(policy in eval mode, pre-processor, post-processor) of a saved pretrained_model dir, all on
+    `device` (a GPU-trained checkpoint would otherwise load onto its training device)."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    d = checkpoint_dir(path)
+    cfg = PreTrainedConfig.from_pretrained(d)
+    cfg.device = device
+    policy = get_policy_class(cfg.type).from_pretrained(d, config=cfg).eval()
+    pre, post = make_pre_post_processors(
+        cfg, pretrained_path=str(d), preprocessor_overrides={"device_processor": {"device": device}}
+    )
+    return policy, pre, post
+
+
 def env_config(task: str, image_size: int) -> Any:
     """The registered env config of ONE procedure (its own checks: task name, image size)."""
     from lerobot_env_endoscope.config import EndoscopeEnvConfig

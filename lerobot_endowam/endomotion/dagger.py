@@ -27,18 +27,10 @@ class PolicyDriver:
 
     def __init__(self, path: str | Path, device: str = "cpu") -> None:
         import torch
-        from lerobot.configs.policies import PreTrainedConfig
-        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-        from ..benchmark.policy_speed import checkpoint_dir
+        from ..benchmark.policy_speed import load_saved_policy
 
-        d = checkpoint_dir(path)
-        cfg = PreTrainedConfig.from_pretrained(d)
-        cfg.device = device
-        self.policy = get_policy_class(cfg.type).from_pretrained(d, config=cfg).eval()
-        self.pre, self.post = make_pre_post_processors(
-            cfg, pretrained_path=str(d), preprocessor_overrides={"device_processor": {"device": device}}
-        )
+        self.policy, self.pre, self.post = load_saved_policy(path, device)
         self._torch = torch
 
     def reset(self) -> None:
