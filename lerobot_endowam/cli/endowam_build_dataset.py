@@ -2,6 +2,7 @@
 
     endowam-build-dataset --root DIR --repo-id ID --episodes-per-task N --seed S [--tasks ...]
         [--rolls 8] [--num-workers W] [--shard I/N] [--push-to-hub] [--image-size 128] [--bins 5]
+        [--detector-noise realistic|off]
     endowam-build-dataset --benchmark        # the README's demo size in a temporary folder, timed
     endowam-build-dataset --root DIR --repo-id ID --episodes-per-task N --seed S \
         --driver-policy CKPT [--driver-beta 0.5] [--base-dataset ROOT]   # DAgger (endomotion/dagger.py)
@@ -23,6 +24,7 @@ from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> int:
+    from lerobot_endowam.endomotion.annotate import DETECTOR_NOISE, annotator_config
     from lerobot_endowam.endomotion.build import quiet_logs
     from lerobot_endowam.endomotion.labels import LabelRule
 
@@ -44,6 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--bins", type=int, default=LabelRule.n_bins,
                    help=f"action bins per axis (default {LabelRule.n_bins}, LabelRule.n_bins; bin centres linspace(-1, 1, n))")
+    p.add_argument("--detector-noise", choices=sorted(DETECTOR_NOISE), default="realistic",
+                   help="the annotator's detector errors behind the labels: realistic (a live detector's jitter, "
+                        "misses and outliers; default) or off (the rendered segmentation and depth read exactly)")
     p.add_argument("--driver-policy", type=Path, default=None, metavar="CKPT",
                    help="DAgger: a saved policy (pretrained_model dir) drives the rollouts instead of the expert; "
                         "every outcome is kept and labelled by the annotator + rule")
@@ -76,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
             root=args.root.resolve(), repo_id=args.repo_id, episodes_per_task=args.episodes_per_task, seed=args.seed,
             tasks=tuple(args.tasks), rolls=args.rolls, image_size=args.image_size, bins=args.bins,
             shard=parse_shard(args.shard), num_workers=args.num_workers, push_to_hub=args.push_to_hub,
-            driver_policy=args.driver_policy, driver_beta=args.driver_beta, base_dataset=args.base_dataset,
+            annotator=annotator_config(args.detector_noise), driver_policy=args.driver_policy,
+            driver_beta=args.driver_beta, base_dataset=args.base_dataset,
         )
         check(config)  # bad input fails here, before any work
     except ValueError as e:

@@ -1,6 +1,6 @@
 """endowam-rule-closed-loop: closed-loop success of the labelling rule (annotator + rule drive the env).
 
-    endowam-rule-closed-loop --episodes 32 --seed 1000 [--tasks ...] [--bins 5] [--continuous]
+    endowam-rule-closed-loop --episodes 32 --seed 1000 [--tasks ...] [--bins 5] [--continuous] [--detector-noise off]
 
 One JSON line per procedure (success rate, outcomes, failures with their final phase). The default
 seeds are the evaluation protocol's; choices are made on development seeds (3000+).
@@ -15,6 +15,7 @@ from .args import non_negative_int, positive_int
 
 
 def main(argv: list[str] | None = None) -> int:
+    from lerobot_endowam.endomotion.annotate import DETECTOR_NOISE, annotator_config
     from lerobot_endowam.endomotion.closed_loop import evaluate
     from lerobot_endowam.endomotion.labels import LabelRule
     from lerobot_env_endoscope.procedures import PROCEDURES
@@ -25,6 +26,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=non_negative_int, default=1000, help="first episode seed (default: the protocol's)")
     p.add_argument("--bins", type=int, default=LabelRule.n_bins, help="bins per axis the rule is executed as")
     p.add_argument("--continuous", action="store_true", help="execute the continuous command, not its bins")
+    p.add_argument("--detector-noise", choices=sorted(DETECTOR_NOISE), default="realistic",
+                   help="the live annotator's detector errors (default realistic)")
     args = p.parse_args(argv)
     try:
         LabelRule(n_bins=args.bins)
@@ -32,7 +35,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--bins: {e}")
     seeds = list(range(args.seed, args.seed + args.episodes))
     for task in args.tasks:
-        print(json.dumps(evaluate(task, seeds, args.bins, discrete=not args.continuous)), flush=True)
+        print(json.dumps(evaluate(task, seeds, args.bins, discrete=not args.continuous,
+                                    config=annotator_config(args.detector_noise))), flush=True)
     return 0
 
 

@@ -66,6 +66,21 @@ class AnnotatorConfig:
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
 
 
+# The detector's error models by name (`--detector-noise` of the build and the rule check).
+# "realistic" simulates a live detector (jitter, misses, bursts, outliers); "off" reads the
+# rendered segmentation and depth exactly, like a careful offline annotator: two realistic
+# annotations of the same recording agree on only 69-78 / 74-82 / 51-58 % of their 5-bin labels
+# (insertion / roll / bending), which caps what any policy can learn from a frame.
+DETECTOR_NOISE = {"realistic": DetectorNoise(), "off": DetectorNoise.off()}
+
+
+def annotator_config(detector_noise: str = "realistic", **kw) -> AnnotatorConfig:
+    """The annotator with one of the DETECTOR_NOISE models."""
+    if detector_noise not in DETECTOR_NOISE:
+        raise ValueError(f"detector noise must be one of {sorted(DETECTOR_NOISE)}, got {detector_noise!r}")
+    return AnnotatorConfig(noise=DETECTOR_NOISE[detector_noise], **kw)
+
+
 @dataclass
 class FrameAnnotation:
     """The annotation of one frame (all rotation-invariant except `obb`)."""
