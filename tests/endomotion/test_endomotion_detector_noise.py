@@ -1,0 +1,74 @@
+"""`--detector-noise`: the labels of one recording under the realistic and the noise-free detector."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lerobot_endowam.endomotion.annotate import DETECTOR_NOISE, annotate_sequence, annotator_config
+from lerobot_endowam.endomotion.build import BuildConfig
+from lerobot_endowam.endomotion.detect import DetectorNoise
+from lerobot_endowam.endomotion.episodes import Annotations
+from lerobot_endowam.endomotion.labels import LabelRule, label_frames
+from lerobot_endowam.endomotion.rollouts import ActionNoise, record
+from lerobot_env_endoscope.env import EndoscopeEnv
+
+
+@pytest.fixture(scope="module")
+def recording():
+    env = EndoscopeEnv("esophagoscopy", image_size=64, roll_offset_deg=0.0, max_episode_steps=60)
+    try:
+        return record(env, 7001, ActionNoise())
+    finally:
+        env.close()
+
+
+def _bins(rec, noise: str, seed: int) -> np.ndarray:
+    ann = Annotations.stack(annotate_sequence(rec.seg, rec.depth, np.random.default_rng(seed), annotator_config(noise)))
+    obbs = ann.obbs.copy()
+    obbs[~ann.tracked] = 0.0
+    labels = label_frames(ann.kinds, obbs, ann.depth_mm, ann.near_mm, ann.tracked, rec.states[:, 2],
+                          LabelRule.for_task(rec.task))
+    return labels.bins
+
+
+def test_noise_free_labels_are_a_function_of_the_recording(recording):
+    assert len(recording) >= 40
+    np.testing.assert_array_equal(_bins(recording, "off", 1), _bins(recording, "off", 2))
+
+
+def test_realistic_labels_depend_on_the_detector_noise(recording):
+    a, b = _bins(recording, "realistic", 1), _bins(recording, "realistic", 2)
+    assert (a != b).any(axis=1).mean() > 0.05  # the noise moves a label on more than 1 frame in 20
+
+
+def test_annotator_config_names():
+    assert annotator_config("off").noise == DetectorNoise.off()
+    assert annotator_config("realistic").noise == DetectorNoise()
+    assert set(DETECTOR_NOISE) == {"realistic", "off"}
+    with pytest.raises(ValueError, match=r"detector noise must be one of \['off', 'realistic'\], got 'none'"):
+        annotator_config("none")
+
+
+def test_the_detector_noise_is_part_of_the_build_plan(tmp_path):
+    kw = {"root": tmp_path / "d", "repo_id": "local/d", "episodes_per_task": 1}
+    off = BuildConfig(**kw, annotator=annotator_config("off")).plan()
+    realistic = BuildConfig(**kw).plan()
+    assert off["annotator"]["noise"]["miss_rate"] == 0.0
+    assert realistic["annotator"]["noise"]["miss_rate"] == DetectorNoise().miss_rate > 0
+    assert {k: v for k, v in off.items() if k != "annotator"} == {k: v for k, v in realistic.items() if k != "annotator"}
+
+
+@pytest.mark.parametrize("command", ["endowam_build_dataset", "endowam_rule_closed_loop"])
+def test_clis_refuse_an_unknown_detector_noise(command, capsys, tmp_path):
+    import importlib
+
+    main = importlib.import_module(f"lerobot_endowam.cli.{command}").main
+    argv = ["--detector-noise", "none"]
+    if command == "endowam_build_dataset":
+        argv += ["--root", str(tmp_path / "d"), "--repo-id", "local/d", "--episodes-per-task", "1"]
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    assert "invalid choice: 'none'" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
