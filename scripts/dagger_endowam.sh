@@ -3,10 +3,11 @@
 #   1. the BC recipe's datasets (the same commands: a finished build is found and left alone);
 #   2. on-policy data: DAGGER_EPISODES rollouts per procedure (training seeds from 100) driven by
 #      DAGGER_DRIVER (default: the shipped BC checkpoint), the expert's command executed instead at
-#      rate DAGGER_BETA, labelled by the annotator + rule, 8 rolls, merged after the BC dataset;
+#      rate DAGGER_BETA, labelled by the annotator + rule (the BC data's RECIPE_DETECTOR_NOISE), 8 rolls,
+#      merged after the BC dataset;
 #   3. lerobot-train fine-tunes the driver on the aggregate, DAGGER_STEPS x batch 16, one torch
 #      thread and one data-loader worker, a checkpoint every DAGGER_STEPS/4 steps;
-#   4. endowam-learning-curve (label endowam_dagger, drawn after the BC run's steps);
+#   4. endowam-learning-curve (label DAGGER_LABEL, endowam_dagger, drawn after the BC run's steps);
 #   5. the last checkpoint's pretrained_model (no optimizer state) to DAGGER_SHIP.
 # Every stage resumes. Work files go to DAGGER_DIR (outputs/dagger), the BC data to RECIPE_DIR.
 set -euo pipefail
@@ -21,12 +22,16 @@ STEPS=${DAGGER_STEPS:-2400}
 BETA=${DAGGER_BETA:-0.5}
 BC_STEPS=${DAGGER_BC_STEPS:-6000}
 SHIP=${DAGGER_SHIP:-checkpoints/endowam_small_dagger}
+NOISE=${RECIPE_DETECTOR_NOISE:-off}
+LABEL=${DAGGER_LABEL:-endowam_dagger}
 for v in EPISODES STEPS BC_STEPS; do
   case "${!v}" in ''|*[!0-9]*) echo "error: DAGGER_$v must be a non-negative integer, got '${!v}'" >&2; exit 2 ;; esac
 done
 if [ "$STEPS" -lt 4 ] || [ "$EPISODES" -lt 1 ]; then
   echo "error: need DAGGER_STEPS >= 4 (a checkpoint every STEPS/4) and DAGGER_EPISODES >= 1" >&2; exit 2
 fi
+case "$NOISE" in realistic|off) ;; *) echo "error: RECIPE_DETECTOR_NOISE must be realistic or off, got '$NOISE'" >&2; exit 2 ;; esac
+case "$LABEL" in ''|*[!A-Za-z0-9_]*) echo "error: DAGGER_LABEL must be letters, digits or _, got '$LABEL'" >&2; exit 2 ;; esac
 for d in "$R" "$W"; do
   case "$d" in /*) echo "error: RECIPE_DIR and DAGGER_DIR must be relative to the checkout" >&2; exit 2 ;; esac
 done
@@ -41,12 +46,12 @@ t0=$(date +%s)
 
 stamp "BC datasets (as scripts/train_endowam.sh builds them)"
 .venv/bin/endowam-build-dataset --root "$R/endomotion" --repo-id local/endomotion \
-  --episodes-per-task "${RECIPE_EPISODES:-20}" --seed 0 --num-workers 2
+  --episodes-per-task "${RECIPE_EPISODES:-20}" --seed 0 --num-workers 2 --detector-noise "$NOISE"
 .venv/bin/endowam-build-dataset --root "$R/heldout" --repo-id local/heldout \
-  --episodes-per-task 2 --seed 5000 --num-workers 2
+  --episodes-per-task 2 --seed 5000 --num-workers 2 --detector-noise "$NOISE"
 stamp "on-policy data: $EPISODES rollouts per procedure driven by $DRIVER (beta $BETA), merged after the BC data"
 .venv/bin/endowam-build-dataset --root "$W/aggregate" --repo-id local/endomotion_dagger \
-  --episodes-per-task "$EPISODES" --seed 100 --num-workers 2 \
+  --episodes-per-task "$EPISODES" --seed 100 --num-workers 2 --detector-noise "$NOISE" \
   --driver-policy "$DRIVER" --driver-beta "$BETA" --base-dataset "$R/endomotion"
 
 t_data=$(date +%s)
@@ -60,7 +65,7 @@ t_train=$(date +%s)
 stamp "learning curve"
 OMP_NUM_THREADS=1 .venv/bin/endowam-learning-curve --train-dir "$W/train" --heldout "$R/heldout" \
   --out results/learning_curve --episodes 8 --seed 3000 --work-dir "$W/learning_curve" \
-  --label endowam_dagger --step-offset "$BC_STEPS"
+  --label "$LABEL" --step-offset "$BC_STEPS"
 
 final="$W/train/checkpoints/$(printf %06d "$STEPS")/pretrained_model"
 ship "$final" "$SHIP" DAGGER_SHIP || exit 0

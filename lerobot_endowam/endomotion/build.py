@@ -163,6 +163,17 @@ def _check_dagger(config: BuildConfig) -> None:
         if base_plan.get(key) != mine:
             raise ValueError(f"--base-dataset {base} was built with {key}={base_plan.get(key)}, this build "
                              f"uses {key}={mine}; aggregate only datasets with the same {key}")
+    mine = asdict(config.annotator)["noise"]
+    if base_plan.get("annotator", {}).get("noise") != mine:
+        raise ValueError(f"--base-dataset {base} was labelled with another detector noise ({_noise_name(base_plan)}) than "
+                         f"this build ({_noise_name(config.plan())}); pass the base's --detector-noise")
+
+
+def _noise_name(plan: dict) -> str:
+    from .annotate import DETECTOR_NOISE
+
+    noise = plan.get("annotator", {}).get("noise")
+    return next((name for name, n in DETECTOR_NOISE.items() if asdict(n) == noise), f"custom {noise}")
 
 
 def quiet_logs() -> None:
