@@ -7,5 +7,5 @@ Importing it registers, with LeRobot's draccus registries, the `endoscope` env c
 
 import lerobot_env_endoscope.config  # noqa: F401  (registers EnvConfig "endoscope")
 
-from . import configuration_endowam  # noqa: F401  (registers PreTrainedConfig "endowam")
-from .lumen_servo import configuration_lumen_servo  # noqa: F401  (registers PreTrainedConfig "lumen_servo")
+from .policies.endowam import configuration_endowam  # noqa: F401  (registers PreTrainedConfig "endowam")
+from .policies.lumen_servo import configuration_lumen_servo  # noqa: F401  (registers PreTrainedConfig "lumen_servo")

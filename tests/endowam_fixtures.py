@@ -27,8 +27,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
 
 import lerobot_policy_endowam  # noqa: E402,F401  (registers the policy and env configs)
-from lerobot_endowam.configuration_endowam import EndoWAMConfig  # noqa: E402
 from lerobot_endowam.endomotion import schema  # noqa: E402
+from lerobot_endowam.policies.endowam.configuration_endowam import EndoWAMConfig  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]  # the checkout (tests/ sits at its top level)
 BIN = Path(sys.executable).parent
@@ -129,7 +129,7 @@ def save_tiny_endowam(out: Path, image_size: int = 64, **kw) -> Path:
     """A random-weight small EndoWAM saved as lerobot-train saves it: weights, config, processors."""
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_endowam.modeling_endowam import EndoWAMPolicy
+    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
 
     cfg = small_config(image_size, **kw)
     EndoWAMPolicy(cfg).save_pretrained(out)

@@ -14,7 +14,7 @@ import json, os
 import torch, gymnasium, lerobot.configs.policies, lerobot.envs.configs, lerobot.policies.pretrained
 before = dict(os.environ)
 import lerobot_policy_endowam  # the plugin entry module LeRobot discovers
-import lerobot_endowam.modeling_endowam, lerobot_endowam.cli.endowam_benchmark, lerobot_endowam.cli.endowam_build_dataset
+import lerobot_endowam.policies.endowam.modeling_endowam, lerobot_endowam.cli.endowam_benchmark, lerobot_endowam.cli.endowam_build_dataset
 import lerobot_endowam.cli.endowam_speed, lerobot_endowam.endomotion.closed_loop
 from lerobot_env_endoscope.env import EndoscopeEnv
 after_import = dict(os.environ)

@@ -46,8 +46,8 @@ def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 10
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_endowam.action_expert import AXES
-    from lerobot_endowam.modeling_endowam import EndoWAMPolicy, chunk_labels
+    from lerobot_endowam.policies.endowam.action_expert import AXES
+    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy, chunk_labels
 
     policy = EndoWAMPolicy.from_pretrained(checkpoint).eval()
     cfg = policy.config

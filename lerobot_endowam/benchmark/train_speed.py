@@ -75,7 +75,7 @@ def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[T
     """samples/s per set-up and round (rounds alternate between the set-ups)."""
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
-    from lerobot_endowam.configuration_endowam import EndoWAMConfig
+    from lerobot_endowam.policies.endowam.configuration_endowam import EndoWAMConfig
 
     if batch_size < 1 or steps < 1 or warmup < 0 or rounds < 1:
         raise ValueError("batch_size, steps and rounds must be >= 1, warmup >= 0")

@@ -19,7 +19,7 @@ def push(checkpoint: Path, repo_id: str, private: bool = False) -> str:
     from lerobot.configs.train import TrainPipelineConfig
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_endowam.modeling_endowam import EndoWAMPolicy
+    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
 
     policy = EndoWAMPolicy.from_pretrained(checkpoint)
     policy.config.repo_id, policy.config.private = repo_id, private

@@ -68,8 +68,8 @@ def _params(module: torch.nn.Module) -> int:
 
 
 def build_endowam(args: argparse.Namespace):
-    from lerobot_endowam.configuration_endowam import EndoWAMConfig
-    from lerobot_endowam.modeling_endowam import EndoWAMPolicy
+    from lerobot_endowam.policies.endowam.configuration_endowam import EndoWAMConfig
+    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
 
     inputs, outputs = _features(args.image_size)
     cfg = EndoWAMConfig(

@@ -9,9 +9,9 @@ import torch
 from endowam_fixtures import save_tiny_endowam, small_config  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from lerobot_endowam.action_expert import ActionExpert  # noqa: E402
 from lerobot_endowam.benchmark.attention import attention_overlays, png_size  # noqa: E402
-from lerobot_endowam.world_model import Features  # noqa: E402
+from lerobot_endowam.policies.endowam.action_expert import ActionExpert  # noqa: E402
+from lerobot_endowam.policies.endowam.world_model import Features  # noqa: E402
 
 SIZE = 64
 
@@ -76,7 +76,7 @@ def test_attention_overlays_rejects_bad_input(tmp_path):
 
 def test_public_features_are_what_the_action_expert_reads(tmp_path):
     """`EndoWAMPolicy.features` (what the attention maps read) gives exactly `predict_logits`."""
-    from lerobot_endowam.modeling_endowam import EndoWAMPolicy
+    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
 
     torch.manual_seed(0)
     policy = EndoWAMPolicy(small_config(SIZE, use_state=True)).eval()

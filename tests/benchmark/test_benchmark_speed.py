@@ -12,7 +12,7 @@ from endowam_fixtures import small_config  # noqa: E402
 from lerobot.policies.factory import make_pre_post_processors  # noqa: E402
 
 from lerobot_endowam.benchmark.policy_speed import policy_speed  # noqa: E402
-from lerobot_endowam.modeling_endowam import EndoWAMPolicy  # noqa: E402
+from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy  # noqa: E402
 
 SIZE = 64
 KEYS = {"params", "trainable_params", "actions_per_s", "inference_ms", "device", "threads"}

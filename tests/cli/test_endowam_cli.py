@@ -12,7 +12,7 @@ from lerobot.configs.train import TrainPipelineConfig
 
 import lerobot_policy_endowam  # noqa: F401  (registers the endowam policy and endoscope env configs)
 from lerobot_endowam.cli import endowam_speed as speed
-from lerobot_endowam.configuration_endowam import EndoWAMConfig
+from lerobot_endowam.policies.endowam.configuration_endowam import EndoWAMConfig
 
 CONFIGS = REPO / "configs"
 

@@ -14,10 +14,15 @@ from diffusers import AutoencoderKLWan, CosmosTransformer3DModel
 from endowam_fixtures import small_config  # noqa: E402
 from safetensors import safe_open
 
-from lerobot_endowam.configuration_endowam import LORA_TARGETS, PRESET_COSMOS, PRESETS, EndoWAMConfig  # noqa: E402
 from lerobot_endowam.endomotion import schema  # noqa: E402
-from lerobot_endowam.modeling_endowam import EndoWAMPolicy  # noqa: E402
-from lerobot_endowam.world_model import WanVAEEncoder  # noqa: E402
+from lerobot_endowam.policies.endowam.configuration_endowam import (  # noqa: E402
+    LORA_TARGETS,
+    PRESET_COSMOS,
+    PRESETS,
+    EndoWAMConfig,
+)
+from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy  # noqa: E402
+from lerobot_endowam.policies.endowam.world_model import WanVAEEncoder  # noqa: E402
 
 SIZE = 64
 TINY = {

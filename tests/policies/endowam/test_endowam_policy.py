@@ -15,10 +15,10 @@ from lerobot.policies.factory import get_policy_class, make_policy, make_pre_pos
 from safetensors import safe_open  # noqa: E402
 from safetensors.torch import save_file  # noqa: E402
 
-from lerobot_endowam.configuration_endowam import EndoWAMConfig  # noqa: E402
 from lerobot_endowam.endomotion import schema  # noqa: E402
-from lerobot_endowam.grounding import GroundingDiT, OBBHead, crop_obb  # noqa: E402
-from lerobot_endowam.modeling_endowam import CHECKPOINT_FORMAT, EndoWAMPolicy  # noqa: E402
+from lerobot_endowam.policies.endowam.configuration_endowam import EndoWAMConfig  # noqa: E402
+from lerobot_endowam.policies.endowam.grounding import GroundingDiT, OBBHead, crop_obb  # noqa: E402
+from lerobot_endowam.policies.endowam.modeling_endowam import CHECKPOINT_FORMAT, EndoWAMPolicy  # noqa: E402
 from lerobot_env_endoscope.steering import to_bins
 
 SIZE = 64
@@ -258,7 +258,7 @@ def test_rotated_box_crop():
 @pytest.mark.parametrize("n_bins", [3, 5])
 def test_labels_derived_from_the_action_chunk_equal_the_stored_ones(n_bins):
     from lerobot_endowam.endomotion.labels import LOST_COMMAND, is_lost
-    from lerobot_endowam.modeling_endowam import action_labels
+    from lerobot_endowam.policies.endowam.modeling_endowam import action_labels
     from lerobot_env_endoscope.steering import bin_edges
 
     g = torch.Generator().manual_seed(0)
@@ -274,7 +274,7 @@ def test_labels_derived_from_the_action_chunk_equal_the_stored_ones(n_bins):
 def test_dataset_built_with_other_bins_is_refused_before_training(tmp_path):
     from types import SimpleNamespace
 
-    from lerobot_endowam.modeling_endowam import check_dataset_bins
+    from lerobot_endowam.policies.endowam.modeling_endowam import check_dataset_bins
 
     (tmp_path / "meta").mkdir()
     (tmp_path / "meta" / "endomotion_build.json").write_text('{"plan": {"bins": 5}}')

@@ -7,8 +7,8 @@ import pytest
 import torch
 from diffusers import AutoencoderKLWan, CosmosTransformer3DModel
 
-from lerobot_endowam.configuration_endowam import PRESET_COSMOS, PRESET_SMALL, PRESETS
-from lerobot_endowam.world_model import (
+from lerobot_endowam.policies.endowam.configuration_endowam import PRESET_COSMOS, PRESET_SMALL, PRESETS
+from lerobot_endowam.policies.endowam.world_model import (
     BlockDCTEncoder,
     CosmosBackbone,
     HashedTextEmbedder,

@@ -23,7 +23,7 @@ SHIPPED = REPO / "checkpoints" / "endowam_small"
 def shipped():
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_endowam.modeling_endowam import EndoWAMPolicy
+    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
 
     policy = EndoWAMPolicy.from_pretrained(SHIPPED).eval()
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(SHIPPED))
@@ -148,7 +148,7 @@ def test_push_then_pull_by_repo_id_offline(tmp_path, monkeypatch):
     import lerobot.utils.hub
 
     from lerobot_endowam.cli import endowam_push_checkpoint as push_checkpoint
-    from lerobot_endowam.modeling_endowam import EndoWAMPolicy
+    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
 
     hub = _FakeHub(tmp_path / "hub")
     monkeypatch.setattr(lerobot.policies.pretrained, "HfApi", hub)  # the policy's push_model_to_hub

@@ -17,8 +17,8 @@ from lerobot.envs.utils import NEW_ROLLOUT_OPTION, preprocess_observation  # noq
 from lerobot.policies.factory import get_policy_class, make_policy, make_pre_post_processors  # noqa: E402
 
 import lerobot_policy_endowam  # noqa: E402,F401
-from lerobot_endowam.lumen_servo.configuration_lumen_servo import LumenServoConfig  # noqa: E402
-from lerobot_endowam.lumen_servo.modeling_lumen_servo import LumenServoPolicy, detect  # noqa: E402
+from lerobot_endowam.policies.lumen_servo.configuration_lumen_servo import LumenServoConfig  # noqa: E402
+from lerobot_endowam.policies.lumen_servo.modeling_lumen_servo import LumenServoPolicy, detect  # noqa: E402
 from lerobot_env_endoscope.optics import fov_mask  # noqa: E402
 
 SIZE = 128

@@ -58,7 +58,7 @@ def detector_boxes(images: Tensor, min_side: float = 0.25) -> Tensor:
     """(B, 3, H, W) in [0, 1] -> (B, 5) box of the current task region: the colour-outlier target
     blob if one is seen, else the dark lumen (the `lumen_servo` detector; it is the "grounding
     expert" of the EG variant, used identically in training and at inference)."""
-    from .lumen_servo.modeling_lumen_servo import detect
+    from ..lumen_servo.modeling_lumen_servo import detect
 
     det = detect(images, _detector_config())
     use_t = det.target_visible[:, None]
@@ -73,7 +73,7 @@ def detector_boxes(images: Tensor, min_side: float = 0.25) -> Tensor:
 
 @functools.cache
 def _detector_config():
-    from .lumen_servo.configuration_lumen_servo import LumenServoConfig
+    from ..lumen_servo.configuration_lumen_servo import LumenServoConfig
 
     return LumenServoConfig(device="cpu")
 

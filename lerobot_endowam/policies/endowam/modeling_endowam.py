@@ -28,10 +28,11 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import OBS_STATE
 from torch import Tensor
 
+from lerobot_endowam.endomotion.labels import LOST_COMMAND
+from lerobot_endowam.endomotion.schema import ACTION, TARGET_OBB, TARGET_VALID
+
 from .action_expert import AXES, ActionExpert, action_loss, axis_accuracy
 from .configuration_endowam import EndoWAMConfig
-from .endomotion.labels import LOST_COMMAND
-from .endomotion.schema import ACTION, TARGET_OBB, TARGET_VALID
 from .grounding import GroundingDiT, OBBHead, crop_obb, detector_boxes
 from .world_model import (
     BlockDCTEncoder,

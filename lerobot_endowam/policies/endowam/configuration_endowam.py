@@ -28,7 +28,7 @@ from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import OBS_STATE
 
-from .endomotion.schema import ACTION, IMAGE, SUPERVISION_KEYS, TARGET_OBB, TARGET_VALID
+from lerobot_endowam.endomotion.schema import ACTION, IMAGE, SUPERVISION_KEYS, TARGET_OBB, TARGET_VALID
 
 PRESET_SMALL = "small"
 PRESET_COSMOS = "cosmos-predict2.5-2b"
