@@ -9,7 +9,8 @@ except the EG crop, which is an input.
 - `OBBHead` ("cg"): regresses the future boxes (cx, cy, w, h, sin 2theta, cos 2theta) from H.
 - "fg_gen" needs only `crop_obb` (its crops become extra generated frames of the world model).
 - "eg": `detector_boxes` finds the current task region in the pixels (the baseline servo's
-  detector stands in for a fine-tuned grounding expert), `crop_obb` cuts it out.
+  detector, `policies/lumen_detector.py`, stands in for a fine-tuned grounding expert), `crop_obb`
+  cuts it out.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
+from ..lumen_detector import detect
+from ..lumen_servo.configuration_lumen_servo import LumenServoConfig
 from .action_expert import ContextProjection
 from .world_model import Features
 
@@ -58,8 +61,6 @@ def detector_boxes(images: Tensor, min_side: float = 0.25) -> Tensor:
     """(B, 3, H, W) in [0, 1] -> (B, 5) box of the current task region: the colour-outlier target
     blob if one is seen, else the dark lumen (the `lumen_servo` detector; it is the "grounding
     expert" of the EG variant, used identically in training and at inference)."""
-    from ..lumen_servo.modeling_lumen_servo import detect
-
     det = detect(images, _detector_config())
     use_t = det.target_visible[:, None]
     xy = torch.where(use_t, det.target_xy, det.lumen_xy)  # normalised, y up, half height = 1
@@ -72,9 +73,7 @@ def detector_boxes(images: Tensor, min_side: float = 0.25) -> Tensor:
 
 
 @functools.cache
-def _detector_config():
-    from ..lumen_servo.configuration_lumen_servo import LumenServoConfig
-
+def _detector_config() -> LumenServoConfig:
     return LumenServoConfig(device="cpu")
 
 

@@ -2,7 +2,8 @@
 
 `lerobot-eval --policy.type=lumen_servo --env.type=endoscope --env.task=ureteroscopy` runs it
 without a checkpoint: `make_policy` fills `input_features`/`output_features` from the env config.
-See `modeling_lumen_servo.py` for the rule; every threshold is here.
+See `modeling_lumen_servo.py` for the rule and `policies/lumen_detector.py` for the detector; every
+threshold is here.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""`lumen_servo`: the detector and steering signs on synthetic images, and LeRobot's policy plumbing."""
+"""`lumen_servo`: the detector (`policies/lumen_detector.py`) and steering signs on synthetic images, and
+LeRobot's policy plumbing."""
 
 from __future__ import annotations
 
@@ -17,8 +18,9 @@ from lerobot.envs.utils import NEW_ROLLOUT_OPTION, preprocess_observation  # noq
 from lerobot.policies.factory import get_policy_class, make_policy, make_pre_post_processors  # noqa: E402
 
 import lerobot_policy_endowam  # noqa: E402,F401
+from lerobot_endowam.policies.lumen_detector import detect  # noqa: E402
 from lerobot_endowam.policies.lumen_servo.configuration_lumen_servo import LumenServoConfig  # noqa: E402
-from lerobot_endowam.policies.lumen_servo.modeling_lumen_servo import LumenServoPolicy, detect  # noqa: E402
+from lerobot_endowam.policies.lumen_servo.modeling_lumen_servo import LumenServoPolicy  # noqa: E402
 from lerobot_env_endoscope.optics import fov_mask  # noqa: E402
 
 SIZE = 128
