@@ -12,7 +12,8 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
-from .world_model import Features, sinusoid
+from .positional import sinusoid
+from .world_model import Features
 
 AXES = ("insertion", "roll", "bending")
 

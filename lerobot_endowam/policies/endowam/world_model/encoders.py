@@ -1,0 +1,161 @@
+"""Latent encoders of the world model: frames in [0, 1] -> latents of roughly unit variance.
+
+Frozen and never checkpointed (the DiT only ever sees their latents): the small preset's
+parameter-free block DCT and the 2B preset's Wan2.1 VAE behind one `LatentEncoder` interface.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
+
+
+class LatentEncoder(nn.Module):
+    """A frozen image/video -> latent map. Never trained, always in eval mode."""
+
+    z_dim: int
+    spatial_factor: int
+    temporal_factor: int  # frames per future latent (1: one frame per latent)
+
+    def train(self, mode: bool = True) -> LatentEncoder:  # noqa: ARG002  (frozen: stay in eval mode)
+        return super().train(False)
+
+    def encode_images(self, images: Tensor) -> Tensor:
+        """(N, 3, H, W) in [0, 1] -> (N, z_dim, H / f, W / f)."""
+        raise NotImplementedError
+
+    def encode_future(self, current: Tensor, future: Tensor) -> Tensor:
+        """Latents of the future frames (B, z_dim, n, h, w) given the current frame (B, 3, H, W)
+        and the future frames (B, n * temporal_factor, 3, H, W)."""
+        raise NotImplementedError
+
+    def future_frame_offsets(self, n_latents: int, stride: int) -> list[int]:
+        """Which frames after the current one `encode_future` needs, as offsets."""
+        raise NotImplementedError
+
+
+def _dct_matrix(n: int) -> Tensor:
+    """Orthonormal DCT-II matrix C (n x n): coefficients = C @ signal."""
+    k = torch.arange(n, dtype=torch.float64)[:, None]
+    i = torch.arange(n, dtype=torch.float64)[None, :]
+    c = torch.cos(math.pi * (2 * i + 1) * k / (2 * n)) * math.sqrt(2.0 / n)
+    c[0] /= math.sqrt(2.0)
+    return c
+
+
+# RGB in [-1, 1] -> YCbCr (JPEG's matrix): luma keeps detail, chroma only the coarse colour.
+_RGB_TO_YCC = torch.tensor(
+    [[0.299, 0.587, 0.114], [-0.168736, -0.331264, 0.5], [0.5, -0.418688, -0.081312]], dtype=torch.float64
+)
+# Kept (colour channel, u, v) frequencies per 8x8 block: luma u + v <= 3 (10), chroma u + v <= 1 (3 + 3).
+_DCT_KEPT = [(0, u, v) for s in range(4) for u in range(s + 1) for v in [s - u]] + [
+    (c, u, v) for c in (1, 2) for (u, v) in ((0, 0), (0, 1), (1, 0))
+]
+# Per-channel mean/std of the kept coefficients, measured once on 356 expert-rollout frames of the
+# three procedures at 128x128 (the role of the Wan VAE's latents_mean/latents_std).
+_DCT_MEAN = [-3.79, 0.0, 0.0, -0.02, 0.0, -0.02, 0.0, 0.0, 0.0, 0.0, -0.69, 0.0, 0.0, 1.14, 0.0, 0.0]
+_DCT_STD = [
+    3.12,
+    0.535,
+    0.542,
+    0.172,
+    0.173,
+    0.177,
+    0.105,
+    0.144,
+    0.146,
+    0.107,
+    0.498,
+    0.089,
+    0.091,
+    0.808,
+    0.144,
+    0.147,
+]
+
+
+class BlockDCTEncoder(LatentEncoder):
+    """Parameter-free image "VAE" of the small preset: JPEG's 8x8 block DCT of YCbCr, keeping the 16
+    lowest frequencies (10 luma, 3 + 3 chroma) per block, standardised per channel.
+
+    Why this and not a tiny VAE: the video loss needs fixed latents (a trainable encoder collapses
+    them), a random frozen conv net is an arbitrary lossy code, and training a VAE first is a
+    separate job. The DCT is deterministic, costs one strided conv, has nothing to store, keeps
+    the low-frequency content a 3-bin steering decision needs, and has an exact linear decoder
+    (`decode_images`, for pictures only: the policy never decodes).
+    """
+
+    z_dim = len(_DCT_KEPT)
+    spatial_factor = 8
+    temporal_factor = 1
+
+    def __init__(self) -> None:
+        super().__init__()
+        c = _dct_matrix(8)
+        basis = torch.zeros(self.z_dim, 3, 8, 8, dtype=torch.float64)
+        for i, (colour, u, v) in enumerate(_DCT_KEPT):
+            basis[i, colour] = torch.outer(c[u], c[v])
+        # Non-persistent buffers: nothing of the encoder goes into a checkpoint.
+        self.register_buffer("basis", basis.float(), persistent=False)
+        self.register_buffer("rgb_to_ycc", _RGB_TO_YCC.float(), persistent=False)
+        self.register_buffer("mean", torch.tensor(_DCT_MEAN).view(1, -1, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(_DCT_STD).view(1, -1, 1, 1), persistent=False)
+        self.train(False)
+
+    def encode_images(self, images: Tensor) -> Tensor:
+        x = images.float() * 2.0 - 1.0
+        ycc = torch.einsum("ij,njhw->nihw", self.rgb_to_ycc, x)
+        coeffs = F.conv2d(ycc, self.basis, stride=8)
+        return (coeffs - self.mean) / self.std
+
+    def decode_images(self, latents: Tensor) -> Tensor:
+        """Exact inverse on the kept frequencies (low-pass picture); visualisation only."""
+        ycc = F.conv_transpose2d(latents * self.std + self.mean, self.basis, stride=8)
+        rgb = torch.einsum("ij,njhw->nihw", torch.linalg.inv(self.rgb_to_ycc), ycc)
+        return ((rgb + 1.0) / 2.0).clamp(0.0, 1.0)
+
+    def encode_future(self, current: Tensor, future: Tensor) -> Tensor:
+        b, n = future.shape[:2]
+        z = self.encode_images(future.flatten(0, 1))
+        return z.unflatten(0, (b, n)).transpose(1, 2)  # (B, C, n, h, w)
+
+    def future_frame_offsets(self, n_latents: int, stride: int) -> list[int]:
+        return [stride * (j + 1) for j in range(n_latents)]
+
+
+class WanVAEEncoder(LatentEncoder):
+    """The frozen Wan2.1 VAE of Cosmos-Predict2.5 (`AutoencoderKLWan`), normalised as its pipeline
+    does: (mu - latents_mean) / latents_std. It is causal in time: the first latent is the first
+    frame alone, each later latent covers the next 4 frames, so the current frame's latent is the
+    same whether or not future frames follow it (train/inference consistency)."""
+
+    def __init__(self, vae: nn.Module) -> None:
+        super().__init__()
+        self.vae = vae.requires_grad_(False)
+        cfg = vae.config
+        self.z_dim = int(cfg.z_dim)
+        self.spatial_factor = int(cfg.scale_factor_spatial or 2 ** len(cfg.temperal_downsample))
+        self.temporal_factor = int(cfg.scale_factor_temporal or 2 ** sum(cfg.temperal_downsample))
+        self.register_buffer("mean", torch.tensor(cfg.latents_mean).view(1, -1, 1, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(cfg.latents_std).view(1, -1, 1, 1, 1), persistent=False)
+        self.train(False)
+
+    @torch.no_grad()
+    def _encode_video(self, video: Tensor) -> Tensor:
+        """(B, 3, T, H, W) in [0, 1] -> normalised latents (B, z, 1 + (T - 1) / 4, h, w)."""
+        param = next(self.vae.parameters())
+        mu = self.vae.encode((video * 2.0 - 1.0).to(param.dtype)).latent_dist.mode().float()
+        return (mu - self.mean) / self.std
+
+    def encode_images(self, images: Tensor) -> Tensor:
+        return self._encode_video(images[:, :, None])[:, :, 0]
+
+    def encode_future(self, current: Tensor, future: Tensor) -> Tensor:
+        video = torch.cat([current[:, None], future], dim=1).transpose(1, 2)  # (B, 3, T, H, W)
+        return self._encode_video(video)[:, :, 1:]
+
+    def future_frame_offsets(self, n_latents: int, stride: int) -> list[int]:  # noqa: ARG002
+        return list(range(1, self.temporal_factor * n_latents + 1))
