@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
         results.append(run_episode(env, args.seed + ep, frames))
     env.close()
     if args.video:
-        from lerobot_endowam.video import write_mp4
+        from .video import write_mp4
 
         write_mp4(args.video, frames, fps=EndoscopeEnv.metadata["render_fps"])
     counts = collections.Counter(r["outcome"] for r in results)

@@ -1,4 +1,5 @@
-"""Writing rollout videos (mp4, H.264 through PyAV, which LeRobot already installs)."""
+"""Writing rollout videos (mp4, H.264 through PyAV, which LeRobot already installs) for `endowam-expert
+--video`, its only user."""
 
 from __future__ import annotations
 
