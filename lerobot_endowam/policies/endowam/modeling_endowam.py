@@ -4,7 +4,7 @@ One code path for H (`_features`): encode the current frame (plus the EG crop), 
 string, run the world model's single pass. Training adds, on top of the same H, the video
 co-training loss (a second, full pass at a random flow time) and the grounding loss; inference adds
 only the action expert and the bin-centre lookup. Nothing at inference decodes frames or touches the
-grounding branch (`tests/test_endowam_policy.py` counts the calls).
+grounding branch (`tests/policies/endowam/test_endowam_policy.py` counts the calls).
 
 Checkpoints: `model.safetensors` holds the trainable weights plus anything that cannot be rebuilt
 (random-init world models), with the architecture (`EndoWAMConfig.architecture`) in its metadata.
