@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lerobot_endowam.endomotion.annotate import DETECTOR_NOISE, annotate_sequence, annotator_config
+from lerobot_endowam.endomotion.annotate import DETECTOR_NOISE, annotator_config
 from lerobot_endowam.endomotion.build import BuildConfig
 from lerobot_endowam.endomotion.detect import DetectorNoise
-from lerobot_endowam.endomotion.episodes import Annotations
-from lerobot_endowam.endomotion.labels import LabelRule, label_frames
+from lerobot_endowam.endomotion.label_agreement import agreement, labels_of
+from lerobot_endowam.endomotion.labels import LabelRule
 from lerobot_endowam.endomotion.rollouts import ActionNoise, record
 from lerobot_env_endoscope.env import EndoscopeEnv
 
@@ -24,12 +24,7 @@ def recording():
 
 
 def _bins(rec, noise: str, seed: int) -> np.ndarray:
-    ann = Annotations.stack(annotate_sequence(rec.seg, rec.depth, np.random.default_rng(seed), annotator_config(noise)))
-    obbs = ann.obbs.copy()
-    obbs[~ann.tracked] = 0.0
-    labels = label_frames(ann.kinds, obbs, ann.depth_mm, ann.near_mm, ann.tracked, rec.states[:, 2],
-                          LabelRule.for_task(rec.task))
-    return labels.bins
+    return labels_of(rec, noise, seed, LabelRule.for_task(rec.task))[0]
 
 
 def test_noise_free_labels_are_a_function_of_the_recording(recording):
@@ -72,3 +67,19 @@ def test_clis_refuse_an_unknown_detector_noise(command, capsys, tmp_path):
     assert e.value.code == 2
     assert "invalid choice: 'none'" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
+
+
+def test_agreement_reports_the_noise_share_per_axis():
+    out = agreement("esophagoscopy", [7001], image_size=64)
+    assert out["frames"] > 40 and out["bins"] == 5
+    assert out["off_vs_off"] == {"insertion": 1.0, "roll": 1.0, "bending": 1.0}
+    realistic = out["realistic_vs_realistic"]
+    assert set(realistic) == {"insertion", "roll", "bending"} and min(realistic.values()) < 1.0
+
+
+def test_label_agreement_refuses_protocol_seeds(capsys):
+    from lerobot_endowam.cli.endowam_label_agreement import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--seed", "998", "--episodes", "3"])
+    assert e.value.code == 2 and "evaluation protocol's seeds 1000-1999" in capsys.readouterr().err

@@ -1,0 +1,59 @@
+"""How much of a label is the frame, and how much the annotator's noise draw.
+
+One expert recording is annotated twice with the realistic detector (two noise seeds) and once
+noise-free; the share of frames whose 5-bin label agrees, per axis, bounds the per-frame accuracy
+any policy can reach on labels of that annotator (a policy sees the frame, not the noise draw).
+Run by `endowam-label-agreement`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lerobot_env_endoscope.env import EndoscopeEnv
+from lerobot_env_endoscope.procedures import check_task
+
+from .annotate import annotate_sequence, annotator_config
+from .episodes import Annotations
+from .labels import LabelRule, label_frames
+from .rollouts import ActionNoise, Recording, record
+
+AXES = ("insertion", "roll", "bending")
+
+
+def labels_of(rec: Recording, detector_noise: str, noise_seed: int, rule: LabelRule) -> tuple[np.ndarray, np.ndarray]:
+    """(T, 3) bins and (T,) validity of one annotation of a recording, as the builder labels it."""
+    ann = Annotations.stack(annotate_sequence(rec.seg, rec.depth, np.random.default_rng([rec.seed, noise_seed]),
+                                              annotator_config(detector_noise),
+                                              branch=check_task(rec.task).target_in_branch))
+    obbs = ann.obbs.copy()
+    obbs[~ann.tracked] = 0.0
+    labels = label_frames(ann.kinds, obbs, ann.depth_mm, ann.near_mm, ann.tracked, rec.states[:, 2], rule)
+    return labels.bins, labels.valid[:, 0] > 0
+
+
+def agreement(task: str, seeds: list[int], image_size: int = 128, n_bins: int | None = None) -> dict:
+    """Per-axis share of frames (valid in both) whose bins agree: two realistic draws, realistic vs
+    noise-free, and two noise-free annotations (1.0 when the noise-free labels are a function of
+    the recording)."""
+    rule = LabelRule.for_task(task, n_bins)
+    env = EndoscopeEnv(task, image_size=image_size, roll_offset_deg=0.0)
+    pairs = {"realistic_vs_realistic": [], "realistic_vs_off": [], "off_vs_off": []}
+    frames = 0
+    try:
+        for seed in seeds:
+            rec = record(env, seed, ActionNoise())
+            frames += len(rec)
+            draws = {name: labels_of(rec, noise, k, rule)
+                     for name, noise, k in (("a", "realistic", 1), ("b", "realistic", 2), ("o1", "off", 3), ("o2", "off", 4))}
+            for pair, (x, y) in zip(pairs, (("a", "b"), ("a", "o1"), ("o1", "o2")), strict=True):
+                (bx, vx), (by, vy) = draws[x], draws[y]
+                both = vx & vy
+                pairs[pair].append(bx[both] == by[both])
+    finally:
+        env.close()
+    out = {"task": task, "seeds": seeds, "frames": frames, "bins": rule.n_bins}
+    for pair, hits in pairs.items():
+        hits = np.concatenate(hits)
+        out[pair] = {a: round(float(hits[:, i].mean()), 4) if len(hits) else None for i, a in enumerate(AXES)}
+    return out
