@@ -33,6 +33,7 @@ from .endomotion.schema import ACTION, IMAGE, SUPERVISION_KEYS, TARGET_OBB, TARG
 PRESET_SMALL = "small"
 PRESET_COSMOS = "cosmos-predict2.5-2b"
 VARIANTS = ("fg", "cg", "fg_gen", "eg", "none")
+ACTION_DECODINGS = ("argmax", "expectation")
 # Variants whose training loss needs the annotated target boxes.
 VARIANTS_NEEDING_TARGETS = ("fg", "cg", "fg_gen")
 ENCODERS = ("dct", "wan-vae")
@@ -144,6 +145,9 @@ class EndoWAMConfig(PreTrainedConfig):
       before the next one (LeRobot's action queue). Each axis (insertion, roll, bending) is a
       categorical over n_bins bins whose centres (lerobot_env_endoscope.steering.bin_centres) are
       the continuous commands sent to the env.
+      action_decoding: how the bins become the command: "argmax" (each axis executes its most
+        probable bin's centre, what the labels encode) | "expectation" (the probability-weighted
+        mean of the bin centres: a graded command where the policy hesitates between bins).
       action_class_weights: per axis, n_bins class weights of the cross-entropy (w_a in the paper).
         None with balance_action_classes: inverse bin frequencies of the training dataset
         (clipped to [0.25, 4]), computed once and written back here so checkpoints keep them.
@@ -195,6 +199,7 @@ class EndoWAMConfig(PreTrainedConfig):
     chunk_size: int = 8
     n_action_steps: int = 4
     n_bins: int = 5  # = LabelRule.n_bins, what EndoMotion is built with (a test keeps them equal)
+    action_decoding: str = "argmax"
     use_state: bool = False
     action_class_weights: list[list[float]] | None = None
     balance_action_classes: bool = True
@@ -292,6 +297,10 @@ class EndoWAMConfig(PreTrainedConfig):
             f"text_encoder must be one of {TEXT_ENCODERS}, got {self.text_encoder!r}",
         )
         need(self.n_bins >= 2, f"n_bins must be >= 2, got {self.n_bins}")
+        need(
+            self.action_decoding in ACTION_DECODINGS,
+            f"action_decoding must be one of {ACTION_DECODINGS}, got {self.action_decoding!r}",
+        )
         need(self.chunk_size >= 1, f"chunk_size must be >= 1, got {self.chunk_size}")
         need(
             1 <= self.n_action_steps <= self.chunk_size,

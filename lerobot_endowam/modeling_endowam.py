@@ -207,8 +207,15 @@ class EndoWAMPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Any], **kwargs: Any) -> Tensor:
-        """(B, chunk_size, 3) continuous commands: the argmax bin's centre per axis."""
-        return self.bin_centres[self.predict_logits(batch).argmax(-1)]
+        """(B, chunk_size, 3) continuous commands, decoded from the bins (`decode`)."""
+        return self.decode(self.predict_logits(batch))
+
+    def decode(self, logits: Tensor) -> Tensor:
+        """(..., n_bins) logits -> (...) commands: the argmax bin's centre, or with
+        `action_decoding="expectation"` the probability-weighted mean of the bin centres."""
+        if self.config.action_decoding == "expectation":
+            return logits.softmax(-1) @ self.bin_centres
+        return self.bin_centres[logits.argmax(-1)]
 
     @torch.no_grad()
     def predict_logits(self, batch: dict[str, Any]) -> Tensor:
@@ -216,8 +223,8 @@ class EndoWAMPolicy(PreTrainedPolicy):
         return self.action_expert(*self.features(batch))
 
     def actions(self, feats: Features, state: Tensor | None = None) -> Tensor:
-        """Action expert on H -> (B, chunk_size, 3) continuous commands (argmax bins' centres)."""
-        return self.bin_centres[self.action_expert(feats, state).argmax(-1)]
+        """Action expert on H -> (B, chunk_size, 3) continuous commands (`decode`)."""
+        return self.decode(self.action_expert(feats, state))
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Any], **kwargs: Any) -> Tensor:

@@ -218,7 +218,8 @@ def test_config_rejects_unusable_setups():
                          ({"n_action_steps": 9}, r"n_action_steps must be in \[1, chunk_size=8\], got 9"),
                          ({"feature_block": 6}, r"feature_block must be in \[0, 5\], got 6"),
                          ({"tau_v": 0.0}, r"tau_v must be in \(0, 1\], got 0.0"),
-                         ({"preset": "big"}, r"Unknown EndoWAM preset 'big'")):
+                         ({"preset": "big"}, r"Unknown EndoWAM preset 'big'"),
+                         ({"action_decoding": "mean"}, r"action_decoding must be one of .*got 'mean'")):
         with pytest.raises(ValueError, match=message):
             small_config(SIZE, **bad)
 
@@ -322,3 +323,17 @@ def test_video_loss_on_a_batch_fraction(root, variant):
     policy._velocity_error = lambda x0, *c: seen.append(x0.shape[0]) or real(x0, *c)
     loss, info = policy(batch)
     assert seen == [2] and torch.isfinite(loss) and info["video_loss"] > 0
+
+
+def test_action_decoding_argmax_or_expectation():
+    """argmax executes the likeliest bin's centre; expectation the probability-weighted centre."""
+    from lerobot_endowam.modeling_endowam import EndoWAMPolicy
+
+    logits = torch.log(torch.tensor([[0.0, 0.0, 0.5, 0.4, 0.1], [0.1, 0.7, 0.2, 0.0, 0.0]]).clamp_min(1e-12))
+    centres = torch.linspace(-1, 1, 5)  # steering.bin_centres(5)
+    argmax = EndoWAMPolicy(small_config(SIZE)).eval()
+    assert torch.allclose(argmax.decode(logits), torch.tensor([0.0, -0.5]))
+    expectation = EndoWAMPolicy(small_config(SIZE, action_decoding="expectation")).eval()
+    want = (logits.softmax(-1) * centres).sum(-1)
+    assert torch.allclose(expectation.decode(logits), want, atol=1e-6)
+    assert torch.allclose(want, torch.tensor([0.5 * 0.4 + 1.0 * 0.1, -1 * 0.1 - 0.5 * 0.7]), atol=1e-6)
