@@ -327,7 +327,7 @@ def test_video_loss_on_a_batch_fraction(root, variant):
 
 def test_action_decoding_argmax_or_expectation():
     """argmax executes the likeliest bin's centre; expectation the probability-weighted centre."""
-    from lerobot_endowam.modeling_endowam import EndoWAMPolicy
+    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
 
     logits = torch.log(torch.tensor([[0.0, 0.0, 0.5, 0.4, 0.1], [0.1, 0.7, 0.2, 0.0, 0.0]]).clamp_min(1e-12))
     centres = torch.linspace(-1, 1, 5)  # steering.bin_centres(5)
