@@ -67,6 +67,19 @@ def test_lerobot_train_eval_resume(root, tmp_path):
     assert r.returncode == 0, _fail_message(r)
     assert (out / "checkpoints" / "000034" / "pretrained_model" / "model.safetensors").exists()
     assert _logged(r.stdout + r.stderr, "action_loss")
+    _assert_continued(out / "checkpoints" / "000034" / "training_state", step=34)
+
+
+def _assert_continued(state_dir: Path, step: int) -> None:
+    """LeRobot continued the run rather than restarting it: the step counter, AdamW's own step count
+    and the scheduler all stand at `step` (a fresh run of the 4 extra steps would read 4)."""
+    from safetensors.torch import load_file
+
+    assert json.loads((state_dir / "training_step.json").read_text())["step"] == step
+    optimizer = load_file(str(state_dir / "optimizer_state.safetensors"))
+    counts = {float(v) for k, v in optimizer.items() if k.endswith("/step")}
+    assert counts == {float(step)}, counts
+    assert json.loads((state_dir / "scheduler_state.json").read_text())["last_epoch"] == step
 
 
 def _free_port() -> int:
