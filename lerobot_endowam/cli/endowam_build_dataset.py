@@ -25,7 +25,7 @@ from pathlib import Path
 
 def main(argv: list[str] | None = None) -> int:
     from lerobot_endowam.endomotion.annotate import DETECTOR_NOISE, annotator_config
-    from lerobot_endowam.endomotion.build import quiet_logs
+    from lerobot_endowam.endomotion.build import DATASET_DETECTOR_NOISE, quiet_logs
     from lerobot_endowam.endomotion.labels import LabelRule
 
     quiet_logs()
@@ -46,9 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--bins", type=int, default=LabelRule.n_bins,
                    help=f"action bins per axis (default {LabelRule.n_bins}, LabelRule.n_bins; bin centres linspace(-1, 1, n))")
-    p.add_argument("--detector-noise", choices=sorted(DETECTOR_NOISE), default="realistic",
-                   help="the annotator's detector errors behind the labels: realistic (a live detector's jitter, "
-                        "misses and outliers; default) or off (the rendered segmentation and depth read exactly)")
+    p.add_argument("--detector-noise", choices=sorted(DETECTOR_NOISE), default=DATASET_DETECTOR_NOISE,
+                   help="the annotator's detector errors behind the labels: off (the rendered segmentation and "
+                        "depth read exactly; default) or realistic (a live detector's jitter, misses and outliers)")
     p.add_argument("--driver-policy", type=Path, default=None, metavar="CKPT",
                    help="DAgger: a saved policy (pretrained_model dir) drives the rollouts instead of the expert; "
                         "every outcome is kept and labelled by the annotator + rule")

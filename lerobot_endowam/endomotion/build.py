@@ -33,7 +33,7 @@ from lerobot_env_endoscope.optics import IMAGE_SIZE_RANGE
 from lerobot_env_endoscope.procedures import PROCEDURES
 
 from . import card, export, trajectory_plan
-from .annotate import AnnotatorConfig
+from .annotate import AnnotatorConfig, annotator_config
 from .episodes import annotate, augment
 from .fingerprint import dataset_fingerprint, file_digest
 from .labels import LabelRule
@@ -41,6 +41,7 @@ from .rollouts import ActionNoise, record
 from .rotate import roll_angles
 
 STAGES = ("simulation", "annotation", "augmentation", "encoding")
+DATASET_DETECTOR_NOISE = "off"  # the builder's default (--detector-noise)
 DEMO_EPISODES_PER_TASK = 4  # the README's demo-size dataset: 3 procedures x 4 trajectories x 8 rolls
 
 
@@ -58,7 +59,9 @@ class BuildConfig:
     num_workers: int = 1
     push_to_hub: bool = False
     noise: ActionNoise = field(default_factory=ActionNoise)
-    annotator: AnnotatorConfig = field(default_factory=AnnotatorConfig)
+    # The dataset's labels come from the noise-free detector (a careful offline annotation): with the
+    # realistic one, the noise draw decides a quarter to a half of them (annotate.DETECTOR_NOISE).
+    annotator: AnnotatorConfig = field(default_factory=lambda: annotator_config(DATASET_DETECTOR_NOISE))
     driver_policy: Path | None = None  # DAgger: a saved policy drives the rollouts
     driver_beta: float = 0.5  # chance per step that the expert's command is executed instead
     base_dataset: Path | None = None  # DAgger: an EndoMotion dataset merged first (the aggregate)

@@ -108,10 +108,10 @@ def test_aggregate_keeps_the_base_first_and_every_on_policy_outcome(tmp_path, ca
     # Nor a base labelled with another detector noise (the aggregate's labels would mix two rules).
     with pytest.raises(SystemExit) as e:
         build_dataset.main(["--root", str(tmp_path / "agg4"), "--repo-id", "local/agg4", "--seed", "100", *common,
-                            "--detector-noise", "off", "--driver-policy", str(policy), "--base-dataset", str(base),
+                            "--detector-noise", "realistic", "--driver-policy", str(policy), "--base-dataset", str(base),
                             "--no-progress"])
     assert e.value.code == 2
-    assert "another detector noise (realistic) than this build (off)" in capsys.readouterr().err
+    assert "another detector noise (off) than this build (realistic)" in capsys.readouterr().err
     assert not (tmp_path / "agg4").exists()
 
 

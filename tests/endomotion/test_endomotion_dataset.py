@@ -80,7 +80,9 @@ def test_mini_dataset_reloads_with_declared_features(mini):
     data = ds.hf_dataset.with_format("numpy")
     valid = np.asarray(data[schema.TARGET_VALID])
     label_valid = np.asarray(data[schema.ACTION_VALID])
-    assert 0.5 < valid.mean() < 0.995, valid.mean()  # missed detections exist, most frames are detected
+    # The default noise-free detector misses a region only where it is out of view (rare in these episodes).
+    assert 0.9 < valid.mean() <= 1.0, valid.mean()
+    assert json.loads((mini / BUILD_INFO).read_text())["plan"]["annotator"]["noise"]["miss_rate"] == 0.0
     assert 0.8 < label_valid.mean() <= 1.0
     bins = np.asarray(data[schema.ACTION_BINS])
     n_bins = LabelRule().n_bins

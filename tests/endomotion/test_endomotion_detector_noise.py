@@ -47,8 +47,8 @@ def test_annotator_config_names():
 
 def test_the_detector_noise_is_part_of_the_build_plan(tmp_path):
     kw = {"root": tmp_path / "d", "repo_id": "local/d", "episodes_per_task": 1}
-    off = BuildConfig(**kw, annotator=annotator_config("off")).plan()
-    realistic = BuildConfig(**kw).plan()
+    off = BuildConfig(**kw).plan()  # the dataset default
+    realistic = BuildConfig(**kw, annotator=annotator_config("realistic")).plan()
     assert off["annotator"]["noise"]["miss_rate"] == 0.0
     assert realistic["annotator"]["noise"]["miss_rate"] == DetectorNoise().miss_rate > 0
     assert {k: v for k, v in off.items() if k != "annotator"} == {k: v for k, v in realistic.items() if k != "annotator"}
