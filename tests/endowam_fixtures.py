@@ -149,3 +149,41 @@ def run_cli(*args: str, timeout: int = 600, cwd: Path | None = None) -> subproce
     return subprocess.run(
         [str(BIN / args[0]), *args[1:]], capture_output=True, text=True, timeout=timeout, env=CLI_ENV, cwd=cwd or "/tmp"
     )
+
+
+class FakeHub:
+    """huggingface_hub.HfApi stand-in: repos are folders under `root` (nothing leaves the machine)."""
+
+    def __init__(self, root: Path):
+        self.root = root
+
+    def __call__(self, *args, **kwargs):  # HfApi(token=...) -> this
+        return self
+
+    def create_repo(self, repo_id: str, **kwargs):
+        from types import SimpleNamespace
+
+        (self.root / repo_id).mkdir(parents=True, exist_ok=True)
+        return SimpleNamespace(repo_id=repo_id)
+
+    def upload_folder(self, *, repo_id: str, folder_path, allow_patterns=None, **kwargs):
+        import fnmatch
+        import shutil
+        from types import SimpleNamespace
+
+        for f in Path(folder_path).rglob("*"):
+            if f.is_file() and (allow_patterns is None or any(fnmatch.fnmatch(f.name, p) for p in allow_patterns)):
+                dest = self.root / repo_id / f.relative_to(folder_path)
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy(f, dest)
+        return SimpleNamespace(repo_url=SimpleNamespace(url=f"https://huggingface.co/{repo_id}"), oid="0" * 40,
+                               commit_url=f"https://huggingface.co/{repo_id}/commit/0")
+
+    def create_branch(self, *, repo_id: str, branch: str, **kwargs):
+        self.branches = [*getattr(self, "branches", []), (repo_id, branch)]
+
+    def create_tag(self, repo_id: str, *, tag: str, **kwargs):
+        self.tags = [*getattr(self, "tags", []), (repo_id, tag)]
+
+    def delete_tag(self, repo_id: str, *, tag: str, **kwargs):
+        self.deleted_tags = [*getattr(self, "deleted_tags", []), (repo_id, tag)]

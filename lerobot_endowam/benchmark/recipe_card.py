@@ -10,6 +10,7 @@ import argparse
 import json
 from pathlib import Path
 
+from lerobot_endowam.endomotion.annotate import detector_noise_name
 from lerobot_endowam.endomotion.fingerprint import dataset_fingerprint
 
 
@@ -25,7 +26,7 @@ def card(dataset: Path, heldout: Path, steps: int, episodes: int, train_seconds:
         return {"fingerprint": dataset_fingerprint(root), "episodes": totals["total_episodes"],
                 "frames": totals["total_frames"],
                 "episodes_per_task": plan["episodes_per_task"], "seed": plan["seed"], "rolls": plan["rolls"],
-                "bins": plan["bins"], "build_seconds": summary["seconds"]}
+                "bins": plan["bins"], "detector_noise": detector_noise_name(plan["annotator"]["noise"]), "build_seconds": summary["seconds"]}
 
     data, held = build(dataset), build(heldout)
     data_seconds = round(data["build_seconds"] + held["build_seconds"])

@@ -39,7 +39,7 @@ Two modes share the detector, the tracker model and the choice (`Chooser`):
 from __future__ import annotations
 
 import collections
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -72,6 +72,11 @@ class AnnotatorConfig:
 # annotations of the same recordings agree on only 71-74 / 74-82 / 52-54 % of their 5-bin labels
 # (insertion / roll / bending; `endowam-label-agreement`), which caps what a policy can learn from a frame.
 DETECTOR_NOISE = {"realistic": DetectorNoise(), "off": DetectorNoise.off()}
+
+
+def detector_noise_name(noise: dict | None) -> str:
+    """The DETECTOR_NOISE name of a noise as a build plan records it (asdict), else "custom {...}"."""
+    return next((name for name, n in DETECTOR_NOISE.items() if asdict(n) == noise), f"custom {noise}")
 
 
 def annotator_config(detector_noise: str = "realistic", **kw) -> AnnotatorConfig:

@@ -33,7 +33,7 @@ from lerobot_env_endoscope.optics import IMAGE_SIZE_RANGE
 from lerobot_env_endoscope.procedures import PROCEDURES
 
 from . import card, export, trajectory_plan
-from .annotate import AnnotatorConfig, annotator_config
+from .annotate import AnnotatorConfig, annotator_config, detector_noise_name
 from .episodes import annotate, augment
 from .fingerprint import dataset_fingerprint, file_digest
 from .labels import LabelRule
@@ -166,17 +166,11 @@ def _check_dagger(config: BuildConfig) -> None:
         if base_plan.get(key) != mine:
             raise ValueError(f"--base-dataset {base} was built with {key}={base_plan.get(key)}, this build "
                              f"uses {key}={mine}; aggregate only datasets with the same {key}")
-    mine = asdict(config.annotator)["noise"]
-    if base_plan.get("annotator", {}).get("noise") != mine:
-        raise ValueError(f"--base-dataset {base} was labelled with another detector noise ({_noise_name(base_plan)}) than "
-                         f"this build ({_noise_name(config.plan())}); pass the base's --detector-noise")
-
-
-def _noise_name(plan: dict) -> str:
-    from .annotate import DETECTOR_NOISE
-
-    noise = plan.get("annotator", {}).get("noise")
-    return next((name for name, n in DETECTOR_NOISE.items() if asdict(n) == noise), f"custom {noise}")
+    theirs, mine = base_plan.get("annotator", {}).get("noise"), asdict(config.annotator.noise)
+    if theirs != mine:
+        raise ValueError(f"--base-dataset {base} was labelled with another detector noise "
+                         f"({detector_noise_name(theirs)}) than this build ({detector_noise_name(mine)}); "
+                         "pass the base's --detector-noise")
 
 
 def quiet_logs() -> None:

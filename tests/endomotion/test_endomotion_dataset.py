@@ -269,3 +269,37 @@ def test_same_command_and_seed_give_the_same_fingerprint(tmp_path):
 
     first, again, other = build("a", 0), build("b", 0), build("c", 7)
     assert first == again and first != other and len(first) == 16
+
+
+def test_push_to_hub_uploads_the_built_dataset_through_lerobot(tmp_path, capsys, monkeypatch):
+    """--push-to-hub ends the build with LeRobotDataset.push_to_hub (a local fake of HfApi here): the
+    repo gets the dataset's files, its card and the codebase-version tag; offline it is refused first."""
+    import huggingface_hub
+    import huggingface_hub.repocard
+    import lerobot.datasets.lerobot_dataset
+    from endowam_fixtures import FakeHub
+    from lerobot.datasets.lerobot_dataset import CODEBASE_VERSION
+
+    argv = ["--root", str(tmp_path / "ds"), "--repo-id", "someone/endomotion", "--episodes-per-task", "1",
+            "--tasks", "ercp", "--rolls", "1", "--image-size", str(SIZE), "--no-progress", "--push-to-hub"]
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
+    with pytest.raises(SystemExit) as e:
+        build_dataset.main(argv)
+    assert e.value.code == 2 and "--push-to-hub needs the network" in capsys.readouterr().err
+    assert not (tmp_path / "ds").exists()
+
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", False)
+    hub = FakeHub(tmp_path / "hub")
+    monkeypatch.setattr(lerobot.datasets.lerobot_dataset, "HfApi", hub)
+    cards = []
+    monkeypatch.setattr(huggingface_hub.repocard.RepoCard, "push_to_hub",
+                        lambda self, repo_id, **kw: cards.append((repo_id, kw.get("repo_type"), str(self))))
+    summary, _ = run_main(argv, capsys)
+    assert summary["pushed_to_hub"] is True
+    local = {p.relative_to(tmp_path / "ds") for p in (tmp_path / "ds").rglob("*") if p.is_file()}
+    pushed = {p.relative_to(tmp_path / "hub" / "someone" / "endomotion")
+              for p in (tmp_path / "hub" / "someone" / "endomotion").rglob("*") if p.is_file()}
+    assert pushed == local and Path("meta/info.json") in pushed and any(p.suffix == ".mp4" for p in pushed)
+    assert [(r, t) for r, t, _ in cards] == [("someone/endomotion", "dataset")]
+    assert "ercp" in cards[0][2]  # our per-procedure statistics are in the card LeRobot pushes
+    assert hub.tags == [("someone/endomotion", CODEBASE_VERSION)]

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from endowam_fixtures import REPO
+from endowam_fixtures import REPO, FakeHub
 
 SHIPPED = REPO / "checkpoints" / "endowam_small"
 
@@ -100,35 +100,6 @@ def test_actions_follow_the_image_rotated_by_180_degrees(shipped):
     assert both.mean() >= 0.6, (both.mean(), np.mean(np.sign(bend) == want), np.mean(np.sign(turned) == -want))
 
 
-class _FakeHub:
-    """huggingface_hub.HfApi stand-in: repos are folders under `root` (nothing leaves the machine)."""
-
-    def __init__(self, root: Path):
-        self.root = root
-
-    def __call__(self, *args, **kwargs):  # HfApi(token=...) -> this
-        return self
-
-    def create_repo(self, repo_id: str, **kwargs):
-        from types import SimpleNamespace
-
-        (self.root / repo_id).mkdir(parents=True, exist_ok=True)
-        return SimpleNamespace(repo_id=repo_id)
-
-    def upload_folder(self, *, repo_id: str, folder_path, allow_patterns=None, **kwargs):
-        import fnmatch
-        import shutil
-        from types import SimpleNamespace
-
-        for f in Path(folder_path).rglob("*"):
-            if f.is_file() and (allow_patterns is None or any(fnmatch.fnmatch(f.name, p) for p in allow_patterns)):
-                dest = self.root / repo_id / f.relative_to(folder_path)
-                dest.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copy(f, dest)
-        return SimpleNamespace(repo_url=SimpleNamespace(url=f"https://huggingface.co/{repo_id}"), oid="0" * 40,
-                               commit_url=f"https://huggingface.co/{repo_id}/commit/0")
-
-
 def _populate_hub_cache(cache: Path, repo_id: str, files: Path) -> None:
     """huggingface_hub's cache layout (models--<org>--<name>/snapshots/<rev>, refs/main) holding `files`."""
     import shutil
@@ -150,7 +121,7 @@ def test_push_then_pull_by_repo_id_offline(tmp_path, monkeypatch):
     from lerobot_endowam.cli import endowam_push_checkpoint as push_checkpoint
     from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
 
-    hub = _FakeHub(tmp_path / "hub")
+    hub = FakeHub(tmp_path / "hub")
     monkeypatch.setattr(lerobot.policies.pretrained, "HfApi", hub)  # the policy's push_model_to_hub
     monkeypatch.setattr(lerobot.utils.hub, "HfApi", hub)  # the processors' push_to_hub (LeRobot's HubMixin)
     # LeRobot's generate_model_card validates the card against huggingface.co: not here.
