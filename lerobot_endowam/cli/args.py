@@ -27,3 +27,15 @@ def image_size(text: str) -> int:
     if not lo <= value <= hi:
         raise argparse.ArgumentTypeError(f"must be an image side in [{lo}, {hi}] pixels, got {value}")
     return value
+
+
+def n_bins(text: str) -> int:
+    """Bins per action axis: what `LabelRule` accepts (an int >= 2)."""
+    from lerobot_endowam.endomotion.labels import LabelRule
+
+    value = int(text)
+    try:
+        LabelRule(n_bins=value)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return value

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from .args import image_size, non_negative_int, positive_int
+from .args import image_size, n_bins, non_negative_int, positive_int
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -27,12 +27,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=positive_int, default=3, help="expert recordings per procedure")
     p.add_argument("--seed", type=non_negative_int, default=7000, help="first env seed (not 1000-1999)")
     p.add_argument("--image-size", type=image_size, default=128)
-    p.add_argument("--bins", type=int, default=LabelRule.n_bins)
+    p.add_argument("--bins", type=n_bins, default=LabelRule.n_bins)
     args = p.parse_args(argv)
-    try:
-        LabelRule(n_bins=args.bins)
-    except ValueError as e:
-        p.error(f"--bins: {e}")
     seeds = list(range(args.seed, args.seed + args.episodes))
     if any(s in EVAL_SEEDS for s in seeds):
         p.error(f"--seed/--episodes reach the evaluation protocol's seeds {EVAL_SEEDS.start}-{EVAL_SEEDS.stop - 1}")

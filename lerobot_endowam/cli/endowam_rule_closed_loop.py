@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from .args import non_negative_int, positive_int
+from .args import n_bins, non_negative_int, positive_int
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -24,15 +24,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tasks", nargs="+", default=list(PROCEDURES), choices=PROCEDURES, metavar="TASK")
     p.add_argument("--episodes", type=positive_int, default=32)
     p.add_argument("--seed", type=non_negative_int, default=1000, help="first episode seed (default: the protocol's)")
-    p.add_argument("--bins", type=int, default=LabelRule.n_bins, help="bins per axis the rule is executed as")
+    p.add_argument("--bins", type=n_bins, default=LabelRule.n_bins, help="bins per axis the rule is executed as")
     p.add_argument("--continuous", action="store_true", help="execute the continuous command, not its bins")
     p.add_argument("--detector-noise", choices=sorted(DETECTOR_NOISE), default="realistic",
                    help="the live annotator's detector errors (default realistic)")
     args = p.parse_args(argv)
-    try:
-        LabelRule(n_bins=args.bins)
-    except ValueError as e:
-        p.error(f"--bins: {e}")
     seeds = list(range(args.seed, args.seed + args.episodes))
     for task in args.tasks:
         print(json.dumps(evaluate(task, seeds, args.bins, discrete=not args.continuous,
