@@ -18,7 +18,7 @@ from lerobot_env_endoscope.procedures import PROCEDURES, check_task
 
 from . import schema
 from .annotate import AnnotatorConfig, FrameAnnotation, annotate_sequence
-from .labels import LabelRule, label_frames
+from .labels import LabelRule, Labels, label_frames
 from .rollouts import Recording
 from .rotate import roll_angles, rotate_frames, rotate_obbs
 
@@ -40,11 +40,19 @@ class Annotations:
                    np.array([f.near_mm for f in frames], dtype=np.float64))
 
 
-def annotate(rec: Recording, config: AnnotatorConfig = AnnotatorConfig()) -> Annotations:
-    """Annotate a recording; the detector noise is seeded by the recording's seed."""
-    rng = np.random.default_rng([rec.seed, 0xA770])
+def annotate(rec: Recording, config: AnnotatorConfig = AnnotatorConfig(), stream: int = 0xA770) -> Annotations:
+    """Annotate a recording; the detector noise is seeded by the recording's seed (and `stream`:
+    another stream is another noise draw of the same recording)."""
+    rng = np.random.default_rng([rec.seed, stream])
     branch = check_task(rec.task).target_in_branch
     return Annotations.stack(annotate_sequence(rec.seg, rec.depth, rng, config, branch=branch))
+
+
+def roll_labels(rec: Recording, ann: Annotations, angle: float, rule: LabelRule) -> tuple[np.ndarray, Labels]:
+    """The boxes rotated by `angle` (zero where nothing is tracked) and the labels derived from them."""
+    obbs = rotate_obbs(ann.obbs, angle)
+    obbs[~ann.tracked] = 0.0  # no track: no box (and no labels, see labels.py)
+    return obbs, label_frames(ann.kinds, obbs, ann.depth_mm, ann.near_mm, ann.tracked, rec.states[:, 2], rule)
 
 
 def augment(rec: Recording, ann: Annotations, rolls: int, rule: LabelRule) -> Iterator[dict]:
@@ -58,9 +66,7 @@ def augment(rec: Recording, ann: Annotations, rolls: int, rule: LabelRule) -> It
         schema.SOURCE_SEED: np.full((n, 1), rec.seed, dtype=np.int64),
     }
     for k, angle in enumerate(roll_angles(rolls)):
-        obbs = rotate_obbs(ann.obbs, angle)
-        obbs[~ann.tracked] = 0.0  # no track: no box (and no labels, see labels.py)
-        labels = label_frames(ann.kinds, obbs, ann.depth_mm, ann.near_mm, ann.tracked, rec.states[:, 2], rule)
+        obbs, labels = roll_labels(rec, ann, angle, rule)
         yield {
             schema.IMAGE: rotate_frames(rec.frames, angle),
             schema.ACTION: labels.action,

@@ -11,11 +11,10 @@ from __future__ import annotations
 import numpy as np
 
 from lerobot_env_endoscope.env import EndoscopeEnv
-from lerobot_env_endoscope.procedures import check_task
 
-from .annotate import annotate_sequence, annotator_config
-from .episodes import Annotations
-from .labels import LabelRule, label_frames
+from .annotate import annotator_config
+from .episodes import annotate, roll_labels
+from .labels import LabelRule
 from .rollouts import ActionNoise, Recording, record
 
 AXES = ("insertion", "roll", "bending")
@@ -23,12 +22,7 @@ AXES = ("insertion", "roll", "bending")
 
 def labels_of(rec: Recording, detector_noise: str, noise_seed: int, rule: LabelRule) -> tuple[np.ndarray, np.ndarray]:
     """(T, 3) bins and (T,) validity of one annotation of a recording, as the builder labels it."""
-    ann = Annotations.stack(annotate_sequence(rec.seg, rec.depth, np.random.default_rng([rec.seed, noise_seed]),
-                                              annotator_config(detector_noise),
-                                              branch=check_task(rec.task).target_in_branch))
-    obbs = ann.obbs.copy()
-    obbs[~ann.tracked] = 0.0
-    labels = label_frames(ann.kinds, obbs, ann.depth_mm, ann.near_mm, ann.tracked, rec.states[:, 2], rule)
+    _, labels = roll_labels(rec, annotate(rec, annotator_config(detector_noise), stream=noise_seed), 0.0, rule)
     return labels.bins, labels.valid[:, 0] > 0
 
 
