@@ -46,8 +46,10 @@ def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 10
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.policies.factory import make_pre_post_processors
 
+    from lerobot_endowam.endomotion.schema import PHASE
     from lerobot_endowam.policies.endowam.action_expert import AXES
     from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy, chunk_labels
+    from lerobot_env_endoscope.env import PHASES
 
     policy = EndoWAMPolicy.from_pretrained(checkpoint).eval()
     cfg = policy.config
@@ -57,17 +59,30 @@ def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 10
     idx = np.linspace(0, len(ds) - 1, min(max_samples, len(ds))).round().astype(int)
     hits = np.zeros((cfg.chunk_size, len(AXES)))
     counts = np.zeros((cfg.chunk_size, len(AXES)))
+    # The executed action (chunk position 0) per phase of the current frame: the final approach is a
+    # small share of the frames, so the overall accuracy can hide that the policy misses it.
+    phase_hits = np.zeros((len(PHASES), len(AXES)))
+    phase_counts = np.zeros((len(PHASES), len(AXES)))
     with torch.inference_mode():
         for start in range(0, len(idx), batch_size):
             batch = torch.utils.data.default_collate([ds[int(i)] for i in idx[start:start + batch_size]])
             labels, valid = chunk_labels(batch, cfg.n_bins)
             pred = policy.predict_logits(pre(batch)).argmax(-1)
-            hits += ((pred == labels).float() * valid).sum(0).numpy()
+            hit = (pred == labels).float() * valid
+            hits += hit.sum(0).numpy()
             counts += valid.sum(0).numpy()
+            phase = batch[PHASE].reshape(len(labels), -1)[:, 0].round().long().numpy()
+            np.add.at(phase_hits, phase, hit[:, 0].numpy())
+            np.add.at(phase_counts, phase, valid[:, 0].numpy())
     first = hits[0] / np.maximum(counts[0], 1)
     chunk = hits.sum(0) / np.maximum(counts.sum(0), 1)
+    by_phase = {
+        name: {"labels": int(phase_counts[p, 0]),
+               **{f"acc_{a}": float(phase_hits[p, i] / max(phase_counts[p, i], 1)) for i, a in enumerate(AXES)}}
+        for p, name in enumerate(PHASES)
+    }
     return {"samples": int(len(idx)), **{f"acc_{a}": float(first[i]) for i, a in enumerate(AXES)},
-            **{f"acc_{a}_chunk": float(chunk[i]) for i, a in enumerate(AXES)}}
+            **{f"acc_{a}_chunk": float(chunk[i]) for i, a in enumerate(AXES)}, "by_phase": by_phase}
 
 
 def closed_loop(checkpoint: Path, out_dir: Path, episodes: int, seed: int = DEV_SEED,

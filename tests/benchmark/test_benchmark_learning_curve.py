@@ -75,3 +75,46 @@ def test_cli_refuses_a_negative_offset_and_protocol_seeds(tmp_path, capsys):
             lc_cli.main([*base, *extra])
         assert e.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "c.json").exists()
+
+
+def test_offline_accuracy_splits_the_executed_action_by_phase(tmp_path_factory, tmp_path, monkeypatch):
+    """The per-phase rows partition the labels the overall accuracy counts: each phase holds the valid
+    executed-action labels of its frames, and their count-weighted accuracies pool to the overall one.
+    (The mini dataset is all entrance; its frames are given phases by index here.)"""
+    import numpy as np
+    import torch
+    from endowam_fixtures import load_dataset, mini_endomotion_root
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    from lerobot_endowam.endomotion import schema
+    from lerobot_endowam.policies.endowam.configuration_endowam import EndoWAMConfig
+
+    torch.set_num_threads(1)
+    root = mini_endomotion_root(tmp_path_factory, 64)
+    cfg = EndoWAMConfig(device="cpu", image_size=64)
+    ds = load_dataset(root, cfg)
+    torch.manual_seed(0)
+    policy = make_policy(cfg, ds_meta=ds.meta)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    for part in (policy, pre, post):
+        part.save_pretrained(tmp_path)
+    real = LeRobotDataset.__getitem__
+
+    def with_phase(self, i):
+        item = real(self, i)
+        item[schema.PHASE] = torch.full_like(item[schema.PHASE], float(i % 3))
+        return item
+
+    monkeypatch.setattr(LeRobotDataset, "__getitem__", with_phase)
+    result = lc.offline_accuracy(tmp_path, root, max_samples=12, batch_size=6)
+    idx = np.linspace(0, len(ds) - 1, 12).round().astype(int)
+    valid = [not bool(ds[int(i)][f"{schema.ACTION}_is_pad"][0]) for i in idx]
+    rows = result["by_phase"]
+    assert list(rows) == ["entrance", "traversal", "localization"]
+    assert [rows[p]["labels"] for p in rows] == [sum(v for i, v in zip(idx, valid, strict=True) if i % 3 == k)
+                                                 for k in range(3)]
+    total = sum(row["labels"] for row in rows.values())
+    for axis in ("insertion", "roll", "bending"):
+        pooled = sum(row["labels"] * row[f"acc_{axis}"] for row in rows.values()) / total
+        assert pooled == pytest.approx(result[f"acc_{axis}"], abs=1e-9)

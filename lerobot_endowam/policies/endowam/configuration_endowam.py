@@ -20,6 +20,7 @@ supervision keys are removed from `input_features` as soon as the dataset is kno
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -151,6 +152,11 @@ class EndoWAMConfig(PreTrainedConfig):
       action_class_weights: per axis, n_bins class weights of the cross-entropy (w_a in the paper).
         None with balance_action_classes: inverse bin frequencies of the training dataset
         (clipped to [0.25, 4]), computed once and written back here so checkpoints keep them.
+      phase_loss_weights: None | 3 weights (entrance, traversal, localization) that scale each
+        sample's action loss by the procedure phase of its current frame (`observation.phase`,
+        recorded by EndoMotion; training only, the policy never reads it). The final approach to
+        the target is a small share of the frames yet decides success; a weight > 1 there makes
+        it count more.
 
     World model (None = the preset's value):
       transformer: overrides of the preset's CosmosTransformer3DModel arguments.
@@ -203,6 +209,7 @@ class EndoWAMConfig(PreTrainedConfig):
     use_state: bool = False
     action_class_weights: list[list[float]] | None = None
     balance_action_classes: bool = True
+    phase_loss_weights: list[float] | None = None
 
     # --- world model
     transformer: dict[str, Any] = field(default_factory=dict)
@@ -355,6 +362,13 @@ class EndoWAMConfig(PreTrainedConfig):
             need(
                 shape == [self.n_bins] * 3,
                 f"action_class_weights must be 3 rows of {self.n_bins} weights, got row lengths {shape}",
+            )
+        if self.phase_loss_weights is not None:
+            w = list(self.phase_loss_weights)
+            need(
+                len(w) == 3 and all(math.isfinite(x) and x >= 0 for x in w) and sum(w) > 0,
+                "phase_loss_weights must be 3 finite weights >= 0 (entrance, traversal, localization), not all 0; "
+                f"got {w}",
             )
 
     # --- resolved preset pieces --------------------------------------------------------------

@@ -29,7 +29,7 @@ from lerobot.utils.constants import OBS_STATE
 from torch import Tensor
 
 from lerobot_endowam.endomotion.labels import LOST_COMMAND
-from lerobot_endowam.endomotion.schema import ACTION, TARGET_OBB, TARGET_VALID
+from lerobot_endowam.endomotion.schema import ACTION, PHASE, TARGET_OBB, TARGET_VALID
 
 from .action_expert import AXES, ActionExpert, action_loss, axis_accuracy
 from .configuration_endowam import EndoWAMConfig
@@ -260,7 +260,7 @@ class EndoWAMPolicy(PreTrainedPolicy):
 
         labels, mask = chunk_labels(batch, cfg.n_bins)
         logits = self.action_expert(feats, self._state(batch))
-        loss_action = action_loss(logits, labels, mask, self.class_weights)
+        loss_action = action_loss(logits, labels, mask * self._phase_weights(batch)[:, None, None], self.class_weights)
 
         targets = self._future_targets(batch, frames, pad) if cfg.uses_target_annotations else None
         zero = loss_action.new_zeros(())
@@ -425,6 +425,23 @@ class EndoWAMPolicy(PreTrainedPolicy):
         self._require(batch, [OBS_STATE])
         state = batch[OBS_STATE]
         return (state[:, 0] if state.ndim == 3 else state).float()
+
+    def _phase_weights(self, batch: dict[str, Any]) -> Tensor:
+        """(B,) weight of each sample's action loss from the phase of its current frame (1 without
+        `phase_loss_weights`)."""
+        weights = self.config.phase_loss_weights
+        if weights is None:
+            return batch[ACTION].new_ones(batch[ACTION].shape[0]).float()
+        self._require(batch, [PHASE])
+        phase = batch[PHASE].float()
+        phase = phase[:, 0, 0] if phase.ndim == 3 else phase.reshape(phase.shape[0], -1)[:, 0]
+        index = phase.round().long()
+        if bool(((index < 0) | (index >= len(weights)) | (phase != index)).any()):
+            raise ValueError(
+                f"{PHASE} must hold phase indices 0..{len(weights) - 1} (entrance, traversal, localization); "
+                f"got values {sorted(set(phase.tolist()))[:8]}. Rebuild the dataset with endowam-build-dataset."
+            )
+        return torch.as_tensor(weights, dtype=torch.float32, device=phase.device)[index]
 
     def _pad_mask(self, batch: dict[str, Any], frames: Tensor) -> Tensor:
         """(B, T) True where the delta index lies past the episode (all observation keys share it)."""

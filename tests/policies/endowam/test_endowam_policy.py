@@ -337,3 +337,42 @@ def test_action_decoding_argmax_or_expectation():
     want = (logits.softmax(-1) * centres).sum(-1)
     assert torch.allclose(expectation.decode(logits), want, atol=1e-6)
     assert torch.allclose(want, torch.tensor([0.5 * 0.4 + 1.0 * 0.1, -1 * 0.1 - 0.5 * 0.7]), atol=1e-6)
+
+
+def test_phase_loss_weights_reweight_samples_by_the_phase_of_their_current_frame(root):
+    """phase_loss_weights=[0, 0, 1] is the action loss of the localization samples alone (a weighted
+    mean over samples); without the field every sample counts once."""
+    from lerobot_endowam.policies.endowam.action_expert import action_loss
+    from lerobot_endowam.policies.endowam.modeling_endowam import chunk_labels
+
+    policy, pre, _, ds = _trained_setup(root, phase_loss_weights=[0.0, 0.0, 1.0], lambda_video=0.0)
+    batch = batch_from(ds, FRAMES[:6], pre)
+    phase = torch.tensor([0.0, 2.0, 1.0, 2.0, 0.0, 2.0])
+    shape = batch[schema.PHASE].shape  # (B, T) or (B, T, 1): the current frame first
+    batch[schema.PHASE] = phase.view(-1, *[1] * (len(shape) - 1)).expand(shape).clone()
+    seen = []
+    real = policy.action_expert.forward
+    policy.action_expert.forward = lambda *a, **k: seen.append(real(*a, **k)) or seen[-1]
+    policy.train()
+    torch.manual_seed(0)
+    _, info = policy(batch)
+    labels, mask = chunk_labels(batch, policy.config.n_bins)
+    local = phase == 2
+    want = action_loss(seen[-1][local], labels[local], mask[local], policy.class_weights)
+    every = action_loss(seen[-1], labels, mask, policy.class_weights)
+    assert info["action_loss"] == pytest.approx(float(want), rel=1e-5)
+    assert abs(float(want) - float(every)) > 1e-3  # the weighting changed the loss
+    policy.config.phase_loss_weights = None
+    torch.manual_seed(0)
+    _, info = policy(batch)
+    assert info["action_loss"] == pytest.approx(float(action_loss(seen[-1], labels, mask, policy.class_weights)))
+    policy.config.phase_loss_weights = [1.0, 1.0, 1.0]
+    batch[schema.PHASE] = batch[schema.PHASE] + 0.5
+    with pytest.raises(ValueError, match="phase indices 0..2"):
+        policy(batch)
+
+
+@pytest.mark.parametrize("weights", [[1.0, 2.0], [1.0, -1.0, 1.0], [0.0, 0.0, 0.0], [1.0, float("nan"), 1.0]])
+def test_phase_loss_weights_refuses_bad_weights(weights):
+    with pytest.raises(ValueError, match="phase_loss_weights must be 3 finite weights"):
+        EndoWAMConfig(phase_loss_weights=weights)
