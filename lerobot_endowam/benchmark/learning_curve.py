@@ -141,12 +141,18 @@ def plot(result: dict, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(16, 4))
+    fig, (ax1, ax4, ax2, ax3) = plt.subplots(1, 4, figsize=(21, 4))
     for label, run in result.items():
         steps = sorted(int(s) for s in run["checkpoints"])
         rows = [run["checkpoints"][str(s)] for s in steps]
+        # Rows evaluated before the per-phase split was recorded have no localization point.
+        local = [(s, r["offline"]["by_phase"]["localization"]) for s, r in zip(steps, rows, strict=True)
+                 if "by_phase" in r["offline"]]
         for axis, style in (("insertion", "-"), ("roll", "--"), ("bending", ":")):
             ax1.plot(steps, [r["offline"][f"acc_{axis}"] for r in rows], style, marker="o", label=f"{label} {axis}")
+            if local:
+                ax4.plot([s for s, _ in local], [row[f"acc_{axis}"] for _, row in local], style, marker="o",
+                         label=f"{label} {axis}")
         for task in PROCEDURES:
             ax2.plot(steps, [100 * r["closed_loop"]["success_rate"].get(task, np.nan) for r in rows], marker="o",
                      label=f"{label} {task}")
@@ -169,9 +175,11 @@ def plot(result: dict, path: Path) -> Path:
         bottom += n
     ax1.set(xlabel="training step", ylabel="accuracy (held-out episodes)", title="offline, executed action",
             ylim=(0, 1))
+    ax4.set(xlabel="training step", ylabel="accuracy (held-out localization frames)",
+            title="offline, executed action, final approach", ylim=(0, 1))
     ax2.set(xlabel="training step", ylabel="success %", title="closed loop, development seeds", ylim=(0, 100))
     ax3.set(xlabel="training step", ylabel="episodes (all procedures)", title="how the dev-seed episodes ended")
-    for ax in (ax1, ax2, ax3):
+    for ax in (ax1, ax4, ax2, ax3):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()

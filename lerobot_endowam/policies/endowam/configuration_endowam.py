@@ -153,10 +153,10 @@ class EndoWAMConfig(PreTrainedConfig):
         None with balance_action_classes: inverse bin frequencies of the training dataset
         (clipped to [0.25, 4]), computed once and written back here so checkpoints keep them.
       phase_loss_weights: None | 3 weights (entrance, traversal, localization) that scale each
-        sample's action loss by the procedure phase of its current frame (`observation.phase`,
-        recorded by EndoMotion; training only, the policy never reads it). The final approach to
-        the target is a small share of the frames yet decides success; a weight > 1 there makes
-        it count more.
+        sample's action loss and box loss (lambda_box) by the procedure phase of its current frame
+        (`observation.phase`, recorded by EndoMotion; training only, the policy never reads it).
+        Both are weighted means, so their scale stays. The final approach to the target is about
+        15 % of the frames yet decides success; a weight > 1 there makes it count more.
 
     World model (None = the preset's value):
       transformer: overrides of the preset's CosmosTransformer3DModel arguments.

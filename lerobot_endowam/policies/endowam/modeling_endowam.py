@@ -260,7 +260,8 @@ class EndoWAMPolicy(PreTrainedPolicy):
 
         labels, mask = chunk_labels(batch, cfg.n_bins)
         logits = self.action_expert(feats, self._state(batch))
-        loss_action = action_loss(logits, labels, mask * self._phase_weights(batch)[:, None, None], self.class_weights)
+        phase_w = self._phase_weights(batch)  # (B,): how much each sample counts in the supervised losses
+        loss_action = action_loss(logits, labels, mask * phase_w[:, None, None], self.class_weights)
 
         targets = self._future_targets(batch, frames, pad) if cfg.uses_target_annotations else None
         zero = loss_action.new_zeros(())
@@ -274,7 +275,7 @@ class EndoWAMPolicy(PreTrainedPolicy):
         loss_box = zero
         if self.box_head is not None:
             seen = (self._flag(batch, TARGET_VALID)[:, :1] > 0.5) & ~pad[:, :1]
-            loss_box = self.box_head(feats, batch[TARGET_OBB][:, :1].float(), seen.float())
+            loss_box = self.box_head(feats, batch[TARGET_OBB][:, :1].float(), seen.float() * phase_w[:, None])
             loss = loss + cfg.lambda_box * loss_box
         info = {
             "action_loss": float(loss_action.detach()),

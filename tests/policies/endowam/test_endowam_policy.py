@@ -345,7 +345,7 @@ def test_phase_loss_weights_reweight_samples_by_the_phase_of_their_current_frame
     from lerobot_endowam.policies.endowam.action_expert import action_loss
     from lerobot_endowam.policies.endowam.modeling_endowam import chunk_labels
 
-    policy, pre, _, ds = _trained_setup(root, phase_loss_weights=[0.0, 0.0, 1.0], lambda_video=0.0)
+    policy, pre, _, ds = _trained_setup(root, phase_loss_weights=[0.0, 0.0, 1.0], lambda_video=0.0, lambda_box=1.0)
     batch = batch_from(ds, FRAMES[:6], pre)
     phase = torch.tensor([0.0, 2.0, 1.0, 2.0, 0.0, 2.0])
     shape = batch[schema.PHASE].shape  # (B, T) or (B, T, 1): the current frame first
@@ -353,6 +353,9 @@ def test_phase_loss_weights_reweight_samples_by_the_phase_of_their_current_frame
     seen = []
     real = policy.action_expert.forward
     policy.action_expert.forward = lambda *a, **k: seen.append(real(*a, **k)) or seen[-1]
+    box_valid = []
+    real_box = policy.box_head.forward
+    policy.box_head.forward = lambda feats, obb, valid: box_valid.append(valid) or real_box(feats, obb, valid)
     policy.train()
     torch.manual_seed(0)
     _, info = policy(batch)
@@ -362,6 +365,10 @@ def test_phase_loss_weights_reweight_samples_by_the_phase_of_their_current_frame
     every = action_loss(seen[-1], labels, mask, policy.class_weights)
     assert info["action_loss"] == pytest.approx(float(want), rel=1e-5)
     assert abs(float(want) - float(every)) > 1e-3  # the weighting changed the loss
+    # The box loss is weighted the same way: only the localization samples' boxes count.
+    boxed = (batch[schema.TARGET_VALID].reshape(6, -1)[:, 0] > 0.5).float()
+    assert boxed[local].sum() > 0
+    assert torch.equal(box_valid[-1][:, 0], boxed * local.float())
     policy.config.phase_loss_weights = None
     torch.manual_seed(0)
     _, info = policy(batch)
