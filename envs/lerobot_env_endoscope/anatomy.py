@@ -214,7 +214,7 @@ def build_lumen(spec: ProcedureSpec, rng: np.random.Generator) -> Lumen:
              (s_lumen + 4.0, lumen_r), (s_end0 - 6.0, lumen_r), (s_end0 + 4.0, end_r), (s_total, end_r)]
 
     # Fine samples: the contact check takes the max over the samples' balls (the mesh uses a
-    # subset of them as rings, see scene.LumenMesh).
+    # subset of them as rings, see lumen_mesh.LumenMesh).
     s = np.linspace(0.0, s_total, int(np.ceil(s_total / GEOMETRY_STEP_MM)) + 1)
     profile = _profile(s, knots)
     radius = _domed(s, profile, start_dome=ante_r, end_dome=end_r)

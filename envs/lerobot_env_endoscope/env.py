@@ -23,7 +23,7 @@ from . import optics, protocol
 from .anatomy import Lumen, build_lumen
 from .deformation import Deformation
 from .procedures import ProcedureSpec, apply_shift, check_shift, check_task
-from .scene import HALF_FOV_DEG, N_BUBBLES, N_DEBRIS, Scene
+from .scene import N_BUBBLES, N_DEBRIS, Scene
 from .scope import Scope
 
 PHASES = ("entrance", "traversal", "localization")
@@ -152,7 +152,7 @@ class EndoscopeEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, (3,), np.float32)
         self._mask = optics.fov_mask(image_size)
         self._mask_u16 = np.round(self._mask * 256).astype(np.uint16)
-        self._tan = math.tan(math.radians(HALF_FOV_DEG))
+        self._tan = math.tan(math.radians(optics.HALF_FOV_DEG))
         self.scene: Scene | None = None
         self.task_description = self.spec_.instruction.format(where="instructed")
         self._frame = np.zeros((image_size, image_size, 3), np.uint8)

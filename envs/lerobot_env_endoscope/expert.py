@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from .env import EndoscopeEnv
-from .scene import HALF_FOV_DEG
+from .optics import HALF_FOV_DEG
 from .scope import BEND_STEP_DEG, ROLL_STEP_DEG
 from .steering import steer
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+HALF_FOV_DEG = 55.0  # endoscope optics: 110 degree field of view (the tip camera's vertical fovy)
 # Side of the square tip-camera image the env renders, in pixels (inclusive range).
 IMAGE_SIZE_RANGE = (32, 1024)
 

@@ -2,16 +2,15 @@
 
 Built with MjSpec from the `Lumen` data. Kept cheap to render on a CPU (DESIGN.md section 2):
 no shadows, no MSAA, an offscreen buffer of exactly the image size, and 2-5k triangles.
-Deformation moves the mesh vertices and re-uploads them to the GL context. The wall is split
-into chunks of a few rings along each tube (neighbouring chunks share their boundary ring), each
-its own MuJoCo mesh: a frame draws and re-uploads only the chunks that can be in the camera's
-view cone, so what is drawn is exactly the full deformed wall at the current time.
+Deformation moves the mesh vertices and re-uploads them to the GL context. The wall is the
+chunked `lumen_mesh.LumenMesh`, each chunk its own MuJoCo mesh: a frame draws and re-uploads
+only the chunks that can be in the camera's view cone (`view_culling.ViewCuller`), so what is
+drawn is exactly the full deformed wall at the current time.
 """
 
 from __future__ import annotations
 
 import contextlib
-import itertools
 import os
 from collections.abc import Iterator
 
@@ -37,162 +36,21 @@ def _defaults_while(**defaults: str) -> Iterator[None]:
 with _defaults_while(MUJOCO_GL="egl"):
     import mujoco
 
-from .anatomy import Lumen, Tube, ring_spacing  # noqa: E402
+from .anatomy import Lumen  # noqa: E402
 from .deformation import Deformation  # noqa: E402
+from .lumen_mesh import LumenMesh  # noqa: E402
+from .optics import HALF_FOV_DEG  # noqa: E402
 from .procedures import Appearance  # noqa: E402
+from .texture import TEX_SIZE, mucosa_texture  # noqa: E402
+from .view_culling import ViewCuller  # noqa: E402
 
-HALF_FOV_DEG = 55.0  # endoscope optics: 110 degree field of view
 N_BUBBLES = 3
 N_DEBRIS = 2
-TEX_SIZE = 128
-CHUNK_RINGS = 3  # rings per wall chunk (drawn and re-uploaded as a unit)
-JOIN_MARGIN_MM = 0.3  # a face inside another tube by this much is dropped (LumenMesh)
-# Half-angle of a cone holding the whole square image (its corners): atan(sqrt(2) tan 55 deg)
-# = 63.7 deg, with a margin. A chunk whose bounding sphere misses this cone has no pixel.
-_CULL_HALF_ANGLE = np.radians(66.0)
 _HIDDEN_GROUP = 5  # a geom group the default mjvOption does not draw
 
 # Segmentation classes returned by `Scene.render_annotations` (per pixel). SEG_BRANCH: the wall of
 # the side branch that holds the instructed target (the "{where} calyx"); main-lumen targets have none.
 SEG_WALL, SEG_TARGET, SEG_DISTRACTOR, SEG_OCCLUDER, SEG_BRANCH, SEG_NONE = 0, 1, 2, 3, 4, 255
-
-
-def _value_noise(rng: np.random.Generator, n: int, cells: int) -> np.ndarray:
-    """Smooth, tileable noise in about [-1, 1] on an n x n grid, with features ~n/cells wide.
-
-    White noise low-passed in the Fourier domain: periodic, so the texture tiles seamlessly.
-    """
-    f = np.fft.fftfreq(n)[:, None] ** 2 + np.fft.fftfreq(n)[None, :] ** 2
-    cutoff = cells / n  # cycles per pixel
-    spectrum = np.fft.fft2(rng.normal(size=(n, n))) * np.exp(-f / (2.0 * cutoff**2))
-    out = np.real(np.fft.ifft2(spectrum))
-    return out / (np.abs(out).max() + 1e-9)
-
-
-def mucosa_texture(app: Appearance, rng: np.random.Generator) -> np.ndarray:
-    """Procedural mucosa: mottled base colour, fine folds and a vessel network (HxWx3 uint8)."""
-    n = TEX_SIZE
-    base = np.array([rng.uniform(*c) for c in app.mucosa_rgb])
-    if app.texture_kind == "striped":  # texture shift: longitudinal folds with strong contrast
-        xx = np.mgrid[0:n, 0:n][1] / n
-        shade = 0.72 + 0.28 * np.sign(np.sin(2 * np.pi * 6 * xx + 1.5 * _value_noise(rng, n, 4)))
-        img = base[None, None, :] * shade[..., None]
-        img[..., 2] = np.clip(img[..., 2] * 1.35, 0, 1)
-    else:
-        mott = 0.10 * _value_noise(rng, n, 8) + 0.05 * _value_noise(rng, n, 32)
-        img = base[None, None, :] * (1.0 + mott)[..., None]
-        # Vessels: thin ridges where two smooth noise fields cross zero.
-        v1, v2 = _value_noise(rng, n, 6), _value_noise(rng, n, 12)
-        ridge = np.clip(1.0 - np.abs(v1) / 0.05, 0, 1) + 0.6 * np.clip(1.0 - np.abs(v2) / 0.04, 0, 1)
-        mask = np.clip(ridge, 0, 1)[..., None] * 0.55
-        img = img * (1 - mask) + np.array(app.vessel_rgb) * mask
-    return (np.clip(img, 0, 1) * 255).astype(np.uint8)
-
-
-def _ring_indices(tube: Tube) -> np.ndarray:
-    """Subset of the fine centreline samples drawn as rings (always both ends)."""
-    out, last = [0], 0.0
-    for i in range(1, len(tube.s) - 1):
-        if tube.s[i] - last >= ring_spacing(float(tube.radius[i])) or tube.radius[i] < 0.5 * tube.radius[out[-1]]:
-            out.append(i)
-            last = tube.s[i]
-    out.append(len(tube.s) - 1)
-    return np.array(out)
-
-
-class LumenMesh:
-    """Vertex data of the lumen as rings around every tube's centreline (faces point inward)."""
-
-    def __init__(self, lumen: Lumen, segments_main: int = 18, segments_branch: int = 12, tex_repeat: float = 8.0,
-                 chunk_rings: int = CHUNK_RINGS, join_margin: float = JOIN_MARGIN_MM):
-        centres, radials, radius, path_s, texc, faces, face_chunk = [], [], [], [], [], [], []
-        n_chunks, chunk_info = 0, []
-        self.portals = np.zeros(0, int)  # main-tube samples of the rings between main chunks
-        base = 0
-        for name, tube in lumen.tubes.items():
-            m = segments_main if name == "main" else segments_branch
-            rings = _ring_indices(tube)
-            ang = 2 * np.pi * np.arange(m) / m
-            nr = len(rings)
-            c = np.repeat(tube.points[rings], m, axis=0)
-            rad = (np.cos(ang)[None, :, None] * tube.normal[rings][:, None, :]
-                   + np.sin(ang)[None, :, None] * tube.binormal[rings][:, None, :]).reshape(-1, 3)
-            centres.append(c)
-            radials.append(rad)
-            radius.append(np.repeat(tube.radius[rings], m))
-            path_s.append(np.repeat(tube.path_offset + tube.s[rings], m))
-            u = np.tile(np.arange(m) / m * tex_repeat, nr)
-            circumference = 2 * np.pi * float(np.median(tube.radius))
-            v = np.repeat(tube.s[rings] / circumference * tex_repeat, m)
-            texc.append(np.stack([u, v], axis=1))
-            i, j = np.meshgrid(np.arange(nr - 1), np.arange(m), indexing="ij")
-            a = (base + i * m + j).ravel()
-            b = (base + i * m + (j + 1) % m).ravel()
-            # Two triangles per quad between consecutive rings.
-            faces.append(np.stack([np.stack([a, b, b + m], 1), np.stack([a, b + m, a + m], 1)], 1).reshape(-1, 3))
-            # Chunk of each quad row (rows k*chunk_rings.. of this tube; a short tail joins the last).
-            nc = max(1, int(round((nr - 1) / chunk_rings)))
-            face_chunk.append(n_chunks + np.repeat(np.minimum(i.ravel() // chunk_rings, nc - 1), 2))
-            bounds = [0] + [k * chunk_rings for k in range(1, nc)] + [nr - 1]
-            chunk_info += [(name, int(rings[a]), int(rings[b])) for a, b in itertools.pairwise(bounds)]
-            if name == "main":
-                self.portals = rings[bounds[1:-1]]
-            n_chunks += nc
-            base += nr * m
-        self.centre = np.concatenate(centres)
-        self.radial = np.concatenate(radials)
-        self.radius = np.concatenate(radius)
-        self.path_s = np.concatenate(path_s)
-        self.texcoord = np.concatenate(texc)
-        faces = np.concatenate(faces).astype(np.int64)
-        verts = self.vertices()
-        # Orient every face inward (toward the centreline) so back-face culling keeps the inside.
-        n = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
-        inward = -self.radial[faces[:, 0]]
-        flip = np.einsum("ij,ij->i", n, inward) < 0
-        faces[flip] = faces[flip][:, [0, 2, 1]]
-        # Where tubes meet, drop the faces of one tube that lie inside another (the branch's start
-        # inside the main lumen, the main wall across a mouth): a face goes only when all three
-        # corners are inside the other tube by `join_margin`, so faces that straddle the joint stay
-        # and overlap a little instead of leaving a gap to the far plane.
-        tube_of = np.concatenate([np.full(len(c), k) for k, c in enumerate(centres)])[faces[:, 0]]
-        keep = np.ones(len(faces), bool)
-        for k, tube in enumerate(lumen.tubes.values()):
-            inside = lumen.wall_clearance(verts, tube.points, tube.balls) > join_margin  # this tube's balls
-            keep &= ~((tube_of != k) & inside[faces].all(axis=1))
-        self.faces = faces[keep]
-        # Chunks: (vertex indices, faces in those local indices). Vertices of a boundary ring
-        # belong to both neighbours, so adjacent chunks meet without a seam.
-        fc = np.concatenate(face_chunk)[keep]
-        # chunk_span: (tube name, first and last centreline sample of its rings).
-        self.chunks: list[tuple[np.ndarray, np.ndarray]] = []
-        self.chunk_span: list[tuple[str, int, int]] = []
-        for c in range(n_chunks):
-            f = self.faces[fc == c]
-            if len(f):
-                idx = np.unique(f)
-                self.chunks.append((idx, np.searchsorted(idx, f)))
-                self.chunk_span.append(chunk_info[c])
-
-    def vertices(self, deform: Deformation | None = None, t: float = 0.0) -> np.ndarray:
-        """Wall vertices with peristalsis and breathing at time t."""
-        if deform is None:
-            return self.centre + self.radial * self.radius[:, None]
-        r = self.radius * deform.radius_scale(self.path_s, t)
-        return self.centre + deform.offset(self.path_s, t) + self.radial * r[:, None]
-
-
-def _in_cones(centre: np.ndarray, radius: np.ndarray, apex: np.ndarray, axis: np.ndarray,
-              sin_half: np.ndarray | float) -> np.ndarray:
-    """(spheres, cones) bool: sphere (centre, radius) meets the cone from `apex` along unit `axis`
-    with half-angle asin(sin_half). The distance to the cone's surface is bounded below by
-    perp cos - along sin (exact beside the cone, smaller behind the apex): conservative."""
-    sin_half = np.broadcast_to(np.asarray(sin_half, float), (len(axis),))
-    cos_half = np.sqrt(1.0 - sin_half**2)
-    d = centre - apex
-    along = d @ axis.T
-    perp = np.sqrt(np.maximum((d * d).sum(1)[:, None] - along**2, 0.0))
-    return perp * cos_half[None, :] - along * sin_half[None, :] < radius[:, None]
 
 
 def _quat_from_frame(frame: np.ndarray) -> np.ndarray:
@@ -275,6 +133,10 @@ class Scene:
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
         self._init_chunks(deform)
+        self.culler = ViewCuller(lumen, self.mesh, deform)
+        self._cam_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "tip")
+        self._samples = lumen.samples()  # the rest centreline samples and balls of `wall_state`
+        self._samples_ps = np.concatenate([t.path_offset + t.s for t in lumen.tubes.values()])
         self._geom_ids = {name: mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, name)
                           for name in [f"lm{k}" for k in range(len(lumen.landmarks))]
                           + [f"bubble{k}" for k in range(N_BUBBLES)] + [f"debris{k}" for k in range(N_DEBRIS)]}
@@ -331,65 +193,11 @@ class Scene:
         self._row_d = np.einsum("i,nij->nj", np.asarray(deform.breath_dir), row_rot)
         self._row_s = mesh.path_s[rows]
         self._chunk_nvert = np.array([len(x) for x in src])
-        # Bounding sphere of each chunk: around its rest centre, carried along by the breathing
-        # displacement at the chunk's middle (`_chunk_mid_s`); the radius adds how far the
-        # radius wave and the change of breathing along the chunk can move a vertex from there.
-        self._chunk_centre = np.zeros((len(src), 3))
-        self._chunk_bound = np.zeros(len(src))
-        self._chunk_mid_s = np.zeros(len(src))
-        rest = mesh.vertices()
-        for c, idx in enumerate(src):
-            v, ps = rest[idx], mesh.path_s[idx]
-            self._chunk_centre[c] = 0.5 * (v.min(0) + v.max(0))
-            self._chunk_mid_s[c] = 0.5 * (ps.min() + ps.max())
-            self._chunk_bound[c] = (np.linalg.norm(v - self._chunk_centre[c], axis=1).max()
-                                    + abs(deform.peri_amp) * float(mesh.radius[idx].max())
-                                    + abs(deform.breath_amp) * 0.5 * float(ps.max() - ps.min()) / 60.0 + 1e-3)
-        self._init_portals(deform)
         # Wall time of each chunk's vertices in model.mesh_vert (and so in the GL context, which
         # always gets a chunk right after it is written); chunks before the onset never move.
         self._chunk_t = np.zeros(len(src))
         self._chunk_still = np.array([bool(np.all(deform.still(mesh.path_s[idx]))) for idx in src])
         self._shown: np.ndarray | None = None
-
-    def _init_portals(self, deform: Deformation) -> None:
-        """Portals: the rings between main-lumen chunks. The drawn main wall is a closed tube, so a
-        ray from a camera inside it reaches the wall beyond a ring only through that ring's disk;
-        a chunk beyond a ring is culled when its bounding sphere misses the cone from the camera
-        through the disk. A branch is reached only through its mouth: it counts as lying over
-        the stretch of the main lumen its vertices face (its zone, padded); rings with a mouth
-        between them and the camera are not used (the joint of branch and main wall may leak)."""
-        lumen, mesh = self.lumen, self.mesh
-        main = lumen.main
-        self._portal_i = mesh.portals
-        self._portal_s = main.s[mesh.portals]
-        self._portal_tan = main.tangent[mesh.portals]
-        # Drawn ring radii (the contact balls are smaller on a domed end, see anatomy._domed).
-        self._portal_rest_r, self._portal_ps = main.radius[mesh.portals], main.path_offset + self._portal_s
-        self._cam_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "tip")
-        zones = {}
-        for name, tube in lumen.tubes.items():
-            if name == "main":
-                continue
-            d = np.linalg.norm(tube.points[:, None, :] - main.points[None, :, :], axis=2)
-            si = main.s[np.argmin(d, axis=1)]
-            pad = float(tube.radius.max()) + deform.max_displacement(float(tube.radius.max())) + 2.0
-            zones[name] = (float(si.min()) - pad, float(si.max()) + pad)
-        self._zone_lo = np.array([z[0] for z in zones.values()])
-        self._zone_hi = np.array([z[1] for z in zones.values()])
-        lo, hi = [], []
-        for name, a, b in mesh.chunk_span:
-            z = (main.s[a], main.s[b]) if name == "main" else zones[name]
-            lo.append(z[0])
-            hi.append(z[1])
-        self._chunk_lo, self._chunk_hi = np.array(lo), np.array(hi)
-        # First sample of each tube in `wall_state` (tubes concatenated in order, main first).
-        if next(iter(lumen.tubes)) != "main" or list(zones) != list(lumen.tubes)[1:]:
-            raise RuntimeError("the main lumen must be the first tube")
-        self._tube_starts = np.cumsum([0] + [len(t.s) for t in lumen.tubes.values()])[:-1]
-        self._main_s = main.s
-        self._samples = lumen.samples()
-        self._samples_ps = np.concatenate([t.path_offset + t.s for t in lumen.tubes.values()])
 
     # ------------------------------------------------------------------ state updates
     def set_time(self, wall_t: float) -> None:
@@ -437,56 +245,11 @@ class Scene:
         return self._renderer
 
     def chunks_in_view(self, portals: bool = True) -> np.ndarray:
-        """Which wall chunks can have a pixel: the bounding sphere is inside the camera's view
-        cone and (with `portals`) inside the cone through every ring between camera and chunk
-        (see `_init_portals`)."""
+        """Which wall chunks can have a pixel from the tip camera (`view_culling.ViewCuller.in_view`;
+        with `portals`, also culled behind the rings of the main lumen)."""
         pos = self.data.cam_xpos[self._cam_id]
         fwd = -self.data.cam_xmat[self._cam_id].reshape(3, 3)[:, 2]
-        self.wall_state()  # the chunks' current centres
-        axes, sins, beyond = fwd[None], np.array([np.sin(_CULL_HALF_ANGLE)]), None
-        if portals and len(self._portal_i):
-            got = self._portal_cones(pos)
-            if got is not None:
-                paxes, psins, beyond = got
-                axes, sins = np.concatenate([axes, paxes]), np.concatenate([sins, psins])
-        inside = _in_cones(self._chunk_centre_t, self._chunk_bound, pos, axes, sins)
-        show = inside[:, 0]
-        if beyond is not None:
-            show &= ~(beyond & ~inside[:, 1:]).any(1)
-        return show
-
-    def _portal_cones(self, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """(axes, sines of the half-angles, chunk-beyond-ring mask) of the usable rings."""
-        centres, radii = self.wall_state()
-        d = centres - pos
-        clear = radii - np.sqrt(np.einsum("ij,ij->i", d, d))
-        per_tube = np.maximum.reduceat(clear, self._tube_starts)
-        ti = int(np.argmax(per_tube))
-        # Only from well inside the lumen (the near plane must not cut through the wall).
-        if per_tube[ti] < 1.0:
-            return None
-        ps, pc, pr = self._portal_s, self._portal_c, self._portal_r
-        zl, zh = self._zone_lo, self._zone_hi
-        if ti == 0:  # in the main lumen
-            cam_lo = cam_hi = float(self._main_s[int(np.argmax(clear[: len(self._main_s)]))])
-            side = np.einsum("ij,ij->i", pos - pc, self._portal_tan)
-            ahead, behind = (ps > cam_hi) & (side < -0.5), (ps < cam_lo) & (side > 0.5)
-        else:  # in a branch: the main lumen is seen through its mouth
-            cam_lo, cam_hi = zl[ti - 1], zh[ti - 1]
-            ahead, behind = ps > cam_hi, ps < cam_lo
-            zl, zh = np.delete(zl, ti - 1), np.delete(zh, ti - 1)
-        # No branch mouth between the camera and the ring: rings up to the nearest mouth ahead
-        # (behind) of the camera only.
-        ahead &= ps <= zl[zh > cam_hi].min(initial=np.inf)
-        behind &= ps >= zh[zl < cam_lo].max(initial=-np.inf)
-        axis = pc - pos
-        dist = np.sqrt(np.einsum("ij,ij->i", axis, axis))
-        use = (ahead | behind) & (dist > pr * 1.01)
-        if not use.any():
-            return None
-        dist, ps_u, ahead = dist[use], ps[use], ahead[use]
-        beyond = np.where(ahead, self._chunk_lo[:, None] >= ps_u, self._chunk_hi[:, None] <= ps_u)
-        return axis[use] / dist[:, None], pr[use] / dist, beyond
+        return self.culler.in_view(pos, fwd, *self.wall_state(), portals=portals)
 
     def _prepare_wall(self, renderer: mujoco.Renderer) -> None:
         """Re-shape and re-upload the stale chunks in view; draw only the chunks in view."""
@@ -551,14 +314,12 @@ class Scene:
             self._wall_state = (centres + self.deform.offset(ps, self.wall_t),
                                 radii * self.deform.radius_scale(ps, self.wall_t))
             self._wall_state_t = self.wall_t
-            # The rings between main chunks as drawn now (padded a little), for `chunks_in_view`.
-            self._portal_c = self._wall_state[0][self._portal_i]
-            self._portal_r = self._portal_rest_r * self.deform.radius_scale(self._portal_ps, self.wall_t) + 0.05
-            self._chunk_centre_t = self._chunk_centre + self.deform.offset(self._chunk_mid_s, self.wall_t)
+            self.culler.set_wall(self._wall_state[0], self.wall_t)  # for `chunks_in_view`
         return self._wall_state
 
     def landmark_position(self, k: int) -> np.ndarray:
         return self.data.mocap_pos[self._mocap[f"lm{k}"]].copy()
 
 
-__all__ = ["HALF_FOV_DEG", "Scene", "LumenMesh", "mucosa_texture"]
+__all__ = ["N_BUBBLES", "N_DEBRIS", "SEG_BRANCH", "SEG_DISTRACTOR", "SEG_NONE", "SEG_OCCLUDER", "SEG_TARGET",
+           "SEG_WALL", "Scene"]

@@ -29,7 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lerobot_env_endoscope.scene import HALF_FOV_DEG, SEG_BRANCH, SEG_DISTRACTOR, SEG_OCCLUDER, SEG_TARGET
+from lerobot_env_endoscope.optics import HALF_FOV_DEG
+from lerobot_env_endoscope.scene import SEG_BRANCH, SEG_DISTRACTOR, SEG_OCCLUDER, SEG_TARGET
 
 from . import obb as obb_ops
 

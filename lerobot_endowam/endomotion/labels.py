@@ -44,8 +44,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lerobot_env_endoscope.optics import HALF_FOV_DEG
 from lerobot_env_endoscope.procedures import check_task
-from lerobot_env_endoscope.scene import HALF_FOV_DEG
 from lerobot_env_endoscope.scope import BEND_STEP_DEG, ROLL_STEP_DEG
 from lerobot_env_endoscope.steering import steer, to_bins
 

@@ -140,7 +140,8 @@ def test_branch_region_is_the_named_branch_wall_and_top_depth_ignores_a_crack():
 def test_local_radius_reads_z_depth():
     """MuJoCo's depth is along the optical axis: in a tube of radius R seen along its axis, a rim
     pixel at view radius r has z = R / (r tan(half FOV)); the estimate must give R back."""
-    from lerobot_env_endoscope.scene import HALF_FOV_DEG, SEG_WALL
+    from lerobot_env_endoscope.optics import HALF_FOV_DEG
+    from lerobot_env_endoscope.scene import SEG_WALL
 
     n = 128
     det = Detector(n, np.random.default_rng(0), DetectorNoise.off())

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from lerobot_endowam.endomotion.labels import LOST_COMMAND, LabelRule, command, is_lost, label_frames
-from lerobot_env_endoscope.scene import HALF_FOV_DEG
+from lerobot_env_endoscope.optics import HALF_FOV_DEG
 from lerobot_env_endoscope.scope import BEND_STEP_DEG, ROLL_STEP_DEG
 from lerobot_env_endoscope.steering import from_bins, steer, to_bins
 

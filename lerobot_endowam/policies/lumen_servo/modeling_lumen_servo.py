@@ -18,7 +18,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 
-from lerobot_env_endoscope.scene import HALF_FOV_DEG
+from lerobot_env_endoscope.optics import HALF_FOV_DEG
 from lerobot_env_endoscope.scope import BEND_STEP_DEG, ROLL_STEP_DEG
 from lerobot_env_endoscope.steering import steer
 
