@@ -11,8 +11,10 @@ drawn is exactly the full deformed wall at the current time.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
-from collections.abc import Iterator
+import sys
+from collections.abc import Iterable, Iterator
 
 import numpy as np
 
@@ -65,6 +67,106 @@ def _quat_z_to(normal: np.ndarray) -> np.ndarray:
     q = np.zeros(4)
     mujoco.mju_quatZ2Vec(q, normal.astype(float))
     return q
+
+
+@functools.cache
+def _owned_gl_context(cls: type) -> type:
+    """`cls` (`mujoco.GLContext`, the backend MUJOCO_GL chose) without a finaliser of its own, so that
+    under cyclic garbage collection `_TipRenderer` still frees its MjrContext inside the live GL
+    context before freeing that. Made on first use: with MUJOCO_GL=disable there is no GLContext."""
+    return type(f"_Owned{cls.__name__}", (cls,), {"__del__": lambda self: None})
+
+
+class _TipRenderer:
+    """Offscreen RGB, segmentation and depth renders of one camera, with mesh re-upload.
+
+    What `mujoco.Renderer` does, through MuJoCo's public classic-rendering API (`mujoco.GLContext`,
+    `MjrContext`, `mjv_updateScene`, `mjr_render`, `mjr_readPixels`): `mujoco.Renderer` keeps its
+    GL context and MjrContext private, and `mjr_uploadMesh` needs both (the context current).
+    """
+
+    def __init__(self, model: mujoco.MjModel, size: int, max_geom: int, camera: str):
+        self._gl = self._con = None  # for close() if this fails half-way
+        self._model = model
+        self._scn = mujoco.MjvScene(model=model, maxgeom=max_geom)
+        self._opt = mujoco.MjvOption()
+        self._cam = mujoco.MjvCamera()
+        self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._cam.fixedcamid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if self._cam.fixedcamid < 0:
+            raise ValueError(f"no camera {camera!r} in the model")
+        self._rect = mujoco.MjrRect(0, 0, size, size)
+        self._gl = _owned_gl_context(mujoco.GLContext)(size, size)
+        self._gl.make_current()
+        self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._con)
+        self._con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        # Metric depth from the depth buffer (reversed Z: window depth = NDC depth): the float32
+        # glFrustum terms of the camera's near and far planes, then the projection undone in float64.
+        extent = model.stat.extent
+        znear, zfar = np.float32(model.vis.map.znear * extent), np.float32(model.vis.map.zfar * extent)
+        c = -(zfar + znear) / (zfar - znear)
+        d = -(np.float32(2) * zfar * znear) / (zfar - znear)
+        self._depth_c, self._depth_d = np.float32(-0.5) * c - np.float32(0.5), np.float32(-0.5) * d
+
+    def upload_meshes(self, mesh_ids: Iterable[int]) -> None:
+        """Send the meshes' current `model.mesh_vert` to the GL context."""
+        self._gl.make_current()
+        for i in mesh_ids:
+            mujoco.mjr_uploadMesh(self._model, self._con, i)
+
+    def update_scene(self, data: mujoco.MjData) -> None:
+        mujoco.mjv_updateScene(self._model, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value,
+                               self._scn)
+
+    def _draw(self, rgb: np.ndarray | None, depth: np.ndarray | None, ids: bool) -> None:
+        """Draw the scene (segment ids as colours with `ids`) and read it back, bottom row first."""
+        flags = self._scn.flags
+        saved = flags.copy()
+        try:
+            if ids:
+                flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
+            self._gl.make_current()
+            mujoco.mjr_render(self._rect, self._scn, self._con)
+            mujoco.mjr_readPixels(rgb, depth, self._rect, self._con)
+        finally:
+            np.copyto(flags, saved)
+
+    def rgb(self) -> np.ndarray:
+        """HxWx3 uint8 image."""
+        buf = np.empty((self._rect.height, self._rect.width, 3), np.uint8)
+        self._draw(buf, None, ids=False)
+        return np.flipud(buf).copy()
+
+    def segmentation_and_depth(self) -> tuple[np.ndarray, np.ndarray]:
+        """HxW int32 id of the object drawn at each pixel (geoms: the geom id; -1: none) and HxW
+        float32 distance along the optical axis (model units), from one draw with segment colours
+        (`mujoco.Renderer` draws its depth images so too: more accurate far away)."""
+        rgb = np.empty((self._rect.height, self._rect.width, 3), np.uint8)
+        depth = np.empty((self._rect.height, self._rect.width), np.float32)
+        self._draw(rgb, depth, ids=True)
+        img = rgb.astype(np.uint32)
+        segid = img[..., 0] + img[..., 1] * (2**8) + img[..., 2] * (2**16)  # segid + 1, 0: background
+        geoms = [g for g in self._scn.geoms[: self._scn.ngeom] if g.segid != -1]
+        objid = np.full(self._scn.ngeom + 1, -1, np.int32)
+        objid[np.array([g.segid + 1 for g in geoms], np.int32)] = np.array([g.objid for g in geoms], np.int32)
+        metric = (self._depth_d / (depth.astype(np.float64) + self._depth_c)).astype(np.float32)
+        return np.flipud(objid[segid]).copy(), np.flipud(metric).copy()
+
+    def close(self) -> None:
+        if self._con is not None:
+            self._gl.make_current()  # the MjrContext's GL objects live in it
+            self._con.free()
+            self._con = None
+        if self._gl is not None:
+            self._gl.free()
+            self._gl = None
+
+    def __del__(self, _exiting=sys.is_finalizing) -> None:
+        # At interpreter exit the GL display (every context in it) and the modules may be gone
+        # before this runs (hence the bound default).
+        if not _exiting():
+            self.close()
 
 
 class Scene:
@@ -153,7 +255,7 @@ class Scene:
                                     for lm in lms], float).reshape(-1, 3)
         self._lm_position = np.array([lm.position for lm in lms], float).reshape(-1, 3)
         self.data.mocap_quat[self._lm_mocap] = np.array([_quat_z_to(lm.normal) for lm in lms]).reshape(-1, 4)
-        self._renderer: mujoco.Renderer | None = None
+        self._renderer: _TipRenderer | None = None
         self.partial_upload = True  # False: re-upload and draw every chunk (the reference path)
         self.portal_cull = True  # also cull chunks hidden behind rings of the main lumen
         self.wall_t = 0.0
@@ -232,7 +334,7 @@ class Scene:
         self.model.geom_rgba[self._occluder_gids, 3] = 0.0
 
     # ------------------------------------------------------------------ rendering
-    def _ensure_renderer(self) -> mujoco.Renderer:
+    def _ensure_renderer(self) -> _TipRenderer:
         # Created on first use so vector-env workers each open their own GL context.
         if self._renderer is None:
             # max_geom: MjvScene preallocates per geom; the default 10000 costs ~40 ms a reset.
@@ -240,8 +342,8 @@ class Scene:
             # rasterise in the calling thread. At 128x128 its worker threads cost more in
             # synchronisation than they save (measured: 0.8 ms vs 1.8 ms a frame on 2 cores).
             with _defaults_while(LP_NUM_THREADS="0"):
-                self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size,
-                                                 max_geom=self.model.ngeom + 8)
+                self._renderer = _TipRenderer(self.model, self.image_size, max_geom=self.model.ngeom + 8,
+                                              camera="tip")
         return self._renderer
 
     def chunks_in_view(self, portals: bool = True) -> np.ndarray:
@@ -251,7 +353,7 @@ class Scene:
         fwd = -self.data.cam_xmat[self._cam_id].reshape(3, 3)[:, 2]
         return self.culler.in_view(pos, fwd, *self.wall_state(), portals=portals)
 
-    def _prepare_wall(self, renderer: mujoco.Renderer) -> None:
+    def _prepare_wall(self, renderer: _TipRenderer) -> None:
         """Re-shape and re-upload the stale chunks in view; draw only the chunks in view."""
         show = self.chunks_in_view(self.portal_cull) if self.partial_upload else np.ones(len(self._chunk_t), bool)
         stale = show & (self._chunk_t != self.wall_t) & ~self._chunk_still
@@ -266,30 +368,23 @@ class Scene:
         self.model.mesh_vert[rows] = (self._row_c[rows] + deform.offset_along(s, t)[:, None] * self._row_d[rows]
                                       + self._row_q[rows] * deform.radius_scale(s, t)[:, None])
         self._chunk_t[stale] = t
-        renderer._gl_context.make_current()
-        for c in np.flatnonzero(stale):
-            mujoco.mjr_uploadMesh(self.model, renderer._mjr_context, self._chunk_meshes[c])
+        renderer.upload_meshes(self._chunk_meshes[c] for c in np.flatnonzero(stale))
 
-    def _prepare(self) -> mujoco.Renderer:
+    def _prepare(self) -> _TipRenderer:
         r = self._ensure_renderer()
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
         self._prepare_wall(r)
-        r.update_scene(self.data, camera="tip")
+        r.update_scene(self.data)
         return r
 
     def render(self) -> np.ndarray:
-        return self._prepare().render()
+        return self._prepare().rgb()
 
     def render_annotations(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-pixel class (SEG_*) and depth (mm) of the current view, for the annotator."""
         r = self._prepare()
-        r.enable_segmentation_rendering()
-        seg = r.render()[..., 0]
-        r.disable_segmentation_rendering()
-        r.enable_depth_rendering()
-        depth = r.render().copy()
-        r.disable_depth_rendering()
+        seg, depth = r.segmentation_and_depth()
         out = np.full(seg.shape, SEG_NONE, np.uint8)
         out[np.isin(seg, self._chunk_geoms)] = SEG_WALL
         if len(self._branch_geoms):
