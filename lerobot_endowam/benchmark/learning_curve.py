@@ -46,7 +46,7 @@ def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 10
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_endowam.endomotion.schema import PHASE
+    from lerobot_endowam.endomotion.schema import PHASE, TARGET_OBB, TARGET_VALID
     from lerobot_endowam.policies.endowam.action_expert import AXES
     from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy, chunk_labels
     from lerobot_env_endoscope.env import PHASES
@@ -63,22 +63,35 @@ def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 10
     # small share of the frames, so the overall accuracy can hide that the policy misses it.
     phase_hits = np.zeros((len(PHASES), len(AXES)))
     phase_counts = np.zeros((len(PHASES), len(AXES)))
+    # With a current-region box head: how far its box centre is from the annotated one (view units,
+    # FOV radius 1), per phase: whether H knows where the region (the lumen, then the target) is.
+    box_errors: list[list[float]] = [[] for _ in PHASES]
     with torch.inference_mode():
         for start in range(0, len(idx), batch_size):
             batch = torch.utils.data.default_collate([ds[int(i)] for i in idx[start:start + batch_size]])
             labels, valid = chunk_labels(batch, cfg.n_bins)
-            pred = policy.predict_logits(pre(batch)).argmax(-1)
+            feats, state = policy.features(pre(batch))
+            pred = policy.action_expert(feats, state).argmax(-1)  # = predict_logits, sharing H
             hit = (pred == labels).float() * valid
             hits += hit.sum(0).numpy()
             counts += valid.sum(0).numpy()
             phase = batch[PHASE].reshape(len(labels), -1)[:, 0].round().long().numpy()
             np.add.at(phase_hits, phase, hit[:, 0].numpy())
             np.add.at(phase_counts, phase, valid[:, 0].numpy())
+            if policy.box_head is not None:
+                seen = batch[TARGET_VALID].reshape(len(labels), -1)[:, 0].numpy() > 0.5
+                centre = policy.box_head.predict(feats)[:, 0, :2]
+                err = 2.0 * torch.linalg.vector_norm(centre - batch[TARGET_OBB][:, 0, :2].float(), dim=-1).numpy()
+                for p, e in zip(phase[seen], err[seen], strict=True):
+                    box_errors[p].append(float(e))
     first = hits[0] / np.maximum(counts[0], 1)
     chunk = hits.sum(0) / np.maximum(counts.sum(0), 1)
     by_phase = {
         name: {"labels": int(phase_counts[p, 0]),
-               **{f"acc_{a}": float(phase_hits[p, i] / max(phase_counts[p, i], 1)) for i, a in enumerate(AXES)}}
+               **{f"acc_{a}": float(phase_hits[p, i] / max(phase_counts[p, i], 1)) for i, a in enumerate(AXES)},
+               **({"box_centre_error_median": float(np.median(box_errors[p])),
+                   "box_centre_error_p90": float(np.percentile(box_errors[p], 90)), "boxes": len(box_errors[p])}
+                  if box_errors[p] else {})}
         for p, name in enumerate(PHASES)
     }
     return {"samples": int(len(idx)), **{f"acc_{a}": float(first[i]) for i, a in enumerate(AXES)},

@@ -92,7 +92,7 @@ def test_offline_accuracy_splits_the_executed_action_by_phase(tmp_path_factory, 
 
     torch.set_num_threads(1)
     root = mini_endomotion_root(tmp_path_factory, 64)
-    cfg = EndoWAMConfig(device="cpu", image_size=64)
+    cfg = EndoWAMConfig(device="cpu", image_size=64, lambda_box=1.0)  # with a box head
     ds = load_dataset(root, cfg)
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=ds.meta)
@@ -110,10 +110,18 @@ def test_offline_accuracy_splits_the_executed_action_by_phase(tmp_path_factory, 
     result = lc.offline_accuracy(tmp_path, root, max_samples=12, batch_size=6)
     idx = np.linspace(0, len(ds) - 1, 12).round().astype(int)
     valid = [not bool(ds[int(i)][f"{schema.ACTION}_is_pad"][0]) for i in idx]
+    boxed = [bool(ds[int(i)][schema.TARGET_VALID].reshape(-1)[0] > 0.5) for i in idx]
     rows = result["by_phase"]
     assert list(rows) == ["entrance", "traversal", "localization"]
     assert [rows[p]["labels"] for p in rows] == [sum(v for i, v in zip(idx, valid, strict=True) if i % 3 == k)
                                                  for k in range(3)]
+    # The box head's centre error counts the frames with an annotated region, phase by phase.
+    assert [rows[p].get("boxes", 0) for p in rows] == [sum(b for i, b in zip(idx, boxed, strict=True) if i % 3 == k)
+                                                       for k in range(3)]
+    assert sum(boxed) > 0
+    for row in rows.values():
+        if "boxes" in row:
+            assert 0.0 <= row["box_centre_error_median"] <= row["box_centre_error_p90"]
     total = sum(row["labels"] for row in rows.values())
     for axis in ("insertion", "roll", "bending"):
         pooled = sum(row["labels"] * row[f"acc_{axis}"] for row in rows.values()) / total

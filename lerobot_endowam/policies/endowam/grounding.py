@@ -132,9 +132,13 @@ class OBBHead(nn.Module):
         self.resampler = Resampler(context_dim, dim, n_frames)
         self.out = nn.Linear(dim, 6)
 
+    def predict(self, feats: Features) -> Tensor:
+        """(B, N, 6) boxes as `obb_regression_target` writes them: (cx, cy, w, h, sin 2a, cos 2a)."""
+        return self.out(self.resampler(feats))
+
     def forward(self, feats: Features, obb: Tensor, valid: Tensor) -> Tensor:
         """Masked smooth-L1 loss against the future boxes obb (B, N, 5), valid (B, N)."""
-        pred = self.out(self.resampler(feats))
+        pred = self.predict(feats)
         err = F.smooth_l1_loss(pred, obb_regression_target(obb), reduction="none", beta=0.1).mean(-1)
         return (err * valid).sum() / valid.sum().clamp_min(1.0)
 
