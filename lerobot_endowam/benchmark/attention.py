@@ -104,7 +104,7 @@ def attention_map(policy: Any, batch: dict) -> tuple[np.ndarray, float]:
     """(h, w) last-layer cross-attention on the current frame's tokens (sums to 1), and the
     share of the attention those tokens got before renormalising."""
     feats, state = policy.features(batch)  # the inference pass, fixed noise seed
-    _, maps = policy.action_expert.cross_attention(feats, state)
+    _, maps = policy.model.action_expert.cross_attention(feats, state)
     weights = maps[-1][0].mean(dim=(0, 1))  # (N,): heads and queries averaged
     _, h, w = feats.grid
     i = current_frame(policy)

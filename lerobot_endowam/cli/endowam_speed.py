@@ -86,7 +86,8 @@ def endowam_rates(policy, args: argparse.Namespace) -> dict:
     device = args.device
     obs = {"observation.images.endoscope": torch.rand(1, 3, args.image_size, args.image_size, device=device),
            "observation.state": torch.zeros(1, 3, device=device), "task": [TASK]}  # fmt: skip
-    wm, cfg = policy.world_model, policy.config
+    model, cfg = policy.model, policy.config
+    wm = model.world_model
 
     def single() -> object:
         return policy.predict_action_chunk(obs)
@@ -102,12 +103,12 @@ def endowam_rates(policy, args: argparse.Namespace) -> dict:
         blocks = wm.backbone.transformer.transformer_blocks
         work = {"single": _blocks_run(single, blocks), "iterative": _blocks_run(iterative, blocks)}
     # What runs at inference: world model (encoder has no weights in the small preset) + action expert.
-    deploy = _params(policy) - (_params(policy.grounding) if policy.grounding is not None else 0)
+    deploy = _params(policy) - (_params(model.grounding) if model.grounding is not None else 0)
     return {
         "params_total": _params(policy),
         "params_inference": deploy,
         "params_world_model": _params(wm),
-        "params_action_expert": _params(policy.action_expert),
+        "params_action_expert": _params(model.action_expert),
         "feature_block": cfg.feature_block,
         "num_blocks": wm.backbone.num_blocks,
         "chunk_size": cfg.chunk_size,

@@ -85,4 +85,4 @@ def test_public_features_are_what_the_action_expert_reads(tmp_path):
     feats, state = policy.features(batch)
     assert state is not None and state.shape == (2, 3)
     with torch.no_grad():
-        assert torch.equal(policy.action_expert(feats, state), policy.predict_logits(batch))
+        assert torch.equal(policy.model.action_logits(feats, state), policy.predict_logits(batch))

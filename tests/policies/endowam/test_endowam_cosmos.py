@@ -124,7 +124,7 @@ def test_2b_preset_is_the_cosmos_predict_2_5_2b_transformer():
 
 def test_lora_frozen_vae_and_late_blocks_skipped(pretrained):
     policy = EndoWAMPolicy(tiny_cosmos_config(pretrained))
-    wm = policy.world_model
+    wm = policy.model.world_model
     assert isinstance(wm.encoder, WanVAEEncoder) and not any(p.requires_grad for p in wm.encoder.parameters())
     trainable_wm = [n for n, p in wm.named_parameters() if p.requires_grad]
     assert trainable_wm and all(".lora_" in n for n in trainable_wm)
@@ -162,15 +162,15 @@ def test_checkpoint_keeps_frozen_weights_out_and_reloads_exactly(pretrained, tmp
     batch = synthetic_batch(policy.config)
     obs = {schema.IMAGE: batch[schema.IMAGE][:, 0], "task": batch["task"]}
     policy.eval()
-    before = policy._features(obs, training=False)[0].tokens
+    before = policy.features(obs)[0].tokens
     policy.save_pretrained(tmp_path)
     with safe_open(str(tmp_path / "model.safetensors"), "pt") as f:
         keys = list(f.keys())
-    wm_keys = [k for k in keys if k.startswith("world_model.")]
+    wm_keys = [k for k in keys if k.startswith("model.world_model.")]
     assert wm_keys and all(".lora_" in k for k in wm_keys)  # no VAE, no frozen transformer weight
-    assert not any(k.startswith("world_model.encoder.") for k in keys)
+    assert not any(k.startswith("model.world_model.encoder.") for k in keys)
     loaded = EndoWAMPolicy.from_pretrained(tmp_path)
-    assert torch.equal(loaded._features(obs, training=False)[0].tokens, before)
+    assert torch.equal(loaded.features(obs)[0].tokens, before)
     assert torch.equal(loaded.predict_action_chunk(obs), policy.predict_action_chunk(obs))
 
 
@@ -181,7 +181,7 @@ def test_random_init_world_model_is_saved_whole(tmp_path):
     policy.save_pretrained(tmp_path)
     with safe_open(str(tmp_path / "model.safetensors"), "pt") as f:
         keys = set(f.keys())
-    assert any(k.startswith("world_model.encoder.vae.") for k in keys)
+    assert any(k.startswith("model.world_model.encoder.vae.") for k in keys)
     assert any("base_layer" in k for k in keys)
 
 
@@ -194,7 +194,7 @@ def test_preset_numbers_must_match_the_weights(pretrained):
 
 def test_prompt_embeddings_are_computed_once_per_instruction(pretrained):
     policy = EndoWAMPolicy(tiny_cosmos_config(pretrained))
-    text = policy.world_model.text
+    text = policy.model.world_model.text
     obs = {schema.IMAGE: torch.rand(2, 3, SIZE, SIZE), "task": ["reach the kidney stone", "reach the papilla"]}
     policy.eval()
     policy.predict_action_chunk(obs)
@@ -205,7 +205,8 @@ def test_prompt_embeddings_are_computed_once_per_instruction(pretrained):
         policy.predict_action_chunk(obs)
     # Only the projected context (frozen 64 -> 32 projection) is kept per instruction, not the
     # raw embedding (512 x 100352 per instruction in the 2B model).
-    assert calls == [] and set(policy.world_model._context_cache) == set(obs["task"]) and not text._cache
+    wm = policy.model.world_model
+    assert calls == [] and set(wm._context_cache) == set(obs["task"]) and not text._cache
     emb, mask = text(["reach the kidney stone"], "cpu")
     assert emb.shape == (1, 24, TINY["crossattn_proj_in_channels"]) and mask is None  # padded, unmasked, as Cosmos
     text.release()
@@ -216,8 +217,8 @@ def test_prompt_embeddings_are_computed_once_per_instruction(pretrained):
 def test_bfloat16_and_gradient_checkpointing(pretrained):
     """The settings of the GPU config (configs/endowam_cosmos2b.json) on the same code path."""
     policy = EndoWAMPolicy(tiny_cosmos_config(pretrained, dtype="bfloat16", gradient_checkpointing=True))
-    assert {p.dtype for p in policy.world_model.backbone.transformer.parameters()} == {torch.bfloat16}
-    assert {p.dtype for p in policy.action_expert.parameters()} == {torch.float32}
+    assert {p.dtype for p in policy.model.world_model.backbone.transformer.parameters()} == {torch.bfloat16}
+    assert {p.dtype for p in policy.model.action_expert.parameters()} == {torch.float32}
     policy.train()
     loss, _ = policy(synthetic_batch(policy.config))
     loss.backward()

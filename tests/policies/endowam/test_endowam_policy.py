@@ -109,13 +109,13 @@ class _Calls:
 
 def test_inference_never_runs_grounding_decoder_or_late_blocks(root, monkeypatch):
     policy, pre, _, ds = _trained_setup(root)
-    assert isinstance(policy.grounding, GroundingDiT)
+    assert isinstance(policy.model.grounding, GroundingDiT)
     batch = batch_from(ds, FRAMES[:2], pre)
-    t = policy.world_model.backbone.transformer
-    grounding, expert = _Calls(policy.grounding), _Calls(policy.action_expert)
+    t = policy.model.world_model.backbone.transformer
+    grounding, expert = _Calls(policy.model.grounding), _Calls(policy.model.action_expert)
     late = [_Calls(b) for b in t.transformer_blocks[policy.config.feature_block + 1 :]] + [_Calls(t.proj_out)]
     decodes = []
-    monkeypatch.setattr(policy.world_model.encoder, "decode_images", lambda z: decodes.append(z))
+    monkeypatch.setattr(policy.model.world_model.encoder, "decode_images", lambda z: decodes.append(z))
 
     policy.eval()
     policy.reset()
@@ -137,11 +137,11 @@ def test_checkpoint_roundtrip_is_exact(root, tmp_path):
     obs = _observation(batch_from(ds, FRAMES[:4], pre))
     policy.eval()
     before = policy.predict_action_chunk(obs)
-    feats_before = policy._features(obs, training=False)[0].tokens
+    feats_before = policy.features(obs)[0].tokens
     policy.save_pretrained(tmp_path)
     loaded = EndoWAMPolicy.from_pretrained(tmp_path)
     assert torch.equal(loaded.predict_action_chunk(obs), before)
-    assert torch.equal(loaded._features(obs, training=False)[0].tokens, feats_before)
+    assert torch.equal(loaded.features(obs)[0].tokens, feats_before)
     with safe_open(str(tmp_path / "model.safetensors"), "pt") as f:
         assert f.metadata()["endowam.preset"] == '"small"'
 
@@ -172,14 +172,94 @@ def test_foreign_or_partial_checkpoint_fails_clearly(tmp_path):
     policy.config._save_pretrained(tmp_path)
     with pytest.raises(RuntimeError, match="not an EndoWAM checkpoint"):
         EndoWAMPolicy.from_pretrained(tmp_path)
-    state = {k: v for k, v in policy.state_dict().items() if not k.startswith("action_expert.")}
+    state = {k: v for k, v in policy.state_dict().items() if not k.startswith("model.action_expert.")}
     arch = {f"endowam.{k}": v for k, v in policy.config.architecture().items()}
     save_file(state, str(tmp_path / "model.safetensors"), metadata=arch)  # no format: an older layout
-    with pytest.raises(RuntimeError, match="older lerobot-endowam.*format 1.*Retrain it with scripts/train_endowam.sh"):
+    older = "older lerobot-endowam.*format 1, this version reads 3 and 2.*Retrain it with scripts/train_endowam"
+    with pytest.raises(RuntimeError, match=older):
         EndoWAMPolicy.from_pretrained(tmp_path)
     save_file(state, str(tmp_path / "model.safetensors"), metadata={**arch, "endowam.format": CHECKPOINT_FORMAT})
     with pytest.raises(RuntimeError, match="missing keys"):
         EndoWAMPolicy.from_pretrained(tmp_path)
+
+
+def _rewrite(path: Path, state: dict, metadata: dict, fmt: str) -> None:
+    save_file(state, str(path), metadata={**metadata, "endowam.format": fmt})
+
+
+def test_format_2_checkpoint_loads_with_identical_weights(tmp_path):
+    """Format 2 (before the core module) stored the same tensors without the `model.` prefix: it
+    loads into EndoWAMPolicy.model with every tensor equal and the same logits."""
+    torch.manual_seed(0)
+    policy = EndoWAMPolicy(small_config(SIZE, use_state=True, lambda_box=1.0)).eval()
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.01 * torch.randn_like(p))  # not the init: a load that skipped a tensor shows
+    policy.save_pretrained(tmp_path)
+    path = tmp_path / "model.safetensors"
+    with safe_open(str(path), "pt") as f:
+        metadata, state = f.metadata(), {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+    assert metadata["endowam.format"] == CHECKPOINT_FORMAT == "3"
+    assert set(state) == set(policy.state_dict()) and all(k.startswith("model.") for k in state)
+    old = {k.removeprefix("model."): v for k, v in state.items()}
+    assert "action_expert.queries" in old and "box_head.out.weight" in old
+    _rewrite(path, old, metadata, "2")
+
+    loaded = EndoWAMPolicy.from_pretrained(tmp_path)
+    assert set(loaded.state_dict()) == set(policy.state_dict())
+    for k, v in policy.state_dict().items():
+        assert torch.equal(loaded.state_dict()[k], v), k
+    batch = {schema.IMAGE: torch.rand(2, 3, SIZE, SIZE), schema.STATE: torch.randn(2, 3),
+             "task": ["reach the stone", "reach the papilla"]}  # fmt: skip
+    assert torch.equal(loaded.predict_logits(batch), policy.predict_logits(batch))
+
+    # The format decides the keys: format-3 keys under format 2, or format-2 keys under format 3, do not fit.
+    _rewrite(path, state, metadata, "2")
+    with pytest.raises(RuntimeError, match=r"missing keys.*unexpected \['model\.model\."):
+        EndoWAMPolicy.from_pretrained(tmp_path)
+    _rewrite(path, old, metadata, CHECKPOINT_FORMAT)
+    with pytest.raises(RuntimeError, match=r"missing keys \['model\..*unexpected \['action_expert\."):
+        EndoWAMPolicy.from_pretrained(tmp_path)
+    _rewrite(path, state, metadata, "4")
+    with pytest.raises(RuntimeError, match="newer lerobot-endowam.*format 4.*reads 3 and 2"):
+        EndoWAMPolicy.from_pretrained(tmp_path)
+
+
+def test_core_is_a_plain_module_behind_the_policy():
+    """The model is an nn.Module, not a policy: no queue, no checkpoint code; the policy's
+    inference and training paths are the core's, after the batch checks."""
+    from lerobot.policies.pretrained import PreTrainedPolicy
+
+    from lerobot_endowam.policies.endowam.core import EndoWAM
+
+    policy = EndoWAMPolicy(small_config(SIZE)).eval()
+    assert isinstance(policy.model, EndoWAM) and not isinstance(policy.model, PreTrainedPolicy)
+    assert {n.split(".")[0] for n, _ in policy.named_parameters()} == {"model"}
+    batch = {schema.IMAGE: torch.rand(2, 3, SIZE, SIZE), "task": "reach the stone"}
+    with torch.no_grad():
+        feats, state = policy.model.features(batch)
+        assert state is None
+        assert torch.equal(policy.model.action_logits(feats), policy.predict_logits(batch))
+        assert torch.equal(policy.actions(feats), policy.predict_action_chunk(batch))
+
+
+def test_callers_use_no_private_member_of_a_policy():
+    """Outside the policy packages (benchmarks, CLIs, dataset tools) nothing reads a policy's or
+    its model's private attributes (issue 11: the attention code reads the public `features`)."""
+    import ast
+
+    package = Path(__file__).resolve().parents[3] / "lerobot_endowam"
+    found = []
+    for path in sorted(package.rglob("*.py")):
+        if "policies" in path.relative_to(package).parts:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, ast.Attribute) or not node.attr.startswith("_") or node.attr.endswith("__"):
+                continue
+            owner = getattr(node.value, "attr", None) or getattr(node.value, "id", "")
+            if "policy" in owner or owner == "model":
+                found.append(f"{path.relative_to(package)}:{node.lineno} {owner}.{node.attr}")
+    assert not found, found
 
 
 def test_bad_input_fails_clearly(root):
@@ -229,14 +309,15 @@ def test_variants_train_and_act(root, variant):
     torch.manual_seed(0)
     policy, pre, _, ds = _trained_setup(root, variant=variant)
     expected = {"fg": GroundingDiT, "cg": OBBHead}.get(variant, type(None))
-    assert isinstance(policy.grounding, expected)
+    assert isinstance(policy.model.grounding, expected)
     batch = batch_from(ds, FRAMES[:4], pre)
     loss, info = policy(batch)
     loss.backward()
     assert torch.isfinite(loss)
     assert info["ground_loss"] > 0 if variant in ("fg", "cg", "fg_gen") else info["ground_loss"] == 0
     policy.eval()
-    feats, (cond, _, _) = policy._features(_observation(batch), training=False)
+    cond, _, _ = policy.conditioning(_observation(batch))
+    feats, _ = policy.features(_observation(batch))
     n_cond, n_gen = (2 if variant == "eg" else 1), (2 if variant == "fg_gen" else 1)
     assert cond.shape[2] == n_cond and feats.grid[0] == n_cond + n_gen
     chunk = policy.predict_action_chunk(_observation(batch))
@@ -299,14 +380,14 @@ def test_policy_bins_default_to_the_label_rule_s():
 
 def test_box_loss_trains_a_head_on_the_current_region_only_when_asked(root):
     policy, pre, _, ds = _trained_setup(root, lambda_box=1.0)
-    assert policy.box_head is not None and _trained_setup(root)[0].box_head is None
+    assert policy.model.box_head is not None and _trained_setup(root)[0].model.box_head is None
     batch = batch_from(ds, FRAMES, pre)
     assert batch[schema.TARGET_VALID][:, 0].sum() > 0  # some current frames have a detected region
     policy.train()
     loss, info = policy(batch)
     assert info["box_loss"] > 0
     loss.backward()
-    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.box_head.parameters())
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.model.box_head.parameters())
     # Its weights are part of the architecture: a checkpoint with the head does not load without it.
     assert policy.config.architecture()["box_head"] == "true"
 
@@ -319,8 +400,8 @@ def test_video_loss_on_a_batch_fraction(root, variant):
     batch = batch_from(ds, FRAMES[:4], pre)
     policy.train()
     seen = []
-    real = policy._velocity_error
-    policy._velocity_error = lambda x0, *c: seen.append(x0.shape[0]) or real(x0, *c)
+    real = policy.model.velocity_error
+    policy.model.velocity_error = lambda x0, *c: seen.append(x0.shape[0]) or real(x0, *c)
     loss, info = policy(batch)
     assert seen == [2] and torch.isfinite(loss) and info["video_loss"] > 0
 
@@ -350,19 +431,20 @@ def test_phase_loss_weights_reweight_samples_by_the_phase_of_their_current_frame
     phase = torch.tensor([0.0, 2.0, 1.0, 2.0, 0.0, 2.0])
     shape = batch[schema.PHASE].shape  # (B, T) or (B, T, 1): the current frame first
     batch[schema.PHASE] = phase.view(-1, *[1] * (len(shape) - 1)).expand(shape).clone()
+    model = policy.model  # EndoWAM: the action expert and the box head the losses call
     seen = []
-    real = policy.action_expert.forward
-    policy.action_expert.forward = lambda *a, **k: seen.append(real(*a, **k)) or seen[-1]
+    real = model.action_expert.forward
+    model.action_expert.forward = lambda *a, **k: seen.append(real(*a, **k)) or seen[-1]
     box_valid = []
-    real_box = policy.box_head.forward
-    policy.box_head.forward = lambda feats, obb, valid: box_valid.append(valid) or real_box(feats, obb, valid)
+    real_box = model.box_head.forward
+    model.box_head.forward = lambda feats, obb, valid: box_valid.append(valid) or real_box(feats, obb, valid)
     policy.train()
     torch.manual_seed(0)
     _, info = policy(batch)
     labels, mask = chunk_labels(batch, policy.config.n_bins)
     local = phase == 2
-    want = action_loss(seen[-1][local], labels[local], mask[local], policy.class_weights)
-    every = action_loss(seen[-1], labels, mask, policy.class_weights)
+    want = action_loss(seen[-1][local], labels[local], mask[local], model.class_weights)
+    every = action_loss(seen[-1], labels, mask, model.class_weights)
     assert info["action_loss"] == pytest.approx(float(want), rel=1e-5)
     assert abs(float(want) - float(every)) > 1e-3  # the weighting changed the loss
     # The box loss is weighted the same way: only the localization samples' boxes count.
@@ -372,7 +454,7 @@ def test_phase_loss_weights_reweight_samples_by_the_phase_of_their_current_frame
     policy.config.phase_loss_weights = None
     torch.manual_seed(0)
     _, info = policy(batch)
-    assert info["action_loss"] == pytest.approx(float(action_loss(seen[-1], labels, mask, policy.class_weights)))
+    assert info["action_loss"] == pytest.approx(float(action_loss(seen[-1], labels, mask, model.class_weights)))
     policy.config.phase_loss_weights = [1.0, 1.0, 1.0]
     batch[schema.PHASE] = batch[schema.PHASE] + 0.5
     with pytest.raises(ValueError, match="phase indices 0..2"):

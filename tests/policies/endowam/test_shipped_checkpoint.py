@@ -40,6 +40,25 @@ def test_shipped_checkpoint_is_a_small_lerobot_pretrained_model(shipped):
     assert (cfg.preset, cfg.variant, cfg.use_state, cfg.n_bins, cfg.n_action_steps) == ("small", "fg", True, 5, 1)
 
 
+@pytest.mark.parametrize("name", ["endowam_small", "endowam_small_dagger"])
+def test_shipped_checkpoints_load_every_tensor_as_saved(name):
+    """Both shipped checkpoints were written in format 2, before the core module: every tensor of
+    the file is the loaded policy's, under the core's `model.` prefix, and nothing else is."""
+    from safetensors import safe_open
+
+    from lerobot_endowam.policies.endowam.modeling_endowam import KEY_UPGRADES, EndoWAMPolicy
+
+    path = REPO / "checkpoints" / name
+    with safe_open(str(path / "model.safetensors"), "pt") as f:
+        fmt = f.metadata()["endowam.format"]
+        saved = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+    assert fmt == "2" and "action_expert.queries" in saved  # the shipped files are not rewritten
+    state = EndoWAMPolicy.from_pretrained(path).state_dict()
+    assert set(state) == {KEY_UPGRADES[fmt](k) for k in saved} and all(k.startswith("model.") for k in state)
+    for k, v in saved.items():
+        assert torch.equal(state[KEY_UPGRADES[fmt](k)], v), k
+
+
 def _teacher_frames(task: str, seeds: list[int]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, str]]:
     """(frame, state, rule command, instruction) along closed-loop runs of the labelling rule
     (development seeds)."""

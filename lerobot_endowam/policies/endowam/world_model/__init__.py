@@ -1,5 +1,5 @@
 """The EndoWAM world model (latent encoder + text embeddings + the video DiT); see README.md for
-where the backbone comes from and what each module holds. Re-exports what `modeling_endowam` uses.
+where the backbone comes from and what each module holds. Re-exports what `core` and `modeling_endowam` use.
 """
 
 from .backbone import CosmosBackbone
