@@ -66,21 +66,22 @@ def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 10
     # With a current-region box head: how far its box centre is from the annotated one (view units,
     # FOV radius 1), per phase: whether H knows where the region (the lumen, then the target) is.
     box_errors: list[list[float]] = [[] for _ in PHASES]
+    box_head = policy.model.box_head  # None without lambda_box
     with torch.inference_mode():
         for start in range(0, len(idx), batch_size):
             batch = torch.utils.data.default_collate([ds[int(i)] for i in idx[start:start + batch_size]])
             labels, valid = chunk_labels(batch, cfg.n_bins)
             feats, state = policy.features(pre(batch))
-            pred = policy.action_expert(feats, state).argmax(-1)  # = predict_logits, sharing H
+            pred = policy.model.action_logits(feats, state).argmax(-1)  # = predict_logits, sharing H
             hit = (pred == labels).float() * valid
             hits += hit.sum(0).numpy()
             counts += valid.sum(0).numpy()
             phase = batch[PHASE].reshape(len(labels), -1)[:, 0].round().long().numpy()
             np.add.at(phase_hits, phase, hit[:, 0].numpy())
             np.add.at(phase_counts, phase, valid[:, 0].numpy())
-            if policy.box_head is not None:
+            if box_head is not None:
                 seen = batch[TARGET_VALID].reshape(len(labels), -1)[:, 0].numpy() > 0.5
-                centre = policy.box_head.predict(feats)[:, 0, :2]
+                centre = box_head.predict(feats)[:, 0, :2]
                 err = 2.0 * torch.linalg.vector_norm(centre - batch[TARGET_OBB][:, 0, :2].float(), dim=-1).numpy()
                 for p, e in zip(phase[seen], err[seen], strict=True):
                     box_errors[p].append(float(e))
