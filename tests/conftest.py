@@ -16,3 +16,12 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="session")
+def mini_endomotion(tmp_path_factory):
+    """The one mini EndoMotion of the suite (expert rollouts of 2 procedures, 36 frames each, 64 px,
+    LeRobotDataset v3), built once per session (per xdist worker): its root folder."""
+    from endowam_fixtures import mini_endomotion_root
+
+    return mini_endomotion_root(tmp_path_factory, 64)

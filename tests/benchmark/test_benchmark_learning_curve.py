@@ -77,13 +77,13 @@ def test_cli_refuses_a_negative_offset_and_protocol_seeds(tmp_path, capsys):
     assert not (tmp_path / "c.json").exists()
 
 
-def test_offline_accuracy_splits_the_executed_action_by_phase(tmp_path_factory, tmp_path, monkeypatch):
+def test_offline_accuracy_splits_the_executed_action_by_phase(mini_endomotion, tmp_path, monkeypatch):
     """The per-phase rows partition the labels the overall accuracy counts: each phase holds the valid
     executed-action labels of its frames, and their count-weighted accuracies pool to the overall one.
     (The mini dataset is all entrance; its frames are given phases by index here.)"""
     import numpy as np
     import torch
-    from endowam_fixtures import load_dataset, mini_endomotion_root
+    from endowam_fixtures import load_dataset
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
@@ -91,7 +91,7 @@ def test_offline_accuracy_splits_the_executed_action_by_phase(tmp_path_factory, 
     from lerobot_endowam.policies.endowam.configuration_endowam import EndoWAMConfig
 
     torch.set_num_threads(1)
-    root = mini_endomotion_root(tmp_path_factory, 64)
+    root = mini_endomotion
     cfg = EndoWAMConfig(device="cpu", image_size=64, lambda_box=1.0)  # with a box head
     ds = load_dataset(root, cfg)
     torch.manual_seed(0)

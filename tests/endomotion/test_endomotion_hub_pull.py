@@ -9,7 +9,6 @@ import shutil
 import huggingface_hub
 import pytest
 import torch
-from endowam_fixtures import mini_endomotion_root
 from lerobot.datasets.lerobot_dataset import CODEBASE_VERSION, LeRobotDataset
 from lerobot.policies.factory import make_policy
 
@@ -40,10 +39,10 @@ def _same_frames(a: LeRobotDataset, b: LeRobotDataset) -> None:
         assert torch.equal(x[schema.IMAGE], y[schema.IMAGE]) and torch.equal(x[schema.ACTION], y[schema.ACTION])
 
 
-def test_by_repo_id_from_the_lerobot_home(tmp_path_factory, lerobot_home):
+def test_by_repo_id_from_the_lerobot_home(mini_endomotion, lerobot_home):
     """$HF_LEROBOT_HOME/<repo_id> (what `endowam-build-dataset --root` there, or a download with
     `--dataset.root`, leaves) loads by repo id offline, and EndoWAM reads its build record there."""
-    root = mini_endomotion_root(tmp_path_factory, 64)
+    root = mini_endomotion
     shutil.copytree(root, lerobot_home / REPO_ID)
     ds = LeRobotDataset(REPO_ID, video_backend="pyav")
     assert ds.root == lerobot_home / REPO_ID
@@ -57,11 +56,11 @@ def test_by_repo_id_from_the_lerobot_home(tmp_path_factory, lerobot_home):
         make_policy(EndoWAMConfig(device="cpu", image_size=64), ds_meta=ds.meta)
 
 
-def test_by_repo_id_from_the_hub_snapshot_cache(tmp_path_factory, lerobot_home):
+def test_by_repo_id_from_the_hub_snapshot_cache(mini_endomotion, lerobot_home):
     """A Hub download lives in $HF_LEROBOT_HOME/hub as a snapshot. Offline it loads by repo id with a
     branch revision (`--dataset.revision=main`); the default revision (the codebase version,
     CODEBASE_VERSION) makes LeRobot 0.6 ask the Hub which version tags exist, which offline fails."""
-    root = mini_endomotion_root(tmp_path_factory, 64)
+    root = mini_endomotion
     repo = lerobot_home / "hub" / f"datasets--{REPO_ID.replace('/', '--')}"
     shutil.copytree(root, repo / "snapshots" / COMMIT)
     (repo / "refs").mkdir()

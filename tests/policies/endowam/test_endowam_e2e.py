@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from endowam_fixtures import mini_endomotion_root, run_cli  # noqa: E402
+from endowam_fixtures import run_cli  # noqa: E402
 
 pytestmark = pytest.mark.slow  # subprocess end-to-end runs
 
@@ -18,8 +18,8 @@ SIZE = 64
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory) -> Path:
-    return mini_endomotion_root(tmp_path_factory, SIZE)
+def root(mini_endomotion) -> Path:
+    return mini_endomotion  # 64 px = SIZE
 
 
 def _train_args(root: Path, out: Path, steps: int, batch_size: int) -> list[str]:

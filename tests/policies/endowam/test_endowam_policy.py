@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from endowam_fixtures import batch_from, load_dataset, mini_endomotion_root, small_config  # noqa: E402
+from endowam_fixtures import batch_from, load_dataset, small_config  # noqa: E402
 from lerobot.configs import PreTrainedConfig  # noqa: E402
 from lerobot.policies.factory import get_policy_class, make_policy, make_pre_post_processors  # noqa: E402
 from safetensors import safe_open  # noqa: E402
@@ -29,8 +29,8 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory) -> Path:
-    return mini_endomotion_root(tmp_path_factory, SIZE)
+def root(mini_endomotion) -> Path:
+    return mini_endomotion  # 64 px = SIZE
 
 
 def _trained_setup(root: Path, **kw):
