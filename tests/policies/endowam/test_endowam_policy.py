@@ -445,8 +445,8 @@ def test_phase_loss_weights_reweight_samples_by_the_phase_of_their_current_frame
     local = phase == 2
     want = action_loss(seen[-1][local], labels[local], mask[local], model.class_weights)
     every = action_loss(seen[-1], labels, mask, model.class_weights)
-    assert info["action_loss"] == pytest.approx(float(want), rel=1e-5)
-    assert abs(float(want) - float(every)) > 1e-3  # the weighting changed the loss
+    assert info["action_loss"] == pytest.approx(float(want.detach()), rel=1e-5)
+    assert abs(float(want.detach()) - float(every.detach())) > 1e-3  # the weighting changed the loss
     # The box loss is weighted the same way: only the localization samples' boxes count.
     boxed = (batch[schema.TARGET_VALID].reshape(6, -1)[:, 0] > 0.5).float()
     assert boxed[local].sum() > 0
