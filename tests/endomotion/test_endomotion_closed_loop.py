@@ -3,8 +3,8 @@
 Target (issue 3): >= 90% success per procedure. Measured on protocol seeds 1000-1031, 128 px,
 continuous command, noisy detector (endowam-rule-closed-loop --continuous):
 ureteroscopy 90.6 %, esophagoscopy 100 %, ERCP 93.8 % (dev seeds 3000-3063, the only ones tuned
-on: 96.9 / 96.9 / 98.4 %). The floors guard the first 8 protocol seeds (measured 7/8, 8/8, 8/8)
-with one episode of slack, so a regression of the labels shows up here.
+on: 96.9 / 96.9 / 98.4 %). The floors guard the first 24 protocol seeds (measured 22/24, 24/24,
+22/24) with one episode of slack: ureteroscopy falling from 90 % to 75 % (18/24) fails here.
 """
 
 import math
@@ -17,12 +17,13 @@ from lerobot_endowam.endomotion.closed_loop import evaluate
 from lerobot_endowam.endomotion.detect import Detection, Detector, DetectorNoise
 from lerobot_endowam.endomotion.kalman import TrackStep
 
-FLOORS = {"ureteroscopy": 0.75, "esophagoscopy": 0.875, "ercp": 0.875}
+EPISODES = 24
+FLOORS = {"ureteroscopy": 21 / EPISODES, "esophagoscopy": 23 / EPISODES, "ercp": 21 / EPISODES}
 
 
 @pytest.mark.parametrize("task", list(FLOORS))
 def test_label_rule_reaches_the_target_in_closed_loop(task):
-    r = evaluate(task, list(range(1000, 1008)), discrete=False)
+    r = evaluate(task, list(range(1000, 1000 + EPISODES)), discrete=False)
     print(task, r["success_rate"], r["outcomes"], r["failures"])
     assert r["success_rate"] >= FLOORS[task], r
     assert 0.5 < r["detection_rate"] < 1.0  # the detector's misses are part of the loop
