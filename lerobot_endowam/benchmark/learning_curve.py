@@ -46,8 +46,9 @@ def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 10
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_endowam.endomotion.schema import PHASE, TARGET_OBB, TARGET_VALID
+    from lerobot_endowam.endomotion.schema import TARGET_OBB, TARGET_VALID
     from lerobot_endowam.policies.endowam.action_expert import AXES
+    from lerobot_endowam.policies.endowam.core import current_phase, per_frame
     from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy, chunk_labels
     from lerobot_env_endoscope.env import PHASES
 
@@ -76,11 +77,11 @@ def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 10
             hit = (pred == labels).float() * valid
             hits += hit.sum(0).numpy()
             counts += valid.sum(0).numpy()
-            phase = batch[PHASE].reshape(len(labels), -1)[:, 0].round().long().numpy()
+            phase = current_phase(batch).round().long().numpy()
             np.add.at(phase_hits, phase, hit[:, 0].numpy())
             np.add.at(phase_counts, phase, valid[:, 0].numpy())
             if box_head is not None:
-                seen = batch[TARGET_VALID].reshape(len(labels), -1)[:, 0].numpy() > 0.5
+                seen = per_frame(batch, TARGET_VALID)[:, 0].numpy() > 0.5
                 centre = box_head.predict(feats)[:, 0, :2]
                 err = 2.0 * torch.linalg.vector_norm(centre - batch[TARGET_OBB][:, 0, :2].float(), dim=-1).numpy()
                 for p, e in zip(phase[seen], err[seen], strict=True):

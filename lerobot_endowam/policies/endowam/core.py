@@ -98,10 +98,15 @@ def per_frame(batch: dict[str, Any], key: str) -> Tensor:
     return value.reshape(value.shape[0], -1)
 
 
+def task_list(batch: dict[str, Any], b: int) -> list[str]:
+    """The batch's instructions, one per sample: a single string (one env's) is repeated b times."""
+    task = batch["task"]
+    return [task] * b if isinstance(task, str) else [str(t) for t in task]
+
+
 def current_phase(batch: dict[str, Any]) -> Tensor:
     """(B,) float: the `PHASE` of each sample's current frame (the first delta index)."""
-    phase = batch[PHASE].float()
-    return phase[:, 0, 0] if phase.ndim == 3 else phase.reshape(phase.shape[0], -1)[:, 0]
+    return per_frame(batch, PHASE)[:, 0].float()
 
 
 class EndoWAM(nn.Module):
@@ -161,7 +166,7 @@ class EndoWAM(nn.Module):
         if cfg.variant == "eg":
             crop = crop_obb(current, self._eg_boxes(batch, current, training), cfg.image_size)
             cond = torch.cat([wm.encoder.encode_images(crop)[:, :, None], cond], dim=2)
-        context, context_mask = wm.text_context(self._tasks(batch, current.shape[0]), current.device)
+        context, context_mask = wm.text_context(task_list(batch, current.shape[0]), current.device)
         return cond, context, context_mask
 
     def _features(self, batch: dict[str, Any], training: bool) -> tuple[Features, tuple]:
@@ -283,10 +288,6 @@ class EndoWAM(nn.Module):
         crops = crop_obb(frames.flatten(0, 1), obb.flatten(0, 1), size)
         return self.world_model.encoder.encode_images(crops).unflatten(0, (b, n)).transpose(1, 2)
 
-    @staticmethod
-    def _tasks(batch: dict[str, Any], b: int) -> list[str]:
-        task = batch["task"]
-        return [task] * b if isinstance(task, str) else [str(t) for t in task]
 
     def _state(self, batch: dict[str, Any]) -> Tensor | None:
         if not self.config.use_state:
@@ -295,8 +296,8 @@ class EndoWAM(nn.Module):
         return (state[:, 0] if state.ndim == 3 else state).float()
 
     def _phase_weights(self, batch: dict[str, Any]) -> Tensor:
-        """(B,) weight of each sample's action loss from the phase of its current frame (1 without
-        `phase_loss_weights`)."""
+        """(B,) weight of each sample's action and box loss from the phase of its current frame (1
+        without `phase_loss_weights`)."""
         weights = self.config.phase_loss_weights
         if weights is None:
             return batch[ACTION].new_ones(batch[ACTION].shape[0]).float()
@@ -311,4 +312,4 @@ class EndoWAM(nn.Module):
         return torch.zeros(frames.shape[:2], dtype=torch.bool, device=frames.device)
 
 
-__all__ = ["EndoWAM", "action_labels", "build_world_model", "chunk_labels", "current_phase", "per_frame"]
+__all__ = ["EndoWAM", "action_labels", "build_world_model", "chunk_labels", "current_phase", "per_frame", "task_list"]

@@ -32,7 +32,7 @@ from lerobot_endowam.endomotion.schema import ACTION, PHASE, TARGET_OBB, TARGET_
 
 from .action_expert import AXES
 from .configuration_endowam import EndoWAMConfig
-from .core import EndoWAM, action_labels, build_world_model, chunk_labels, current_phase
+from .core import EndoWAM, action_labels, build_world_model, chunk_labels, current_phase, task_list
 from .world_model import Features, WanVAEEncoder
 
 ARCH_PREFIX = "endowam."
@@ -245,7 +245,7 @@ class EndoWAMPolicy(PreTrainedPolicy):
                 "EndoWAM follows a language instruction: the batch needs 'task' (LeRobotDataset frames and "
                 "lerobot-eval's env observations carry it)."
             )
-        tasks = [task] * b if isinstance(task, str) else [str(t) for t in task]
+        tasks = task_list(batch, b)
         if len(tasks) != b or not all(t.strip() for t in tasks):
             raise ValueError(f"EndoWAM needs one non-empty instruction per sample ({b}); got {tasks!r}.")
         return tasks
