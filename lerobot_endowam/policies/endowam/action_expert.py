@@ -18,6 +18,12 @@ from .world_model import Features
 AXES = ("insertion", "roll", "bending")
 
 
+def position_code(t: Tensor, y: Tensor, x: Tensor, dim: int) -> Tensor:
+    """(N,) frame, row and column positions (in H's token units, fractions allowed) -> (N, dim)."""
+    third = dim // 3
+    return torch.cat([sinusoid(t, third), sinusoid(y, third), sinusoid(x, dim - 2 * third)], dim=-1)
+
+
 def grid_positions(grid: tuple[int, int, int], dim: int, device: torch.device) -> Tensor:
     """(T*H*W, dim) fixed position code of H's tokens (frame, row, column).
 
@@ -27,25 +33,61 @@ def grid_positions(grid: tuple[int, int, int], dim: int, device: torch.device) -
     tt, yy, xx = torch.meshgrid(
         torch.arange(t, device=device), torch.arange(h, device=device), torch.arange(w, device=device), indexing="ij"
     )
-    third = dim // 3
-    code = torch.cat(
-        [sinusoid(tt.flatten(), third), sinusoid(yy.flatten(), third), sinusoid(xx.flatten(), dim - 2 * third)], dim=-1
+    return position_code(tt.flatten(), yy.flatten(), xx.flatten(), dim)
+
+
+def latent_positions(latent_hw: tuple[int, int], grid: tuple[int, int, int], dim: int, device: torch.device) -> Tensor:
+    """(h*w, dim) position code of the current frame's latent cells, in H's token units (frame 0,
+    cell centres at fractional rows and columns), so that a fine token and the H token that covers
+    it carry nearby codes."""
+    h, w = latent_hw
+    yy, xx = torch.meshgrid(
+        (torch.arange(h, device=device) + 0.5) * grid[1] / h - 0.5,
+        (torch.arange(w, device=device) + 0.5) * grid[2] / w - 0.5,
+        indexing="ij",
     )
-    return code
+    return position_code(torch.zeros_like(yy.flatten()), yy.flatten(), xx.flatten(), dim)
+
+
+class LatentTokens(nn.Module):
+    """The current frame's clean latent (B, C, h, w) -> (B, h*w, dim) "fine tokens".
+
+    H's tokens are patchified 2x2 latent cells (16 x 16 pixels at 128 px for the small preset);
+    the target of the final approach is 6-27 pixels across and H places it only to about half the
+    success tolerance. A 3x3 convolution over the latent grid (one cell = 8 x 8 pixels) gives the
+    reader tokens at twice H's resolution, for a few MFLOP a sample."""
+
+    def __init__(self, latent_dim: int, dim: int) -> None:
+        super().__init__()
+        self.conv = nn.Sequential(nn.Conv2d(latent_dim, dim, 3, padding=1), nn.GELU(), nn.Conv2d(dim, dim, 1))
+        self.kind = nn.Parameter(torch.zeros(dim))  # tells these tokens from H's in attention
+        self.dim = dim
+
+    def forward(self, latent: Tensor, grid: tuple[int, int, int]) -> Tensor:
+        x = self.conv(latent).flatten(2).transpose(1, 2)
+        pos = latent_positions(tuple(latent.shape[-2:]), grid, self.dim, x.device).to(x.dtype)
+        return x + pos + self.kind
 
 
 class ContextProjection(nn.Module):
-    """H (B, N, D_wm) -> (B, N, dim): layer norm, linear, plus the token position code."""
+    """H (B, N, D_wm) -> (B, N, dim): layer norm, linear, plus the token position code; with
+    `latent_dim`, the current frame's fine tokens (`LatentTokens`) follow H's tokens."""
 
-    def __init__(self, in_dim: int, dim: int) -> None:
+    def __init__(self, in_dim: int, dim: int, latent_dim: int | None = None) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(in_dim)
         self.proj = nn.Linear(in_dim, dim)
+        self.fine = LatentTokens(latent_dim, dim) if latent_dim else None
         self.dim = dim
 
     def forward(self, feats: Features) -> Tensor:
         x = self.proj(self.norm(feats.tokens))
-        return x + grid_positions(feats.grid, self.dim, x.device).to(x.dtype)
+        x = x + grid_positions(feats.grid, self.dim, x.device).to(x.dtype)
+        if self.fine is None:
+            return x
+        if feats.latent is None:
+            raise ValueError("this reader was built with fine_tokens=True but H came without the current frame's latent")
+        return torch.cat([x, self.fine(feats.latent.to(x.dtype), feats.grid)], dim=1)
 
 
 class ActionExpert(nn.Module):
@@ -61,11 +103,12 @@ class ActionExpert(nn.Module):
         n_heads: int = 8,
         dropout: float = 0.0,
         state_dim: int | None = None,
+        latent_dim: int | None = None,
     ) -> None:
         super().__init__()
         self.chunk_size, self.n_bins = chunk_size, n_bins
         self.queries = nn.Parameter(torch.randn(chunk_size, dim) * 0.02)
-        self.context = ContextProjection(context_dim, dim)
+        self.context = ContextProjection(context_dim, dim, latent_dim)
         # Optional proprioception: one extra context token.
         self.state_proj = nn.Linear(state_dim, dim) if state_dim else None
         layer = nn.TransformerDecoderLayer(
@@ -75,13 +118,19 @@ class ActionExpert(nn.Module):
         self.blocks = nn.TransformerDecoder(layer, n_layers, norm=nn.LayerNorm(dim))
         self.head = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, len(AXES) * n_bins))
 
-    def forward(self, feats: Features, state: Tensor | None = None) -> Tensor:
-        """-> logits (B, K, 3, n_bins)."""
+    def memory(self, feats: Features, state: Tensor | None = None) -> Tensor:
+        """What the queries cross-attend to: H's tokens (then the fine tokens, with `latent_dim`),
+        then the state token (with `state_dim`)."""
         memory = self.context(feats)
         if self.state_proj is not None:
             if state is None:
                 raise ValueError("this action expert was built with use_state=True but got no state")
             memory = torch.cat([memory, self.state_proj(state)[:, None]], dim=1)
+        return memory
+
+    def forward(self, feats: Features, state: Tensor | None = None) -> Tensor:
+        """-> logits (B, K, 3, n_bins)."""
+        memory = self.memory(feats, state)
         q = self.queries[None].expand(memory.shape[0], -1, -1)
         x = self.blocks(q, memory)
         return self.head(x).unflatten(-1, (len(AXES), self.n_bins))
@@ -89,15 +138,11 @@ class ActionExpert(nn.Module):
     def cross_attention(self, feats: Features, state: Tensor | None = None) -> tuple[Tensor, list[Tensor]]:
         """`forward` plus each layer's cross-attention weights, for attention maps (paper Fig. 5).
 
-        -> (logits (B, K, 3, n_bins), [(B, heads, K, N) per layer]); N = H's tokens (+ the state
-        token last, when the expert has one). The norm_first decoder layer's computation is written
-        out with each layer's own modules because nn.TransformerDecoderLayer discards the weights
+        -> (logits (B, K, 3, n_bins), [(B, heads, K, N) per layer]); N = H's tokens (+ the fine
+        tokens, + the state token last, when the expert has them). The norm_first decoder layer's
+        computation is written out with each layer's own modules because nn.TransformerDecoderLayer discards the weights
         (need_weights=False); `forward` stays the fast path."""
-        memory = self.context(feats)
-        if self.state_proj is not None:
-            if state is None:
-                raise ValueError("this action expert was built with use_state=True but got no state")
-            memory = torch.cat([memory, self.state_proj(state)[:, None]], dim=1)
+        memory = self.memory(feats, state)
         x = self.queries[None].expand(memory.shape[0], -1, -1)
         maps = []
         for layer in self.blocks.layers:

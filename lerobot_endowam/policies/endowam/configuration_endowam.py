@@ -192,6 +192,11 @@ class EndoWAMConfig(PreTrainedConfig):
     paper) builds no head. The labels are nearly a function of that box and the state (an MLP on
     them predicts the 5-bin labels of held-out episodes at 96 / 96 / 94 %), so this teaches H where
     to look long before the action loss alone does.
+    fine_tokens: the action expert (and the box head) also cross-attend to the current frame's
+    clean latent at the latent grid, before the DiT's 2x2 patchify (16 x 16 tokens of 8 x 8 pixels
+    at 128 px), through a 3x3 convolution; the grounding branch reads H alone. False (the paper)
+    reads H only. H's 16 x 16-pixel tokens place a 6-27 pixel target to a median 0.15 of the view
+    radius, half the success tolerance.
     video_batch_fraction: L_video is estimated on this fraction of each batch (a random subset, at
     least one sample). Its pass runs every block, so on a CPU this is the cheapest way to spend
     more of a step on the action loss; 1.0 = the whole batch.
@@ -244,6 +249,7 @@ class EndoWAMConfig(PreTrainedConfig):
     expert_layers: int = 2
     expert_heads: int = 8
     expert_dropout: float = 0.0
+    fine_tokens: bool = False
 
     # --- grounding
     grounding_dit: dict[str, Any] = field(default_factory=dict)
@@ -412,6 +418,8 @@ class EndoWAMConfig(PreTrainedConfig):
         arch["transformer"] = json.dumps(self.transformer_kwargs, sort_keys=True)
         arch["input_features"] = json.dumps(inputs, sort_keys=True)
         arch["box_head"] = json.dumps(self.lambda_box > 0)
+        if self.fine_tokens:  # absent when off, so checkpoints from before the field still match
+            arch["fine_tokens"] = json.dumps(True)
         return arch
 
     # --- PreTrainedConfig interface ----------------------------------------------------------

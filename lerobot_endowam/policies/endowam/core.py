@@ -118,13 +118,15 @@ class EndoWAM(nn.Module):
         self.config = config
         self.world_model = build_world_model(config)
         state_dim = config.input_features[OBS_STATE].shape[0] if config.use_state else None
+        latent_dim = self.world_model.encoder.z_dim if config.fine_tokens else None
         self.action_expert = ActionExpert(
             self.world_model.dim, config.chunk_size, config.n_bins, config.expert_dim, config.expert_layers,
-            config.expert_heads, config.expert_dropout, state_dim,
+            config.expert_heads, config.expert_dropout, state_dim, latent_dim,
         )  # fmt: skip
         self.grounding = self._build_grounding()
-        # Training only, like the grounding branch: the current task region's box regressed from H.
-        self.box_head = OBBHead(self.world_model.dim, 1) if config.lambda_box > 0 else None
+        # Training only, like the grounding branch: the current task region's box regressed from
+        # what the action expert reads (H, and the fine tokens with `fine_tokens`).
+        self.box_head = OBBHead(self.world_model.dim, 1, latent_dim=latent_dim) if config.lambda_box > 0 else None
         weights = config.action_class_weights or [[1.0] * config.n_bins for _ in AXES]
         self.register_buffer("class_weights", torch.tensor(weights, dtype=torch.float32), persistent=False)
         self._delta = config.observation_delta_indices

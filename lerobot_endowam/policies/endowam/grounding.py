@@ -78,11 +78,12 @@ def _detector_config() -> LumenServoConfig:
 
 
 class Resampler(nn.Module):
-    """Project H and resample it to `n_tokens` learned queries (one cross-attention + MLP)."""
+    """Project H (and, with `latent_dim`, the current frame's fine tokens) and resample it to
+    `n_tokens` learned queries (one cross-attention + MLP)."""
 
-    def __init__(self, in_dim: int, dim: int, n_tokens: int) -> None:
+    def __init__(self, in_dim: int, dim: int, n_tokens: int, latent_dim: int | None = None) -> None:
         super().__init__()
-        self.context = ContextProjection(in_dim, dim)
+        self.context = ContextProjection(in_dim, dim, latent_dim)
         self.queries = nn.Parameter(torch.randn(n_tokens, dim) * 0.02)
         self.norm = nn.LayerNorm(dim)
         self.attn = nn.MultiheadAttention(dim, max(1, dim // 32), batch_first=True)
@@ -125,11 +126,12 @@ class GroundingDiT(nn.Module):
 
 
 class OBBHead(nn.Module):
-    """CG variant: one query per future frame reads H and regresses its box (6 numbers)."""
+    """CG variant: one query per future frame reads H and regresses its box (6 numbers). Also the
+    current-region box head (`lambda_box`), which reads what the action expert reads."""
 
-    def __init__(self, context_dim: int, n_frames: int, dim: int = 128) -> None:
+    def __init__(self, context_dim: int, n_frames: int, dim: int = 128, latent_dim: int | None = None) -> None:
         super().__init__()
-        self.resampler = Resampler(context_dim, dim, n_frames)
+        self.resampler = Resampler(context_dim, dim, n_frames, latent_dim)
         self.out = nn.Linear(dim, 6)
 
     def predict(self, feats: Features) -> Tensor:

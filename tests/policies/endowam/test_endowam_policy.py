@@ -4,6 +4,7 @@ bad input, variants."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -465,3 +466,36 @@ def test_phase_loss_weights_reweight_samples_by_the_phase_of_their_current_frame
 def test_phase_loss_weights_refuses_bad_weights(weights):
     with pytest.raises(ValueError, match="phase_loss_weights must be 3 finite weights"):
         EndoWAMConfig(phase_loss_weights=weights)
+
+
+def test_fine_tokens_let_the_expert_and_box_head_read_the_current_latent(root, tmp_path):
+    """fine_tokens: the action expert and the box head also read the current frame's clean latent
+    at the latent grid (twice H's resolution per side), at positions in H's token units; the
+    grounding branch does not. A change confined to one latent cell reaches the actions through
+    them, and a checkpoint with them does not load into a config without them."""
+    from lerobot_endowam.policies.endowam.action_expert import grid_positions, latent_positions
+
+    policy, pre, _, ds = _trained_setup(root, fine_tokens=True, lambda_box=1.0, use_state=True)
+    model = policy.model.eval()
+    feats, state = model.features(batch_from(ds, FRAMES[:2], pre))
+    t, h, w = feats.grid
+    assert feats.latent is not None and feats.latent.shape[-2:] == (2 * h, 2 * w)
+    memory = model.action_expert.memory(feats, state)
+    assert memory.shape[1] == t * h * w + 4 * h * w + 1  # H, the fine tokens, the state token
+    assert model.grounding.resampler.context.fine is None and model.box_head.resampler.context.fine is not None
+    # A fine cell's code sits between the codes of the H tokens around it, nearest its own.
+    fine, coarse = latent_positions((2 * h, 2 * w), feats.grid, 96, memory.device), grid_positions(feats.grid, 96, "cpu")
+    nearest = torch.cdist(fine, coarse[: h * w]).argmin(-1).view(2 * h, 2 * w)
+    rows, cols = torch.arange(2 * h)[:, None] // 2, torch.arange(2 * w)[None] // 2
+    assert torch.equal(nearest, rows * w + cols)
+    # One latent cell changed, H kept: the logits change only through the fine tokens.
+    base = model.action_logits(feats, state)
+    poked = type(feats)(feats.tokens, feats.grid, feats.latent.clone())
+    poked.latent[:, :, 3, 5] += 3.0
+    assert (model.action_logits(poked, state) - base).abs().max() > 1e-4
+    without = _trained_setup(root, lambda_box=1.0, use_state=True)[0].model.eval()
+    assert torch.equal(without.action_logits(poked, state), without.action_logits(feats, state))
+    policy.save_pretrained(tmp_path)
+    other = dataclasses.replace(policy.config, fine_tokens=False)
+    with pytest.raises(RuntimeError, match="another EndoWAM architecture.*fine_tokens"):
+        EndoWAMPolicy.from_pretrained(tmp_path, config=other)

@@ -36,6 +36,9 @@ class Features:
 
     tokens: Tensor  # (B, T * H * W, D), float32
     grid: tuple[int, int, int]  # (T, H, W) after patchify; frames ordered conditioning first
+    # The current frame's clean latent (B, C, h, w), before the DiT's patchify: finer than H's grid
+    # (2x per side for the presets), for readers built with `fine_tokens`. None where not kept.
+    latent: Tensor | None = None
 
 
 class WorldModel(nn.Module):
@@ -125,7 +128,7 @@ class WorldModel(nn.Module):
         """Block k's activation for given generated latents gen at flow times tau (B,)."""
         inputs = self._inputs(cond, gen, tau, context, context_mask)
         tokens = self.backbone.run(inputs, upto=self.feature_block)
-        return Features(tokens.float(), inputs.grid)
+        return Features(tokens.float(), inputs.grid, latent=cond[:, :, -1].float())
 
     def velocity(
         self, cond: Tensor, x_tau: Tensor, tau: Tensor, context: Tensor, context_mask: Tensor | None
