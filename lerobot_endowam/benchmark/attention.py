@@ -102,15 +102,22 @@ def current_frame(policy: Any) -> int:
 @torch.no_grad()
 def attention_map(policy: Any, batch: dict) -> tuple[np.ndarray, float]:
     """(h, w) last-layer cross-attention on the current frame's tokens (sums to 1), and the
-    share of the attention those tokens got before renormalising."""
+    share of the attention those tokens got before renormalising. With `fine_tokens` the map is at
+    the latent grid (2h, 2w): each H token's weight spread evenly over the 4 cells it covers, plus
+    the weight of each cell's fine token."""
     feats, state = policy.features(batch)  # the inference pass, fixed noise seed
     _, maps = policy.model.action_expert.cross_attention(feats, state)
-    weights = maps[-1][0].mean(dim=(0, 1))  # (N,): heads and queries averaged
-    _, h, w = feats.grid
+    weights = maps[-1][0].mean(dim=(0, 1)).double()  # (N,): heads and queries averaged
+    t, h, w = feats.grid
     i = current_frame(policy)
-    tokens = weights[i * h * w : (i + 1) * h * w].double()
-    mass = tokens.sum()
-    return (tokens / mass).reshape(h, w).cpu().numpy(), float(mass)
+    amap = weights[i * h * w : (i + 1) * h * w].reshape(h, w)
+    if policy.config.fine_tokens:
+        lh, lw = feats.latent.shape[-2:]
+        fine = weights[t * h * w : t * h * w + lh * lw].reshape(lh, lw)
+        spread = amap.repeat_interleave(lh // h, 0).repeat_interleave(lw // w, 1) / ((lh // h) * (lw // w))
+        amap = spread + fine
+    mass = amap.sum()
+    return (amap / mass).cpu().numpy(), float(mass)
 
 
 def overlay(image: np.ndarray, amap: np.ndarray) -> np.ndarray:

@@ -18,15 +18,17 @@ SIZE = 64
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-@pytest.mark.parametrize("state_dim", [None, 3])
-def test_cross_attention_reproduces_forward(state_dim):
+@pytest.mark.parametrize("state_dim, latent_dim", [(None, None), (3, None), (3, 6)])
+def test_cross_attention_reproduces_forward(state_dim, latent_dim):
     torch.manual_seed(0)
-    expert = ActionExpert(32, chunk_size=8, n_bins=3, dim=48, n_layers=2, n_heads=4, state_dim=state_dim).eval()
-    feats = Features(torch.randn(2, 2 * 4 * 4, 32), (2, 4, 4))
+    expert = ActionExpert(
+        32, chunk_size=8, n_bins=3, dim=48, n_layers=2, n_heads=4, state_dim=state_dim, latent_dim=latent_dim
+    ).eval()
+    feats = Features(torch.randn(2, 2 * 4 * 4, 32), (2, 4, 4), latent=torch.randn(2, 6, 8, 8))
     state = torch.randn(2, 3) if state_dim else None
     logits, maps = expert.cross_attention(feats, state)
     assert torch.allclose(logits, expert(feats, state), atol=1e-5)
-    n_tokens = 32 + (1 if state_dim else 0)
+    n_tokens = 32 + (64 if latent_dim else 0) + (1 if state_dim else 0)
     assert len(maps) == 2 and all(m.shape == (2, 4, 8, n_tokens) for m in maps)
     for m in maps:
         assert (m >= 0).all() and torch.allclose(m.sum(-1), torch.ones(2, 4, 8), atol=1e-5)
@@ -55,6 +57,21 @@ def test_attention_overlays_writes_grid_and_maps(tmp_path):
         np.testing.assert_allclose(maps.sum(axis=(1, 2)), 1.0, atol=1e-4)
         # The current frame is one of H's frames (conditioning + future latent): a share in (0, 1].
         assert ((mass > 0) & (mass <= 1 + 1e-6)).all()
+
+
+def test_attention_overlay_of_fine_tokens_is_at_the_latent_grid(tmp_path):
+    """With fine_tokens the map covers the current frame at the latent grid (8 x 8 at 64 px): H's
+    current-frame weights spread over their 2 x 2 cells plus the fine tokens' own."""
+    torch.manual_seed(0)
+    ckpts = {"fine": save_tiny_endowam(tmp_path / "fine", SIZE, fine_tokens=True)}
+    out = attention_overlays(ckpts, tmp_path / "attention.png", seed=1000, frames=2, image_size=SIZE)
+    raw = np.load(out.with_suffix(".npz"))
+    maps, mass = raw["maps_0"], raw["mass_0"]
+    assert maps.shape == (2, 8, 8) and (maps >= 0).all()
+    np.testing.assert_allclose(maps.sum(axis=(1, 2)), 1.0, atol=1e-4)
+    blocks = maps[0].reshape(4, 2, 4, 2)  # each H token's 2 x 2 latent cells
+    assert blocks.std(axis=(1, 3)).max() > 1e-6  # the fine tokens make it vary inside an H token
+    assert ((mass > 0) & (mass <= 1 + 1e-6)).all()
 
 
 def test_attention_overlays_rejects_bad_input(tmp_path):
