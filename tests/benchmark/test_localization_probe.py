@@ -1,0 +1,100 @@
+"""endowam-localization-probe: the held-out frames' annotator regions re-recorded from the build's
+own seeds, and the box probe wired to the right labels."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from endowam_fixtures import save_tiny_endowam  # noqa: E402
+
+from lerobot_endowam.benchmark import localization_probe as lp  # noqa: E402
+from lerobot_endowam.cli import endowam_build_dataset as build_dataset  # noqa: E402
+from lerobot_endowam.endomotion import schema  # noqa: E402
+from lerobot_endowam.endomotion.export import BUILD_INFO  # noqa: E402
+
+SIZE = 64
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """One esophagoscopy trajectory x 2 rolls at 64 px, made by the builder (it has a build plan)."""
+    root = tmp_path_factory.mktemp("probe") / "endomotion"
+    argv = ["--root", str(root), "--repo-id", "local/probe", "--episodes-per-task", "1", "--seed", "5000",
+            "--tasks", "esophagoscopy", "--rolls", "2", "--image-size", str(SIZE), "--no-progress"]  # fmt: skip
+    assert build_dataset.main(argv) == 0
+    return root
+
+
+def test_region_kinds_are_re_recorded_from_the_build(built):
+    kinds = lp.region_kinds(built)
+    frames = pd.concat(pd.read_parquet(f) for f in (built / "data").glob("*/*.parquet"))
+    (key, regions), = kinds.items()
+    assert key == (int(frames[schema.PROCEDURE].iloc[0]), int(frames[schema.SOURCE_SEED].iloc[0]))
+    assert len(regions) == int((frames[schema.ROLL_INDEX] == 0).sum())
+    assert set(regions) <= set(lp.REGION_KINDS)
+    # The expert's trajectory enters following the lumen and ends on the target.
+    assert regions[0] == "lumen" and regions[-1] == "target"
+
+
+def test_region_kinds_refuse_a_build_with_other_annotator_settings(built, tmp_path):
+    other = tmp_path / "other"
+    (other / "meta").mkdir(parents=True)
+    info = json.loads((built / BUILD_INFO).read_text())
+    info["plan"]["annotator"]["approach_mm"] += 5.0
+    (other / BUILD_INFO).write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="another annotator"):
+        lp.region_kinds(other)
+
+
+def test_probe_frames_join_each_frame_with_its_own_box_and_labels(built, tmp_path):
+    """Trained and evaluated on the same frames, the MLP on the annotated box + state recovers the
+    labels (they are a function of them); each probed frame carries its own stored box and bins."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_endowam.policies.endowam.grounding import obb_regression_target
+    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
+
+    ckpt = save_tiny_endowam(tmp_path / "ckpt", SIZE, lambda_box=1.0, use_state=True)
+    result = lp.probe(ckpt, built, built, train_samples=10_000, heldout_samples=10_000, epochs=150)
+    assert sum(r["frames"] for r in result["rows"]) == result["heldout_frames"] == result["train_frames"]
+    lumen = [r for r in result["rows"] if r["region"] == "lumen" and r["phase"] != "localization"]
+    weights = np.array([r["frames"] for r in lumen], float)
+    assert np.average([np.mean(r["probe_annotated"]) for r in lumen], weights=weights) > 0.85
+    policy = EndoWAMPolicy.from_pretrained(ckpt).eval()
+    pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
+    meta = LeRobotDatasetMetadata("local/probe", root=built)
+    ds = LeRobotDataset("local/probe", root=built, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+    picked = np.array([3, 40, len(ds) - 2])
+    got = lp.probe_frames(ds, picked, pre, policy)
+    table = ds.hf_dataset.select(picked.tolist())
+    stored_obb = np.stack([np.asarray(r[schema.TARGET_OBB], np.float32) for r in table])
+    np.testing.assert_allclose(got["obb"], obb_regression_target(torch.as_tensor(stored_obb)).numpy(), atol=1e-6)
+    np.testing.assert_array_equal(got["bins"], np.stack([np.asarray(r[schema.ACTION_BINS]) for r in table]))
+    np.testing.assert_array_equal(got["frame"], [int(r["frame_index"]) for r in table])
+
+
+def test_probe_refuses_a_checkpoint_without_a_box_head(built, tmp_path):
+    ckpt = save_tiny_endowam(tmp_path / "ckpt", SIZE)
+    with pytest.raises(ValueError, match="no box head"):
+        lp.probe(ckpt, built, built, epochs=1)
+
+
+def test_cli_refuses_bad_paths(built, tmp_path, capsys):
+    from lerobot_endowam.cli import endowam_localization_probe as cli
+
+    with pytest.raises(SystemExit):
+        cli.main(["--checkpoint", str(tmp_path), "--heldout", str(built), "--train", str(built)])
+    assert "not a pretrained_model folder" in capsys.readouterr().err
+    ckpt = save_tiny_endowam(tmp_path / "ckpt", SIZE, lambda_box=1.0)
+    with pytest.raises(SystemExit):
+        cli.main(["--checkpoint", str(ckpt), "--heldout", str(tmp_path), "--train", str(built)])
+    err = capsys.readouterr().err
+    assert "--heldout" in err and "not a LeRobotDataset" in err
