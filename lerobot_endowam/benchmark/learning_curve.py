@@ -150,28 +150,40 @@ def curve(train_dir: Path, heldout_root: Path, out: Path, episodes: int = 8, see
     return result
 
 
+AXIS_STYLES = {"insertion": "-", "roll": "--", "bending": ":"}
+TASK_MARKERS = dict(zip(PROCEDURES, ("^", "s", "D"), strict=True))
+OUTCOME_COLORS = {"success": "tab:green", "wall_impaction": "tab:orange", "lumen_loss": "tab:purple",
+                  "timeout": "tab:red"}  # fmt: skip
+
+
 def plot(result: dict, path: Path) -> Path:
-    import matplotlib
+    """Four panels: held-out accuracy (all frames, localization frames), dev-seed success, how the
+    dev episodes ended. One colour per run, one line style per axis (one marker per procedure), the
+    keys in two compact legends under the panels, so that many runs stay readable."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax1, ax4, ax2, ax3) = plt.subplots(1, 4, figsize=(21, 4))
+    fig = Figure(figsize=(21, 5.4))  # no pyplot: no global backend state
+    FigureCanvasAgg(fig)
+    ax1, ax4, ax2, ax3 = fig.subplots(1, 4)
+    colors = {label: f"C{i % 10}" for i, label in enumerate(result)}
     for label, run in result.items():
+        c = colors[label]
         steps = sorted(int(s) for s in run["checkpoints"])
         rows = [run["checkpoints"][str(s)] for s in steps]
         # Rows evaluated before the per-phase split was recorded have no localization point.
         local = [(s, r["offline"]["by_phase"]["localization"]) for s, r in zip(steps, rows, strict=True)
                  if "by_phase" in r["offline"]]
-        for axis, style in (("insertion", "-"), ("roll", "--"), ("bending", ":")):
-            ax1.plot(steps, [r["offline"][f"acc_{axis}"] for r in rows], style, marker="o", label=f"{label} {axis}")
+        for axis, style in AXIS_STYLES.items():
+            ax1.plot(steps, [r["offline"][f"acc_{axis}"] for r in rows], style, color=c, marker="o", ms=3)
             if local:
-                ax4.plot([s for s, _ in local], [row[f"acc_{axis}"] for _, row in local], style, marker="o",
-                         label=f"{label} {axis}")
-        for task in PROCEDURES:
-            ax2.plot(steps, [100 * r["closed_loop"]["success_rate"].get(task, np.nan) for r in rows], marker="o",
-                     label=f"{label} {task}")
-        ax2.plot(steps, [100 * r["closed_loop"]["average"] for r in rows], "k-", lw=2, label=f"{label} average")
+                ax4.plot([s for s, _ in local], [row[f"acc_{axis}"] for _, row in local], style, color=c, marker="o",
+                         ms=3)  # fmt: skip
+        for task, marker in TASK_MARKERS.items():
+            ax2.plot(steps, [100 * r["closed_loop"]["success_rate"].get(task, np.nan) for r in rows], marker,
+                     color=c, alpha=0.5, ms=4)  # fmt: skip
+        ax2.plot(steps, [100 * r["closed_loop"]["average"] for r in rows], "-", color=c, lw=2)
     # How the dev-seed episodes ended, checkpoint by checkpoint: why a target is missed. Every run
     # whose steps do not repeat an earlier run's (a fine-tune continues the curve; a side run
     # stopped at a step the main run also has is left to the other panels).
@@ -183,8 +195,7 @@ def plot(result: dict, path: Path) -> Path:
                 rows.append(run["checkpoints"][str(s)]["closed_loop"]["per_task"].values())
     gap = min((b - a for a, b in itertools.pairwise(sorted(steps))), default=1)
     bottom = np.zeros(len(steps))
-    colors = {"success": "tab:green", "wall_impaction": "tab:orange", "lumen_loss": "tab:purple", "timeout": "tab:red"}
-    for kind, color in colors.items():
+    for kind, color in OUTCOME_COLORS.items():
         n = np.array([sum(t["outcomes"][kind] for t in row) for row in rows], dtype=float)
         ax3.bar(steps, n, width=0.6 * gap, bottom=bottom, label=kind, color=color)
         bottom += n
@@ -192,15 +203,22 @@ def plot(result: dict, path: Path) -> Path:
             ylim=(0, 1))
     ax4.set(xlabel="training step", ylabel="accuracy (held-out localization frames)",
             title="offline, executed action, final approach", ylim=(0, 1))
-    ax2.set(xlabel="training step", ylabel="success %", title="closed loop, development seeds", ylim=(0, 100))
+    ax2.set(xlabel="training step", ylabel="success %", title="closed loop, development seeds (line: average)",
+            ylim=(0, 100))
     ax3.set(xlabel="training step", ylabel="episodes (all procedures)", title="how the dev-seed episodes ended")
     for ax in (ax1, ax4, ax2, ax3):
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
+    ax3.legend(fontsize=8)
+    runs = [Line2D([], [], color=colors[label], lw=2, label=label) for label in result]
+    keys = [Line2D([], [], color="k", ls=style, label=axis) for axis, style in AXIS_STYLES.items()]
+    keys += [Line2D([], [], color="k", ls="", marker=m, label=task) for task, m in TASK_MARKERS.items()]
+    fig.legend(handles=runs, loc="lower left", ncol=min(len(runs), 6), fontsize=8, title="run", frameon=False,
+               bbox_to_anchor=(0.01, 0.0))  # fmt: skip
+    fig.legend(handles=keys, loc="lower right", ncol=len(keys), fontsize=8, title="axis (line) / procedure (marker)",
+               frameon=False, bbox_to_anchor=(0.99, 0.0))  # fmt: skip
+    fig.tight_layout(rect=(0, 0.14, 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
 
 
