@@ -90,11 +90,12 @@ def test_probe_refuses_a_checkpoint_without_a_box_head(built, tmp_path):
 def test_cli_refuses_bad_paths(built, tmp_path, capsys):
     from lerobot_endowam.cli import endowam_localization_probe as cli
 
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as e:
         cli.main(["--checkpoint", str(tmp_path), "--heldout", str(built), "--train", str(built)])
-    assert "not a pretrained_model folder" in capsys.readouterr().err
+    assert e.value.code == 2 and "not a pretrained_model folder" in capsys.readouterr().err
     ckpt = save_tiny_endowam(tmp_path / "ckpt", SIZE, lambda_box=1.0)
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as e:
         cli.main(["--checkpoint", str(ckpt), "--heldout", str(tmp_path), "--train", str(built)])
+    assert e.value.code == 2
     err = capsys.readouterr().err
     assert "--heldout" in err and "not a LeRobotDataset" in err
