@@ -35,10 +35,11 @@ def region_kinds(heldout_root: Path) -> dict[tuple[int, int], list[str]]:
     """{(procedure index, source seed): the annotator's region kind per frame} of a held-out build."""
     import pandas as pd
 
-    from lerobot_endowam.endomotion.build import BuildConfig, _env
+    from lerobot_endowam.endomotion.build import BuildConfig
     from lerobot_endowam.endomotion.episodes import annotate
     from lerobot_endowam.endomotion.export import BUILD_INFO
     from lerobot_endowam.endomotion.rollouts import record
+    from lerobot_env_endoscope.env import EndoscopeEnv
     from lerobot_env_endoscope.procedures import PROCEDURES
 
     plan = json.loads((heldout_root / BUILD_INFO).read_text())["plan"]
@@ -54,7 +55,10 @@ def region_kinds(heldout_root: Path) -> dict[tuple[int, int], list[str]]:
     lengths = roll0.groupby([schema.PROCEDURE, schema.SOURCE_SEED]).size()
     out = {}
     for (proc, seed), n in lengths.items():
-        rec = record(_env(PROCEDURES[int(proc)], plan["image_size"]), int(seed), ours.noise)
+        # As the builder records: roll 0 (the 8 viewpoints come from augmentation).
+        env = EndoscopeEnv(PROCEDURES[int(proc)], image_size=plan["image_size"], roll_offset_deg=0.0)
+        rec = record(env, int(seed), ours.noise)
+        env.close()
         if len(rec) != n:
             raise RuntimeError(f"re-recording {PROCEDURES[int(proc)]} seed {seed} gave {len(rec)} frames, the build "
                                f"has {n}: not the same simulation; rebuild {heldout_root} with this version")  # fmt: skip
