@@ -3,8 +3,8 @@
 For each checkpoint (a row, e.g. "EndoWAM" and "w/o Grounding DiT") and each of a few frames of
 ONE privileged-expert episode (the columns), the last action-expert layer's cross-attention to H,
 averaged over heads and queries, restricted to the current frame's tokens (H also holds the
-generated future latents, plus the state token when the expert has one), renormalised to sum to
-1, upsampled to the image and drawn as a heat overlay scaled to the panel's peak (each panel
+generated future latents, plus the state token when the expert has one; with `fine_tokens` the
+current frame's fine tokens join it at the latent grid), renormalised to sum to 1, upsampled to the image and drawn as a heat overlay scaled to the panel's peak (each panel
 notes its peak as a multiple of the uniform map's value, so diffuse and focused maps stay apart).
 
 The policy batch is built as lerobot-eval's `rollout()` builds it: the vector env of the
@@ -113,6 +113,8 @@ def attention_map(policy: Any, batch: dict) -> tuple[np.ndarray, float]:
     amap = weights[i * h * w : (i + 1) * h * w].reshape(h, w)
     if policy.config.fine_tokens:
         lh, lw = feats.latent.shape[-2:]
+        if lh % h or lw % w:
+            raise ValueError(f"the latent grid {lh}x{lw} is not a whole multiple of H's token grid {h}x{w}")
         fine = weights[t * h * w : t * h * w + lh * lw].reshape(lh, lw)
         spread = amap.repeat_interleave(lh // h, 0).repeat_interleave(lw // w, 1) / ((lh // h) * (lw // w))
         amap = spread + fine

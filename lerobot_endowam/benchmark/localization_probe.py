@@ -13,8 +13,10 @@ each frame's region, then reports for the checkpoint:
   error (view units, FOV radius 1) against the annotated box;
 - a probe: the same small MLP trained on the training build to predict the labels from a box +
   state + procedure, once from the annotated boxes and once from the checkpoint's predicted boxes,
-  evaluated on the held-out frames per phase. The gap between the two is what the box head's
-  imprecision costs.
+  evaluated on the held-out frames per phase. The predicted-box probe trains on the box head's
+  boxes of frames it was fitted on and has no detection flag (the annotated one sees a zero box
+  where the region was not detected), so the gap bounds, rather than isolates, what the box
+  head's imprecision costs.
 """
 
 from __future__ import annotations
@@ -46,6 +48,8 @@ def region_kinds(heldout_root: Path) -> dict[tuple[int, int], list[str]]:
     ours = BuildConfig(root=heldout_root, repo_id=plan["repo_id"], episodes_per_task=1, image_size=plan["image_size"])
     for key in ("noise", "annotator", "labels"):
         mine = ours.plan()[key]
+        if key == "labels" and not set(plan[key]) <= set(mine):
+            raise ValueError(f"{heldout_root} holds tasks this version does not know: {sorted(set(plan[key]) - set(mine))}")
         mine = {t: mine[t] for t in plan[key]} if key == "labels" else mine
         if mine != plan[key]:
             raise ValueError(f"{heldout_root} was built with another {key} than this version's defaults; "

@@ -11,6 +11,7 @@ from PIL import Image  # noqa: E402
 
 from lerobot_endowam.benchmark.attention import attention_overlays, png_size  # noqa: E402
 from lerobot_endowam.policies.endowam.action_expert import ActionExpert  # noqa: E402
+from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy  # noqa: E402
 from lerobot_endowam.policies.endowam.world_model import Features  # noqa: E402
 
 SIZE = 64
@@ -72,6 +73,20 @@ def test_attention_overlay_of_fine_tokens_is_at_the_latent_grid(tmp_path):
     blocks = maps[0].reshape(4, 2, 4, 2)  # each H token's 2 x 2 latent cells
     assert blocks.std(axis=(1, 3)).max() > 1e-6  # the fine tokens make it vary inside an H token
     assert ((mass > 0) & (mass <= 1 + 1e-6)).all()
+    # The map is exactly the current frame's H weights spread over their cells plus the fine tokens'
+    # own weights (memory order: H's frames, then the fine tokens, then the state token).
+    from lerobot_endowam.benchmark import attention as att
+
+    policy = EndoWAMPolicy.from_pretrained(ckpts["fine"]).eval()
+    feats = Features(torch.randn(1, 2 * 16, 128), (2, 4, 4), latent=torch.randn(1, 16, 8, 8), latent_frame=0)
+    policy.features = lambda batch: (feats, None)
+    amap, got_mass = att.attention_map(policy, {})
+    with torch.no_grad():
+        w = policy.model.action_expert.cross_attention(feats, None)[1][-1][0].mean(dim=(0, 1)).double()
+    fine = w[32:96].reshape(8, 8)
+    coarse = w[:16].reshape(4, 4).repeat_interleave(2, 0).repeat_interleave(2, 1) / 4
+    assert got_mass == pytest.approx(float(w[:16].sum() + fine.sum()), rel=1e-6)
+    np.testing.assert_allclose(amap, ((coarse + fine) / (coarse + fine).sum()).numpy(), atol=1e-7)
 
 
 def test_attention_overlays_rejects_bad_input(tmp_path):

@@ -36,17 +36,19 @@ def grid_positions(grid: tuple[int, int, int], dim: int, device: torch.device) -
     return position_code(tt.flatten(), yy.flatten(), xx.flatten(), dim)
 
 
-def latent_positions(latent_hw: tuple[int, int], grid: tuple[int, int, int], dim: int, device: torch.device) -> Tensor:
-    """(h*w, dim) position code of the current frame's latent cells, in H's token units (frame 0,
-    cell centres at fractional rows and columns), so that a fine token and the H token that covers
-    it carry nearby codes."""
+def latent_positions(
+    latent_hw: tuple[int, int], grid: tuple[int, int, int], dim: int, device: torch.device, frame: int = 0
+) -> Tensor:
+    """(h*w, dim) position code of the current frame's latent cells, in H's token units (H's frame
+    `frame`, cell centres at fractional rows and columns), so that a fine token and the H token
+    that covers it carry nearby codes."""
     h, w = latent_hw
     yy, xx = torch.meshgrid(
         (torch.arange(h, device=device) + 0.5) * grid[1] / h - 0.5,
         (torch.arange(w, device=device) + 0.5) * grid[2] / w - 0.5,
         indexing="ij",
     )
-    return position_code(torch.zeros_like(yy.flatten()), yy.flatten(), xx.flatten(), dim)
+    return position_code(torch.full_like(yy.flatten(), float(frame)), yy.flatten(), xx.flatten(), dim)
 
 
 class LatentTokens(nn.Module):
@@ -63,9 +65,9 @@ class LatentTokens(nn.Module):
         self.kind = nn.Parameter(torch.zeros(dim))  # tells these tokens from H's in attention
         self.dim = dim
 
-    def forward(self, latent: Tensor, grid: tuple[int, int, int]) -> Tensor:
+    def forward(self, latent: Tensor, grid: tuple[int, int, int], frame: int = 0) -> Tensor:
         x = self.conv(latent).flatten(2).transpose(1, 2)
-        pos = latent_positions(tuple(latent.shape[-2:]), grid, self.dim, x.device).to(x.dtype)
+        pos = latent_positions(tuple(latent.shape[-2:]), grid, self.dim, x.device, frame).to(x.dtype)
         return x + pos + self.kind
 
 
@@ -87,7 +89,7 @@ class ContextProjection(nn.Module):
             return x
         if feats.latent is None:
             raise ValueError("this reader was built with fine_tokens=True but H came without the current frame's latent")
-        return torch.cat([x, self.fine(feats.latent.to(x.dtype), feats.grid)], dim=1)
+        return torch.cat([x, self.fine(feats.latent.to(x.dtype), feats.grid, feats.latent_frame)], dim=1)
 
 
 class ActionExpert(nn.Module):

@@ -493,6 +493,13 @@ def test_fine_tokens_let_the_expert_and_box_head_read_the_current_latent(root, t
     poked = type(feats)(feats.tokens, feats.grid, feats.latent.clone())
     poked.latent[:, :, 3, 5] += 3.0
     assert (model.action_logits(poked, state) - base).abs().max() > 1e-4
+    # EG conditions on [crop, current frame]: the fine tokens are coded as H's second frame.
+    eg = _trained_setup(root, fine_tokens=True, variant="eg")[0].model.eval()
+    eg_feats = eg.features(batch_from(ds, FRAMES[:2], pre))[0]
+    assert eg_feats.latent_frame == 1 and eg_feats.grid[0] == 3
+    eg_fine = latent_positions((2 * h, 2 * w), eg_feats.grid, 96, "cpu", eg_feats.latent_frame)
+    eg_coarse = grid_positions(eg_feats.grid, 96, "cpu")
+    assert torch.equal(torch.cdist(eg_fine, eg_coarse).argmin(-1).view(2 * h, 2 * w), h * w + rows * w + cols)
     without = _trained_setup(root, lambda_box=1.0, use_state=True)[0].model.eval()
     assert torch.equal(without.action_logits(poked, state), without.action_logits(feats, state))
     policy.save_pretrained(tmp_path)

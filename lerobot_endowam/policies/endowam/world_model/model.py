@@ -39,6 +39,7 @@ class Features:
     # The current frame's clean latent (B, C, h, w), before the DiT's patchify: finer than H's grid
     # (2x per side for the presets), for readers built with `fine_tokens`. None where not kept.
     latent: Tensor | None = None
+    latent_frame: int = 0  # which of H's frames that latent is (EG conditions on [crop, frame])
 
 
 class WorldModel(nn.Module):
@@ -128,7 +129,7 @@ class WorldModel(nn.Module):
         """Block k's activation for given generated latents gen at flow times tau (B,)."""
         inputs = self._inputs(cond, gen, tau, context, context_mask)
         tokens = self.backbone.run(inputs, upto=self.feature_block)
-        return Features(tokens.float(), inputs.grid, latent=cond[:, :, -1].float())
+        return Features(tokens.float(), inputs.grid, latent=cond[:, :, -1].float(), latent_frame=cond.shape[2] - 1)
 
     def velocity(
         self, cond: Tensor, x_tau: Tensor, tau: Tensor, context: Tensor, context_mask: Tensor | None
