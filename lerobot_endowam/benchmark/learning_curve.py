@@ -40,63 +40,82 @@ def checkpoints(train_dir: Path) -> list[tuple[int, Path]]:
     return found
 
 
-def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 1024, batch_size: int = 64) -> dict:
-    """Per-axis accuracy of the predicted bins on held-out frames (evenly spaced over the dataset)."""
+def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_size: int = 64) -> dict[str, np.ndarray]:
+    """One inference pass of `policy` over up to `max_samples` frames of an EndoMotion build (evenly
+    spaced), loaded as lerobot-train loads them. Per frame, as numpy arrays: `hit` and `valid`
+    (K, 3) (the predicted bin is the label's, the label counts), `bins` (K, 3) labels, the current
+    frame's `phase`, `box_valid`, `state`, `frame` index (`proc`, `seed` where the build records
+    them), the annotated box `obb`
+    (6, as `obb_regression_target` writes it), and with a box head its prediction `pred` (6) and
+    `box_err`, the centre distance in view units (FOV radius 1)."""
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-    from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_endowam.endomotion.schema import TARGET_OBB, TARGET_VALID
-    from lerobot_endowam.policies.endowam.action_expert import AXES
+    from lerobot_endowam.endomotion.schema import PROCEDURE, SOURCE_SEED, STATE, TARGET_OBB, TARGET_VALID
     from lerobot_endowam.policies.endowam.core import current_phase, per_frame
-    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy, chunk_labels
-    from lerobot_env_endoscope.env import PHASES
+    from lerobot_endowam.policies.endowam.grounding import obb_regression_target
+    from lerobot_endowam.policies.endowam.modeling_endowam import chunk_labels
 
-    policy = EndoWAMPolicy.from_pretrained(checkpoint).eval()
-    cfg = policy.config
-    pre, _ = make_pre_post_processors(cfg, pretrained_path=str(checkpoint))
-    meta = LeRobotDatasetMetadata("local/heldout", root=heldout_root)
-    ds = LeRobotDataset("local/heldout", root=heldout_root, delta_timestamps=resolve_delta_timestamps(cfg, meta))
+    meta = LeRobotDatasetMetadata("local/heldout", root=root)
+    ds = LeRobotDataset("local/heldout", root=root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
     idx = np.linspace(0, len(ds) - 1, min(max_samples, len(ds))).round().astype(int)
-    hits = np.zeros((cfg.chunk_size, len(AXES)))
-    counts = np.zeros((cfg.chunk_size, len(AXES)))
-    # The executed action (chunk position 0) per phase of the current frame: the final approach is a
-    # small share of the frames, so the overall accuracy can hide that the policy misses it.
-    phase_hits = np.zeros((len(PHASES), len(AXES)))
-    phase_counts = np.zeros((len(PHASES), len(AXES)))
-    # With a current-region box head: how far its box centre is from the annotated one (view units,
-    # FOV radius 1), per phase: whether H knows where the region (the lumen, then the target) is.
-    box_errors: list[list[float]] = [[] for _ in PHASES]
     box_head = policy.model.box_head  # None without lambda_box
+    cols: dict[str, list] = {}
     with torch.inference_mode():
         for start in range(0, len(idx), batch_size):
             batch = torch.utils.data.default_collate([ds[int(i)] for i in idx[start:start + batch_size]])
-            labels, valid = chunk_labels(batch, cfg.n_bins)
-            feats, state = policy.features(pre(batch))
+            labels, valid = chunk_labels(batch, policy.config.n_bins)
+            feats, state = policy.features(preprocessor(batch))
             pred = policy.model.action_logits(feats, state).argmax(-1)  # = predict_logits, sharing H
-            hit = (pred == labels).float() * valid
-            hits += hit.sum(0).numpy()
-            counts += valid.sum(0).numpy()
-            phase = current_phase(batch).round().long().numpy()
-            np.add.at(phase_hits, phase, hit[:, 0].numpy())
-            np.add.at(phase_counts, phase, valid[:, 0].numpy())
+            obb = batch[TARGET_OBB][:, 0].float()
+            b = len(labels)
+            out = {"hit": (pred == labels).float(), "valid": valid, "bins": labels, "phase": current_phase(batch),
+                   "box_valid": per_frame(batch, TARGET_VALID)[:, 0], "state": batch[STATE].reshape(b, -1, 3)[:, 0],
+                   "frame": per_frame(batch, "frame_index")[:, 0], "obb": obb_regression_target(obb)}  # fmt: skip
+            for key, name in ((PROCEDURE, "proc"), (SOURCE_SEED, "seed")):  # builder datasets record them
+                if key in batch:
+                    out[name] = per_frame(batch, key)[:, 0]
             if box_head is not None:
-                seen = per_frame(batch, TARGET_VALID)[:, 0].numpy() > 0.5
-                centre = box_head.predict(feats)[:, 0, :2]
-                err = 2.0 * torch.linalg.vector_norm(centre - batch[TARGET_OBB][:, 0, :2].float(), dim=-1).numpy()
-                for p, e in zip(phase[seen], err[seen], strict=True):
-                    box_errors[p].append(float(e))
+                out["pred"] = box_head.predict(feats)[:, 0]
+                out["box_err"] = 2.0 * torch.linalg.vector_norm(out["pred"][:, :2] - obb[:, :2], dim=-1)
+            for k, v in out.items():
+                cols.setdefault(k, []).append(v)
+    return {k: torch.cat(v).numpy() for k, v in cols.items()}
+
+
+def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 1024, batch_size: int = 64) -> dict:
+    """Per-axis accuracy of the predicted bins on held-out frames (evenly spaced over the dataset)."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_endowam.policies.endowam.action_expert import AXES
+    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
+    from lerobot_env_endoscope.env import PHASES
+
+    policy = EndoWAMPolicy.from_pretrained(checkpoint).eval()
+    pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    f = heldout_frames(policy, pre, heldout_root, max_samples, batch_size)
+    valid = f["valid"].astype(np.float64)  # counts and rates in float64, as they are recorded
+    scored = f["hit"].astype(np.float64) * valid
+    hits, counts = scored.sum(0), valid.sum(0)  # (K, 3)
+    # The executed action (chunk position 0) per phase of the current frame: the final approach is a
+    # small share of the frames, so the overall accuracy can hide that the policy misses it.
+    phase = f["phase"].round().astype(int)
+    # With a current-region box head: how far its box centre is from the annotated one (view units,
+    # FOV radius 1), per phase: whether H knows where the region (the lumen, then the target) is.
+    seen = f["box_valid"] > 0.5
+    by_phase = {}
+    for p, name in enumerate(PHASES):
+        here = phase == p
+        n, hit = valid[here, 0].sum(0), scored[here, 0].sum(0)
+        errs = f["box_err"][here & seen].astype(np.float64) if "box_err" in f else np.zeros(0)
+        by_phase[name] = {
+            "labels": int(n[0]), **{f"acc_{a}": float(hit[i] / max(n[i], 1)) for i, a in enumerate(AXES)},
+            **({"box_centre_error_median": float(np.median(errs)), "box_centre_error_p90": float(np.percentile(errs, 90)),
+                "boxes": len(errs)} if len(errs) else {}),
+        }  # fmt: skip
     first = hits[0] / np.maximum(counts[0], 1)
     chunk = hits.sum(0) / np.maximum(counts.sum(0), 1)
-    by_phase = {
-        name: {"labels": int(phase_counts[p, 0]),
-               **{f"acc_{a}": float(phase_hits[p, i] / max(phase_counts[p, i], 1)) for i, a in enumerate(AXES)},
-               **({"box_centre_error_median": float(np.median(box_errors[p])),
-                   "box_centre_error_p90": float(np.percentile(box_errors[p], 90)), "boxes": len(box_errors[p])}
-                  if box_errors[p] else {})}
-        for p, name in enumerate(PHASES)
-    }
-    return {"samples": int(len(idx)), **{f"acc_{a}": float(first[i]) for i, a in enumerate(AXES)},
+    return {"samples": len(f["phase"]), **{f"acc_{a}": float(first[i]) for i, a in enumerate(AXES)},
             **{f"acc_{a}_chunk": float(chunk[i]) for i, a in enumerate(AXES)}, "by_phase": by_phase}
 
 

@@ -21,7 +21,6 @@ each frame's region, then reports for the checkpoint:
 
 from __future__ import annotations
 
-import collections
 import json
 from pathlib import Path
 
@@ -70,35 +69,6 @@ def region_kinds(heldout_root: Path) -> dict[tuple[int, int], list[str]]:
     return out
 
 
-def probe_frames(dataset, indices, preprocessor, policy, batch_size: int = 64):
-    """Per frame: predicted box (6), annotated box target (6), valid, state, bins, label validity,
-    phase, procedure, seed, frame index, executed-action hit (3) -- as numpy arrays."""
-    from lerobot_endowam.policies.endowam.grounding import obb_regression_target
-    from lerobot_endowam.policies.endowam.modeling_endowam import chunk_labels
-
-    cols = collections.defaultdict(list)
-    with torch.inference_mode():
-        for start in range(0, len(indices), batch_size):
-            items = [dataset[int(i)] for i in indices[start : start + batch_size]]
-            raw = torch.utils.data.default_collate(items)
-            batch = preprocessor(dict(raw))
-            feats, state = policy.model.features(batch)
-            logits = policy.model.action_logits(feats, state)
-            labels, valid = chunk_labels(batch, policy.config.n_bins)
-            b = len(items)
-            cols["hit"].append((logits[:, 0].argmax(-1) == labels[:, 0]).float())
-            cols["label_valid"].append(valid[:, 0])
-            cols["bins"].append(labels[:, 0])
-            cols["pred"].append(policy.model.box_head.predict(feats)[:, 0])
-            cols["obb"].append(obb_regression_target(raw[schema.TARGET_OBB].reshape(b, -1, 5)[:, 0].float()))
-            cols["box_valid"].append(raw[schema.TARGET_VALID].reshape(b, -1)[:, 0])
-            cols["state"].append(raw[schema.STATE].reshape(b, -1, 3)[:, 0].float())
-            for key, name in ((schema.PHASE, "phase"), (schema.PROCEDURE, "proc"), (schema.SOURCE_SEED, "seed"),
-                              ("frame_index", "frame")):  # fmt: skip
-                cols[name].append(raw[key].reshape(b, -1)[:, 0])
-    return {k: torch.cat(v).numpy() for k, v in cols.items()}
-
-
 def _probe(train: dict, test: dict, which: str, epochs: int, seed: int = 0) -> np.ndarray:
     """MLP(box + state + procedure) -> 5-bin labels, trained on `train`; (N_test, 3) hits on `test`."""
     def inputs(d):
@@ -135,12 +105,12 @@ def _acc(hits: np.ndarray, valid: np.ndarray) -> list[float] | None:
 
 def probe(checkpoint: Path, heldout_root: Path, train_root: Path, train_samples: int = 6000,
           heldout_samples: int = 4000, epochs: int = 100) -> dict:  # fmt: skip
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.policies.factory import make_pre_post_processors
 
     from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
     from lerobot_env_endoscope.env import PHASES
+
+    from .learning_curve import heldout_frames
 
     policy = EndoWAMPolicy.from_pretrained(checkpoint).eval()
     if policy.model.box_head is None:
@@ -148,14 +118,14 @@ def probe(checkpoint: Path, heldout_root: Path, train_root: Path, train_samples:
     pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
 
     def load(root: Path, n: int) -> dict:
-        meta = LeRobotDatasetMetadata("local/probe", root=root)
-        ds = LeRobotDataset("local/probe", root=root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
-        return probe_frames(ds, np.linspace(0, len(ds) - 1, min(n, len(ds))).round().astype(int), pre, policy)
+        f = heldout_frames(policy, pre, root, n)
+        # The executed action (chunk position 0) is what the probe and the accuracy score.
+        return {**f, "hit": f["hit"][:, 0], "label_valid": f["valid"][:, 0], "bins": f["bins"][:, 0]}
 
     kinds = region_kinds(heldout_root)
     test, train = load(heldout_root, heldout_samples), load(train_root, train_samples)
     region = np.array([kinds[(int(p), int(s))][int(f)] for p, s, f in zip(test["proc"], test["seed"], test["frame"], strict=True)])
-    err = np.hypot(*(test["pred"][:, :2] - test["obb"][:, :2]).T) * 2.0  # image fractions -> view units
+    err = test["box_err"]
     probes = {w: _probe(train, test, w, epochs) for w in ("annotated", "predicted")}
     rows = []
     for p, phase in enumerate(PHASES):

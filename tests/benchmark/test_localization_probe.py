@@ -55,10 +55,10 @@ def test_region_kinds_refuse_a_build_with_other_annotator_settings(built, tmp_pa
 def test_probe_frames_join_each_frame_with_its_own_box_and_labels(built, tmp_path):
     """Trained and evaluated on the same frames, the MLP on the annotated box + state recovers the
     labels (they are a function of them); each probed frame carries its own stored box and bins."""
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_pre_post_processors
 
+    from lerobot_endowam.benchmark.learning_curve import heldout_frames
     from lerobot_endowam.policies.endowam.grounding import obb_regression_target
     from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
 
@@ -70,14 +70,13 @@ def test_probe_frames_join_each_frame_with_its_own_box_and_labels(built, tmp_pat
     assert np.average([np.mean(r["probe_annotated"]) for r in lumen], weights=weights) > 0.85
     policy = EndoWAMPolicy.from_pretrained(ckpt).eval()
     pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
-    meta = LeRobotDatasetMetadata("local/probe", root=built)
-    ds = LeRobotDataset("local/probe", root=built, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
-    picked = np.array([3, 40, len(ds) - 2])
-    got = lp.probe_frames(ds, picked, pre, policy)
-    table = ds.hf_dataset.select(picked.tolist())
+    got = heldout_frames(policy, pre, built, max_samples=3)  # evenly spaced: first, middle, last
+    n = len(LeRobotDataset("local/probe", root=built))
+    picked = np.linspace(0, n - 1, 3).round().astype(int)
+    table = LeRobotDataset("local/probe", root=built).hf_dataset.select(picked.tolist())
     stored_obb = np.stack([np.asarray(r[schema.TARGET_OBB], np.float32) for r in table])
     np.testing.assert_allclose(got["obb"], obb_regression_target(torch.as_tensor(stored_obb)).numpy(), atol=1e-6)
-    np.testing.assert_array_equal(got["bins"], np.stack([np.asarray(r[schema.ACTION_BINS]) for r in table]))
+    np.testing.assert_array_equal(got["bins"][:, 0], np.stack([np.asarray(r[schema.ACTION_BINS]) for r in table]))
     np.testing.assert_array_equal(got["frame"], [int(r["frame_index"]) for r in table])
 
 
