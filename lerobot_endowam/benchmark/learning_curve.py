@@ -66,7 +66,8 @@ def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_siz
             batch = torch.utils.data.default_collate([ds[int(i)] for i in idx[start:start + batch_size]])
             labels, valid = chunk_labels(batch, policy.config.n_bins)
             feats, state = policy.features(preprocessor(batch))
-            pred = policy.model.action_logits(feats, state).argmax(-1)  # = predict_logits, sharing H
+            with policy.precision():  # = predict_logits, sharing H
+                pred = policy.model.action_logits(feats, state).argmax(-1)
             obb = batch[TARGET_OBB][:, 0].float()
             b = len(labels)
             out = {"hit": (pred == labels).float(), "valid": valid, "bins": labels, "phase": current_phase(batch),

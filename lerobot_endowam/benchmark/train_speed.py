@@ -1,19 +1,25 @@
-"""Training throughput of EndoWAM: samples/s of a full `lerobot-train` step, two set-ups side by side.
+"""Training throughput of EndoWAM: samples/s of a full `lerobot-train` step, set-ups side by side.
 
 A step here is what `lerobot-train` does per batch: wait for the DataLoader (LeRobotDataset with
 the policy's delta timestamps, video decoded by the workers), the policy pre-processor, forward,
-backward, gradient clipping, AdamW. Two `TrainSetup`s are measured in alternating rounds in one
-process, on one model and one dataset, so both see the same machine in the same minutes:
+backward, gradient clipping, AdamW, on the recipe's model (configs/endowam_small.json). The
+`TrainSetup`s are measured in alternating rounds of one process on one dataset, so all see the
+same machine in the same minutes:
 
 - `BEFORE`: the data layout and settings the project trained with until the labels were derived
   from the action chunk: every `observation.*` key, the camera included, loaded at the whole
   chunk (8 decoded frames a sample, of which the model reads 2), 2 torch threads with 4
   data-loader workers, and the video loss on the whole batch.
-- the set-up under test (default `AFTER`): only the frames the model reads, 1 torch thread with 1
-  worker (on 2 cores, threads that share a core with the workers or another job stall at every
-  parallel region), and the video loss on a quarter of the batch.
+- `AFTER`: only the frames the model reads, 1 torch thread with 1 worker (on 2 cores, threads
+  that share a core with the workers or another job stall at every parallel region), and the
+  video loss on a quarter of the batch.
+- `FAST` (the recipe's set-up, the default under test): `AFTER` plus bfloat16 autocast with
+  float32 weights (`use_amp`, math SDPA kernel on a CPU) and compiled transformer blocks
+  (`compile_model`).
 
-`endowam-speed --train --dataset-root <EndoMotion>` prints both and their ratio.
+Each set-up trains its own copy of the model (same seed, same initial weights), because
+compiling changes a model in place. `endowam-speed --train --dataset-root <EndoMotion>` prints
+them and the ratio of the last to the first.
 """
 
 from __future__ import annotations
@@ -36,6 +42,8 @@ class TrainSetup:
     workers: int  # DataLoader worker processes
     video_batch_fraction: float  # EndoWAMConfig.video_batch_fraction
     decode_chunk: bool  # load every observation key at the whole action chunk (the old layout)
+    amp: bool = False  # EndoWAMConfig.use_amp
+    compile: bool = False  # EndoWAMConfig.compile_model
 
     def __post_init__(self) -> None:
         if self.threads < 1 or self.workers < 0 or not 0.0 < self.video_batch_fraction <= 1.0:
@@ -44,6 +52,8 @@ class TrainSetup:
 
 BEFORE = TrainSetup("before", threads=2, workers=4, video_batch_fraction=1.0, decode_chunk=True)
 AFTER = TrainSetup("after", threads=1, workers=1, video_batch_fraction=0.25, decode_chunk=False)
+FAST = TrainSetup("fast", threads=1, workers=1, video_batch_fraction=0.25, decode_chunk=False, amp=True, compile=True)
+SETUPS = {s.name: s for s in (BEFORE, AFTER, FAST)}
 
 
 def _dataset(root: Path, repo_id: str, cfg: Any, decode_chunk: bool):
@@ -69,7 +79,20 @@ def _select(batch: dict, positions: list[int]) -> dict:
     return out
 
 
-def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[TrainSetup, ...] = (BEFORE, AFTER),
+RECIPE_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "endowam_small.json"
+# What a TrainSetup sets itself; the rest of the model comes from the recipe's config.
+SETUP_FIELDS = ("video_batch_fraction", "use_amp", "compile_model")
+
+
+def recipe_policy_fields(path: Path = RECIPE_CONFIG) -> dict:
+    """The recipe's policy fields (configs/endowam_small.json) less its type and the set-up's own."""
+    import json
+
+    fields = json.loads(path.read_text())["policy"]
+    return {k: v for k, v in fields.items() if k != "type" and k not in SETUP_FIELDS}
+
+
+def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[TrainSetup, ...] = (BEFORE, FAST),
             batch_size: int = 16, steps: int = 8, warmup: int = 2, rounds: int = 2, seed: int = 0,
             progress: bool = True) -> dict:
     """samples/s per set-up and round (rounds alternate between the set-ups)."""
@@ -83,8 +106,8 @@ def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[T
     if not (root / "meta" / "info.json").is_file():
         raise FileNotFoundError(f"{root} is not a LeRobotDataset (no meta/info.json); build one with "
                                 "endowam-build-dataset --root <dir> ...")
-    torch.manual_seed(seed)
-    cfg = EndoWAMConfig(device="cpu", push_to_hub=False)
+    policy_fields = recipe_policy_fields()
+    cfg = EndoWAMConfig(device="cpu", **policy_fields)
     data = {}
     for s in setups:
         if s.decode_chunk not in data:
@@ -93,12 +116,17 @@ def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[T
     if tuple(meta.features[IMAGE]["shape"][:2]) != (cfg.image_size, cfg.image_size):
         raise ValueError(f"the dataset's frames are {meta.features[IMAGE]['shape'][:2]}, the small preset reads "
                          f"{cfg.image_size}x{cfg.image_size}")
-    policy = make_policy(cfg, ds_meta=meta)
     pre, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
-    opt = torch.optim.AdamW(policy.get_optim_params(), lr=cfg.optimizer_lr)
+    trainers = {}
+    for s in setups:  # one model per set-up, all from the same initial weights
+        torch.manual_seed(seed)
+        c = EndoWAMConfig(device="cpu", **{**policy_fields, "video_batch_fraction": s.video_batch_fraction,
+                                           "use_amp": s.amp, "compile_model": s.compile})
+        policy = make_policy(c, ds_meta=meta)
+        policy.train()
+        trainers[s.name] = (policy, torch.optim.AdamW(policy.get_optim_params(), lr=c.optimizer_lr))
     positions = cfg.observation_delta_indices
     old_positions = [sorted(set(range(cfg.chunk_size)) | set(positions)).index(i) for i in positions]
-    policy.train()
     results: dict[str, dict] = {s.name: {"setup": asdict(s), "samples_per_s": [], "data_wait_s": []} for s in setups}
     threads_before = torch.get_num_threads()
     bar = None
@@ -110,7 +138,7 @@ def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[T
         for _ in range(rounds):
             for s in setups:
                 torch.set_num_threads(s.threads)
-                policy.config.video_batch_fraction = s.video_batch_fraction
+                policy, opt = trainers[s.name]
                 dataset = data[s.decode_chunk][0]
                 loader = torch.utils.data.DataLoader(
                     dataset, batch_size=batch_size, shuffle=True, num_workers=s.workers, drop_last=True,
@@ -146,8 +174,9 @@ def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[T
     names = [s.name for s in setups]
     out = {"batch_size": batch_size, "steps_per_round": steps, "rounds": rounds, "frames_per_sample": {
         s.name: len(data[s.decode_chunk][0].delta_timestamps[IMAGE]) for s in setups}, "setups": results}
-    if len(names) == 2:
-        out["ratio"] = results[names[1]]["median_samples_per_s"] / results[names[0]]["median_samples_per_s"]
+    if len(names) >= 2:
+        out["ratio"] = results[names[-1]]["median_samples_per_s"] / results[names[0]]["median_samples_per_s"]
+        out["ratio_of"] = [names[-1], names[0]]
     return out
 
 
@@ -160,10 +189,11 @@ def report(result: dict) -> str:
         lines.append(
             f"  {name:7s} {r['median_samples_per_s']:6.1f} samples/s (rounds: {rates})  "
             f"{result['frames_per_sample'][name]} frames/sample, {s['threads']} threads, {s['workers']} workers, "
-            f"video loss on {s['video_batch_fraction']:.2f} of the batch, data wait "
+            f"video loss on {s['video_batch_fraction']:.2f} of the batch, amp {'on' if s['amp'] else 'off'}, "
+            f"compiled blocks {'on' if s['compile'] else 'off'}, data wait "
             f"{statistics.median(r['data_wait_s']) * 1e3:.0f} ms/step"
         )
     if "ratio" in result:
-        lines.append(f"  ratio: {result['ratio']:.2f}x")
+        lines.append(f"  ratio {result['ratio_of'][0]} / {result['ratio_of'][1]}: {result['ratio']:.2f}x")
     return "\n".join(lines)
 

@@ -39,6 +39,7 @@ ACTION_DECODINGS = ("argmax", "expectation")
 VARIANTS_NEEDING_TARGETS = ("fg", "cg", "fg_gen")
 ENCODERS = ("dct", "wan-vae")
 TEXT_ENCODERS = ("hashed", "cosmos")
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 COSMOS_HUB_ID = "nvidia/Cosmos-Predict2.5-2B"
 COSMOS_HUB_REVISION = "diffusers/base/post-trained"
 # Attention (self + cross) and feed-forward projections of every CosmosTransformerBlock.
@@ -182,6 +183,17 @@ class EndoWAMConfig(PreTrainedConfig):
       noise_seed: seed of the noise the single pass starts the future latents from at inference
         (None: fresh noise per call). Training always draws fresh noise.
 
+    Speed (they change no weight and no state-dict key; a checkpoint loads with either setting):
+      use_amp: LeRobot's field. Training and inference run under bfloat16 autocast with float32
+        weights and optimizer state (dtype="bfloat16" would store the weights in bfloat16, where
+        AdamW's small updates round away). The policy applies it itself, because lerobot-train
+        reads `dtype` instead for a policy that has one. On a CPU attention then runs on torch's
+        math SDPA kernel: the bfloat16 flash kernel's backward is slower there than float32's.
+      compile_model / compile_mode: torch.compile each Cosmos transformer block (world model and
+        Grounding DiT) in place, with static shapes (one graph per batch shape, seconds each on a
+        CPU). Whole-model compilation is not offered: the instruction strings and the policy's
+        Python-side checks would recompile it.
+
     Losses: L = L_action + lambda_video L_video + lambda_ground L_ground (L_ground is the Grounding
     DiT's loss for "fg", the OBB regression for "cg"; "fg_gen" puts its crops in L_video).
     Optimizer: AdamW (optimizer_lr, optimizer_weight_decay, optimizer_grad_clip_norm) with a
@@ -236,6 +248,8 @@ class EndoWAMConfig(PreTrainedConfig):
     gradient_checkpointing: bool = False
     dtype: str = "float32"
     noise_seed: int | None = 0
+    compile_model: bool = False
+    compile_mode: str = "default"
 
     # --- losses
     lambda_video: float = 0.5
@@ -360,6 +374,10 @@ class EndoWAMConfig(PreTrainedConfig):
         need(
             self.dtype in ("float32", "bfloat16", "float16"),
             f"dtype must be float32|bfloat16|float16, got {self.dtype!r}",
+        )
+        need(
+            self.compile_mode in COMPILE_MODES,
+            f"compile_mode must be one of {'|'.join(COMPILE_MODES)} (torch.compile's modes), got {self.compile_mode!r}",
         )
         need(self.lora_rank >= 0, f"lora_rank must be >= 0, got {self.lora_rank}")
         need(self.expert_dim % self.expert_heads == 0, "expert_dim must be divisible by expert_heads")

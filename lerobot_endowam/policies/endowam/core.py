@@ -147,6 +147,19 @@ class EndoWAM(nn.Module):
         n = self.config.n_future_latents
         return 2 * n if self.config.variant == "fg_gen" else n
 
+    def compile_blocks(self, mode: str = "default", **compile_kwargs: Any) -> int:
+        """torch.compile every Cosmos transformer block (world model and Grounding DiT) in place,
+        with static shapes: state-dict keys and weights stay as they are. -> blocks compiled.
+
+        Blocks, not the whole model: the text strings and Python-side branching around them would
+        recompile a whole-model graph, while the blocks share one graph per input shape."""
+        from diffusers.models.transformers.transformer_cosmos import CosmosTransformerBlock
+
+        blocks = [m for m in self.modules() if isinstance(m, CosmosTransformerBlock)]
+        for block in blocks:
+            block.compile(dynamic=False, mode=mode, **compile_kwargs)
+        return len(blocks)
+
     # --- inference: H and the action logits ------------------------------------------------------
     def features(self, batch: dict[str, Any]) -> tuple[Features, Tensor | None]:
         """The inference pass's H (fixed noise seed) and the normalised state the action expert

@@ -103,6 +103,8 @@ class EndoWAMPolicy(PreTrainedPolicy):
         if config.action_class_weights is None and config.balance_action_classes and dataset_meta is not None:
             config.action_class_weights = balanced_class_weights(dataset_meta, config.n_bins)
         self.model = EndoWAM(config)  # reads config.action_class_weights
+        if config.compile_model:
+            self.model.compile_blocks(config.compile_mode)
         from lerobot_env_endoscope.steering import bin_centres
 
         centres = torch.from_numpy(bin_centres(config.n_bins).astype(np.float32))
@@ -142,12 +144,31 @@ class EndoWAMPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def predict_logits(self, batch: dict[str, Any]) -> Tensor:
-        """The inference path up to the bins: (B, chunk_size, 3, n_bins) logits of a (preprocessed) batch."""
-        return self.model.action_logits(*self.features(batch))
+        """The inference path up to the bins: (B, chunk_size, 3, n_bins) float32 logits of a
+        (preprocessed) batch."""
+        feats, state = self.features(batch)
+        with self.precision():
+            return self.model.action_logits(feats, state).float()
 
     def actions(self, feats: Features, state: Tensor | None = None) -> Tensor:
         """Action expert on H -> (B, chunk_size, 3) continuous commands (`decode`)."""
-        return self.decode(self.model.action_logits(feats, state))
+        with self.precision():
+            return self.decode(self.model.action_logits(feats, state).float())
+
+    def precision(self) -> contextlib.AbstractContextManager:
+        """What every pass of the model runs under: with `use_amp` bfloat16 autocast (float32
+        weights), on a CPU also torch's math SDPA kernel (the bfloat16 flash kernel's backward is
+        slow there); without it nothing. Nested inside lerobot-eval's own autocast it is the same."""
+        if not self.config.use_amp:
+            return contextlib.nullcontext()
+        device = self.bin_centres.device.type
+        stack = contextlib.ExitStack()
+        stack.enter_context(torch.autocast(device, dtype=torch.bfloat16))
+        if device == "cpu":
+            from torch.nn.attention import SDPBackend, sdpa_kernel
+
+            stack.enter_context(sdpa_kernel([SDPBackend.MATH]))
+        return stack
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Any], **kwargs: Any) -> Tensor:
@@ -163,19 +184,22 @@ class EndoWAMPolicy(PreTrainedPolicy):
                 "EndoWAM's losses are masked means over the batch; reduction='none' is not supported."
             )
         self._check_training_batch(batch)
-        return self.model(batch)
+        with self.precision():
+            return self.model(batch)
 
     def features(self, batch: dict[str, Any]) -> tuple[Features, Tensor | None]:
         """The inference pass's H (fixed noise seed) and the normalised state the action expert
         reads with it (None without `use_state`), for a preprocessed batch: what attention maps
         and probes read. `predict_logits` is the action expert on exactly these."""
         self._check_observation(batch)
-        return self.model.features(batch)
+        with self.precision():
+            return self.model.features(batch)
 
     def conditioning(self, batch: dict[str, Any], training: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
         """Clean conditioning latents (B, C, n_cond, h, w) and the text context of the batch."""
         self._check_observation(batch, state=False)
-        return self.model.conditioning(batch, training)
+        with self.precision():
+            return self.model.conditioning(batch, training)
 
     @property
     def n_generated(self) -> int:

@@ -300,7 +300,8 @@ def test_config_rejects_unusable_setups():
                          ({"feature_block": 6}, r"feature_block must be in \[0, 5\], got 6"),
                          ({"tau_v": 0.0}, r"tau_v must be in \(0, 1\], got 0.0"),
                          ({"preset": "big"}, r"Unknown EndoWAM preset 'big'"),
-                         ({"action_decoding": "mean"}, r"action_decoding must be one of .*got 'mean'")):
+                         ({"action_decoding": "mean"}, r"action_decoding must be one of .*got 'mean'"),
+                         ({"compile_mode": "fast"}, r"compile_mode must be one of default\|.*got 'fast'")):
         with pytest.raises(ValueError, match=message):
             small_config(SIZE, **bad)
 
@@ -427,6 +428,7 @@ def test_phase_loss_weights_reweight_samples_by_the_phase_of_their_current_frame
     from lerobot_endowam.policies.endowam.action_expert import action_loss
     from lerobot_endowam.policies.endowam.modeling_endowam import chunk_labels
 
+    torch.manual_seed(0)  # the initial weights: a fixed draw, whichever tests ran before
     policy, pre, _, ds = _trained_setup(root, phase_loss_weights=[0.0, 0.0, 1.0], lambda_video=0.0, lambda_box=1.0)
     batch = batch_from(ds, FRAMES[:6], pre)
     phase = torch.tensor([0.0, 2.0, 1.0, 2.0, 0.0, 2.0])
@@ -506,3 +508,73 @@ def test_fine_tokens_let_the_expert_and_box_head_read_the_current_latent(root, t
     other = dataclasses.replace(policy.config, fine_tokens=False)
     with pytest.raises(RuntimeError, match="another EndoWAM architecture.*fine_tokens"):
         EndoWAMPolicy.from_pretrained(tmp_path, config=other)
+
+
+def _linear_output_dtypes(policy: EndoWAMPolicy, run) -> set[torch.dtype]:
+    """dtypes of every nn.Linear output (world model, expert, heads) while run() runs."""
+    seen: set[torch.dtype] = set()
+    hooks = [m.register_forward_hook(lambda _m, _i, out: seen.add(out.dtype))
+             for m in policy.modules() if isinstance(m, torch.nn.Linear)]
+    try:
+        run()
+    finally:
+        for h in hooks:
+            h.remove()
+    return seen
+
+
+def test_use_amp_runs_bfloat16_with_float32_weights_and_matches_float32(root):
+    torch.manual_seed(0)
+    fp32, pre, _, ds = _trained_setup(root, use_state=True, lambda_box=1.0)
+    amp, *_ = _trained_setup(root, use_state=True, lambda_box=1.0, use_amp=True)
+    amp.load_state_dict(fp32.state_dict())
+    batch = batch_from(ds, FRAMES[:6], pre)
+    obs = _observation(batch)
+    for p in (fp32, amp):
+        p.eval()
+    assert _linear_output_dtypes(fp32, lambda: fp32.predict_logits(obs)) == {torch.float32}
+    assert _linear_output_dtypes(amp, lambda: amp.predict_logits(obs)) == {torch.bfloat16}
+    ref, low = fp32.predict_logits(obs), amp.predict_logits(obs)
+    assert low.dtype == torch.float32  # decode and the losses read float32 logits
+    assert (low - ref).abs().max() < 0.05 * ref.abs().max()
+    assert (low.argmax(-1) == ref.argmax(-1)).float().mean() > 0.9
+    # Training: bfloat16 activations, float32 weights and gradients, the loss close to float32's.
+    for p in (fp32, amp):
+        p.train()
+    torch.manual_seed(1)
+    loss_ref, _ = fp32(batch)
+    torch.manual_seed(1)
+    seen = _linear_output_dtypes(amp, lambda: amp(batch)[0].backward())
+    torch.manual_seed(1)
+    loss_low, _ = amp(batch)
+    assert seen == {torch.bfloat16}
+    assert abs(float(loss_low) - float(loss_ref)) < 0.05 * float(loss_ref)
+    assert all(p.dtype == torch.float32 and p.grad is not None and p.grad.dtype == torch.float32
+               for p in amp.get_optim_params() if p.grad is not None)
+    assert sum(p.grad is not None for p in amp.get_optim_params()) > 0.9 * len(amp.get_optim_params())
+
+
+def test_compile_model_compiles_the_transformer_blocks_in_place(root, tmp_path):
+    from diffusers.models.transformers.transformer_cosmos import CosmosTransformerBlock
+
+    torch.manual_seed(0)
+    eager, pre, _, ds = _trained_setup(root)
+    compiled, *_ = _trained_setup(root, compile_model=True)
+    blocks = [m for m in compiled.modules() if isinstance(m, CosmosTransformerBlock)]
+    n_world = compiled.config.transformer_kwargs["num_layers"]
+    n_ground = compiled.config.grounding_dit_kwargs["num_layers"]
+    assert len(blocks) == n_world + n_ground and all(b._compiled_call_impl is not None for b in blocks)
+    assert not any(b._compiled_call_impl is not None for b in eager.modules() if isinstance(b, CosmosTransformerBlock))
+    assert list(compiled.state_dict()) == list(eager.state_dict())  # same keys: checkpoints interchange
+    compiled.save_pretrained(tmp_path)
+    reloaded = EndoWAMPolicy.from_pretrained(tmp_path, config=dataclasses.replace(compiled.config, compile_model=False))
+    assert all(torch.equal(a, b) for a, b in zip(reloaded.state_dict().values(), compiled.state_dict().values()))
+    # The compiled blocks compute what the eager ones do (dynamo's eager backend: the graph
+    # capture without inductor's C++ build, which takes a minute on a CPU).
+    traced, *_ = _trained_setup(root)
+    traced.load_state_dict(eager.state_dict())
+    assert traced.model.compile_blocks(backend="eager") == n_world + n_ground
+    obs = _observation(batch_from(ds, FRAMES[:4], pre))
+    for p in (eager, traced):
+        p.eval()
+    assert torch.allclose(traced.predict_logits(obs), eager.predict_logits(obs), atol=1e-5)
