@@ -1,10 +1,12 @@
 """The learning curve of a `lerobot-train` run: offline accuracy and closed-loop success per checkpoint.
 
-For every checkpoint `<train_dir>/checkpoints/<step>/pretrained_model` of an EndoWAM run:
+For every checkpoint `<train_dir>/checkpoints/<step>/pretrained_model` of a run of EndoWAM or of a
+baseline with continuous actions (ACT):
 
 - offline: per-axis accuracy of the executed action (chunk position 0) and of the whole chunk
   against the labels of held-out EndoMotion episodes (a build from seeds the training never saw),
-  through LeRobot's pre-processor and the policy's own inference path;
+  through LeRobot's pre-processor and the policy's own inference path (EndoWAM's argmax bins; a
+  baseline's commands through its post-processor, binned with the labels' edges);
 - closed loop: `lerobot-eval` on development seeds (3000+, never the protocol's 1000-1999), all
   procedures in one call, success and failure kind per procedure from `--env.outcome_log`.
 
@@ -40,6 +42,36 @@ def checkpoints(train_dir: Path) -> list[tuple[int, Path]]:
     return found
 
 
+def _heldout_batches(config, root: Path, max_samples: int, batch_size: int):
+    """Raw (not preprocessed) batches of up to `max_samples` frames of an EndoMotion build, evenly
+    spaced, loaded as lerobot-train loads them for `config` (its delta timestamps)."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+
+    meta = LeRobotDatasetMetadata("local/heldout", root=root)
+    ds = LeRobotDataset("local/heldout", root=root, delta_timestamps=resolve_delta_timestamps(config, meta))
+    idx = np.linspace(0, len(ds) - 1, min(max_samples, len(ds))).round().astype(int)
+    for start in range(0, len(idx), batch_size):
+        yield torch.utils.data.default_collate([ds[int(i)] for i in idx[start:start + batch_size]])
+
+
+def _frame_columns(batch: dict, hit, labels, valid) -> dict:
+    """The per-frame columns every policy's pass records (see `heldout_frames`)."""
+    from lerobot_endowam.endomotion.schema import PROCEDURE, SOURCE_SEED, STATE, TARGET_OBB, TARGET_VALID
+    from lerobot_endowam.policies.endowam.core import current_phase, per_frame
+    from lerobot_endowam.policies.endowam.grounding import obb_regression_target
+
+    b = len(labels)
+    out = {"hit": hit.float(), "valid": valid, "bins": labels, "phase": current_phase(batch),
+           "box_valid": per_frame(batch, TARGET_VALID)[:, 0], "state": batch[STATE].reshape(b, -1, 3)[:, 0],
+           "frame": per_frame(batch, "frame_index")[:, 0],
+           "obb": obb_regression_target(batch[TARGET_OBB].reshape(b, -1, 5)[:, 0].float())}  # fmt: skip
+    for key, name in ((PROCEDURE, "proc"), (SOURCE_SEED, "seed")):  # builder datasets record them
+        if key in batch:
+            out[name] = per_frame(batch, key)[:, 0]
+    return out
+
+
 def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_size: int = 64) -> dict[str, np.ndarray]:
     """One inference pass of `policy` over up to `max_samples` frames of an EndoMotion build (evenly
     spaced), loaded as lerobot-train loads them. Per frame, as numpy arrays: `hit` and `valid`
@@ -48,35 +80,20 @@ def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_siz
     them), the annotated box `obb`
     (6, as `obb_regression_target` writes it), and with a box head its prediction `pred` (6) and
     `box_err`, the centre distance in view units (FOV radius 1)."""
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-
-    from lerobot_endowam.endomotion.schema import PROCEDURE, SOURCE_SEED, STATE, TARGET_OBB, TARGET_VALID
-    from lerobot_endowam.policies.endowam.core import current_phase, per_frame
-    from lerobot_endowam.policies.endowam.grounding import obb_regression_target
+    from lerobot_endowam.endomotion.schema import TARGET_OBB
     from lerobot_endowam.policies.endowam.modeling_endowam import chunk_labels
 
-    meta = LeRobotDatasetMetadata("local/heldout", root=root)
-    ds = LeRobotDataset("local/heldout", root=root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
-    idx = np.linspace(0, len(ds) - 1, min(max_samples, len(ds))).round().astype(int)
     box_head = policy.model.box_head  # None without lambda_box
     cols: dict[str, list] = {}
     with torch.inference_mode():
-        for start in range(0, len(idx), batch_size):
-            batch = torch.utils.data.default_collate([ds[int(i)] for i in idx[start:start + batch_size]])
+        for batch in _heldout_batches(policy.config, root, max_samples, batch_size):
             labels, valid = chunk_labels(batch, policy.config.n_bins)
             feats, state = policy.features(preprocessor(batch))
             with policy.precision():  # = predict_logits, sharing H
                 pred = policy.model.action_logits(feats, state).argmax(-1)
-            obb = batch[TARGET_OBB][:, 0].float()
-            b = len(labels)
-            out = {"hit": (pred == labels).float(), "valid": valid, "bins": labels, "phase": current_phase(batch),
-                   "box_valid": per_frame(batch, TARGET_VALID)[:, 0], "state": batch[STATE].reshape(b, -1, 3)[:, 0],
-                   "frame": per_frame(batch, "frame_index")[:, 0], "obb": obb_regression_target(obb)}  # fmt: skip
-            for key, name in ((PROCEDURE, "proc"), (SOURCE_SEED, "seed")):  # builder datasets record them
-                if key in batch:
-                    out[name] = per_frame(batch, key)[:, 0]
+            out = _frame_columns(batch, pred == labels, labels, valid)
             if box_head is not None:
+                obb = batch[TARGET_OBB][:, 0].float()
                 out["pred"] = box_head.predict(feats)[:, 0]
                 out["box_err"] = 2.0 * torch.linalg.vector_norm(out["pred"][:, :2] - obb[:, :2], dim=-1)
             for k, v in out.items():
@@ -84,17 +101,67 @@ def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_siz
     return {k: torch.cat(v).numpy() for k, v in cols.items()}
 
 
+def dataset_bins(root: Path) -> int:
+    """The bins per axis an EndoMotion build was labelled with (meta/endomotion_build.json)."""
+    from lerobot_endowam.endomotion.labels import LabelRule
+
+    build = Path(root) / "meta" / "endomotion_build.json"
+    plan = json.loads(build.read_text()).get("plan", {}) if build.is_file() else {}
+    return int(plan.get("bins", LabelRule.n_bins))
+
+
+def baseline_heldout_frames(checkpoint: Path, root: Path, max_samples: int, batch_size: int = 64) -> dict:
+    """`heldout_frames` for a policy with continuous actions (ACT): its action chunk for the current
+    frame, through its own pre- and post-processor, binned with the labels' edges (`action_labels`,
+    the build's bins), against the labels of the action chunk it was trained on."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    from lerobot_endowam.policies.endowam.modeling_endowam import action_labels, chunk_labels
+
+    config = PreTrainedConfig.from_pretrained(checkpoint)
+    if config.n_obs_steps != 1:
+        raise ValueError(
+            f"{checkpoint}: the offline accuracy reads one frame per sample, but this {config.type} policy "
+            f"conditions on n_obs_steps={config.n_obs_steps} frames through its observation queue; only its "
+            "closed-loop curve (lerobot-eval) applies."
+        )
+    policy = get_policy_class(config.type).from_pretrained(checkpoint).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    n_bins = dataset_bins(root)
+    cols: dict[str, list] = {}
+    with torch.inference_mode():
+        for batch in _heldout_batches(policy.config, root, max_samples, batch_size):
+            labels, valid = chunk_labels(batch, n_bins)
+            chunk = post(policy.predict_action_chunk(pre(dict(batch))))  # (B, K', 3) env commands
+            k = min(chunk.shape[1], labels.shape[1])
+            pred = action_labels(chunk[:, :k].float(), n_bins)[0]
+            out = _frame_columns(batch, pred == labels[:, :k], labels[:, :k], valid[:, :k])
+            for key, v in out.items():
+                cols.setdefault(key, []).append(v)
+    return {k: torch.cat(v).numpy() for k, v in cols.items()}
+
+
+def policy_type(checkpoint: Path) -> str:
+    """The `type` of a pretrained_model folder's config.json (endowam, act, ...)."""
+    return json.loads((Path(checkpoint) / "config.json").read_text())["type"]
+
+
 def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 1024, batch_size: int = 64) -> dict:
-    """Per-axis accuracy of the predicted bins on held-out frames (evenly spaced over the dataset)."""
+    """Per-axis accuracy of the predicted bins on held-out frames (evenly spaced over the dataset):
+    EndoWAM's argmax bins, or a continuous policy's commands binned like the labels."""
     from lerobot.policies.factory import make_pre_post_processors
 
     from lerobot_endowam.policies.endowam.action_expert import AXES
     from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
     from lerobot_env_endoscope.env import PHASES
 
-    policy = EndoWAMPolicy.from_pretrained(checkpoint).eval()
-    pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
-    f = heldout_frames(policy, pre, heldout_root, max_samples, batch_size)
+    if policy_type(checkpoint) == "endowam":
+        policy = EndoWAMPolicy.from_pretrained(checkpoint).eval()
+        pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+        f = heldout_frames(policy, pre, heldout_root, max_samples, batch_size)
+    else:
+        f = baseline_heldout_frames(checkpoint, heldout_root, max_samples, batch_size)
     valid = f["valid"].astype(np.float64)  # counts and rates in float64, as they are recorded
     scored = f["hit"].astype(np.float64) * valid
     hits, counts = scored.sum(0), valid.sum(0)  # (K, 3)
@@ -126,7 +193,8 @@ def closed_loop(checkpoint: Path, out_dir: Path, episodes: int, seed: int = DEV_
     if seed < 2000 and seed + episodes > 1000:
         raise ValueError(f"seeds {seed}..{seed + episodes - 1} overlap the evaluation protocol's 1000-1999; "
                          f"the learning curve uses development seeds ({DEV_SEED}+)")
-    run = EvalRun("endowam", None, out_dir, episodes, tasks, seed=seed, batch_size=min(batch_size, episodes))
+    run = EvalRun(policy_type(checkpoint), None, out_dir, episodes, tasks, seed=seed,
+                  batch_size=min(batch_size, episodes))
     job = eval_job(run, None, checkpoint, "cpu", out_dir.parent)
     job.log = out_dir.parent / f"{out_dir.name}.log"
     run_jobs([job], parallel=1, desc=f"eval {checkpoint.parent.name}", cpus=1)
@@ -149,9 +217,13 @@ def curve(train_dir: Path, heldout_root: Path, out: Path, episodes: int = 8, see
         raise ValueError(f"step_offset must be >= 0, got {step_offset}")
     out_json = out.with_suffix(".json")
     result = json.loads(out_json.read_text()) if out_json.exists() else {}
-    run = result.setdefault(label, {"train_dir": _rel(train_dir), "heldout": _rel(heldout_root),
+    kind = policy_type(checkpoints(train_dir)[0][1])
+    run = result.setdefault(label, {"policy": kind, "train_dir": _rel(train_dir), "heldout": _rel(heldout_root),
                                     "dev_seeds": [seed, seed + episodes - 1], "checkpoints": {},
                                     **({"step_offset": step_offset} if step_offset else {})})
+    if run.get("policy", "endowam") != kind:
+        raise ValueError(f"{out_json} holds {label!r} (policy {run.get('policy', 'endowam')}) but {train_dir} trains "
+                         f"policy {kind}; use another --label")
     if run.get("step_offset", 0) != step_offset:
         raise ValueError(f"{out_json} holds {label!r} with step_offset {run.get('step_offset', 0)}, not {step_offset}; "
                          "use another --label")
@@ -204,11 +276,14 @@ def plot(result: dict, path: Path) -> Path:
             ax2.plot(steps, [100 * r["closed_loop"]["success_rate"].get(task, np.nan) for r in rows], marker,
                      color=c, alpha=0.5, ms=4)  # fmt: skip
         ax2.plot(steps, [100 * r["closed_loop"]["average"] for r in rows], "-", color=c, lw=2)
-    # How the dev-seed episodes ended, checkpoint by checkpoint: why a target is missed. Every run
-    # whose steps do not repeat an earlier run's (a fine-tune continues the curve; a side run
-    # stopped at a step the main run also has is left to the other panels).
+    # How the dev-seed episodes ended, checkpoint by checkpoint: why a target is missed. Every EndoWAM
+    # run whose steps do not repeat an earlier run's (a fine-tune continues the curve; a side run
+    # stopped at a step the main run also has is left to the other panels); baselines (runs of
+    # another policy, older runs recorded no policy and are EndoWAM's) are left to the other panels.
     steps, rows = [], []
     for _, run in sorted(result.items(), key=lambda kv: kv[0] != "endowam"):  # the main run first
+        if run.get("policy", "endowam") != "endowam":
+            continue
         for s in sorted(int(k) for k in run["checkpoints"]):
             if s not in steps:
                 steps.append(s)
@@ -225,7 +300,7 @@ def plot(result: dict, path: Path) -> Path:
             title="offline, executed action, final approach", ylim=(0, 1))
     ax2.set(xlabel="training step", ylabel="success %", title="closed loop, development seeds (line: average)",
             ylim=(0, 100))
-    ax3.set(xlabel="training step", ylabel="episodes (all procedures)", title="how the dev-seed episodes ended")
+    ax3.set(xlabel="training step", ylabel="episodes (all procedures)", title="how the dev-seed episodes ended (EndoWAM)")
     for ax in (ax1, ax4, ax2, ax3):
         ax.grid(alpha=0.3)
     ax3.legend(fontsize=8)

@@ -13,9 +13,10 @@ same machine in the same minutes:
 - `AFTER`: only the frames the model reads, 1 torch thread with 1 worker (on 2 cores, threads
   that share a core with the workers or another job stall at every parallel region), and the
   video loss on a quarter of the batch.
-- `FAST` (the recipe's set-up, the default under test): `AFTER` plus bfloat16 autocast with
-  float32 weights (`use_amp`, math SDPA kernel on a CPU) and compiled transformer blocks
-  (`compile_model`).
+- `COMPILED`: `AFTER` with compiled transformer blocks (`compile_model`).
+- `FAST`: `COMPILED` plus bfloat16 autocast with float32 weights (`use_amp`, math SDPA kernel on
+  a CPU). Only for a CPU with bfloat16 arithmetic (AVX512-BF16 or AMX): elsewhere bfloat16 runs
+  in software and a step is an order of magnitude slower.
 
 Each set-up trains its own copy of the model (same seed, same initial weights), because
 compiling changes a model in place. `endowam-speed --train --dataset-root <EndoMotion>` prints
@@ -52,8 +53,9 @@ class TrainSetup:
 
 BEFORE = TrainSetup("before", threads=2, workers=4, video_batch_fraction=1.0, decode_chunk=True)
 AFTER = TrainSetup("after", threads=1, workers=1, video_batch_fraction=0.25, decode_chunk=False)
+COMPILED = TrainSetup("compiled", threads=1, workers=1, video_batch_fraction=0.25, decode_chunk=False, compile=True)
 FAST = TrainSetup("fast", threads=1, workers=1, video_batch_fraction=0.25, decode_chunk=False, amp=True, compile=True)
-SETUPS = {s.name: s for s in (BEFORE, AFTER, FAST)}
+SETUPS = {s.name: s for s in (BEFORE, AFTER, COMPILED, FAST)}
 
 
 def _dataset(root: Path, repo_id: str, cfg: Any, decode_chunk: bool):
@@ -92,7 +94,7 @@ def recipe_policy_fields(path: Path = RECIPE_CONFIG) -> dict:
     return {k: v for k, v in fields.items() if k != "type" and k not in SETUP_FIELDS}
 
 
-def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[TrainSetup, ...] = (BEFORE, FAST),
+def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[TrainSetup, ...] = (BEFORE, COMPILED),
             batch_size: int = 16, steps: int = 8, warmup: int = 2, rounds: int = 2, seed: int = 0,
             progress: bool = True) -> dict:
     """samples/s per set-up and round (rounds alternate between the set-ups)."""

@@ -232,8 +232,9 @@ def main(argv: list[str] | None = None) -> None:
     train.add_argument("--train-steps", type=positive_int, default=30,
                        help="timed steps per round and set-up (after --warmup steps that drain the prefetch)")
     train.add_argument("--rounds", type=positive_int, default=2, help="alternating rounds per set-up")
-    train.add_argument("--setups", nargs="+", default=["before", "fast"],
-                       help="set-ups of lerobot_endowam.benchmark.train_speed (before, after, fast); "
+    train.add_argument("--setups", nargs="+", default=["before", "after", "compiled"],
+                       help="set-ups of lerobot_endowam.benchmark.train_speed (before, after, compiled, fast: "
+                            "fast needs a CPU with bfloat16 arithmetic); "
                             "the ratio is the last over the first")
     p.add_argument("--json", default=None, help="also write the numbers to this file")
     args = p.parse_args(argv)

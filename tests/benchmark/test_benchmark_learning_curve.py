@@ -11,11 +11,12 @@ from lerobot_endowam.benchmark import learning_curve as lc
 from lerobot_endowam.cli import endowam_learning_curve as lc_cli
 
 
-def fake_run(root: Path, steps: list[int]) -> Path:
+def fake_run(root: Path, steps: list[int], policy: str = "endowam") -> Path:
     for s in steps:
         d = root / "checkpoints" / f"{s:06d}" / "pretrained_model"
         d.mkdir(parents=True)
         (d / "model.safetensors").write_bytes(f"weights {s}".encode())
+        (d / "config.json").write_text(json.dumps({"type": policy}))
     return root
 
 
@@ -61,6 +62,14 @@ def test_fine_tune_continues_the_curve_and_cached_rows_are_not_rerun(tmp_path, c
 
     with pytest.raises(ValueError, match="holds 'endowam_dagger' with step_offset 2000, not 1000"):
         lc.curve(dagger, tmp_path, out, episodes=4, label="endowam_dagger", work=tmp_path / "work", step_offset=1000)
+
+    # A baseline's run is its own curve, recorded with its policy; a label of another policy's run is refused.
+    act = fake_run(tmp_path / "act", [500], policy="act")
+    lc.curve(act, tmp_path, out, episodes=4, label="act", work=tmp_path / "work")
+    result = json.loads(out.with_suffix(".json").read_text())
+    assert result["act"]["policy"] == "act" and result["endowam"]["policy"] == "endowam"
+    with pytest.raises(ValueError, match=r"holds 'endowam' \(policy endowam\) but .* trains policy act; use another --label"):
+        lc.curve(act, tmp_path, out, episodes=4, label="endowam", work=tmp_path / "work")
 
 
 def test_cli_refuses_a_negative_offset_and_protocol_seeds(tmp_path, capsys):
@@ -126,3 +135,62 @@ def test_offline_accuracy_splits_the_executed_action_by_phase(mini_endomotion, t
     for axis in ("insertion", "roll", "bending"):
         pooled = sum(row["labels"] * row[f"acc_{axis}"] for row in rows.values()) / total
         assert pooled == pytest.approx(result[f"acc_{axis}"], abs=1e-9)
+
+
+def _act_checkpoint(root: Path, out: Path) -> None:
+    """A random-weight ACT saved as lerobot-train saves it for the mini EndoMotion build."""
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    meta = LeRobotDatasetMetadata("local/mini_endomotion", root=root)
+    cfg = ACTConfig(device="cpu", chunk_size=6, n_action_steps=1, dim_model=32, dim_feedforward=64, n_heads=2,
+                    n_encoder_layers=1, n_decoder_layers=1, use_vae=False, pretrained_backbone_weights=None)
+    torch.manual_seed(0)
+    policy = make_policy(cfg, ds_meta=meta)
+    pre, post = make_pre_post_processors(policy.config, dataset_stats=meta.stats)
+    for part in (policy, pre, post):
+        part.save_pretrained(out)
+
+
+def test_offline_accuracy_of_a_continuous_policy_bins_its_commands_like_the_labels(mini_endomotion, tmp_path,
+                                                                                  monkeypatch):
+    """ACT's chunk, un-normalised by its post-processor and binned with the labels' edges: an ACT
+    that outputs the (normalised) true chunk scores 1 on every axis and chunk position, one that
+    outputs "hold" scores the share of hold labels; the mini build's labels are not all hold."""
+    import numpy as np
+    import torch
+    from lerobot.policies.act.modeling_act import ACTPolicy
+
+    from lerobot_endowam.endomotion import schema
+    from lerobot_endowam.policies.endowam.modeling_endowam import action_labels
+
+    torch.set_num_threads(1)
+    _act_checkpoint(mini_endomotion, tmp_path)
+    seen = {}
+
+    def oracle(self, batch):  # the pre-processed batch holds the normalised action chunk
+        seen["shape"] = tuple(batch[schema.ACTION].shape)
+        return batch[schema.ACTION].clone()
+
+    monkeypatch.setattr(ACTPolicy, "predict_action_chunk", oracle)
+    right = lc.offline_accuracy(tmp_path, mini_endomotion, max_samples=12, batch_size=6)
+    assert seen["shape"][1:] == (6, 3)
+    for axis in ("insertion", "roll", "bending"):
+        assert right[f"acc_{axis}"] == 1.0 and right[f"acc_{axis}_chunk"] == 1.0
+
+    # A zero output is the dataset's mean command once ACT's post-processor un-normalises it (MEAN_STD):
+    # its bins then hit exactly the labels that fall in the mean command's bins.
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    mean = torch.as_tensor(LeRobotDatasetMetadata("local/mini_endomotion", root=mini_endomotion).stats[schema.ACTION]
+                           ["mean"], dtype=torch.float32)
+    mean_bins = action_labels(mean, 5)[0].numpy()
+    monkeypatch.setattr(ACTPolicy, "predict_action_chunk", lambda self, batch: torch.zeros_like(batch[schema.ACTION]))
+    frames = lc.baseline_heldout_frames(tmp_path, mini_endomotion, max_samples=12, batch_size=6)
+    assert frames["hit"].shape == frames["valid"].shape == frames["bins"].shape == (12, 6, 3)
+    want = (frames["bins"] == mean_bins)
+    assert np.array_equal(frames["hit"].astype(bool), want)
+    valid = frames["valid"][:, 0] > 0
+    assert valid.any() and not want[:, 0][valid].all()  # not every label is the mean's bin: the test can fail

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -45,6 +46,12 @@ MODEL_PREFIX = "model."
 # Older formats whose weights this version reads, and how their keys map to today's.
 KEY_UPGRADES = {"2": lambda key: MODEL_PREFIX + key}
 CLASS_WEIGHT_RANGE = (0.25, 4.0)
+
+
+def cpu_has_bfloat16() -> bool:
+    """Whether this CPU does bfloat16 arithmetic in hardware (AVX512-BF16 or AMX); without it torch
+    emulates bfloat16 and autocast makes a step slower, not faster."""
+    return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
 
 
 def check_dataset_bins(dataset_meta: Any, n_bins: int) -> None:
@@ -103,6 +110,12 @@ class EndoWAMPolicy(PreTrainedPolicy):
         if config.action_class_weights is None and config.balance_action_classes and dataset_meta is not None:
             config.action_class_weights = balanced_class_weights(dataset_meta, config.n_bins)
         self.model = EndoWAM(config)  # reads config.action_class_weights
+        if config.use_amp and torch.device(config.device or "cpu").type == "cpu" and not cpu_has_bfloat16():
+            logging.warning(
+                "EndoWAM use_amp on a CPU without bfloat16 arithmetic (no AVX512-BF16/AMX; this one: %s): torch "
+                "emulates bfloat16 here, and a training step of the small preset measured 11x slower than float32. "
+                "Set --policy.use_amp=false on this machine.", torch.backends.cpu.get_cpu_capability(),
+            )
         if config.compile_model:
             self.model.compile_blocks(config.compile_mode)
         from lerobot_env_endoscope.steering import bin_centres

@@ -578,3 +578,17 @@ def test_compile_model_compiles_the_transformer_blocks_in_place(root, tmp_path):
     for p in (eager, traced):
         p.eval()
     assert torch.allclose(traced.predict_logits(obs), eager.predict_logits(obs), atol=1e-5)
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_use_amp_warns_on_a_cpu_that_emulates_bfloat16(monkeypatch, caplog, native):
+    from lerobot_endowam.policies.endowam import modeling_endowam
+
+    monkeypatch.setattr(modeling_endowam, "cpu_has_bfloat16", lambda: native)
+    with caplog.at_level("WARNING"):
+        EndoWAMPolicy(small_config(SIZE, use_amp=True))
+        EndoWAMPolicy(small_config(SIZE))  # no amp: never a warning
+    warned = [r for r in caplog.records if "use_amp on a CPU without bfloat16" in r.getMessage()]
+    assert len(warned) == (0 if native else 1)
+    if warned:
+        assert "--policy.use_amp=false" in warned[0].getMessage()
