@@ -55,17 +55,18 @@ def _heldout_batches(config, root: Path, max_samples: int, batch_size: int):
         yield torch.utils.data.default_collate([ds[int(i)] for i in idx[start:start + batch_size]])
 
 
-def _frame_columns(batch: dict, hit, labels, valid) -> dict:
-    """The per-frame columns every policy's pass records (see `heldout_frames`)."""
-    from lerobot_endowam.endomotion.schema import PROCEDURE, SOURCE_SEED, STATE, TARGET_OBB, TARGET_VALID
-    from lerobot_endowam.policies.endowam.core import current_phase, per_frame
+def _frame_columns(batch: dict, hit, labels, valid, now: int = 0) -> dict:
+    """The per-frame columns every policy's pass records (see `heldout_frames`); `now` is the
+    current frame's position among the observation keys' delta indices (`current_frame_index`)."""
+    from lerobot_endowam.endomotion.schema import PHASE, PROCEDURE, SOURCE_SEED, STATE, TARGET_OBB, TARGET_VALID
+    from lerobot_endowam.policies.endowam.core import per_frame
     from lerobot_endowam.policies.endowam.grounding import obb_regression_target
 
     b = len(labels)
-    out = {"hit": hit.float(), "valid": valid, "bins": labels, "phase": current_phase(batch),
-           "box_valid": per_frame(batch, TARGET_VALID)[:, 0], "state": batch[STATE].reshape(b, -1, 3)[:, 0],
-           "frame": per_frame(batch, "frame_index")[:, 0],
-           "obb": obb_regression_target(batch[TARGET_OBB].reshape(b, -1, 5)[:, 0].float())}  # fmt: skip
+    out = {"hit": hit.float(), "valid": valid, "bins": labels, "phase": per_frame(batch, PHASE)[:, now].float(),
+           "box_valid": per_frame(batch, TARGET_VALID)[:, now], "state": batch[STATE].reshape(b, -1, 3)[:, now],
+           "frame": per_frame(batch, "frame_index")[:, 0],  # not an observation key: the current frame's
+           "obb": obb_regression_target(batch[TARGET_OBB].reshape(b, -1, 5)[:, now].float())}  # fmt: skip
     for key, name in ((PROCEDURE, "proc"), (SOURCE_SEED, "seed")):  # builder datasets record them
         if key in batch:
             out[name] = per_frame(batch, key)[:, 0]
@@ -111,35 +112,49 @@ def dataset_bins(root: Path) -> int:
 
 
 def baseline_heldout_frames(checkpoint: Path, root: Path, max_samples: int, batch_size: int = 64) -> dict:
-    """`heldout_frames` for a policy with continuous actions (ACT): its action chunk for the current
-    frame, through its own pre- and post-processor, binned with the labels' edges (`action_labels`,
-    the build's bins), against the labels of the action chunk it was trained on."""
+    """`heldout_frames` for a policy with continuous actions (ACT, Diffusion Policy): its action chunk
+    for the current frame (from its observation history where it has one: LeRobot's policies read a
+    dataset batch at their own delta indices), through its own pre- and post-processor, binned with
+    the labels' edges (`action_labels`, the build's bins), against the labels of the actions from the
+    current step on."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
     from lerobot_endowam.policies.endowam.modeling_endowam import action_labels, chunk_labels
 
     config = PreTrainedConfig.from_pretrained(checkpoint)
-    if config.n_obs_steps != 1:
-        raise ValueError(
-            f"{checkpoint}: the offline accuracy reads one frame per sample, but this {config.type} policy "
-            f"conditions on n_obs_steps={config.n_obs_steps} frames through its observation queue; only its "
-            "closed-loop curve (lerobot-eval) applies."
-        )
     policy = get_policy_class(config.type).from_pretrained(checkpoint).eval()
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
-    n_bins = dataset_bins(root)
+    n_bins, now = dataset_bins(root), current_action_index(policy.config)
     cols: dict[str, list] = {}
     with torch.inference_mode():
         for batch in _heldout_batches(policy.config, root, max_samples, batch_size):
-            labels, valid = chunk_labels(batch, n_bins)
+            labels, valid = (t[:, now:] for t in chunk_labels(batch, n_bins))
+            policy.reset()  # empty observation queues: the policy reads the batch's own history
             chunk = post(policy.predict_action_chunk(pre(dict(batch))))  # (B, K', 3) env commands
             k = min(chunk.shape[1], labels.shape[1])
             pred = action_labels(chunk[:, :k].float(), n_bins)[0]
-            out = _frame_columns(batch, pred == labels[:, :k], labels[:, :k], valid[:, :k])
+            out = _frame_columns(batch, pred == labels[:, :k], labels[:, :k], valid[:, :k],
+                                 current_frame_index(policy.config))
             for key, v in out.items():
                 cols.setdefault(key, []).append(v)
     return {k: torch.cat(v).numpy() for k, v in cols.items()}
+
+
+def current_action_index(config) -> int:
+    """Where the current step's action sits in the chunk a dataset batch loads for `config`: 0 for
+    ACT and EndoWAM, n_obs_steps - 1 for Diffusion Policy (its actions start with the history's)."""
+    indices = list(config.action_delta_indices)
+    if 0 not in indices:
+        raise ValueError(f"{config.type}'s action_delta_indices {indices[:4]}... do not include the current step 0")
+    return indices.index(0)
+
+
+def current_frame_index(config) -> int:
+    """The current frame's position among the delta indices a batch loads observations at (0 when
+    it loads the current frame alone; n_obs_steps - 1 for Diffusion Policy's history)."""
+    indices = config.observation_delta_indices
+    return 0 if indices is None else list(indices).index(0)
 
 
 def policy_type(checkpoint: Path) -> str:

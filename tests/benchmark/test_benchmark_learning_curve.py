@@ -194,3 +194,14 @@ def test_offline_accuracy_of_a_continuous_policy_bins_its_commands_like_the_labe
     assert np.array_equal(frames["hit"].astype(bool), want)
     valid = frames["valid"][:, 0] > 0
     assert valid.any() and not want[:, 0][valid].all()  # not every label is the mean's bin: the test can fail
+
+
+def test_the_current_action_is_found_in_each_policy_s_chunk():
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    assert lc.current_action_index(ACTConfig()) == 0
+    assert lc.current_action_index(DiffusionConfig(n_obs_steps=2)) == 1  # actions from t-1 on
+    assert lc.current_action_index(DiffusionConfig(n_obs_steps=3, horizon=16, n_action_steps=8)) == 2
+    assert lc.current_frame_index(ACTConfig()) == 0  # the current frame alone
+    assert lc.current_frame_index(DiffusionConfig(n_obs_steps=2)) == 1  # frames t-1, t
