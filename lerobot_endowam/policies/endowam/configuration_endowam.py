@@ -150,6 +150,10 @@ class EndoWAMConfig(PreTrainedConfig):
       action_decoding: how the bins become the command: "argmax" (each axis executes its most
         probable bin's centre, what the labels encode) | "expectation" (the probability-weighted
         mean of the bin centres: a graded command where the policy hesitates between bins).
+      temporal_ensemble_coeff: None (default) executes each chunk's first step. A number (ACT's
+        convention, 0.01 in the ACT paper; needs n_action_steps 1) averages the bin probabilities
+        that the last chunk_size chunks predicted for the current step, weights exp(-coeff * i)
+        from the oldest, and decodes the average (`temporal_ensemble.BinEnsembler`). Inference only.
       action_class_weights: per axis, n_bins class weights of the cross-entropy (w_a in the paper).
         None with balance_action_classes: inverse bin frequencies of the training dataset
         (clipped to [0.25, 4]), computed once and written back here so checkpoints keep them.
@@ -223,6 +227,7 @@ class EndoWAMConfig(PreTrainedConfig):
     n_action_steps: int = 4
     n_bins: int = 5  # = LabelRule.n_bins, what EndoMotion is built with (a test keeps them equal)
     action_decoding: str = "argmax"
+    temporal_ensemble_coeff: float | None = None
     use_state: bool = False
     action_class_weights: list[list[float]] | None = None
     balance_action_classes: bool = True
@@ -333,6 +338,16 @@ class EndoWAMConfig(PreTrainedConfig):
             1 <= self.n_action_steps <= self.chunk_size,
             f"n_action_steps must be in [1, chunk_size={self.chunk_size}], got {self.n_action_steps}",
         )
+        if self.temporal_ensemble_coeff is not None:
+            need(
+                math.isfinite(self.temporal_ensemble_coeff),
+                f"temporal_ensemble_coeff must be a finite number or None, got {self.temporal_ensemble_coeff}",
+            )
+            need(
+                self.n_action_steps == 1,
+                "temporal_ensemble_coeff ensembles the chunks of every step, which needs n_action_steps=1 "
+                f"(got {self.n_action_steps}); set --policy.n_action_steps=1",
+            )
         need(0.0 < self.tau_v <= 1.0, f"tau_v must be in (0, 1], got {self.tau_v}")
         need(0.0 <= self.cond_timestep < self.tau_v, f"cond_timestep must be in [0, tau_v), got {self.cond_timestep}")
         need(self.n_future_latents >= 1, f"n_future_latents must be >= 1, got {self.n_future_latents}")

@@ -34,6 +34,7 @@ from lerobot_endowam.endomotion.schema import ACTION, PHASE, TARGET_OBB, TARGET_
 from .action_expert import AXES
 from .configuration_endowam import EndoWAMConfig
 from .core import EndoWAM, action_labels, build_world_model, chunk_labels, current_phase, task_list
+from .temporal_ensemble import BinEnsembler
 from .world_model import Features, WanVAEEncoder
 
 ARCH_PREFIX = "endowam."
@@ -142,6 +143,8 @@ class EndoWAMPolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         self._action_queue: deque[Tensor] = deque([], maxlen=self.config.n_action_steps)
+        coeff = self.config.temporal_ensemble_coeff
+        self._ensembler = None if coeff is None else BinEnsembler(coeff, self.config.chunk_size)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Any], **kwargs: Any) -> Tensor:
@@ -185,6 +188,9 @@ class EndoWAMPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Any], **kwargs: Any) -> Tensor:
+        if self._ensembler is not None:  # every step: this chunk joins the earlier ones' predictions
+            probs = self._ensembler.update(self.predict_logits(batch).softmax(-1))
+            return self.decode(probs.clamp_min(1e-12).log())
         if len(self._action_queue) == 0:
             chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
             self._action_queue.extend(chunk.transpose(0, 1))

@@ -5,6 +5,7 @@ bad input, variants."""
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -592,3 +593,38 @@ def test_use_amp_warns_on_a_cpu_that_emulates_bfloat16(monkeypatch, caplog, nati
     assert len(warned) == (0 if native else 1)
     if warned:
         assert "--policy.use_amp=false" in warned[0].getMessage()
+
+
+def test_temporal_ensemble_averages_the_chunks_predictions_for_the_current_step(monkeypatch):
+    """Each step's chunk predicts the next chunk_size steps; with temporal_ensemble_coeff the action
+    at step t decodes the exp-weighted mean (oldest weighs exp(0)) of the bin probabilities that the
+    chunks of steps t-K+1..t gave for t; reset() forgets them; without it the first step executes."""
+    k, n_bins, coeff = 3, 5, 0.5
+    cfg = small_config(SIZE, chunk_size=k, n_action_steps=1, temporal_ensemble_coeff=coeff)
+    policy = EndoWAMPolicy(cfg).eval()
+    torch.manual_seed(0)
+    chunks = [torch.randn(2, k, 3, n_bins) * 3 for _ in range(5)]
+    calls = iter(chunks)
+    monkeypatch.setattr(policy, "predict_logits", lambda batch: next(calls))
+    got = [policy.select_action({}) for _ in range(5)]
+    for t in range(5):
+        ages = range(min(t + 1, k))  # chunk of step t - a predicted step t at its position a
+        oldest_first = sorted(ages, reverse=True)
+        w = torch.tensor([math.exp(-coeff * i) for i in range(len(oldest_first))])
+        mean = sum(wi * chunks[t - a][:, a].softmax(-1) for wi, a in zip(w, oldest_first, strict=True)) / w.sum()
+        assert torch.equal(got[t], policy.bin_centres[mean.argmax(-1)])
+    # A step whose ensemble overrules the newest chunk's own first bin: ensembling changes actions.
+    assert any(not torch.equal(got[t], policy.bin_centres[chunks[t][:, 0].argmax(-1)]) for t in range(1, 5))
+    policy.reset()
+    calls = iter(chunks)
+    assert torch.equal(policy.select_action({}), policy.bin_centres[chunks[0][:, 0].argmax(-1)])  # history gone
+    calls = iter([torch.randn(3, k, 3, n_bins)])
+    with pytest.raises(ValueError, match="batch changed from 2 to 3 envs without reset"):
+        policy.select_action({})
+
+
+def test_temporal_ensemble_needs_single_step_replanning():
+    with pytest.raises(ValueError, match="needs n_action_steps=1 .*got 4"):
+        small_config(SIZE, n_action_steps=4, temporal_ensemble_coeff=0.01)
+    with pytest.raises(ValueError, match="finite number or None, got nan"):
+        small_config(SIZE, n_action_steps=1, temporal_ensemble_coeff=float("nan"))
