@@ -45,10 +45,7 @@ source scripts/recipe_lib.sh
 t0=$(date +%s)
 
 stamp "BC datasets (as scripts/train_endowam.sh builds them)"
-.venv/bin/endowam-build-dataset --root "$R/endomotion" --repo-id local/endomotion \
-  --episodes-per-task "${RECIPE_EPISODES:-20}" --seed 0 --num-workers 2 --detector-noise "$NOISE"
-.venv/bin/endowam-build-dataset --root "$R/heldout" --repo-id local/heldout \
-  --episodes-per-task 2 --seed 5000 --num-workers 2 --detector-noise "$NOISE"
+recipe_datasets "$R" "${RECIPE_EPISODES:-20}" "$NOISE"
 stamp "on-policy data: $EPISODES rollouts per procedure driven by $DRIVER (beta $BETA), merged after the BC data"
 .venv/bin/endowam-build-dataset --root "$W/aggregate" --repo-id local/endomotion_dagger \
   --episodes-per-task "$EPISODES" --seed 100 --num-workers 2 --detector-noise "$NOISE" \

@@ -38,3 +38,37 @@ ship() {
   mkdir -p "$dest"
   cp "$final"/config.json "$final"/model.safetensors "$final"/policy_*processor* "$final"/train_config.json "$dest"/
 }
+
+# recipe_settings: the behaviour-cloning recipe's settings from RECIPE_* (W EPISODES STEPS BATCH
+# NOISE), each checked; shared by train_endowam.sh and train_baseline.sh, so that a baseline trains
+# on the same data and budget.
+recipe_settings() {
+  W=${RECIPE_DIR:-outputs/recipe}
+  EPISODES=${RECIPE_EPISODES:-20}
+  STEPS=${RECIPE_STEPS:-6000}
+  BATCH=${RECIPE_BATCH:-16}
+  NOISE=${RECIPE_DETECTOR_NOISE:-off}
+  local v
+  for v in EPISODES STEPS BATCH; do
+    case "${!v}" in ''|*[!0-9]*) echo "error: RECIPE_$v must be a positive integer, got '${!v}'" >&2; exit 2 ;; esac
+  done
+  if [ "$STEPS" -lt 6 ] || [ "$BATCH" -lt 1 ] || [ "$EPISODES" -lt 1 ]; then
+    echo "error: need RECIPE_STEPS >= 6 (a checkpoint every STEPS/6), RECIPE_BATCH >= 1, RECIPE_EPISODES >= 1" >&2
+    exit 2
+  fi
+  case "$NOISE" in realistic|off) ;; *) echo "error: RECIPE_DETECTOR_NOISE must be realistic or off, got '$NOISE'" >&2; exit 2 ;; esac
+  case "$W" in /*) echo "error: RECIPE_DIR must be relative to the checkout (it is written into the shipped train config)" >&2; exit 2 ;; esac
+}
+
+# recipe_datasets DIR EPISODES NOISE: the recipe's EndoMotion build (EPISODES trajectories per
+# procedure from seed 0 x 8 rolls) and its held-out build (2 per procedure from seed 5000) under
+# DIR; a finished build is found and left alone, an interrupted one resumes.
+recipe_datasets() {
+  local dir=$1 episodes=$2 noise=$3
+  stamp "dataset: $episodes trajectories per procedure x 8 rolls, detector noise $noise"
+  .venv/bin/endowam-build-dataset --root "$dir/endomotion" --repo-id local/endomotion \
+    --episodes-per-task "$episodes" --seed 0 --num-workers 2 --detector-noise "$noise"
+  stamp "held-out dataset: 2 trajectories per procedure from seed 5000"
+  .venv/bin/endowam-build-dataset --root "$dir/heldout" --repo-id local/heldout \
+    --episodes-per-task 2 --seed 5000 --num-workers 2 --detector-noise "$noise"
+}

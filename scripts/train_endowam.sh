@@ -13,33 +13,14 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 ./scripts/setup.sh
 export MUJOCO_GL=egl HF_HUB_OFFLINE=1 WANDB_MODE=disabled
-W=${RECIPE_DIR:-outputs/recipe}
-EPISODES=${RECIPE_EPISODES:-20}
-STEPS=${RECIPE_STEPS:-6000}
-BATCH=${RECIPE_BATCH:-16}
 SHIP=${RECIPE_SHIP:-checkpoints/endowam_small}
-NOISE=${RECIPE_DETECTOR_NOISE:-off}
 LABEL=${RECIPE_LABEL:-endowam}
-for v in EPISODES STEPS BATCH; do
-  case "${!v}" in ''|*[!0-9]*) echo "error: RECIPE_$v must be a positive integer, got '${!v}'" >&2; exit 2 ;; esac
-done
-if [ "$STEPS" -lt 6 ] || [ "$BATCH" -lt 1 ] || [ "$EPISODES" -lt 1 ]; then
-  echo "error: need RECIPE_STEPS >= 6 (a checkpoint every STEPS/6), RECIPE_BATCH >= 1, RECIPE_EPISODES >= 1" >&2
-  exit 2
-fi
-case "$NOISE" in realistic|off) ;; *) echo "error: RECIPE_DETECTOR_NOISE must be realistic or off, got '$NOISE'" >&2; exit 2 ;; esac
-case "$LABEL" in ''|*[!A-Za-z0-9_]*) echo "error: RECIPE_LABEL must be letters, digits or _, got '$LABEL'" >&2; exit 2 ;; esac
-case "$W" in /*) echo "error: RECIPE_DIR must be relative to the checkout (it is written into the shipped train config)" >&2; exit 2 ;; esac
-mkdir -p "$W"
 source scripts/recipe_lib.sh
+recipe_settings  # W EPISODES STEPS BATCH NOISE
+case "$LABEL" in ''|*[!A-Za-z0-9_]*) echo "error: RECIPE_LABEL must be letters, digits or _, got '$LABEL'" >&2; exit 2 ;; esac
+mkdir -p "$W"
 t0=$(date +%s)
-
-stamp "dataset: $EPISODES trajectories per procedure x 8 rolls, detector noise $NOISE"
-.venv/bin/endowam-build-dataset --root "$W/endomotion" --repo-id local/endomotion \
-  --episodes-per-task "$EPISODES" --seed 0 --num-workers 2 --detector-noise "$NOISE"
-stamp "held-out dataset: 2 trajectories per procedure from seed 5000"
-.venv/bin/endowam-build-dataset --root "$W/heldout" --repo-id local/heldout \
-  --episodes-per-task 2 --seed 5000 --num-workers 2 --detector-noise "$NOISE"
+recipe_datasets "$W" "$EPISODES" "$NOISE"
 
 t_data=$(date +%s)
 train_or_resume "$W/train" "$STEPS" --config_path=configs/endowam_small.json \
