@@ -103,7 +103,11 @@ def _budget(results: dict, name: str) -> str:
     base = row.get("recipe", {}).get("fine_tuned_from", {}).get("recipe")
     if base:  # a fine-tune (DAgger): its base's training counts too
         budget = f"{base['steps']} x {base['batch_size']} + {budget}"
-    return budget + (" (shipped)" if row.get("checkpoint") else "")
+    checkpoint = str(row.get("checkpoint") or "")
+    if not checkpoint:
+        return budget
+    # A checkpoint committed under checkpoints/ ships with the repo; another was evaluated from its run.
+    return budget + (" (shipped)" if checkpoint.startswith("checkpoints/") else " (its run's checkpoint)")
 
 
 def markdown(results: dict) -> str:

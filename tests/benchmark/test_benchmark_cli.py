@@ -186,3 +186,16 @@ def test_a_row_made_outside_the_benchmark_is_only_evaluated_from_its_checkpoint(
     with pytest.raises(ValueError, match=r"endowam_dagger is made by scripts/dagger_endowam.sh.*--checkpoint"):
         catalog.select(["lumen_servo", "endowam_dagger"])
     assert [s.name for s in catalog.select(["endowam_dagger"], ("endowam_dagger",))] == ["endowam_dagger"]
+
+
+def test_the_budget_column_says_which_checkpoints_ship():
+    from lerobot_endowam.benchmark.tables import _budget
+
+    def budget(row):
+        return _budget({"meta": {"rows": {"p": row}}}, "p")
+
+    assert budget({"steps": 300, "batch_size": 16}) == "300 x 16"
+    assert budget({"steps": 6000, "batch_size": 16, "checkpoint": "checkpoints/endowam_small"}) == "6000 x 16 (shipped)"
+    assert budget({"steps": 3300, "batch_size": 16, "checkpoint": "outputs/r/train_act/checkpoints/003300/"
+                   "pretrained_model"}) == "3300 x 16 (its run's checkpoint)"
+    assert budget({}) == "—"
