@@ -58,7 +58,14 @@ def _heldout_batches(config, root: Path, max_samples: int, batch_size: int):
 def _frame_columns(batch: dict, hit, labels, valid, now: int = 0) -> dict:
     """The per-frame columns every policy's pass records (see `heldout_frames`); `now` is the
     current frame's position among the observation keys' delta indices (`current_frame_index`)."""
-    from lerobot_endowam.endomotion.schema import PHASE, PROCEDURE, SOURCE_SEED, STATE, TARGET_OBB, TARGET_VALID
+    from lerobot_endowam.endomotion.schema import (
+        PHASE,
+        PROCEDURE,
+        SOURCE_SEED,
+        STATE,
+        TARGET_OBB,
+        TARGET_VALID,
+    )
     from lerobot_endowam.policies.endowam.core import per_frame
     from lerobot_endowam.policies.endowam.grounding import obb_regression_target
 

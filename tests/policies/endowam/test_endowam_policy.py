@@ -569,7 +569,7 @@ def test_compile_model_compiles_the_transformer_blocks_in_place(root, tmp_path):
     assert list(compiled.state_dict()) == list(eager.state_dict())  # same keys: checkpoints interchange
     compiled.save_pretrained(tmp_path)
     reloaded = EndoWAMPolicy.from_pretrained(tmp_path, config=dataclasses.replace(compiled.config, compile_model=False))
-    assert all(torch.equal(a, b) for a, b in zip(reloaded.state_dict().values(), compiled.state_dict().values()))
+    assert all(torch.equal(a, b) for a, b in zip(reloaded.state_dict().values(), compiled.state_dict().values(), strict=True))
     # The compiled blocks compute what the eager ones do (dynamo's eager backend: the graph
     # capture without inductor's C++ build, which takes a minute on a CPU).
     traced, *_ = _trained_setup(root)
