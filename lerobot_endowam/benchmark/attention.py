@@ -106,7 +106,8 @@ def attention_map(policy: Any, batch: dict) -> tuple[np.ndarray, float]:
     the latent grid (2h, 2w): each H token's weight spread evenly over the 4 cells it covers, plus
     the weight of each cell's fine token."""
     feats, state = policy.features(batch)  # the inference pass, fixed noise seed
-    _, maps = policy.model.action_expert.cross_attention(feats, state)
+    with policy.precision():  # bfloat16 H under use_amp: the expert runs as it does at inference
+        _, maps = policy.model.action_expert.cross_attention(feats, state)
     weights = maps[-1][0].mean(dim=(0, 1)).double()  # (N,): heads and queries averaged
     t, h, w = feats.grid
     i = current_frame(policy)

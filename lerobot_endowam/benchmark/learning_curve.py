@@ -99,10 +99,11 @@ def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_siz
             feats, state = policy.features(preprocessor(batch))
             with policy.precision():  # = predict_logits, sharing H
                 pred = policy.model.action_logits(feats, state).argmax(-1)
+                boxes = None if box_head is None else box_head.predict(feats)[:, 0].float()
             out = _frame_columns(batch, pred == labels, labels, valid)
             if box_head is not None:
                 obb = batch[TARGET_OBB][:, 0].float()
-                out["pred"] = box_head.predict(feats)[:, 0]
+                out["pred"] = boxes
                 out["box_err"] = 2.0 * torch.linalg.vector_norm(out["pred"][:, :2] - obb[:, :2], dim=-1)
             for k, v in out.items():
                 cols.setdefault(k, []).append(v)

@@ -539,6 +539,16 @@ def test_use_amp_runs_bfloat16_with_float32_weights_and_matches_float32(root):
     assert low.dtype == torch.float32  # decode and the losses read float32 logits
     assert (low - ref).abs().max() < 0.05 * ref.abs().max()
     assert (low.argmax(-1) == ref.argmax(-1)).float().mean() > 0.9
+    # What reads H outside the policy's own passes (the learning curve's box head, the attention
+    # overlay) runs under the same precision and returns float32 close to float32's.
+    from lerobot_endowam.benchmark.attention import attention_map
+    from lerobot_endowam.benchmark.learning_curve import heldout_frames
+
+    f32, f16 = (heldout_frames(p, pre, root, max_samples=4) for p in (fp32, amp))
+    assert f16["pred"].dtype == np.float32 and np.abs(f16["pred"] - f32["pred"]).max() < 0.05
+    one = {k: (v[:1] if isinstance(v, (torch.Tensor, list)) else v) for k, v in obs.items()}
+    map32, map16 = attention_map(fp32, one)[0], attention_map(amp, one)[0]
+    assert np.abs(map16 - map32).max() < 0.05 * map32.max()
     # Training: bfloat16 activations, float32 weights and gradients, the loss close to float32's.
     for p in (fp32, amp):
         p.train()
