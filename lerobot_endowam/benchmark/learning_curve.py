@@ -125,13 +125,11 @@ def baseline_heldout_frames(checkpoint: Path, root: Path, max_samples: int, batc
     dataset batch at their own delta indices), through its own pre- and post-processor, binned with
     the labels' edges (`action_labels`, the build's bins), against the labels of the actions from the
     current step on."""
-    from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
     from lerobot_endowam.policies.endowam.modeling_endowam import action_labels, chunk_labels
 
-    config = PreTrainedConfig.from_pretrained(checkpoint)
-    policy = get_policy_class(config.type).from_pretrained(checkpoint).eval()
+    policy = get_policy_class(policy_type(checkpoint)).from_pretrained(checkpoint).eval()
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
     n_bins, now = dataset_bins(root), current_action_index(policy.config)
     cols: dict[str, list] = {}

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import statistics
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -53,9 +53,10 @@ class TrainSetup:
 
 BEFORE = TrainSetup("before", threads=2, workers=4, video_batch_fraction=1.0, decode_chunk=True)
 AFTER = TrainSetup("after", threads=1, workers=1, video_batch_fraction=0.25, decode_chunk=False)
-COMPILED = TrainSetup("compiled", threads=1, workers=1, video_batch_fraction=0.25, decode_chunk=False, compile=True)
-FAST = TrainSetup("fast", threads=1, workers=1, video_batch_fraction=0.25, decode_chunk=False, amp=True, compile=True)
+COMPILED = replace(AFTER, name="compiled", compile=True)
+FAST = replace(COMPILED, name="fast", amp=True)
 SETUPS = {s.name: s for s in (BEFORE, AFTER, COMPILED, FAST)}
+DEFAULT_SETUPS = ("before", "after", "compiled")  # `fast` only where the CPU has bfloat16 arithmetic
 
 
 def _dataset(root: Path, repo_id: str, cfg: Any, decode_chunk: bool):
@@ -94,7 +95,7 @@ def recipe_policy_fields(path: Path = RECIPE_CONFIG) -> dict:
     return {k: v for k, v in fields.items() if k != "type" and k not in SETUP_FIELDS}
 
 
-def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[TrainSetup, ...] = (BEFORE, COMPILED),
+def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[TrainSetup, ...] = tuple(SETUPS[n] for n in DEFAULT_SETUPS),
             batch_size: int = 16, steps: int = 8, warmup: int = 2, rounds: int = 2, seed: int = 0,
             progress: bool = True) -> dict:
     """samples/s per set-up and round (rounds alternate between the set-ups)."""

@@ -162,9 +162,8 @@ class EndoWAMPolicy(PreTrainedPolicy):
     def predict_logits(self, batch: dict[str, Any]) -> Tensor:
         """The inference path up to the bins: (B, chunk_size, 3, n_bins) float32 logits of a
         (preprocessed) batch."""
-        feats, state = self.features(batch)
-        with self.precision():
-            return self.model.action_logits(feats, state).float()
+        with self.precision():  # features() enters it too: nested, the same
+            return self.model.action_logits(*self.features(batch)).float()
 
     def actions(self, feats: Features, state: Tensor | None = None) -> Tensor:
         """Action expert on H -> (B, chunk_size, 3) continuous commands (`decode`)."""
