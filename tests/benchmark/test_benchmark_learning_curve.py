@@ -157,8 +157,9 @@ def _act_checkpoint(root: Path, out: Path) -> None:
 def test_offline_accuracy_of_a_continuous_policy_bins_its_commands_like_the_labels(mini_endomotion, tmp_path,
                                                                                   monkeypatch):
     """ACT's chunk, un-normalised by its post-processor and binned with the labels' edges: an ACT
-    that outputs the (normalised) true chunk scores 1 on every axis and chunk position, one that
-    outputs "hold" scores the share of hold labels; the mini build's labels are not all hold."""
+    that outputs the (normalised) true chunk scores 1 on every axis and chunk position; one that
+    outputs zeros (the dataset's mean command) hits exactly the labels in the mean command's bins,
+    and the mini build's labels are not all there."""
     import numpy as np
     import torch
     from lerobot.policies.act.modeling_act import ACTPolicy
