@@ -50,10 +50,39 @@ def _dct_matrix(n: int) -> Tensor:
 _RGB_TO_YCC = torch.tensor(
     [[0.299, 0.587, 0.114], [-0.168736, -0.331264, 0.5], [0.5, -0.418688, -0.081312]], dtype=torch.float64
 )
-# Kept (colour channel, u, v) frequencies per 8x8 block: luma u + v <= 3 (10), chroma u + v <= 1 (3 + 3).
-_DCT_KEPT = [(0, u, v) for s in range(4) for u in range(s + 1) for v in [s - u]] + [
-    (c, u, v) for c in (1, 2) for (u, v) in ((0, 0), (0, 1), (1, 0))
-]
+
+
+def dct_kept(luma_diagonals: int, chroma_diagonals: int) -> list[tuple[int, int, int]]:
+    """(colour channel, u, v) of the kept frequencies per 8x8 block: u + v < the channel's diagonals."""
+    for name, n in (("luma_diagonals", luma_diagonals), ("chroma_diagonals", chroma_diagonals)):
+        if not isinstance(n, int) or not 1 <= n <= 15:
+            raise ValueError(f"{name} must be an int in [1, 15] (an 8x8 block has 15 diagonals), got {n!r}")
+    return [(c, u, s - u) for c, n in ((0, luma_diagonals), (1, chroma_diagonals), (2, chroma_diagonals))
+            for s in range(n) for u in range(s + 1) if u < 8 and s - u < 8]  # fmt: skip
+
+
+def _dct_basis(kept: list[tuple[int, int, int]]) -> Tensor:
+    """(len(kept), 3, 8, 8) orthonormal basis of the kept frequencies (a stride-8 conv's weight)."""
+    c = _dct_matrix(8)
+    basis = torch.zeros(len(kept), 3, 8, 8, dtype=torch.float64)
+    for i, (colour, u, v) in enumerate(kept):
+        basis[i, colour] = torch.outer(c[u], c[v])
+    return basis.float()
+
+
+def block_dct_lowpass(images: Tensor, kept: list[tuple[int, int, int]]) -> Tensor:
+    """(N, 3, H, W) in [0, 1] -> the picture that only the `kept` block-DCT frequencies carry (what a
+    reader of such latents can at best see); H and W must be multiples of 8."""
+    if images.shape[-1] % 8 or images.shape[-2] % 8:
+        raise ValueError(f"block_dct_lowpass needs H and W divisible by 8, got {tuple(images.shape[-2:])}")
+    basis, ycc_of = _dct_basis(kept).to(images.device), _RGB_TO_YCC.float().to(images.device)
+    ycc = torch.einsum("ij,njhw->nihw", ycc_of, images.float() * 2.0 - 1.0)
+    ycc = F.conv_transpose2d(F.conv2d(ycc, basis, stride=8), basis, stride=8)
+    return ((torch.einsum("ij,njhw->nihw", torch.linalg.inv(ycc_of), ycc) + 1.0) / 2.0).clamp(0.0, 1.0)
+
+
+# Kept frequencies of the small preset: luma u + v <= 3 (10), chroma u + v <= 1 (3 + 3).
+_DCT_KEPT = dct_kept(4, 2)
 # Per-channel mean/std of the kept coefficients, measured once on 356 expert-rollout frames of the
 # three procedures at 128x128 (the role of the Wan VAE's latents_mean/latents_std).
 _DCT_MEAN = [-3.79, 0.0, 0.0, -0.02, 0.0, -0.02, 0.0, 0.0, 0.0, 0.0, -0.69, 0.0, 0.0, 1.14, 0.0, 0.0]
@@ -94,12 +123,8 @@ class BlockDCTEncoder(LatentEncoder):
 
     def __init__(self) -> None:
         super().__init__()
-        c = _dct_matrix(8)
-        basis = torch.zeros(self.z_dim, 3, 8, 8, dtype=torch.float64)
-        for i, (colour, u, v) in enumerate(_DCT_KEPT):
-            basis[i, colour] = torch.outer(c[u], c[v])
         # Non-persistent buffers: nothing of the encoder goes into a checkpoint.
-        self.register_buffer("basis", basis.float(), persistent=False)
+        self.register_buffer("basis", _dct_basis(_DCT_KEPT), persistent=False)
         self.register_buffer("rgb_to_ycc", _RGB_TO_YCC.float(), persistent=False)
         self.register_buffer("mean", torch.tensor(_DCT_MEAN).view(1, -1, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(_DCT_STD).view(1, -1, 1, 1), persistent=False)

@@ -1,5 +1,7 @@
-"""endowam-localization-probe: the held-out frames' annotator regions re-recorded from the build's
-own seeds, and the box probe wired to the right labels."""
+"""The probes on one small build: endowam-localization-probe (the held-out frames' annotator regions
+re-recorded from the build's own seeds, the box probe wired to the right labels) and
+endowam-pixel-probe (the block-DCT low-pass, the trajectory subset, a CNN that reads the frames'
+own labels)."""
 
 from __future__ import annotations
 
@@ -98,3 +100,67 @@ def test_cli_refuses_bad_paths(built, tmp_path, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert "--heldout" in err and "not a LeRobotDataset" in err
+
+
+def test_block_dct_lowpass_is_what_the_small_encoder_keeps():
+    from lerobot_endowam.policies.endowam.world_model.encoders import (
+        _DCT_KEPT,
+        BlockDCTEncoder,
+        block_dct_lowpass,
+        dct_kept,
+    )
+
+    enc, x = BlockDCTEncoder(), torch.rand(2, 3, 32, 32)
+    torch.testing.assert_close(block_dct_lowpass(x, _DCT_KEPT), enc.decode_images(enc.encode_images(x)))
+    torch.testing.assert_close(block_dct_lowpass(x, dct_kept(15, 15)), x, atol=1e-5, rtol=0)  # all 192: identity
+    # A 2 x 2-pixel speck on grey, the size of a distant target at 128 px: most of its contrast is gone.
+    speck = torch.full((1, 3, 32, 32), 0.5)
+    speck[..., 13:15, 13:15] = 1.0
+    assert (block_dct_lowpass(speck, _DCT_KEPT) - 0.5).abs().max() < 0.25
+    assert (block_dct_lowpass(speck, dct_kept(8, 2)) - 0.5).abs().max() > 0.25  # more luma diagonals keep more
+    with pytest.raises(ValueError, match="luma_diagonals must be an int in"):
+        dct_kept(0, 2)
+    with pytest.raises(ValueError, match="divisible by 8"):
+        block_dct_lowpass(torch.rand(1, 3, 30, 32), _DCT_KEPT)
+
+
+def test_first_trajectories_keeps_the_lowest_seeds_of_each_procedure():
+    from lerobot_endowam.benchmark.pixel_probe import first_trajectories
+
+    proc = np.array([0, 0, 0, 0, 1, 1, 1])
+    seed = np.array([7, 3, 3, 9, 12, 11, 11])
+    np.testing.assert_array_equal(first_trajectories(proc, seed, 1), [0, 1, 1, 0, 0, 1, 1])
+    np.testing.assert_array_equal(first_trajectories(proc, seed, 2), [1, 1, 1, 0, 1, 1, 1])
+    with pytest.raises(ValueError, match="procedure index 1 has only 2 trajectories"):
+        first_trajectories(proc, seed, 3)
+
+
+def test_pixel_probe_reads_each_frames_own_labels(built):
+    """The frames come with their own stored labels, and the CNN, trained and scored on them, fits
+    them well above the majority-class prior (a frame/label mix-up would stay at the prior)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_endowam.benchmark.pixel_probe import load_frames, train_probe
+
+    frames = load_frames(built, stride=1, progress=False)
+    table = LeRobotDataset("local/probe", root=built).hf_dataset.with_format("numpy")[:]
+    np.testing.assert_array_equal(frames["bins"].numpy(), np.stack(table[schema.ACTION_BINS]).astype(np.int64))
+    np.testing.assert_array_equal(frames["phase"].numpy(), np.asarray(table[schema.PHASE]).ravel().astype(np.int64))
+    curve = train_probe(frames, frames, n_bins=5, epochs=25, batch_size=32, log=lambda _: None)
+    bins = frames["bins"].numpy()
+    prior = np.array([np.bincount(bins[:, a]).max() / len(bins) for a in range(3)])
+    fit = np.array(curve[-1]["heldout"]["all"])
+    assert (fit > prior + 0.15).all(), (fit, prior)
+    assert len(curve) == 25 and curve[-1]["samples"] == 25 * (len(bins) // 32) * 32
+
+
+def test_pixel_probe_cli_refuses_a_folder_that_is_no_dataset(built, tmp_path, capsys):
+    from lerobot_endowam.cli import endowam_pixel_probe as cli
+
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--train", str(built), "--heldout", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "--heldout" in err and "not a LeRobotDataset" in err
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--train", str(built), "--heldout", str(built), "--trajectories", "2", "--no-progress"])
+    assert e.value.code == 2 and "has only 1 trajectories" in capsys.readouterr().err

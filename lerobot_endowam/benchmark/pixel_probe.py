@@ -1,0 +1,170 @@
+"""Can the labels be read off the pixels at all? A plain CNN on the current frame (+ state and
+procedure) trained on a training build and scored on a held-out build, per phase (the library
+behind `endowam-pixel-probe`).
+
+`endowam-localization-probe` asks how well the labels follow from the annotated box; this asks the
+question a one-frame policy faces: from the image. Its two knobs separate the causes of a policy's
+low accuracy in the final approach:
+
+- `lowpass_luma`: the CNN sees only what the small preset's block-DCT latents keep (luma DCT
+  diagonals u + v < lowpass_luma, chroma u + v < 2; 4 is the encoder's own 16 channels). Its gap
+  to the full-resolution CNN is what the encoder throws away before any transformer sees a frame.
+- `trajectories`: train on the first N expert trajectories per procedure (all their rolls). How
+  the held-out accuracy grows with N says whether more recorded approaches would help.
+
+The CNN (about 1.7 M parameters, 4 x 4 patchify, four 3 x 3 convolutions to an 8 x 8 grid at
+128 px, an MLP head with the state and a procedure one-hot) is no policy: it never runs in closed
+loop, and it sees each frame as it is stored (the rolls are the build's augmentation).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
+
+from lerobot_endowam.endomotion import schema
+
+PHASE_NAMES = ("entrance", "traversal", "localization")
+
+
+def first_trajectories(procedure: np.ndarray, seed: np.ndarray, n: int) -> np.ndarray:
+    """Mask of the frames of the first `n` source seeds of each procedure (every roll of them)."""
+    keep = np.zeros(len(procedure), dtype=bool)
+    for p in np.unique(procedure):
+        seeds = np.unique(seed[procedure == p])
+        if len(seeds) < n:
+            raise ValueError(f"--trajectories {n}: procedure index {int(p)} has only {len(seeds)} trajectories "
+                             "in this build; ask for at most that many")  # fmt: skip
+        keep |= (procedure == p) & np.isin(seed, seeds[:n])
+    return keep
+
+
+def load_frames(root, stride: int = 1, trajectories: int | None = None, lowpass_luma: int | None = None,
+                progress: bool = True) -> dict[str, Tensor]:  # fmt: skip
+    """Every `stride`-th frame of an EndoMotion build (of its first `trajectories` per procedure), as
+    uint8 images (optionally through the block-DCT low-pass) with their labels, state and phase."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm import tqdm
+
+    from lerobot_endowam.policies.endowam.world_model.encoders import block_dct_lowpass, dct_kept
+
+    kept = None if lowpass_luma is None else dct_kept(lowpass_luma, 2)
+    ds = LeRobotDataset("local/pixel_probe", root=root)
+    idx = np.arange(0, ds.num_frames, stride)
+    if trajectories is not None:
+        cols = ds.hf_dataset.select_columns([schema.PROCEDURE, schema.SOURCE_SEED]).with_format("numpy")[:]
+        keep = first_trajectories(np.asarray(cols[schema.PROCEDURE]).ravel(),
+                                  np.asarray(cols[schema.SOURCE_SEED]).ravel(), trajectories)  # fmt: skip
+        idx = idx[keep[idx]]
+    out: dict[str, list] = {k: [] for k in ("image", "state", "bins", "valid", "phase", "proc")}
+    for i in tqdm(idx.tolist(), desc=f"frames of {root}", disable=not progress, mininterval=5):
+        item = ds[i]  # one item: its image and its labels cannot come apart
+        image = item[schema.IMAGE][None]
+        image = block_dct_lowpass(image, kept) if kept is not None else image
+        out["image"].append((image[0] * 255.0).round().to(torch.uint8))
+        out["state"].append(item[schema.STATE].float())
+        out["bins"].append(item[schema.ACTION_BINS].long())
+        out["valid"].append(item[schema.ACTION_VALID].float())
+        out["phase"].append(item[schema.PHASE].long().reshape(()))
+        out["proc"].append(item[schema.PROCEDURE].long().reshape(()))
+    if not idx.size:
+        raise ValueError(f"{root}: no frames selected (stride {stride}, trajectories {trajectories})")
+    return {k: torch.stack(v) for k, v in out.items()}
+
+
+class PixelProbeNet(nn.Module):
+    """Frame (uint8) + state + procedure -> (B, 3, n_bins) logits."""
+
+    def __init__(self, image_size: int, state_mean: Tensor, state_std: Tensor, n_bins: int) -> None:
+        super().__init__()
+        if image_size % 16:
+            raise ValueError(f"the pixel probe needs an image side divisible by 16, got {image_size}")
+        self.n_bins = n_bins
+        self.conv = nn.Sequential(
+            nn.Conv2d(3, 32, 4, 4), nn.GELU(), nn.Conv2d(32, 48, 3, 1, 1), nn.GELU(),
+            nn.Conv2d(48, 64, 3, 2, 1), nn.GELU(), nn.Conv2d(64, 64, 3, 1, 1), nn.GELU(),
+            nn.Conv2d(64, 96, 3, 2, 1), nn.GELU(),
+        )  # fmt: skip
+        cells = (image_size // 16) ** 2
+        self.head = nn.Sequential(nn.Linear(96 * cells + 3 + 3, 256), nn.GELU(), nn.Linear(256, 3 * n_bins))
+        self.register_buffer("state_mean", state_mean)
+        self.register_buffer("state_std", state_std)
+
+    def forward(self, image: Tensor, state: Tensor, proc: Tensor) -> Tensor:
+        h = self.conv(image.float() / 255.0 - 0.5).flatten(1)
+        s = (state - self.state_mean) / self.state_std
+        return self.head(torch.cat([h, s, F.one_hot(proc, 3).float()], 1)).view(-1, 3, self.n_bins)
+
+
+def accuracy_by_phase(net: PixelProbeNet, frames: dict[str, Tensor], limit: int | None = None) -> dict:
+    """Per-axis accuracy of the argmax bins on (the first `limit` of) `frames`: all and per phase."""
+    n = len(frames["bins"]) if limit is None else min(limit, len(frames["bins"]))
+    was = net.training
+    net.eval()
+    with torch.inference_mode():
+        pred = torch.cat([net(frames["image"][s : s + 256], frames["state"][s : s + 256], frames["proc"][s : s + 256])
+                          .argmax(-1) for s in range(0, n, 256)])  # fmt: skip
+    net.train(was)
+    hit, valid, phase = (pred == frames["bins"][:n]).float(), frames["valid"][:n], frames["phase"][:n]
+
+    def acc(sel):
+        v = valid[sel]
+        return None if v.sum() == 0 else [round(float(x), 3) for x in (hit[sel] * v).sum(0) / v.sum(0).clamp_min(1)]
+
+    return {"all": acc(slice(None)), **{name: acc(phase == p) for p, name in enumerate(PHASE_NAMES)}}
+
+
+def train_probe(train: dict[str, Tensor], heldout: dict[str, Tensor], n_bins: int, epochs: int = 8,
+                batch_size: int = 64, lr: float = 1e-3, seed: int = 0, fit_frames: int = 6000,
+                log=print) -> list[dict]:  # fmt: skip
+    """Train the CNN (AdamW, one-cycle schedule); per epoch the held-out accuracy and the fit on
+    the first `fit_frames` training frames."""
+    if len(train["bins"]) < batch_size:
+        raise ValueError(f"{len(train['bins'])} training frames, fewer than one batch of {batch_size}")
+    if int(train["bins"].max()) >= n_bins or int(heldout["bins"].max()) >= n_bins:
+        raise ValueError(f"labels reach bin {int(max(train['bins'].max(), heldout['bins'].max()))}, "
+                         f"outside the builds' {n_bins} bins")  # fmt: skip
+    torch.manual_seed(seed)
+    state = train["state"]
+    net = PixelProbeNet(train["image"].shape[-1], state.mean(0), state.std(0) + 1e-6, n_bins)
+    per_epoch = len(train["bins"]) // batch_size
+    opt = torch.optim.AdamW(net.parameters(), lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=epochs * per_epoch, pct_start=0.1)
+    g = torch.Generator().manual_seed(seed)
+    curve = []
+    for epoch in range(1, epochs + 1):
+        t0 = time.perf_counter()
+        perm = torch.randperm(len(train["bins"]), generator=g)
+        for s in range(per_epoch):
+            i = perm[s * batch_size : (s + 1) * batch_size]
+            logits = net(train["image"][i], train["state"][i], train["proc"][i])
+            ce = F.cross_entropy(logits.flatten(0, 1), train["bins"][i].flatten(), reduction="none").view(-1, 3)
+            m = train["valid"][i]
+            loss = (ce * m).sum() / m.sum().clamp_min(1.0)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+        row = {"epoch": epoch, "samples": epoch * per_epoch * batch_size, "heldout": accuracy_by_phase(net, heldout),
+               "train_fit": accuracy_by_phase(net, train, fit_frames), "seconds": round(time.perf_counter() - t0, 1)}
+        curve.append(row)
+        log(f"epoch {epoch}: held-out {_fmt(row['heldout']['all'])}, localization {_fmt(row['heldout']['localization'])}"
+            f" (fit {_fmt(row['train_fit']['localization'])}), {row['seconds']:.0f} s")  # fmt: skip
+    return curve
+
+
+def _fmt(v) -> str:
+    return "-" if v is None else " / ".join(f"{x:.2f}" for x in v)
+
+
+def print_table(result: dict) -> None:
+    last = result["curve"][-1]
+    print(f"pixel probe after {last['epoch']} epochs ({last['samples']} samples), insertion / roll / bending:")
+    print("| frames | all | entrance | traversal | localization |")
+    print("|---|---|---|---|---|")
+    for key, name in (("heldout", "held-out build"), ("train_fit", "its training frames (fit)")):
+        print(f"| {name} | " + " | ".join(_fmt(last[key][k]) for k in ("all", *PHASE_NAMES)) + " |")
