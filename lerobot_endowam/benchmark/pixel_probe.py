@@ -106,8 +106,8 @@ def accuracy_by_phase(net: PixelProbeNet, frames: dict[str, Tensor], limit: int 
     was = net.training
     net.eval()
     with torch.inference_mode():
-        pred = torch.cat([net(frames["image"][s : s + 256], frames["state"][s : s + 256], frames["proc"][s : s + 256])
-                          .argmax(-1) for s in range(0, n, 256)])  # fmt: skip
+        parts = [slice(s, min(s + 256, n)) for s in range(0, n, 256)]
+        pred = torch.cat([net(frames["image"][p], frames["state"][p], frames["proc"][p]).argmax(-1) for p in parts])
     net.train(was)
     hit, valid, phase = (pred == frames["bins"][:n]).float(), frames["valid"][:n], frames["phase"][:n]
 

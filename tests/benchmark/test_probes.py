@@ -146,11 +146,13 @@ def test_pixel_probe_reads_each_frames_own_labels(built):
     table = LeRobotDataset("local/probe", root=built).hf_dataset.with_format("numpy")[:]
     np.testing.assert_array_equal(frames["bins"].numpy(), np.stack(table[schema.ACTION_BINS]).astype(np.int64))
     np.testing.assert_array_equal(frames["phase"].numpy(), np.asarray(table[schema.PHASE]).ravel().astype(np.int64))
-    curve = train_probe(frames, frames, n_bins=5, epochs=25, batch_size=32, log=lambda _: None)
+    curve = train_probe(frames, frames, n_bins=5, epochs=25, batch_size=32, fit_frames=100, log=lambda _: None)
     bins = frames["bins"].numpy()
     prior = np.array([np.bincount(bins[:, a]).max() / len(bins) for a in range(3)])
     fit = np.array(curve[-1]["heldout"]["all"])
     assert (fit > prior + 0.15).all(), (fit, prior)
+    fit_first = np.array(curve[-1]["train_fit"]["all"])  # scored on the first 100 frames only
+    assert (fit_first > 0.5).all()
     assert len(curve) == 25 and curve[-1]["samples"] == 25 * (len(bins) // 32) * 32
 
 
