@@ -146,7 +146,8 @@ def markdown(results: dict) -> str:
             lines.append(f"| {_label(name)} | " + " | ".join(_fmt(rows[s]["average"]) if s in rows else "—"
                                                             for s in shifts) + f" | {_fmt(rows.get('average'))} |")
     if results["table4"]:
-        lines += ["", "## Table 4: parameters and control frequency (same machine, same run)", "",
+        lines += ["", "## Table 4: parameters and control frequency (each row as the run that "
+                  "evaluated it measured it; its machine is `meta.rows.<policy>.machine`)", "",
                   "| policy | parameters | trainable | control frequency (actions/s) | inference (ms) | device |",
                   "|---|---:|---:|---:|---:|---|"]
         for name, row in results["table4"].items():

@@ -312,6 +312,7 @@ def _rows(results: dict, args, profile, builds: dict, train: dict, eval_jobs: li
     for name in results["table1"]:
         given = args.checkpoints.get(name)
         row = {"commit": results["meta"]["commit"], "date": results["meta"]["date"], "profile": profile.name,
+               "machine": results["meta"]["machine"],  # Table 4's speeds are this machine's
                "trials": profile.trials, "commands": [j.command_line() for j in eval_jobs if
                                                       j.name in (f"eval {name}", f"train {name}")]}
         if name in train:
@@ -330,6 +331,16 @@ def _rows(results: dict, args, profile, builds: dict, train: dict, eval_jobs: li
                 row["recipe"] = json.loads(card.read_text())
         rows[name] = row
     return rows
+
+
+def _cpu_name() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo), else the platform's: speeds differ across machines."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            name = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
+    except OSError:
+        name = ""
+    return name or platform.processor() or platform.machine()
 
 
 def _repo_relative(obj):
@@ -372,7 +383,7 @@ def _meta(args, profile, device, data, specs, not_run, train, jobs, failed, seco
     built = json.loads(summary.read_text()) if summary.exists() else {}
     return {
         "profile": profile.name, "commit": _commit(), "date": time.strftime("%Y-%m-%d %H:%M:%S"), "seconds": round(seconds, 1),
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, "
+        "machine": f"{_cpu_name()}, {os.cpu_count()} CPU cores, "
                    f"device {device}" + (f" ({torch.cuda.get_device_name()})" if device == "cuda" else ""),
         "tasks": list(profile.tasks), "shifts": list(profile.shifts), "steps": profile.steps,
         "batch_size": profile.batch_size, "trials": profile.trials, "zero_shot_trials": profile.zero_shot_trials,

@@ -160,6 +160,8 @@ def test_a_given_checkpoint_is_evaluated_and_merged_without_losing_other_rows(be
     rows = results["meta"]["rows"]
     assert rows["endowam"]["checkpoint"].endswith("pretrained_model") and rows["endowam"]["steps"] == 4
     assert rows["lumen_servo"]["commit"] == before["meta"]["commit"]
+    # Table 4's speeds of a row are its own run's: the row names the machine that measured them.
+    assert rows["endowam"]["machine"] == results["meta"]["machine"] and "CPU cores" in rows["endowam"]["machine"]
     assert keep.read_bytes() == b"not ours" and (out / "videos" / "endowam_ercp.mp4").is_file()
     res = _bench(tmp_path / "work", out, "--checkpoint", "endowam=/nonexistent")
     assert res.returncode != 0 and "is not a pretrained_model folder" in res.stderr
