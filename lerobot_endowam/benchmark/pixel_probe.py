@@ -11,6 +11,9 @@ low accuracy in the final approach:
   to the full-resolution CNN is what the encoder throws away before any transformer sees a frame.
 - `trajectories`: train on the first N expert trajectories per procedure (all their rolls). How
   the held-out accuracy grows with N says whether more recorded approaches would help.
+- `history`: the CNN also sees frame t - history (the episode's first frame where there is none),
+  as extra input channels. Its gain says how much a few past frames, which a video world model can
+  condition on, tell about the annotator's state (its region choice, the approach's progress).
 
 The CNN (about 1.7 M parameters, 4 x 4 patchify, four 3 x 3 convolutions to an 8 x 8 grid at
 128 px, an MLP head with the state and a procedure one-hot) is no policy: it never runs in closed
@@ -44,9 +47,12 @@ def first_trajectories(procedure: np.ndarray, seed: np.ndarray, n: int) -> np.nd
 
 
 def load_frames(root, stride: int = 1, trajectories: int | None = None, lowpass_luma: int | None = None,
-                progress: bool = True) -> dict[str, Tensor]:  # fmt: skip
+                progress: bool = True, history: int = 0) -> dict[str, Tensor]:  # fmt: skip
     """Every `stride`-th frame of an EndoMotion build (of its first `trajectories` per procedure), as
-    uint8 images (optionally through the block-DCT low-pass) with their labels, state and phase."""
+    uint8 images (optionally through the block-DCT low-pass; with `history`, frame t - history of the
+    same episode stacked behind it) with their labels, state and phase."""
+    if history < 0:
+        raise ValueError(f"history must be >= 0 frames, got {history}")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
@@ -61,11 +67,20 @@ def load_frames(root, stride: int = 1, trajectories: int | None = None, lowpass_
                                   np.asarray(cols[schema.SOURCE_SEED]).ravel(), trajectories)  # fmt: skip
         idx = idx[keep[idx]]
     out: dict[str, list] = {k: [] for k in ("image", "state", "bins", "valid", "phase", "proc")}
-    for i in tqdm(idx.tolist(), desc=f"frames of {root}", disable=not progress, mininterval=5):
-        item = ds[i]  # one item: its image and its labels cannot come apart
+    def picture(item) -> Tensor:
         image = item[schema.IMAGE][None]
         image = block_dct_lowpass(image, kept) if kept is not None else image
-        out["image"].append((image[0] * 255.0).round().to(torch.uint8))
+        return (image[0] * 255.0).round().to(torch.uint8)
+
+    for i in tqdm(idx.tolist(), desc=f"frames of {root}", disable=not progress, mininterval=5):
+        item = ds[i]  # one item: its image and its labels cannot come apart
+        image = picture(item)
+        if history:
+            back = min(history, int(item["frame_index"]))  # frame_index counts within the episode
+            past = ds[i - back]
+            assert int(past["episode_index"]) == int(item["episode_index"])
+            image = torch.cat([image, picture(past)])
+        out["image"].append(image)
         out["state"].append(item[schema.STATE].float())
         out["bins"].append(item[schema.ACTION_BINS].long())
         out["valid"].append(item[schema.ACTION_VALID].float())
@@ -79,13 +94,14 @@ def load_frames(root, stride: int = 1, trajectories: int | None = None, lowpass_
 class PixelProbeNet(nn.Module):
     """Frame (uint8) + state + procedure -> (B, 3, n_bins) logits."""
 
-    def __init__(self, image_size: int, state_mean: Tensor, state_std: Tensor, n_bins: int) -> None:
+    def __init__(self, image_size: int, state_mean: Tensor, state_std: Tensor, n_bins: int,
+                 in_channels: int = 3) -> None:  # fmt: skip
         super().__init__()
         if image_size % 16:
             raise ValueError(f"the pixel probe needs an image side divisible by 16, got {image_size}")
         self.n_bins = n_bins
         self.conv = nn.Sequential(
-            nn.Conv2d(3, 32, 4, 4), nn.GELU(), nn.Conv2d(32, 48, 3, 1, 1), nn.GELU(),
+            nn.Conv2d(in_channels, 32, 4, 4), nn.GELU(), nn.Conv2d(32, 48, 3, 1, 1), nn.GELU(),
             nn.Conv2d(48, 64, 3, 2, 1), nn.GELU(), nn.Conv2d(64, 64, 3, 1, 1), nn.GELU(),
             nn.Conv2d(64, 96, 3, 2, 1), nn.GELU(),
         )  # fmt: skip
@@ -130,7 +146,7 @@ def train_probe(train: dict[str, Tensor], heldout: dict[str, Tensor], n_bins: in
                          f"outside the builds' {n_bins} bins")  # fmt: skip
     torch.manual_seed(seed)
     state = train["state"]
-    net = PixelProbeNet(train["image"].shape[-1], state.mean(0), state.std(0) + 1e-6, n_bins)
+    net = PixelProbeNet(train["image"].shape[-1], state.mean(0), state.std(0) + 1e-6, n_bins, train["image"].shape[1])
     per_epoch = len(train["bins"]) // batch_size
     opt = torch.optim.AdamW(net.parameters(), lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=epochs * per_epoch, pct_start=0.1)

@@ -1,7 +1,7 @@
 """`endowam-pixel-probe`: how well a plain CNN reads the labels off the current frame, per phase.
 
     endowam-pixel-probe --train outputs/recipe_clean/endomotion --heldout outputs/recipe_clean/heldout \
-        [--lowpass-luma 4] [--trajectories 10] [--epochs 8] [--stride 3] [--out results/pixel_probe.json]
+        [--lowpass-luma 4] [--trajectories 10] [--history 3] [--epochs 8] [--stride 3] [--out results/pixel_probe.json]
 
 `--lowpass-luma 4` shows the CNN only what the small preset's block-DCT latents keep; `--trajectories
 N` trains on the first N expert trajectories per procedure. One thread: about 2.5 minutes an epoch
@@ -14,7 +14,7 @@ import argparse
 import json
 from pathlib import Path
 
-from lerobot_endowam.cli.args import positive_int
+from lerobot_endowam.cli.args import non_negative_int, positive_int
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -27,6 +27,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="train on the first N trajectories per procedure (default: all)")
     p.add_argument("--lowpass-luma", type=int, default=None, choices=range(1, 16), metavar="{1..15}",
                    help="keep only luma DCT diagonals u+v < this (chroma u+v < 2), 4 = the small preset's encoder")
+    p.add_argument("--history", type=non_negative_int, default=0,
+                   help="also show the CNN frame t - HISTORY of the same episode (default 0: the current frame only)")
     p.add_argument("--epochs", type=positive_int, default=8)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, help="also write the result (args + per-epoch curve) as JSON here")
@@ -43,13 +45,14 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"the builds were labelled with different bins per axis: --train {bins['train']}, "
                 f"--heldout {bins['heldout']}; rebuild one with --bins to match")
     try:
-        train = load_frames(args.train, args.stride, args.trajectories, args.lowpass_luma, not args.no_progress)
-        heldout = load_frames(args.heldout, 1, None, args.lowpass_luma, not args.no_progress)
+        train = load_frames(args.train, args.stride, args.trajectories, args.lowpass_luma, not args.no_progress,
+                            args.history)
+        heldout = load_frames(args.heldout, 1, None, args.lowpass_luma, not args.no_progress, args.history)
         curve = train_probe(train, heldout, bins["train"], args.epochs, seed=args.seed)
     except ValueError as e:
         p.error(str(e))
     result = {"train": str(args.train), "heldout": str(args.heldout), "stride": args.stride,
-              "trajectories": args.trajectories, "lowpass_luma": args.lowpass_luma, "n_bins": bins["train"],
+              "trajectories": args.trajectories, "lowpass_luma": args.lowpass_luma, "history": args.history, "n_bins": bins["train"],
               "train_frames": len(train["bins"]), "heldout_frames": len(heldout["bins"]), "curve": curve}  # fmt: skip
     print_table(result)
     if args.out:

@@ -95,12 +95,14 @@ def test_benchmark_extends_a_finished_training(bench):
 
 
 def test_benchmark_refuses_unknown_names(tmp_path):
-    res = subprocess.run([str(BIN / "endowam-benchmark"), "--quick", "--policies", "gpt"], capture_output=True,
-                         text=True, env=CLI_ENV, timeout=120)
-    assert res.returncode != 0 and "Unknown policy ['gpt']" in res.stderr
-    res = subprocess.run([str(BIN / "endowam-benchmark"), "--quick", "--tasks", "colonoscopy"], capture_output=True,
-                         text=True, env=CLI_ENV, timeout=120)
-    assert res.returncode != 0 and "Unknown task ['colonoscopy']" in res.stderr
+    """In process (the entry point's own main; the subprocess runs above cover the installed script)."""
+    from lerobot_endowam.cli import endowam_benchmark as cli
+
+    for argv, message in ((["--policies", "gpt"], r"Unknown policy \['gpt'\]"),
+                          (["--tasks", "colonoscopy"], r"Unknown task \['colonoscopy'\]")):  # fmt: skip
+        with pytest.raises(SystemExit, match=message):
+            cli.main(["--quick", "--work-dir", str(tmp_path / "work"), "--output-dir", str(tmp_path / "out"), *argv])
+    assert not (tmp_path / "work").exists() and not (tmp_path / "out").exists()  # refused before any work
 
 
 def _per_task(success: int, trials: int, **fails: int) -> dict:

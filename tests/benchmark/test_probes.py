@@ -1,7 +1,7 @@
 """The probes on one small build: endowam-localization-probe (the held-out frames' annotator regions
 re-recorded from the build's own seeds, the box probe wired to the right labels) and
-endowam-pixel-probe (the block-DCT low-pass, the trajectory subset, a CNN that reads the frames'
-own labels)."""
+endowam-pixel-probe (the block-DCT low-pass, the trajectory subset, the stacked past frame, a CNN
+that reads the frames' own labels)."""
 
 from __future__ import annotations
 
@@ -166,3 +166,21 @@ def test_pixel_probe_cli_refuses_a_folder_that_is_no_dataset(built, tmp_path, ca
     with pytest.raises(SystemExit) as e:
         cli.main(["--train", str(built), "--heldout", str(built), "--trajectories", "2", "--no-progress"])
     assert e.value.code == 2 and "has only 1 trajectories" in capsys.readouterr().err
+
+
+def test_pixel_probe_history_stacks_the_same_episodes_earlier_frame(built):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_endowam.benchmark.pixel_probe import load_frames
+
+    now = load_frames(built, progress=False)["image"]
+    both = load_frames(built, progress=False, history=2)["image"]
+    assert both.shape[1] == 6
+    torch.testing.assert_close(both[:, :3], now)
+    table = LeRobotDataset("local/probe", root=built).hf_dataset.with_format("numpy")[:]
+    frame = np.asarray(table["frame_index"]).ravel()
+    assert (frame == 0).sum() == 2  # two episodes (the rolls): the first frames see themselves
+    for i in range(len(frame)):
+        assert torch.equal(both[i, 3:], now[i - min(2, int(frame[i]))]), i
+    with pytest.raises(ValueError, match="history must be >= 0"):
+        load_frames(built, history=-1)

@@ -3,8 +3,9 @@
 Target (issue 3): >= 90% success per procedure. Measured on protocol seeds 1000-1031, 128 px,
 continuous command, noisy detector (endowam-rule-closed-loop --continuous):
 ureteroscopy 90.6 %, esophagoscopy 100 %, ERCP 93.8 % (dev seeds 3000-3063, the only ones tuned
-on: 96.9 / 96.9 / 98.4 %). The floors guard the first 24 protocol seeds (measured 22/24, 24/24,
-22/24) with one episode of slack: ureteroscopy falling from 90 % to 75 % (18/24) fails here.
+on: 96.9 / 96.9 / 98.4 %). The floors guard the first 12 protocol seeds (measured 11/12, 12/12,
+12/12) with one episode of slack: ureteroscopy falling from 90 % to 75 % (9/12) fails here. The
+full 32 are `endowam-rule-closed-loop --continuous` (a command: 24 seeds took 3 minutes of the suite).
 """
 
 import math
@@ -17,8 +18,8 @@ from lerobot_endowam.endomotion.closed_loop import evaluate
 from lerobot_endowam.endomotion.detect import Detection, Detector, DetectorNoise
 from lerobot_endowam.endomotion.kalman import TrackStep
 
-EPISODES = 24
-FLOORS = {"ureteroscopy": 21 / EPISODES, "esophagoscopy": 23 / EPISODES, "ercp": 21 / EPISODES}
+EPISODES = 12
+FLOORS = {"ureteroscopy": 10 / EPISODES, "esophagoscopy": 11 / EPISODES, "ercp": 11 / EPISODES}
 
 
 @pytest.mark.parametrize("task", list(FLOORS))
