@@ -70,15 +70,26 @@ def _dct_basis(kept: list[tuple[int, int, int]]) -> Tensor:
     return basis.float()
 
 
+def _block_dct(images: Tensor, basis: Tensor, rgb_to_ycc: Tensor) -> Tensor:
+    """(N, 3, H, W) in [0, 1] -> (N, len(basis), H / 8, W / 8) raw block-DCT coefficients of YCbCr."""
+    ycc = torch.einsum("ij,njhw->nihw", rgb_to_ycc, images.float() * 2.0 - 1.0)
+    return F.conv2d(ycc, basis, stride=8)
+
+
+def _inverse_block_dct(coeffs: Tensor, basis: Tensor, rgb_to_ycc: Tensor) -> Tensor:
+    """Raw coefficients -> the (N, 3, H, W) picture in [0, 1] they carry (exact on the kept ones)."""
+    ycc = F.conv_transpose2d(coeffs, basis, stride=8)
+    rgb = torch.einsum("ij,njhw->nihw", torch.linalg.inv(rgb_to_ycc), ycc)
+    return ((rgb + 1.0) / 2.0).clamp(0.0, 1.0)
+
+
 def block_dct_lowpass(images: Tensor, kept: list[tuple[int, int, int]]) -> Tensor:
     """(N, 3, H, W) in [0, 1] -> the picture that only the `kept` block-DCT frequencies carry (what a
     reader of such latents can at best see); H and W must be multiples of 8."""
     if images.shape[-1] % 8 or images.shape[-2] % 8:
         raise ValueError(f"block_dct_lowpass needs H and W divisible by 8, got {tuple(images.shape[-2:])}")
-    basis, ycc_of = _dct_basis(kept).to(images.device), _RGB_TO_YCC.float().to(images.device)
-    ycc = torch.einsum("ij,njhw->nihw", ycc_of, images.float() * 2.0 - 1.0)
-    ycc = F.conv_transpose2d(F.conv2d(ycc, basis, stride=8), basis, stride=8)
-    return ((torch.einsum("ij,njhw->nihw", torch.linalg.inv(ycc_of), ycc) + 1.0) / 2.0).clamp(0.0, 1.0)
+    basis, rgb_to_ycc = _dct_basis(kept).to(images.device), _RGB_TO_YCC.float().to(images.device)
+    return _inverse_block_dct(_block_dct(images, basis, rgb_to_ycc), basis, rgb_to_ycc)
 
 
 # Kept frequencies of the small preset: luma u + v <= 3 (10), chroma u + v <= 1 (3 + 3).
@@ -131,16 +142,11 @@ class BlockDCTEncoder(LatentEncoder):
         self.train(False)
 
     def encode_images(self, images: Tensor) -> Tensor:
-        x = images.float() * 2.0 - 1.0
-        ycc = torch.einsum("ij,njhw->nihw", self.rgb_to_ycc, x)
-        coeffs = F.conv2d(ycc, self.basis, stride=8)
-        return (coeffs - self.mean) / self.std
+        return (_block_dct(images, self.basis, self.rgb_to_ycc) - self.mean) / self.std
 
     def decode_images(self, latents: Tensor) -> Tensor:
         """Exact inverse on the kept frequencies (low-pass picture); visualisation only."""
-        ycc = F.conv_transpose2d(latents * self.std + self.mean, self.basis, stride=8)
-        rgb = torch.einsum("ij,njhw->nihw", torch.linalg.inv(self.rgb_to_ycc), ycc)
-        return ((rgb + 1.0) / 2.0).clamp(0.0, 1.0)
+        return _inverse_block_dct(latents * self.std + self.mean, self.basis, self.rgb_to_ycc)
 
     def encode_future(self, current: Tensor, future: Tensor) -> Tensor:
         b, n = future.shape[:2]
