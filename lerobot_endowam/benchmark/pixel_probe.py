@@ -30,8 +30,7 @@ import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
 from lerobot_endowam.endomotion import schema
-
-PHASE_NAMES = ("entrance", "traversal", "localization")
+from lerobot_env_endoscope.env import PHASES
 
 
 def first_trajectories(procedure: np.ndarray, seed: np.ndarray, n: int) -> np.ndarray:
@@ -66,28 +65,30 @@ def load_frames(root, stride: int = 1, trajectories: int | None = None, lowpass_
         keep = first_trajectories(np.asarray(cols[schema.PROCEDURE]).ravel(),
                                   np.asarray(cols[schema.SOURCE_SEED]).ravel(), trajectories)  # fmt: skip
         idx = idx[keep[idx]]
-    out: dict[str, list] = {k: [] for k in ("image", "state", "bins", "valid", "phase", "proc")}
+    if not idx.size:
+        raise ValueError(f"{root}: no frames selected (stride {stride}, trajectories {trajectories})")
+
     def picture(item) -> Tensor:
         image = item[schema.IMAGE][None]
         image = block_dct_lowpass(image, kept) if kept is not None else image
         return (image[0] * 255.0).round().to(torch.uint8)
 
+    recent: dict[int, Tensor] = {}  # the pictures of the last `history` indices: a past frame decodes once
+    out: dict[str, list] = {k: [] for k in ("image", "state", "bins", "valid", "phase", "proc")}
     for i in tqdm(idx.tolist(), desc=f"frames of {root}", disable=not progress, mininterval=5):
         item = ds[i]  # one item: its image and its labels cannot come apart
         image = picture(item)
         if history:
-            back = min(history, int(item["frame_index"]))  # frame_index counts within the episode
-            past = ds[i - back]
-            assert int(past["episode_index"]) == int(item["episode_index"])
-            image = torch.cat([image, picture(past)])
+            j = i - min(history, int(item["frame_index"]))  # frame_index counts within the episode
+            past = recent[j] if j in recent else picture(ds[j])
+            recent = {k: v for k, v in recent.items() if k > i - history} | {i: image}
+            image = torch.cat([image, past])
         out["image"].append(image)
         out["state"].append(item[schema.STATE].float())
         out["bins"].append(item[schema.ACTION_BINS].long())
         out["valid"].append(item[schema.ACTION_VALID].float())
         out["phase"].append(item[schema.PHASE].long().reshape(()))
         out["proc"].append(item[schema.PROCEDURE].long().reshape(()))
-    if not idx.size:
-        raise ValueError(f"{root}: no frames selected (stride {stride}, trajectories {trajectories})")
     return {k: torch.stack(v) for k, v in out.items()}
 
 
@@ -131,7 +132,7 @@ def accuracy_by_phase(net: PixelProbeNet, frames: dict[str, Tensor], limit: int 
         v = valid[sel]
         return None if v.sum() == 0 else [round(float(x), 3) for x in (hit[sel] * v).sum(0) / v.sum(0).clamp_min(1)]
 
-    return {"all": acc(slice(None)), **{name: acc(phase == p) for p, name in enumerate(PHASE_NAMES)}}
+    return {"all": acc(slice(None)), **{name: acc(phase == p) for p, name in enumerate(PHASES)}}
 
 
 def train_probe(train: dict[str, Tensor], heldout: dict[str, Tensor], n_bins: int, epochs: int = 8,
@@ -144,9 +145,11 @@ def train_probe(train: dict[str, Tensor], heldout: dict[str, Tensor], n_bins: in
     if int(train["bins"].max()) >= n_bins or int(heldout["bins"].max()) >= n_bins:
         raise ValueError(f"labels reach bin {int(max(train['bins'].max(), heldout['bins'].max()))}, "
                          f"outside the builds' {n_bins} bins")  # fmt: skip
-    torch.manual_seed(seed)
     state = train["state"]
-    net = PixelProbeNet(train["image"].shape[-1], state.mean(0), state.std(0) + 1e-6, n_bins, train["image"].shape[1])
+    with torch.random.fork_rng():  # seeded initial weights, the caller's global RNG left as it was
+        torch.manual_seed(seed)
+        net = PixelProbeNet(train["image"].shape[-1], state.mean(0), state.std(0) + 1e-6, n_bins,
+                            train["image"].shape[1])  # fmt: skip
     per_epoch = len(train["bins"]) // batch_size
     opt = torch.optim.AdamW(net.parameters(), lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=epochs * per_epoch, pct_start=0.1)
@@ -183,4 +186,4 @@ def print_table(result: dict) -> None:
     print("| frames | all | entrance | traversal | localization |")
     print("|---|---|---|---|---|")
     for key, name in (("heldout", "held-out build"), ("train_fit", "its training frames (fit)")):
-        print(f"| {name} | " + " | ".join(_fmt(last[key][k]) for k in ("all", *PHASE_NAMES)) + " |")
+        print(f"| {name} | " + " | ".join(_fmt(last[key][k]) for k in ("all", *PHASES)) + " |")
