@@ -60,6 +60,11 @@ class ProcedureSpec:
     insertion_mm_per_step: float = 2.5
     target_in_branch: bool = False  # the target lies in one of `branches`, named by the instruction
 
+    @property
+    def largest_target_mm(self) -> float:
+        """The largest target size this procedure draws (size range x appearance scale)."""
+        return self.target_size[1] * self.appearance.target_size_scale[1]
+
 
 _MUCOSA_PINK = ((0.72, 0.86), (0.38, 0.50), (0.34, 0.46))
 

@@ -1,13 +1,22 @@
 """The camera-side annotator: detector + Kalman tracks -> each frame's task-relevant box.
 
 Two tracks run side by side, one on the instructed target, one on the lumen/orifice ahead (a third
-on the instructed branch, below). The
-task-relevant region is the target once it is tracked and near (its depth within `approach_mm`,
-the env's localization distance; once chosen it stays chosen up to `approach_mm + hysteresis_mm`
-so the choice does not flicker), else the instructed branch where there is one (below), else the
-lumen. This mirrors the paper's phases from what the
-camera sees: cannulate the orifice, follow the lumen, then reach the target. Two guards, both
-from the view alone:
+on the instructed branch, below). The task-relevant region is the target once it is tracked and
+near (its distance within `approach_mm`, the env's localization distance; once chosen it stays
+chosen up to `approach_mm + hysteresis_mm` so the choice does not flicker), else the instructed
+branch where there is one (below), else the lumen. This mirrors the paper's phases from what the
+camera sees: cannulate the orifice, follow the lumen, then reach the target.
+
+The target's distance is read from what the frame shows (`target_distance="apparent"`): its box's
+apparent size, as if it were the procedure's largest target (`ProcedureSpec.largest_target_mm`,
+obb.apparent_distance_mm). A policy sees the box but not the depth map, so labels that switch and
+hold on the depth map's distance are not a function of its input: a frame classifier got only
+half of the final approach's labels right (`endowam-pixel-probe`). Assuming the largest size makes
+a smaller target look farther, so it is approached closer: every target is held within the env's
+reach distance. `target_distance="depth"` reads the depth map (the median depth of the target's
+pixels), as EndoMotion was labelled before.
+
+Two guards, both from the view alone:
 - a target track counts only once confirmed (`confirm_hits` detections): a single outlier box
   (the detector's look-alike or random patch, whose depth is the view's median, i.e. "near" in a
   narrow tube) otherwise takes over and the rule turns hard toward nothing;
@@ -45,9 +54,11 @@ from typing import NamedTuple
 import numpy as np
 
 from .detect import Detection, Detector, DetectorNoise, RegionRule
+from .obb import apparent_distance_mm
 from .kalman import OBBTracker, TrackerConfig, TrackStep, track
 
 KINDS = ("none", "lumen", "target", "search", "branch")
+TARGET_DISTANCES = ("apparent", "depth")  # AnnotatorConfig.target_distance
 
 
 @dataclass(frozen=True)
@@ -61,9 +72,14 @@ class AnnotatorConfig:
     tube_window: int = 30  # frames in the median radius of the tube just travelled
     search_widening: float = 2.5  # entering a wide space: room > this x the tube just travelled ...
     search_steps: int = 40  # ... starts a search of this many frames (once), unless a target is confirmed
+    target_distance: str = "apparent"  # the target's distance: "apparent" (from its box's size) or "depth" (depth map)
     noise: DetectorNoise = field(default_factory=DetectorNoise)
     rule: RegionRule = field(default_factory=RegionRule)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
+
+    def __post_init__(self):
+        if self.target_distance not in TARGET_DISTANCES:
+            raise ValueError(f"target_distance must be one of {TARGET_DISTANCES}, got {self.target_distance!r}")
 
 
 # The detector's error models by name (`--detector-noise` of the build and the rule check).
@@ -94,15 +110,23 @@ class FrameAnnotation:
     obb: np.ndarray  # (5,) box of the chosen region (zeros when kind == "none")
     detected: bool  # the chosen region was detected in this frame (-> target_valid)
     tracked: bool  # the chosen region has a live track (-> action labels valid)
-    depth_mm: float  # distance of the chosen region (the target's: used by the hold rule)
+    depth_mm: float  # distance of the chosen region (the target's as `target_distance` reads it: the hold rule)
     near_mm: float = float("inf")  # nearest wall in view (used by the rule's wall stop)
 
 
 class Chooser:
-    """Picks the frame's region from the tracks (stateful: the approach hysteresis, the room, the search)."""
+    """Picks the frame's region from the tracks (stateful: the approach hysteresis, the room, the search).
 
-    def __init__(self, config: AnnotatorConfig):
+    target_size_mm: the size the target's apparent distance assumes (the procedure's largest
+    target); needed when `config.target_distance` is "apparent", unused with "depth".
+    """
+
+    def __init__(self, config: AnnotatorConfig, target_size_mm: float | None = None):
+        if config.target_distance == "apparent" and not (target_size_mm and target_size_mm > 0):
+            raise ValueError("target_distance='apparent' reads the target's distance from its box's size: give "
+                             f"target_size_mm > 0 (ProcedureSpec.largest_target_mm), got {target_size_mm!r}")
         self.cfg = config
+        self._size_mm = target_size_mm if config.target_distance == "apparent" else None
         self._target_depth = float("inf")
         self._on_target = False
         self._radii: collections.deque[float] = collections.deque(maxlen=config.radius_window)
@@ -124,7 +148,8 @@ class Chooser:
                near_mm: float, radius_mm: float = float("inf"), br: TrackStep | None = None,
                b_det: Detection | None = None) -> FrameAnnotation:
         if t.detected and t_det is not None:
-            self._target_depth = t_det.depth_mm
+            self._target_depth = (t_det.depth_mm if self._size_mm is None
+                                  else apparent_distance_mm(t_det.obb, self._size_mm))
         if not t.tracked:
             self._target_depth = float("inf")
         limit = self.cfg.approach_mm + (self.cfg.hysteresis_mm if self._on_target else 0.0)
@@ -172,32 +197,34 @@ def _box(d: Detection | None) -> np.ndarray | None:
 
 
 def annotate_sequence(segs, depths, rng: np.random.Generator, config: AnnotatorConfig = AnnotatorConfig(),
-                      branch: bool = False) -> list[FrameAnnotation]:
+                      branch: bool = False, target_size_mm: float | None = None) -> list[FrameAnnotation]:
     """Annotate a recorded trajectory (T segmentations and depth maps) with smoothed tracks.
 
     branch: the instruction names the side branch that holds the target (procedures.ProcedureSpec
     .target_in_branch), so the detector also looks for that branch.
+    target_size_mm: the procedure's largest target (ProcedureSpec.largest_target_mm), see Chooser.
     """
     detector = Detector(segs[0].shape[0], rng, config.noise, config.rule)
     frames = [_detect(detector, s, d, branch) for s, d in zip(segs, depths, strict=True)]
     t_steps = track([_box(f.target) for f in frames], config.tracker, smooth=True)
     l_steps = track([_box(f.lumen) for f in frames], config.tracker, smooth=True)
     b_steps = track([_box(f.branch) for f in frames], config.tracker, smooth=True) if branch else [None] * len(frames)
-    chooser = Chooser(config)
+    chooser = Chooser(config, target_size_mm)
     return [chooser.choose(t, f.target, lu, f.lumen, f.near_mm, f.radius_mm, b, f.branch)
             for t, lu, b, f in zip(t_steps, l_steps, b_steps, frames, strict=True)]
 
 
 class Annotator:
-    """Frame-by-frame (causal) annotator for a controller on live frames (`branch`: see annotate_sequence)."""
+    """Frame-by-frame (causal) annotator for a controller on live frames (`branch`, `target_size_mm`: see
+    annotate_sequence)."""
 
     def __init__(self, image_size: int, rng: np.random.Generator, config: AnnotatorConfig = AnnotatorConfig(),
-                 branch: bool = False):
+                 branch: bool = False, target_size_mm: float | None = None):
         self.detector = Detector(image_size, rng, config.noise, config.rule)
         self.target = OBBTracker(config.tracker)
         self.lumen = OBBTracker(config.tracker)
         self.branch = OBBTracker(config.tracker) if branch else None
-        self.chooser = Chooser(config)
+        self.chooser = Chooser(config, target_size_mm)
 
     def update(self, seg: np.ndarray, depth: np.ndarray) -> FrameAnnotation:
         """Annotate the next frame from its segmentation (SEG_* classes) and depth (mm)."""

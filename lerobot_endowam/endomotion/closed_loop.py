@@ -19,6 +19,7 @@ import collections
 import numpy as np
 
 from lerobot_env_endoscope.env import OUTCOMES, EndoscopeEnv
+from lerobot_env_endoscope.procedures import check_task
 from lerobot_env_endoscope.steering import from_bins, to_bins
 
 from .annotate import Annotator, AnnotatorConfig
@@ -29,8 +30,9 @@ def run_episode(env: EndoscopeEnv, seed: int, rule: LabelRule | None = None, dis
                 config: AnnotatorConfig = AnnotatorConfig()) -> dict:
     rule = rule or LabelRule.for_task(env.task)
     obs, info = env.reset(seed=seed)
+    spec = check_task(env.task)  # the procedure's own target sizes, not a shift's: the annotator is not told
     annotator = Annotator(env.image_size, np.random.default_rng([seed, 0xC105]), config,
-                          branch=env.spec_.target_in_branch)
+                          branch=spec.target_in_branch, target_size_mm=spec.largest_target_mm)
     detected = searched = 0
     while True:
         a = annotator.update(*env.scene.render_annotations())

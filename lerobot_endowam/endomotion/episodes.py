@@ -44,8 +44,9 @@ def annotate(rec: Recording, config: AnnotatorConfig = AnnotatorConfig(), stream
     """Annotate a recording; the detector noise is seeded by the recording's seed (and `stream`:
     another stream is another noise draw of the same recording)."""
     rng = np.random.default_rng([rec.seed, stream])
-    branch = check_task(rec.task).target_in_branch
-    return Annotations.stack(annotate_sequence(rec.seg, rec.depth, rng, config, branch=branch))
+    spec = check_task(rec.task)
+    return Annotations.stack(annotate_sequence(rec.seg, rec.depth, rng, config, branch=spec.target_in_branch,
+                                               target_size_mm=spec.largest_target_mm))
 
 
 def roll_labels(rec: Recording, ann: Annotations, angle: float, rule: LabelRule) -> tuple[np.ndarray, Labels]:

@@ -8,7 +8,8 @@ lerobot_env_endoscope.steering.steer):
    (insertion, roll, bending): roll brings the offset onto the bending axis, bending centres it,
    insertion advances when centred. For the target, radius = half the box's longer side (a box
    wider than steer's close_radius retracts) and advance stops once the target is within
-   `hold_mm` (its camera-side depth); the lumen and the instructed branch's mouth (annotate.py)
+   `hold_mm` (its distance as the annotator reads it: by default from the box's apparent size,
+   annotate.AnnotatorConfig.target_distance, so the hold is a function of the frame); the lumen and the instructed branch's mouth (annotate.py)
    never count as too close (radius 0).
 3. Wall stop, the camera-side counterpart of the privileged expert's safety filter: advancing is
    capped at clip((near - a) / (b - a), 0, 1) where near is the nearest wall in view (depth) and
@@ -64,7 +65,7 @@ def is_lost(action: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class LabelRule:
     n_bins: int = 5  # the one default: BuildConfig.bins, the build CLI and closed_loop read it
-    hold_mm: float = 7.0  # stop advancing when the target is this close (camera-side depth)
+    hold_mm: float = 7.0  # stop advancing when the target is this close (FrameAnnotation.depth_mm)
     tip_radius_mm: float = 1.05  # the instrument's (ProcedureSpec.scope_radius; see for_task)
     wall_stop_radii: tuple[float, float] = (0.6, 1.2)  # (a, b) of the wall stop, in tip radii
     search_advance: float = 0.15  # search (a wide space, no target yet): creep in at this rate ...

@@ -16,6 +16,8 @@ import math
 
 import numpy as np
 
+from lerobot_env_endoscope.optics import HALF_FOV_DEG
+
 HALF_PI = math.pi / 2
 
 
@@ -52,6 +54,19 @@ def view_offset(obb: np.ndarray) -> tuple[float, float]:
 def view_radius(obb: np.ndarray) -> float:
     """Apparent radius of the region in view units: half its longer side (one image side = 2)."""
     return float(max(obb[2], obb[3]))
+
+
+def apparent_distance_mm(obb: np.ndarray, size_mm: float) -> float:
+    """How far (mm, to its surface) a target of radius `size_mm` is whose box looks this big.
+
+    What the frame shows of a target's distance: its apparent size. A sphere of radius s at depth
+    z spans s / (z tan(half FOV)) view units, so z = s / (radius tan(half FOV)), minus s to its
+    surface. A box of no size is infinitely far.
+    """
+    radius = view_radius(obb)
+    if radius <= 0:
+        return math.inf
+    return size_mm / (radius * math.tan(math.radians(HALF_FOV_DEG))) - size_mm
 
 
 def align(obb: np.ndarray, reference_angle: float) -> np.ndarray:

@@ -17,6 +17,8 @@ from lerobot_endowam.endomotion.annotate import AnnotatorConfig, Chooser
 from lerobot_endowam.endomotion.closed_loop import evaluate
 from lerobot_endowam.endomotion.detect import Detection, Detector, DetectorNoise
 from lerobot_endowam.endomotion.kalman import TrackStep
+from lerobot_endowam.endomotion.obb import apparent_distance_mm
+from lerobot_env_endoscope.optics import HALF_FOV_DEG
 
 EPISODES = 12
 FLOORS = {"ureteroscopy": 10 / EPISODES, "esophagoscopy": 11 / EPISODES, "ercp": 11 / EPISODES}
@@ -35,6 +37,8 @@ def _step(hits, detected=True):
 
 
 LUMEN = TrackStep(np.array([0.5, 0.5, 0.3, 0.3, 0.0]), True, True, 1, hits=10)
+# The choice's logic in millimetres: the detections below carry their distance (the depth map's).
+DEPTH = AnnotatorConfig(target_distance="depth")
 
 
 def _det(depth):
@@ -43,7 +47,8 @@ def _det(depth):
 
 def test_a_tentative_target_track_is_not_chosen():
     """An outlier box starts a target track; it is chosen only once confirmed by more detections."""
-    chooser, cfg = Chooser(AnnotatorConfig()), AnnotatorConfig()
+    cfg = DEPTH
+    chooser = Chooser(cfg)
     for hits in range(1, cfg.confirm_hits):
         assert chooser.choose(_step(hits), _det(4.0), LUMEN, _det(40.0), 5.0).kind == "lumen"
     assert chooser.choose(_step(cfg.confirm_hits), _det(4.0), LUMEN, _det(40.0), 5.0).kind == "target"
@@ -54,7 +59,7 @@ NO_TARGET = TrackStep(None, False, False)
 
 def test_a_far_target_yields_to_the_lumen_while_the_tube_is_narrow():
     """Seen past a narrow tube's end, the target waits until there is room to turn to it."""
-    cfg = AnnotatorConfig()
+    cfg = DEPTH
     chooser = Chooser(cfg)
     far, narrow, room = _det(20.0), cfg.yield_radius_mm - 2.0, cfg.yield_radius_mm + 1.0
     for k in range(cfg.radius_window):
@@ -66,9 +71,42 @@ def test_a_far_target_yields_to_the_lumen_while_the_tube_is_narrow():
     assert chooser.choose(_step(9), _det(cfg.yield_depth_mm - 1), LUMEN, _det(40.0), 0.5, narrow).kind == "target"
 
 
+def _box_of_sphere(size_mm, depth_mm):
+    """The box a sphere of radius size_mm at depth depth_mm (its centre) projects to, at the view's centre."""
+    side = size_mm / depth_mm / math.tan(math.radians(HALF_FOV_DEG))  # its radius in view units = its side / image
+    return np.array([0.5, 0.5, side, side, 0.0])
+
+
+def test_apparent_distance_is_the_distance_the_box_size_implies():
+    assert apparent_distance_mm(_box_of_sphere(2.0, 12.0), 2.0) == pytest.approx(10.0)
+    # A smaller target at the same distance looks farther: it is approached closer.
+    assert apparent_distance_mm(_box_of_sphere(1.5, 12.0), 2.0) == pytest.approx(14.0)  # truly 10.5
+    assert apparent_distance_mm(np.zeros(5), 2.0) == math.inf
+
+
+def test_the_target_is_chosen_and_held_by_its_apparent_size_not_the_depth_map():
+    """With target_distance="apparent" (the default) the depth map's distance is ignored: a small
+    box is far (the lumen leads), the same target looking big is near (it is the region, and its
+    distance, which the hold rule reads, is the one its size implies)."""
+    cfg = AnnotatorConfig()
+    size = 2.5
+    chooser = Chooser(cfg, target_size_mm=size)
+    far = _box_of_sphere(size, cfg.approach_mm + cfg.hysteresis_mm + 10.0)
+    near = _box_of_sphere(size, 8.0)
+    step = lambda box: TrackStep(box, True, True, 0, hits=9)  # noqa: E731
+    # The depth map says "near" (3 mm) for both: only the box's size decides.
+    assert chooser.choose(step(far), Detection(far, 3.0, 50), LUMEN, _det(40.0), 5.0).kind == "lumen"
+    a = chooser.choose(step(near), Detection(near, 30.0, 50), LUMEN, _det(40.0), 5.0)
+    assert a.kind == "target" and a.depth_mm == pytest.approx(8.0 - size)
+    with pytest.raises(ValueError, match="target_size_mm > 0"):
+        Chooser(cfg)
+    with pytest.raises(ValueError, match="target_distance must be one of"):
+        AnnotatorConfig(target_distance="median")
+
+
 def test_entering_a_wide_space_without_a_target_starts_one_search():
     """After a narrow tube, a view that opens wide (the renal pelvis) is swept until the target shows."""
-    cfg = AnnotatorConfig()
+    cfg = DEPTH
     chooser = Chooser(cfg)
     for _ in range(cfg.tube_window):
         assert chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 2.0, 3.0).kind == "lumen"
@@ -86,7 +124,7 @@ def test_entering_a_wide_space_without_a_target_starts_one_search():
 
 
 def test_search_runs_out():
-    cfg = AnnotatorConfig()
+    cfg = DEPTH
     chooser = Chooser(cfg)
     for _ in range(cfg.tube_window):
         chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 2.0, 3.0)
@@ -103,7 +141,7 @@ def test_the_instructed_branch_leads_where_there_is_room():
     """In the wide pelvis a confirmed track of the named calyx's mouth is the region (ahead of the
     lumen, which may be another calyx); in the narrow ureter the lumen keeps the lead; a confirmed
     near target still wins over the branch."""
-    cfg = AnnotatorConfig()
+    cfg = DEPTH
     wide, narrow = cfg.yield_radius_mm + 3.0, cfg.yield_radius_mm - 2.0
     chooser = Chooser(cfg)
     for _ in range(cfg.radius_window):

@@ -73,7 +73,7 @@ def _teacher_frames(task: str, seeds: list[int]) -> list[tuple[np.ndarray, np.nd
         for seed in seeds:
             obs, _ = env.reset(seed=seed)
             annotator = Annotator(env.image_size, np.random.default_rng([seed, 0xC105]),
-                                  branch=env.spec_.target_in_branch)
+                                  branch=env.spec_.target_in_branch, target_size_mm=env.spec_.largest_target_mm)
             for _ in range(80):
                 a = annotator.update(*env.scene.render_annotations())
                 cmd = command(a.kind, a.obb, a.depth_mm, a.near_mm, a.tracked, float(obs["agent_pos"][2]), rule)
