@@ -54,8 +54,8 @@ from typing import NamedTuple
 import numpy as np
 
 from .detect import Detection, Detector, DetectorNoise, RegionRule
-from .obb import apparent_distance_mm
 from .kalman import OBBTracker, TrackerConfig, TrackStep, track
+from .obb import apparent_distance_mm
 
 KINDS = ("none", "lumen", "target", "search", "branch")
 TARGET_DISTANCES = ("apparent", "depth")  # AnnotatorConfig.target_distance
