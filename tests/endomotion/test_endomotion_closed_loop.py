@@ -1,11 +1,12 @@
 """The labelling rule in closed loop: camera-side annotator + rule (no privileged state) drive the env.
 
-Target (issue 3): >= 90% success per procedure. Measured on protocol seeds 1000-1031, 128 px,
-continuous command, noisy detector (endowam-rule-closed-loop --continuous):
-ureteroscopy 90.6 %, esophagoscopy 100 %, ERCP 93.8 % (dev seeds 3000-3063, the only ones tuned
-on: 96.9 / 96.9 / 98.4 %). The floors guard the first 12 protocol seeds (measured 11/12, 12/12,
+Target (issue 10): the imitation ceiling, the rule executed as EndoWAM executes its labels (5 bins,
+re-planned every step), >= 90 % per procedure. Measured on protocol seeds 1000-1031, 128 px, noisy
+detector, the target's distance read from its apparent size (endowam-rule-closed-loop --bins 5):
+ureteroscopy 90.6 %, esophagoscopy 100 %, ERCP 100 % (dev seeds 3000-3015, the only ones chosen
+on: 93.8 / 100 / 100 %). The floors guard the first 12 protocol seeds (measured 11/12, 12/12,
 12/12) with one episode of slack: ureteroscopy falling from 90 % to 75 % (9/12) fails here. The
-full 32 are `endowam-rule-closed-loop --continuous` (a command: 24 seeds took 3 minutes of the suite).
+full 32 are `endowam-rule-closed-loop --bins 5` (a command: 24 seeds took 3 minutes of the suite).
 """
 
 import math
@@ -26,7 +27,7 @@ FLOORS = {"ureteroscopy": 10 / EPISODES, "esophagoscopy": 11 / EPISODES, "ercp":
 
 @pytest.mark.parametrize("task", list(FLOORS))
 def test_label_rule_reaches_the_target_in_closed_loop(task):
-    r = evaluate(task, list(range(1000, 1000 + EPISODES)), discrete=False)
+    r = evaluate(task, list(range(1000, 1000 + EPISODES)), n_bins=5, discrete=True)
     print(task, r["success_rate"], r["outcomes"], r["failures"])
     assert r["success_rate"] >= FLOORS[task], r
     assert 0.5 < r["detection_rate"] < 1.0  # the detector's misses are part of the loop
