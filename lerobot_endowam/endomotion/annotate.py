@@ -53,6 +53,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from lerobot_env_endoscope.procedures import check_task
+
 from .detect import Detection, Detector, DetectorNoise, RegionRule
 from .kalman import OBBTracker, TrackerConfig, TrackStep, track
 from .obb import apparent_distance_mm
@@ -183,6 +185,13 @@ class _Frame(NamedTuple):
     near_mm: float
     radius_mm: float
     branch: Detection | None
+
+
+def procedure_args(task: str) -> dict:
+    """What the annotator is told of a procedure (`branch`, `target_size_mm` of annotate_sequence and
+    Annotator): the procedure's own spec, never a shift's (a zero-shot shift is not announced)."""
+    spec = check_task(task)
+    return {"branch": spec.target_in_branch, "target_size_mm": spec.largest_target_mm}
 
 
 def _detect(detector: Detector, seg: np.ndarray, depth: np.ndarray, branch: bool) -> _Frame:

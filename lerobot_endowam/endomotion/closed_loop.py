@@ -19,10 +19,9 @@ import collections
 import numpy as np
 
 from lerobot_env_endoscope.env import OUTCOMES, EndoscopeEnv
-from lerobot_env_endoscope.procedures import check_task
 from lerobot_env_endoscope.steering import from_bins, to_bins
 
-from .annotate import Annotator, AnnotatorConfig
+from .annotate import Annotator, AnnotatorConfig, procedure_args
 from .labels import LabelRule, command
 
 
@@ -30,9 +29,7 @@ def run_episode(env: EndoscopeEnv, seed: int, rule: LabelRule | None = None, dis
                 config: AnnotatorConfig = AnnotatorConfig()) -> dict:
     rule = rule or LabelRule.for_task(env.task)
     obs, info = env.reset(seed=seed)
-    spec = check_task(env.task)  # the procedure's own target sizes, not a shift's: the annotator is not told
-    annotator = Annotator(env.image_size, np.random.default_rng([seed, 0xC105]), config,
-                          branch=spec.target_in_branch, target_size_mm=spec.largest_target_mm)
+    annotator = Annotator(env.image_size, np.random.default_rng([seed, 0xC105]), config, **procedure_args(env.task))
     detected = searched = 0
     while True:
         a = annotator.update(*env.scene.render_annotations())

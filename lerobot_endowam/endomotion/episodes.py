@@ -14,10 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lerobot_env_endoscope.procedures import PROCEDURES, check_task
+from lerobot_env_endoscope.procedures import PROCEDURES
 
 from . import schema
-from .annotate import AnnotatorConfig, FrameAnnotation, annotate_sequence
+from .annotate import AnnotatorConfig, FrameAnnotation, annotate_sequence, procedure_args
 from .labels import LabelRule, Labels, label_frames
 from .rollouts import Recording
 from .rotate import roll_angles, rotate_frames, rotate_obbs
@@ -44,9 +44,7 @@ def annotate(rec: Recording, config: AnnotatorConfig = AnnotatorConfig(), stream
     """Annotate a recording; the detector noise is seeded by the recording's seed (and `stream`:
     another stream is another noise draw of the same recording)."""
     rng = np.random.default_rng([rec.seed, stream])
-    spec = check_task(rec.task)
-    return Annotations.stack(annotate_sequence(rec.seg, rec.depth, rng, config, branch=spec.target_in_branch,
-                                               target_size_mm=spec.largest_target_mm))
+    return Annotations.stack(annotate_sequence(rec.seg, rec.depth, rng, config, **procedure_args(rec.task)))
 
 
 def roll_labels(rec: Recording, ann: Annotations, angle: float, rule: LabelRule) -> tuple[np.ndarray, Labels]:

@@ -9,8 +9,8 @@ lerobot_env_endoscope.steering.steer):
    insertion advances when centred. For the target, radius = half the box's longer side (a box
    wider than steer's close_radius retracts) and advance stops once the target is within
    `hold_mm` (its distance as the annotator reads it: by default from the box's apparent size,
-   annotate.AnnotatorConfig.target_distance, so the hold is a function of the frame); the lumen and the instructed branch's mouth (annotate.py)
-   never count as too close (radius 0).
+   annotate.AnnotatorConfig.target_distance, so the hold is a function of the frame); the lumen
+   and the instructed branch's mouth (annotate.py) never count as too close (radius 0).
 3. Wall stop, the camera-side counterpart of the privileged expert's safety filter: advancing is
    capped at clip((near - a) / (b - a), 0, 1) where near is the nearest wall in view (depth) and
    (a, b) = `wall_stop_radii` x the instrument's tip radius; a narrow lumen and an oblique approach

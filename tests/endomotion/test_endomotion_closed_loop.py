@@ -95,7 +95,7 @@ def test_the_target_is_chosen_and_held_by_its_apparent_size_not_the_depth_map():
     far = _box_of_sphere(size, cfg.approach_mm + cfg.hysteresis_mm + 10.0)
     near = _box_of_sphere(size, 8.0)
     step = lambda box: TrackStep(box, True, True, 0, hits=9)  # noqa: E731
-    # The depth map says "near" (3 mm) for both: only the box's size decides.
+    # The depth map says the opposite (3 mm for the small box, 30 mm for the big one): only the size decides.
     assert chooser.choose(step(far), Detection(far, 3.0, 50), LUMEN, _det(40.0), 5.0).kind == "lumen"
     a = chooser.choose(step(near), Detection(near, 30.0, 50), LUMEN, _det(40.0), 5.0)
     assert a.kind == "target" and a.depth_mm == pytest.approx(8.0 - size)

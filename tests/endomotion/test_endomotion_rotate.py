@@ -6,12 +6,11 @@ import numpy as np
 import pytest
 
 from lerobot_endowam.endomotion import obb as obb_ops
-from lerobot_endowam.endomotion.annotate import Annotator, AnnotatorConfig
+from lerobot_endowam.endomotion.annotate import Annotator, AnnotatorConfig, procedure_args
 from lerobot_endowam.endomotion.detect import DetectorNoise
 from lerobot_endowam.endomotion.labels import LabelRule, command, label_frames
 from lerobot_endowam.endomotion.rotate import roll_angles, rotate_frames, rotate_obbs
 from lerobot_env_endoscope.env import EndoscopeEnv
-from lerobot_env_endoscope.procedures import check_task
 
 ANGLES = roll_angles(8)
 
@@ -75,7 +74,7 @@ def test_rotated_frame_labels_equal_the_labels_of_the_rolled_env(task, seed):
     straight insertion (bending 0, so rolling the shaft only rolls the camera)."""
     noise_free = AnnotatorConfig(noise=DetectorNoise.off())
     envs = {a: EndoscopeEnv(task, image_size=96, roll_offset_deg=a) for a in (0.0, 45.0, 90.0, 135.0, 270.0)}
-    size = check_task(task).largest_target_mm
+    size = procedure_args(task)["target_size_mm"]  # no branch track: the test compares target and lumen boxes
     anns = {a: Annotator(96, np.random.default_rng(0), noise_free, target_size_mm=size) for a in envs}
     frames = {}
     for env in envs.values():

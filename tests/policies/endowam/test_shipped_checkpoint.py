@@ -62,7 +62,7 @@ def test_shipped_checkpoints_load_every_tensor_as_saved(name):
 def _teacher_frames(task: str, seeds: list[int]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, str]]:
     """(frame, state, rule command, instruction) along closed-loop runs of the labelling rule
     (development seeds)."""
-    from lerobot_endowam.endomotion.annotate import Annotator
+    from lerobot_endowam.endomotion.annotate import Annotator, procedure_args
     from lerobot_endowam.endomotion.labels import LabelRule, command
     from lerobot_env_endoscope.env import EndoscopeEnv
 
@@ -72,8 +72,7 @@ def _teacher_frames(task: str, seeds: list[int]) -> list[tuple[np.ndarray, np.nd
     try:
         for seed in seeds:
             obs, _ = env.reset(seed=seed)
-            annotator = Annotator(env.image_size, np.random.default_rng([seed, 0xC105]),
-                                  branch=env.spec_.target_in_branch, target_size_mm=env.spec_.largest_target_mm)
+            annotator = Annotator(env.image_size, np.random.default_rng([seed, 0xC105]), **procedure_args(task))
             for _ in range(80):
                 a = annotator.update(*env.scene.render_annotations())
                 cmd = command(a.kind, a.obb, a.depth_mm, a.near_mm, a.tracked, float(obs["agent_pos"][2]), rule)
