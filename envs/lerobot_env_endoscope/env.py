@@ -388,6 +388,16 @@ class EndoscopeEnv(gym.Env):
     def target_position(self) -> np.ndarray:
         return self.scene.landmark_position(self._target_k)
 
+    def target_geometry(self) -> tuple[float, float, bool]:
+        """What the success rule reads of the instructed target (privileged): the distance in mm from
+        the tip to its surface (centre minus its size), its normalised image offset from the view's
+        centre (`Rules.centred_radius` counts as centred), and whether it lies in the field of view
+        (line of sight not tested)."""
+        tgt = self.target_position()
+        tdx, tdy, _, in_fov = self._in_view(tgt, self._target_size)
+        v = tgt - self.tip_pos
+        return math.sqrt(float(v.dot(v))) - self._target_size, math.hypot(tdx, tdy), in_fov  # np.linalg.norm(v)
+
     def phase(self) -> str:
         """Current phase from the tip's progress along the path, with 10 mm of hysteresis so
         that it does not flicker at a boundary (it only goes back after a real retraction)."""
@@ -439,12 +449,10 @@ class EndoscopeEnv(gym.Env):
             self.outcome = "wall_impaction"
             return True
         tgt = self.target_position()
-        tdx, tdy, _, t_in_fov = self._in_view(tgt, self._target_size)
+        dist, offset, t_in_fov = self.target_geometry()
         region = self.task_region()
         lumen_vis = region["visible"] or self.project(*self.lookahead_point())[3]
-        v = tgt - self.tip_pos
-        dist = math.sqrt(float(v.dot(v))) - self._target_size  # np.linalg.norm(v)
-        close = dist < rules.reach_distance and math.hypot(tdx, tdy) < rules.centred_radius
+        close = dist < rules.reach_distance and offset < rules.centred_radius
         # The target's line of sight can only change this step's outcome while the lumen is out
         # of view (the lumen-loss count) or the target is close and centred (the hold count).
         t_vis = t_in_fov and (close or not lumen_vis) and self.project(tgt, self._target_size)[3]

@@ -25,17 +25,36 @@ from .annotate import Annotator, AnnotatorConfig, procedure_args
 from .labels import LabelRule, command
 
 
+class LiveRule:
+    """The annotator + labelling rule on an env's live frames: each call annotates the frame the env
+    shows now and returns the rule's continuous command for it (the label EndoMotion would give it).
+    One per episode (the annotator tracks across frames); its detector noise is seeded by the
+    episode's seed. It drives here (run_episode) and observes a policy's rollout in
+    benchmark/onpolicy.py."""
+
+    def __init__(self, env: EndoscopeEnv, seed: int, rule: LabelRule | None = None,
+                 config: AnnotatorConfig = AnnotatorConfig()) -> None:
+        self.env = env
+        self.rule = rule or LabelRule.for_task(env.task)
+        self.annotator = Annotator(env.image_size, np.random.default_rng([seed, 0xC105]), config,
+                                   **procedure_args(env.task))
+        self.last = None  # the last frame's annotation (kind, box, detected, ...)
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        a = self.last = self.annotator.update(*self.env.scene.render_annotations())
+        return command(a.kind, a.obb, a.depth_mm, a.near_mm, a.tracked, float(obs["agent_pos"][2]), self.rule)
+
+
 def run_episode(env: EndoscopeEnv, seed: int, rule: LabelRule | None = None, discrete: bool = False,
                 config: AnnotatorConfig = AnnotatorConfig()) -> dict:
-    rule = rule or LabelRule.for_task(env.task)
     obs, info = env.reset(seed=seed)
-    annotator = Annotator(env.image_size, np.random.default_rng([seed, 0xC105]), config, **procedure_args(env.task))
+    live = LiveRule(env, seed, rule, config)
+    rule = live.rule
     detected = searched = 0
     while True:
-        a = annotator.update(*env.scene.render_annotations())
-        detected += a.detected
-        searched += a.kind == "search"
-        cmd = command(a.kind, a.obb, a.depth_mm, a.near_mm, a.tracked, float(obs["agent_pos"][2]), rule)
+        cmd = live(obs)
+        detected += live.last.detected
+        searched += live.last.kind == "search"
         if discrete:
             cmd = from_bins(to_bins(cmd, rule.n_bins), rule.n_bins)
         obs, _, term, trunc, info = env.step(cmd)

@@ -1,0 +1,194 @@
+"""Why a policy misses its target: its own rollouts, each visited frame labelled by the annotator + rule.
+
+Offline accuracy (learning_curve.py) is measured on the states the expert visits; in closed loop a
+policy visits its own. This report drives the env with a saved policy on development seeds, fed
+exactly as lerobot-eval feeds it (dagger.PolicyDriver), and labels every frame it visits with the
+camera-side annotator + rule that labels EndoMotion (closed_loop.LiveRule, observing only). It says:
+
+- per procedure and phase, per axis: how often the policy's bin is the rule's (`exact`), at most one
+  bin off (`within_one`), or on the other side of hold (`opposite`: a roll or a bend the wrong way,
+  a retraction where the rule advances);
+- per episode: the outcome and the closest approach to the target, read from the env's success
+  geometry (`EndoscopeEnv.target_geometry`): the distance to its surface and its image offset at the
+  closest step, the steps spent within the env's reach distance, and within it while centred.
+
+An episode with `steps_reached` 0 never got near; one with steps reached and few `steps_centred`
+got near without centring the target; `Rules.hold_steps` consecutive centred steps are a success.
+
+    endowam-onpolicy-report --checkpoint DIR --episodes 8 --seed 3000 --out results/onpolicy/NAME.json
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from lerobot_env_endoscope.env import OUTCOMES, PHASES, EndoscopeEnv
+from lerobot_env_endoscope.procedures import PROCEDURES
+from lerobot_env_endoscope.steering import to_bins
+
+from ..endomotion.annotate import AnnotatorConfig
+from ..endomotion.closed_loop import LiveRule
+from ..endomotion.labels import LabelRule
+from .learning_curve import DEV_SEED
+
+AXES = ("insertion", "roll", "bending")
+Act = Callable[[dict, str], np.ndarray]  # (observation, task description) -> command in [-1, 1]^3
+
+
+@dataclass
+class Rollout:
+    """One episode driven by a policy; arrays are per step (the frame before each command)."""
+
+    task: str
+    seed: int
+    outcome: str
+    phases: np.ndarray  # (T,) index into env.PHASES
+    rule_bins: np.ndarray  # (T, 3) the rule's bins for the frame
+    policy_bins: np.ndarray  # (T, 3) the bins of the command the policy executed
+    distance_mm: np.ndarray  # (T,) tip to the target's surface
+    offset: np.ndarray  # (T,) the target's normalised image offset
+    in_view: np.ndarray  # (T,) bool, the target in the field of view
+    approach: dict  # closest_approach() under the env's Rules
+
+
+def rollout(env: EndoscopeEnv, seed: int, act: Act, n_bins: int, config: AnnotatorConfig = AnnotatorConfig()) -> Rollout:
+    """Drive one episode with `act` (its `reset()` first, if it has one), labelling each frame it
+    sees with the rule (`n_bins` per axis)."""
+    if hasattr(act, "reset"):
+        act.reset()
+    obs, info = env.reset(seed=seed)
+    live = LiveRule(env, seed, LabelRule.for_task(env.task, n_bins), config)
+    phases, rule_bins, policy_bins, dist, offset, in_view = [], [], [], [], [], []
+    while True:
+        phases.append(PHASES.index(info["phase"]))
+        rule_bins.append(to_bins(live(obs), n_bins))
+        d, o, v = env.target_geometry()
+        dist.append(d)
+        offset.append(o)
+        in_view.append(v)
+        cmd = np.asarray(act(obs, env.task_description), dtype=np.float64)
+        if cmd.shape != (3,) or not np.isfinite(cmd).all():
+            raise ValueError(f"the policy returned {cmd!r}; expected 3 finite numbers (insertion, roll, bending)")
+        policy_bins.append(to_bins(np.clip(cmd, -1.0, 1.0), n_bins))
+        obs, _, term, trunc, info = env.step(cmd.astype(np.float32))
+        if term or trunc:
+            break
+    dist, offset, in_view = np.asarray(dist), np.asarray(offset), np.asarray(in_view)
+    return Rollout(env.task, seed, info["outcome"], np.asarray(phases), np.stack(rule_bins), np.stack(policy_bins),
+                   dist, offset, in_view, closest_approach(dist, offset, in_view, env.rules))
+
+
+def agreement(rule_bins: np.ndarray, policy_bins: np.ndarray, n_bins: int) -> dict:
+    """Per axis share of steps whose policy bin is the rule's, at most one bin off, or on the other
+    side of the hold bin (the middle one; with an even `n_bins` there is none and `opposite` compares
+    the halves)."""
+    mid = (n_bins - 1) / 2
+    r, p = rule_bins - mid, policy_bins - mid
+    out = {"frames": int(len(rule_bins))}
+    for i, axis in enumerate(AXES):
+        out[axis] = {
+            "exact": float(np.mean(r[:, i] == p[:, i])) if len(r) else None,
+            "within_one": float(np.mean(np.abs(r[:, i] - p[:, i]) <= 1)) if len(r) else None,
+            "opposite": float(np.mean(r[:, i] * p[:, i] < 0)) if len(r) else None,
+        }
+    return out
+
+
+def closest_approach(distance_mm: np.ndarray, offset: np.ndarray, in_view: np.ndarray, rules) -> dict:
+    """An episode's closest step to the target and its steps near it (`rules`: the env's Rules)."""
+    k = int(np.argmin(distance_mm))
+    reached = distance_mm < rules.reach_distance
+    return {
+        "closest_mm": round(float(distance_mm[k]), 2), "offset_at_closest": round(float(offset[k]), 3),
+        "in_view_at_closest": bool(in_view[k]), "steps_reached": int(reached.sum()),
+        "steps_centred": int((reached & (offset < rules.centred_radius)).sum()),
+    }
+
+
+def summarize(rollouts: list[Rollout], n_bins: int) -> dict:
+    """Per procedure: outcomes, agreement per phase and over all steps, each episode's closest approach."""
+    by_task: dict[str, list[Rollout]] = collections.defaultdict(list)
+    for r in rollouts:
+        by_task[r.task].append(r)
+    out = {}
+    for task, rs in by_task.items():
+        rule = np.concatenate([r.rule_bins for r in rs])
+        pol = np.concatenate([r.policy_bins for r in rs])
+        ph = np.concatenate([r.phases for r in rs])
+        counts = collections.Counter(r.outcome for r in rs)
+        out[task] = {
+            "episodes": len(rs), "success_rate": counts["success"] / len(rs),
+            "outcomes": {k: counts.get(k, 0) for k in OUTCOMES if k != "running"},
+            "agreement": agreement(rule, pol, n_bins),
+            "agreement_by_phase": {name: agreement(rule[ph == i], pol[ph == i], n_bins)
+                                   for i, name in enumerate(PHASES) if (ph == i).any()},
+            "episodes_detail": [{"seed": r.seed, "outcome": r.outcome, "final_phase": PHASES[int(r.phases[-1])],
+                                 "steps": len(r.phases), **r.approach} for r in rs],
+        }
+    return out
+
+
+def markdown(report: dict) -> str:
+    """The report as two tables: agreement per procedure and phase, and the near misses."""
+    lines = ["| procedure | phase | frames | exact ins/roll/bend | opposite ins/roll/bend |", "|---|---|---:|---|---|"]
+    for task, t in report["per_task"].items():
+        for phase, a in t["agreement_by_phase"].items():
+            lines.append(f"| {task} | {phase} | {a['frames']} | "
+                         + "/".join(f"{a[x]['exact']:.2f}" for x in AXES) + " | "
+                         + "/".join(f"{a[x]['opposite']:.2f}" for x in AXES) + " |")
+    lines += ["", "| procedure | seed | outcome | final phase | closest mm | offset there | steps reached | centred |",
+              "|---|---:|---|---|---:|---:|---:|---:|"]
+    for task, t in report["per_task"].items():
+        for e in t["episodes_detail"]:
+            lines.append(f"| {task} | {e['seed']} | {e['outcome']} | {e['final_phase']} | {e['closest_mm']} | "
+                         f"{e['offset_at_closest']} | {e['steps_reached']} | {e['steps_centred']} |")
+    return "\n".join(lines) + "\n"
+
+
+def check_dev_seeds(seed: int, episodes: int) -> None:
+    if seed < 2000 and seed + episodes > 1000:
+        raise ValueError(f"seeds {seed}..{seed + episodes - 1} overlap the evaluation protocol's 1000-1999; "
+                         f"diagnose on development seeds ({DEV_SEED}+) so that no choice reads the protocol")
+
+
+def report(checkpoint: Path, tasks: tuple[str, ...] = PROCEDURES, episodes: int = 8, seed: int = DEV_SEED,
+           config: AnnotatorConfig = AnnotatorConfig(), image_size: int = 128, max_episode_steps: int | None = None,
+           progress: bool = True) -> dict:
+    """Roll the saved policy at `checkpoint` out on `episodes` seeds per procedure from `seed`
+    (`max_episode_steps`: cut each episode short there, a timeout; None: the procedure's limit)."""
+    from tqdm import tqdm
+
+    from ..endomotion.dagger import PolicyDriver
+
+    check_dev_seeds(seed, episodes)
+    unknown = sorted(set(tasks) - set(PROCEDURES))
+    if unknown:
+        raise ValueError(f"unknown procedures {unknown}; choose from {list(PROCEDURES)}")
+    driver = PolicyDriver(checkpoint)
+    n_bins = int(getattr(driver.policy.config, "n_bins", LabelRule.n_bins))  # a continuous policy: the rule's bins
+    rollouts = []
+    with tqdm(total=episodes * len(tasks), desc="on-policy rollouts", disable=not progress) as bar:
+        for task in tasks:
+            env = EndoscopeEnv(task, image_size=image_size, max_episode_steps=max_episode_steps)
+            try:
+                for s in range(seed, seed + episodes):
+                    rollouts.append(rollout(env, s, driver, n_bins, config))
+                    bar.update()
+            finally:
+                env.close()
+    return {"checkpoint": str(checkpoint), "seeds": [seed, seed + episodes - 1], "bins": n_bins,
+            "max_episode_steps": max_episode_steps,
+            "per_task": summarize(rollouts, n_bins)}
+
+
+def write(rep: dict, out: Path) -> None:
+    """`out` (JSON) and the same name with .md (the tables)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(rep, indent=1) + "\n")
+    out.with_suffix(".md").write_text(markdown(rep))

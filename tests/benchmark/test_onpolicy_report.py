@@ -1,0 +1,103 @@
+"""endowam-onpolicy-report: a policy's own rollouts, labelled by the annotator + rule that observe them."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from endowam_fixtures import REPO
+
+from lerobot_endowam.benchmark import onpolicy
+from lerobot_endowam.cli import endowam_onpolicy_report as cli
+from lerobot_endowam.endomotion.closed_loop import LiveRule, run_episode
+from lerobot_env_endoscope.env import EndoscopeEnv
+from lerobot_env_endoscope.steering import from_bins, to_bins
+
+
+class RuleDriver:
+    """The rule as the policy: its own annotator on the same frames, seeded like the observer's."""
+
+    def __init__(self, env: EndoscopeEnv, seed: int) -> None:
+        self.env, self.seed, self.live = env, seed, None
+
+    def reset(self) -> None:
+        self.live = None
+
+    def __call__(self, obs: dict, task: str) -> np.ndarray:
+        if self.live is None:
+            self.live = LiveRule(self.env, self.seed)
+        return from_bins(to_bins(self.live(obs), 5), 5)
+
+
+def test_the_rule_as_the_policy_agrees_with_its_observer_and_is_not_perturbed():
+    env = EndoscopeEnv("esophagoscopy")
+    seed = 3001
+    try:
+        r = onpolicy.rollout(env, seed, RuleDriver(env, seed), 5)
+        alone = run_episode(env, seed, discrete=True)
+    finally:
+        env.close()
+    # The observer labels exactly the frames the driver saw, and observing changes nothing.
+    assert (r.rule_bins == r.policy_bins).all()
+    assert (r.outcome, len(r.phases)) == (alone["outcome"], alone["steps"])
+    assert r.outcome == "success"
+    # A success is Rules.hold_steps consecutive steps within reach and centred, the last one ending it.
+    assert r.approach["steps_centred"] >= env.rules.hold_steps - 1
+    assert r.approach["closest_mm"] < env.rules.reach_distance
+    assert r.phases[-1] == 2 and r.phases[0] == 0
+
+
+def test_agreement_counts_exact_within_one_and_the_wrong_side_of_hold():
+    rule = np.array([[2, 0, 4], [3, 2, 2]])
+    policy = np.array([[2, 4, 3], [1, 2, 2]])
+    a = onpolicy.agreement(rule, policy, 5)
+    assert a["frames"] == 2
+    assert a["insertion"] == {"exact": 0.5, "within_one": 0.5, "opposite": 0.5}  # advance half vs retract half
+    assert a["roll"] == {"exact": 0.5, "within_one": 0.5, "opposite": 0.5}  # full one way vs full the other
+    assert a["bending"] == {"exact": 0.5, "within_one": 1.0, "opposite": 0.0}
+
+
+def test_closest_approach_counts_reached_and_centred_steps():
+    env = EndoscopeEnv("ercp")
+    rules = env.rules
+    env.close()
+    d = np.array([30.0, 7.0, 3.0, 5.0])
+    off = np.array([0.1, 0.5, 0.2, 0.9])
+    got = onpolicy.closest_approach(d, off, np.array([True, True, True, False]), rules)
+    assert got == {"closest_mm": 3.0, "offset_at_closest": 0.2, "in_view_at_closest": True,
+                   "steps_reached": 3, "steps_centred": 1}
+
+
+@pytest.mark.parametrize("seed, episodes", [(1000, 8), (995, 10), (1999, 1)])
+def test_protocol_seeds_are_refused(seed, episodes, tmp_path):
+    with pytest.raises(ValueError, match="protocol"):
+        onpolicy.check_dev_seeds(seed, episodes)
+    with pytest.raises(SystemExit):
+        cli.main(["--checkpoint", str(REPO / "checkpoints/endowam_small"), "--out", str(tmp_path / "r.json"),
+                  "--seed", str(seed), "--episodes", str(episodes)])
+    onpolicy.check_dev_seeds(995, 5)  # 995..999 are not the protocol's
+
+
+def test_cli_reports_the_shipped_checkpoint(tmp_path, monkeypatch):
+    monkeypatch.chdir(REPO)
+    out = tmp_path / "report.json"
+    assert cli.main(["--checkpoint", "checkpoints/endowam_small", "--out", str(out), "--tasks", "esophagoscopy",
+                     "--episodes", "1", "--seed", "3000", "--max-episode-steps", "25", "--no-progress"]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["checkpoint"] == "checkpoints/endowam_small" and rep["bins"] == 5 and rep["seeds"] == [3000, 3000]
+    assert rep["max_episode_steps"] == 25
+    t = rep["per_task"]["esophagoscopy"]
+    (ep,) = t["episodes_detail"]
+    assert ep["steps"] <= 25 and (ep["steps"] == 25) == (ep["outcome"] == "timeout")
+    assert t["agreement"]["frames"] == ep["steps"] == sum(a["frames"] for a in t["agreement_by_phase"].values())
+    assert sum(t["outcomes"].values()) == 1 and t["outcomes"][ep["outcome"]] == 1
+    md = out.with_suffix(".md").read_text()
+    assert f"| esophagoscopy | 3000 | {ep['outcome']} |" in md
+
+
+def test_cli_refuses_a_folder_without_weights(tmp_path):
+    with pytest.raises(SystemExit):
+        cli.main(["--checkpoint", str(tmp_path), "--out", str(tmp_path / "r.json")])
+    with pytest.raises(SystemExit):
+        cli.main(["--checkpoint", str(REPO / "checkpoints/endowam_small"), "--out", str(tmp_path / "r.txt")])
