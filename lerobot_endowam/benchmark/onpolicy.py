@@ -13,7 +13,9 @@ camera-side annotator + rule that labels EndoMotion (closed_loop.LiveRule, obser
   closest step, the steps spent within the env's reach distance, and within it while centred.
 
 An episode with `steps_reached` 0 never got near; one with steps reached and few `steps_centred`
-got near without centring the target; `Rules.hold_steps` consecutive centred steps are a success.
+got near without centring the target; `Rules.hold_steps` consecutive centred steps in sight are a
+success (`longest_centred_run` counts the recorded frames, which stop before the step that ends the
+episode, and ignores the line of sight).
 
     endowam-onpolicy-report --checkpoint DIR --episodes 8 --seed 3000 --out results/onpolicy/NAME.json
 """
@@ -104,10 +106,15 @@ def closest_approach(distance_mm: np.ndarray, offset: np.ndarray, in_view: np.nd
     """An episode's closest step to the target and its steps near it (`rules`: the env's Rules)."""
     k = int(np.argmin(distance_mm))
     reached = distance_mm < rules.reach_distance
+    centred = reached & (offset < rules.centred_radius)
+    run = longest = 0
+    for c in centred:
+        run = run + 1 if c else 0
+        longest = max(longest, run)
     return {
         "closest_mm": round(float(distance_mm[k]), 2), "offset_at_closest": round(float(offset[k]), 3),
         "in_view_at_closest": bool(in_view[k]), "steps_reached": int(reached.sum()),
-        "steps_centred": int((reached & (offset < rules.centred_radius)).sum()),
+        "steps_centred": int(centred.sum()), "longest_centred_run": longest,
     }
 
 
@@ -142,12 +149,13 @@ def markdown(report: dict) -> str:
             lines.append(f"| {task} | {phase} | {a['frames']} | "
                          + "/".join(f"{a[x]['exact']:.2f}" for x in AXES) + " | "
                          + "/".join(f"{a[x]['opposite']:.2f}" for x in AXES) + " |")
-    lines += ["", "| procedure | seed | outcome | final phase | closest mm | offset there | steps reached | centred |",
-              "|---|---:|---|---|---:|---:|---:|---:|"]
+    lines += ["", "| procedure | seed | outcome | final phase | closest mm | offset there | steps reached | centred "
+              "| longest centred run |", "|---|---:|---|---|---:|---:|---:|---:|---:|"]
     for task, t in report["per_task"].items():
         for e in t["episodes_detail"]:
             lines.append(f"| {task} | {e['seed']} | {e['outcome']} | {e['final_phase']} | {e['closest_mm']} | "
-                         f"{e['offset_at_closest']} | {e['steps_reached']} | {e['steps_centred']} |")
+                         f"{e['offset_at_closest']} | {e['steps_reached']} | {e['steps_centred']} | "
+                         f"{e['longest_centred_run']} |")
     return "\n".join(lines) + "\n"
 
 
@@ -162,29 +170,38 @@ def report(checkpoint: Path, tasks: tuple[str, ...] = PROCEDURES, episodes: int 
            progress: bool = True) -> dict:
     """Roll the saved policy at `checkpoint` out on `episodes` seeds per procedure from `seed`
     (`max_episode_steps`: cut each episode short there, a timeout; None: the procedure's limit)."""
-    from tqdm import tqdm
-
     from ..endomotion.dagger import PolicyDriver
+
+    check_dev_seeds(seed, episodes)
+    driver = PolicyDriver(checkpoint)
+    n_bins = int(getattr(driver.policy.config, "n_bins", LabelRule.n_bins))  # a continuous policy: the rule's bins
+    return drive(lambda task: driver, str(checkpoint), n_bins, tasks, episodes, seed, config, image_size,
+                 max_episode_steps, progress)
+
+
+def drive(make_act: Callable[[str], Act], name: str, n_bins: int, tasks: tuple[str, ...] = PROCEDURES,
+          episodes: int = 8, seed: int = DEV_SEED, config: AnnotatorConfig = AnnotatorConfig(), image_size: int = 128,
+          max_episode_steps: int | None = None, progress: bool = True) -> dict:
+    """The report of any controller: `make_act(task)` gives the one that drives that procedure."""
+    from tqdm import tqdm
 
     check_dev_seeds(seed, episodes)
     unknown = sorted(set(tasks) - set(PROCEDURES))
     if unknown:
         raise ValueError(f"unknown procedures {unknown}; choose from {list(PROCEDURES)}")
-    driver = PolicyDriver(checkpoint)
-    n_bins = int(getattr(driver.policy.config, "n_bins", LabelRule.n_bins))  # a continuous policy: the rule's bins
     rollouts = []
     with tqdm(total=episodes * len(tasks), desc="on-policy rollouts", disable=not progress) as bar:
         for task in tasks:
             env = EndoscopeEnv(task, image_size=image_size, max_episode_steps=max_episode_steps)
+            act = make_act(task)
             try:
                 for s in range(seed, seed + episodes):
-                    rollouts.append(rollout(env, s, driver, n_bins, config))
+                    rollouts.append(rollout(env, s, act, n_bins, config))
                     bar.update()
             finally:
                 env.close()
-    return {"checkpoint": str(checkpoint), "seeds": [seed, seed + episodes - 1], "bins": n_bins,
-            "max_episode_steps": max_episode_steps,
-            "per_task": summarize(rollouts, n_bins)}
+    return {"checkpoint": name, "seeds": [seed, seed + episodes - 1], "bins": n_bins,
+            "max_episode_steps": max_episode_steps, "per_task": summarize(rollouts, n_bins)}
 
 
 def write(rep: dict, out: Path) -> None:

@@ -16,8 +16,10 @@ low accuracy in the final approach:
   condition on, tell about the annotator's state (its region choice, the approach's progress).
 
 The CNN (about 1.7 M parameters, 4 x 4 patchify, four 3 x 3 convolutions to an 8 x 8 grid at
-128 px, an MLP head with the state and a procedure one-hot) is no policy: it never runs in closed
-loop, and it sees each frame as it is stored (the rolls are the build's augmentation).
+128 px, an MLP head with the state and a procedure one-hot) sees each frame as it is stored (the
+rolls are the build's augmentation). Trained, it can also drive the env (`ProbeDriver`, the
+command's `--closed-loop-episodes`): whether a frame classifier of a given offline accuracy
+navigates at all, reported like a policy's rollouts (benchmark/onpolicy.py).
 """
 
 from __future__ import annotations
@@ -100,7 +102,7 @@ class PixelProbeNet(nn.Module):
         super().__init__()
         if image_size % 16:
             raise ValueError(f"the pixel probe needs an image side divisible by 16, got {image_size}")
-        self.n_bins = n_bins
+        self.n_bins, self.image_size = n_bins, image_size
         self.conv = nn.Sequential(
             nn.Conv2d(in_channels, 32, 4, 4), nn.GELU(), nn.Conv2d(32, 48, 3, 1, 1), nn.GELU(),
             nn.Conv2d(48, 64, 3, 2, 1), nn.GELU(), nn.Conv2d(64, 64, 3, 1, 1), nn.GELU(),
@@ -137,9 +139,9 @@ def accuracy_by_phase(net: PixelProbeNet, frames: dict[str, Tensor], limit: int 
 
 def train_probe(train: dict[str, Tensor], heldout: dict[str, Tensor], n_bins: int, epochs: int = 8,
                 batch_size: int = 64, lr: float = 1e-3, seed: int = 0, fit_frames: int = 6000,
-                log=print) -> list[dict]:  # fmt: skip
-    """Train the CNN (AdamW, one-cycle schedule); per epoch the held-out accuracy and the fit on
-    the first `fit_frames` training frames."""
+                log=print) -> tuple[list[dict], PixelProbeNet]:  # fmt: skip
+    """Train the CNN (AdamW, one-cycle schedule); -> per epoch the held-out accuracy and the fit on
+    the first `fit_frames` training frames, and the trained net (in eval mode)."""
     if len(train["bins"]) < batch_size:
         raise ValueError(f"{len(train['bins'])} training frames, fewer than one batch of {batch_size}")
     if int(train["bins"].max()) >= n_bins or int(heldout["bins"].max()) >= n_bins:
@@ -173,7 +175,32 @@ def train_probe(train: dict[str, Tensor], heldout: dict[str, Tensor], n_bins: in
         curve.append(row)
         log(f"epoch {epoch}: held-out {_fmt(row['heldout']['all'])}, localization {_fmt(row['heldout']['localization'])}"
             f" (fit {_fmt(row['train_fit']['localization'])}), {row['seconds']:.0f} s")  # fmt: skip
-    return curve
+    return curve, net.eval()
+
+
+class ProbeDriver:
+    """A trained probe as a controller (onpolicy.Act): the env's frame, state and procedure ->
+    its argmax bins' centres. Only for the current frame (a probe trained with `history` refused)."""
+
+    def __init__(self, net: PixelProbeNet, task: str) -> None:
+        from lerobot_env_endoscope.procedures import PROCEDURES
+
+        if net.conv[0].in_channels != 3:
+            raise ValueError(f"this probe reads {net.conv[0].in_channels} channels (trained with history); "
+                             "only a current-frame probe (history 0) can drive the env")
+        self.net, self.proc = net, torch.tensor([PROCEDURES.index(task)])
+
+    def __call__(self, obs: dict, task: str) -> np.ndarray:
+        from lerobot_env_endoscope.steering import from_bins
+
+        if obs["pixels"].shape[:2] != (self.net.image_size,) * 2:
+            raise ValueError(f"the env renders {obs['pixels'].shape[:2]} frames, the probe was trained on "
+                             f"{self.net.image_size} px; make the env at image_size={self.net.image_size}")
+        image = torch.from_numpy(np.ascontiguousarray(obs["pixels"])).permute(2, 0, 1)[None]  # HWC uint8 -> 1CHW
+        state = torch.from_numpy(np.asarray(obs["agent_pos"], dtype=np.float32))[None]
+        with torch.inference_mode():
+            bins = self.net(image, state, self.proc).argmax(-1)[0].numpy()
+        return from_bins(bins, self.net.n_bins)
 
 
 def _fmt(v) -> str:

@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 
 from lerobot_endowam.endomotion.annotate import detector_noise_name
-from lerobot_endowam.endomotion.fingerprint import dataset_fingerprint
+from lerobot_endowam.endomotion.fingerprint import dataset_fingerprint, file_digest
 
 
 def card(dataset: Path, heldout: Path, steps: int, episodes: int, train_seconds: int, batch_size: int = 16,
@@ -39,6 +39,14 @@ def card(dataset: Path, heldout: Path, steps: int, episodes: int, train_seconds:
     }
 
 
+def base_record(base: Path) -> dict:
+    """What a fine-tune started from: its weights' digest and, for a shipped folder, its own recipe
+    card; a lerobot-train checkpoint has none (its run's train_config.json is beside the weights)."""
+    recipe = base / "endowam_recipe.json"
+    return {"path": str(base), "weights": file_digest(base / "model.safetensors"),
+            "recipe": json.loads(recipe.read_text()) if recipe.is_file() else None}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, required=True)
@@ -55,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     result = card(a.dataset, a.heldout, a.steps, a.episodes, a.train_seconds, a.batch_size, a.command)
     if a.base is not None:
-        result["fine_tuned_from"] = {"path": str(a.base), "recipe": json.loads((a.base / "endowam_recipe.json").read_text())}
+        result["fine_tuned_from"] = base_record(a.base)
     if a.data_seconds is not None:
         result["wall_seconds"]["data_stage_this_run"] = a.data_seconds
     a.out.write_text(json.dumps(result, indent=2) + "\n")

@@ -4,7 +4,9 @@
         [--lowpass-luma 4] [--trajectories 10] [--history 3] [--epochs 8] [--stride 3] [--out results/pixel_probe.json]
 
 `--lowpass-luma 4` shows the CNN only what the small preset's block-DCT latents keep; `--trajectories
-N` trains on the first N expert trajectories per procedure. One thread: about 2.5 minutes an epoch
+N` trains on the first N expert trajectories per procedure; `--closed-loop-episodes N` then lets the
+trained CNN drive N development seeds per procedure (from `--closed-loop-seed`, 3000) and reports
+them as endowam-onpolicy-report does (into <out> with .onpolicy.json / .onpolicy.md). One thread: about 2.5 minutes an epoch
 of 24,000 frames at 128 px on 2 CPU cores (see lerobot_endowam/benchmark/pixel_probe.py).
 """
 
@@ -32,8 +34,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--epochs", type=positive_int, default=8)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, help="also write the result (args + per-epoch curve) as JSON here")
+    p.add_argument("--closed-loop-episodes", type=non_negative_int, default=0,
+                   help="after training, drive this many development seeds per procedure with the CNN (needs --out)")
+    p.add_argument("--closed-loop-seed", type=int, default=3000, help="first development seed of that (3000+)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    if args.closed_loop_episodes:
+        from lerobot_endowam.benchmark.onpolicy import check_dev_seeds
+
+        if args.out is None:
+            p.error("--closed-loop-episodes writes its report beside --out; give --out")
+        if args.history:
+            p.error("--closed-loop-episodes: only a current-frame CNN (--history 0) can drive the env")
+        if args.lowpass_luma is not None:
+            p.error("--closed-loop-episodes: the env's frames are not low-passed; drop --lowpass-luma")
+        try:
+            check_dev_seeds(args.closed_loop_seed, args.closed_loop_episodes)
+        except ValueError as e:
+            p.error(str(e))
     for name in ("train", "heldout"):
         if not (getattr(args, name) / "meta" / "info.json").is_file():
             p.error(f"--{name} {getattr(args, name)} is not a LeRobotDataset (no meta/info.json)")
@@ -48,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         train = load_frames(args.train, args.stride, args.trajectories, args.lowpass_luma, not args.no_progress,
                             args.history)
         heldout = load_frames(args.heldout, 1, None, args.lowpass_luma, not args.no_progress, args.history)
-        curve = train_probe(train, heldout, bins["train"], args.epochs, seed=args.seed)
+        curve, net = train_probe(train, heldout, bins["train"], args.epochs, seed=args.seed)
     except ValueError as e:
         p.error(str(e))
     result = {"train": str(args.train), "heldout": str(args.heldout), "stride": args.stride,
@@ -58,6 +76,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1) + "\n")
+    if args.closed_loop_episodes:
+        side = int(train["image"].shape[-1])
+        del train, heldout  # the frames (gigabytes at full size) are not needed to drive
+        from lerobot_endowam.benchmark.onpolicy import drive, markdown, write
+        from lerobot_endowam.benchmark.pixel_probe import ProbeDriver
+
+        rep = drive(lambda task: ProbeDriver(net, task), f"pixel probe ({args.out.name})", bins["train"],
+                    seed=args.closed_loop_seed, episodes=args.closed_loop_episodes, image_size=side,
+                    progress=not args.no_progress)
+        write(rep, args.out.with_suffix(".onpolicy.json"))
+        print(markdown(rep), end="")
     return 0
 
 

@@ -206,3 +206,16 @@ def test_the_current_action_is_found_in_each_policy_s_chunk():
     assert lc.current_action_index(DiffusionConfig(n_obs_steps=3, horizon=16, n_action_steps=8)) == 2
     assert lc.current_frame_index(ACTConfig()) == 0  # the current frame alone
     assert lc.current_frame_index(DiffusionConfig(n_obs_steps=2)) == 1  # frames t-1, t
+
+
+def test_recipe_card_records_a_fine_tunes_base_with_or_without_its_own_card(tmp_path):
+    from lerobot_endowam.benchmark.recipe_card import base_record
+    from lerobot_endowam.endomotion.fingerprint import file_digest
+
+    base = tmp_path / "pretrained_model"  # a lerobot-train checkpoint: weights, no endowam_recipe.json
+    base.mkdir()
+    (base / "model.safetensors").write_bytes(b"weights")
+    got = base_record(base)
+    assert got == {"path": str(base), "weights": file_digest(base / "model.safetensors"), "recipe": None}
+    (base / "endowam_recipe.json").write_text(json.dumps({"steps": 3000}))  # a shipped folder has one
+    assert base_record(base)["recipe"] == {"steps": 3000}

@@ -43,7 +43,7 @@ def test_the_rule_as_the_policy_agrees_with_its_observer_and_is_not_perturbed():
     assert (r.outcome, len(r.phases)) == (alone["outcome"], alone["steps"])
     assert r.outcome == "success"
     # A success is Rules.hold_steps consecutive steps within reach and centred, the last one ending it.
-    assert r.approach["steps_centred"] >= env.rules.hold_steps - 1
+    assert r.approach["longest_centred_run"] >= env.rules.hold_steps - 1
     assert r.approach["closest_mm"] < env.rules.reach_distance
     assert r.phases[-1] == 2 and r.phases[0] == 0
 
@@ -62,11 +62,11 @@ def test_closest_approach_counts_reached_and_centred_steps():
     env = EndoscopeEnv("ercp")
     rules = env.rules
     env.close()
-    d = np.array([30.0, 7.0, 3.0, 5.0])
-    off = np.array([0.1, 0.5, 0.2, 0.9])
-    got = onpolicy.closest_approach(d, off, np.array([True, True, True, False]), rules)
+    d = np.array([30.0, 7.0, 3.0, 5.0, 6.0, 4.0, 9.0])
+    off = np.array([0.1, 0.5, 0.2, 0.9, 0.1, 0.2, 0.0])
+    got = onpolicy.closest_approach(d, off, np.array([True, True, True, False, True, True, True]), rules)
     assert got == {"closest_mm": 3.0, "offset_at_closest": 0.2, "in_view_at_closest": True,
-                   "steps_reached": 3, "steps_centred": 1}
+                   "steps_reached": 5, "steps_centred": 3, "longest_centred_run": 2}
 
 
 @pytest.mark.parametrize("seed, episodes", [(1000, 8), (995, 10), (1999, 1)])

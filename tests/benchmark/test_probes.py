@@ -146,7 +146,7 @@ def test_pixel_probe_reads_each_frames_own_labels(built):
     table = LeRobotDataset("local/probe", root=built).hf_dataset.with_format("numpy")[:]
     np.testing.assert_array_equal(frames["bins"].numpy(), np.stack(table[schema.ACTION_BINS]).astype(np.int64))
     np.testing.assert_array_equal(frames["phase"].numpy(), np.asarray(table[schema.PHASE]).ravel().astype(np.int64))
-    curve = train_probe(frames, frames, n_bins=5, epochs=25, batch_size=32, fit_frames=100, log=lambda _: None)
+    curve, net = train_probe(frames, frames, n_bins=5, epochs=25, batch_size=32, fit_frames=100, log=lambda _: None)
     bins = frames["bins"].numpy()
     prior = np.array([np.bincount(bins[:, a]).max() / len(bins) for a in range(3)])
     fit = np.array(curve[-1]["heldout"]["all"])
@@ -154,6 +154,27 @@ def test_pixel_probe_reads_each_frames_own_labels(built):
     fit_first = np.array(curve[-1]["train_fit"]["all"])  # scored on the first 100 frames only
     assert (fit_first > 0.5).all()
     assert len(curve) == 25 and curve[-1]["samples"] == 25 * (len(bins) // 32) * 32
+    # The trained CNN drives the env: the executed bins are its argmax on the env's frame and state.
+    from lerobot_endowam.benchmark.onpolicy import rollout
+    from lerobot_endowam.benchmark.pixel_probe import PixelProbeNet, ProbeDriver
+    from lerobot_env_endoscope.env import EndoscopeEnv
+
+    side = frames["image"].shape[-1]
+    env = EndoscopeEnv("esophagoscopy", image_size=side, max_episode_steps=4)
+    try:
+        r = rollout(env, 3000, ProbeDriver(net, "esophagoscopy"), 5)
+        obs, _ = env.reset(seed=3000)
+    finally:
+        env.close()
+    image = torch.from_numpy(obs["pixels"].transpose(2, 0, 1).copy())[None]
+    first = net(image, torch.from_numpy(obs["agent_pos"]).float()[None], torch.tensor([1])).argmax(-1)[0]
+    assert r.outcome == "timeout" and len(r.phases) == 4
+    np.testing.assert_array_equal(r.policy_bins[0], first.numpy())
+    with pytest.raises(ValueError, match=f"trained on {side} px"):
+        ProbeDriver(net, "esophagoscopy")({"pixels": np.zeros((side + 16, side + 16, 3), np.uint8)}, "")
+    net_h = PixelProbeNet(side, net.state_mean, net.state_std, 5, in_channels=6)
+    with pytest.raises(ValueError, match="history"):
+        ProbeDriver(net_h, "ercp")
 
 
 def test_pixel_probe_cli_refuses_a_folder_that_is_no_dataset(built, tmp_path, capsys):
@@ -166,6 +187,13 @@ def test_pixel_probe_cli_refuses_a_folder_that_is_no_dataset(built, tmp_path, ca
     with pytest.raises(SystemExit) as e:
         cli.main(["--train", str(built), "--heldout", str(built), "--trajectories", "2", "--no-progress"])
     assert e.value.code == 2 and "has only 1 trajectories" in capsys.readouterr().err
+    for extra, says in ((["--closed-loop-episodes", "2"], "give --out"),
+                        (["--closed-loop-episodes", "2", "--out", str(tmp_path / "p.json"), "--history", "3"], "history"),
+                        (["--closed-loop-episodes", "2", "--out", str(tmp_path / "p.json"), "--closed-loop-seed", "1000"],
+                         "protocol")):
+        with pytest.raises(SystemExit) as e:
+            cli.main(["--train", str(built), "--heldout", str(built), *extra])
+        assert e.value.code == 2 and says in capsys.readouterr().err
 
 
 def test_pixel_probe_history_stacks_the_same_episodes_earlier_frame(built):
