@@ -54,7 +54,7 @@ class Rollout:
     rule_bins: np.ndarray  # (T, 3) the rule's bins for the frame
     policy_bins: np.ndarray  # (T, 3) the bins of the command the policy executed
     distance_mm: np.ndarray  # (T,) tip to the target's surface
-    offset: np.ndarray  # (T,) the target's normalised image offset
+    offset: np.ndarray  # (T,) the target's normalised image offset (0 when it is behind the camera)
     in_view: np.ndarray  # (T,) bool, the target in the field of view
     approach: dict  # closest_approach() under the env's Rules
 
@@ -106,13 +106,14 @@ def closest_approach(distance_mm: np.ndarray, offset: np.ndarray, in_view: np.nd
     """An episode's closest step to the target and its steps near it (`rules`: the env's Rules)."""
     k = int(np.argmin(distance_mm))
     reached = distance_mm < rules.reach_distance
-    centred = reached & (offset < rules.centred_radius)
+    centred = reached & in_view & (offset < rules.centred_radius)  # behind the camera the offset reads 0
     run = longest = 0
     for c in centred:
         run = run + 1 if c else 0
         longest = max(longest, run)
     return {
-        "closest_mm": round(float(distance_mm[k]), 2), "offset_at_closest": round(float(offset[k]), 3),
+        "closest_mm": round(float(distance_mm[k]), 2),
+        "offset_at_closest": round(float(offset[k]), 3) if in_view[k] else None,  # None: out of the field of view
         "in_view_at_closest": bool(in_view[k]), "steps_reached": int(reached.sum()),
         "steps_centred": int(centred.sum()), "longest_centred_run": longest,
     }
@@ -154,7 +155,7 @@ def markdown(report: dict) -> str:
     for task, t in report["per_task"].items():
         for e in t["episodes_detail"]:
             lines.append(f"| {task} | {e['seed']} | {e['outcome']} | {e['final_phase']} | {e['closest_mm']} | "
-                         f"{e['offset_at_closest']} | {e['steps_reached']} | {e['steps_centred']} | "
+                         f"{'out of view' if e['offset_at_closest'] is None else e['offset_at_closest']} | {e['steps_reached']} | {e['steps_centred']} | "
                          f"{e['longest_centred_run']} |")
     return "\n".join(lines) + "\n"
 

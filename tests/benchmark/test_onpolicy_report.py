@@ -63,10 +63,11 @@ def test_closest_approach_counts_reached_and_centred_steps():
     rules = env.rules
     env.close()
     d = np.array([30.0, 7.0, 3.0, 5.0, 6.0, 4.0, 9.0])
-    off = np.array([0.1, 0.5, 0.2, 0.9, 0.1, 0.2, 0.0])
+    off = np.array([0.1, 0.5, 0.2, 0.0, 0.1, 0.2, 0.0])  # step 3: behind the camera, not centred
     got = onpolicy.closest_approach(d, off, np.array([True, True, True, False, True, True, True]), rules)
     assert got == {"closest_mm": 3.0, "offset_at_closest": 0.2, "in_view_at_closest": True,
                    "steps_reached": 5, "steps_centred": 3, "longest_centred_run": 2}
+    assert onpolicy.closest_approach(d[3:4], off[3:4], np.array([False]), rules)["offset_at_closest"] is None
 
 
 @pytest.mark.parametrize("seed, episodes", [(1000, 8), (995, 10), (1999, 1)])
