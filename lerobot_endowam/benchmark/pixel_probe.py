@@ -178,9 +178,41 @@ def train_probe(train: dict[str, Tensor], heldout: dict[str, Tensor], n_bins: in
     return curve, net.eval()
 
 
+PROBE_FORMAT = "endowam-pixel-probe/1"  # the saved file's layout (save_probe / load_probe)
+
+
+def save_probe(net: PixelProbeNet, path) -> None:
+    """The trained CNN as one file (weights + the sizes that rebuild it), e.g. a DAgger driver."""
+    from pathlib import Path
+
+    spec = {"format": PROBE_FORMAT, "image_size": net.image_size, "n_bins": net.n_bins,
+            "in_channels": net.conv[0].in_channels}  # fmt: skip
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    torch.save({**spec, "state_dict": net.state_dict()}, path)
+
+
+def load_probe(path) -> PixelProbeNet:
+    """A CNN saved by `save_probe` (endowam-pixel-probe --save-net), in eval mode."""
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unreadable file gets the same advice
+        raise ValueError(f"{path} is not a saved pixel probe ({type(e).__name__}: {e}); "
+                         "write one with endowam-pixel-probe --save-net") from None  # fmt: skip
+    if not isinstance(blob, dict) or blob.get("format") != PROBE_FORMAT:
+        found = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
+        raise ValueError(f"{path} is not a saved pixel probe of layout {PROBE_FORMAT} (found {found!r}); "
+                         "write one with endowam-pixel-probe --save-net")  # fmt: skip
+    sd = blob["state_dict"]
+    net = PixelProbeNet(blob["image_size"], sd["state_mean"], sd["state_std"], blob["n_bins"], blob["in_channels"])
+    net.load_state_dict(sd)
+    return net.eval()
+
+
 class ProbeDriver:
-    """A trained probe as a controller (onpolicy.Act): the env's frame, state and procedure ->
-    its argmax bins' centres. Only for the current frame (a probe trained with `history` refused)."""
+    """A trained probe as the controller of one procedure (onpolicy.Act, rollouts.Driver): the env's
+    frame, state and procedure -> its argmax bins' centres. The procedure is fixed here because the
+    env hands a controller only its language instruction. Only for the current frame (a probe
+    trained with `history` refused)."""
 
     def __init__(self, net: PixelProbeNet, task: str) -> None:
         from lerobot_env_endoscope.procedures import PROCEDURES
@@ -188,7 +220,12 @@ class ProbeDriver:
         if net.conv[0].in_channels != 3:
             raise ValueError(f"this probe reads {net.conv[0].in_channels} channels (trained with history); "
                              "only a current-frame probe (history 0) can drive the env")
-        self.net, self.proc = net, torch.tensor([PROCEDURES.index(task)])
+        if task not in PROCEDURES:
+            raise ValueError(f"the probe knows the procedures {PROCEDURES}, got {task!r}")
+        self.net, self.proc = net.eval(), torch.tensor([PROCEDURES.index(task)])
+
+    def reset(self) -> None:
+        """Nothing to clear: each command reads only the current frame."""
 
     def __call__(self, obs: dict, task: str) -> np.ndarray:
         from lerobot_env_endoscope.steering import from_bins

@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="the annotator's detector errors behind the labels: off (the rendered segmentation and "
                         "depth read exactly; default) or realistic (a live detector's jitter, misses and outliers)")
     p.add_argument("--driver-policy", type=Path, default=None, metavar="CKPT",
-                   help="DAgger: a saved policy (pretrained_model dir) drives the rollouts instead of the expert; "
+                   help="DAgger: a saved policy (pretrained_model dir, or a pixel-probe file from endowam-pixel-probe --save-net) drives the rollouts instead of the expert; "
                         "every outcome is kept and labelled by the annotator + rule")
     p.add_argument("--driver-beta", type=float, default=0.5,
                    help="DAgger: chance per step that the expert's command is executed instead (default 0.5)")

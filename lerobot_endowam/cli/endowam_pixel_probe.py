@@ -6,7 +6,9 @@
 `--lowpass-luma 4` shows the CNN only what the small preset's block-DCT latents keep; `--trajectories
 N` trains on the first N expert trajectories per procedure; `--closed-loop-episodes N` then lets the
 trained CNN drive N development seeds per procedure (from `--closed-loop-seed`, 3000) and reports
-them as endowam-onpolicy-report does (into <out> with .onpolicy.json / .onpolicy.md). One thread: about 2.5 minutes an epoch
+them as endowam-onpolicy-report does (into <out> with .onpolicy.json / .onpolicy.md). `--save-net F`
+keeps the trained CNN, which `endowam-build-dataset --driver-policy F` can roll out for DAgger
+(scripts/dagger_pixel_probe.sh). One thread: about 2.5 minutes an epoch
 of 24,000 frames at 128 px on 2 CPU cores (see lerobot_endowam/benchmark/pixel_probe.py).
 """
 
@@ -37,8 +39,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--closed-loop-episodes", type=non_negative_int, default=0,
                    help="after training, drive this many development seeds per procedure with the CNN (needs --out)")
     p.add_argument("--closed-loop-seed", type=int, default=3000, help="first development seed of that (3000+)")
+    p.add_argument("--save-net", type=Path, default=None, metavar="FILE",
+                   help="save the trained CNN here (a DAgger driver for endowam-build-dataset --driver-policy)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    if args.save_net is not None and args.save_net.exists():
+        p.error(f"--save-net {args.save_net} exists; choose another file or remove it (nothing is overwritten)")
     if args.closed_loop_episodes:
         from lerobot_endowam.benchmark.onpolicy import check_dev_seeds
 
@@ -56,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         if not (getattr(args, name) / "meta" / "info.json").is_file():
             p.error(f"--{name} {getattr(args, name)} is not a LeRobotDataset (no meta/info.json)")
     from lerobot_endowam.benchmark.learning_curve import dataset_bins
-    from lerobot_endowam.benchmark.pixel_probe import load_frames, print_table, train_probe
+    from lerobot_endowam.benchmark.pixel_probe import load_frames, print_table, save_probe, train_probe
 
     bins = {name: dataset_bins(getattr(args, name)) for name in ("train", "heldout")}
     if bins["train"] != bins["heldout"]:
@@ -73,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
               "trajectories": args.trajectories, "lowpass_luma": args.lowpass_luma, "history": args.history, "n_bins": bins["train"],
               "train_frames": len(train["bins"]), "heldout_frames": len(heldout["bins"]), "curve": curve}  # fmt: skip
     print_table(result)
+    if args.save_net is not None:
+        save_probe(net, args.save_net)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1) + "\n")

@@ -35,7 +35,7 @@ from lerobot_env_endoscope.procedures import PROCEDURES
 from . import card, export, trajectory_plan
 from .annotate import AnnotatorConfig, annotator_config, detector_noise_name
 from .episodes import annotate, augment
-from .fingerprint import dataset_fingerprint, file_digest
+from .fingerprint import dataset_fingerprint
 from .labels import LabelRule
 from .rollouts import ActionNoise, record
 from .rotate import roll_angles
@@ -90,8 +90,9 @@ class BuildConfig:
         fingerprint reads its whole frame table."""
         out = {}
         if self.driver_policy is not None:
-            out["driver"] = {"weights": file_digest(Path(self.driver_policy) / "model.safetensors"),
-                             "beta": self.driver_beta}
+            from .dagger import driver_digest
+
+            out["driver"] = {"weights": driver_digest(self.driver_policy), "beta": self.driver_beta}
         if self.base_dataset is not None:
             out["base"] = {"fingerprint": dataset_fingerprint(self.base_dataset),
                            "plan": json.loads((Path(self.base_dataset) / export.BUILD_INFO).read_text())["plan"]}
@@ -145,11 +146,11 @@ def _check_dagger(config: BuildConfig) -> None:
         raise ValueError("--base-dataset aggregates on-policy data: it needs --driver-policy")
     if config.driver_policy is None:
         return
-    from ..benchmark.policy_speed import checkpoint_dir
+    from .dagger import check_driver
 
     try:
-        checkpoint_dir(config.driver_policy)
-    except FileNotFoundError as e:
+        check_driver(config.driver_policy, config.image_size)
+    except ValueError as e:
         raise ValueError(f"--driver-policy: {e}") from None
     if not isinstance(config.driver_beta, int | float) or not 0.0 <= config.driver_beta <= 1.0:
         raise ValueError(f"--driver-beta must be in [0, 1] (the chance of the expert's command), got {config.driver_beta!r}")
@@ -188,15 +189,16 @@ _ENVS: dict = {}
 _DRIVERS: dict = {}
 
 
-def _driver(path: Path):
-    if path not in _DRIVERS:
+def _driver(path: Path, task: str):
+    from .dagger import is_probe, load_driver
+
+    key = (path, task) if is_probe(path) else path  # a policy serves every procedure, a probe one
+    if key not in _DRIVERS:
         import torch
 
-        from .dagger import PolicyDriver
-
         torch.set_num_threads(1)  # a build worker process: one core each
-        _DRIVERS[path] = PolicyDriver(path)
-    return _DRIVERS[path]
+        _DRIVERS[key] = load_driver(path, task)
+    return _DRIVERS[key]
 
 
 def _env(task: str, image_size: int):
@@ -219,7 +221,7 @@ def build_slot(config: BuildConfig, slot: trajectory_plan.Slot) -> dict:
     attempts, seconds, sim_frames = [], dict.fromkeys(STAGES, 0.0), 0
     rec = None
     # On-policy slots record once and keep any outcome: the failure is what DAgger learns from.
-    driver = None if config.driver_policy is None else _driver(Path(config.driver_policy))
+    driver = None if config.driver_policy is None else _driver(Path(config.driver_policy), slot.task)
     for seed in slot.seeds[:1] if driver else slot.seeds:
         if driver:
             rec = record(env, seed, ActionNoise(burst_rate=0.0), driver=driver, beta=config.driver_beta)

@@ -11,6 +11,9 @@ visit the later phases.
 `endowam-build-dataset --driver-policy CKPT --driver-beta B --base-dataset ROOT` builds it: the
 policy's rollouts (kept whatever their outcome: a failure is what DAgger learns from), annotated
 and roll-augmented like the expert's, merged after the base dataset into one new dataset.
+CKPT is a LeRobot `pretrained_model` folder (PolicyDriver) or a file saved by `endowam-pixel-probe
+--save-net` (a frame CNN, pixel_probe.ProbeDriver): a cheap learner to try an aggregation schedule on
+before spending a policy's training time on it.
 """
 
 from __future__ import annotations
@@ -18,6 +21,48 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
+from .fingerprint import file_digest
+
+
+def is_probe(path: str | Path) -> bool:
+    """A driver given as one file is a saved pixel probe; a folder is a LeRobot pretrained_model."""
+    return Path(path).is_file()
+
+
+def check_driver(path: str | Path, image_size: int) -> None:
+    """Refuse a driver that cannot drive this build, before any rollout. Raises ValueError."""
+    if is_probe(path):
+        from ..benchmark.pixel_probe import load_probe
+
+        net = load_probe(path)
+        if net.image_size != image_size:
+            raise ValueError(f"the probe {path} reads {net.image_size} px frames, the build renders {image_size}; "
+                             f"build with --image-size {net.image_size}")  # fmt: skip
+        if net.conv[0].in_channels != 3:
+            raise ValueError(f"the probe {path} was trained with history; only a current-frame probe can drive")
+        return
+    from ..benchmark.policy_speed import checkpoint_dir
+
+    try:
+        checkpoint_dir(path)
+    except FileNotFoundError as e:
+        raise ValueError(str(e)) from None
+
+
+def driver_digest(path: str | Path) -> str:
+    """The driver's weights (not where they lie): what the on-policy data depends on."""
+    return file_digest(Path(path) if is_probe(path) else Path(path) / "model.safetensors")
+
+
+def load_driver(path: str | Path, task: str):
+    """The `rollouts.Driver` saved at `path` for procedure `task` (a probe is told its procedure; a
+    policy reads the env's instruction)."""
+    if is_probe(path):
+        from ..benchmark.pixel_probe import ProbeDriver, load_probe
+
+        return ProbeDriver(load_probe(path), task)
+    return PolicyDriver(path)
 
 
 class PolicyDriver:

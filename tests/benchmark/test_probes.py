@@ -177,6 +177,25 @@ def test_pixel_probe_reads_each_frames_own_labels(built):
         ProbeDriver(net_h, "ercp")
 
 
+def test_a_saved_pixel_probe_is_the_same_network(tmp_path):
+    """save_probe / load_probe keep the weights, the normalisation and the sizes; any other file is
+    refused with what to do."""
+    from lerobot_endowam.benchmark.pixel_probe import PixelProbeNet, load_probe, save_probe
+
+    torch.manual_seed(0)
+    net = PixelProbeNet(32, torch.tensor([1.0, 2.0, 3.0]), torch.tensor([0.5, 1.0, 2.0]), 7).eval()
+    save_probe(net, tmp_path / "p.pt")
+    back = load_probe(tmp_path / "p.pt")
+    image = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8)
+    state, proc = torch.randn(2, 3), torch.tensor([0, 2])
+    assert back.n_bins == 7 and back.image_size == 32 and not back.training
+    torch.testing.assert_close(back(image, state, proc), net(image, state, proc), rtol=0, atol=0)
+    torch.save({"format": "something else"}, tmp_path / "other.pt")
+    for bad in ("other.pt", "missing.pt"):
+        with pytest.raises(ValueError, match="is not a saved pixel probe.*--save-net"):
+            load_probe(tmp_path / bad)
+
+
 def test_pixel_probe_cli_refuses_a_folder_that_is_no_dataset(built, tmp_path, capsys):
     from lerobot_endowam.cli import endowam_pixel_probe as cli
 
@@ -190,7 +209,8 @@ def test_pixel_probe_cli_refuses_a_folder_that_is_no_dataset(built, tmp_path, ca
     for extra, says in ((["--closed-loop-episodes", "2"], "give --out"),
                         (["--closed-loop-episodes", "2", "--out", str(tmp_path / "p.json"), "--history", "3"], "history"),
                         (["--closed-loop-episodes", "2", "--out", str(tmp_path / "p.json"), "--closed-loop-seed", "1000"],
-                         "protocol")):
+                         "protocol"),
+                        (["--save-net", str(built / "meta" / "info.json")], "exists")):
         with pytest.raises(SystemExit) as e:
             cli.main(["--train", str(built), "--heldout", str(built), *extra])
         assert e.value.code == 2 and says in capsys.readouterr().err

@@ -1,0 +1,72 @@
+#!/usr/bin/env bash
+# DAgger with a frame CNN as the learner (endowam-pixel-probe): a cheap try of an aggregation
+# schedule before spending EndoWAM's training time on it. On a CPU:
+#   0. the BC recipe's datasets (as scripts/train_endowam.sh builds them; a finished build is left alone),
+#      then the CNN trained on the BC build (every frame, PROBE_EPOCHS epochs) and driven on 8 dev seeds
+#      per procedure (3000-3007);
+#   i. (i = 1..PROBE_DAGGER_ITERATIONS) iteration i-1's CNN rolls out PROBE_DAGGER_EPISODES training
+#      seeds per procedure (from 100 + (i-1) x episodes), the expert's command executed instead at rate
+#      beta = PROBE_DAGGER_BETA / 2^(i-1); the annotator + rule label the visited frames, 8 rolls, merged
+#      after the previous aggregate; a new CNN trained from scratch on every (i+1)-th frame of it (about
+#      as many frames and samples as iteration 0) and driven on the same dev seeds.
+# Each iteration's curve and closed-loop report go to PROBE_DAGGER_OUT/iter<i>.json / .onpolicy.json|md;
+# work files (datasets, the saved CNNs) to PROBE_DAGGER_DIR. Every stage resumes.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+./scripts/setup.sh
+export MUJOCO_GL=egl HF_HUB_OFFLINE=1
+R=${RECIPE_DIR:-outputs/recipe_app}
+W=${PROBE_DAGGER_DIR:-outputs/dagger_probe}
+OUT=${PROBE_DAGGER_OUT:-results/pixel_probe/dagger}
+ITERS=${PROBE_DAGGER_ITERATIONS:-2}
+EPISODES=${PROBE_DAGGER_EPISODES:-20}
+EPOCHS=${PROBE_EPOCHS:-4}
+BETA=${PROBE_DAGGER_BETA:-0.5}
+NOISE=${RECIPE_DETECTOR_NOISE:-off}
+for v in ITERS EPISODES EPOCHS; do
+  case "${!v}" in ''|*[!0-9]*) echo "error: $v must be a non-negative integer, got '${!v}'" >&2; exit 2 ;; esac
+done
+if [ "$EPISODES" -lt 1 ] || [ "$EPOCHS" -lt 1 ]; then
+  echo "error: need PROBE_DAGGER_EPISODES >= 1 and PROBE_EPOCHS >= 1" >&2; exit 2
+fi
+if [ $((100 + ITERS * EPISODES)) -gt 1000 ]; then
+  echo "error: the rollouts would reach seed $((100 + ITERS * EPISODES)); protocol seeds start at 1000" >&2; exit 2
+fi
+for d in "$R" "$W" "$OUT"; do
+  case "$d" in /*) echo "error: RECIPE_DIR, PROBE_DAGGER_DIR and PROBE_DAGGER_OUT must be relative to the checkout" >&2; exit 2 ;; esac
+done
+mkdir -p "$W" "$OUT"
+RECIPE_TAG=dagger_probe
+source scripts/recipe_lib.sh
+
+stamp "BC datasets (as scripts/train_endowam.sh builds them)"
+recipe_datasets "$R" "${RECIPE_EPISODES:-20}" "$NOISE"
+
+# probe ITERATION DATASET STRIDE: train, save and drive one CNN, unless its report exists.
+probe() {
+  local i=$1 data=$2 stride=$3 net="$W/iter$1.pt"
+  if [ -f "$OUT/iter$i.onpolicy.json" ] && [ -f "$net" ]; then
+    echo "iteration $i: $OUT/iter$i.onpolicy.json exists, kept"; return
+  fi
+  if [ -f "$net" ]; then
+    echo "error: $net exists without its report (interrupted after training); remove it to redo iteration $i" >&2
+    exit 2
+  fi
+  stamp "iteration $i: the CNN on every ${stride}th frame of $data, $EPOCHS epochs, then 8 dev seeds per procedure"
+  OMP_NUM_THREADS=2 .venv/bin/endowam-pixel-probe --train "$data" --heldout "$R/heldout" --stride "$stride" \
+    --epochs "$EPOCHS" --out "$OUT/iter$i.json" --save-net "$net" --closed-loop-episodes 8 --no-progress
+}
+
+probe 0 "$R/endomotion" 1
+base="$R/endomotion"
+for i in $(seq 1 "$ITERS"); do
+  beta=$(awk -v b="$BETA" -v i="$i" 'BEGIN { printf "%.4g", b / 2 ^ (i - 1) }')
+  seed=$((100 + (i - 1) * EPISODES))
+  stamp "iteration $i: $EPISODES rollouts per procedure from seed $seed driven by $W/iter$((i - 1)).pt (beta $beta)"
+  .venv/bin/endowam-build-dataset --root "$W/aggregate$i" --repo-id "local/dagger_probe$i" \
+    --episodes-per-task "$EPISODES" --seed "$seed" --num-workers 2 --detector-noise "$NOISE" \
+    --driver-policy "$W/iter$((i - 1)).pt" --driver-beta "$beta" --base-dataset "$base" --no-progress
+  probe "$i" "$W/aggregate$i" $((i + 1))
+  base="$W/aggregate$i"
+done
+stamp "done"
