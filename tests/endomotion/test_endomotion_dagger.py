@@ -6,12 +6,11 @@ import json
 
 import numpy as np
 import pytest
-from endowam_fixtures import save_tiny_endowam  # noqa: E402
 import torch
+from endowam_fixtures import save_tiny_endowam  # noqa: E402
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_endowam.benchmark.pixel_probe import PixelProbeNet, save_probe
-
 from lerobot_endowam.cli import endowam_build_dataset as build_dataset  # noqa: E402
 from lerobot_endowam.endomotion import schema  # noqa: E402
 from lerobot_endowam.endomotion.build import BuildConfig
