@@ -52,7 +52,7 @@ probe() {
     echo "error: $net exists without its report (interrupted after training); remove it to redo iteration $i" >&2
     exit 2
   fi
-  stamp "iteration $i: the CNN on every ${stride}th frame of $data, $EPOCHS epochs, then 8 dev seeds per procedure"
+  stamp "iteration $i: the CNN on $data (stride $stride), $EPOCHS epochs, then 8 dev seeds per procedure"
   OMP_NUM_THREADS=2 .venv/bin/endowam-pixel-probe --train "$data" --heldout "$R/heldout" --stride "$stride" \
     --epochs "$EPOCHS" --out "$OUT/iter$i.json" --save-net "$net" --closed-loop-episodes 8 --no-progress
 }
