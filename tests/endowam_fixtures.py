@@ -187,3 +187,18 @@ class FakeHub:
 
     def delete_tag(self, repo_id: str, *, tag: str, **kwargs):
         self.deleted_tags = [*getattr(self, "deleted_tags", []), (repo_id, tag)]
+
+
+def save_biased_probe(path: Path, bins, image_size: int = 64, n_bins: int = 5) -> Path:
+    """A pixel probe whose head always picks `bins` (insertion, roll, bending), saved at `path`
+    (pixel_probe.save_probe): a controller whose commands a test knows in advance."""
+    from lerobot_endowam.benchmark.pixel_probe import PixelProbeNet, save_probe
+
+    net = PixelProbeNet(image_size, torch.zeros(3), torch.ones(3), n_bins)
+    with torch.no_grad():
+        net.head[-1].weight.zero_()
+        bias = torch.full((3, n_bins), -10.0)
+        bias[range(3), list(bins)] = 10.0
+        net.head[-1].bias.copy_(bias.flatten())
+    save_probe(net, path)
+    return path

@@ -169,11 +169,18 @@ def check_dev_seeds(seed: int, episodes: int) -> None:
 def report(checkpoint: Path, tasks: tuple[str, ...] = PROCEDURES, episodes: int = 8, seed: int = DEV_SEED,
            config: AnnotatorConfig = AnnotatorConfig(), image_size: int = 128, max_episode_steps: int | None = None,
            progress: bool = True) -> dict:
-    """Roll the saved policy at `checkpoint` out on `episodes` seeds per procedure from `seed`
+    """Roll the saved policy at `checkpoint` (a pretrained_model folder, or a frame CNN saved by
+    endowam-pixel-probe --save-net) out on `episodes` seeds per procedure from `seed`
     (`max_episode_steps`: cut each episode short there, a timeout; None: the procedure's limit)."""
-    from ..endomotion.dagger import PolicyDriver
+    from ..endomotion.dagger import PolicyDriver, is_probe
 
     check_dev_seeds(seed, episodes)
+    if is_probe(checkpoint):
+        from .pixel_probe import ProbeDriver, load_probe
+
+        net = load_probe(checkpoint)
+        return drive(lambda task: ProbeDriver(net, task), str(checkpoint), net.n_bins, tasks, episodes, seed, config,
+                     image_size, max_episode_steps, progress)  # fmt: skip
     driver = PolicyDriver(checkpoint)
     n_bins = int(getattr(driver.policy.config, "n_bins", LabelRule.n_bins))  # a continuous policy: the rule's bins
     return drive(lambda task: driver, str(checkpoint), n_bins, tasks, episodes, seed, config, image_size,

@@ -2,6 +2,8 @@
 
     endowam-onpolicy-report --checkpoint DIR --out results/onpolicy/NAME.json [--episodes 8] [--seed 3000]
 
+DIR is a pretrained_model folder, or a frame CNN saved by `endowam-pixel-probe --save-net`.
+
 Rolls the policy out on development seeds (3000+; the evaluation protocol's 1000-1999 are refused),
 labels each frame it visits with the annotator + rule that label EndoMotion, and writes <out>.json
 and <out>.md: per procedure and phase how often the policy's bins agree with the rule's (exact, or
@@ -23,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     from lerobot_env_endoscope.procedures import PROCEDURES
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model folder (config + model.safetensors)")
+    p.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model folder (config + model.safetensors) or a saved pixel probe file")
     p.add_argument("--out", type=Path, required=True, help="writes <out> (JSON) and <out> with .md (tables)")
     p.add_argument("--tasks", nargs="+", default=list(PROCEDURES), choices=PROCEDURES, metavar="TASK")
     p.add_argument("--episodes", type=positive_int, default=8, help="rollouts per procedure")
@@ -37,8 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.out.suffix != ".json":
         p.error(f"--out must name a .json file, got {args.out}")
-    if not (args.checkpoint / "model.safetensors").is_file():
-        p.error(f"--checkpoint {args.checkpoint} holds no model.safetensors (a pretrained_model folder)")
+    if not (args.checkpoint.is_file() or (args.checkpoint / "model.safetensors").is_file()):
+        p.error(f"--checkpoint {args.checkpoint} holds no model.safetensors (a pretrained_model folder) "
+                "and is no file (a frame CNN saved by endowam-pixel-probe --save-net)")
     from lerobot_endowam.benchmark.onpolicy import check_dev_seeds, markdown, report, write
     from lerobot_endowam.endomotion.annotate import annotator_config
 
@@ -48,8 +51,11 @@ def main(argv: list[str] | None = None) -> int:
         p.error(str(e))
     # The report names the checkpoint as given, relative to here when it lies below (no machine paths).
     ckpt = Path(os.path.relpath(args.checkpoint)) if args.checkpoint.is_absolute() else args.checkpoint
-    rep = report(ckpt, tuple(args.tasks), args.episodes, args.seed, annotator_config(args.detector_noise),
-                 args.image_size, args.max_episode_steps, progress=not args.no_progress)
+    try:
+        rep = report(ckpt, tuple(args.tasks), args.episodes, args.seed, annotator_config(args.detector_noise),
+                     args.image_size, args.max_episode_steps, progress=not args.no_progress)
+    except ValueError as e:  # a file that is no saved probe, or one of another image size
+        p.error(str(e))
     rep["detector_noise"] = args.detector_noise
     write(rep, args.out)
     print(markdown(rep), end="")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -95,6 +96,30 @@ def test_cli_reports_the_shipped_checkpoint(tmp_path, monkeypatch):
     assert sum(t["outcomes"].values()) == 1 and t["outcomes"][ep["outcome"]] == 1
     md = out.with_suffix(".md").read_text()
     assert f"| esophagoscopy | 3000 | {ep['outcome']} |" in md
+
+
+def test_cli_reports_a_saved_pixel_probe(tmp_path):
+    """A frame CNN saved by endowam-pixel-probe --save-net is reported like a policy: one biased to
+    full advance comes closer to the target in 6 steps than one biased to hold; a file that is no
+    saved probe is a usage error."""
+    from endowam_fixtures import save_biased_probe
+
+    closest = {}
+    for name, bins in (("advance", [4, 2, 2]), ("hold", [2, 2, 2])):
+        probe = save_biased_probe(tmp_path / f"{name}.pt", bins, image_size=128)
+        out = tmp_path / f"{name}.json"
+        assert cli.main(["--checkpoint", str(probe), "--out", str(out), "--tasks", "ercp", "--episodes", "1",
+                         "--max-episode-steps", "6", "--no-progress"]) == 0
+        rep = json.loads(out.read_text())
+        assert os.path.samefile(rep["checkpoint"], probe) and rep["bins"] == 5  # relative to here: no machine paths
+        (ep,) = rep["per_task"]["ercp"]["episodes_detail"]
+        assert ep["steps"] == 6
+        closest[name] = ep["closest_mm"]
+    assert closest["advance"] < closest["hold"] - 1.0, closest
+    junk = tmp_path / "junk.pt"
+    junk.write_text("no network")
+    with pytest.raises(SystemExit):
+        cli.main(["--checkpoint", str(junk), "--out", str(tmp_path / "j.json")])
 
 
 def test_cli_refuses_a_folder_without_weights(tmp_path):

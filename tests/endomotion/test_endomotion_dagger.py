@@ -6,11 +6,9 @@ import json
 
 import numpy as np
 import pytest
-import torch
-from endowam_fixtures import save_tiny_endowam  # noqa: E402
+from endowam_fixtures import save_biased_probe, save_tiny_endowam  # noqa: E402
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_endowam.benchmark.pixel_probe import PixelProbeNet, save_probe
 from lerobot_endowam.cli import endowam_build_dataset as build_dataset  # noqa: E402
 from lerobot_endowam.endomotion import schema  # noqa: E402
 from lerobot_endowam.endomotion.build import BuildConfig
@@ -119,28 +117,16 @@ def test_aggregate_keeps_the_base_first_and_every_on_policy_outcome(tmp_path, ca
     assert not (tmp_path / "agg4").exists()
 
 
-def _biased_probe(path, bins, size=SIZE):
-    """A pixel probe whose head always picks `bins` (insertion, roll, bending), saved at `path`."""
-    net = PixelProbeNet(size, torch.zeros(3), torch.ones(3), 5)
-    with torch.no_grad():
-        net.head[-1].weight.zero_()
-        bias = torch.full((3, 5), -10.0)
-        bias[range(3), bins] = 10.0
-        net.head[-1].bias.copy_(bias.flatten())
-    save_probe(net, path)
-    return path
-
-
 def test_a_saved_pixel_probe_drives_the_recording(tmp_path):
     """--driver-policy also takes a frame CNN saved by endowam-pixel-probe --save-net: its bins are
     the commands executed (full advance moves the tip in, hold keeps it), and its weights, not its
     path, are what the build's plan records."""
     env = EndoscopeEnv("ercp", image_size=SIZE, roll_offset_deg=0.0, max_episode_steps=6)
     try:
-        advance = _biased_probe(tmp_path / "advance.pt", [4, 2, 2])
+        advance = save_biased_probe(tmp_path / "advance.pt", [4, 2, 2])
         rec = record(env, seed=100, driver=load_driver(advance, "ercp"), beta=0.0)
         assert rec.noisy.all() and (np.diff(rec.states[:, 0]) > 0).all()
-        hold = record(env, seed=100, driver=load_driver(_biased_probe(tmp_path / "hold.pt", [2, 2, 2]), "ercp"),
+        hold = record(env, seed=100, driver=load_driver(save_biased_probe(tmp_path / "hold.pt", [2, 2, 2]), "ercp"),
                       beta=0.0)
         np.testing.assert_allclose(hold.states[:, 0], hold.states[0, 0])
     finally:
@@ -162,7 +148,7 @@ def test_bad_dagger_input_fails_before_any_work(tmp_path, capsys, extra, message
     junk = tmp_path / "junk.pt"
     junk.write_text("not a network")
     subst = {"BASE": str(tmp_path / "base"), "MISSING": str(tmp_path / "missing"), "POLICY": str(policy),
-             "PROBE64": str(_biased_probe(tmp_path / "p64.pt", [2, 2, 2], 64)), "JUNK": str(junk)}
+             "PROBE64": str(save_biased_probe(tmp_path / "p64.pt", [2, 2, 2], 64)), "JUNK": str(junk)}
     root = tmp_path / "ds"
     with pytest.raises(SystemExit) as e:
         build_dataset.main(["--root", str(root), "--repo-id", "local/x", "--episodes-per-task", "1",
