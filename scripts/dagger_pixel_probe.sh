@@ -52,6 +52,11 @@ probe() {
     echo "error: $net exists without its report (interrupted after training); remove it to redo iteration $i" >&2
     exit 2
   fi
+  if [ -e "$OUT/iter$i.json" ] || [ -e "$OUT/iter$i.onpolicy.json" ]; then
+    echo "error: $OUT holds iteration $i's results but $W holds no $net (another machine's run?);" \
+      "set PROBE_DAGGER_OUT to another folder to reproduce them (nothing is overwritten)" >&2
+    exit 2
+  fi
   stamp "iteration $i: the CNN on $data (stride $stride), $EPOCHS epochs, then 8 dev seeds per procedure"
   OMP_NUM_THREADS=2 .venv/bin/endowam-pixel-probe --train "$data" --heldout "$R/heldout" --stride "$stride" \
     --epochs "$EPOCHS" --out "$OUT/iter$i.json" --save-net "$net" --closed-loop-episodes 8 --no-progress
