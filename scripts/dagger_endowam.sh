@@ -24,9 +24,9 @@ BC_STEPS=${DAGGER_BC_STEPS:-6000}
 SHIP=${DAGGER_SHIP:-checkpoints/endowam_small_dagger}
 NOISE=${RECIPE_DETECTOR_NOISE:-off}
 LABEL=${DAGGER_LABEL:-endowam_dagger}
-for v in EPISODES STEPS BC_STEPS; do
-  case "${!v}" in ''|*[!0-9]*) echo "error: DAGGER_$v must be a non-negative integer, got '${!v}'" >&2; exit 2 ;; esac
-done
+RECIPE_TAG=dagger
+source scripts/recipe_lib.sh
+for v in EPISODES STEPS BC_STEPS; do require_whole "DAGGER_$v" "${!v}"; done
 if [ "$STEPS" -lt 4 ] || [ "$EPISODES" -lt 1 ]; then
   echo "error: need DAGGER_STEPS >= 4 (a checkpoint every STEPS/4) and DAGGER_EPISODES >= 1" >&2; exit 2
 fi
@@ -40,8 +40,6 @@ if [ ! -f "$DRIVER/model.safetensors" ]; then
   exit 2
 fi
 mkdir -p "$W"
-RECIPE_TAG=dagger
-source scripts/recipe_lib.sh
 t0=$(date +%s)
 
 stamp "BC datasets (as scripts/train_endowam.sh builds them)"

@@ -23,9 +23,11 @@ EPISODES=${PROBE_DAGGER_EPISODES:-20}
 EPOCHS=${PROBE_EPOCHS:-4}
 BETA=${PROBE_DAGGER_BETA:-0.5}
 NOISE=${RECIPE_DETECTOR_NOISE:-off}
-for v in ITERS EPISODES EPOCHS; do
-  case "${!v}" in ''|*[!0-9]*) echo "error: $v must be a non-negative integer, got '${!v}'" >&2; exit 2 ;; esac
-done
+RECIPE_TAG=dagger_probe
+source scripts/recipe_lib.sh
+require_whole PROBE_DAGGER_ITERATIONS "$ITERS"
+require_whole PROBE_DAGGER_EPISODES "$EPISODES"
+require_whole PROBE_EPOCHS "$EPOCHS"
 if [ "$EPISODES" -lt 1 ] || [ "$EPOCHS" -lt 1 ]; then
   echo "error: need PROBE_DAGGER_EPISODES >= 1 and PROBE_EPOCHS >= 1" >&2; exit 2
 fi
@@ -36,8 +38,6 @@ for d in "$R" "$W" "$OUT"; do
   case "$d" in /*) echo "error: RECIPE_DIR, PROBE_DAGGER_DIR and PROBE_DAGGER_OUT must be relative to the checkout" >&2; exit 2 ;; esac
 done
 mkdir -p "$W" "$OUT"
-RECIPE_TAG=dagger_probe
-source scripts/recipe_lib.sh
 
 stamp "BC datasets (as scripts/train_endowam.sh builds them)"
 recipe_datasets "$R" "${RECIPE_EPISODES:-20}" "$NOISE"

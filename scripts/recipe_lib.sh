@@ -2,6 +2,12 @@
 
 stamp() { echo "[${RECIPE_TAG:-recipe} $(date -u +%H:%M:%S)] $*"; }
 
+# require_whole NAME VALUE: VALUE (what the variable NAME was set to) is a whole number, or exit 2
+# naming NAME, the variable the user sets.
+require_whole() {
+  case "$2" in ''|*[!0-9]*) echo "error: $1 must be a non-negative integer, got '$2'" >&2; exit 2 ;; esac
+}
+
 # train_or_resume DIR STEPS ARGS...: continue the lerobot-train run in DIR from its last checkpoint,
 # or start it with ARGS (one torch thread: on 2 cores contended threads stall); a DIR that holds
 # no checkpoint to resume from is refused, never deleted.
