@@ -208,6 +208,13 @@ def load_probe(path) -> PixelProbeNet:
     return net.eval()
 
 
+def require_current_frame(net: PixelProbeNet) -> None:
+    """Only a probe of the current frame can drive the env (a past frame is not what it is handed)."""
+    if net.conv[0].in_channels != 3:
+        raise ValueError(f"this probe reads {net.conv[0].in_channels} channels (trained with history); "
+                         "only a current-frame probe (history 0) can drive the env")  # fmt: skip
+
+
 class ProbeDriver:
     """A trained probe as the controller of one procedure (onpolicy.Act, rollouts.Driver): the env's
     frame, state and procedure -> its argmax bins' centres. The procedure is fixed here because the
@@ -217,9 +224,7 @@ class ProbeDriver:
     def __init__(self, net: PixelProbeNet, task: str) -> None:
         from lerobot_env_endoscope.procedures import PROCEDURES
 
-        if net.conv[0].in_channels != 3:
-            raise ValueError(f"this probe reads {net.conv[0].in_channels} channels (trained with history); "
-                             "only a current-frame probe (history 0) can drive the env")
+        require_current_frame(net)
         if task not in PROCEDURES:
             raise ValueError(f"the probe knows the procedures {PROCEDURES}, got {task!r}")
         self.net, self.proc = net.eval(), torch.tensor([PROCEDURES.index(task)])

@@ -33,14 +33,13 @@ def is_probe(path: str | Path) -> bool:
 def check_driver(path: str | Path, image_size: int) -> None:
     """Refuse a driver that cannot drive this build, before any rollout. Raises ValueError."""
     if is_probe(path):
-        from ..benchmark.pixel_probe import load_probe
+        from ..benchmark.pixel_probe import load_probe, require_current_frame
 
         net = load_probe(path)
         if net.image_size != image_size:
             raise ValueError(f"the probe {path} reads {net.image_size} px frames, the build renders {image_size}; "
                              f"build with --image-size {net.image_size}")  # fmt: skip
-        if net.conv[0].in_channels != 3:
-            raise ValueError(f"the probe {path} was trained with history; only a current-frame probe can drive")
+        require_current_frame(net)
         return
     from ..benchmark.policy_speed import checkpoint_dir
 
