@@ -32,7 +32,7 @@ import numpy as np
 
 from lerobot_env_endoscope.env import OUTCOMES, PHASES, EndoscopeEnv
 from lerobot_env_endoscope.procedures import PROCEDURES
-from lerobot_env_endoscope.steering import to_bins
+from lerobot_env_endoscope.steering import from_bins, to_bins
 
 from ..endomotion.annotate import AnnotatorConfig
 from ..endomotion.closed_loop import LiveRule
@@ -59,9 +59,12 @@ class Rollout:
     approach: dict  # closest_approach() under the env's Rules
 
 
-def rollout(env: EndoscopeEnv, seed: int, act: Act, n_bins: int, config: AnnotatorConfig = AnnotatorConfig()) -> Rollout:
+def rollout(env: EndoscopeEnv, seed: int, act: Act, n_bins: int, config: AnnotatorConfig = AnnotatorConfig(),
+            oracle_axes: tuple[str, ...] = ()) -> Rollout:
     """Drive one episode with `act` (its `reset()` first, if it has one), labelling each frame it
-    sees with the rule (`n_bins` per axis)."""
+    sees with the rule (`n_bins` per axis). On `oracle_axes` the env executes the rule's bins instead
+    of the policy's (the policy's own are still recorded): which axis's errors cost the episodes."""
+    oracle = check_oracle_axes(oracle_axes)
     if hasattr(act, "reset"):
         act.reset()
     obs, info = env.reset(seed=seed)
@@ -78,12 +81,21 @@ def rollout(env: EndoscopeEnv, seed: int, act: Act, n_bins: int, config: Annotat
         if cmd.shape != (3,) or not np.isfinite(cmd).all():
             raise ValueError(f"the policy returned {cmd!r}; expected 3 finite numbers (insertion, roll, bending)")
         policy_bins.append(to_bins(np.clip(cmd, -1.0, 1.0), n_bins))
+        cmd[oracle] = from_bins(rule_bins[-1], n_bins)[oracle]
         obs, _, term, trunc, info = env.step(cmd.astype(np.float32))
         if term or trunc:
             break
     dist, offset, in_view = np.asarray(dist), np.asarray(offset), np.asarray(in_view)
     return Rollout(env.task, seed, info["outcome"], np.asarray(phases), np.stack(rule_bins), np.stack(policy_bins),
                    dist, offset, in_view, closest_approach(dist, offset, in_view, env.rules))
+
+
+def check_oracle_axes(axes: tuple[str, ...]) -> list[int]:
+    """The indices of the axes the rule drives (each named once, from AXES)."""
+    unknown = sorted(set(axes) - set(AXES))
+    if unknown or len(set(axes)) != len(axes):
+        raise ValueError(f"oracle axes {list(axes)}: name each of {list(AXES)} at most once")
+    return [AXES.index(a) for a in axes]
 
 
 def agreement(rule_bins: np.ndarray, policy_bins: np.ndarray, n_bins: int) -> dict:
@@ -144,7 +156,11 @@ def summarize(rollouts: list[Rollout], n_bins: int) -> dict:
 
 def markdown(report: dict) -> str:
     """The report as two tables: agreement per procedure and phase, and the near misses."""
-    lines = ["| procedure | phase | frames | exact ins/roll/bend | opposite ins/roll/bend |", "|---|---|---:|---|---|"]
+    oracle = report.get("oracle_axes") or []
+    lines = [f"{report['checkpoint']}, seeds {report['seeds'][0]}-{report['seeds'][1]}"
+             + (f", the rule driving {' + '.join(oracle)}" if oracle else "") + ": success "
+             + ", ".join(f"{task} {t['outcomes']['success']}/{t['episodes']}" for task, t in report["per_task"].items()),
+             "", "| procedure | phase | frames | exact ins/roll/bend | opposite ins/roll/bend |", "|---|---|---:|---|---|"]
     for task, t in report["per_task"].items():
         for phase, a in t["agreement_by_phase"].items():
             lines.append(f"| {task} | {phase} | {a['frames']} | "
@@ -168,10 +184,11 @@ def check_dev_seeds(seed: int, episodes: int) -> None:
 
 def report(checkpoint: Path, tasks: tuple[str, ...] = PROCEDURES, episodes: int = 8, seed: int = DEV_SEED,
            config: AnnotatorConfig = AnnotatorConfig(), image_size: int = 128, max_episode_steps: int | None = None,
-           progress: bool = True) -> dict:
+           progress: bool = True, oracle_axes: tuple[str, ...] = ()) -> dict:
     """Roll the saved policy at `checkpoint` (a pretrained_model folder, or a frame CNN saved by
     endowam-pixel-probe --save-net) out on `episodes` seeds per procedure from `seed`
-    (`max_episode_steps`: cut each episode short there, a timeout; None: the procedure's limit)."""
+    (`max_episode_steps`: cut each episode short there, a timeout; None: the procedure's limit;
+    `oracle_axes`: the rule drives those axes, see `rollout`)."""
     from ..endomotion.dagger import PolicyDriver, is_probe
 
     check_dev_seeds(seed, episodes)
@@ -180,20 +197,21 @@ def report(checkpoint: Path, tasks: tuple[str, ...] = PROCEDURES, episodes: int 
 
         net = load_probe(checkpoint)
         return drive(lambda task: ProbeDriver(net, task), str(checkpoint), net.n_bins, tasks, episodes, seed, config,
-                     image_size, max_episode_steps, progress)  # fmt: skip
+                     image_size, max_episode_steps, progress, oracle_axes)  # fmt: skip
     driver = PolicyDriver(checkpoint)
     n_bins = int(getattr(driver.policy.config, "n_bins", LabelRule.n_bins))  # a continuous policy: the rule's bins
     return drive(lambda task: driver, str(checkpoint), n_bins, tasks, episodes, seed, config, image_size,
-                 max_episode_steps, progress)
+                 max_episode_steps, progress, oracle_axes)
 
 
 def drive(make_act: Callable[[str], Act], name: str, n_bins: int, tasks: tuple[str, ...] = PROCEDURES,
           episodes: int = 8, seed: int = DEV_SEED, config: AnnotatorConfig = AnnotatorConfig(), image_size: int = 128,
-          max_episode_steps: int | None = None, progress: bool = True) -> dict:
+          max_episode_steps: int | None = None, progress: bool = True, oracle_axes: tuple[str, ...] = ()) -> dict:
     """The report of any controller: `make_act(task)` gives the one that drives that procedure."""
     from tqdm import tqdm
 
     check_dev_seeds(seed, episodes)
+    check_oracle_axes(oracle_axes)  # before any env is made
     unknown = sorted(set(tasks) - set(PROCEDURES))
     if unknown:
         raise ValueError(f"unknown procedures {unknown}; choose from {list(PROCEDURES)}")
@@ -204,11 +222,11 @@ def drive(make_act: Callable[[str], Act], name: str, n_bins: int, tasks: tuple[s
             act = make_act(task)
             try:
                 for s in range(seed, seed + episodes):
-                    rollouts.append(rollout(env, s, act, n_bins, config))
+                    rollouts.append(rollout(env, s, act, n_bins, config, oracle_axes))
                     bar.update()
             finally:
                 env.close()
-    return {"checkpoint": name, "seeds": [seed, seed + episodes - 1], "bins": n_bins,
+    return {"checkpoint": name, "seeds": [seed, seed + episodes - 1], "bins": n_bins, "oracle_axes": list(oracle_axes),
             "max_episode_steps": max_episode_steps, "per_task": summarize(rollouts, n_bins)}
 
 

@@ -1,6 +1,6 @@
 """`endowam-onpolicy-report`: why a saved policy misses its target, from its own rollouts.
 
-    endowam-onpolicy-report --checkpoint DIR --out results/onpolicy/NAME.json [--episodes 8] [--seed 3000]
+    endowam-onpolicy-report --checkpoint DIR --out results/onpolicy/NAME.json [--episodes 8] [--seed 3000] [--oracle-axes roll]
 
 DIR is a pretrained_model folder, or a frame CNN saved by `endowam-pixel-probe --save-net`.
 
@@ -35,6 +35,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--image-size", type=image_size, default=128, help="the env's render size (the registered env's 128)")
     p.add_argument("--max-episode-steps", type=positive_int, default=None,
                    help="cut each episode short (a timeout) for a quick look; default the procedure's limit")
+    p.add_argument("--oracle-axes", nargs="+", default=[], choices=("insertion", "roll", "bending"), metavar="AXIS",
+                   help="the rule drives these axes instead of the policy (insertion, roll, bending): which "
+                        "axis's errors cost the episodes; the policy's own bins are still the ones compared")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if args.out.suffix != ".json":
@@ -53,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     ckpt = Path(os.path.relpath(args.checkpoint)) if args.checkpoint.is_absolute() else args.checkpoint
     try:
         rep = report(ckpt, tuple(args.tasks), args.episodes, args.seed, annotator_config(args.detector_noise),
-                     args.image_size, args.max_episode_steps, progress=not args.no_progress)
+                     args.image_size, args.max_episode_steps, progress=not args.no_progress,
+                     oracle_axes=tuple(args.oracle_axes))
     except ValueError as e:  # a file that is no saved probe, or one of another image size
         p.error(str(e))
     rep["detector_noise"] = args.detector_noise

@@ -49,6 +49,34 @@ def test_the_rule_as_the_policy_agrees_with_its_observer_and_is_not_perturbed():
     assert r.phases[-1] == 2 and r.phases[0] == 0
 
 
+def test_oracle_axes_execute_the_rules_bins_and_still_record_the_policys():
+    """A policy that only ever holds still, with the rule driving every axis, runs the rule's own
+    episode; its recorded bins stay its own (hold), so the agreement shows what it would have done."""
+    env = EndoscopeEnv("esophagoscopy")
+    seed = 3001
+    hold = lambda obs, task: np.zeros(3, dtype=np.float32)  # noqa: E731
+    try:
+        r = onpolicy.rollout(env, seed, hold, 5, oracle_axes=("insertion", "roll", "bending"))
+        alone = run_episode(env, seed, discrete=True)
+    finally:
+        env.close()
+    short = EndoscopeEnv("esophagoscopy", max_episode_steps=30)
+    try:
+        stuck = onpolicy.rollout(short, seed, hold, 5, oracle_axes=("roll", "bending"))
+    finally:
+        short.close()
+    assert (r.outcome, len(r.phases)) == (alone["outcome"], alone["steps"]) == ("success", alone["steps"])
+    assert (r.policy_bins == 2).all() and (r.rule_bins[:, 0] == 4).any()
+    # Without the rule's insertion the tip never advances: it sees the entrance until the time runs out.
+    assert stuck.outcome != "success" and (stuck.phases == 0).all()
+
+
+@pytest.mark.parametrize("axes", [("yaw",), ("roll", "roll")])
+def test_oracle_axes_are_named_once_from_the_three(axes):
+    with pytest.raises(ValueError, match="at most once"):
+        onpolicy.drive(lambda task: None, "x", 5, ("ercp",), 1, 3000, oracle_axes=axes)
+
+
 def test_agreement_counts_exact_within_one_and_the_wrong_side_of_hold():
     rule = np.array([[2, 0, 4], [3, 2, 2]])
     policy = np.array([[2, 4, 3], [1, 2, 2]])
