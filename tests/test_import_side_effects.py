@@ -7,6 +7,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 # Run in a fresh interpreter: this process has long imported everything.
 PROBE = r"""
 import json, os
@@ -41,14 +43,20 @@ def probe(**extra: str) -> dict:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
-def test_import_and_render_leave_the_environment_unchanged():
-    got = probe()
+@pytest.fixture(scope="module")
+def default_probe() -> dict:
+    """One fresh interpreter without any of our variables set, shared by the two tests below."""
+    return probe()
+
+
+def test_import_and_render_leave_the_environment_unchanged(default_probe):
+    got = default_probe
     assert got["import"] == [] and got["render"] == []
     assert got["mean"] > 5.0  # the frame was rendered (headless EGL chosen without MUJOCO_GL set)
 
 
-def test_the_scoped_llvmpipe_default_reaches_mesa_and_a_user_value_wins():
+def test_the_scoped_llvmpipe_default_reaches_mesa_and_a_user_value_wins(default_probe):
     # LP_NUM_THREADS=0: llvmpipe rasterises in the calling thread; a user's 2 adds its worker threads.
-    default, user = probe(), probe(LP_NUM_THREADS="2")
+    default, user = default_probe, probe(LP_NUM_THREADS="2")
     assert user["render"] == [] and default["render"] == []
     assert user["threads"] >= default["threads"] + 2, (default["threads"], user["threads"])

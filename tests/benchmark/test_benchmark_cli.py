@@ -83,7 +83,7 @@ def test_benchmark_extends_a_finished_training(bench):
     """More --steps on the same work dir: lerobot-train resumes from the last checkpoint (its own
     --resume) instead of starting over, and the longer run is evaluated afresh."""
     work, out, _ = bench
-    extra = ["--policies", "endowam", "lumen_servo", "--no-zero-shot", "--steps", "6"]
+    extra = ["--policies", "endowam", "--no-zero-shot", "--steps", "6"]
     res = _bench(work, out / "longer", *extra)
     assert res.returncode == 0, res.stderr[-3000:]
     log = (work / "logs" / "train_endowam.log").read_text()
@@ -144,7 +144,7 @@ def test_read_eval_refuses_an_inconsistent_folder(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_given_checkpoint_is_evaluated_and_merged_without_losing_other_rows(bench, tmp_path):
+def test_a_given_checkpoint_is_evaluated_and_merged_without_losing_other_rows(bench, tmp_path, capsys):
     """--checkpoint NAME=PATH: no data build, no training; the run's rows join the existing
     benchmark.json (the other policies' rows stay, each with its own provenance) and files in
     videos/ that this run did not write stay."""
@@ -165,12 +165,19 @@ def test_a_given_checkpoint_is_evaluated_and_merged_without_losing_other_rows(be
     # Table 4's speeds of a row are its own run's: the row names the machine that measured them.
     assert rows["endowam"]["machine"] == results["meta"]["machine"] and "CPU cores" in rows["endowam"]["machine"]
     assert keep.read_bytes() == b"not ours" and (out / "videos" / "endowam_ercp.mp4").is_file()
-    res = _bench(tmp_path / "work", out, "--checkpoint", "endowam=/nonexistent")
-    assert res.returncode != 0 and "is not a pretrained_model folder" in res.stderr
-    res = _bench(tmp_path / "work", out, "--policies", "lumen_servo", "--checkpoint", f"endowam={ckpt}")
-    assert res.returncode != 0 and "not among the selected --policies" in res.stderr
-    res = _bench(tmp_path / "work", out, "--policies", "endowam_none", "--checkpoint", f"endowam_none={ckpt}")
-    assert res.returncode != 0 and "its variant is 'fg', endowam_none is 'none'" in res.stderr
+    # Refused before any work (in process: the installed script's start-up is covered above).
+    from lerobot_endowam.cli import endowam_benchmark as cli
+
+    base = [*TINY, "--work-dir", str(tmp_path / "refused"), "--output-dir", str(tmp_path / "refused_out")]
+    with pytest.raises(SystemExit):
+        cli.main([*base, "--checkpoint", "endowam=/nonexistent"])
+    assert "is not a pretrained_model folder" in capsys.readouterr().err
+    for argv, message in ((["--policies", "lumen_servo", "--checkpoint", f"endowam={ckpt}"], "not among the selected --policies"),
+                          (["--policies", "endowam_none", "--checkpoint", f"endowam_none={ckpt}"],
+                           "its variant is 'fg', endowam_none is 'none'")):  # fmt: skip
+        with pytest.raises(SystemExit, match=message):
+            cli.main([*base, *argv])
+    assert not (tmp_path / "refused").exists() and not (tmp_path / "refused_out").exists()
 
 
 def test_results_carry_repo_relative_paths_only():
