@@ -2,8 +2,8 @@
 # DAgger with a frame CNN as the learner (endowam-pixel-probe): a cheap try of an aggregation
 # schedule before spending EndoWAM's training time on it. On a CPU:
 #   0. the BC recipe's datasets (as scripts/train_endowam.sh builds them; a finished build is left alone),
-#      then the CNN trained on the BC build (every frame, PROBE_EPOCHS epochs) and driven on 8 dev seeds
-#      per procedure (3000-3007);
+#      then the CNN trained on the BC build (every frame, PROBE_EPOCHS epochs) and driven on
+#      PROBE_DAGGER_DEV_EPISODES dev seeds per procedure (16: 3000-3015; 8 cannot tell 4 from 6 of 24);
 #   i. (i = 1..PROBE_DAGGER_ITERATIONS) iteration i-1's CNN rolls out PROBE_DAGGER_EPISODES training
 #      seeds per procedure (from 100 + (i-1) x episodes), the expert's command executed instead at rate
 #      beta = PROBE_DAGGER_BETA / 2^(i-1); the annotator + rule label the visited frames, 8 rolls, merged
@@ -22,14 +22,16 @@ ITERS=${PROBE_DAGGER_ITERATIONS:-2}
 EPISODES=${PROBE_DAGGER_EPISODES:-20}
 EPOCHS=${PROBE_EPOCHS:-4}
 BETA=${PROBE_DAGGER_BETA:-0.5}
+DEV=${PROBE_DAGGER_DEV_EPISODES:-16}
 NOISE=${RECIPE_DETECTOR_NOISE:-off}
 RECIPE_TAG=dagger_probe
 source scripts/recipe_lib.sh
 require_whole PROBE_DAGGER_ITERATIONS "$ITERS"
 require_whole PROBE_DAGGER_EPISODES "$EPISODES"
 require_whole PROBE_EPOCHS "$EPOCHS"
-if [ "$EPISODES" -lt 1 ] || [ "$EPOCHS" -lt 1 ]; then
-  echo "error: need PROBE_DAGGER_EPISODES >= 1 and PROBE_EPOCHS >= 1" >&2; exit 2
+require_whole PROBE_DAGGER_DEV_EPISODES "$DEV"
+if [ "$EPISODES" -lt 1 ] || [ "$EPOCHS" -lt 1 ] || [ "$DEV" -lt 1 ]; then
+  echo "error: need PROBE_DAGGER_EPISODES, PROBE_EPOCHS and PROBE_DAGGER_DEV_EPISODES >= 1" >&2; exit 2
 fi
 if [ $((100 + ITERS * EPISODES)) -gt 1000 ]; then
   echo "error: the rollouts would reach seed $((100 + ITERS * EPISODES)); protocol seeds start at 1000" >&2; exit 2
@@ -57,9 +59,9 @@ probe() {
       "set PROBE_DAGGER_OUT to another folder to reproduce them (nothing is overwritten)" >&2
     exit 2
   fi
-  stamp "iteration $i: the CNN on $data (stride $stride), $EPOCHS epochs, then 8 dev seeds per procedure"
+  stamp "iteration $i: the CNN on $data (stride $stride), $EPOCHS epochs, then $DEV dev seeds per procedure"
   OMP_NUM_THREADS=2 .venv/bin/endowam-pixel-probe --train "$data" --heldout "$R/heldout" --stride "$stride" \
-    --epochs "$EPOCHS" --out "$OUT/iter$i.json" --save-net "$net" --closed-loop-episodes 8 --no-progress
+    --epochs "$EPOCHS" --out "$OUT/iter$i.json" --save-net "$net" --closed-loop-episodes "$DEV" --no-progress
 }
 
 probe 0 "$R/endomotion" 1

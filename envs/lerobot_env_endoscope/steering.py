@@ -36,6 +36,8 @@ def steer(
     close_radius: float = 0.55,
     centred: float = 0.20,
     bend_rad: float = 0.0,
+    roll_gain: float = 1.0,
+    bend_gain: float = 1.0,
 ) -> np.ndarray:
     """Continuous command in [-1, 1]^3 that centres (dx, dy) and advances when centred.
 
@@ -44,7 +46,12 @@ def steer(
     advance: False once the target is reached (hold position while keeping it centred).
     bend_rad: the current bending (agent_pos[2]); a bent tip keeps deflecting the way it is bent
     unless the offset lies far on the other side, which stops roll dithering at +/-90 degrees.
+    roll_gain, bend_gain: the share of the angular error one step corrects (1: all of it, up to the
+    step limit). Below 1 the command grows more slowly with the offset, so its bins are wider
+    regions of the image.
     """
+    if not (0 < roll_gain <= 1 and 0 < bend_gain <= 1):
+        raise ValueError(f"roll_gain and bend_gain must be in (0, 1], got {roll_gain!r}, {bend_gain!r}")
     r = math.hypot(dx, dy)
     # Roll: bring the offset onto the bending axis (either direction of it, +/-90 degrees).
     # Roll first, then deflect (a single-plane scope): roll brings the offset onto the bending
@@ -60,13 +67,13 @@ def steer(
             alpha -= 180.0
         elif alpha < -keep:
             alpha += 180.0
-        roll = -alpha / roll_step_deg * min(1.0, r / 0.4)
+        roll = -alpha / roll_step_deg * roll_gain * min(1.0, r / 0.4)
         align = float(np.clip((60.0 - abs(alpha)) / 40.0, 0.0, 1.0))
     else:
         roll = 0.0
     # Bending: angular offset along the bending axis, one step covers bend_step_deg.
     ang_y = math.degrees(math.atan(dy * math.tan(math.radians(half_fov_deg))))
-    bend = align * ang_y / bend_step_deg
+    bend = align * ang_y / bend_step_deg * bend_gain
     # Insertion: advance only when the region is near the centre, back off when too close.
     if region_radius > close_radius:
         ins = -1.0

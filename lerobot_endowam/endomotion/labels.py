@@ -6,7 +6,8 @@ lerobot_env_endoscope.steering.steer):
 1. The box centre gives the offset (dx, dy) of the task-relevant region in the view (obb.py).
 2. `steer(dx, dy, radius, advance, bend_rad)` gives the continuous command in [-1, 1]^3
    (insertion, roll, bending): roll brings the offset onto the bending axis, bending centres it,
-   insertion advances when centred. For the target, radius = half the box's longer side (a box
+   insertion advances when centred, with the rule's gains (`LabelRule.roll_gain`, `bend_gain`: a
+   third of the angular error per step, so each bin is a wide band of offsets). For the target, radius = half the box's longer side (a box
    wider than steer's close_radius retracts) and advance stops once the target is within
    `hold_mm` (its distance as the annotator reads it: by default from the box's apparent size,
    annotate.AnnotatorConfig.target_distance, so the hold is a function of the frame); the lumen
@@ -72,10 +73,18 @@ class LabelRule:
     search_roll: float = 1.0  # ... rolling at this rate ...
     search_bend_deg: float = 30.0  # ... with the tip bent this far: the view sweeps a cone
     bend_stop_radii: tuple[float, float] = (0.6, 1.6)  # (a, b) of the wall stop on deflecting further
+    # steer's gains: the share of the roll / bending error one step's command corrects. With 1 (the
+    # expert's) a 1.2-degree offset already asks for a half bend and 3.6 for a full one, bands of the
+    # image a frame classifier cannot tell apart; with 0.33 they are 3.6 / 10.9 degrees, and the rule
+    # in closed loop still reaches 48 of 48 dev episodes (46 with 1; executed as its 5 bins).
+    roll_gain: float = 0.33
+    bend_gain: float = 0.33
 
     def __post_init__(self):
         if not isinstance(self.n_bins, int) or self.n_bins < 2:
             raise ValueError(f"n_bins must be an int >= 2, got {self.n_bins!r}")
+        if not (0 < self.roll_gain <= 1 and 0 < self.bend_gain <= 1):
+            raise ValueError(f"roll_gain and bend_gain must be in (0, 1], got {self.roll_gain!r}, {self.bend_gain!r}")
 
     @classmethod
     def for_task(cls, task: str, n_bins: int | None = None, **kw) -> LabelRule:
@@ -100,7 +109,7 @@ def command(kind: str, obb: np.ndarray, depth_mm: float, near_mm: float, tracked
     else:  # the lumen, or the instructed branch's mouth: never too close
         radius, advance = 0.0, True
     cmd = steer(dx, dy, radius, half_fov_deg=HALF_FOV_DEG, roll_step_deg=ROLL_STEP_DEG, bend_step_deg=BEND_STEP_DEG,
-                advance=advance, bend_rad=float(bend_rad))
+                advance=advance, bend_rad=float(bend_rad), roll_gain=rule.roll_gain, bend_gain=rule.bend_gain)
     return _wall_stop(cmd, near_mm, rule, bend_rad)
 
 

@@ -19,9 +19,37 @@ def box(dx, dy, side=0.1, angle=0.0):
     return np.array([0.5 + dx / 2, 0.5 - dy / 2, side, side, angle])
 
 
-def rule_says(dx, dy, radius=0.0, advance=True, bend=0.0):
+def rule_says(dx, dy, radius=0.0, advance=True, bend=0.0, rule=RULE):
     return steer(dx, dy, radius, half_fov_deg=HALF_FOV_DEG, roll_step_deg=ROLL_STEP_DEG, bend_step_deg=BEND_STEP_DEG,
-                 advance=advance, bend_rad=bend)
+                 advance=advance, bend_rad=bend, roll_gain=rule.roll_gain, bend_gain=rule.bend_gain)
+
+
+def offset_at(deg: float) -> float:
+    """The normalised image offset of a point `deg` degrees off the optical axis."""
+    return math.tan(math.radians(deg)) / math.tan(math.radians(HALF_FOV_DEG))
+
+
+def test_the_gains_widen_each_bins_band_of_offsets():
+    """A 2.5-degree offset on the bending axis asks the expert's gain (1) for a half bend; the labels'
+    gain (0.33) holds until 3.6 degrees and gives a half bend up to 10.9 (5 bins: edges 0.2, 0.6)."""
+    expert = LabelRule.for_task("esophagoscopy", roll_gain=1.0, bend_gain=1.0)
+    bend = lambda deg, rule: to_bins(command("lumen", box(0.0, offset_at(deg), 0.4), FAR, FAR, True, 0.0, rule), 5)[2]  # noqa: E731
+    assert (RULE.roll_gain, RULE.bend_gain) == (0.33, 0.33)
+    assert [bend(d, expert) for d in (1.0, 2.5, 4.0)] == [2, 3, 4]
+    assert [bend(d, RULE) for d in (1.0, 3.0, 4.0, 10.0, 12.0)] == [2, 2, 3, 3, 4]
+    # The same for roll: an offset 15 degrees clockwise of up (far from the centre) is a full roll
+    # back at gain 1 (one step turns 10 degrees), a half roll at 0.33.
+    dx, dy = 0.5 * math.sin(math.radians(15)), 0.5 * math.cos(math.radians(15))
+    assert to_bins(rule_says(dx, dy, rule=expert), 5)[1] == 0 and to_bins(rule_says(dx, dy), 5)[1] == 1
+
+
+@pytest.mark.parametrize("gains", [(0.0, 0.33), (0.33, 1.5), (-0.1, 0.33)])
+def test_gains_outside_zero_to_one_are_refused(gains):
+    with pytest.raises(ValueError, match="roll_gain and bend_gain must be in"):
+        LabelRule(roll_gain=gains[0], bend_gain=gains[1])
+    with pytest.raises(ValueError, match="roll_gain and bend_gain must be in"):
+        steer(0.1, 0.1, 0.0, half_fov_deg=HALF_FOV_DEG, roll_step_deg=ROLL_STEP_DEG, bend_step_deg=BEND_STEP_DEG,
+              roll_gain=gains[0], bend_gain=gains[1])
 
 
 @pytest.mark.parametrize("dx,dy", [(0.0, 0.0), (0.0, 0.3), (0.0, -0.3), (0.05, 0.0), (0.5, 0.0), (-0.5, 0.1),
