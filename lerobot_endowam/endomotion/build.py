@@ -36,7 +36,7 @@ from . import card, export, trajectory_plan
 from .annotate import AnnotatorConfig, annotator_config, detector_noise_name
 from .episodes import annotate, augment
 from .fingerprint import dataset_fingerprint
-from .labels import LabelRule
+from .labels import LATER_FIELDS, LabelRule
 from .rollouts import ActionNoise, record
 from .rotate import roll_angles
 
@@ -55,6 +55,7 @@ class BuildConfig:
     rolls: int = 8
     image_size: int = 128
     bins: int = LabelRule.n_bins
+    gains: tuple[float, float] = (LabelRule.roll_gain, LabelRule.bend_gain)  # the rule's (roll, bending)
     shard: tuple[int, int] = (0, 1)
     num_workers: int = 1
     push_to_hub: bool = False
@@ -67,7 +68,7 @@ class BuildConfig:
     base_dataset: Path | None = None  # DAgger: an EndoMotion dataset merged first (the aggregate)
 
     def label_rule(self, task: str) -> LabelRule:
-        return LabelRule.for_task(task, self.bins)
+        return LabelRule.for_task(task, self.bins, roll_gain=self.gains[0], bend_gain=self.gains[1])
 
     @property
     def work(self) -> Path:
@@ -79,7 +80,7 @@ class BuildConfig:
             "repo_id": self.repo_id, "tasks": list(self.tasks), "episodes_per_task": self.episodes_per_task,
             "seed": self.seed, "rolls": self.rolls, "image_size": self.image_size, "bins": self.bins,
             "shard": f"{self.shard[0]}/{self.shard[1]}", "fps": export.FPS, "noise": asdict(self.noise),
-            "annotator": asdict(self.annotator), "labels": {t: asdict(self.label_rule(t)) for t in self.tasks},
+            "annotator": asdict(self.annotator), "labels": {t: self.label_rule(t).record() for t in self.tasks},
             **self._dagger_plan,
         }))
 
@@ -107,6 +108,10 @@ def check(config: BuildConfig) -> str:
     config.slots()  # tasks, seeds, episodes, shard
     roll_angles(config.rolls)
     LabelRule(n_bins=config.bins)
+    try:
+        LabelRule(roll_gain=config.gains[0], bend_gain=config.gains[1])
+    except ValueError as e:
+        raise ValueError(f"--gains {config.gains[0]} {config.gains[1]}: {e}") from None
     lo, hi = IMAGE_SIZE_RANGE
     if not isinstance(config.image_size, int) or not lo <= config.image_size <= hi:
         raise ValueError(f"--image-size must be an int in [{lo}, {hi}], got {config.image_size!r}")
@@ -167,6 +172,11 @@ def _check_dagger(config: BuildConfig) -> None:
         if base_plan.get(key) != mine:
             raise ValueError(f"--base-dataset {base} was built with {key}={base_plan.get(key)}, this build "
                              f"uses {key}={mine}; aggregate only datasets with the same {key}")
+    for task, rule in base_plan.get("labels", {}).items():
+        theirs = tuple(rule.get(k, LATER_FIELDS[k]) for k in ("roll_gain", "bend_gain"))
+        if theirs != tuple(config.gains):
+            raise ValueError(f"--base-dataset {base} labelled {task} with the gains {theirs[0]} {theirs[1]}, this "
+                             f"build with {config.gains[0]} {config.gains[1]}; pass the base's --gains")
     theirs, mine = base_plan.get("annotator", {}).get("noise"), asdict(config.annotator.noise)
     if theirs != mine:
         raise ValueError(f"--base-dataset {base} was labelled with another detector noise "

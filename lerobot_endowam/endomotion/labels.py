@@ -6,9 +6,9 @@ lerobot_env_endoscope.steering.steer):
 1. The box centre gives the offset (dx, dy) of the task-relevant region in the view (obb.py).
 2. `steer(dx, dy, radius, advance, bend_rad)` gives the continuous command in [-1, 1]^3
    (insertion, roll, bending): roll brings the offset onto the bending axis, bending centres it,
-   insertion advances when centred, with the rule's gains (`LabelRule.roll_gain`, `bend_gain`: a
-   third of the angular error per step, so each bin is a wide band of offsets). For the target, radius = half the box's longer side (a box
-   wider than steer's close_radius retracts) and advance stops once the target is within
+   insertion advances when centred (`LabelRule.roll_gain` / `bend_gain`: the share of the angular
+   error one step corrects, 1 by default as for the expert). For the target, radius = half the
+   box's longer side (a box wider than steer's close_radius retracts) and advance stops once the target is within
    `hold_mm` (its distance as the annotator reads it: by default from the box's apparent size,
    annotate.AnnotatorConfig.target_distance, so the hold is a function of the frame); the lumen
    and the instructed branch's mouth (annotate.py) never count as too close (radius 0).
@@ -42,7 +42,7 @@ The continuous command is the dataset's `action` (continuous baselines train on 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -63,6 +63,11 @@ def is_lost(action: np.ndarray) -> np.ndarray:
     return np.all(np.asarray(action) == np.asarray(LOST_COMMAND, dtype=np.float32), axis=-1)
 
 
+# LabelRule fields added after builds began recording their rule, with the value that reproduces the
+# labels from before them (LabelRule.record).
+LATER_FIELDS = {"roll_gain": 1.0, "bend_gain": 1.0}
+
+
 @dataclass(frozen=True)
 class LabelRule:
     n_bins: int = 5  # the one default: BuildConfig.bins, the build CLI and closed_loop read it
@@ -74,17 +79,24 @@ class LabelRule:
     search_bend_deg: float = 30.0  # ... with the tip bent this far: the view sweeps a cone
     bend_stop_radii: tuple[float, float] = (0.6, 1.6)  # (a, b) of the wall stop on deflecting further
     # steer's gains: the share of the roll / bending error one step's command corrects. With 1 (the
-    # expert's) a 1.2-degree offset already asks for a half bend and 3.6 for a full one, bands of the
-    # image a frame classifier cannot tell apart; with 0.33 they are 3.6 / 10.9 degrees, and the rule
-    # in closed loop still reaches 48 of 48 dev episodes (46 with 1; executed as its 5 bins).
-    roll_gain: float = 0.33
-    bend_gain: float = 0.33
+    # expert's) a 1.2-degree offset already asks for a half bend and 3.6 for a full one; with 0.33
+    # the bands are 3.6 / 10.9 degrees wide. The rule reaches 46 of 48 dev episodes with 1 and 48 with
+    # 0.33 (5 bins); a frame CNN trained on 0.33-labels did no better in closed loop (2 against 6 of
+    # 48, README), so the default stays the expert's.
+    roll_gain: float = 1.0
+    bend_gain: float = 1.0
 
     def __post_init__(self):
         if not isinstance(self.n_bins, int) or self.n_bins < 2:
             raise ValueError(f"n_bins must be an int >= 2, got {self.n_bins!r}")
         if not (0 < self.roll_gain <= 1 and 0 < self.bend_gain <= 1):
             raise ValueError(f"roll_gain and bend_gain must be in (0, 1], got {self.roll_gain!r}, {self.bend_gain!r}")
+
+    def record(self) -> dict:
+        """The rule as a build's plan records it. Fields added after builds began recording their
+        rule appear only where they differ from the behaviour before them (`LATER_FIELDS`), so an
+        earlier build of the same labels is still recognised."""
+        return {k: v for k, v in asdict(self).items() if not (k in LATER_FIELDS and v == LATER_FIELDS[k])}
 
     @classmethod
     def for_task(cls, task: str, n_bins: int | None = None, **kw) -> LabelRule:

@@ -115,6 +115,14 @@ def test_aggregate_keeps_the_base_first_and_every_on_policy_outcome(tmp_path, ca
     assert e.value.code == 2
     assert "another detector noise (off) than this build (realistic)" in capsys.readouterr().err
     assert not (tmp_path / "agg4").exists()
+    # Nor one labelled with other gains of the rule.
+    with pytest.raises(SystemExit) as e:
+        build_dataset.main(["--root", str(tmp_path / "agg5"), "--repo-id", "local/agg5", "--seed", "100", *common,
+                            "--gains", "0.33", "0.33", "--driver-policy", str(policy), "--base-dataset", str(base),
+                            "--no-progress"])
+    assert e.value.code == 2
+    assert "labelled ercp with the gains 1.0 1.0, this build with 0.33 0.33" in capsys.readouterr().err
+    assert not (tmp_path / "agg5").exists()
 
 
 def test_a_saved_pixel_probe_drives_the_recording(tmp_path):
@@ -142,6 +150,7 @@ def test_a_saved_pixel_probe_drives_the_recording(tmp_path):
     (["--driver-policy", "POLICY", "--base-dataset", "POLICY"], "is not an EndoMotion dataset"),
     (["--driver-policy", "PROBE64"], "reads 64 px frames, the build renders 128; build with --image-size 64"),
     (["--driver-policy", "JUNK"], "is not a saved pixel probe"),
+    (["--gains", "0.33", "0"], "--gains 0.33 0.0: roll_gain and bend_gain must be in (0, 1]"),
 ])
 def test_bad_dagger_input_fails_before_any_work(tmp_path, capsys, extra, message):
     policy = save_tiny_endowam(tmp_path / "policy", SIZE)

@@ -140,20 +140,6 @@ def test_rerun_of_a_finished_build_does_nothing(mini, capsys):
     assert sorted(p.relative_to(mini) for p in mini.rglob("*")) == before
 
 
-@pytest.mark.slow
-def test_lerobot_train_diffusion_runs_on_the_dataset(mini, tmp_path):
-    out = tmp_path / "train"
-    cmd = [str(BIN / "lerobot-train"), "--policy.type=diffusion", "--dataset.repo_id=local/endomotion_mini",
-           f"--dataset.root={mini}", "--dataset.video_backend=pyav", "--policy.pretrained_backbone_weights=null",
-           "--policy.use_group_norm=true", "--policy.push_to_hub=false", "--policy.device=cpu",
-           "--policy.crop_shape=[56,56]", "--policy.horizon=8", "--policy.n_action_steps=4",
-           "--policy.down_dims=[32,64]", "--steps=2", "--batch_size=2", "--num_workers=0", "--wandb.enable=false",
-           "--save_checkpoint=false", "--log_freq=1", f"--output_dir={out}"]
-    res = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-    assert "step:2" in (res.stdout + res.stderr).replace(" ", "")
-
-
 def _build_cli(args, **kw):
     return subprocess.run([str(BIN / "endowam-build-dataset"), *args, "--no-progress"], env=ENV, capture_output=True,
                           text=True, timeout=600, **kw)

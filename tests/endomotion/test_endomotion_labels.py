@@ -31,16 +31,25 @@ def offset_at(deg: float) -> float:
 
 def test_the_gains_widen_each_bins_band_of_offsets():
     """A 2.5-degree offset on the bending axis asks the expert's gain (1) for a half bend; the labels'
-    gain (0.33) holds until 3.6 degrees and gives a half bend up to 10.9 (5 bins: edges 0.2, 0.6)."""
-    expert = LabelRule.for_task("esophagoscopy", roll_gain=1.0, bend_gain=1.0)
+    gain 0.33 holds until 3.6 degrees and gives a half bend up to 10.9 (5 bins: edges 0.2, 0.6)."""
+    gentle = LabelRule.for_task("esophagoscopy", roll_gain=0.33, bend_gain=0.33)
     bend = lambda deg, rule: to_bins(command("lumen", box(0.0, offset_at(deg), 0.4), FAR, FAR, True, 0.0, rule), 5)[2]  # noqa: E731
-    assert (RULE.roll_gain, RULE.bend_gain) == (0.33, 0.33)
-    assert [bend(d, expert) for d in (1.0, 2.5, 4.0)] == [2, 3, 4]
-    assert [bend(d, RULE) for d in (1.0, 3.0, 4.0, 10.0, 12.0)] == [2, 2, 3, 3, 4]
+    assert (RULE.roll_gain, RULE.bend_gain) == (1.0, 1.0)  # the default is the expert's
+    assert [bend(d, RULE) for d in (1.0, 2.5, 4.0)] == [2, 3, 4]
+    assert [bend(d, gentle) for d in (1.0, 3.0, 4.0, 10.0, 12.0)] == [2, 2, 3, 3, 4]
     # The same for roll: an offset 15 degrees clockwise of up (far from the centre) is a full roll
     # back at gain 1 (one step turns 10 degrees), a half roll at 0.33.
     dx, dy = 0.5 * math.sin(math.radians(15)), 0.5 * math.cos(math.radians(15))
-    assert to_bins(rule_says(dx, dy, rule=expert), 5)[1] == 0 and to_bins(rule_says(dx, dy), 5)[1] == 1
+    assert to_bins(rule_says(dx, dy), 5)[1] == 0 and to_bins(rule_says(dx, dy, rule=gentle), 5)[1] == 1
+
+
+def test_a_builds_record_of_the_rule_names_the_gains_only_where_they_change_the_labels():
+    """Builds from before the gains existed recorded the rule without them; the default rule's
+    record is still that, so such a build is recognised (endomotion/build.py compares plans)."""
+    assert "roll_gain" not in RULE.record() and "bend_gain" not in RULE.record()
+    assert set(RULE.record()) | {"roll_gain", "bend_gain"} == set(vars(RULE))
+    gentle = LabelRule.for_task("esophagoscopy", roll_gain=0.33)
+    assert gentle.record()["roll_gain"] == 0.33 and "bend_gain" not in gentle.record()
 
 
 @pytest.mark.parametrize("gains", [(0.0, 0.33), (0.33, 1.5), (-0.1, 0.33)])

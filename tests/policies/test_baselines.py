@@ -343,6 +343,8 @@ def test_processor_leaves_labels_out_of_normalisation(name, endomotion_root, met
 
 @pytest.mark.slow
 def test_diffusion_trains_two_steps_with_lerobot_train(endomotion_root, tmp_path):
+    """LeRobot's own Diffusion Policy trains on an EndoMotion build through lerobot-train (the one
+    test of that pairing) and is evaluated in the endoscope env at its save step."""
     out = tmp_path / "train"
     proc = run_cli(
         "lerobot-train",
