@@ -49,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--gains", type=float, nargs=2, default=None, metavar=("ROLL", "BEND"),
                    help="the rule's roll and bending gains behind the labels, each in (0, 1] (default 1 1: "
                         "LabelRule.roll_gain / bend_gain, the expert's)")
+    p.add_argument("--no-wall-stop", action="store_true",
+                   help="label without the rule's wall stop on advancing, which reads the nearest wall from the depth map")
     p.add_argument("--detector-noise", choices=sorted(DETECTOR_NOISE), default=DATASET_DETECTOR_NOISE,
                    help="the annotator's detector errors behind the labels: off (the rendered segmentation and "
                         "depth read exactly; default) or realistic (a live detector's jitter, misses and outliers)")
@@ -86,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
             shard=parse_shard(args.shard), num_workers=args.num_workers, push_to_hub=args.push_to_hub,
             annotator=annotator_config(args.detector_noise), driver_policy=args.driver_policy,
             driver_beta=args.driver_beta, base_dataset=args.base_dataset,
-            **({} if args.gains is None else {"gains": tuple(args.gains)}),
+            **({} if args.gains is None else {"gains": tuple(args.gains)}), wall_stop=not args.no_wall_stop,
         )
         check(config)  # bad input fails here, before any work
     except ValueError as e:

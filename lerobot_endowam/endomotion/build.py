@@ -56,6 +56,7 @@ class BuildConfig:
     image_size: int = 128
     bins: int = LabelRule.n_bins
     gains: tuple[float, float] = (LabelRule.roll_gain, LabelRule.bend_gain)  # the rule's (roll, bending)
+    wall_stop: bool = LabelRule.wall_stop  # the rule's depth-read wall stop on advancing
     shard: tuple[int, int] = (0, 1)
     num_workers: int = 1
     push_to_hub: bool = False
@@ -68,7 +69,8 @@ class BuildConfig:
     base_dataset: Path | None = None  # DAgger: an EndoMotion dataset merged first (the aggregate)
 
     def label_rule(self, task: str) -> LabelRule:
-        return LabelRule.for_task(task, self.bins, roll_gain=self.gains[0], bend_gain=self.gains[1])
+        return LabelRule.for_task(task, self.bins, roll_gain=self.gains[0], bend_gain=self.gains[1],
+                                  wall_stop=self.wall_stop)
 
     @property
     def work(self) -> Path:
@@ -173,10 +175,12 @@ def _check_dagger(config: BuildConfig) -> None:
             raise ValueError(f"--base-dataset {base} was built with {key}={base_plan.get(key)}, this build "
                              f"uses {key}={mine}; aggregate only datasets with the same {key}")
     for task, rule in base_plan.get("labels", {}).items():
-        theirs = tuple(rule.get(k, LATER_FIELDS[k]) for k in ("roll_gain", "bend_gain"))
-        if theirs != tuple(config.gains):
-            raise ValueError(f"--base-dataset {base} labelled {task} with the gains {theirs[0]} {theirs[1]}, this "
-                             f"build with {config.gains[0]} {config.gains[1]}; pass the base's --gains")
+        theirs, mine = ({**LATER_FIELDS, **r} for r in (rule, config.label_rule(task).record()))
+        differ = {k: (theirs.get(k), mine.get(k)) for k in sorted(set(theirs) | set(mine)) if theirs.get(k) != mine.get(k)}
+        if differ:
+            said = ", ".join(f"{k} {a} (base) vs {b} (this build)" for k, (a, b) in differ.items())
+            raise ValueError(f"--base-dataset {base} labelled {task} with another rule ({said}); build with the "
+                             "base's label options (--gains, --no-wall-stop)")
     theirs, mine = base_plan.get("annotator", {}).get("noise"), asdict(config.annotator.noise)
     if theirs != mine:
         raise ValueError(f"--base-dataset {base} was labelled with another detector noise "

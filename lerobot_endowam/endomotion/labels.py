@@ -12,7 +12,7 @@ lerobot_env_endoscope.steering.steer):
    `hold_mm` (its distance as the annotator reads it: by default from the box's apparent size,
    annotate.AnnotatorConfig.target_distance, so the hold is a function of the frame); the lumen
    and the instructed branch's mouth (annotate.py) never count as too close (radius 0).
-3. Wall stop, the camera-side counterpart of the privileged expert's safety filter: advancing is
+3. Wall stop (unless `LabelRule.wall_stop` is False), the camera-side counterpart of the privileged expert's safety filter: advancing is
    capped at clip((near - a) / (b - a), 0, 1) where near is the nearest wall in view (depth) and
    (a, b) = `wall_stop_radii` x the instrument's tip radius; a narrow lumen and an oblique approach
    to a wall target otherwise drive the shaft into the wall while the view looks centred.
@@ -65,7 +65,7 @@ def is_lost(action: np.ndarray) -> np.ndarray:
 
 # LabelRule fields added after builds began recording their rule, with the value that reproduces the
 # labels from before them (LabelRule.record).
-LATER_FIELDS = {"roll_gain": 1.0, "bend_gain": 1.0}
+LATER_FIELDS = {"roll_gain": 1.0, "bend_gain": 1.0, "wall_stop": True}
 
 
 @dataclass(frozen=True)
@@ -85,6 +85,10 @@ class LabelRule:
     # 48, README), so the default stays the expert's.
     roll_gain: float = 1.0
     bend_gain: float = 1.0
+    # The wall stop on advancing (point 3) reads the nearest wall from the depth map, which the
+    # policy's frame does not show. Without it the rule reaches 48 of 48 dev episodes (46 with; 44
+    # without the bend stop as well, which therefore stays).
+    wall_stop: bool = True
 
     def __post_init__(self):
         if not isinstance(self.n_bins, int) or self.n_bins < 2:
@@ -131,7 +135,7 @@ def _stop(near_mm: float, radii: tuple[float, float], tip_radius_mm: float) -> f
 
 
 def _wall_stop(cmd: np.ndarray, near_mm: float, rule: LabelRule, bend_rad: float) -> np.ndarray:
-    if cmd[0] > 0:
+    if cmd[0] > 0 and rule.wall_stop:
         cmd[0] = min(cmd[0], _stop(near_mm, rule.wall_stop_radii, rule.tip_radius_mm))
     if cmd[2] != 0 and cmd[2] * bend_rad >= 0:  # deflecting further (also from straight) sweeps the tip sideways
         cmd[2] *= _stop(near_mm, rule.bend_stop_radii, rule.tip_radius_mm)

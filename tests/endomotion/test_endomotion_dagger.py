@@ -121,7 +121,7 @@ def test_aggregate_keeps_the_base_first_and_every_on_policy_outcome(tmp_path, ca
                             "--gains", "0.33", "0.33", "--driver-policy", str(policy), "--base-dataset", str(base),
                             "--no-progress"])
     assert e.value.code == 2
-    assert "labelled ercp with the gains 1.0 1.0, this build with 0.33 0.33" in capsys.readouterr().err
+    assert "labelled ercp with another rule (bend_gain 1.0 (base) vs 0.33 (this build), roll_gain 1.0 (base) vs 0.33 (this build))" in capsys.readouterr().err
     assert not (tmp_path / "agg5").exists()
 
 

@@ -43,11 +43,23 @@ def test_the_gains_widen_each_bins_band_of_offsets():
     assert to_bins(rule_says(dx, dy), 5)[1] == 0 and to_bins(rule_says(dx, dy, rule=gentle), 5)[1] == 1
 
 
+def test_without_the_wall_stop_a_centred_lumen_is_advanced_into_even_beside_a_wall():
+    """The wall stop reads the nearest wall from depth; `wall_stop=False` leaves the advance as the
+    box asks, while the bend stop (deflecting further beside a wall) still applies."""
+    free = LabelRule.for_task("esophagoscopy", wall_stop=False)
+    near = 0.5  # mm: a wall at the tip
+    assert command("lumen", box(0.0, 0.0, 0.4), FAR, near, True, 0.0, RULE)[0] == 0.0
+    assert command("lumen", box(0.0, 0.0, 0.4), FAR, near, True, 0.0, free)[0] == 1.0
+    up = box(0.0, offset_at(10.0), 0.4)  # bend up from straight: deflecting further
+    assert command("lumen", up, FAR, near, True, 0.0, free)[2] == 0.0 < command("lumen", up, FAR, FAR, True, 0.0, free)[2]
+    assert free.record()["wall_stop"] is False and "wall_stop" not in RULE.record()
+
+
 def test_a_builds_record_of_the_rule_names_the_gains_only_where_they_change_the_labels():
     """Builds from before the gains existed recorded the rule without them; the default rule's
     record is still that, so such a build is recognised (endomotion/build.py compares plans)."""
     assert "roll_gain" not in RULE.record() and "bend_gain" not in RULE.record()
-    assert set(RULE.record()) | {"roll_gain", "bend_gain"} == set(vars(RULE))
+    assert set(RULE.record()) | {"roll_gain", "bend_gain", "wall_stop"} == set(vars(RULE))
     gentle = LabelRule.for_task("esophagoscopy", roll_gain=0.33)
     assert gentle.record()["roll_gain"] == 0.33 and "bend_gain" not in gentle.record()
 
