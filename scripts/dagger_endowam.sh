@@ -26,6 +26,7 @@ NOISE=${RECIPE_DETECTOR_NOISE:-off}
 LABEL=${DAGGER_LABEL:-endowam_dagger}
 RECIPE_TAG=dagger
 source scripts/recipe_lib.sh
+label_args >/dev/null  # RECIPE_WALL_STOP checked before any work
 for v in EPISODES STEPS BC_STEPS; do require_whole "DAGGER_$v" "${!v}"; done
 if [ "$STEPS" -lt 4 ] || [ "$EPISODES" -lt 1 ]; then
   echo "error: need DAGGER_STEPS >= 4 (a checkpoint every STEPS/4) and DAGGER_EPISODES >= 1" >&2; exit 2
@@ -45,7 +46,7 @@ t0=$(date +%s)
 stamp "BC datasets (as scripts/train_endowam.sh builds them)"
 recipe_datasets "$R" "${RECIPE_EPISODES:-20}" "$NOISE"
 stamp "on-policy data: $EPISODES rollouts per procedure driven by $DRIVER (beta $BETA), merged after the BC data"
-.venv/bin/endowam-build-dataset --root "$W/aggregate" --repo-id local/endomotion_dagger \
+.venv/bin/endowam-build-dataset $(label_args) --root "$W/aggregate" --repo-id local/endomotion_dagger \
   --episodes-per-task "$EPISODES" --seed 100 --num-workers 2 --detector-noise "$NOISE" \
   --driver-policy "$DRIVER" --driver-beta "$BETA" --base-dataset "$R/endomotion"
 

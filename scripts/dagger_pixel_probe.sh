@@ -26,6 +26,7 @@ DEV=${PROBE_DAGGER_DEV_EPISODES:-16}
 NOISE=${RECIPE_DETECTOR_NOISE:-off}
 RECIPE_TAG=dagger_probe
 source scripts/recipe_lib.sh
+label_args >/dev/null  # RECIPE_WALL_STOP checked before any work
 require_whole PROBE_DAGGER_ITERATIONS "$ITERS"
 require_whole PROBE_DAGGER_EPISODES "$EPISODES"
 require_whole PROBE_EPOCHS "$EPOCHS"
@@ -70,7 +71,7 @@ for i in $(seq 1 "$ITERS"); do
   beta=$(awk -v b="$BETA" -v i="$i" 'BEGIN { printf "%.4g", b / 2 ^ (i - 1) }')
   seed=$((100 + (i - 1) * EPISODES))
   stamp "iteration $i: $EPISODES rollouts per procedure from seed $seed driven by $W/iter$((i - 1)).pt (beta $beta)"
-  .venv/bin/endowam-build-dataset --root "$W/aggregate$i" --repo-id "local/dagger_probe$i" \
+  .venv/bin/endowam-build-dataset $(label_args) --root "$W/aggregate$i" --repo-id "local/dagger_probe$i" \
     --episodes-per-task "$EPISODES" --seed "$seed" --num-workers 2 --detector-noise "$NOISE" \
     --driver-policy "$W/iter$((i - 1)).pt" --driver-beta "$beta" --base-dataset "$base" --no-progress
   probe "$i" "$W/aggregate$i" $((i + 1))

@@ -63,18 +63,30 @@ recipe_settings() {
     exit 2
   fi
   case "$NOISE" in realistic|off) ;; *) echo "error: RECIPE_DETECTOR_NOISE must be realistic or off, got '$NOISE'" >&2; exit 2 ;; esac
+  label_args >/dev/null
   case "$W" in /*) echo "error: RECIPE_DIR must be relative to the checkout (it is written into the shipped train config)" >&2; exit 2 ;; esac
+}
+
+# label_args: the labelling rule's build options from RECIPE_WALL_STOP (on | off: the rule's
+# depth-read wall stop on advancing), for every build of a recipe, its DAgger aggregates included.
+label_args() {
+  case "${RECIPE_WALL_STOP:-on}" in
+    on) ;;
+    off) echo "--no-wall-stop" ;;
+    *) echo "error: RECIPE_WALL_STOP must be on or off, got '${RECIPE_WALL_STOP}'" >&2; exit 2 ;;
+  esac
 }
 
 # recipe_datasets DIR EPISODES NOISE: the recipe's EndoMotion build (EPISODES trajectories per
 # procedure from seed 0 x 8 rolls) and its held-out build (2 per procedure from seed 5000) under
 # DIR; a finished build is found and left alone, an interrupted one resumes.
 recipe_datasets() {
-  local dir=$1 episodes=$2 noise=$3
-  stamp "dataset: $episodes trajectories per procedure x 8 rolls, detector noise $noise"
+  local dir=$1 episodes=$2 noise=$3 labels
+  labels=$(label_args)
+  stamp "dataset: $episodes trajectories per procedure x 8 rolls, detector noise $noise, wall stop ${RECIPE_WALL_STOP:-on}"
   .venv/bin/endowam-build-dataset --root "$dir/endomotion" --repo-id local/endomotion \
-    --episodes-per-task "$episodes" --seed 0 --num-workers 2 --detector-noise "$noise"
+    --episodes-per-task "$episodes" --seed 0 --num-workers 2 --detector-noise "$noise" $labels
   stamp "held-out dataset: 2 trajectories per procedure from seed 5000"
   .venv/bin/endowam-build-dataset --root "$dir/heldout" --repo-id local/heldout \
-    --episodes-per-task 2 --seed 5000 --num-workers 2 --detector-noise "$noise"
+    --episodes-per-task 2 --seed 5000 --num-workers 2 --detector-noise "$noise" $labels
 }

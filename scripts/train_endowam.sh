@@ -2,7 +2,8 @@
 # The recipe of the shipped checkpoint (checkpoints/endowam_small), from scratch on a CPU:
 #   1. EndoMotion: 20 expert trajectories per procedure x 8 rolls (training seeds from 0), and a
 #      held-out build of 2 per procedure from seed 5000 for the offline accuracy, both labelled
-#      from the noise-free detector (RECIPE_DETECTOR_NOISE=off; realistic = a live detector's errors);
+#      from the noise-free detector (RECIPE_DETECTOR_NOISE=off; realistic = a live detector's errors),
+#      with the rule's depth-read wall stop on advancing (RECIPE_WALL_STOP=on; off labels without it);
 #   2. lerobot-train of configs/endowam_small.json, RECIPE_STEPS steps x batch 16, one torch thread
 #      and one data-loader worker, a checkpoint every RECIPE_STEPS/6 steps;
 #   3. endowam-learning-curve over those checkpoints (held-out accuracy, dev-seed lerobot-eval);

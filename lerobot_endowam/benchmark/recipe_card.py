@@ -14,6 +14,15 @@ from lerobot_endowam.endomotion.annotate import detector_noise_name
 from lerobot_endowam.endomotion.fingerprint import dataset_fingerprint, file_digest
 
 
+def label_options(plan: dict) -> dict:
+    """The rule options a build's labels were made with where they differ from the defaults
+    (LabelRule.record names only those; the same for every procedure)."""
+    from lerobot_endowam.endomotion.labels import LATER_FIELDS
+
+    rules = list(plan.get("labels", {}).values())
+    return {k: v for k, v in (rules[0] if rules else {}).items() if k in LATER_FIELDS}
+
+
 def card(dataset: Path, heldout: Path, steps: int, episodes: int, train_seconds: int, batch_size: int = 16,
          command: str | None = None) -> dict:
     """The builds' own durations come from their summaries, so a resumed recipe reports what the
@@ -26,13 +35,15 @@ def card(dataset: Path, heldout: Path, steps: int, episodes: int, train_seconds:
         return {"fingerprint": dataset_fingerprint(root), "episodes": totals["total_episodes"],
                 "frames": totals["total_frames"],
                 "episodes_per_task": plan["episodes_per_task"], "seed": plan["seed"], "rolls": plan["rolls"],
-                "bins": plan["bins"], "detector_noise": detector_noise_name(plan["annotator"]["noise"]), "build_seconds": summary["seconds"]}
+                "bins": plan["bins"], "detector_noise": detector_noise_name(plan["annotator"]["noise"]),
+                "label_options": label_options(plan), "build_seconds": summary["seconds"]}
 
     data, held = build(dataset), build(heldout)
+    wall = "RECIPE_WALL_STOP=off " if data["label_options"].get("wall_stop") is False else ""
     data_seconds = round(data["build_seconds"] + held["build_seconds"])
     return {
         "dataset": data, "heldout": held,
-        "commands": [command or f"RECIPE_STEPS={steps} RECIPE_EPISODES={episodes} RECIPE_BATCH={batch_size} "
+        "commands": [command or f"{wall}RECIPE_STEPS={steps} RECIPE_EPISODES={episodes} RECIPE_BATCH={batch_size} "
                                 "./scripts/train_endowam.sh"],
         "steps": steps, "batch_size": batch_size, "wall_seconds": {"data": data_seconds, "train": train_seconds,
                                                            "total": data_seconds + train_seconds},
