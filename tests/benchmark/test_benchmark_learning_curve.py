@@ -219,3 +219,17 @@ def test_recipe_card_records_a_fine_tunes_base_with_or_without_its_own_card(tmp_
     assert got == {"path": str(base), "weights": file_digest(base / "model.safetensors"), "recipe": None}
     (base / "endowam_recipe.json").write_text(json.dumps({"steps": 3000}))  # a shipped folder has one
     assert base_record(base)["recipe"] == {"steps": 3000}
+
+
+def test_recipe_card_names_the_label_options_a_build_was_made_with():
+    """Only the rule's options that differ from the defaults (LabelRule.record), e.g. a build of
+    RECIPE_WALL_STOP=off; a build from before those options existed has none."""
+    from dataclasses import asdict
+
+    from lerobot_endowam.benchmark.recipe_card import label_options
+    from lerobot_endowam.endomotion.labels import LATER_FIELDS, LabelRule
+
+    old = {k: v for k, v in asdict(LabelRule()).items() if k not in LATER_FIELDS}  # an earlier build's plan
+    assert label_options({"labels": {"ercp": old}}) == {}
+    free = LabelRule(wall_stop=False, bend_gain=0.5).record()
+    assert label_options({"labels": {"ercp": free, "esophagoscopy": free}}) == {"wall_stop": False, "bend_gain": 0.5}
