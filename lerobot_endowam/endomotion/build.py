@@ -175,7 +175,8 @@ def _check_dagger(config: BuildConfig) -> None:
             raise ValueError(f"--base-dataset {base} was built with {key}={base_plan.get(key)}, this build "
                              f"uses {key}={mine}; aggregate only datasets with the same {key}")
     for task, rule in base_plan.get("labels", {}).items():
-        theirs, mine = ({**LATER_FIELDS, **r} for r in (rule, config.label_rule(task).record()))
+        # compared as the plan stores them (JSON: tuples read back as lists)
+        theirs, mine = ({**LATER_FIELDS, **r} for r in (rule, json.loads(json.dumps(config.label_rule(task).record()))))
         differ = {k: (theirs.get(k), mine.get(k)) for k in sorted(set(theirs) | set(mine)) if theirs.get(k) != mine.get(k)}
         if differ:
             said = ", ".join(f"{k} {a} (base) vs {b} (this build)" for k, (a, b) in differ.items())
