@@ -24,6 +24,12 @@ import numpy as np
 AXES = ("insertion", "roll", "bending")
 
 
+def check_gains(roll_gain: float, bend_gain: float) -> None:
+    """steer's gains are shares of the error one step corrects: each in (0, 1]."""
+    if not (0 < roll_gain <= 1 and 0 < bend_gain <= 1):
+        raise ValueError(f"roll_gain and bend_gain must be in (0, 1], got {roll_gain!r}, {bend_gain!r}")
+
+
 def steer(
     dx: float,
     dy: float,
@@ -50,8 +56,7 @@ def steer(
     step limit). Below 1 the command grows more slowly with the offset, so its bins are wider
     regions of the image.
     """
-    if not (0 < roll_gain <= 1 and 0 < bend_gain <= 1):
-        raise ValueError(f"roll_gain and bend_gain must be in (0, 1], got {roll_gain!r}, {bend_gain!r}")
+    check_gains(roll_gain, bend_gain)
     r = math.hypot(dx, dy)
     # Roll: bring the offset onto the bending axis (either direction of it, +/-90 degrees).
     # Roll first, then deflect (a single-plane scope): roll brings the offset onto the bending

@@ -32,14 +32,13 @@ import numpy as np
 
 from lerobot_env_endoscope.env import OUTCOMES, PHASES, EndoscopeEnv
 from lerobot_env_endoscope.procedures import PROCEDURES
-from lerobot_env_endoscope.steering import from_bins, to_bins
+from lerobot_env_endoscope.steering import AXES, from_bins, to_bins
 
 from ..endomotion.annotate import AnnotatorConfig
 from ..endomotion.closed_loop import LiveRule
 from ..endomotion.labels import LabelRule
 from .learning_curve import DEV_SEED
 
-AXES = ("insertion", "roll", "bending")
 Act = Callable[[dict, str], np.ndarray]  # (observation, task description) -> command in [-1, 1]^3
 
 
@@ -60,15 +59,16 @@ class Rollout:
 
 
 def rollout(env: EndoscopeEnv, seed: int, act: Act, n_bins: int, config: AnnotatorConfig = AnnotatorConfig(),
-            oracle_axes: tuple[str, ...] = ()) -> Rollout:
+            oracle_axes: tuple[str, ...] = (), rule_options: dict | None = None) -> Rollout:
     """Drive one episode with `act` (its `reset()` first, if it has one), labelling each frame it
-    sees with the rule (`n_bins` per axis). On `oracle_axes` the env executes the rule's bins instead
-    of the policy's (the policy's own are still recorded): which axis's errors cost the episodes."""
+    sees with the rule (`n_bins` per axis; `rule_options`: LabelRule fields beyond the bins, those a
+    policy's labels were built with). On `oracle_axes` the env executes the rule's bins instead of
+    the policy's (the policy's own are still recorded): which axis's errors cost the episodes."""
     oracle = check_oracle_axes(oracle_axes)
     if hasattr(act, "reset"):
         act.reset()
     obs, info = env.reset(seed=seed)
-    live = LiveRule(env, seed, LabelRule.for_task(env.task, n_bins), config)
+    live = LiveRule(env, seed, LabelRule.for_task(env.task, n_bins, **(rule_options or {})), config)
     phases, rule_bins, policy_bins, dist, offset, in_view = [], [], [], [], [], []
     while True:
         phases.append(PHASES.index(info["phase"]))
@@ -184,34 +184,38 @@ def check_dev_seeds(seed: int, episodes: int) -> None:
 
 def report(checkpoint: Path, tasks: tuple[str, ...] = PROCEDURES, episodes: int = 8, seed: int = DEV_SEED,
            config: AnnotatorConfig = AnnotatorConfig(), image_size: int = 128, max_episode_steps: int | None = None,
-           progress: bool = True, oracle_axes: tuple[str, ...] = ()) -> dict:
+           progress: bool = True, oracle_axes: tuple[str, ...] = (), rule_options: dict | None = None) -> dict:
     """Roll the saved policy at `checkpoint` (a pretrained_model folder, or a frame CNN saved by
     endowam-pixel-probe --save-net) out on `episodes` seeds per procedure from `seed`
     (`max_episode_steps`: cut each episode short there, a timeout; None: the procedure's limit;
-    `oracle_axes`: the rule drives those axes, see `rollout`)."""
+    `oracle_axes`: the rule drives those axes; `rule_options`: the rule's; see `rollout`)."""
     from ..endomotion.dagger import PolicyDriver, is_probe
 
     check_dev_seeds(seed, episodes)
+    check_oracle_axes(oracle_axes)  # before any weights are loaded
+    LabelRule(**(rule_options or {}))
     if is_probe(checkpoint):
         from .pixel_probe import ProbeDriver, load_probe
 
         net = load_probe(checkpoint)
         return drive(lambda task: ProbeDriver(net, task), str(checkpoint), net.n_bins, tasks, episodes, seed, config,
-                     image_size, max_episode_steps, progress, oracle_axes)  # fmt: skip
+                     image_size, max_episode_steps, progress, oracle_axes, rule_options)  # fmt: skip
     driver = PolicyDriver(checkpoint)
     n_bins = int(getattr(driver.policy.config, "n_bins", LabelRule.n_bins))  # a continuous policy: the rule's bins
     return drive(lambda task: driver, str(checkpoint), n_bins, tasks, episodes, seed, config, image_size,
-                 max_episode_steps, progress, oracle_axes)
+                 max_episode_steps, progress, oracle_axes, rule_options)
 
 
 def drive(make_act: Callable[[str], Act], name: str, n_bins: int, tasks: tuple[str, ...] = PROCEDURES,
           episodes: int = 8, seed: int = DEV_SEED, config: AnnotatorConfig = AnnotatorConfig(), image_size: int = 128,
-          max_episode_steps: int | None = None, progress: bool = True, oracle_axes: tuple[str, ...] = ()) -> dict:
+          max_episode_steps: int | None = None, progress: bool = True, oracle_axes: tuple[str, ...] = (),
+          rule_options: dict | None = None) -> dict:
     """The report of any controller: `make_act(task)` gives the one that drives that procedure."""
     from tqdm import tqdm
 
     check_dev_seeds(seed, episodes)
     check_oracle_axes(oracle_axes)  # before any env is made
+    LabelRule(**(rule_options or {}))
     unknown = sorted(set(tasks) - set(PROCEDURES))
     if unknown:
         raise ValueError(f"unknown procedures {unknown}; choose from {list(PROCEDURES)}")
@@ -222,11 +226,12 @@ def drive(make_act: Callable[[str], Act], name: str, n_bins: int, tasks: tuple[s
             act = make_act(task)
             try:
                 for s in range(seed, seed + episodes):
-                    rollouts.append(rollout(env, s, act, n_bins, config, oracle_axes))
+                    rollouts.append(rollout(env, s, act, n_bins, config, oracle_axes, rule_options))
                     bar.update()
             finally:
                 env.close()
     return {"checkpoint": name, "seeds": [seed, seed + episodes - 1], "bins": n_bins, "oracle_axes": list(oracle_axes),
+            "rule_options": dict(rule_options or {}),
             "max_episode_steps": max_episode_steps, "per_task": summarize(rollouts, n_bins)}
 
 

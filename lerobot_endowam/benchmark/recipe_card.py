@@ -43,8 +43,8 @@ def card(dataset: Path, heldout: Path, steps: int, episodes: int, train_seconds:
     data_seconds = round(data["build_seconds"] + held["build_seconds"])
     return {
         "dataset": data, "heldout": held,
-        "commands": [command or f"{wall}RECIPE_STEPS={steps} RECIPE_EPISODES={episodes} RECIPE_BATCH={batch_size} "
-                                "./scripts/train_endowam.sh"],
+        "commands": [wall + (command or f"RECIPE_STEPS={steps} RECIPE_EPISODES={episodes} RECIPE_BATCH={batch_size} "
+                                        "./scripts/train_endowam.sh")],
         "steps": steps, "batch_size": batch_size, "wall_seconds": {"data": data_seconds, "train": train_seconds,
                                                            "total": data_seconds + train_seconds},
     }

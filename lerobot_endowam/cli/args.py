@@ -39,3 +39,28 @@ def n_bins(text: str) -> int:
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
     return value
+
+
+def add_rule_options(p: argparse.ArgumentParser) -> None:
+    """The labelling rule's options beyond its bins (LabelRule.roll_gain, bend_gain, wall_stop), the
+    same flags for every entry point that builds, runs or observes with the rule."""
+    p.add_argument("--gains", type=float, nargs=2, default=None, metavar=("ROLL", "BEND"),
+                   help="the rule's roll and bending gains, each in (0, 1] (default 1 1, the expert's: the share "
+                        "of the angular error one step corrects)")
+    p.add_argument("--no-wall-stop", action="store_true",
+                   help="the rule without its wall stop on advancing, which reads the nearest wall from the depth map")
+
+
+def rule_options(p: argparse.ArgumentParser, args: argparse.Namespace) -> dict:
+    """LabelRule keyword arguments from add_rule_options' flags (only those given); bad gains end
+    in the parser's usage error."""
+    from lerobot_endowam.endomotion.labels import LabelRule
+
+    out = {} if args.gains is None else {"roll_gain": args.gains[0], "bend_gain": args.gains[1]}
+    if args.no_wall_stop:
+        out["wall_stop"] = False
+    try:
+        LabelRule(**out)
+    except ValueError as e:
+        p.error(f"--gains {' '.join(map(str, args.gains or ()))}: {e}")
+    return out

@@ -22,6 +22,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from .args import add_rule_options
+
 
 def main(argv: list[str] | None = None) -> int:
     from lerobot_endowam.endomotion.annotate import DETECTOR_NOISE, annotator_config
@@ -46,11 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--bins", type=int, default=LabelRule.n_bins,
                    help=f"action bins per axis (default {LabelRule.n_bins}, LabelRule.n_bins; bin centres linspace(-1, 1, n))")
-    p.add_argument("--gains", type=float, nargs=2, default=None, metavar=("ROLL", "BEND"),
-                   help="the rule's roll and bending gains behind the labels, each in (0, 1] (default 1 1: "
-                        "LabelRule.roll_gain / bend_gain, the expert's)")
-    p.add_argument("--no-wall-stop", action="store_true",
-                   help="label without the rule's wall stop on advancing, which reads the nearest wall from the depth map")
+    add_rule_options(p)  # --gains, --no-wall-stop: the rule behind the labels
     p.add_argument("--detector-noise", choices=sorted(DETECTOR_NOISE), default=DATASET_DETECTOR_NOISE,
                    help="the annotator's detector errors behind the labels: off (the rendered segmentation and "
                         "depth read exactly; default) or realistic (a live detector's jitter, misses and outliers)")

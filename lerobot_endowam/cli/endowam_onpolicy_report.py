@@ -17,12 +17,13 @@ import argparse
 import os
 from pathlib import Path
 
-from lerobot_endowam.cli.args import image_size, positive_int
+from lerobot_endowam.cli.args import add_rule_options, image_size, positive_int, rule_options
 
 
 def main(argv: list[str] | None = None) -> int:
     from lerobot_endowam.endomotion.annotate import DETECTOR_NOISE
     from lerobot_env_endoscope.procedures import PROCEDURES
+    from lerobot_env_endoscope.steering import AXES
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model folder (config + model.safetensors) or a saved pixel probe file")
@@ -35,11 +36,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--image-size", type=image_size, default=128, help="the env's render size (the registered env's 128)")
     p.add_argument("--max-episode-steps", type=positive_int, default=None,
                    help="cut each episode short (a timeout) for a quick look; default the procedure's limit")
-    p.add_argument("--oracle-axes", nargs="+", default=[], choices=("insertion", "roll", "bending"), metavar="AXIS",
+    p.add_argument("--oracle-axes", nargs="+", default=[], choices=AXES, metavar="AXIS",
                    help="the rule drives these axes instead of the policy (insertion, roll, bending): which "
                         "axis's errors cost the episodes; the policy's own bins are still the ones compared")
+    add_rule_options(p)  # the rule that observes (and drives --oracle-axes): the one the policy's labels came from
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    options = rule_options(p, args)
     if args.out.suffix != ".json":
         p.error(f"--out must name a .json file, got {args.out}")
     if not (args.checkpoint.is_file() or (args.checkpoint / "model.safetensors").is_file()):
@@ -57,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rep = report(ckpt, tuple(args.tasks), args.episodes, args.seed, annotator_config(args.detector_noise),
                      args.image_size, args.max_episode_steps, progress=not args.no_progress,
-                     oracle_axes=tuple(args.oracle_axes))
+                     oracle_axes=tuple(args.oracle_axes), rule_options=options)
     except ValueError as e:  # a file that is no saved probe, or one of another image size
         p.error(str(e))
     rep["detector_noise"] = args.detector_noise

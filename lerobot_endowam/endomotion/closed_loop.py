@@ -65,8 +65,9 @@ def run_episode(env: EndoscopeEnv, seed: int, rule: LabelRule | None = None, dis
 
 
 def evaluate(task: str, seeds: list[int], n_bins: int | None = None, discrete: bool = False, image_size: int = 128,
-             config: AnnotatorConfig = AnnotatorConfig()) -> dict:
-    rule = LabelRule.for_task(task, n_bins)
+             config: AnnotatorConfig = AnnotatorConfig(), rule_options: dict | None = None) -> dict:
+    """The rule (`rule_options`: LabelRule fields beyond its bins, e.g. roll_gain) driving `seeds`."""
+    rule = LabelRule.for_task(task, n_bins, **(rule_options or {}))
     env = EndoscopeEnv(task, image_size=image_size)
     try:
         results = [run_episode(env, s, rule, discrete, config) for s in seeds]
@@ -75,6 +76,7 @@ def evaluate(task: str, seeds: list[int], n_bins: int | None = None, discrete: b
     counts = collections.Counter(r["outcome"] for r in results)
     return {
         "task": task, "episodes": len(results), "discrete": discrete, "bins": rule.n_bins,
+        "rule_options": dict(rule_options or {}),
         "success_rate": counts["success"] / len(results),
         "outcomes": {k: counts.get(k, 0) for k in OUTCOMES if k != "running"},
         "failures": [(r["seed"], r["outcome"], r["phase"]) for r in results if r["outcome"] != "success"],

@@ -49,7 +49,7 @@ import numpy as np
 from lerobot_env_endoscope.optics import HALF_FOV_DEG
 from lerobot_env_endoscope.procedures import check_task
 from lerobot_env_endoscope.scope import BEND_STEP_DEG, ROLL_STEP_DEG
-from lerobot_env_endoscope.steering import steer, to_bins
+from lerobot_env_endoscope.steering import check_gains, steer, to_bins
 
 from . import obb as obb_ops
 
@@ -93,8 +93,7 @@ class LabelRule:
     def __post_init__(self):
         if not isinstance(self.n_bins, int) or self.n_bins < 2:
             raise ValueError(f"n_bins must be an int >= 2, got {self.n_bins!r}")
-        if not (0 < self.roll_gain <= 1 and 0 < self.bend_gain <= 1):
-            raise ValueError(f"roll_gain and bend_gain must be in (0, 1], got {self.roll_gain!r}, {self.bend_gain!r}")
+        check_gains(self.roll_gain, self.bend_gain)
 
     def record(self) -> dict:
         """The rule as a build's plan records it. Fields added after builds began recording their

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -155,3 +156,45 @@ def test_cli_refuses_a_folder_without_weights(tmp_path):
         cli.main(["--checkpoint", str(tmp_path), "--out", str(tmp_path / "r.json")])
     with pytest.raises(SystemExit):
         cli.main(["--checkpoint", str(REPO / "checkpoints/endowam_small"), "--out", str(tmp_path / "r.txt")])
+
+
+def test_the_oracle_axes_and_the_rule_options_reach_the_rollouts_of_a_probe_and_of_a_policy(tmp_path, monkeypatch):
+    """The CLI hands --oracle-axes and the rule's options (--gains, --no-wall-stop) to `drive` for a
+    saved probe and for a pretrained_model alike, and the report records them."""
+    from endowam_fixtures import save_biased_probe
+
+    from lerobot_endowam.endomotion import dagger
+
+    seen = []
+
+    def drive(make_act, name, n_bins, tasks, episodes, seed, config, image_size, max_steps, progress, axes, options):
+        seen.append((axes, options))
+        return {"checkpoint": name, "seeds": [seed, seed + episodes - 1], "per_task": {}, "oracle_axes": list(axes)}
+
+    class StandIn:  # a loaded pretrained_model: only its bins are read before driving
+        def __init__(self, path):
+            self.policy = SimpleNamespace(config=SimpleNamespace(n_bins=5))
+
+    monkeypatch.setattr(onpolicy, "drive", drive)
+    monkeypatch.setattr(dagger, "PolicyDriver", StandIn)
+    probe = save_biased_probe(tmp_path / "p.pt", [2, 2, 2], image_size=128)
+    weights = tmp_path / "policy"
+    weights.mkdir()
+    (weights / "model.safetensors").write_bytes(b"stand-in")
+    for ckpt in (probe, weights):
+        assert cli.main(["--checkpoint", str(ckpt), "--out", str(tmp_path / "r.json"), "--oracle-axes", "roll", "bending",
+                         "--gains", "0.5", "0.25", "--no-wall-stop", "--no-progress"]) == 0
+        assert seen[-1] == (("roll", "bending"), {"roll_gain": 0.5, "bend_gain": 0.25, "wall_stop": False})
+    assert len(seen) == 2
+
+
+@pytest.mark.parametrize("argv, message", [(["--gains", "0", "1"], "roll_gain and bend_gain must be in (0, 1]"),
+                                           (["--oracle-axes", "roll", "roll"], "at most once")])
+def test_bad_oracle_axes_and_gains_are_usage_errors_before_any_rollout(argv, message, tmp_path, capsys):
+    from endowam_fixtures import save_biased_probe
+
+    probe = save_biased_probe(tmp_path / "p.pt", [2, 2, 2], image_size=128)
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--checkpoint", str(probe), "--out", str(tmp_path / "r.json"), *argv])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "r.json").exists()

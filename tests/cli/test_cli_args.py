@@ -30,7 +30,8 @@ def test_rule_closed_loop_arguments(capsys):
 
     for argv, message in ((["--bins", "1"], "--bins: n_bins must be an int >= 2"),
                           (["--tasks", "colonoscopy"], "invalid choice: 'colonoscopy'"),
-                          (["--episodes", "0"], "must be >= 1, got 0")):
+                          (["--episodes", "0"], "must be >= 1, got 0"),
+                          (["--gains", "0.5", "2"], "--gains 0.5 2.0: roll_gain and bend_gain must be in (0, 1]")):
         with pytest.raises(SystemExit) as e:
             rule_closed_loop.main(argv)
         assert e.value.code == 2 and message in capsys.readouterr().err
