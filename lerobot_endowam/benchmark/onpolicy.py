@@ -182,6 +182,13 @@ def check_dev_seeds(seed: int, episodes: int) -> None:
                          f"diagnose on development seeds ({DEV_SEED}+) so that no choice reads the protocol")
 
 
+def check_run(seed: int, episodes: int, oracle_axes: tuple[str, ...], rule_options: dict | None) -> None:
+    """A report's seeds, oracle axes and rule options, refused before any work. Raises ValueError."""
+    check_dev_seeds(seed, episodes)
+    check_oracle_axes(oracle_axes)
+    LabelRule(**(rule_options or {}))
+
+
 def report(checkpoint: Path, tasks: tuple[str, ...] = PROCEDURES, episodes: int = 8, seed: int = DEV_SEED,
            config: AnnotatorConfig = AnnotatorConfig(), image_size: int = 128, max_episode_steps: int | None = None,
            progress: bool = True, oracle_axes: tuple[str, ...] = (), rule_options: dict | None = None) -> dict:
@@ -191,9 +198,7 @@ def report(checkpoint: Path, tasks: tuple[str, ...] = PROCEDURES, episodes: int 
     `oracle_axes`: the rule drives those axes; `rule_options`: the rule's; see `rollout`)."""
     from ..endomotion.dagger import PolicyDriver, is_probe
 
-    check_dev_seeds(seed, episodes)
-    check_oracle_axes(oracle_axes)  # before any weights are loaded
-    LabelRule(**(rule_options or {}))
+    check_run(seed, episodes, oracle_axes, rule_options)  # before any weights are loaded
     if is_probe(checkpoint):
         from .pixel_probe import ProbeDriver, load_probe
 
@@ -213,9 +218,7 @@ def drive(make_act: Callable[[str], Act], name: str, n_bins: int, tasks: tuple[s
     """The report of any controller: `make_act(task)` gives the one that drives that procedure."""
     from tqdm import tqdm
 
-    check_dev_seeds(seed, episodes)
-    check_oracle_axes(oracle_axes)  # before any env is made
-    LabelRule(**(rule_options or {}))
+    check_run(seed, episodes, oracle_axes, rule_options)  # before any env is made
     unknown = sorted(set(tasks) - set(PROCEDURES))
     if unknown:
         raise ValueError(f"unknown procedures {unknown}; choose from {list(PROCEDURES)}")

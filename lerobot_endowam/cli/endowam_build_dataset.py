@@ -22,7 +22,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from .args import add_rule_options
+from .args import add_rule_options, rule_options
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="build the demo-size dataset (all procedures, 8 rolls) in a temporary folder and time it")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
+    options = rule_options(p, args)  # a usage error before anything is made
 
     from lerobot_endowam.endomotion import card
     from lerobot_endowam.endomotion.build import DEMO_EPISODES_PER_TASK, BuildConfig, build, check
@@ -86,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
             shard=parse_shard(args.shard), num_workers=args.num_workers, push_to_hub=args.push_to_hub,
             annotator=annotator_config(args.detector_noise), driver_policy=args.driver_policy,
             driver_beta=args.driver_beta, base_dataset=args.base_dataset,
-            **({} if args.gains is None else {"gains": tuple(args.gains)}), wall_stop=not args.no_wall_stop,
+            rule_options=options,
         )
         check(config)  # bad input fails here, before any work
     except ValueError as e:

@@ -55,8 +55,8 @@ class BuildConfig:
     rolls: int = 8
     image_size: int = 128
     bins: int = LabelRule.n_bins
-    gains: tuple[float, float] = (LabelRule.roll_gain, LabelRule.bend_gain)  # the rule's (roll, bending)
-    wall_stop: bool = LabelRule.wall_stop  # the rule's depth-read wall stop on advancing
+    # LabelRule fields beyond the bins (roll_gain, bend_gain, wall_stop), as cli.args.rule_options gives them
+    rule_options: dict = field(default_factory=dict)
     shard: tuple[int, int] = (0, 1)
     num_workers: int = 1
     push_to_hub: bool = False
@@ -69,8 +69,7 @@ class BuildConfig:
     base_dataset: Path | None = None  # DAgger: an EndoMotion dataset merged first (the aggregate)
 
     def label_rule(self, task: str) -> LabelRule:
-        return LabelRule.for_task(task, self.bins, roll_gain=self.gains[0], bend_gain=self.gains[1],
-                                  wall_stop=self.wall_stop)
+        return LabelRule.for_task(task, self.bins, **self.rule_options)
 
     @property
     def work(self) -> Path:
@@ -109,11 +108,7 @@ def check(config: BuildConfig) -> str:
     """Validate everything before any work; returns 'new', 'resume' or 'complete'. Raises ValueError."""
     config.slots()  # tasks, seeds, episodes, shard
     roll_angles(config.rolls)
-    LabelRule(n_bins=config.bins)
-    try:
-        LabelRule(roll_gain=config.gains[0], bend_gain=config.gains[1])
-    except ValueError as e:
-        raise ValueError(f"--gains {config.gains[0]} {config.gains[1]}: {e}") from None
+    LabelRule(n_bins=config.bins, **config.rule_options)
     lo, hi = IMAGE_SIZE_RANGE
     if not isinstance(config.image_size, int) or not lo <= config.image_size <= hi:
         raise ValueError(f"--image-size must be an int in [{lo}, {hi}], got {config.image_size!r}")
