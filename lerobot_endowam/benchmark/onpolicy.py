@@ -227,6 +227,8 @@ def drive(make_act: Callable[[str], Act], name: str, n_bins: int, tasks: tuple[s
         for task in tasks:
             env = EndoscopeEnv(task, image_size=image_size, max_episode_steps=max_episode_steps)
             act = make_act(task)
+            if hasattr(act, "attach"):  # a diagnostic controller that also reads the env (perception_probe)
+                act.attach(env)
             try:
                 for s in range(seed, seed + episodes):
                     rollouts.append(rollout(env, s, act, n_bins, config, oracle_axes, rule_options))

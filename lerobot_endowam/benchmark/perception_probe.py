@@ -1,0 +1,303 @@
+"""Is what the rule needs in the frame? A learned camera-side annotator drives the env (the library
+behind `endowam-perception-probe`).
+
+The labelling rule reaches 46-48 of 48 development episodes with the annotator reading the rendered
+segmentation and depth; every learned policy so far, which sees only the RGB frame, reaches at most 11.
+This probe splits that gap in two. `PerceptionNet` learns the annotator's inputs from the RGB frame
+and the instruction: each pixel's class (`SEG_CLASSES`: the instructed target, its look-alike, the
+instructed branch's wall, lens debris, ...) and its depth. The unchanged annotator (detector, Kalman
+tracks, region choice, search) and rule then drive the env on those predictions, with the detector's
+simulated noise off (the net's errors are the noise); the env's renders are never read. If this
+navigates, the frame holds what the commands need and a policy's failure lies in learning the
+control law (its history, its steep thresholds) from demonstrations; if it does not, the frame does
+not show it well enough at this size.
+
+The net (about 0.4 M parameters) is fully convolutional: a 4 x 4 patchify to 32 x 32, two stride-2
+stages to 8 x 8, an instruction embedding added at 16 x 16 (which calyx, which lesion: the grounding
+a prompted detector gets from its prompt), a U-Net-style decoder back to 32 x 32, and its class
+logits and log-depth upsampled bilinearly to the frame. It trains on expert recordings
+(`rollouts.record`: frames with their renders, action-noise bursts included) at the env's random
+camera rolls of non-protocol seeds.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
+
+from lerobot_env_endoscope.procedures import PROCEDURES, SPECS, TARGET_CHOICES
+from lerobot_env_endoscope.scene import (
+    SEG_BRANCH,
+    SEG_DISTRACTOR,
+    SEG_NONE,
+    SEG_OCCLUDER,
+    SEG_TARGET,
+    SEG_WALL,
+)
+from lerobot_env_endoscope.steering import from_bins, to_bins
+
+from ..endomotion.annotate import Annotator, AnnotatorConfig, annotator_config, procedure_args
+from ..endomotion.labels import LabelRule, command
+
+SEG_CLASSES = (SEG_WALL, SEG_TARGET, SEG_DISTRACTOR, SEG_OCCLUDER, SEG_BRANCH, SEG_NONE)  # the net's class k
+DEPTH_RANGE_MM = (0.3, 400.0)  # the renders' depth lies within this (400: the far clip)
+# Every instruction the env gives: (procedure, the instructed target's description), in a fixed order.
+INSTRUCTIONS = tuple((p, where) for p in PROCEDURES for where in TARGET_CHOICES[p])
+PROBE_FORMAT = "endowam-perception-probe/1"  # the saved file's layout (save_net / load_net)
+
+Eyes = Callable[[np.ndarray, str], "tuple[np.ndarray, np.ndarray]"]  # (pixels HWC, instruction) -> (seg, depth)
+
+
+def instruction_index(description: str) -> int:
+    """The index into INSTRUCTIONS of an env's task description (its language instruction)."""
+    for k, (proc, where) in enumerate(INSTRUCTIONS):
+        if SPECS[proc].instruction.format(where=where) == description:
+            return k
+    raise ValueError(f"{description!r} is none of the env's instructions; the perception probe knows the "
+                     f"{len(INSTRUCTIONS)} of {list(PROCEDURES)} (procedures.TARGET_CHOICES)")  # fmt: skip
+
+
+def seg_to_class(seg: np.ndarray) -> np.ndarray:
+    """Render classes (SEG_*) -> the net's class indices (uint8)."""
+    lut = np.zeros(256, dtype=np.uint8)
+    for k, c in enumerate(SEG_CLASSES):
+        lut[c] = k
+    known = np.isin(seg, SEG_CLASSES)
+    if not known.all():
+        raise ValueError(f"segmentation classes {sorted(set(np.unique(seg[~known]).tolist()))} are not in SEG_CLASSES "
+                         f"{SEG_CLASSES}; extend SEG_CLASSES (and retrain) when the scene gains a class")
+    return lut[seg]
+
+
+def record_views(tasks: tuple[str, ...], seeds: range, image_size: int = 128, progress: bool = True) -> dict:
+    """Expert recordings of `seeds` per procedure (random camera roll: non-protocol seeds) as the
+    net's training data: frames (N, 3, H, W) uint8, classes (N, H, W) uint8, log-depth (N, H, W)
+    float16, the instruction index (N,)."""
+    from tqdm import tqdm
+
+    from lerobot_env_endoscope.env import EndoscopeEnv
+
+    from ..endomotion.rollouts import record
+
+    if any(1000 <= s < 2000 for s in seeds):
+        raise ValueError(f"seeds {seeds.start}..{seeds.stop - 1} overlap the evaluation protocol's 1000-1999; "
+                         "train the perception probe on other seeds")  # fmt: skip
+    out: dict[str, list] = {"image": [], "cls": [], "logdepth": [], "instr": []}
+    with tqdm(total=len(tasks) * len(seeds), desc="recording views", disable=not progress) as bar:
+        for task in tasks:
+            env = EndoscopeEnv(task, image_size=image_size)
+            try:
+                for seed in seeds:
+                    rec = record(env, seed)
+                    out["image"].append(torch.from_numpy(rec.frames).permute(0, 3, 1, 2).contiguous())
+                    out["cls"].append(torch.from_numpy(seg_to_class(rec.seg)))
+                    out["logdepth"].append(torch.from_numpy(np.log(np.clip(rec.depth, *DEPTH_RANGE_MM))).half())
+                    out["instr"].append(torch.full((len(rec),), instruction_index(rec.instruction)))
+                    bar.update()
+            finally:
+                env.close()
+    return {k: torch.cat(v) for k, v in out.items()}
+
+
+def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1), nn.GELU())
+
+
+class PerceptionNet(nn.Module):
+    """RGB frame (uint8) + instruction index -> per-pixel class logits and log-depth at the frame's size."""
+
+    def __init__(self, image_size: int = 128) -> None:
+        super().__init__()
+        if image_size % 16:
+            raise ValueError(f"the perception probe needs an image side divisible by 16, got {image_size}")
+        self.image_size = image_size
+        self.stem = nn.Sequential(nn.Conv2d(3, 32, 4, 4), nn.GELU(), _conv(32, 48))  # 1/4
+        self.down1 = nn.Sequential(_conv(48, 64, 2), _conv(64, 64))  # 1/8
+        self.instruction = nn.Embedding(len(INSTRUCTIONS), 64)
+        self.down2 = nn.Sequential(_conv(64, 96, 2), _conv(96, 96))  # 1/16: the view's layout
+        self.up1 = _conv(96 + 64, 64)
+        self.up2 = _conv(64 + 48, 32)
+        self.head = nn.Conv2d(32, len(SEG_CLASSES) + 1, 1)
+
+    def forward(self, image: Tensor, instr: Tensor) -> tuple[Tensor, Tensor]:
+        s4 = self.stem(image.float() / 255.0 - 0.5)
+        s8 = self.down1(s4) + self.instruction(instr)[:, :, None, None]
+        s16 = self.down2(s8)
+        x = self.up1(torch.cat([F.interpolate(s16, size=s8.shape[-2:], mode="bilinear"), s8], 1))
+        x = self.up2(torch.cat([F.interpolate(x, size=s4.shape[-2:], mode="bilinear"), s4], 1))
+        out = F.interpolate(self.head(x), size=image.shape[-2:], mode="bilinear")
+        return out[:, :-1], out[:, -1]
+
+    def perceive(self, pixels: np.ndarray, description: str) -> tuple[np.ndarray, np.ndarray]:
+        """An env frame (H, W, 3 uint8) and its instruction -> (SEG_* classes, depth mm), as the env's
+        `render_annotations` returns them."""
+        if pixels.shape != (self.image_size, self.image_size, 3):
+            raise ValueError(f"the perception probe reads {self.image_size} px RGB frames, got {pixels.shape}; "
+                             f"make the env at image_size={self.image_size}")
+        image = torch.from_numpy(np.ascontiguousarray(pixels)).permute(2, 0, 1)[None]
+        with torch.inference_mode():
+            logits, logdepth = self(image, torch.tensor([instruction_index(description)]))
+        seg = np.asarray(SEG_CLASSES, dtype=np.uint8)[logits[0].argmax(0).numpy()]
+        return seg, np.exp(logdepth[0].numpy()).astype(np.float32)
+
+
+def heldout_scores(net: PerceptionNet, views: dict, limit: int | None = None) -> dict:
+    """Per class the intersection over union of the predicted pixels (None where the class is absent
+    from both), and the median |log depth error| (x 100: roughly a percentage) over all pixels."""
+    n = len(views["image"]) if limit is None else min(limit, len(views["image"]))
+    inter = np.zeros(len(SEG_CLASSES))
+    union = np.zeros(len(SEG_CLASSES))
+    errors = []
+    was = net.training
+    net.eval()
+    with torch.inference_mode():
+        for s in range(0, n, 128):
+            p = slice(s, min(s + 128, n))
+            logits, logdepth = net(views["image"][p], views["instr"][p])
+            pred, true = logits.argmax(1), views["cls"][p].long()
+            for k in range(len(SEG_CLASSES)):
+                inter[k] += ((pred == k) & (true == k)).sum().item()
+                union[k] += ((pred == k) | (true == k)).sum().item()
+            errors.append((logdepth - views["logdepth"][p].float()).abs().flatten()[::7])
+    net.train(was)
+    names = ("wall", "target", "distractor", "occluder", "branch", "none")
+    iou = {name: (round(float(inter[k] / union[k]), 3) if union[k] else None) for k, name in enumerate(names)}
+    return {"iou": iou, "depth_log_error_median_x100": round(float(torch.cat(errors).median()) * 100, 1)}
+
+
+RARE_CLASSES = (1, 2, 3, 4)  # target, distractor, occluder, branch: a few % of the pixels at most
+
+
+def soft_dice_loss(logits: Tensor, cls: Tensor) -> Tensor:
+    """1 - soft Dice over the batch, averaged over RARE_CLASSES. Per-pixel cross-entropy alone is
+    ruled by the wall's pixels: a first net trained on it alone found 31-54 % of the target's pixels
+    on held-out episodes and called 44 % of the stones' pixels lens debris."""
+    p = logits.softmax(1)
+    losses = []
+    for k in RARE_CLASSES:
+        y = (cls == k).float()
+        losses.append(1.0 - (2.0 * (p[:, k] * y).sum() + 1.0) / (p[:, k].sum() + y.sum() + 1.0))
+    return torch.stack(losses).mean()
+
+
+def train_net(train: dict, heldout: dict, epochs: int = 4, batch_size: int = 32, lr: float = 2e-3, seed: int = 0,
+              log=print) -> tuple[list[dict], PerceptionNet]:  # fmt: skip
+    """Per-pixel cross-entropy + soft Dice on the classes, L1 on log-depth (AdamW, one-cycle); -> per epoch the
+    held-out scores, and the trained net (eval mode)."""
+    if len(train["image"]) < batch_size:
+        raise ValueError(f"{len(train['image'])} training frames, fewer than one batch of {batch_size}")
+    with torch.random.fork_rng():  # seeded initial weights, the caller's global RNG left as it was
+        torch.manual_seed(seed)
+        net = PerceptionNet(train["image"].shape[-1])
+    per_epoch = len(train["image"]) // batch_size
+    opt = torch.optim.AdamW(net.parameters(), lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=epochs * per_epoch, pct_start=0.1)
+    g = torch.Generator().manual_seed(seed)
+    curve = []
+    for epoch in range(1, epochs + 1):
+        t0 = time.perf_counter()
+        perm = torch.randperm(len(train["image"]), generator=g)
+        for s in range(per_epoch):
+            i = perm[s * batch_size : (s + 1) * batch_size]
+            logits, logdepth = net(train["image"][i], train["instr"][i])
+            cls = train["cls"][i].long()
+            loss = (F.cross_entropy(logits, cls) + soft_dice_loss(logits, cls)
+                    + (logdepth - train["logdepth"][i].float()).abs().mean())  # fmt: skip
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+        row = {"epoch": epoch, "samples": epoch * per_epoch * batch_size, "heldout": heldout_scores(net, heldout),
+               "seconds": round(time.perf_counter() - t0, 1)}
+        curve.append(row)
+        h = row["heldout"]
+        log(f"epoch {epoch}: held-out IoU " + ", ".join(f"{k} {v}" for k, v in h["iou"].items() if v is not None)
+            + f"; depth error {h['depth_log_error_median_x100']} %, {row['seconds']:.0f} s")
+    return curve, net.eval()
+
+
+def save_net(net: PerceptionNet, path) -> None:
+    from pathlib import Path
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"format": PROBE_FORMAT, "image_size": net.image_size, "state_dict": net.state_dict()}, path)
+
+
+def load_net(path) -> PerceptionNet:
+    """A net saved by `save_net` (endowam-perception-probe --save-net), in eval mode."""
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unreadable file gets the same advice
+        raise ValueError(f"{path} is not a saved perception probe ({type(e).__name__}: {e}); "
+                         "write one with endowam-perception-probe --save-net") from None  # fmt: skip
+    if not isinstance(blob, dict) or blob.get("format") != PROBE_FORMAT:
+        found = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
+        raise ValueError(f"{path} is not a saved perception probe of layout {PROBE_FORMAT} (found {found!r}); "
+                         "write one with endowam-perception-probe --save-net")  # fmt: skip
+    net = PerceptionNet(blob["image_size"])
+    net.load_state_dict(blob["state_dict"])
+    return net.eval()
+
+
+RENDERS = ("seg", "depth")  # what PerceivedRule's `true_renders` may take from the env instead of its eyes
+
+
+class PerceivedRule:
+    """The annotator + rule as a controller of one procedure (onpolicy.Act) that sees through `eyes`
+    (PerceptionNet.perceive; the env's own renders give the privileged rule back exactly), executed
+    as `n_bins` bins per axis like a policy's labels. The annotator's detector noise is off: the
+    eyes' errors are the noise.
+
+    true_renders: RENDERS the env's own render replaces the eyes' (a diagnostic: which of the two the
+    episodes are lost on); the env must then be given with `attach(env)` (onpolicy.drive does)."""
+
+    def __init__(self, eyes: Eyes, task: str, image_size: int, n_bins: int = LabelRule.n_bins,
+                 rule_options: dict | None = None, config: AnnotatorConfig | None = None,
+                 true_renders: tuple[str, ...] = ()) -> None:  # fmt: skip
+        unknown = sorted(set(true_renders) - set(RENDERS))
+        if unknown:
+            raise ValueError(f"true_renders {unknown}: choose from {list(RENDERS)}")
+        self.eyes, self.task, self.image_size, self.true_renders = eyes, task, image_size, tuple(true_renders)
+        self.rule = LabelRule.for_task(task, n_bins, **(rule_options or {}))
+        self.config = config or annotator_config("off")
+        self.annotator: Annotator | None = None
+        self.env = None
+
+    def attach(self, env) -> None:
+        """The env whose renders `true_renders` reads (its task must be this controller's)."""
+        if env.task != self.task:
+            raise ValueError(f"this controller drives {self.task}, the env is {env.task}")
+        self.env = env
+
+    def reset(self) -> None:
+        if self.true_renders and self.env is None:
+            raise RuntimeError(f"true_renders {list(self.true_renders)} reads the env's renders: attach(env) first")
+        self.annotator = Annotator(self.image_size, np.random.default_rng(0), self.config, **procedure_args(self.task))
+
+    def see(self, pixels: np.ndarray, description: str) -> tuple[np.ndarray, np.ndarray]:
+        seg, depth = self.eyes(pixels, description)
+        if self.true_renders:
+            true_seg, true_depth = self.env.scene.render_annotations()
+            seg = true_seg if "seg" in self.true_renders else seg
+            depth = true_depth if "depth" in self.true_renders else depth
+        return seg, depth
+
+    def __call__(self, obs: dict, description: str) -> np.ndarray:
+        if self.annotator is None:
+            raise RuntimeError("call reset() at the start of each episode (the annotator tracks across frames)")
+        a = self.annotator.update(*self.see(obs["pixels"], description))
+        cmd = command(a.kind, a.obb, a.depth_mm, a.near_mm, a.tracked, float(obs["agent_pos"][2]), self.rule)
+        return from_bins(to_bins(cmd, self.rule.n_bins), self.rule.n_bins)
+
+
+def parameters(net: nn.Module) -> int:
+    return sum(p.numel() for p in net.parameters())
+
+
+__all__ = ["DEPTH_RANGE_MM", "INSTRUCTIONS", "RENDERS", "SEG_CLASSES", "PerceivedRule", "PerceptionNet", "heldout_scores",
+           "instruction_index", "load_net", "record_views", "save_net", "seg_to_class", "train_net"]
