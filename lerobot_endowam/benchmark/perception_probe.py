@@ -221,6 +221,30 @@ def train_net(train: dict, heldout: dict, epochs: int = 4, batch_size: int = 32,
     return curve, net.eval()
 
 
+# Overlay colours per class (wall grey, target red, look-alike blue, debris yellow, branch green, none black).
+PALETTE = np.array([[60, 60, 60], [255, 0, 0], [0, 0, 255], [255, 255, 0], [0, 255, 0], [0, 0, 0]], np.uint8)
+
+
+def overlay(net: PerceptionNet, seed: int, path, at: tuple[float, ...] = (0.5, 0.7, 0.8, 0.9, 0.97)) -> None:
+    """A picture of what the net sees: per procedure, frames of the expert episode `seed` (at the
+    fractions `at` of it) over the rendered classes and the net's, written as PNG to `path`."""
+    from pathlib import Path
+
+    from PIL import Image
+
+    rows = []
+    for task in PROCEDURES:
+        views = record_views((task,), range(seed, seed + 1), net.image_size, progress=False)
+        idx = [min(int(len(views["image"]) * f), len(views["image"]) - 1) for f in at]
+        with torch.inference_mode():
+            pred = net(views["image"][idx], views["instr"][idx])[0].argmax(1).numpy()
+        frames = views["image"][idx].permute(0, 2, 3, 1).numpy()
+        rows.append(np.concatenate([np.concatenate([f, PALETTE[t], PALETTE[q]], 0)
+                                    for f, t, q in zip(frames, views["cls"][idx].numpy(), pred, strict=True)], 1))
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(np.concatenate(rows, 0)).save(path)
+
+
 def save_net(net: PerceptionNet, path) -> None:
     from pathlib import Path
 

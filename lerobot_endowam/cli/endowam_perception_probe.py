@@ -36,6 +36,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="drive this many development seeds per procedure with the learned annotator (needs --out)")
     p.add_argument("--closed-loop-seed", type=int, default=3000, help="first development seed of that (3000+)")
     p.add_argument("--out", type=Path, help="write the result (args + per-epoch curve) as JSON here")
+    p.add_argument("--overlay", type=Path, default=None, metavar="PNG",
+                   help="also draw frames of the first held-out episode per procedure over the rendered and the "
+                        "predicted classes (rows: frame, render, net)")
     p.add_argument("--true-renders", nargs="+", default=[], choices=["seg", "depth"],
                    help="drive with the env's own segmentation and/or depth in place of the net's (which of the two "
                         "costs the episodes)")
@@ -58,8 +61,8 @@ def main(argv: list[str] | None = None) -> int:
             check_dev_seeds(args.closed_loop_seed, args.closed_loop_episodes)
         except ValueError as e:
             p.error(str(e))
-    elif args.load_net is not None:
-        p.error("--load-net only drives: give --closed-loop-episodes")
+    elif args.load_net is not None and args.overlay is None:
+        p.error("--load-net only drives or draws: give --closed-loop-episodes or --overlay")
     import torch
 
     from lerobot_endowam.benchmark import perception_probe as pp
@@ -85,6 +88,8 @@ def main(argv: list[str] | None = None) -> int:
                 pp.save_net(net, args.save_net)
     except ValueError as e:
         p.error(str(e))
+    if args.overlay is not None:
+        pp.overlay(net, args.heldout_seeds[0], args.overlay)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1) + "\n")

@@ -127,6 +127,13 @@ def test_training_learns_the_depth_and_the_net_round_trips(views, tmp_path):
     text = SPECS["esophagoscopy"].instruction.format(where="distal")
     for a, b in zip(net.perceive(frame, text), again.perceive(frame, text), strict=True):
         assert np.array_equal(a, b)
+    pp.overlay(net, 0, tmp_path / "overlay.png", at=(0.5, 0.9))
+    from PIL import Image
+
+    picture = np.asarray(Image.open(tmp_path / "overlay.png"))
+    assert picture.shape == (3 * 3 * 64, 2 * 64, 3)  # per procedure: frame, render, net; two frames each
+    render_row = picture[64:128].reshape(-1, 1, 3)
+    assert (render_row == pp.PALETTE[None]).all(-1).any(-1).all()  # the render row shows class colours only
     with pytest.raises(ValueError, match="reads 64 px RGB frames"):
         net.perceive(np.zeros((32, 32, 3), np.uint8), text)
 
@@ -141,7 +148,7 @@ def test_load_net_refuses_other_files(tmp_path):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--load-net", "x.pt"], "only drives"),
+    (["--load-net", "x.pt"], "only drives or draws"),
     (["--train-seeds", "0", "2", "--closed-loop-episodes", "4", "--closed-loop-seed", "998", "--out", "o.json"],
      "overlap the evaluation protocol"),
     (["--train-seeds", "0", "2", "--closed-loop-episodes", "4"], "give --out"),
