@@ -22,7 +22,6 @@ camera rolls of non-protocol seeds.
 
 from __future__ import annotations
 
-import time
 from typing import Callable
 
 import numpy as np
@@ -191,29 +190,21 @@ def train_net(train: dict, heldout: dict, epochs: int = 4, batch_size: int = 32,
     held-out scores, and the trained net (eval mode)."""
     if len(train["image"]) < batch_size:
         raise ValueError(f"{len(train['image'])} training frames, fewer than one batch of {batch_size}")
+    from .pixel_probe import one_cycle_epochs
+
     with torch.random.fork_rng():  # seeded initial weights, the caller's global RNG left as it was
         torch.manual_seed(seed)
         net = PerceptionNet(train["image"].shape[-1])
-    per_epoch = len(train["image"]) // batch_size
-    opt = torch.optim.AdamW(net.parameters(), lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=epochs * per_epoch, pct_start=0.1)
-    g = torch.Generator().manual_seed(seed)
+
+    def loss_of(i: Tensor) -> Tensor:
+        logits, logdepth = net(train["image"][i], train["instr"][i])
+        cls = train["cls"][i].long()
+        return (F.cross_entropy(logits, cls) + soft_dice_loss(logits, cls)
+                + (logdepth - train["logdepth"][i].float()).abs().mean())  # fmt: skip
+
     curve = []
-    for epoch in range(1, epochs + 1):
-        t0 = time.perf_counter()
-        perm = torch.randperm(len(train["image"]), generator=g)
-        for s in range(per_epoch):
-            i = perm[s * batch_size : (s + 1) * batch_size]
-            logits, logdepth = net(train["image"][i], train["instr"][i])
-            cls = train["cls"][i].long()
-            loss = (F.cross_entropy(logits, cls) + soft_dice_loss(logits, cls)
-                    + (logdepth - train["logdepth"][i].float()).abs().mean())  # fmt: skip
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-        row = {"epoch": epoch, "samples": epoch * per_epoch * batch_size, "heldout": heldout_scores(net, heldout),
-               "seconds": round(time.perf_counter() - t0, 1)}
+    for epoch, samples, seconds in one_cycle_epochs(net, len(train["image"]), loss_of, epochs, batch_size, lr, seed):
+        row = {"epoch": epoch, "samples": samples, "heldout": heldout_scores(net, heldout), "seconds": seconds}
         curve.append(row)
         h = row["heldout"]
         log(f"epoch {epoch}: held-out IoU " + ", ".join(f"{k} {v}" for k, v in h["iou"].items() if v is not None)
@@ -254,15 +245,9 @@ def save_net(net: PerceptionNet, path) -> None:
 
 def load_net(path) -> PerceptionNet:
     """A net saved by `save_net` (endowam-perception-probe --save-net), in eval mode."""
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any unreadable file gets the same advice
-        raise ValueError(f"{path} is not a saved perception probe ({type(e).__name__}: {e}); "
-                         "write one with endowam-perception-probe --save-net") from None  # fmt: skip
-    if not isinstance(blob, dict) or blob.get("format") != PROBE_FORMAT:
-        found = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
-        raise ValueError(f"{path} is not a saved perception probe of layout {PROBE_FORMAT} (found {found!r}); "
-                         "write one with endowam-perception-probe --save-net")  # fmt: skip
+    from .pixel_probe import read_saved_net
+
+    blob = read_saved_net(path, PROBE_FORMAT, "perception probe", "endowam-perception-probe --save-net")
     net = PerceptionNet(blob["image_size"])
     net.load_state_dict(blob["state_dict"])
     return net.eval()

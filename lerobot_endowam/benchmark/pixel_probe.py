@@ -137,6 +137,25 @@ def accuracy_by_phase(net: PixelProbeNet, frames: dict[str, Tensor], limit: int 
     return {"all": acc(slice(None)), **{name: acc(phase == p) for p, name in enumerate(PHASES)}}
 
 
+def one_cycle_epochs(net: nn.Module, n: int, loss_of, epochs: int, batch_size: int, lr: float, seed: int):
+    """Train `net` on `n` in-memory samples: AdamW (weight decay 1e-4), a one-cycle schedule, seeded
+    shuffles, `loss_of(indices)` the batch's loss. Yields (epoch, samples seen, seconds) after each epoch."""
+    per_epoch = n // batch_size
+    opt = torch.optim.AdamW(net.parameters(), lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=epochs * per_epoch, pct_start=0.1)
+    g = torch.Generator().manual_seed(seed)
+    for epoch in range(1, epochs + 1):
+        t0 = time.perf_counter()
+        perm = torch.randperm(n, generator=g)
+        for s in range(per_epoch):
+            loss = loss_of(perm[s * batch_size : (s + 1) * batch_size])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+        yield epoch, epoch * per_epoch * batch_size, round(time.perf_counter() - t0, 1)
+
+
 def train_probe(train: dict[str, Tensor], heldout: dict[str, Tensor], n_bins: int, epochs: int = 8,
                 batch_size: int = 64, lr: float = 1e-3, seed: int = 0, fit_frames: int = 6000,
                 log=print) -> tuple[list[dict], PixelProbeNet]:  # fmt: skip
@@ -152,26 +171,16 @@ def train_probe(train: dict[str, Tensor], heldout: dict[str, Tensor], n_bins: in
         torch.manual_seed(seed)
         net = PixelProbeNet(train["image"].shape[-1], state.mean(0), state.std(0) + 1e-6, n_bins,
                             train["image"].shape[1])  # fmt: skip
-    per_epoch = len(train["bins"]) // batch_size
-    opt = torch.optim.AdamW(net.parameters(), lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=epochs * per_epoch, pct_start=0.1)
-    g = torch.Generator().manual_seed(seed)
+    def loss_of(i: Tensor) -> Tensor:
+        logits = net(train["image"][i], train["state"][i], train["proc"][i])
+        ce = F.cross_entropy(logits.flatten(0, 1), train["bins"][i].flatten(), reduction="none").view(-1, 3)
+        m = train["valid"][i]
+        return (ce * m).sum() / m.sum().clamp_min(1.0)
+
     curve = []
-    for epoch in range(1, epochs + 1):
-        t0 = time.perf_counter()
-        perm = torch.randperm(len(train["bins"]), generator=g)
-        for s in range(per_epoch):
-            i = perm[s * batch_size : (s + 1) * batch_size]
-            logits = net(train["image"][i], train["state"][i], train["proc"][i])
-            ce = F.cross_entropy(logits.flatten(0, 1), train["bins"][i].flatten(), reduction="none").view(-1, 3)
-            m = train["valid"][i]
-            loss = (ce * m).sum() / m.sum().clamp_min(1.0)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-        row = {"epoch": epoch, "samples": epoch * per_epoch * batch_size, "heldout": accuracy_by_phase(net, heldout),
-               "train_fit": accuracy_by_phase(net, train, fit_frames), "seconds": round(time.perf_counter() - t0, 1)}
+    for epoch, samples, seconds in one_cycle_epochs(net, len(train["bins"]), loss_of, epochs, batch_size, lr, seed):
+        row = {"epoch": epoch, "samples": samples, "heldout": accuracy_by_phase(net, heldout),
+               "train_fit": accuracy_by_phase(net, train, fit_frames), "seconds": seconds}
         curve.append(row)
         log(f"epoch {epoch}: held-out {_fmt(row['heldout']['all'])}, localization {_fmt(row['heldout']['localization'])}"
             f" (fit {_fmt(row['train_fit']['localization'])}), {row['seconds']:.0f} s")  # fmt: skip
@@ -191,17 +200,22 @@ def save_probe(net: PixelProbeNet, path) -> None:
     torch.save({**spec, "state_dict": net.state_dict()}, path)
 
 
-def load_probe(path) -> PixelProbeNet:
-    """A CNN saved by `save_probe` (endowam-pixel-probe --save-net), in eval mode."""
+def read_saved_net(path, layout: str, what: str, writer: str) -> dict:
+    """The dict a probe's save function wrote (`layout` its "format" tag), or a ValueError that names
+    `what` it should have been and the `writer` command that makes one."""
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - any unreadable file gets the same advice
-        raise ValueError(f"{path} is not a saved pixel probe ({type(e).__name__}: {e}); "
-                         "write one with endowam-pixel-probe --save-net") from None  # fmt: skip
-    if not isinstance(blob, dict) or blob.get("format") != PROBE_FORMAT:
+        raise ValueError(f"{path} is not a saved {what} ({type(e).__name__}: {e}); write one with {writer}") from None
+    if not isinstance(blob, dict) or blob.get("format") != layout:
         found = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
-        raise ValueError(f"{path} is not a saved pixel probe of layout {PROBE_FORMAT} (found {found!r}); "
-                         "write one with endowam-pixel-probe --save-net")  # fmt: skip
+        raise ValueError(f"{path} is not a saved {what} of layout {layout} (found {found!r}); write one with {writer}")
+    return blob
+
+
+def load_probe(path) -> PixelProbeNet:
+    """A CNN saved by `save_probe` (endowam-pixel-probe --save-net), in eval mode."""
+    blob = read_saved_net(path, PROBE_FORMAT, "pixel probe", "endowam-pixel-probe --save-net")
     sd = blob["state_dict"]
     net = PixelProbeNet(blob["image_size"], sd["state_mean"], sd["state_std"], blob["n_bins"], blob["in_channels"])
     net.load_state_dict(sd)
