@@ -10,9 +10,11 @@ tracks, region choice, search) and rule then drive the env on those predictions,
 simulated noise off (the net's errors are the noise); the env's renders are never read. If this
 navigates, the frame holds what the commands need and a policy's failure lies in learning the
 control law (its history, its steep thresholds) from demonstrations; if it does not, the frame does
-not show it well enough at this size.
+not show it well enough at this size. `PerceivedRule(true_renders=...)` hands one render back, which
+says which of the two (classes or depth) the episodes are lost on: on development seeds the
+classes (the README and results/perception_probe/ have the numbers).
 
-The net (about 0.4 M parameters) is fully convolutional: a 4 x 4 patchify to 32 x 32, two stride-2
+The net (343,639 parameters at 128 px) is fully convolutional: a 4 x 4 patchify to 32 x 32, two stride-2
 stages to 8 x 8, an instruction embedding added at 16 x 16 (which calyx, which lesion: the grounding
 a prompted detector gets from its prompt), a U-Net-style decoder back to 32 x 32, and its class
 logits and log-depth upsampled bilinearly to the frame. It trains on expert recordings
@@ -44,7 +46,8 @@ from ..endomotion.annotate import Annotator, AnnotatorConfig, annotator_config, 
 from ..endomotion.labels import LabelRule, command
 
 SEG_CLASSES = (SEG_WALL, SEG_TARGET, SEG_DISTRACTOR, SEG_OCCLUDER, SEG_BRANCH, SEG_NONE)  # the net's class k
-DEPTH_RANGE_MM = (0.3, 400.0)  # the renders' depth lies within this (400: the far clip)
+CLASS_NAMES = ("wall", "target", "distractor", "occluder", "branch", "none")  # SEG_CLASSES by name
+DEPTH_RANGE_MM = (0.3, 400.0)  # the depth target is clipped to this (400: the renderer's far clip)
 # Every instruction the env gives: (procedure, the instructed target's description), in a fixed order.
 INSTRUCTIONS = tuple((p, where) for p in PROCEDURES for where in TARGET_CHOICES[p])
 PROBE_FORMAT = "endowam-perception-probe/1"  # the saved file's layout (save_net / load_net)
@@ -145,10 +148,10 @@ class PerceptionNet(nn.Module):
         return seg, np.exp(logdepth[0].numpy()).astype(np.float32)
 
 
-def heldout_scores(net: PerceptionNet, views: dict, limit: int | None = None) -> dict:
+def heldout_scores(net: PerceptionNet, views: dict) -> dict:
     """Per class the intersection over union of the predicted pixels (None where the class is absent
-    from both), and the median |log depth error| (x 100: roughly a percentage) over all pixels."""
-    n = len(views["image"]) if limit is None else min(limit, len(views["image"]))
+    from both), and the median |log depth error| (x 100: roughly a percentage) over every 7th pixel."""
+    n = len(views["image"])
     inter = np.zeros(len(SEG_CLASSES))
     union = np.zeros(len(SEG_CLASSES))
     errors = []
@@ -164,12 +167,11 @@ def heldout_scores(net: PerceptionNet, views: dict, limit: int | None = None) ->
                 union[k] += ((pred == k) | (true == k)).sum().item()
             errors.append((logdepth - views["logdepth"][p].float()).abs().flatten()[::7])
     net.train(was)
-    names = ("wall", "target", "distractor", "occluder", "branch", "none")
-    iou = {name: (round(float(inter[k] / union[k]), 3) if union[k] else None) for k, name in enumerate(names)}
+    iou = {name: (round(float(inter[k] / union[k]), 3) if union[k] else None) for k, name in enumerate(CLASS_NAMES)}
     return {"iou": iou, "depth_log_error_median_x100": round(float(torch.cat(errors).median()) * 100, 1)}
 
 
-RARE_CLASSES = (1, 2, 3, 4)  # target, distractor, occluder, branch: a few % of the pixels at most
+RARE_CLASSES = tuple(CLASS_NAMES.index(c) for c in ("target", "distractor", "occluder", "branch"))  # a few % of pixels
 
 
 def soft_dice_loss(logits: Tensor, cls: Tensor) -> Tensor:
@@ -308,5 +310,5 @@ def parameters(net: nn.Module) -> int:
     return sum(p.numel() for p in net.parameters())
 
 
-__all__ = ["DEPTH_RANGE_MM", "INSTRUCTIONS", "RENDERS", "SEG_CLASSES", "PerceivedRule", "PerceptionNet", "heldout_scores",
-           "instruction_index", "load_net", "record_views", "save_net", "seg_to_class", "train_net"]
+__all__ = ["CLASS_NAMES", "DEPTH_RANGE_MM", "INSTRUCTIONS", "RENDERS", "SEG_CLASSES", "PerceivedRule", "PerceptionNet", "heldout_scores",
+           "instruction_index", "load_net", "overlay", "record_views", "save_net", "seg_to_class", "train_net"]
