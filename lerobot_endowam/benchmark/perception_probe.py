@@ -171,6 +171,45 @@ def heldout_scores(net: PerceptionNet, views: dict) -> dict:
     return {"iou": iou, "depth_log_error_median_x100": round(float(torch.cat(errors).median()) * 100, 1)}
 
 
+def region_scores(pred: np.ndarray, true: np.ndarray) -> dict:
+    """Region by region, as the annotator's detector reads them (`Detector.target_region` /
+    `branch_region` on (N, H, W) class indices, predicted and rendered): per region the frames that
+    show it, the share of those where it is found (recall), the frames where it is found and not
+    shown, the share of found ones that are shown (precision), and where both, the median distance
+    of the box centres (view units) and the frames with it above 0.2."""
+    from ..endomotion.detect import Detector, DetectorNoise
+    from ..endomotion.obb import view_offset
+
+    if pred.shape != true.shape or pred.ndim != 3:
+        raise ValueError(f"predicted {pred.shape} and rendered {true.shape} classes must both be (N, H, W)")
+    det = Detector(true.shape[-1], np.random.default_rng(0), DetectorNoise.off())
+    lut, flat = np.asarray(SEG_CLASSES, np.uint8), np.ones(true.shape[1:], np.float32)  # depth: unused here
+    out = {}
+    for name, region in (("target", det.target_region), ("branch", det.branch_region)):
+        shown = found = both = 0
+        dist = []
+        for p, t in zip(pred, true, strict=True):
+            a, b = region(lut[t], flat), region(lut[p], flat)
+            shown += a is not None
+            found += b is not None
+            if a is not None and b is not None:
+                both += 1
+                dist.append(float(np.hypot(*np.subtract(view_offset(a.obb), view_offset(b.obb)))))
+        if shown or found:
+            out[name] = {"frames_shown": shown, "recall": round(both / shown, 3) if shown else None,
+                         "found_not_shown": found - both, "precision": round(both / found, 3) if found else None,
+                         "centre_error_median": round(float(np.median(dist)), 3) if dist else None,
+                         "centre_error_above_0.2": int(np.sum(np.asarray(dist) > 0.2))}  # fmt: skip
+    return out
+
+
+def predict_classes(net: PerceptionNet, views: dict) -> np.ndarray:
+    """The net's class indices (N, H, W) uint8 for recorded views."""
+    with torch.inference_mode():
+        return torch.cat([net(views["image"][s : s + 128], views["instr"][s : s + 128])[0].argmax(1).byte()
+                          for s in range(0, len(views["image"]), 128)]).numpy()  # fmt: skip
+
+
 RARE_CLASSES = tuple(CLASS_NAMES.index(c) for c in ("target", "distractor", "occluder", "branch"))  # a few % of pixels
 
 
@@ -311,4 +350,4 @@ def parameters(net: nn.Module) -> int:
 
 
 __all__ = ["CLASS_NAMES", "DEPTH_RANGE_MM", "INSTRUCTIONS", "RENDERS", "SEG_CLASSES", "PerceivedRule", "PerceptionNet", "heldout_scores",
-           "instruction_index", "load_net", "overlay", "record_views", "save_net", "seg_to_class", "train_net"]
+           "instruction_index", "load_net", "overlay", "predict_classes", "region_scores", "record_views", "save_net", "seg_to_class", "train_net"]

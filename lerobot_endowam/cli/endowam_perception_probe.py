@@ -39,6 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--overlay", type=Path, default=None, metavar="PNG",
                    help="also draw frames of the first held-out episode per procedure over the rendered and the "
                         "predicted classes (rows: frame, render, net)")
+    p.add_argument("--region-scores", action="store_true",
+                   help="score the net on the held-out seeds per procedure, region by region as the annotator's "
+                        "detector reads them (recall, precision, centre error of the target and branch boxes)")
     p.add_argument("--true-renders", nargs="+", default=[], choices=["seg", "depth"],
                    help="drive with the env's own segmentation and/or depth in place of the net's (which of the two "
                         "costs the episodes)")
@@ -61,8 +64,10 @@ def main(argv: list[str] | None = None) -> int:
             check_dev_seeds(args.closed_loop_seed, args.closed_loop_episodes)
         except ValueError as e:
             p.error(str(e))
-    elif args.load_net is not None and args.overlay is None:
-        p.error("--load-net only drives or draws: give --closed-loop-episodes or --overlay")
+    elif args.load_net is not None and args.overlay is None and not args.region_scores:
+        p.error("--load-net only drives, draws or scores: give --closed-loop-episodes, --overlay or --region-scores")
+    if args.region_scores and args.out is None:
+        p.error("--region-scores writes its scores into --out; give --out")
     import torch
 
     from lerobot_endowam.benchmark import perception_probe as pp
@@ -90,6 +95,13 @@ def main(argv: list[str] | None = None) -> int:
         p.error(str(e))
     if args.overlay is not None:
         pp.overlay(net, args.heldout_seeds[0], args.overlay)
+    if args.region_scores:
+        hfirst, hcount = args.heldout_seeds
+        result["region_scores"] = {"heldout_seeds": [hfirst, hcount]}
+        for task in pp.PROCEDURES:
+            views = pp.record_views((task,), range(hfirst, hfirst + hcount), net.image_size, progress=False)
+            result["region_scores"][task] = pp.region_scores(pp.predict_classes(net, views), views["cls"].numpy())
+            print(f"{task}: {result['region_scores'][task]}")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1) + "\n")

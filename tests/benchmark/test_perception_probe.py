@@ -148,7 +148,8 @@ def test_load_net_refuses_other_files(tmp_path):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--load-net", "x.pt"], "only drives or draws"),
+    (["--load-net", "x.pt"], "only drives, draws or scores"),
+    (["--load-net", "x.pt", "--region-scores"], "give --out"),
     (["--train-seeds", "0", "2", "--closed-loop-episodes", "4", "--closed-loop-seed", "998", "--out", "o.json"],
      "overlap the evaluation protocol"),
     (["--train-seeds", "0", "2", "--closed-loop-episodes", "4"], "give --out"),
@@ -170,3 +171,16 @@ def test_the_on_policy_report_hands_the_env_to_a_controller_that_reads_it():
     agreement = rep["per_task"]["esophagoscopy"]["agreement"]
     assert agreement["frames"] == 12  # the observing rule and the driver are the same rule on the same renders
     assert all(agreement[axis]["exact"] == 1.0 for axis in ("insertion", "roll", "bending"))
+
+
+def test_region_scores_read_the_regions_as_the_detector_does(views):
+    true = views["cls"].numpy()
+    same = pp.region_scores(true, true)["target"]
+    assert same["frames_shown"] > 0 and same["recall"] == same["precision"] == 1.0
+    assert same["found_not_shown"] == 0 and same["centre_error_median"] == 0.0
+    blind = pp.region_scores(np.zeros_like(true), true)["target"]  # all wall: nothing found
+    assert blind["recall"] == 0.0 and blind["precision"] is None and blind["centre_error_median"] is None
+    shifted = pp.region_scores(np.roll(true, 16, axis=-1), true)["target"]  # a quarter of the frame to the right
+    assert shifted["centre_error_median"] == pytest.approx(0.5, abs=0.02)
+    with pytest.raises(ValueError, match=r"must both be \(N, H, W\)"):
+        pp.region_scores(true[0], true[0])
