@@ -43,10 +43,14 @@ from lerobot_env_endoscope.scene import (
 from lerobot_env_endoscope.steering import from_bins, to_bins
 
 from ..endomotion.annotate import Annotator, AnnotatorConfig, annotator_config, procedure_args
-from ..endomotion.labels import LabelRule, command
+from ..endomotion.closed_loop import annotated_command
+from ..endomotion.labels import LabelRule
 
 SEG_CLASSES = (SEG_WALL, SEG_TARGET, SEG_DISTRACTOR, SEG_OCCLUDER, SEG_BRANCH, SEG_NONE)  # the net's class k
 CLASS_NAMES = ("wall", "target", "distractor", "occluder", "branch", "none")  # SEG_CLASSES by name
+_SEG_OF_CLASS = np.asarray(SEG_CLASSES, dtype=np.uint8)  # the net's class index -> SEG_* (the render's)
+_CLASS_OF_SEG = np.zeros(256, dtype=np.uint8)  # SEG_* -> the net's class index (seg_to_class checks the classes)
+_CLASS_OF_SEG[_SEG_OF_CLASS] = np.arange(len(SEG_CLASSES), dtype=np.uint8)
 DEPTH_RANGE_MM = (0.3, 400.0)  # the depth target is clipped to this (400: the renderer's far clip)
 # Every instruction the env gives: (procedure, the instructed target's description), in a fixed order.
 INSTRUCTIONS = tuple((p, where) for p in PROCEDURES for where in TARGET_CHOICES[p])
@@ -66,14 +70,11 @@ def instruction_index(description: str) -> int:
 
 def seg_to_class(seg: np.ndarray) -> np.ndarray:
     """Render classes (SEG_*) -> the net's class indices (uint8)."""
-    lut = np.zeros(256, dtype=np.uint8)
-    for k, c in enumerate(SEG_CLASSES):
-        lut[c] = k
     known = np.isin(seg, SEG_CLASSES)
     if not known.all():
         raise ValueError(f"segmentation classes {sorted(set(np.unique(seg[~known]).tolist()))} are not in SEG_CLASSES "
                          f"{SEG_CLASSES}; extend SEG_CLASSES (and retrain) when the scene gains a class")
-    return lut[seg]
+    return _CLASS_OF_SEG[seg]
 
 
 def record_views(tasks: tuple[str, ...], seeds: range, image_size: int = 128, progress: bool = True) -> dict:
@@ -144,29 +145,36 @@ class PerceptionNet(nn.Module):
         image = torch.from_numpy(np.ascontiguousarray(pixels)).permute(2, 0, 1)[None]
         with torch.inference_mode():
             logits, logdepth = self(image, torch.tensor([instruction_index(description)]))
-        seg = np.asarray(SEG_CLASSES, dtype=np.uint8)[logits[0].argmax(0).numpy()]
+        seg = _SEG_OF_CLASS[logits[0].argmax(0).numpy()]
         return seg, np.exp(logdepth[0].numpy()).astype(np.float32)
+
+
+def _predictions(net: PerceptionNet, views: dict, batch: int = 128):
+    """The net (in eval mode, no gradients; its mode restored after) over recorded views, in batches:
+    yields (the batch's slice, class logits, log-depth)."""
+    was = net.training
+    net.eval()
+    try:
+        with torch.inference_mode():
+            for s in range(0, len(views["image"]), batch):
+                p = slice(s, s + batch)
+                yield (p, *net(views["image"][p], views["instr"][p]))
+    finally:
+        net.train(was)
 
 
 def heldout_scores(net: PerceptionNet, views: dict) -> dict:
     """Per class the intersection over union of the predicted pixels (None where the class is absent
     from both), and the median |log depth error| (x 100: roughly a percentage) over every 7th pixel."""
-    n = len(views["image"])
     inter = np.zeros(len(SEG_CLASSES))
     union = np.zeros(len(SEG_CLASSES))
     errors = []
-    was = net.training
-    net.eval()
-    with torch.inference_mode():
-        for s in range(0, n, 128):
-            p = slice(s, min(s + 128, n))
-            logits, logdepth = net(views["image"][p], views["instr"][p])
-            pred, true = logits.argmax(1), views["cls"][p].long()
-            for k in range(len(SEG_CLASSES)):
-                inter[k] += ((pred == k) & (true == k)).sum().item()
-                union[k] += ((pred == k) | (true == k)).sum().item()
-            errors.append((logdepth - views["logdepth"][p].float()).abs().flatten()[::7])
-    net.train(was)
+    for p, logits, logdepth in _predictions(net, views):
+        pred, true = logits.argmax(1), views["cls"][p].long()
+        for k in range(len(SEG_CLASSES)):
+            inter[k] += ((pred == k) & (true == k)).sum().item()
+            union[k] += ((pred == k) | (true == k)).sum().item()
+        errors.append((logdepth - views["logdepth"][p].float()).abs().flatten()[::7])
     iou = {name: (round(float(inter[k] / union[k]), 3) if union[k] else None) for k, name in enumerate(CLASS_NAMES)}
     return {"iou": iou, "depth_log_error_median_x100": round(float(torch.cat(errors).median()) * 100, 1)}
 
@@ -183,13 +191,13 @@ def region_scores(pred: np.ndarray, true: np.ndarray) -> dict:
     if pred.shape != true.shape or pred.ndim != 3:
         raise ValueError(f"predicted {pred.shape} and rendered {true.shape} classes must both be (N, H, W)")
     det = Detector(true.shape[-1], np.random.default_rng(0), DetectorNoise.off())
-    lut, flat = np.asarray(SEG_CLASSES, np.uint8), np.ones(true.shape[1:], np.float32)  # depth: unused here
+    flat = np.ones(true.shape[1:], np.float32)  # the depth these regions' boxes do not use
     out = {}
     for name, region in (("target", det.target_region), ("branch", det.branch_region)):
         shown = found = both = 0
         dist = []
         for p, t in zip(pred, true, strict=True):
-            a, b = region(lut[t], flat), region(lut[p], flat)
+            a, b = region(_SEG_OF_CLASS[t], flat), region(_SEG_OF_CLASS[p], flat)
             shown += a is not None
             found += b is not None
             if a is not None and b is not None:
@@ -205,9 +213,7 @@ def region_scores(pred: np.ndarray, true: np.ndarray) -> dict:
 
 def predict_classes(net: PerceptionNet, views: dict) -> np.ndarray:
     """The net's class indices (N, H, W) uint8 for recorded views."""
-    with torch.inference_mode():
-        return torch.cat([net(views["image"][s : s + 128], views["instr"][s : s + 128])[0].argmax(1).byte()
-                          for s in range(0, len(views["image"]), 128)]).numpy()  # fmt: skip
+    return torch.cat([logits.argmax(1).byte() for _, logits, _ in _predictions(net, views)]).numpy()
 
 
 RARE_CLASSES = tuple(CLASS_NAMES.index(c) for c in ("target", "distractor", "occluder", "branch"))  # a few % of pixels
@@ -268,11 +274,10 @@ def overlay(net: PerceptionNet, seed: int, path, at: tuple[float, ...] = (0.5, 0
     for task in PROCEDURES:
         views = record_views((task,), range(seed, seed + 1), net.image_size, progress=False)
         idx = [min(int(len(views["image"]) * f), len(views["image"]) - 1) for f in at]
-        with torch.inference_mode():
-            pred = net(views["image"][idx], views["instr"][idx])[0].argmax(1).numpy()
-        frames = views["image"][idx].permute(0, 2, 3, 1).numpy()
-        rows.append(np.concatenate([np.concatenate([f, PALETTE[t], PALETTE[q]], 0)
-                                    for f, t, q in zip(frames, views["cls"][idx].numpy(), pred, strict=True)], 1))
+        views = {k: v[idx] for k, v in views.items()}
+        frames = views["image"].permute(0, 2, 3, 1).numpy()
+        rows.append(np.concatenate([np.concatenate([f, PALETTE[t], PALETTE[q]], 0) for f, t, q
+                                    in zip(frames, views["cls"].numpy(), predict_classes(net, views), strict=True)], 1))
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(np.concatenate(rows, 0)).save(path)
 
@@ -340,8 +345,7 @@ class PerceivedRule:
     def __call__(self, obs: dict, description: str) -> np.ndarray:
         if self.annotator is None:
             raise RuntimeError("call reset() at the start of each episode (the annotator tracks across frames)")
-        a = self.annotator.update(*self.see(obs["pixels"], description))
-        cmd = command(a.kind, a.obb, a.depth_mm, a.near_mm, a.tracked, float(obs["agent_pos"][2]), self.rule)
+        cmd = annotated_command(self.annotator.update(*self.see(obs["pixels"], description)), obs, self.rule)
         return from_bins(to_bins(cmd, self.rule.n_bins), self.rule.n_bins)
 
 

@@ -71,6 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from lerobot_endowam.benchmark import perception_probe as pp
+    from lerobot_endowam.endomotion.labels import LabelRule
+    from lerobot_env_endoscope.procedures import PROCEDURES
 
     torch.set_num_threads(2)
     result: dict = {"rule_options": options, "true_renders": args.true_renders}
@@ -81,8 +83,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             first, count = args.train_seeds
             hfirst, hcount = args.heldout_seeds
-            train = pp.record_views(tuple(pp.PROCEDURES), range(first, first + count), progress=not args.no_progress)
-            heldout = pp.record_views(tuple(pp.PROCEDURES), range(hfirst, hfirst + hcount),
+            train = pp.record_views(tuple(PROCEDURES), range(first, first + count), progress=not args.no_progress)
+            heldout = pp.record_views(tuple(PROCEDURES), range(hfirst, hfirst + hcount),
                                       progress=not args.no_progress)  # fmt: skip
             curve, net = pp.train_net(train, heldout, args.epochs, seed=args.seed)
             result.update(train_seeds=[first, count], heldout_seeds=[hfirst, hcount], train_frames=len(train["image"]),
@@ -98,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.region_scores:
         hfirst, hcount = args.heldout_seeds
         result["region_scores"] = {"heldout_seeds": [hfirst, hcount]}
-        for task in pp.PROCEDURES:
+        for task in PROCEDURES:
             views = pp.record_views((task,), range(hfirst, hfirst + hcount), net.image_size, progress=False)
             result["region_scores"][task] = pp.region_scores(pp.predict_classes(net, views), views["cls"].numpy())
             print(f"{task}: {result['region_scores'][task]}")
@@ -112,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         name = f"learned annotator + rule ({args.out.name}{true})"
         rep = drive(lambda task: pp.PerceivedRule(net.perceive, task, net.image_size, rule_options=options,
                                                      true_renders=tuple(args.true_renders)), name,
-                    pp.LabelRule.n_bins, seed=args.closed_loop_seed, episodes=args.closed_loop_episodes,
+                    LabelRule.n_bins, seed=args.closed_loop_seed, episodes=args.closed_loop_episodes,
                     image_size=net.image_size, progress=not args.no_progress, rule_options=options)  # fmt: skip
         write(rep, args.out.with_suffix(".onpolicy.json"))
         print(markdown(rep), end="")

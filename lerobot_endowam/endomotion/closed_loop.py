@@ -21,7 +21,7 @@ import numpy as np
 from lerobot_env_endoscope.env import OUTCOMES, EndoscopeEnv
 from lerobot_env_endoscope.steering import from_bins, to_bins
 
-from .annotate import Annotator, AnnotatorConfig, procedure_args
+from .annotate import Annotator, AnnotatorConfig, FrameAnnotation, procedure_args
 from .labels import LabelRule, command
 
 
@@ -41,8 +41,14 @@ class LiveRule:
         self.last = None  # the last frame's annotation (kind, box, detected, ...)
 
     def __call__(self, obs: dict) -> np.ndarray:
-        a = self.last = self.annotator.update(*self.env.scene.render_annotations())
-        return command(a.kind, a.obb, a.depth_mm, a.near_mm, a.tracked, float(obs["agent_pos"][2]), self.rule)
+        self.last = self.annotator.update(*self.env.scene.render_annotations())
+        return annotated_command(self.last, obs, self.rule)
+
+
+def annotated_command(a: FrameAnnotation, obs: dict, rule: LabelRule) -> np.ndarray:
+    """The rule's continuous command for one frame's annotation, at the scope's current bending
+    (the env's observation `agent_pos[2]`)."""
+    return command(a.kind, a.obb, a.depth_mm, a.near_mm, a.tracked, float(obs["agent_pos"][2]), rule)
 
 
 def run_episode(env: EndoscopeEnv, seed: int, rule: LabelRule | None = None, discrete: bool = False,
