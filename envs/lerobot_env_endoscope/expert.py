@@ -17,6 +17,15 @@ from .optics import HALF_FOV_DEG
 from .scope import BEND_STEP_DEG, ROLL_STEP_DEG
 from .steering import steer
 
+# A stall: STALL_STEPS steps that meant to advance without taking the tip STALL_MM past its furthest
+# point on the path (a tortuous lumen can pin the tip where every safe command is a no-op, or make
+# it retract from the wall and come back to the same spot). An expert with `detours` then backs
+# off and takes a DETOUR_STEPS detour: a short look-ahead, and the centreline up to the target's
+# side before it turns to the target.
+STALL_STEPS = 20
+STALL_MM = 1.0
+DETOUR_STEPS = 40
+
 
 def angular_offset(c: np.ndarray, tan_half_fov: float, limit: float = 2.5) -> tuple[float, float]:
     """Normalised image offset of a camera-frame direction, defined also off-screen/behind."""
@@ -31,8 +40,15 @@ def angular_offset(c: np.ndarray, tan_half_fov: float, limit: float = 2.5) -> tu
 
 
 class Expert:
-    def __init__(self, env: EndoscopeEnv):
+    """detours: recover from stalls (see STALL_STEPS). The reference runs (`run_episode`,
+    `endowam-expert`, the benchmark's expert rows) use them: without them the geometry shift pins
+    the expert in 14 of 32 ureteroscopy lumens. EndoMotion's recordings do not: under the
+    recording's action noise a 20-step stall is often a slow approach that ends well, and a
+    detour would change the dataset's trajectories (13 of the recipe's 60) and its fingerprint."""
+
+    def __init__(self, env: EndoscopeEnv, detours: bool = False):
         self.env = env.unwrapped if hasattr(env, "unwrapped") else env
+        self.detours = detours
         self._tan = math.tan(math.radians(HALF_FOV_DEG))
         self.look_min = 5.0
         self.wall_guard_mm = 0.3
@@ -40,6 +56,9 @@ class Expert:
         self._unseen = 0
         self._blocked = 0  # consecutive steps the safety filter refused to advance
         self._backoff = 0
+        self._furthest = -math.inf  # the furthest path position reached
+        self._since_furthest = 0  # steps that meant to advance since it grew by STALL_MM
+        self._detour = 0  # steps left of the detour after a stall
 
     def act(self) -> np.ndarray:
         env = self.env
@@ -48,7 +67,11 @@ class Expert:
         # Aim at the target once it is in sight (and, for a target in a calyx, once inside the
         # calyx's mouth); keep aiming through brief occlusions, so the aim does not flip-flop.
         tube = env.lumen.tubes[env.lumen.target.tube]
-        inside = tube.parent_s is None or env.path_position() > tube.parent_s + 2.0
+        s_tip = env.path_position()
+        inside = tube.parent_s is None or s_tip > tube.parent_s + 2.0
+        if self._detour > 0:  # after a stall, turn to the target only once beside it
+            self._detour -= 1
+            inside = inside and s_tip > env.lumen.target_path_s - env.lumen.path.radius_at(s_tip)
         if region["phase"] == "localization" and inside:
             self._unseen = 0 if region["visible"] else self._unseen + 1
             self._target_mode = (self._target_mode or region["visible"]) and self._unseen < 6
@@ -62,9 +85,9 @@ class Expert:
             rad = region["radius"]
         else:
             # Pure pursuit of the centreline: converges onto the axis before the orifice.
-            s_tip = env.path_position()
             r = env.lumen.path.radius_at(s_tip)
-            s_look = s_tip + float(np.clip(2.0 * r, self.look_min, 20.0))
+            s_look = s_tip + (float(np.clip(r, 3.0, 10.0)) if self._detour > 0 else
+                              float(np.clip(2.0 * r, self.look_min, 20.0)))
             point = env.lumen.path.point_at(s_look) + env.deform.offset(np.array([s_look]), env.scene.wall_t)[0]
         c = env.to_camera(point)
         dx, dy = angular_offset(c, self._tan)
@@ -73,6 +96,15 @@ class Expert:
         if self._backoff > 0:  # recovering from a blocked approach: back off straight
             self._backoff -= 1
             cmd = np.array([-0.6, cmd[1], cmd[2]], dtype=np.float32)
+        elif advance and self.detours:
+            if s_tip > self._furthest + STALL_MM:
+                self._furthest, self._since_furthest = s_tip, 0
+            else:
+                self._since_furthest += 1
+            if self._since_furthest >= STALL_STEPS:
+                self._since_furthest = 0
+                self._backoff, self._detour = 4, DETOUR_STEPS
+                cmd = np.array([-0.6, cmd[1], cmd[2]], dtype=np.float32)
         safe = self._safe(cmd)
         self._blocked = self._blocked + 1 if (cmd[0] > 0.2 and safe[0] <= 0.0) else 0
         if self._blocked >= 6:
@@ -97,7 +129,7 @@ class Expert:
 
 def run_episode(env: EndoscopeEnv, seed: int, frames: list | None = None) -> dict:
     obs, info = env.reset(seed=seed)
-    expert = Expert(env)
+    expert = Expert(env, detours=True)
     steps = 0
     while True:
         if frames is not None:

@@ -271,9 +271,18 @@ def read_eval(run: EvalRun) -> dict:
     return result
 
 
-def expert_job(task: str, trials: int, work: Path) -> Job:
-    out = work / "expert" / f"{task}.json"
+def expert_json(work: Path, task: str, shift: str | None = None) -> Path:
+    """Where the expert's summary of one procedure (and shift) lands: expert/[<shift>/]<task>.json."""
+    return work / "expert" / (shift or "") / f"{task}.json"
+
+
+def expert_job(task: str, trials: int, work: Path, shift: str | None = None) -> Job:
+    """The privileged expert on the protocol seeds: Table 1's reference, or under a shift Table 3's
+    (a shift that the expert cannot solve measures an infeasible task, not a policy)."""
+    out = expert_json(work, task, shift)
     cmd = [cli("endowam-expert"), "--task", task, "--episodes", str(trials), "--seed", str(EVAL_SEED)]
+    if shift is not None:
+        cmd += ["--shift", shift]
 
     def done() -> bool:
         try:
@@ -281,5 +290,7 @@ def expert_job(task: str, trials: int, work: Path) -> Job:
         except (OSError, ValueError, KeyError, IndexError):
             return False
 
-    return Job(f"expert {task}", cmd, work / "logs" / f"expert_{task}.log", done=done, stdout_to=out,
+    name = f"expert {task}" + (f" shift={shift}" if shift else "")
+    log = work / "logs" / (f"expert_{task}" + (f"_{shift}" if shift else "") + ".log")
+    return Job(name, cmd, log, done=done, stdout_to=out,
                prepare=lambda: out.parent.mkdir(parents=True, exist_ok=True))

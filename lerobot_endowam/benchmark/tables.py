@@ -145,6 +145,15 @@ def markdown(results: dict) -> str:
         for name, rows in results["table3"].items():
             lines.append(f"| {_label(name)} | " + " | ".join(_fmt(rows[s]["average"]) if s in rows else "—"
                                                             for s in shifts) + f" | {_fmt(rows.get('average'))} |")
+        expert = results.get("reference", {}).get("expert_zero_shot") or {}
+        if expert:
+            lines.append("| *privileged expert (reference)* | " + " | ".join(
+                _fmt(expert[s]["average"]) if s in expert else "—" for s in shifts) + f" | {_fmt(expert['average'])} |")
+            lines += ["", "The privileged expert under each shift, per procedure (% of "
+                      f"{next(r['trials'] for k, r in expert.items() if k != 'average')} protocol trials): a shift "
+                      "it cannot solve would measure an infeasible task, not a policy.", "",
+                      "| shift | " + " | ".join(tasks) + " |", "|---|" + "---:|" * len(tasks)]
+            lines += [f"| {s} | " + " | ".join(_fmt(expert[s][t]) for t in tasks) + " |" for s in shifts if s in expert]
     if results["table4"]:
         lines += ["", "## Table 4: parameters and control frequency (each row as the run that "
                   "evaluated it measured it; its machine is `meta.rows.<policy>.machine`)", "",

@@ -150,6 +150,9 @@ def main(argv: list[str] | None = None) -> int:
     eval_jobs = [runner.eval_job(r, catalog.BY_NAME[r.policy], checkpoints.get(r.policy), device, work)
                  for r in [*evals.values(), *zero.values()]]
     expert_jobs = [runner.expert_job(t, profile.trials, work) for t in profile.tasks]
+    if zero and profile.zero_shot_trials > 0:
+        expert_jobs += [runner.expert_job(t, profile.zero_shot_trials, work, shift)
+                        for shift in profile.shifts for t in profile.tasks]
     failed += _failed(runner.run_jobs([*eval_jobs, *expert_jobs], args.jobs, "evaluation", cpus))
 
     # 4. tables
@@ -166,7 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     table4 = _speed(specs, checkpoints, profile, device, work, tag)
     results = {
         "table1": table1, "table2": tables.table2(table1), "table3": tables.table3(zero_rows, profile.tasks),
-        "table4": table4, "reference": {"expert": _expert(profile, work)},
+        "table4": table4, "reference": {"expert": _expert(profile, work, profile.trials),
+                                        "expert_zero_shot": {} if not zero else _expert_zero_shot(profile, work)},
         "per_policy": per_policy,
         "meta": _meta(args, profile, device, augmented, specs, not_run, train, eval_jobs + expert_jobs, failed,
                       time.perf_counter() - t_start),
@@ -263,19 +267,30 @@ def _speed(specs, checkpoints: dict, profile, device: str, work: Path, tag: dict
     return out
 
 
-def _expert(profile, work: Path) -> dict:
+def _expert(profile, work: Path, trials: int, shift: str | None = None) -> dict:
+    """The expert's reference row (success % per procedure, average, outcomes) of one shift or none."""
+    from lerobot_endowam.benchmark.runner import expert_json
+
     rows = {}
     for t in profile.tasks:
-        path = work / "expert" / f"{t}.json"
+        path = expert_json(work, t, shift)
         if path.exists():
             rows[t] = json.loads(path.read_text().strip().splitlines()[-1])
-    if len(rows) != len(profile.tasks):
+    if len(rows) != len(profile.tasks) or any(r["episodes"] != trials for r in rows.values()):
         return {}
     ref = {t: round(100 * rows[t]["success_rate"], 1) for t in profile.tasks}
     ref["average"] = round(sum(ref.values()) / len(profile.tasks), 1)
-    ref["trials"] = profile.trials
+    ref["trials"] = trials
     ref["outcomes"] = {t: rows[t]["outcomes"] for t in profile.tasks}
     return ref
+
+
+def _expert_zero_shot(profile, work: Path) -> dict:
+    """shift -> the expert's row under it, plus "average" (over the shifts); {} unless every shift ran."""
+    rows = {s: _expert(profile, work, profile.zero_shot_trials, s) for s in profile.shifts}
+    if not rows or not all(rows.values()):
+        return {}
+    return {**rows, "average": round(sum(r["average"] for r in rows.values()) / len(rows), 1)}
 
 
 def _artefacts(out: Path, results: dict, evals: dict, checkpoints: dict, profile) -> dict:

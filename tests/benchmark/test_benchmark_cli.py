@@ -51,6 +51,12 @@ def test_benchmark_writes_the_tables_and_files(bench):
         assert sum(row["failures"].values()) == (0 if row["ercp"] == 100.0 else 1)
     assert set(results["table2"]) == {"endowam", "endowam_none", "lumen_servo"}
     assert set(results["table3"]) == {"endowam", "lumen_servo"} and "texture" in results["table3"]["endowam"]
+    # Table 3's reference: the privileged expert ran under the shift itself (and solves it), on the same trials.
+    expert = results["reference"]["expert_zero_shot"]
+    assert set(expert) == {"texture", "average"} and expert["texture"]["trials"] == 1
+    assert expert["texture"]["ercp"] == 100.0 == expert["average"]
+    assert "--shift texture" in results["meta"]["commands"]["expert ercp shift=texture"]
+    assert "--shift" not in results["meta"]["commands"]["expert ercp"]
     t4 = results["table4"]
     assert t4["lumen_servo"]["params"] == 0 and t4["endowam"]["params"] > t4["endowam_none"]["params"] > 0
     assert all(r["actions_per_s"] > 0 and r["threads"] == 1 for r in t4.values())
@@ -63,6 +69,8 @@ def test_benchmark_writes_the_tables_and_files(bench):
     assert (out / "videos" / "endowam_ercp.mp4").is_file() and (out / "videos" / "lumen_servo_ercp.mp4").is_file()
     md = (out / "tables.md").read_text()
     assert "Table 1" in md and "Table 4" in md and "EndoWAM w/o Grounding DiT" in md
+    table3 = md[md.index("## Table 3"):md.index("## Table 4")]
+    assert "| *privileged expert (reference)* | 100.0 | 100.0 |" in table3 and "| texture | 100.0 |" in table3
     # the checkpoint EndoWAM was evaluated from is the final one of the matched budget
     assert runner.final_checkpoint(work / "train" / "endowam", 4).joinpath("model.safetensors").is_file()
 

@@ -92,6 +92,24 @@ def test_expert_succeeds(task):
     assert all(r["is_success"] for r in wins)
 
 
+@pytest.mark.parametrize("task,seed", [("ureteroscopy", 3001), ("ercp", 3003)])
+def test_the_reference_expert_detours_when_a_tortuous_lumen_stalls_it(task, seed):
+    """Under the geometry shift these two lumens stall the expert: in the ureter every safe command is
+    a no-op; in the duodenum it retracts from the wall and comes back to the same spot. Without
+    detours (the recording's expert) it times out there, far from the target; the reference
+    (`run_episode`) backs off, detours and reaches the target."""
+    from lerobot_env_endoscope.expert import Expert
+
+    env = EndoscopeEnv(task, shift="geometry")
+    assert run_episode(env, seed)["outcome"] == "success"
+    env.reset(seed=seed)
+    expert, done, steps = Expert(env), False, 0
+    while not done:
+        _, _, term, trunc, info = env.step(expert.act())
+        done, steps = term or trunc, steps + 1
+    assert info["outcome"] == "timeout" and env.path_position() < env.lumen.target_path_s - 10.0, (steps, info)
+
+
 def test_success_only_when_hold_met_then_terminates():
     env = EndoscopeEnv("ercp")
     obs, info = env.reset(seed=1000)
