@@ -68,12 +68,18 @@ recipe_settings() {
 }
 
 # label_args: the labelling rule's build options from RECIPE_WALL_STOP (on | off: the rule's
-# depth-read wall stop on advancing), for every build of a recipe, its DAgger aggregates included.
+# depth-read wall stop on advancing) and RECIPE_TARGET_DISTANCE (apparent | depth: how the annotator
+# reads the target's distance; depth gives the shipped checkpoint's labels), for every build of a
+# recipe, its DAgger aggregates included.
 label_args() {
   case "${RECIPE_WALL_STOP:-on}" in
     on) ;;
     off) echo "--no-wall-stop" ;;
     *) echo "error: RECIPE_WALL_STOP must be on or off, got '${RECIPE_WALL_STOP}'" >&2; exit 2 ;;
+  esac
+  case "${RECIPE_TARGET_DISTANCE:-apparent}" in
+    apparent|depth) echo "--target-distance ${RECIPE_TARGET_DISTANCE:-apparent}" ;;
+    *) echo "error: RECIPE_TARGET_DISTANCE must be apparent or depth, got '${RECIPE_TARGET_DISTANCE}'" >&2; exit 2 ;;
   esac
 }
 
@@ -83,7 +89,7 @@ label_args() {
 recipe_datasets() {
   local dir=$1 episodes=$2 noise=$3 labels
   labels=$(label_args)
-  stamp "dataset: $episodes trajectories per procedure x 8 rolls, detector noise $noise, wall stop ${RECIPE_WALL_STOP:-on}"
+  stamp "dataset: $episodes trajectories per procedure x 8 rolls, detector noise $noise, wall stop ${RECIPE_WALL_STOP:-on}, target distance ${RECIPE_TARGET_DISTANCE:-apparent}"
   .venv/bin/endowam-build-dataset --root "$dir/endomotion" --repo-id local/endomotion \
     --episodes-per-task "$episodes" --seed 0 --num-workers 2 --detector-noise "$noise" $labels
   stamp "held-out dataset: 2 trajectories per procedure from seed 5000"

@@ -18,8 +18,9 @@ from .scope import BEND_STEP_DEG, ROLL_STEP_DEG
 from .steering import steer
 
 # A stall: STALL_STEPS steps that meant to advance without taking the tip STALL_MM past its furthest
-# point on the path (a tortuous lumen can pin the tip where every safe command is a no-op, or make
-# it retract from the wall and come back to the same spot). An expert with `detours` then backs
+# point on the path or STALL_MM nearer the target than ever (a tortuous lumen can pin the tip where
+# every safe command is a no-op, or make it retract from the wall and come back to the same spot;
+# the final approach to a target on the wall moves across the path, not along it). An expert with `detours` then backs
 # off and takes a DETOUR_STEPS detour: a short look-ahead, and the centreline up to the target's
 # side before it turns to the target.
 STALL_STEPS = 20
@@ -57,7 +58,8 @@ class Expert:
         self._blocked = 0  # consecutive steps the safety filter refused to advance
         self._backoff = 0
         self._furthest = -math.inf  # the furthest path position reached
-        self._since_furthest = 0  # steps that meant to advance since it grew by STALL_MM
+        self._nearest = math.inf  # the nearest the tip came to the target
+        self._since_progress = 0  # steps that meant to advance since either improved by STALL_MM
         self._detour = 0  # steps left of the detour after a stall
 
     def act(self) -> np.ndarray:
@@ -97,12 +99,14 @@ class Expert:
             self._backoff -= 1
             cmd = np.array([-0.6, cmd[1], cmd[2]], dtype=np.float32)
         elif advance and self.detours:
-            if s_tip > self._furthest + STALL_MM:
-                self._furthest, self._since_furthest = s_tip, 0
+            near = float(np.linalg.norm(env.target_position() - env.tip_pos))
+            if s_tip > self._furthest + STALL_MM or near < self._nearest - STALL_MM:
+                self._furthest, self._nearest = max(s_tip, self._furthest), min(near, self._nearest)
+                self._since_progress = 0
             else:
-                self._since_furthest += 1
-            if self._since_furthest >= STALL_STEPS:
-                self._since_furthest = 0
+                self._since_progress += 1
+            if self._since_progress >= STALL_STEPS:
+                self._since_progress = 0
                 self._backoff, self._detour = 4, DETOUR_STEPS
                 cmd = np.array([-0.6, cmd[1], cmd[2]], dtype=np.float32)
         safe = self._safe(cmd)

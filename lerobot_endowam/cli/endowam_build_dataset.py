@@ -26,7 +26,7 @@ from .args import add_rule_options, rule_options
 
 
 def main(argv: list[str] | None = None) -> int:
-    from lerobot_endowam.endomotion.annotate import DETECTOR_NOISE, annotator_config
+    from lerobot_endowam.endomotion.annotate import DETECTOR_NOISE, TARGET_DISTANCES, AnnotatorConfig, annotator_config
     from lerobot_endowam.endomotion.build import DATASET_DETECTOR_NOISE, quiet_logs
     from lerobot_endowam.endomotion.labels import LabelRule
 
@@ -52,6 +52,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--detector-noise", choices=sorted(DETECTOR_NOISE), default=DATASET_DETECTOR_NOISE,
                    help="the annotator's detector errors behind the labels: off (the rendered segmentation and "
                         "depth read exactly; default) or realistic (a live detector's jitter, misses and outliers)")
+    p.add_argument("--target-distance", choices=TARGET_DISTANCES, default=AnnotatorConfig.target_distance,
+                   help="how the annotator reads the target's distance for the labels: apparent (from its box's size, "
+                        "what the frame shows; default) or depth (the depth map; the labels before the apparent "
+                        "distance, which the shipped checkpoints/endowam_small was trained on)")
     p.add_argument("--driver-policy", type=Path, default=None, metavar="CKPT",
                    help="DAgger: a saved policy (pretrained_model dir, or a pixel-probe file from endowam-pixel-probe --save-net) drives the rollouts instead of the expert; "
                         "every outcome is kept and labelled by the annotator + rule")
@@ -85,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
             root=args.root.resolve(), repo_id=args.repo_id, episodes_per_task=args.episodes_per_task, seed=args.seed,
             tasks=tuple(args.tasks), rolls=args.rolls, image_size=args.image_size, bins=args.bins,
             shard=parse_shard(args.shard), num_workers=args.num_workers, push_to_hub=args.push_to_hub,
-            annotator=annotator_config(args.detector_noise), driver_policy=args.driver_policy,
+            annotator=annotator_config(args.detector_noise, target_distance=args.target_distance), driver_policy=args.driver_policy,
             driver_beta=args.driver_beta, base_dataset=args.base_dataset,
             rule_options=options,
         )

@@ -182,6 +182,11 @@ def _check_dagger(config: BuildConfig) -> None:
         raise ValueError(f"--base-dataset {base} was labelled with another detector noise "
                          f"({detector_noise_name(theirs)}) than this build ({detector_noise_name(mine)}); "
                          "pass the base's --detector-noise")
+    # A base built before the field existed read the depth map.
+    theirs = base_plan.get("annotator", {}).get("target_distance", "depth")
+    if theirs != config.annotator.target_distance:
+        raise ValueError(f"--base-dataset {base} read the target's distance as {theirs!r}, this build as "
+                         f"{config.annotator.target_distance!r}; pass the base's --target-distance")
 
 
 def quiet_logs() -> None:

@@ -123,6 +123,14 @@ def test_aggregate_keeps_the_base_first_and_every_on_policy_outcome(tmp_path, ca
     assert e.value.code == 2
     assert "labelled ercp with another rule (bend_gain 1.0 (base) vs 0.33 (this build), roll_gain 1.0 (base) vs 0.33 (this build))" in capsys.readouterr().err
     assert not (tmp_path / "agg5").exists()
+    # Nor one whose annotator read the target's distance another way.
+    with pytest.raises(SystemExit) as e:
+        build_dataset.main(["--root", str(tmp_path / "agg6"), "--repo-id", "local/agg6", "--seed", "100", *common,
+                            "--target-distance", "depth", "--driver-policy", str(policy), "--base-dataset", str(base),
+                            "--no-progress"])
+    assert e.value.code == 2
+    assert "read the target's distance as 'apparent', this build as 'depth'" in capsys.readouterr().err
+    assert not (tmp_path / "agg6").exists()
 
 
 def test_a_saved_pixel_probe_drives_the_recording(tmp_path):

@@ -54,6 +54,24 @@ def test_the_detector_noise_is_part_of_the_build_plan(tmp_path):
     assert {k: v for k, v in off.items() if k != "annotator"} == {k: v for k, v in realistic.items() if k != "annotator"}
 
 
+def test_build_dataset_hands_the_target_distance_to_the_annotator(tmp_path, monkeypatch):
+    """--target-distance depth builds the labels of the shipped checkpoint (the depth map's distance);
+    the default is the apparent distance. The plan (and so a resumed build's check) records it."""
+    from lerobot_endowam.cli import endowam_build_dataset
+    from lerobot_endowam.endomotion import build as build_module
+    from lerobot_endowam.endomotion import card
+
+    seen = []  # the configs the CLI builds with (the build itself is not run)
+    monkeypatch.setattr(build_module, "build", lambda config, progress: seen.append(config) or {})
+    monkeypatch.setattr(card, "statistics", lambda root: None)
+    monkeypatch.setattr(card, "table", lambda stats: "")
+    for extra in ([], ["--target-distance", "depth"]):
+        assert endowam_build_dataset.main(["--root", str(tmp_path / "d"), "--repo-id", "local/d",
+                                           "--episodes-per-task", "1", "--no-progress", *extra]) == 0
+    assert [c.annotator.target_distance for c in seen] == ["apparent", "depth"]
+    assert [c.plan()["annotator"]["target_distance"] for c in seen] == ["apparent", "depth"]
+
+
 @pytest.mark.parametrize("command", ["endowam_build_dataset", "endowam_rule_closed_loop"])
 def test_clis_refuse_an_unknown_detector_noise(command, capsys, tmp_path):
     import importlib
