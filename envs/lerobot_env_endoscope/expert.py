@@ -20,9 +20,9 @@ from .steering import steer
 # A stall: STALL_STEPS steps that meant to advance without taking the tip STALL_MM past its furthest
 # point on the path or STALL_MM nearer the target than ever (a tortuous lumen can pin the tip where
 # every safe command is a no-op, or make it retract from the wall and come back to the same spot;
-# the final approach to a target on the wall moves across the path, not along it). An expert with `detours` then backs
-# off and takes a DETOUR_STEPS detour: a short look-ahead, and the centreline up to the target's
-# side before it turns to the target.
+# the final approach to a target on the wall moves across the path, not along it). An expert with
+# `detours` then backs off and takes a DETOUR_STEPS detour: a short look-ahead, and the centreline
+# up to the target's side before it turns to the target.
 STALL_STEPS = 20
 STALL_MM = 1.0
 DETOUR_STEPS = 40
@@ -43,9 +43,10 @@ def angular_offset(c: np.ndarray, tan_half_fov: float, limit: float = 2.5) -> tu
 class Expert:
     """detours: recover from stalls (see STALL_STEPS). The reference runs (`run_episode`,
     `endowam-expert`, the benchmark's expert rows) use them: without them the geometry shift pins
-    the expert in 14 of 32 ureteroscopy lumens. EndoMotion's recordings do not: under the
-    recording's action noise a 20-step stall is often a slow approach that ends well, and a
-    detour would change the dataset's trajectories (13 of the recipe's 60) and its fingerprint."""
+    the expert in 14 of 32 ureteroscopy lumens (dev seeds 3000-3031). EndoMotion's recordings do
+    not: detours would change 14 of the recipe build's 60 recordings (under the recording's action
+    noise a 20-step stall is often a slow approach that ends well), so every build, its
+    fingerprint and every checkpoint trained on it would change."""
 
     def __init__(self, env: EndoscopeEnv, detours: bool = False):
         self.env = env.unwrapped if hasattr(env, "unwrapped") else env

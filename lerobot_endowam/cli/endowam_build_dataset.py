@@ -26,7 +26,12 @@ from .args import add_rule_options, rule_options
 
 
 def main(argv: list[str] | None = None) -> int:
-    from lerobot_endowam.endomotion.annotate import DETECTOR_NOISE, TARGET_DISTANCES, AnnotatorConfig, annotator_config
+    from lerobot_endowam.endomotion.annotate import (
+        DETECTOR_NOISE,
+        TARGET_DISTANCES,
+        AnnotatorConfig,
+        annotator_config,
+    )
     from lerobot_endowam.endomotion.build import DATASET_DETECTOR_NOISE, quiet_logs
     from lerobot_endowam.endomotion.labels import LabelRule
 
