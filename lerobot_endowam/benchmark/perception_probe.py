@@ -299,7 +299,30 @@ def load_net(path) -> PerceptionNet:
     return net.eval()
 
 
-RENDERS = ("seg", "depth")  # what PerceivedRule's `true_renders` may take from the env instead of its eyes
+# What PerceivedRule's `true_renders` may take from the env instead of its eyes: its segmentation, its
+# depth, or only its identity of the eyes' own target and look-alike blobs (name_blobs).
+RENDERS = ("seg", "depth", "identity")
+
+
+def name_blobs(seg: np.ndarray, true_seg: np.ndarray) -> np.ndarray:
+    """The eyes' classes with each connected blob of their target and look-alike pixels named by the
+    render: target where the render calls at least as many of its pixels target as look-alike,
+    look-alike otherwise; a blob the render calls neither (a false detection) stays as it was.
+    Shapes, positions and misses stay the eyes' own: what is left when only identity is solved."""
+    from scipy import ndimage
+
+    labels, n = ndimage.label((seg == SEG_TARGET) | (seg == SEG_DISTRACTOR))
+    if n == 0:
+        return seg
+    index = np.arange(1, n + 1)
+    target = ndimage.sum(true_seg == SEG_TARGET, labels, index)
+    lookalike = ndimage.sum(true_seg == SEG_DISTRACTOR, labels, index)
+    # per blob (0 = background): the render's name, or 0 where it calls the blob neither
+    named = np.concatenate([[0], np.where(target + lookalike == 0, 0,
+                                          np.where(target >= lookalike, SEG_TARGET, SEG_DISTRACTOR))])[labels]
+    out = seg.copy()
+    out[named > 0] = named[named > 0]
+    return out
 
 
 class PerceivedRule:
@@ -317,6 +340,8 @@ class PerceivedRule:
         unknown = sorted(set(true_renders) - set(RENDERS))
         if unknown:
             raise ValueError(f"true_renders {unknown}: choose from {list(RENDERS)}")
+        if {"seg", "identity"} <= set(true_renders):
+            raise ValueError("true_renders 'seg' already holds the render's identity of every blob: drop 'identity'")
         self.eyes, self.task, self.image_size, self.true_renders = eyes, task, image_size, tuple(true_renders)
         self.rule = LabelRule.for_task(task, n_bins, **(rule_options or {}))
         self.config = config or annotator_config("off")
@@ -339,6 +364,7 @@ class PerceivedRule:
         if self.true_renders:
             true_seg, true_depth = self.env.scene.render_annotations()
             seg = true_seg if "seg" in self.true_renders else seg
+            seg = name_blobs(seg, true_seg) if "identity" in self.true_renders else seg
             depth = true_depth if "depth" in self.true_renders else depth
         return seg, depth
 
@@ -354,4 +380,4 @@ def parameters(net: nn.Module) -> int:
 
 
 __all__ = ["CLASS_NAMES", "DEPTH_RANGE_MM", "INSTRUCTIONS", "RENDERS", "SEG_CLASSES", "PerceivedRule", "PerceptionNet", "heldout_scores",
-           "instruction_index", "load_net", "overlay", "predict_classes", "region_scores", "record_views", "save_net", "seg_to_class", "train_net"]
+           "instruction_index", "load_net", "name_blobs", "overlay", "predict_classes", "region_scores", "record_views", "save_net", "seg_to_class", "train_net"]

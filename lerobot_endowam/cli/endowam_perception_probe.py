@@ -42,9 +42,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--region-scores", action="store_true",
                    help="score the net on the held-out seeds per procedure, region by region as the annotator's "
                         "detector reads them (recall, precision, centre error of the target and branch boxes)")
-    p.add_argument("--true-renders", nargs="+", default=[], choices=["seg", "depth"],
+    p.add_argument("--true-renders", nargs="+", default=[], choices=["seg", "depth", "identity"],
                    help="drive with the env's own segmentation and/or depth in place of the net's (which of the two "
-                        "costs the episodes)")
+                        "costs the episodes); identity: only which of the net's own target and look-alike blobs is "
+                        "the target, by the render")
     add_rule_options(p)
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)

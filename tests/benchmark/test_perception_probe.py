@@ -13,7 +13,7 @@ from lerobot_endowam.endomotion.closed_loop import LiveRule
 from lerobot_endowam.endomotion.labels import LabelRule
 from lerobot_env_endoscope.env import EndoscopeEnv
 from lerobot_env_endoscope.procedures import SPECS, TARGET_CHOICES
-from lerobot_env_endoscope.scene import SEG_BRANCH, SEG_NONE, SEG_TARGET, SEG_WALL
+from lerobot_env_endoscope.scene import SEG_BRANCH, SEG_DISTRACTOR, SEG_NONE, SEG_TARGET, SEG_WALL
 from lerobot_env_endoscope.steering import from_bins, to_bins
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -89,6 +89,27 @@ def test_one_true_render_replaces_only_that_one():
     env.close()
     with pytest.raises(ValueError, match=r"true_renders \['normals'\]"):
         pp.PerceivedRule(_blind, "ercp", 32, true_renders=("normals",))
+
+
+def test_identity_names_the_eyes_own_blobs_by_the_render():
+    """true_renders "identity": each of the eyes' target/look-alike blobs takes the render's name by
+    majority; its shape stays the eyes', a false blob stays as seen, other classes are untouched."""
+    true = np.zeros((8, 12), np.uint8)
+    true[1:4, 1:4] = SEG_TARGET
+    true[1:4, 6:9] = SEG_DISTRACTOR
+    seen = np.zeros_like(true)
+    seen[1:5, 1:3] = SEG_DISTRACTOR  # the target's blob (3 of its 8 pixels wall to the render), misnamed
+    seen[1:3, 6:9] = SEG_TARGET  # the look-alike, misnamed
+    seen[6:8, 10:12] = SEG_TARGET  # a false detection: the render calls it wall
+    seen[6, 0] = SEG_BRANCH
+    named = pp.name_blobs(seen, true)
+    want = seen.copy()
+    want[1:5, 1:3] = SEG_TARGET
+    want[1:3, 6:9] = SEG_DISTRACTOR
+    assert np.array_equal(named, want)
+    assert np.array_equal(pp.name_blobs(np.zeros_like(true), true), np.zeros_like(true))
+    with pytest.raises(ValueError, match="'seg' already holds the render's identity"):
+        pp.PerceivedRule(_blind, "ercp", 32, true_renders=("seg", "identity"))
 
 
 @pytest.fixture(scope="module")
