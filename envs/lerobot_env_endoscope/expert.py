@@ -22,7 +22,7 @@ from .steering import steer
 # every safe command is a no-op, or make it retract from the wall and come back to the same spot;
 # the final approach to a target on the wall moves across the path, not along it). An expert with
 # `detours` then backs off and takes a DETOUR_STEPS detour: a short look-ahead, and the centreline
-# up to the target's side before it turns to the target.
+# up to the target's side (or to 1.5 reach distances of it) before it turns to the target.
 STALL_STEPS = 20
 STALL_MM = 1.0
 DETOUR_STEPS = 40
@@ -72,9 +72,11 @@ class Expert:
         tube = env.lumen.tubes[env.lumen.target.tube]
         s_tip = env.path_position()
         inside = tube.parent_s is None or s_tip > tube.parent_s + 2.0
-        if self._detour > 0:  # after a stall, turn to the target only once beside it
+        if self._detour > 0:  # after a stall, turn to the target only once beside it or within reach
             self._detour -= 1
-            inside = inside and s_tip > env.lumen.target_path_s - env.lumen.path.radius_at(s_tip)
+            near = float(np.linalg.norm(env.target_position() - env.tip_pos)) - float(env.lumen.target.size.max())
+            beside = s_tip > env.lumen.target_path_s - env.lumen.path.radius_at(s_tip)
+            inside = inside and (beside or near < 1.5 * env.rules.reach_distance)
         if region["phase"] == "localization" and inside:
             self._unseen = 0 if region["visible"] else self._unseen + 1
             self._target_mode = (self._target_mode or region["visible"]) and self._unseen < 6
