@@ -2,7 +2,8 @@
 # One DAgger iteration on top of the behaviour-cloning recipe (scripts/train_endowam.sh), on a CPU:
 #   1. the BC recipe's datasets (the same commands: a finished build is found and left alone);
 #   2. on-policy data: DAGGER_EPISODES rollouts per procedure (training seeds from 100) driven by
-#      DAGGER_DRIVER (default: the shipped BC checkpoint), the expert's command executed instead at
+#      DAGGER_DRIVER (default: the shipped BC checkpoint, trained on RECIPE_TARGET_DISTANCE=depth
+#      labels: give the same here, or the aggregate's labels are another rule's), the expert's command executed instead at
 #      rate DAGGER_BETA, labelled by the annotator + rule (the BC data's RECIPE_DETECTOR_NOISE), 8 rolls,
 #      merged after the BC dataset;
 #   3. lerobot-train fine-tunes the driver on the aggregate, DAGGER_STEPS x batch 16, one torch
@@ -26,7 +27,11 @@ NOISE=${RECIPE_DETECTOR_NOISE:-off}
 LABEL=${DAGGER_LABEL:-endowam_dagger}
 RECIPE_TAG=dagger
 source scripts/recipe_lib.sh
-label_args >/dev/null  # RECIPE_WALL_STOP checked before any work
+label_args >/dev/null  # RECIPE_WALL_STOP and RECIPE_TARGET_DISTANCE checked before any work
+if [ "$DRIVER" = checkpoints/endowam_small ] && [ "${RECIPE_TARGET_DISTANCE:-apparent}" != depth ]; then
+  echo "note: checkpoints/endowam_small was trained on RECIPE_TARGET_DISTANCE=depth labels; this run labels with" \
+       "'${RECIPE_TARGET_DISTANCE:-apparent}' (set RECIPE_TARGET_DISTANCE=depth to fine-tune it on its own labels)" >&2
+fi
 for v in EPISODES STEPS BC_STEPS; do require_whole "DAGGER_$v" "${!v}"; done
 if [ "$STEPS" -lt 4 ] || [ "$EPISODES" -lt 1 ]; then
   echo "error: need DAGGER_STEPS >= 4 (a checkpoint every STEPS/4) and DAGGER_EPISODES >= 1" >&2; exit 2

@@ -26,7 +26,7 @@ DEV=${PROBE_DAGGER_DEV_EPISODES:-16}
 NOISE=${RECIPE_DETECTOR_NOISE:-off}
 RECIPE_TAG=dagger_probe
 source scripts/recipe_lib.sh
-label_args >/dev/null  # RECIPE_WALL_STOP checked before any work
+label_args >/dev/null  # RECIPE_WALL_STOP and RECIPE_TARGET_DISTANCE checked before any work
 require_whole PROBE_DAGGER_ITERATIONS "$ITERS"
 require_whole PROBE_DAGGER_EPISODES "$EPISODES"
 require_whole PROBE_EPOCHS "$EPOCHS"

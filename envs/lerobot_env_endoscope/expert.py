@@ -44,7 +44,7 @@ class Expert:
     """detours: recover from stalls (see STALL_STEPS). The reference runs (`run_episode`,
     `endowam-expert`, the benchmark's expert rows) use them: without them the geometry shift pins
     the expert in 14 of 32 ureteroscopy lumens (dev seeds 3000-3031). EndoMotion's recordings do
-    not: detours would change 14 of the recipe build's 60 recordings (under the recording's action
+    not: detours would change 13 of the recipe build's 60 recordings (under the recording's action
     noise a 20-step stall is often a slow approach that ends well), so every build, its
     fingerprint and every checkpoint trained on it would change."""
 
@@ -59,7 +59,7 @@ class Expert:
         self._blocked = 0  # consecutive steps the safety filter refused to advance
         self._backoff = 0
         self._furthest = -math.inf  # the furthest path position reached
-        self._nearest = math.inf  # the nearest the tip came to the target
+        self._nearest = math.inf  # the nearest the tip came to the target's centre
         self._since_progress = 0  # steps that meant to advance since either improved by STALL_MM
         self._detour = 0  # steps left of the detour after a stall
 
@@ -74,9 +74,9 @@ class Expert:
         inside = tube.parent_s is None or s_tip > tube.parent_s + 2.0
         if self._detour > 0:  # after a stall, turn to the target only once beside it or within reach
             self._detour -= 1
-            near = float(np.linalg.norm(env.target_position() - env.tip_pos)) - float(env.lumen.target.size.max())
+            gap = float(np.linalg.norm(env.target_position() - env.tip_pos)) - float(env.lumen.target.size.max())
             beside = s_tip > env.lumen.target_path_s - env.lumen.path.radius_at(s_tip)
-            inside = inside and (beside or near < 1.5 * env.rules.reach_distance)
+            inside = inside and (beside or gap < 1.5 * env.rules.reach_distance)
         if region["phase"] == "localization" and inside:
             self._unseen = 0 if region["visible"] else self._unseen + 1
             self._target_mode = (self._target_mode or region["visible"]) and self._unseen < 6
@@ -102,9 +102,9 @@ class Expert:
             self._backoff -= 1
             cmd = np.array([-0.6, cmd[1], cmd[2]], dtype=np.float32)
         elif advance and self.detours:
-            near = float(np.linalg.norm(env.target_position() - env.tip_pos))
-            if s_tip > self._furthest + STALL_MM or near < self._nearest - STALL_MM:
-                self._furthest, self._nearest = max(s_tip, self._furthest), min(near, self._nearest)
+            to_centre = float(np.linalg.norm(env.target_position() - env.tip_pos))
+            if s_tip > self._furthest + STALL_MM or to_centre < self._nearest - STALL_MM:
+                self._furthest, self._nearest = max(s_tip, self._furthest), min(to_centre, self._nearest)
                 self._since_progress = 0
             else:
                 self._since_progress += 1

@@ -305,23 +305,25 @@ RENDERS = ("seg", "depth", "identity")
 
 
 def name_blobs(seg: np.ndarray, true_seg: np.ndarray) -> np.ndarray:
-    """The eyes' classes with each connected blob of their target and look-alike pixels named by the
-    render: target where the render calls at least as many of its pixels target as look-alike,
-    look-alike otherwise; a blob the render calls neither (a false detection) stays as it was.
-    Shapes, positions and misses stay the eyes' own: what is left when only identity is solved."""
+    """The eyes' classes with each connected blob of their target pixels, and each of their
+    look-alike pixels, named by the render: target where the render calls at least as many of its
+    pixels target as look-alike, look-alike otherwise; a blob the render calls neither (a false
+    detection) stays as it was. Shapes, positions and misses stay the eyes' own: what is left when
+    only identity is solved."""
     from scipy import ndimage
 
-    labels, n = ndimage.label((seg == SEG_TARGET) | (seg == SEG_DISTRACTOR))
-    if n == 0:
-        return seg
-    index = np.arange(1, n + 1)
-    target = ndimage.sum(true_seg == SEG_TARGET, labels, index)
-    lookalike = ndimage.sum(true_seg == SEG_DISTRACTOR, labels, index)
-    # per blob (0 = background): the render's name, or 0 where it calls the blob neither
-    named = np.concatenate([[0], np.where(target + lookalike == 0, 0,
-                                          np.where(target >= lookalike, SEG_TARGET, SEG_DISTRACTOR))])[labels]
     out = seg.copy()
-    out[named > 0] = named[named > 0]
+    for cls in (SEG_TARGET, SEG_DISTRACTOR):  # a target touching a look-alike stays two blobs
+        labels, n = ndimage.label(seg == cls)
+        if n == 0:
+            continue
+        index = np.arange(1, n + 1)
+        target = ndimage.sum(true_seg == SEG_TARGET, labels, index)
+        lookalike = ndimage.sum(true_seg == SEG_DISTRACTOR, labels, index)
+        # per blob (0 = background): the render's name, or 0 where it calls the blob neither
+        named = np.concatenate([[0], np.where(target + lookalike == 0, 0,
+                                              np.where(target >= lookalike, SEG_TARGET, SEG_DISTRACTOR))])[labels]
+        out[named > 0] = named[named > 0]
     return out
 
 

@@ -286,7 +286,9 @@ def expert_job(task: str, trials: int, work: Path, shift: str | None = None) -> 
 
     def done() -> bool:
         try:
-            return json.loads(out.read_text().strip().splitlines()[-1])["episodes"] == trials
+            summary = json.loads(out.read_text().strip().splitlines()[-1])
+            # a summary without "detours" is the expert before its stall detours: run it again
+            return summary["episodes"] == trials and summary.get("detours") is True
         except (OSError, ValueError, KeyError, IndexError):
             return False
 

@@ -276,7 +276,8 @@ def _expert(profile, work: Path, trials: int, shift: str | None = None) -> dict:
         path = expert_json(work, t, shift)
         if path.exists():
             rows[t] = json.loads(path.read_text().strip().splitlines()[-1])
-    if len(rows) != len(profile.tasks) or any(r["episodes"] != trials for r in rows.values()):
+    if len(rows) != len(profile.tasks) or any(r["episodes"] != trials or r.get("detours") is not True
+                                              for r in rows.values()):
         return {}
     ref = {t: round(100 * rows[t]["success_rate"], 1) for t in profile.tasks}
     ref["average"] = round(sum(ref.values()) / len(profile.tasks), 1)

@@ -45,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
         "success_rate": counts["success"] / args.episodes,
         "outcomes": {k: counts.get(k, 0) for k in OUTCOMES if k != "running"},
         "mean_steps": sum(r["steps"] for r in results) / args.episodes,
+        "detours": True,  # run_episode's reference expert (stall detours); results without it are older
         "video": args.video,
     }
     print(json.dumps(summary))

@@ -56,6 +56,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--save-net keeps a net trained here; with --load-net there is none")
     if args.train_seeds is not None and args.train_seeds[1] < 1:
         p.error("--train-seeds: COUNT must be >= 1")
+    if {"seg", "identity"} <= set(args.true_renders):
+        p.error("--true-renders seg already holds the render's identity of every blob: drop identity")
     if args.closed_loop_episodes:
         from lerobot_endowam.benchmark.onpolicy import check_dev_seeds
 

@@ -132,6 +132,20 @@ def test_tables_from_counts():
         tables.success_row({"ureteroscopy": _per_task(1, 4), "ercp": _per_task(1, 3)}, tasks)
 
 
+def test_an_expert_summary_from_before_the_detours_is_run_again(tmp_path):
+    """A work folder's expert JSON without "detours" (the expert before its stall detours) does not
+    count as done: the reference row is measured again rather than shown from the older expert."""
+    job = runner.expert_job("ercp", 2, tmp_path, "geometry")
+    path = runner.expert_json(tmp_path, "ercp", "geometry")
+    assert path == tmp_path / "expert" / "geometry" / "ercp.json" and "--shift geometry" in job.command_line()
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps({"episodes": 2, "success_rate": 1.0}) + "\n")
+    assert not job.done()
+    path.write_text(json.dumps({"episodes": 2, "success_rate": 1.0, "detours": True}) + "\n")
+    assert job.done()
+    assert not runner.expert_job("ercp", 3, tmp_path, "geometry").done()  # another trial count
+
+
 def test_read_eval_refuses_an_inconsistent_folder(tmp_path):
     run = runner.EvalRun("endowam", None, tmp_path, trials=2, tasks=("ercp",))
     info = {"per_task": [{"task_group": "endoscope", "task_id": 0, "metrics": {"successes": [True, False]}}]}

@@ -98,7 +98,7 @@ def test_identity_names_the_eyes_own_blobs_by_the_render():
     true[1:4, 1:4] = SEG_TARGET
     true[1:4, 6:9] = SEG_DISTRACTOR
     seen = np.zeros_like(true)
-    seen[1:5, 1:3] = SEG_DISTRACTOR  # the target's blob (3 of its 8 pixels wall to the render), misnamed
+    seen[1:5, 1:3] = SEG_DISTRACTOR  # the target's blob (2 of its 8 pixels wall to the render), misnamed
     seen[1:3, 6:9] = SEG_TARGET  # the look-alike, misnamed
     seen[6:8, 10:12] = SEG_TARGET  # a false detection: the render calls it wall
     seen[6, 0] = SEG_BRANCH
@@ -107,6 +107,12 @@ def test_identity_names_the_eyes_own_blobs_by_the_render():
     want[1:5, 1:3] = SEG_TARGET
     want[1:3, 6:9] = SEG_DISTRACTOR
     assert np.array_equal(named, want)
+    # a target and a look-alike that touch, each seen right, stay two blobs with their own names
+    touching = np.zeros_like(true)
+    touching[1:4, 1:6] = SEG_TARGET
+    touching[1:4, 6:9] = SEG_DISTRACTOR
+    true_touching = touching.copy()
+    assert np.array_equal(pp.name_blobs(touching, true_touching), touching)
     assert np.array_equal(pp.name_blobs(np.zeros_like(true), true), np.zeros_like(true))
     with pytest.raises(ValueError, match="'seg' already holds the render's identity"):
         pp.PerceivedRule(_blind, "ercp", 32, true_renders=("seg", "identity"))
@@ -175,6 +181,7 @@ def test_load_net_refuses_other_files(tmp_path):
      "overlap the evaluation protocol"),
     (["--train-seeds", "0", "2", "--closed-loop-episodes", "4"], "give --out"),
     (["--train-seeds", "0", "0"], "COUNT must be >= 1"),
+    (["--train-seeds", "0", "2", "--true-renders", "seg", "identity"], "drop identity"),
     (["--load-net", "x.pt", "--save-net", "y.pt", "--closed-loop-episodes", "1", "--out", "o.json"], "there is none"),
 ])  # fmt: skip
 def test_cli_refuses_bad_runs_before_any_work(argv, message, capsys):
