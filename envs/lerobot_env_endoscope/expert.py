@@ -59,7 +59,7 @@ class Expert:
         self._blocked = 0  # consecutive steps the safety filter refused to advance
         self._backoff = 0
         self._furthest = -math.inf  # the furthest path position reached
-        self._nearest = math.inf  # the nearest the tip came to the target's centre
+        self._nearest = math.inf  # the nearest the tip came to the target's surface
         self._since_progress = 0  # steps that meant to advance since either improved by STALL_MM
         self._detour = 0  # steps left of the detour after a stall
 
@@ -74,9 +74,8 @@ class Expert:
         inside = tube.parent_s is None or s_tip > tube.parent_s + 2.0
         if self._detour > 0:  # after a stall, turn to the target only once beside it or within reach
             self._detour -= 1
-            gap = float(np.linalg.norm(env.target_position() - env.tip_pos)) - float(env.lumen.target.size.max())
             beside = s_tip > env.lumen.target_path_s - env.lumen.path.radius_at(s_tip)
-            inside = inside and (beside or gap < 1.5 * env.rules.reach_distance)
+            inside = inside and (beside or self._target_gap() < 1.5 * env.rules.reach_distance)
         if region["phase"] == "localization" and inside:
             self._unseen = 0 if region["visible"] else self._unseen + 1
             self._target_mode = (self._target_mode or region["visible"]) and self._unseen < 6
@@ -84,9 +83,7 @@ class Expert:
             self._target_mode = False
         if self._target_mode:
             point = region["point"]
-            tgt = env.target_position()
-            dist = float(np.linalg.norm(tgt - env.tip_pos)) - float(env.lumen.target.size.max())
-            advance = dist > 0.6 * env.rules.reach_distance
+            advance = self._target_gap() > 0.6 * env.rules.reach_distance
             rad = region["radius"]
         else:
             # Pure pursuit of the centreline: converges onto the axis before the orifice.
@@ -98,25 +95,34 @@ class Expert:
         dx, dy = angular_offset(c, self._tan)
         cmd = steer(dx, dy, rad, half_fov_deg=HALF_FOV_DEG, roll_step_deg=ROLL_STEP_DEG,
                     bend_step_deg=BEND_STEP_DEG, advance=advance, bend_rad=env.scope.bend)
-        if self._backoff > 0:  # recovering from a blocked approach: back off straight
+        if self._backoff == 0 and advance and self.detours and self._stalled(s_tip):
+            self._backoff, self._detour = 5, DETOUR_STEPS  # this step and 4 more
+        if self._backoff > 0:  # recovering from a blocked approach or a stall: back off straight
             self._backoff -= 1
             cmd = np.array([-0.6, cmd[1], cmd[2]], dtype=np.float32)
-        elif advance and self.detours:
-            to_centre = float(np.linalg.norm(env.target_position() - env.tip_pos))
-            if s_tip > self._furthest + STALL_MM or to_centre < self._nearest - STALL_MM:
-                self._furthest, self._nearest = max(s_tip, self._furthest), min(to_centre, self._nearest)
-                self._since_progress = 0
-            else:
-                self._since_progress += 1
-            if self._since_progress >= STALL_STEPS:
-                self._since_progress = 0
-                self._backoff, self._detour = 4, DETOUR_STEPS
-                cmd = np.array([-0.6, cmd[1], cmd[2]], dtype=np.float32)
         safe = self._safe(cmd)
         self._blocked = self._blocked + 1 if (cmd[0] > 0.2 and safe[0] <= 0.0) else 0
         if self._blocked >= 6:
             self._blocked, self._backoff = 0, 4
         return safe
+
+    def _target_gap(self) -> float:
+        """Distance (mm) from the tip to the target's surface (its centre minus its size)."""
+        return float(np.linalg.norm(self.env.target_position() - self.env.tip_pos)) - float(self.env.lumen.target.size.max())
+
+    def _stalled(self, s_tip: float) -> bool:
+        """One step meant to advance: True once STALL_STEPS of them took the tip neither STALL_MM
+        further along the path nor STALL_MM nearer the target than ever (the count then restarts)."""
+        gap = self._target_gap()
+        if s_tip > self._furthest + STALL_MM or gap < self._nearest - STALL_MM:
+            self._furthest, self._nearest = max(s_tip, self._furthest), min(gap, self._nearest)
+            self._since_progress = 0
+            return False
+        self._since_progress += 1
+        if self._since_progress < STALL_STEPS:
+            return False
+        self._since_progress = 0
+        return True
 
     def _safe(self, cmd: np.ndarray) -> np.ndarray:
         """Privileged wall sense: try the command on a copy of the scope, fall back if unsafe."""

@@ -276,6 +276,16 @@ def expert_json(work: Path, task: str, shift: str | None = None) -> Path:
     return work / "expert" / (shift or "") / f"{task}.json"
 
 
+def read_expert(work: Path, task: str, trials: int, shift: str | None = None) -> dict | None:
+    """The expert's summary (endowam-expert's last line) of one procedure and shift, or None unless it
+    holds `trials` episodes of the expert with its stall detours (one without "detours" is older)."""
+    try:
+        summary = json.loads(expert_json(work, task, shift).read_text().strip().splitlines()[-1])
+        return summary if summary["episodes"] == trials and summary.get("detours") is True else None
+    except (OSError, ValueError, KeyError, IndexError):
+        return None
+
+
 def expert_job(task: str, trials: int, work: Path, shift: str | None = None) -> Job:
     """The privileged expert on the protocol seeds: Table 1's reference, or under a shift Table 3's
     (a shift that the expert cannot solve measures an infeasible task, not a policy)."""
@@ -284,15 +294,7 @@ def expert_job(task: str, trials: int, work: Path, shift: str | None = None) -> 
     if shift is not None:
         cmd += ["--shift", shift]
 
-    def done() -> bool:
-        try:
-            summary = json.loads(out.read_text().strip().splitlines()[-1])
-            # a summary without "detours" is the expert before its stall detours: run it again
-            return summary["episodes"] == trials and summary.get("detours") is True
-        except (OSError, ValueError, KeyError, IndexError):
-            return False
-
     name = f"expert {task}" + (f" shift={shift}" if shift else "")
     log = work / "logs" / (f"expert_{task}" + (f"_{shift}" if shift else "") + ".log")
-    return Job(name, cmd, log, done=done, stdout_to=out,
+    return Job(name, cmd, log, done=lambda: read_expert(work, task, trials, shift) is not None, stdout_to=out,
                prepare=lambda: out.parent.mkdir(parents=True, exist_ok=True))

@@ -269,15 +269,10 @@ def _speed(specs, checkpoints: dict, profile, device: str, work: Path, tag: dict
 
 def _expert(profile, work: Path, trials: int, shift: str | None = None) -> dict:
     """The expert's reference row (success % per procedure, average, outcomes) of one shift or none."""
-    from lerobot_endowam.benchmark.runner import expert_json
+    from lerobot_endowam.benchmark.runner import read_expert
 
-    rows = {}
-    for t in profile.tasks:
-        path = expert_json(work, t, shift)
-        if path.exists():
-            rows[t] = json.loads(path.read_text().strip().splitlines()[-1])
-    if len(rows) != len(profile.tasks) or any(r["episodes"] != trials or r.get("detours") is not True
-                                              for r in rows.values()):
+    rows = {t: read_expert(work, t, trials, shift) for t in profile.tasks}
+    if not all(rows.values()):
         return {}
     ref = {t: round(100 * rows[t]["success_rate"], 1) for t in profile.tasks}
     ref["average"] = round(sum(ref.values()) / len(profile.tasks), 1)
