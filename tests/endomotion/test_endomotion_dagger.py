@@ -107,30 +107,21 @@ def test_aggregate_keeps_the_base_first_and_every_on_policy_outcome(tmp_path, ca
         build_dataset.main(["--root", str(tmp_path / "agg3"), "--repo-id", "local/agg3", "--seed", "100", *common,
                             "--bins", "3", "--driver-policy", str(policy), "--base-dataset", str(base), "--no-progress"])
     assert e.value.code == 2 and "was built with bins=5, this build uses bins=3" in capsys.readouterr().err
-    # Nor a base labelled with another detector noise (the aggregate's labels would mix two rules).
-    with pytest.raises(SystemExit) as e:
-        build_dataset.main(["--root", str(tmp_path / "agg4"), "--repo-id", "local/agg4", "--seed", "100", *common,
-                            "--detector-noise", "realistic", "--driver-policy", str(policy), "--base-dataset", str(base),
-                            "--no-progress"])
-    assert e.value.code == 2
-    assert "another detector noise (off) than this build (realistic)" in capsys.readouterr().err
-    assert not (tmp_path / "agg4").exists()
-    # Nor one labelled with other gains of the rule.
-    with pytest.raises(SystemExit) as e:
-        build_dataset.main(["--root", str(tmp_path / "agg5"), "--repo-id", "local/agg5", "--seed", "100", *common,
-                            "--gains", "0.33", "0.33", "--driver-policy", str(policy), "--base-dataset", str(base),
-                            "--no-progress"])
-    assert e.value.code == 2
-    assert "labelled ercp with another rule (bend_gain 1.0 (base) vs 0.33 (this build), roll_gain 1.0 (base) vs 0.33 (this build))" in capsys.readouterr().err
-    assert not (tmp_path / "agg5").exists()
-    # Nor one whose annotator read the target's distance another way.
-    with pytest.raises(SystemExit) as e:
-        build_dataset.main(["--root", str(tmp_path / "agg6"), "--repo-id", "local/agg6", "--seed", "100", *common,
-                            "--target-distance", "depth", "--driver-policy", str(policy), "--base-dataset", str(base),
-                            "--no-progress"])
-    assert e.value.code == 2
-    assert "read the target's distance as 'apparent', this build as 'depth'" in capsys.readouterr().err
-    assert not (tmp_path / "agg6").exists()
+    # Nor a base labelled with another detector noise (the aggregate's labels would mix two rules), other
+    # gains of the rule, or a target distance read another way: each refused, nothing written.
+    for k, (options, message) in enumerate([
+        (["--detector-noise", "realistic"], "another detector noise (off) than this build (realistic)"),
+        (["--gains", "0.33", "0.33"], "labelled ercp with another rule (bend_gain 1.0 (base) vs 0.33 (this build), "
+                                      "roll_gain 1.0 (base) vs 0.33 (this build))"),
+        (["--target-distance", "depth"], "read the target's distance as 'apparent', this build as 'depth'"),
+    ], start=4):
+        root = tmp_path / f"agg{k}"
+        with pytest.raises(SystemExit) as e:
+            build_dataset.main(["--root", str(root), "--repo-id", f"local/agg{k}", "--seed", "100", *common, *options,
+                                "--driver-policy", str(policy), "--base-dataset", str(base), "--no-progress"])
+        assert e.value.code == 2
+        assert message in capsys.readouterr().err
+        assert not root.exists()
 
 
 def test_a_saved_pixel_probe_drives_the_recording(tmp_path):
