@@ -67,6 +67,22 @@ recipe_settings() {
   case "$W" in /*) echo "error: RECIPE_DIR must be relative to the checkout (it is written into the shipped train config)" >&2; exit 2 ;; esac
 }
 
+# fast_args: EndoWAM's speed options from RECIPE_FAST (off | on: compiled transformer blocks and
+# bfloat16 autocast, endowam-speed's `fast` set-up; on only for a CPU with bfloat16 arithmetic,
+# where torch does not emulate it, or refused).
+fast_args() {
+  case "${RECIPE_FAST:-off}" in
+    off) ;;
+    on)
+      if ! .venv/bin/python -c "from lerobot_endowam.policies.endowam.modeling_endowam import cpu_has_bfloat16 as f; raise SystemExit(not f())"; then
+        echo "error: RECIPE_FAST=on needs a CPU with bfloat16 arithmetic (AVX512-BF16 or AMX); this one emulates it and a step would be an order of magnitude slower" >&2
+        exit 2
+      fi
+      echo "--policy.compile_model=true --policy.use_amp=true" ;;
+    *) echo "error: RECIPE_FAST must be on or off, got '${RECIPE_FAST}'" >&2; exit 2 ;;
+  esac
+}
+
 # label_args: the labelling rule's build options from RECIPE_WALL_STOP (on | off: the rule's
 # depth-read wall stop on advancing) and RECIPE_TARGET_DISTANCE (apparent | depth: how the annotator
 # reads the target's distance; depth gives the shipped checkpoint's labels), for every build of a

@@ -5,7 +5,8 @@
 #      from the noise-free detector (RECIPE_DETECTOR_NOISE=off; realistic = a live detector's errors),
 #      with the rule's depth-read wall stop on advancing (RECIPE_WALL_STOP=on; off labels without it);
 #   2. lerobot-train of configs/endowam_small.json, RECIPE_STEPS steps x batch 16, one torch thread
-#      and one data-loader worker, a checkpoint every RECIPE_STEPS/6 steps;
+#      and one data-loader worker, a checkpoint every RECIPE_STEPS/6 steps
+#      (RECIPE_FAST=on: compiled blocks + bfloat16 autocast, on a CPU with bfloat16 arithmetic);
 #   3. endowam-learning-curve over those checkpoints (held-out accuracy, dev-seed lerobot-eval);
 #   4. copy the last checkpoint's pretrained_model (no optimizer state) to checkpoints/endowam_small.
 # Every stage resumes: the builds continue from their finished parts, training from its last
@@ -18,6 +19,7 @@ SHIP=${RECIPE_SHIP:-checkpoints/endowam_small}
 LABEL=${RECIPE_LABEL:-endowam}
 source scripts/recipe_lib.sh
 recipe_settings  # W EPISODES STEPS BATCH NOISE
+FAST=$(fast_args)
 case "$LABEL" in ''|*[!A-Za-z0-9_]*) echo "error: RECIPE_LABEL must be letters, digits or _, got '$LABEL'" >&2; exit 2 ;; esac
 mkdir -p "$W"
 t0=$(date +%s)
@@ -27,7 +29,7 @@ t_data=$(date +%s)
 train_or_resume "$W/train" "$STEPS" --config_path=configs/endowam_small.json \
   --dataset.repo_id=local/endomotion --dataset.root="$W/endomotion" \
   --batch_size="$BATCH" --num_workers=1 --save_freq=$((STEPS / 6)) --log_freq=100 \
-  --env_eval_freq=0 --policy.device=cpu --job_name=endowam_small_recipe
+  --env_eval_freq=0 --policy.device=cpu --job_name=endowam_small_recipe $FAST
 
 t_train=$(date +%s)
 stamp "learning curve"

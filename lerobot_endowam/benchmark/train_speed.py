@@ -56,7 +56,17 @@ AFTER = TrainSetup("after", threads=1, workers=1, video_batch_fraction=0.25, dec
 COMPILED = replace(AFTER, name="compiled", compile=True)
 FAST = replace(COMPILED, name="fast", amp=True)
 SETUPS = {s.name: s for s in (BEFORE, AFTER, COMPILED, FAST)}
-DEFAULT_SETUPS = ("before", "after", "compiled")  # `fast` only where the CPU has bfloat16 arithmetic
+
+
+def default_setups() -> tuple[str, ...]:
+    """The set-ups `endowam-speed --train` measures: bfloat16 ones only on a CPU that does bfloat16
+    arithmetic (elsewhere it is emulated and an order of magnitude slower); the last is the best
+    this machine has, and the printed ratio is it over `before`."""
+    from lerobot_endowam.policies.endowam.modeling_endowam import cpu_has_bfloat16
+
+    if cpu_has_bfloat16():
+        return ("before", "after", "compiled", "fast")
+    return ("before", "after", "compiled")
 
 
 def _dataset(root: Path, repo_id: str, cfg: Any, decode_chunk: bool):
@@ -69,6 +79,43 @@ def _dataset(root: Path, repo_id: str, cfg: Any, decode_chunk: bool):
         old = sorted(set(range(cfg.chunk_size)) | set(cfg.observation_delta_indices))
         delta = {k: ([i / meta.fps for i in old] if k.startswith("observation.") else v) for k, v in delta.items()}
     return LeRobotDataset(repo_id, root=root, delta_timestamps=delta), meta
+
+
+def _round(policy, opt, pre, dataset, s: TrainSetup, batch_size: int, steps: int, warmup: int, seed: int,
+           positions: list[int] | None, clip: float, bar) -> tuple[float, float]:
+    """One round of a set-up: warmup + steps training steps on a fresh DataLoader -> (seconds of
+    the timed steps, seconds they waited for data)."""
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=batch_size, shuffle=True, num_workers=s.workers, drop_last=True,
+        generator=torch.Generator().manual_seed(seed), prefetch_factor=2 if s.workers else None,
+        multiprocessing_context="fork" if s.workers else None,
+    )
+    it = iter(loader)
+    t0, wait = time.perf_counter(), 0.0
+    for i in range(warmup + steps):
+        if i == warmup:
+            t0, wait = time.perf_counter(), 0.0
+        tw = time.perf_counter()
+        batch = next(it)
+        wait += time.perf_counter() - tw
+        if positions is not None:
+            batch = _select(batch, positions)
+        loss, _ = policy.forward(pre(batch))
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), clip)
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        if bar is not None:
+            bar.update(1)
+    elapsed = time.perf_counter() - t0
+    del it, loader
+    return elapsed, wait
+
+
+def _decoder_cache():
+    from lerobot.datasets import video_utils
+
+    return video_utils._default_decoder_cache
 
 
 def _select(batch: dict, positions: list[int]) -> dict:
@@ -95,7 +142,7 @@ def recipe_policy_fields(path: Path = RECIPE_CONFIG) -> dict:
     return {k: v for k, v in fields.items() if k != "type" and k not in SETUP_FIELDS}
 
 
-def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[TrainSetup, ...] = tuple(SETUPS[n] for n in DEFAULT_SETUPS),
+def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[TrainSetup, ...] | None = None,
             batch_size: int = 16, steps: int = 8, warmup: int = 2, rounds: int = 2, seed: int = 0,
             progress: bool = True) -> dict:
     """samples/s per set-up and round (rounds alternate between the set-ups)."""
@@ -105,6 +152,7 @@ def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[T
 
     if batch_size < 1 or steps < 1 or warmup < 0 or rounds < 1:
         raise ValueError("batch_size, steps and rounds must be >= 1, warmup >= 0")
+    setups = setups or tuple(SETUPS[n] for n in default_setups())
     root = Path(root)
     if not (root / "meta" / "info.json").is_file():
         raise FileNotFoundError(f"{root} is not a LeRobotDataset (no meta/info.json); build one with "
@@ -143,29 +191,12 @@ def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[T
                 torch.set_num_threads(s.threads)
                 policy, opt = trainers[s.name]
                 dataset = data[s.decode_chunk][0]
-                loader = torch.utils.data.DataLoader(
-                    dataset, batch_size=batch_size, shuffle=True, num_workers=s.workers, drop_last=True,
-                    generator=torch.Generator().manual_seed(seed), prefetch_factor=2 if s.workers else None,
-                )
-                it = iter(loader)
-                wait = 0.0
-                for i in range(warmup + steps):
-                    if i == warmup:
-                        t0, wait = time.perf_counter(), 0.0
-                    tw = time.perf_counter()
-                    batch = next(it)
-                    wait += time.perf_counter() - tw
-                    if s.decode_chunk:
-                        batch = _select(batch, old_positions)
-                    loss, _ = policy.forward(pre(batch))
-                    loss.backward()
-                    torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optimizer_grad_clip_norm)
-                    opt.step()
-                    opt.zero_grad(set_to_none=True)
-                    if bar is not None:
-                        bar.update(1)
-                elapsed = time.perf_counter() - t0
-                del it, loader
+                # LeRobot keeps one module-level cache of open decoders; workers forked after a
+                # set-up that decoded in this process (0 workers) would share those file handles
+                # and read each other's offsets ("Invalid data found when processing input").
+                _decoder_cache().clear()
+                elapsed, wait = _round(policy, opt, pre, dataset, s, batch_size, steps, warmup, seed,
+                                       old_positions if s.decode_chunk else None, cfg.optimizer_grad_clip_norm, bar)
                 results[s.name]["samples_per_s"].append(steps * batch_size / elapsed)
                 results[s.name]["data_wait_s"].append(wait / steps)
     finally:

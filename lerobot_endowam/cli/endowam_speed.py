@@ -234,8 +234,8 @@ def main(argv: list[str] | None = None) -> None:
     train.add_argument("--rounds", type=positive_int, default=2, help="alternating rounds per set-up")
     train.add_argument("--setups", nargs="+", default=None,
                        help="set-ups of lerobot_endowam.benchmark.train_speed (before, after, compiled, fast: "
-                            "fast needs a CPU with bfloat16 arithmetic); "
-                            "the ratio is the last over the first; default before after compiled")
+                            "fast needs a CPU with bfloat16 arithmetic); the ratio is the last over the first; "
+                            "default before after compiled, and fast on such a CPU")
     p.add_argument("--json", default=None, help="also write the numbers to this file")
     args = p.parse_args(argv)
     if args.train:
@@ -245,7 +245,7 @@ def main(argv: list[str] | None = None) -> None:
             p.error("--train needs --dataset-root (build one with endowam-build-dataset)")
         if not (args.dataset_root / "meta" / "info.json").is_file():
             p.error(f"--dataset-root {args.dataset_root} is not a LeRobotDataset (no meta/info.json)")
-        args.setups = args.setups or list(train_speed.DEFAULT_SETUPS)
+        args.setups = args.setups or list(train_speed.default_setups())
         unknown = [n for n in args.setups if n not in train_speed.SETUPS]
         if unknown or len(set(args.setups)) != len(args.setups):
             p.error(f"--setups: each of {sorted(train_speed.SETUPS)} at most once; got {args.setups}")
