@@ -20,7 +20,8 @@ same machine in the same minutes:
 
 Each set-up trains its own copy of the model (same seed, same initial weights), because
 compiling changes a model in place. `endowam-speed --train --dataset-root <EndoMotion>` prints
-them and the ratio of the last to the first.
+them and the ratio of the last to the first (`default_setups()`: `fast` last where the CPU has
+bfloat16 arithmetic, `compiled` elsewhere).
 """
 
 from __future__ import annotations
