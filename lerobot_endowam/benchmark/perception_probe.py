@@ -56,7 +56,10 @@ DEPTH_RANGE_MM = (0.3, 400.0)  # the depth target is clipped to this (400: the r
 INSTRUCTIONS = tuple((p, where) for p in PROCEDURES for where in TARGET_CHOICES[p])
 PROBE_FORMAT = "endowam-perception-probe/1"  # the saved file's layout (save_net / load_net)
 
-Eyes = Callable[[np.ndarray, str], "tuple[np.ndarray, np.ndarray]"]  # (pixels HWC, instruction) -> (seg, depth)
+# (pixels HWC, instruction, the scope's insertion reading in mm) -> (seg, depth)
+Eyes = Callable[[np.ndarray, str, float], "tuple[np.ndarray, np.ndarray]"]
+# The insertion reading as the net reads it (about 0-1.5 over an episode).
+INSERTION_SCALE_MM = 100.0
 
 
 def instruction_index(description: str) -> int:
@@ -80,7 +83,7 @@ def seg_to_class(seg: np.ndarray) -> np.ndarray:
 def record_views(tasks: tuple[str, ...], seeds: range, image_size: int = 128, progress: bool = True) -> dict:
     """Expert recordings of `seeds` per procedure (random camera roll: non-protocol seeds) as the
     net's training data: frames (N, 3, H, W) uint8, classes (N, H, W) uint8, log-depth (N, H, W)
-    float16, the instruction index (N,)."""
+    float16, the instruction index (N,), the scope's insertion reading (N,) float32 mm."""
     from tqdm import tqdm
 
     from lerobot_env_endoscope.env import EndoscopeEnv
@@ -90,7 +93,7 @@ def record_views(tasks: tuple[str, ...], seeds: range, image_size: int = 128, pr
     if any(1000 <= s < 2000 for s in seeds):
         raise ValueError(f"seeds {seeds.start}..{seeds.stop - 1} overlap the evaluation protocol's 1000-1999; "
                          "train the perception probe on other seeds")  # fmt: skip
-    out: dict[str, list] = {"image": [], "cls": [], "logdepth": [], "instr": []}
+    out: dict[str, list] = {"image": [], "cls": [], "logdepth": [], "instr": [], "insertion": []}
     with tqdm(total=len(tasks) * len(seeds), desc="recording views", disable=not progress) as bar:
         for task in tasks:
             env = EndoscopeEnv(task, image_size=image_size)
@@ -101,6 +104,7 @@ def record_views(tasks: tuple[str, ...], seeds: range, image_size: int = 128, pr
                     out["cls"].append(torch.from_numpy(seg_to_class(rec.seg)))
                     out["logdepth"].append(torch.from_numpy(np.log(np.clip(rec.depth, *DEPTH_RANGE_MM))).half())
                     out["instr"].append(torch.full((len(rec),), instruction_index(rec.instruction)))
+                    out["insertion"].append(torch.from_numpy(rec.states[:, 0].astype(np.float32)))
                     bar.update()
             finally:
                 env.close()
@@ -112,39 +116,53 @@ def _conv(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
 
 
 class PerceptionNet(nn.Module):
-    """RGB frame (uint8) + instruction index -> per-pixel class logits and log-depth at the frame's size."""
+    """RGB frame (uint8) + instruction index -> per-pixel class logits and log-depth at the frame's size.
 
-    def __init__(self, image_size: int = 128) -> None:
+    reads_insertion: the net also reads the scope's insertion reading (mm), mixed with the
+    instruction by a small MLP: the instructed target and its look-alike are told apart by their
+    order along the lumen, which the depth reached shows and the frame does not (landmark_order)."""
+
+    def __init__(self, image_size: int = 128, reads_insertion: bool = False) -> None:
         super().__init__()
         if image_size % 16:
             raise ValueError(f"the perception probe needs an image side divisible by 16, got {image_size}")
         self.image_size = image_size
+        self.reads_insertion = reads_insertion
         self.stem = nn.Sequential(nn.Conv2d(3, 32, 4, 4), nn.GELU(), _conv(32, 48))  # 1/4
         self.down1 = nn.Sequential(_conv(48, 64, 2), _conv(64, 64))  # 1/8
         self.instruction = nn.Embedding(len(INSTRUCTIONS), 64)
+        if reads_insertion:
+            self.context = nn.Sequential(nn.Linear(64 + 1, 64), nn.GELU(), nn.Linear(64, 64))
         self.down2 = nn.Sequential(_conv(64, 96, 2), _conv(96, 96))  # 1/16: the view's layout
         self.up1 = _conv(96 + 64, 64)
         self.up2 = _conv(64 + 48, 32)
         self.head = nn.Conv2d(32, len(SEG_CLASSES) + 1, 1)
 
-    def forward(self, image: Tensor, instr: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(self, image: Tensor, instr: Tensor, insertion: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        context = self.instruction(instr)
+        if self.reads_insertion:
+            if insertion is None:
+                raise ValueError("this perception net reads the insertion reading: pass insertion (mm) per frame")
+            context = context + self.context(torch.cat([context, insertion.float()[:, None] / INSERTION_SCALE_MM], 1))
         s4 = self.stem(image.float() / 255.0 - 0.5)
-        s8 = self.down1(s4) + self.instruction(instr)[:, :, None, None]
+        s8 = self.down1(s4) + context[:, :, None, None]
         s16 = self.down2(s8)
         x = self.up1(torch.cat([F.interpolate(s16, size=s8.shape[-2:], mode="bilinear"), s8], 1))
         x = self.up2(torch.cat([F.interpolate(x, size=s4.shape[-2:], mode="bilinear"), s4], 1))
         out = F.interpolate(self.head(x), size=image.shape[-2:], mode="bilinear")
         return out[:, :-1], out[:, -1]
 
-    def perceive(self, pixels: np.ndarray, description: str) -> tuple[np.ndarray, np.ndarray]:
-        """An env frame (H, W, 3 uint8) and its instruction -> (SEG_* classes, depth mm), as the env's
+    def perceive(self, pixels: np.ndarray, description: str, insertion_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """An env frame (H, W, 3 uint8), its instruction and the insertion reading (`agent_pos[0]`,
+        read only by a net that `reads_insertion`) -> (SEG_* classes, depth mm), as the env's
         `render_annotations` returns them."""
         if pixels.shape != (self.image_size, self.image_size, 3):
             raise ValueError(f"the perception probe reads {self.image_size} px RGB frames, got {pixels.shape}; "
                              f"make the env at image_size={self.image_size}")
         image = torch.from_numpy(np.ascontiguousarray(pixels)).permute(2, 0, 1)[None]
         with torch.inference_mode():
-            logits, logdepth = self(image, torch.tensor([instruction_index(description)]))
+            logits, logdepth = self(image, torch.tensor([instruction_index(description)]),
+                                    torch.tensor([float(insertion_mm)]))
         seg = _SEG_OF_CLASS[logits[0].argmax(0).numpy()]
         return seg, np.exp(logdepth[0].numpy()).astype(np.float32)
 
@@ -158,7 +176,7 @@ def _predictions(net: PerceptionNet, views: dict, batch: int = 128):
         with torch.inference_mode():
             for s in range(0, len(views["image"]), batch):
                 p = slice(s, s + batch)
-                yield (p, *net(views["image"][p], views["instr"][p]))
+                yield (p, *net(views["image"][p], views["instr"][p], views["insertion"][p]))
     finally:
         net.train(was)
 
@@ -232,19 +250,19 @@ def soft_dice_loss(logits: Tensor, cls: Tensor) -> Tensor:
 
 
 def train_net(train: dict, heldout: dict, epochs: int = 4, batch_size: int = 32, lr: float = 2e-3, seed: int = 0,
-              log=print) -> tuple[list[dict], PerceptionNet]:  # fmt: skip
+              log=print, reads_insertion: bool = False) -> tuple[list[dict], PerceptionNet]:  # fmt: skip
     """Per-pixel cross-entropy + soft Dice on the classes, L1 on log-depth (AdamW, one-cycle); -> per epoch the
-    held-out scores, and the trained net (eval mode)."""
+    held-out scores, and the trained net (eval mode; `reads_insertion` as PerceptionNet's)."""
     if len(train["image"]) < batch_size:
         raise ValueError(f"{len(train['image'])} training frames, fewer than one batch of {batch_size}")
     from .pixel_probe import one_cycle_epochs
 
     with torch.random.fork_rng():  # seeded initial weights, the caller's global RNG left as it was
         torch.manual_seed(seed)
-        net = PerceptionNet(train["image"].shape[-1])
+        net = PerceptionNet(train["image"].shape[-1], reads_insertion)
 
     def loss_of(i: Tensor) -> Tensor:
-        logits, logdepth = net(train["image"][i], train["instr"][i])
+        logits, logdepth = net(train["image"][i], train["instr"][i], train["insertion"][i])
         cls = train["cls"][i].long()
         return (F.cross_entropy(logits, cls) + soft_dice_loss(logits, cls)
                 + (logdepth - train["logdepth"][i].float()).abs().mean())  # fmt: skip
@@ -286,7 +304,8 @@ def save_net(net: PerceptionNet, path) -> None:
     from pathlib import Path
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"format": PROBE_FORMAT, "image_size": net.image_size, "state_dict": net.state_dict()}, path)
+    torch.save({"format": PROBE_FORMAT, "image_size": net.image_size, "reads_insertion": net.reads_insertion,
+                "state_dict": net.state_dict()}, path)
 
 
 def load_net(path) -> PerceptionNet:
@@ -294,7 +313,7 @@ def load_net(path) -> PerceptionNet:
     from .pixel_probe import read_saved_net
 
     blob = read_saved_net(path, PROBE_FORMAT, "perception probe", "endowam-perception-probe --save-net")
-    net = PerceptionNet(blob["image_size"])
+    net = PerceptionNet(blob["image_size"], bool(blob.get("reads_insertion", False)))  # older files: frame only
     net.load_state_dict(blob["state_dict"])
     return net.eval()
 
@@ -361,8 +380,8 @@ class PerceivedRule:
             raise RuntimeError(f"true_renders {list(self.true_renders)} reads the env's renders: attach(env) first")
         self.annotator = Annotator(self.image_size, np.random.default_rng(0), self.config, **procedure_args(self.task))
 
-    def see(self, pixels: np.ndarray, description: str) -> tuple[np.ndarray, np.ndarray]:
-        seg, depth = self.eyes(pixels, description)
+    def see(self, pixels: np.ndarray, description: str, insertion_mm: float) -> tuple[np.ndarray, np.ndarray]:
+        seg, depth = self.eyes(pixels, description, insertion_mm)
         if self.true_renders:
             true_seg, true_depth = self.env.scene.render_annotations()
             seg = true_seg if "seg" in self.true_renders else seg
@@ -373,7 +392,8 @@ class PerceivedRule:
     def __call__(self, obs: dict, description: str) -> np.ndarray:
         if self.annotator is None:
             raise RuntimeError("call reset() at the start of each episode (the annotator tracks across frames)")
-        cmd = annotated_command(self.annotator.update(*self.see(obs["pixels"], description)), obs, self.rule)
+        seen = self.see(obs["pixels"], description, float(obs["agent_pos"][0]))
+        cmd = annotated_command(self.annotator.update(*seen), obs, self.rule)
         return from_bins(to_bins(cmd, self.rule.n_bins), self.rule.n_bins)
 
 

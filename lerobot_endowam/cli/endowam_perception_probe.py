@@ -31,6 +31,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="episodes per procedure scored after each epoch (default 5000 4)")
     p.add_argument("--epochs", type=positive_int, default=6)
     p.add_argument("--seed", type=int, default=0, help="the net's initial weights and batch order")
+    p.add_argument("--insertion", action="store_true",
+                   help="the net also reads the scope's insertion reading (agent_pos[0]) beside the instruction: "
+                        "the target and its look-alike are told apart by their order along the lumen")
     p.add_argument("--save-net", type=Path, default=None, metavar="FILE", help="keep the trained net here")
     p.add_argument("--closed-loop-episodes", type=non_negative_int, default=0,
                    help="drive this many development seeds per procedure with the learned annotator (needs --out)")
@@ -54,6 +57,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--save-net {args.save_net} exists; choose another file or remove it (nothing is overwritten)")
     if args.load_net is not None and args.save_net is not None:
         p.error("--save-net keeps a net trained here; with --load-net there is none")
+    if args.load_net is not None and args.insertion:
+        p.error("--insertion is how a net is trained; a loaded net reads the insertion if it was trained to")
     if args.train_seeds is not None and args.train_seeds[1] < 1:
         p.error("--train-seeds: COUNT must be >= 1")
     if {"seg", "identity"} <= set(args.true_renders):
@@ -83,14 +88,15 @@ def main(argv: list[str] | None = None) -> int:
         if args.load_net is not None:
             net = pp.load_net(args.load_net)
             result["net"] = str(args.load_net)
+            result["reads_insertion"] = net.reads_insertion
         else:
             first, count = args.train_seeds
             hfirst, hcount = args.heldout_seeds
             train = pp.record_views(tuple(PROCEDURES), range(first, first + count), progress=not args.no_progress)
             heldout = pp.record_views(tuple(PROCEDURES), range(hfirst, hfirst + hcount),
                                       progress=not args.no_progress)  # fmt: skip
-            curve, net = pp.train_net(train, heldout, args.epochs, seed=args.seed)
-            result.update(train_seeds=[first, count], heldout_seeds=[hfirst, hcount], train_frames=len(train["image"]),
+            curve, net = pp.train_net(train, heldout, args.epochs, seed=args.seed, reads_insertion=args.insertion)
+            result.update(reads_insertion=args.insertion, train_seeds=[first, count], heldout_seeds=[hfirst, hcount], train_frames=len(train["image"]),
                           heldout_frames=len(heldout["image"]), epochs=args.epochs, seed=args.seed,
                           parameters=pp.parameters(net), curve=curve)  # fmt: skip
             del train, heldout

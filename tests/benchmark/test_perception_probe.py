@@ -38,7 +38,7 @@ def test_classes_map_both_ways_and_an_unknown_class_is_refused():
         pp.seg_to_class(np.array([[7]], dtype=np.uint8))
 
 
-def _blind(pixels, text):
+def _blind(pixels, text, insertion_mm):
     """Eyes that see nothing: all wall, 1 mm away."""
     return np.zeros(pixels.shape[:2], np.uint8), np.ones(pixels.shape[:2], np.float32)
 
@@ -51,7 +51,7 @@ def test_with_the_env_s_own_renders_it_is_the_rule_executed_as_bins(through):
     obs, _ = env.reset(seed=3002)
     live = LiveRule(env, 3002, LabelRule.for_task("ureteroscopy"), annotator_config("off"))
     if through == "eyes":
-        driver = pp.PerceivedRule(lambda pixels, text: env.scene.render_annotations(), "ureteroscopy", 64)
+        driver = pp.PerceivedRule(lambda pixels, text, mm: env.scene.render_annotations(), "ureteroscopy", 64)
     else:
         driver = pp.PerceivedRule(_blind, "ureteroscopy", 64, true_renders=("seg", "depth"))
         with pytest.raises(RuntimeError, match="attach"):
@@ -81,7 +81,7 @@ def test_one_true_render_replaces_only_that_one():
     for renders, want_seg, want_depth in ((("seg",), seg, 1.0), (("depth",), 0, depth)):
         driver = pp.PerceivedRule(_blind, "ercp", 32, true_renders=renders)
         driver.attach(env)
-        got_seg, got_depth = driver.see(pixels, env.task_description)
+        got_seg, got_depth = driver.see(pixels, env.task_description, 0.0)
         assert np.array_equal(got_seg, np.broadcast_to(want_seg, seg.shape))
         assert np.array_equal(got_depth, np.broadcast_to(want_depth, depth.shape).astype(np.float32))
     with pytest.raises(ValueError, match="drives ureteroscopy, the env is ercp"):
@@ -135,6 +135,8 @@ def test_recorded_views_hold_each_frame_with_its_own_render(views):
     assert np.array_equal(views["cls"][0].numpy(), pp.seg_to_class(seg))
     assert np.allclose(views["logdepth"][0].float().numpy(), np.log(np.clip(depth, *pp.DEPTH_RANGE_MM)), atol=5e-3)
     (instr,) = set(views["instr"].tolist())  # one episode, one instruction
+    assert views["insertion"].shape == (n,) and views["insertion"][0] == 0.0  # the reading starts at 0
+    assert views["insertion"][-1] > 50.0  # the expert advanced down the esophagus
     assert pp.INSTRUCTIONS[instr][0] == "esophagoscopy"
     with pytest.raises(ValueError, match="overlap the evaluation protocol"):
         pp.record_views(("ercp",), range(999, 1001), image_size=64, progress=False)
@@ -183,6 +185,7 @@ def test_load_net_refuses_other_files(tmp_path):
     (["--train-seeds", "0", "0"], "COUNT must be >= 1"),
     (["--train-seeds", "0", "2", "--true-renders", "seg", "identity"], "drop identity"),
     (["--load-net", "x.pt", "--save-net", "y.pt", "--closed-loop-episodes", "1", "--out", "o.json"], "there is none"),
+    (["--load-net", "x.pt", "--insertion", "--closed-loop-episodes", "1", "--out", "o.json"], "how a net is trained"),
 ])  # fmt: skip
 def test_cli_refuses_bad_runs_before_any_work(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
@@ -212,3 +215,23 @@ def test_region_scores_read_the_regions_as_the_detector_does(views):
     assert shifted["centre_error_median"] == pytest.approx(0.5, abs=0.02)
     with pytest.raises(ValueError, match=r"must both be \(N, H, W\)"):
         pp.region_scores(true[0], true[0])
+
+
+def test_a_net_that_reads_the_insertion_needs_it_and_keeps_it_when_saved(views, tmp_path):
+    torch.manual_seed(0)
+    net = pp.PerceptionNet(64, reads_insertion=True).eval()
+    image, instr = views["image"][:2], views["instr"][:2]
+    with pytest.raises(ValueError, match="pass insertion"):
+        net(image, instr)
+    near, _ = net(image, instr, torch.tensor([0.0, 0.0]))
+    far, _ = net(image, instr, torch.tensor([120.0, 120.0]))
+    assert not torch.allclose(near, far)  # the reading reaches the classes
+    frame_only = pp.PerceptionNet(64).eval()
+    assert torch.equal(frame_only(image, instr)[0], frame_only(image, instr, torch.tensor([120.0, 120.0]))[0])
+    pp.save_net(net, tmp_path / "net.pt")
+    again = pp.load_net(tmp_path / "net.pt")
+    assert again.reads_insertion
+    frame = views["image"][5].permute(1, 2, 0).numpy()
+    text = SPECS["esophagoscopy"].instruction.format(where="distal")
+    for a, b in zip(net.perceive(frame, text, 80.0), again.perceive(frame, text, 80.0), strict=True):
+        assert np.array_equal(a, b)
