@@ -273,6 +273,7 @@ def plot(result: dict, path: Path) -> Path:
     """Four panels: held-out accuracy (all frames, localization frames), dev-seed success, how the
     dev episodes ended. One colour per run, one line style per axis (one marker per procedure), the
     keys in two compact legends under the panels, so that many runs stay readable."""
+    import matplotlib
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
@@ -280,7 +281,9 @@ def plot(result: dict, path: Path) -> Path:
     fig = Figure(figsize=(21, 5.4))  # no pyplot: no global backend state
     FigureCanvasAgg(fig)
     ax1, ax4, ax2, ax3 = fig.subplots(1, 4)
-    colors = {label: f"C{i % 10}" for i, label in enumerate(result)}
+    # tab10 then tab20's light shades: 20 runs before two share a colour
+    palette = [f"C{i}" for i in range(10)] + [matplotlib.colormaps["tab20"](2 * i + 1) for i in range(10)]
+    colors = {label: palette[i % len(palette)] for i, label in enumerate(result)}
     for label, run in result.items():
         c = colors[label]
         steps = sorted(int(s) for s in run["checkpoints"])
