@@ -152,17 +152,18 @@ class PerceptionNet(nn.Module):
         out = F.interpolate(self.head(x), size=image.shape[-2:], mode="bilinear")
         return out[:, :-1], out[:, -1]
 
-    def perceive(self, pixels: np.ndarray, description: str, insertion_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """An env frame (H, W, 3 uint8), its instruction and the insertion reading (`agent_pos[0]`,
-        read only by a net that `reads_insertion`) -> (SEG_* classes, depth mm), as the env's
-        `render_annotations` returns them."""
+    def perceive(self, pixels: np.ndarray, description: str,
+                 insertion_mm: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """An env frame (H, W, 3 uint8), its instruction and the insertion reading (`agent_pos[0]`;
+        needed by a net that `reads_insertion`, unread otherwise) -> (SEG_* classes, depth mm), as
+        the env's `render_annotations` returns them."""
         if pixels.shape != (self.image_size, self.image_size, 3):
             raise ValueError(f"the perception probe reads {self.image_size} px RGB frames, got {pixels.shape}; "
                              f"make the env at image_size={self.image_size}")
         image = torch.from_numpy(np.ascontiguousarray(pixels)).permute(2, 0, 1)[None]
         with torch.inference_mode():
-            logits, logdepth = self(image, torch.tensor([instruction_index(description)]),
-                                    torch.tensor([float(insertion_mm)]))
+            insertion = None if insertion_mm is None else torch.tensor([float(insertion_mm)])
+            logits, logdepth = self(image, torch.tensor([instruction_index(description)]), insertion)
         seg = _SEG_OF_CLASS[logits[0].argmax(0).numpy()]
         return seg, np.exp(logdepth[0].numpy()).astype(np.float32)
 

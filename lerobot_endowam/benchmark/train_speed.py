@@ -65,9 +65,7 @@ def default_setups() -> tuple[str, ...]:
     this machine has, and the printed ratio is it over `before`."""
     from lerobot_endowam.policies.endowam.modeling_endowam import cpu_has_bfloat16
 
-    if cpu_has_bfloat16():
-        return ("before", "after", "compiled", "fast")
-    return ("before", "after", "compiled")
+    return ("before", "after", "compiled") + (("fast",) if cpu_has_bfloat16() else ())
 
 
 def _dataset(root: Path, repo_id: str, cfg: Any, decode_chunk: bool):

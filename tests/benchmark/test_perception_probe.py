@@ -235,3 +235,5 @@ def test_a_net_that_reads_the_insertion_needs_it_and_keeps_it_when_saved(views, 
     text = SPECS["esophagoscopy"].instruction.format(where="distal")
     for a, b in zip(net.perceive(frame, text, 80.0), again.perceive(frame, text, 80.0), strict=True):
         assert np.array_equal(a, b)
+    with pytest.raises(ValueError, match="pass insertion"):  # no silent default reading for such a net
+        net.perceive(frame, text)
