@@ -308,6 +308,9 @@ def _artefacts(out: Path, results: dict, evals: dict, checkpoints: dict, profile
 
         files["attention"] = str(attention_overlays({k: checkpoints[v] for k, v in pair.items()},
                                                     out / "attention.png", task=profile.tasks[0]))
+    else:  # said, not silently left out
+        print(f"attention.png not drawn: it compares {' and '.join(pair.values())}, and this run has a "
+              f"checkpoint of {', '.join(n for n in pair.values() if n in checkpoints) or 'neither'}", file=sys.stderr)
     return files
 
 

@@ -14,8 +14,10 @@ from lerobot_endowam.benchmark import catalog, runner, tables
 
 BIN = Path(sys.executable).parent
 CLI_ENV = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+# Two policies: the servo (no training) and EndoWAM (data build, lerobot-train, lerobot-eval, zero-shot,
+# speed, attention). An ablation row takes the same path with another config (its tables: test_tables_*).
 TINY = [
-    "--quick", "--tasks", "ercp", "--shifts", "texture", "--policies", "lumen_servo", "endowam", "endowam_none",
+    "--quick", "--tasks", "ercp", "--shifts", "texture", "--policies", "lumen_servo", "endowam",
     "--episodes-per-task", "1", "--steps", "4", "--trials", "1", "--zero-shot-trials", "1", "--speed-steps", "8",
 ]
 
@@ -25,6 +27,19 @@ def _bench(work: Path, out: Path, *extra: str, timeout: int = 900) -> subprocess
         [str(BIN / "endowam-benchmark"), *TINY, "--work-dir", str(work), "--output-dir", str(out), *extra],
         capture_output=True, text=True, timeout=timeout, env=CLI_ENV,
     )
+
+
+def _bench_in_process(work: Path, out: Path, *extra: str, monkeypatch, capsys) -> tuple[int, str, str]:
+    """The entry point's own main in this process (the installed script's start-up, ~10 s of
+    imports a call, is covered by the fixture's run): -> (exit code, stdout, stderr)."""
+    from lerobot_endowam.cli import endowam_benchmark as cli
+
+    for key in ("MUJOCO_GL", "HF_HUB_OFFLINE", "WANDB_MODE"):  # what the jobs it starts inherit
+        monkeypatch.setenv(key, CLI_ENV[key])
+    capsys.readouterr()
+    rc = cli.main([*TINY, "--work-dir", str(work), "--output-dir", str(out), *extra])
+    got = capsys.readouterr()
+    return rc, got.out, got.err
 
 
 @pytest.fixture(scope="module")
@@ -43,13 +58,13 @@ def test_benchmark_writes_the_tables_and_files(bench):
     results = json.loads((out / "benchmark.json").read_text())
     assert set(results) >= {"table1", "table2", "table3", "table4", "meta"}
     t1 = results["table1"]
-    assert set(t1) == {"lumen_servo", "endowam", "endowam_none"}
+    assert set(t1) == {"lumen_servo", "endowam"}
     for row in t1.values():
         assert set(row) == {"ercp", "average", "failures", "trials"} and row["trials"] == 1
         assert row["ercp"] in (0.0, 100.0) and row["average"] == row["ercp"]
         # the one episode either succeeded or is counted under exactly one failure kind
         assert sum(row["failures"].values()) == (0 if row["ercp"] == 100.0 else 1)
-    assert set(results["table2"]) == {"endowam", "endowam_none", "lumen_servo"}
+    assert set(results["table2"]) == {"endowam", "lumen_servo"}  # the full model and the floor
     assert set(results["table3"]) == {"endowam", "lumen_servo"} and "texture" in results["table3"]["endowam"]
     # Table 3's reference: the privileged expert ran under the shift itself (and solves it), on the same trials.
     expert = results["reference"]["expert_zero_shot"]
@@ -58,17 +73,21 @@ def test_benchmark_writes_the_tables_and_files(bench):
     assert "--shift texture" in results["meta"]["commands"]["expert ercp shift=texture"]
     assert "--shift" not in results["meta"]["commands"]["expert ercp"]
     t4 = results["table4"]
-    assert t4["lumen_servo"]["params"] == 0 and t4["endowam"]["params"] > t4["endowam_none"]["params"] > 0
+    assert t4["lumen_servo"]["params"] == 0 and t4["endowam"]["params"] > 0
     assert all(r["actions_per_s"] > 0 and r["threads"] == 1 for r in t4.values())
     meta = results["meta"]
     assert meta["steps"] == 4 and meta["eval_seed"] == catalog.EVAL_SEED and meta["not_run"] == {}
     assert "--steps=4" in meta["commands"]["train endowam"] and "lerobot-eval" in meta["commands"]["eval endowam"]
     assert results["per_policy"]["endowam"]["ercp"]["seeds"] == [catalog.EVAL_SEED]
-    for name in ("table1.png", "attention.png", "attention.npz", "tables.md"):
+    for name in ("table1.png", "tables.md"):
         assert (out / name).stat().st_size > 1000, name
+    # The attention overlay compares EndoWAM with its ablation (test_benchmark_attention.py draws it);
+    # without the ablation in the run it is not drawn, and the run says so.
+    assert not (out / "attention.png").exists() and "attention" not in meta["files"]
+    assert "attention.png not drawn: it compares endowam and endowam_none" in res.stderr
     assert (out / "videos" / "endowam_ercp.mp4").is_file() and (out / "videos" / "lumen_servo_ercp.mp4").is_file()
     md = (out / "tables.md").read_text()
-    assert "Table 1" in md and "Table 4" in md and "EndoWAM w/o Grounding DiT" in md
+    assert "Table 1" in md and "## Table 2" in md and "Table 4" in md
     table3 = md[md.index("## Table 3"):md.index("## Table 4")]
     assert "| *privileged expert (reference)* | 100.0 | 100.0 |" in table3 and "| texture | 100.0 |" in table3
     # the checkpoint EndoWAM was evaluated from is the final one of the matched budget
@@ -76,30 +95,45 @@ def test_benchmark_writes_the_tables_and_files(bench):
 
 
 @pytest.mark.slow
-def test_benchmark_rerun_skips_finished_jobs(bench):
+def test_benchmark_rerun_skips_finished_jobs(bench, monkeypatch, capsys):
     work, out, _ = bench
     outcomes = work / "eval" / "endowam" / "step_000004" / "outcomes.jsonl"
     before = outcomes.stat().st_mtime_ns
-    res = _bench(work, out, timeout=300)
-    assert res.returncode == 0, res.stderr[-3000:]
-    assert "training" not in res.stderr and "evaluation" not in res.stderr  # no job bar: nothing ran again
+    rc, _, err = _bench_in_process(work, out, monkeypatch=monkeypatch, capsys=capsys)
+    assert rc == 0, err[-3000:]
+    assert "training" not in err and "evaluation" not in err  # no job bar: nothing ran again
     assert outcomes.stat().st_mtime_ns == before
 
 
-@pytest.mark.slow
-def test_benchmark_extends_a_finished_training(bench):
-    """More --steps on the same work dir: lerobot-train resumes from the last checkpoint (its own
-    --resume) instead of starting over, and the longer run is evaluated afresh."""
-    work, out, _ = bench
-    extra = ["--policies", "endowam", "--no-zero-shot", "--steps", "6"]
-    res = _bench(work, out / "longer", *extra)
-    assert res.returncode == 0, res.stderr[-3000:]
-    log = (work / "logs" / "train_endowam.log").read_text()
-    assert "--resume=true" in log.splitlines()[0] and "--steps=6" in log.splitlines()[0]
-    assert runner.final_checkpoint(work / "train" / "endowam", 6).joinpath("model.safetensors").is_file()
-    assert runner.final_checkpoint(work / "train" / "endowam", 4).joinpath("model.safetensors").is_file()
-    results = json.loads((out / "longer" / "benchmark.json").read_text())
-    assert results["meta"]["steps"] == 6 and (work / "eval" / "endowam" / "step_000006" / "eval_info.json").is_file()
+def _profile(steps: int) -> catalog.Profile:
+    return catalog.Profile("t", episodes_per_task=1, steps=steps, batch_size=2, trials=1, zero_shot_trials=0,
+                           speed_steps=1)
+
+
+def test_more_steps_resume_a_finished_training_from_its_last_checkpoint(tmp_path):
+    """More --steps on the same work dir: the training job is not done, and it resumes LeRobot's
+    last checkpoint (lerobot-train's own --resume, run end to end in test_endowam_e2e.py) at the
+    new length instead of starting over; the shorter run's checkpoint stays. Its evaluation lands
+    in a folder of its own length (step_<steps>, the fixture's run above), so it is measured afresh."""
+    spec, data = catalog.BY_NAME["endowam"], runner.DatasetBuild("local/x", tmp_path / "data", 8)
+    out_dir = tmp_path / "train" / "endowam"
+    short = runner.final_checkpoint(out_dir, 4)
+    short.mkdir(parents=True)
+    (short / "model.safetensors").write_bytes(b"weights")
+    (short / "train_config.json").write_text("{}")
+    (out_dir / "checkpoints" / "last").symlink_to("000004")
+    assert runner.train_job(spec, _profile(4), data, tmp_path, "cpu").done()
+    job = runner.train_job(spec, _profile(6), data, tmp_path, "cpu")
+    assert not job.done() and "--resume=true" not in job.cmd  # decided right before it runs
+    job.prepare()
+    last = out_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    assert job.cmd[1:] == [f"--config_path={last}", "--resume=true", "--steps=6", "--save_freq=1"]
+    assert (short / "model.safetensors").read_bytes() == b"weights"
+    # Checkpoints without the 'last' link to resume from: refused, nothing removed.
+    (out_dir / "checkpoints" / "last").unlink()
+    with pytest.raises(RuntimeError, match=r"holds checkpoints \(000004\) but no 'last' link"):
+        runner.train_job(spec, _profile(6), data, tmp_path, "cpu").prepare()
+    assert (short / "model.safetensors").is_file()
 
 
 def test_benchmark_refuses_unknown_names(tmp_path):
@@ -130,6 +164,13 @@ def test_tables_from_counts():
     assert t3["endowam"]["average"] == pytest.approx((87.5 + 37.5) / 2)
     with pytest.raises(ValueError, match="different trial counts"):
         tables.success_row({"ureteroscopy": _per_task(1, 4), "ercp": _per_task(1, 3)}, tasks)
+    # Table 2 in tables.md: the ablation under its paper name, its change against the full model.
+    meta = {"profile": "t", "tasks": list(tasks), "shifts": [], "machine": "m", "date": "d", "seconds": 60,
+            "dataset": {"repo_id": "local/x", "root": "r"}, "train_seed": 0, "episodes_per_task": 1,
+            "eval_seed": catalog.EVAL_SEED}
+    md = tables.markdown({"meta": meta, "table1": t1, "table2": tables.table2(t1), "table3": {}, "table4": {}})
+    table2 = md[md.index("## Table 2"):]
+    assert "| EndoWAM w/o Grounding DiT | 25.0 | 50.0 | 37.5 | -50.0 |" in table2
 
 
 def test_an_expert_summary_from_before_the_detours_is_run_again(tmp_path):
@@ -166,7 +207,7 @@ def test_read_eval_refuses_an_inconsistent_folder(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_given_checkpoint_is_evaluated_and_merged_without_losing_other_rows(bench, tmp_path, capsys):
+def test_a_given_checkpoint_is_evaluated_and_merged_without_losing_other_rows(bench, tmp_path, monkeypatch, capsys):
     """--checkpoint NAME=PATH: no data build, no training; the run's rows join the existing
     benchmark.json (the other policies' rows stay, each with its own provenance) and files in
     videos/ that this run did not write stay."""
@@ -175,11 +216,12 @@ def test_a_given_checkpoint_is_evaluated_and_merged_without_losing_other_rows(be
     keep = out / "videos" / "someone_elses.mp4"
     keep.write_bytes(b"not ours")
     before = json.loads((out / "benchmark.json").read_text())
-    res = _bench(tmp_path / "work", out, "--policies", "endowam", "--no-zero-shot", "--checkpoint", f"endowam={ckpt}")
-    assert res.returncode == 0, res.stderr[-3000:]
+    rc, _, err = _bench_in_process(tmp_path / "work", out, "--policies", "endowam", "--no-zero-shot",
+                                   "--checkpoint", f"endowam={ckpt}", monkeypatch=monkeypatch, capsys=capsys)
+    assert rc == 0, err[-3000:]
     assert not (tmp_path / "work" / "data").exists() and not (tmp_path / "work" / "train").exists()
     results = json.loads((out / "benchmark.json").read_text())
-    assert set(results["table1"]) == set(before["table1"])  # lumen_servo and endowam_none kept
+    assert set(results["table1"]) == set(before["table1"])  # lumen_servo kept
     assert results["table1"]["lumen_servo"] == before["table1"]["lumen_servo"]
     rows = results["meta"]["rows"]
     assert rows["endowam"]["checkpoint"].endswith("pretrained_model") and rows["endowam"]["steps"] == 4
@@ -187,7 +229,7 @@ def test_a_given_checkpoint_is_evaluated_and_merged_without_losing_other_rows(be
     # Table 4's speeds of a row are its own run's: the row names the machine that measured them.
     assert rows["endowam"]["machine"] == results["meta"]["machine"] and "CPU cores" in rows["endowam"]["machine"]
     assert keep.read_bytes() == b"not ours" and (out / "videos" / "endowam_ercp.mp4").is_file()
-    # Refused before any work (in process: the installed script's start-up is covered above).
+    # Refused before any work.
     from lerobot_endowam.cli import endowam_benchmark as cli
 
     base = [*TINY, "--work-dir", str(tmp_path / "refused"), "--output-dir", str(tmp_path / "refused_out")]

@@ -135,9 +135,10 @@ def test_seeded_reset_is_reproducible():
 
 
 # ----------------------------------------------------------------------------- the installed CLIs
-@pytest.mark.parametrize("cli", ["lerobot-eval", "lerobot-train"])
-def test_cli_help_lists_endoscope(cli):
-    res = _cli(cli, "--env.type=endoscope", "--help")
+def test_cli_help_lists_endoscope():
+    # lerobot-train's; lerobot-eval reads the same registered EnvConfig (every lerobot-eval run here
+    # passes --env.type=endoscope, and the unknown-task test below reads its error).
+    res = _cli("lerobot-train", "--env.type=endoscope", "--help")
     assert res.returncode == 0, res.stderr[-3000:]
     out = res.stdout
     assert "endoscope" in out and "--env.task" in out and "--env.shift" in out and "--env.image_size" in out
@@ -152,31 +153,12 @@ def test_cli_unknown_task_fails_clearly():
     assert "ureteroscopy, esophagoscopy, ercp" in res.stderr
 
 
-def test_lerobot_eval_lumen_servo_writes_info_and_video(tmp_path):
-    out = tmp_path / "eval"
-    res = _cli(
-        "lerobot-eval", "--policy.type=lumen_servo", "--policy.device=cpu", "--env.type=endoscope",
-        "--env.task=ureteroscopy", "--eval.n_episodes=2", "--eval.batch_size=1", f"--output_dir={out}",
-    )
-    assert res.returncode == 0, res.stderr[-4000:]
-    info = json.loads((out / "eval_info.json").read_text())
-    overall = info["overall"]
-    assert overall["n_episodes"] == 2
-    # The headline rate is the episodes' own successes (2 episodes: 0, 50 or 100), not any number in range.
-    (successes,) = [t["metrics"]["successes"] for t in info["per_task"]]
-    assert len(successes) == 2 and overall["pc_success"] == pytest.approx(100.0 * sum(successes) / 2)
-    assert info["per_group"]["endoscope"]["n_episodes"] == 2
-    # lerobot-eval renders up to 10 episodes to <output_dir>/videos/<suite>_<task_id>/eval_episode_<i>.mp4
-    video = out / "videos" / "endoscope_0" / "eval_episode_0.mp4"
-    assert video.is_file() and video.stat().st_size > 1000
-    assert str(video) in overall["video_paths"]
-
-
 @pytest.mark.slow
-def test_lerobot_eval_several_procedures_with_outcome_log(tmp_path):
+def test_lerobot_eval_several_procedures_with_outcome_log_and_video(tmp_path):
     """--env.task=a,b runs both procedures in one lerobot-eval call (task id i = i-th procedure,
-    each from --seed), and --env.outcome_log records every episode's outcome, which is what the
-    failure breakdown of the benchmark tables is read from."""
+    each from --seed), --env.outcome_log records every episode's outcome, which is what the
+    failure breakdown of the benchmark tables is read from, and LeRobot's own eval_info.json and
+    rollout videos are written."""
     out, log = tmp_path / "eval", tmp_path / "outcomes.jsonl"
     res = _cli(
         "lerobot-eval", "--policy.type=lumen_servo", "--policy.device=cpu", "--env.type=endoscope",
@@ -185,9 +167,16 @@ def test_lerobot_eval_several_procedures_with_outcome_log(tmp_path):
     )
     assert res.returncode == 0, res.stderr[-4000:]
     info = json.loads((out / "eval_info.json").read_text())
-    assert info["overall"]["n_episodes"] == 4
+    overall = info["overall"]
+    assert overall["n_episodes"] == 4 and info["per_group"]["endoscope"]["n_episodes"] == 4
     per_task = {t["task_id"]: t["metrics"]["successes"] for t in info["per_task"]}
     assert sorted(per_task) == [0, 1] and all(len(s) == 2 for s in per_task.values())
+    # The headline rate is the episodes' own successes, not any number in range.
+    assert overall["pc_success"] == pytest.approx(100.0 * sum(per_task[0] + per_task[1]) / 4)
+    # lerobot-eval renders up to 10 episodes to <output_dir>/videos/<suite>_<task_id>/eval_episode_<i>.mp4
+    for task_id in (0, 1):
+        video = out / "videos" / f"endoscope_{task_id}" / "eval_episode_0.mp4"
+        assert video.is_file() and video.stat().st_size > 1000 and str(video) in overall["video_paths"]
     records = [json.loads(line) for line in log.read_text().splitlines()]
     assert [(r["task"], r["seed"]) for r in records] == [
         ("ureteroscopy", 1000), ("ureteroscopy", 1001), ("ercp", 1000), ("ercp", 1001)
