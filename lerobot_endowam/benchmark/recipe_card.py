@@ -23,8 +23,31 @@ def label_options(plan: dict) -> dict:
     return {k: v for k, v in (rules[0] if rules else {}).items() if k in LATER_FIELDS}
 
 
+def recipe_variables(data: dict, fast: bool = False) -> str:
+    """The recipe variables (scripts/recipe_lib.sh) that reproduce a build's labels and the training
+    where they differ from the defaults, as a command prefix ("" for the defaults). Labels made with
+    rule options no variable sets (`--gains`) are refused: no recipe command reproduces them."""
+    options = dict(data["label_options"])
+    words = []
+    if data["detector_noise"] != "off":
+        if data["detector_noise"] != "realistic":
+            raise ValueError(f"the build's detector noise ({data['detector_noise']}) is not one RECIPE_DETECTOR_NOISE "
+                             "names (off, realistic); no recipe command reproduces it")
+        words.append("RECIPE_DETECTOR_NOISE=realistic")
+    if data["target_distance"] != "apparent":
+        words.append(f"RECIPE_TARGET_DISTANCE={data['target_distance']}")
+    if options.pop("wall_stop", True) is False:
+        words.append("RECIPE_WALL_STOP=off")
+    if options:
+        raise ValueError(f"the build's labels use rule options {options} that no recipe variable sets "
+                         "(endowam-build-dataset --gains); no recipe command reproduces them")
+    if fast:
+        words.append("RECIPE_FAST=on")
+    return "".join(w + " " for w in words)
+
+
 def card(dataset: Path, heldout: Path, steps: int, episodes: int, train_seconds: int, batch_size: int = 16,
-         command: str | None = None) -> dict:
+         command: str | None = None, fast: bool = False) -> dict:
     """The builds' own durations come from their summaries, so a resumed recipe reports what the
     data cost when it was built, not the seconds it took to find it complete."""
     def build(root: Path) -> dict:
@@ -36,17 +59,19 @@ def card(dataset: Path, heldout: Path, steps: int, episodes: int, train_seconds:
                 "frames": totals["total_frames"],
                 "episodes_per_task": plan["episodes_per_task"], "seed": plan["seed"], "rolls": plan["rolls"],
                 "bins": plan["bins"], "detector_noise": detector_noise_name(plan["annotator"]["noise"]),
+                # a build from before the field existed read the depth map
+                "target_distance": plan["annotator"].get("target_distance", "depth"),
                 "label_options": label_options(plan), "build_seconds": summary["seconds"]}
 
     data, held = build(dataset), build(heldout)
-    wall = "RECIPE_WALL_STOP=off " if data["label_options"].get("wall_stop") is False else ""
     data_seconds = round(data["build_seconds"] + held["build_seconds"])
     return {
         "dataset": data, "heldout": held,
-        "commands": [wall + (command or f"RECIPE_STEPS={steps} RECIPE_EPISODES={episodes} RECIPE_BATCH={batch_size} "
-                                        "./scripts/train_endowam.sh")],
-        "steps": steps, "batch_size": batch_size, "wall_seconds": {"data": data_seconds, "train": train_seconds,
-                                                           "total": data_seconds + train_seconds},
+        "commands": [recipe_variables(data, fast) + (
+            command or f"RECIPE_STEPS={steps} RECIPE_EPISODES={episodes} RECIPE_BATCH={batch_size} "
+                       "./scripts/train_endowam.sh")],
+        "steps": steps, "batch_size": batch_size, "fast": fast,
+        "wall_seconds": {"data": data_seconds, "train": train_seconds, "total": data_seconds + train_seconds},
     }
 
 
@@ -71,8 +96,14 @@ def main(argv: list[str] | None = None) -> int:
                    help="the data stage of this invocation (seconds, when the builds were already complete)")
     p.add_argument("--command", default=None, help="the command that reproduces the checkpoint (default: the BC recipe)")
     p.add_argument("--base", type=Path, default=None, help="the checkpoint this one was fine-tuned from (DAgger)")
+    p.add_argument("--fast", choices=("on", "off"), default="off",
+                   help="RECIPE_FAST of the training (on: compiled blocks under bfloat16 autocast)")
     a = p.parse_args(argv)
-    result = card(a.dataset, a.heldout, a.steps, a.episodes, a.train_seconds, a.batch_size, a.command)
+    try:
+        result = card(a.dataset, a.heldout, a.steps, a.episodes, a.train_seconds, a.batch_size, a.command,
+                      fast=a.fast == "on")
+    except ValueError as e:
+        p.error(str(e))
     if a.base is not None:
         result["fine_tuned_from"] = base_record(a.base)
     if a.data_seconds is not None:

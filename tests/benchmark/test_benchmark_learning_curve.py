@@ -233,3 +233,22 @@ def test_recipe_card_names_the_label_options_a_build_was_made_with():
     assert label_options({"labels": {"ercp": old}}) == {}
     free = LabelRule(wall_stop=False, bend_gain=0.5).record()
     assert label_options({"labels": {"ercp": free, "esophagoscopy": free}}) == {"wall_stop": False, "bend_gain": 0.5}
+
+
+def test_recipe_card_command_carries_the_variables_that_reproduce_the_labels_and_training():
+    """The card's command rebuilds the same labels: the shipped checkpoint's depth-read target distance,
+    realistic detector noise, no wall stop and bfloat16 training each become their recipe variable;
+    labels no variable makes (other gains, a custom noise) are refused rather than given a wrong command."""
+    from lerobot_endowam.benchmark.recipe_card import recipe_variables
+
+    default = {"detector_noise": "off", "target_distance": "apparent", "label_options": {}}
+    assert recipe_variables(default) == ""
+    shipped = {**default, "target_distance": "depth"}
+    assert recipe_variables(shipped) == "RECIPE_TARGET_DISTANCE=depth "
+    every = {"detector_noise": "realistic", "target_distance": "depth", "label_options": {"wall_stop": False}}
+    assert recipe_variables(every, fast=True) == ("RECIPE_DETECTOR_NOISE=realistic RECIPE_TARGET_DISTANCE=depth "
+                                                  "RECIPE_WALL_STOP=off RECIPE_FAST=on ")
+    with pytest.raises(ValueError, match=r"rule options \{'bend_gain': 0.5\} that no recipe variable sets"):
+        recipe_variables({**default, "label_options": {"wall_stop": False, "bend_gain": 0.5}})
+    with pytest.raises(ValueError, match="is not one RECIPE_DETECTOR_NOISE names"):
+        recipe_variables({**default, "detector_noise": "custom {'p_miss': 0.1}"})
