@@ -72,6 +72,6 @@ final="$W/train/checkpoints/$(printf %06d "$STEPS")/pretrained_model"
 ship "$final" "$SHIP" DAGGER_SHIP || exit 0
 .venv/bin/python -m lerobot_endowam.benchmark.recipe_card --out "$SHIP/endowam_recipe.json" \
   --dataset "$W/aggregate" --heldout "$R/heldout" --steps "$STEPS" --episodes "$EPISODES" --batch-size 16 \
-  --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) --base "$DRIVER" \
+  --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) --base "$DRIVER" --checkpoint "$final" \
   --command "DAGGER_STEPS=$STEPS DAGGER_EPISODES=$EPISODES DAGGER_BETA=$BETA ./scripts/dagger_endowam.sh"
 stamp "done"

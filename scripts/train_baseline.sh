@@ -35,7 +35,7 @@ final="$W/train_$POLICY/checkpoints/$(printf %06d "$STEPS")/pretrained_model"
 if [ ! -f "$final/endowam_recipe.json" ]; then  # a resumed run's wall times would count only its last part
   .venv/bin/python -m lerobot_endowam.benchmark.recipe_card --out "$final/endowam_recipe.json" \
     --dataset "$W/endomotion" --heldout "$W/heldout" --steps "$STEPS" --episodes "$EPISODES" --batch-size "$BATCH" \
-    --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) \
+    --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) --checkpoint "$final" \
     --command "RECIPE_DIR=$W RECIPE_STEPS=$STEPS RECIPE_BATCH=$BATCH ./scripts/train_baseline.sh $POLICY"
 fi
 stamp "learning curve"

@@ -41,5 +41,5 @@ ship "$final" "$SHIP" RECIPE_SHIP || exit 0
 # What the shipped weights came from (read into results/benchmark.json's row by endowam-benchmark).
 .venv/bin/python -m lerobot_endowam.benchmark.recipe_card --out "$SHIP/endowam_recipe.json" \
   --dataset "$W/endomotion" --heldout "$W/heldout" --steps "$STEPS" --episodes "$EPISODES" --batch-size "$BATCH" \
-  --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) --fast "${RECIPE_FAST:-off}"
+  --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) --checkpoint "$final"
 stamp "done"

@@ -23,33 +23,55 @@ def label_options(plan: dict) -> dict:
     return {k: v for k, v in (rules[0] if rules else {}).items() if k in LATER_FIELDS}
 
 
+class NotReproducibleError(ValueError):
+    """A build or training that no recipe command (scripts/recipe_lib.sh's variables) reproduces."""
+
+
 def recipe_variables(data: dict, fast: bool = False) -> str:
     """The recipe variables (scripts/recipe_lib.sh) that reproduce a build's labels and the training
-    where they differ from the defaults, as a command prefix ("" for the defaults). Labels made with
-    rule options no variable sets (`--gains`) are refused: no recipe command reproduces them."""
+    where they differ from the defaults, as a command prefix ("" for the defaults). A build made
+    with settings no variable sets (`--gains`, `--bins`, `--rolls`, a custom detector noise) is
+    refused: no recipe command reproduces it."""
+    from lerobot_endowam.endomotion.build import BuildConfig
+    from lerobot_endowam.endomotion.labels import LabelRule
+
+    fixed = {"bins": LabelRule.n_bins, "rolls": BuildConfig.rolls}
+    if other := {k: data[k] for k, v in fixed.items() if data.get(k, v) != v}:
+        raise NotReproducibleError(f"the build was made with {other} where the recipe always uses {fixed}; "
+                              "no recipe command reproduces it")
     options = dict(data["label_options"])
     words = []
     if data["detector_noise"] != "off":
         if data["detector_noise"] != "realistic":
-            raise ValueError(f"the build's detector noise ({data['detector_noise']}) is not one RECIPE_DETECTOR_NOISE "
-                             "names (off, realistic); no recipe command reproduces it")
+            raise NotReproducibleError(f"the build's detector noise ({data['detector_noise']}) is not one "
+                                  "RECIPE_DETECTOR_NOISE names (off, realistic); no recipe command reproduces it")
         words.append("RECIPE_DETECTOR_NOISE=realistic")
     if data["target_distance"] != "apparent":
         words.append(f"RECIPE_TARGET_DISTANCE={data['target_distance']}")
     if options.pop("wall_stop", True) is False:
         words.append("RECIPE_WALL_STOP=off")
     if options:
-        raise ValueError(f"the build's labels use rule options {options} that no recipe variable sets "
-                         "(endowam-build-dataset --gains); no recipe command reproduces them")
+        raise NotReproducibleError(f"the build's labels use rule options {options} that no recipe variable sets "
+                              "(endowam-build-dataset --gains); no recipe command reproduces them")
     if fast:
         words.append("RECIPE_FAST=on")
     return "".join(w + " " for w in words)
 
 
+def trained_fast(checkpoint: Path) -> bool:
+    """Whether a lerobot-train checkpoint's weights were trained the RECIPE_FAST way (compiled blocks
+    under bfloat16 autocast), read from its own train_config.json: a resumed run trains as its
+    first part did, whatever the environment of the resume says."""
+    policy = json.loads((checkpoint / "train_config.json").read_text())["policy"]
+    return bool(policy.get("use_amp")) and bool(policy.get("compile_model"))
+
+
 def card(dataset: Path, heldout: Path, steps: int, episodes: int, train_seconds: int, batch_size: int = 16,
          command: str | None = None, fast: bool = False) -> dict:
-    """The builds' own durations come from their summaries, so a resumed recipe reports what the
-    data cost when it was built, not the seconds it took to find it complete."""
+    """`fast`: trained under RECIPE_FAST. The prefix names RECIPE_FAST only for the BC recipe's own
+    command (None); a given command (DAgger, a baseline) trains as its own script says."""
+    # The builds' own durations come from their summaries, so a resumed recipe reports what the
+    # data cost when it was built, not the seconds it took to find it complete.
     def build(root: Path) -> dict:
         info = json.loads((root / "meta" / "endomotion_build.json").read_text())
         plan, summary = info["plan"], info["summary"]
@@ -67,7 +89,7 @@ def card(dataset: Path, heldout: Path, steps: int, episodes: int, train_seconds:
     data_seconds = round(data["build_seconds"] + held["build_seconds"])
     return {
         "dataset": data, "heldout": held,
-        "commands": [recipe_variables(data, fast) + (
+        "commands": [recipe_variables(data, fast and command is None) + (
             command or f"RECIPE_STEPS={steps} RECIPE_EPISODES={episodes} RECIPE_BATCH={batch_size} "
                        "./scripts/train_endowam.sh")],
         "steps": steps, "batch_size": batch_size, "fast": fast,
@@ -96,13 +118,14 @@ def main(argv: list[str] | None = None) -> int:
                    help="the data stage of this invocation (seconds, when the builds were already complete)")
     p.add_argument("--command", default=None, help="the command that reproduces the checkpoint (default: the BC recipe)")
     p.add_argument("--base", type=Path, default=None, help="the checkpoint this one was fine-tuned from (DAgger)")
-    p.add_argument("--fast", choices=("on", "off"), default="off",
-                   help="RECIPE_FAST of the training (on: compiled blocks under bfloat16 autocast)")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="the trained pretrained_model folder: whether it trained the RECIPE_FAST way is read "
+                        "from its train_config.json")
     a = p.parse_args(argv)
+    fast = a.checkpoint is not None and trained_fast(a.checkpoint)
     try:
-        result = card(a.dataset, a.heldout, a.steps, a.episodes, a.train_seconds, a.batch_size, a.command,
-                      fast=a.fast == "on")
-    except ValueError as e:
+        result = card(a.dataset, a.heldout, a.steps, a.episodes, a.train_seconds, a.batch_size, a.command, fast)
+    except NotReproducibleError as e:
         p.error(str(e))
     if a.base is not None:
         result["fine_tuned_from"] = base_record(a.base)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -32,12 +33,18 @@ def _bench(work: Path, out: Path, *extra: str, timeout: int = 900) -> subprocess
 def _bench_in_process(work: Path, out: Path, *extra: str, monkeypatch, capsys) -> tuple[int, str, str]:
     """The entry point's own main in this process (the installed script's start-up, ~10 s of
     imports a call, is covered by the fixture's run): -> (exit code, stdout, stderr)."""
+    import torch
+
     from lerobot_endowam.cli import endowam_benchmark as cli
 
     for key in ("MUJOCO_GL", "HF_HUB_OFFLINE", "WANDB_MODE"):  # what the jobs it starts inherit
         monkeypatch.setenv(key, CLI_ENV[key])
     capsys.readouterr()
-    rc = cli.main([*TINY, "--work-dir", str(work), "--output-dir", str(out), *extra])
+    threads = torch.get_num_threads()  # main sets Table 4's thread count for this process
+    try:
+        rc = cli.main([*TINY, "--work-dir", str(work), "--output-dir", str(out), *extra])
+    finally:
+        torch.set_num_threads(threads)
     got = capsys.readouterr()
     return rc, got.out, got.err
 
@@ -134,6 +141,27 @@ def test_more_steps_resume_a_finished_training_from_its_last_checkpoint(tmp_path
     with pytest.raises(RuntimeError, match=r"holds checkpoints \(000004\) but no 'last' link"):
         runner.train_job(spec, _profile(6), data, tmp_path, "cpu").prepare()
     assert (short / "model.safetensors").is_file()
+
+
+def test_the_attention_overlay_compares_endowam_with_its_ablation(tmp_path, monkeypatch):
+    """With both checkpoints in the run the benchmark draws attention.png from them, labelled, on its
+    first procedure (the drawing itself: test_benchmark_attention.py)."""
+    from lerobot_endowam.benchmark import attention
+    from lerobot_endowam.cli import endowam_benchmark as cli
+
+    calls = []
+
+    def overlays(checkpoints, path, task):
+        calls.append((checkpoints, path, task))
+        return path
+
+    monkeypatch.setattr(attention, "attention_overlays", overlays)
+    ckpts = {"endowam": tmp_path / "a", "endowam_none": tmp_path / "b"}
+    profile = dataclasses.replace(_profile(4), tasks=("ercp", "ureteroscopy"))
+    files = cli._artefacts(tmp_path / "out", {}, {}, ckpts, profile)
+    assert calls == [({"EndoWAM": ckpts["endowam"], "w/o Grounding DiT": ckpts["endowam_none"]},
+                      tmp_path / "out" / "attention.png", "ercp")]
+    assert files["attention"] == str(tmp_path / "out" / "attention.png")
 
 
 def test_benchmark_refuses_unknown_names(tmp_path):

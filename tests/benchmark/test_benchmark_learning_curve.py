@@ -252,3 +252,17 @@ def test_recipe_card_command_carries_the_variables_that_reproduce_the_labels_and
         recipe_variables({**default, "label_options": {"wall_stop": False, "bend_gain": 0.5}})
     with pytest.raises(ValueError, match="is not one RECIPE_DETECTOR_NOISE names"):
         recipe_variables({**default, "detector_noise": "custom {'p_miss': 0.1}"})
+    with pytest.raises(ValueError, match=r"made with \{'bins': 7\} where the recipe always uses"):
+        recipe_variables({**default, "bins": 7, "rolls": 8})
+
+
+def test_recipe_card_reads_fast_training_from_the_checkpoint_and_names_it_only_for_the_recipe(tmp_path):
+    from lerobot_endowam.benchmark.recipe_card import trained_fast
+
+    ckpt = tmp_path / "pretrained_model"
+    ckpt.mkdir()
+    for amp, compiled, fast in ((True, True, True), (True, False, False), (False, True, False)):
+        (ckpt / "train_config.json").write_text(json.dumps({"policy": {"use_amp": amp, "compile_model": compiled}}))
+        assert trained_fast(ckpt) is fast
+    (ckpt / "train_config.json").write_text(json.dumps({"policy": {"type": "act"}}))  # a baseline's
+    assert trained_fast(ckpt) is False

@@ -63,7 +63,9 @@ def test_lerobot_train_eval_resume(root, tmp_path):
     assert info["overall"]["n_episodes"] == 2
     assert list(ev.glob("videos/**/*.mp4"))
 
-    r = run_cli("lerobot-train", f"--config_path={ckpt / 'train_config.json'}", "--resume=true", "--steps=34")
+    # As endowam-benchmark extends a run: --steps and --save_freq over the checkpoint's train config.
+    r = run_cli("lerobot-train", f"--config_path={ckpt / 'train_config.json'}", "--resume=true", "--steps=34",
+                "--save_freq=17")
     assert r.returncode == 0, _fail_message(r)
     assert (out / "checkpoints" / "000034" / "pretrained_model" / "model.safetensors").exists()
     assert _logged(r.stdout + r.stderr, "action_loss")
