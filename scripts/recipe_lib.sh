@@ -43,6 +43,7 @@ ship() {
   stamp "shipping $final -> $dest (weights, config, processors; no optimizer state)"
   mkdir -p "$dest"
   cp "$final"/config.json "$final"/model.safetensors "$final"/policy_*processor* "$final"/train_config.json "$dest"/
+  if [ -f "$final/endowam_recipe.json" ]; then cp "$final/endowam_recipe.json" "$dest"/; fi
 }
 
 # recipe_settings: the behaviour-cloning recipe's settings from RECIPE_* (W EPISODES STEPS BATCH

@@ -1,0 +1,38 @@
+"""scripts/recipe_lib.sh's `ship`, run by bash as the recipe scripts source it."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+LIB = Path(__file__).resolve().parents[2] / "scripts" / "recipe_lib.sh"
+
+
+def _ship(final: Path, dest: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(["bash", "-c", f'source "{LIB}"; ship "$1" "$2" RECIPE_SHIP; echo "rc=$?"', "ship",
+                           str(final), str(dest)], capture_output=True, text=True, timeout=60)  # fmt: skip
+
+
+def _checkpoint(root: Path, weights: bytes) -> Path:
+    final = root / "pretrained_model"
+    final.mkdir(parents=True)
+    for name in ("config.json", "train_config.json", "policy_preprocessor.json", "policy_postprocessor.json"):
+        (final / name).write_text("{}")
+    (final / "model.safetensors").write_bytes(weights)
+    (final / "endowam_recipe.json").write_text('{"steps": 6}')  # the card, written before shipping
+    (root / "training_state").mkdir()  # beside pretrained_model in a lerobot-train checkpoint: never shipped
+    return final
+
+
+def test_ship_copies_the_weights_with_their_card_once_and_refuses_other_weights(tmp_path):
+    final, dest = _checkpoint(tmp_path / "run", b"weights"), tmp_path / "ship"
+    res = _ship(final, dest)
+    assert res.returncode == 0 and "rc=0" in res.stdout, res.stderr
+    assert sorted(p.name for p in dest.iterdir()) == sorted(p.name for p in final.iterdir())
+    assert (dest / "endowam_recipe.json").read_text() == '{"steps": 6}'
+    again = _ship(final, dest)  # the same weights: nothing to do (the scripts stop there)
+    assert "rc=1" in again.stdout and "already holds these weights" in again.stdout
+    other = _checkpoint(tmp_path / "other", b"other weights")
+    res = _ship(other, dest)
+    assert res.returncode == 1 and "already holds another checkpoint" in res.stderr
+    assert (dest / "model.safetensors").read_bytes() == b"weights"  # nothing overwritten
