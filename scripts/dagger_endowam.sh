@@ -69,12 +69,8 @@ OMP_NUM_THREADS=1 .venv/bin/endowam-learning-curve --train-dir "$W/train" --held
   --label "$LABEL" --step-offset "$BC_STEPS"
 
 final="$W/train/checkpoints/$(printf %06d "$STEPS")/pretrained_model"
-# The card beside the weights before they ship (see train_endowam.sh).
-if [ ! -f "$final/endowam_recipe.json" ]; then
-  .venv/bin/python -m lerobot_endowam.benchmark.recipe_card --out "$final/endowam_recipe.json" \
-    --dataset "$W/aggregate" --heldout "$R/heldout" --steps "$STEPS" --episodes "$EPISODES" --batch-size 16 \
-    --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) --base "$DRIVER" --checkpoint "$final" \
-    --command "DAGGER_STEPS=$STEPS DAGGER_EPISODES=$EPISODES DAGGER_BETA=$BETA ./scripts/dagger_endowam.sh"
-fi
+recipe_card_once "$final" --dataset "$W/aggregate" --heldout "$R/heldout" --steps "$STEPS" --episodes "$EPISODES" \
+  --batch-size 16 --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) --base "$DRIVER" \
+  --command "DAGGER_STEPS=$STEPS DAGGER_EPISODES=$EPISODES DAGGER_BETA=$BETA ./scripts/dagger_endowam.sh"
 ship "$final" "$SHIP" DAGGER_SHIP || exit 0
 stamp "done"

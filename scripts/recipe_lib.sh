@@ -46,6 +46,18 @@ ship() {
   if [ -f "$final/endowam_recipe.json" ]; then cp "$final/endowam_recipe.json" "$dest"/; fi
 }
 
+# recipe_card_once FINAL ARGS...: the recipe card (lerobot_endowam.benchmark.recipe_card ARGS) beside
+# FINAL's weights unless it is there: written once, when a run first completes (a resumed run's wall
+# times would count only its last part), and before the weights ship, so a refused card stops the
+# script there and a rerun tries it again.
+recipe_card_once() {
+  local final=$1
+  shift
+  if [ ! -f "$final/endowam_recipe.json" ]; then
+    .venv/bin/python -m lerobot_endowam.benchmark.recipe_card --out "$final/endowam_recipe.json" --checkpoint "$final" "$@"
+  fi
+}
+
 # recipe_settings: the behaviour-cloning recipe's settings from RECIPE_* (W EPISODES STEPS BATCH
 # NOISE), each checked; shared by train_endowam.sh and train_baseline.sh, so that a baseline trains
 # on the same data and budget.

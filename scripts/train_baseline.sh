@@ -32,12 +32,9 @@ train_or_resume "$W/train_$POLICY" "$STEPS" --config_path="configs/$POLICY.json"
 
 t_train=$(date +%s)
 final="$W/train_$POLICY/checkpoints/$(printf %06d "$STEPS")/pretrained_model"
-if [ ! -f "$final/endowam_recipe.json" ]; then  # a resumed run's wall times would count only its last part
-  .venv/bin/python -m lerobot_endowam.benchmark.recipe_card --out "$final/endowam_recipe.json" \
-    --dataset "$W/endomotion" --heldout "$W/heldout" --steps "$STEPS" --episodes "$EPISODES" --batch-size "$BATCH" \
-    --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) --checkpoint "$final" \
-    --command "RECIPE_DIR=$W RECIPE_STEPS=$STEPS RECIPE_BATCH=$BATCH ./scripts/train_baseline.sh $POLICY"
-fi
+recipe_card_once "$final" --dataset "$W/endomotion" --heldout "$W/heldout" --steps "$STEPS" --episodes "$EPISODES" \
+  --batch-size "$BATCH" --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) \
+  --command "RECIPE_DIR=$W RECIPE_STEPS=$STEPS RECIPE_BATCH=$BATCH ./scripts/train_baseline.sh $POLICY"
 stamp "learning curve"
 OMP_NUM_THREADS=1 .venv/bin/endowam-learning-curve --train-dir "$W/train_$POLICY" --heldout "$W/heldout" \
   --out results/learning_curve --episodes 8 --seed 3000 --work-dir "$W/learning_curve" --label "$POLICY"

@@ -37,12 +37,8 @@ OMP_NUM_THREADS=1 .venv/bin/endowam-learning-curve --train-dir "$W/train" --held
   --out results/learning_curve --episodes 8 --seed 3000 --work-dir "$W/learning_curve" --label "$LABEL"
 
 final="$W/train/checkpoints/$(printf %06d "$STEPS")/pretrained_model"
-# What the weights came from (read into results/benchmark.json's row by endowam-benchmark), written
-# beside them before they ship: a card the tool refuses stops here, and a rerun tries it again.
-if [ ! -f "$final/endowam_recipe.json" ]; then
-  .venv/bin/python -m lerobot_endowam.benchmark.recipe_card --out "$final/endowam_recipe.json" \
-    --dataset "$W/endomotion" --heldout "$W/heldout" --steps "$STEPS" --episodes "$EPISODES" --batch-size "$BATCH" \
-    --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) --checkpoint "$final"
-fi
+# What the weights came from (read into results/benchmark.json's row by endowam-benchmark).
+recipe_card_once "$final" --dataset "$W/endomotion" --heldout "$W/heldout" --steps "$STEPS" --episodes "$EPISODES" \
+  --batch-size "$BATCH" --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data))
 ship "$final" "$SHIP" RECIPE_SHIP || exit 0
 stamp "done"

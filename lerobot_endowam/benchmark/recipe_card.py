@@ -38,13 +38,13 @@ def recipe_variables(data: dict, fast: bool = False) -> str:
     fixed = {"bins": LabelRule.n_bins, "rolls": BuildConfig.rolls}
     if other := {k: data[k] for k, v in fixed.items() if data.get(k, v) != v}:
         raise NotReproducibleError(f"the build was made with {other} where the recipe always uses {fixed}; "
-                              "no recipe command reproduces it")
+                                   "no recipe command reproduces it")
     options = dict(data["label_options"])
     words = []
     if data["detector_noise"] != "off":
         if data["detector_noise"] != "realistic":
             raise NotReproducibleError(f"the build's detector noise ({data['detector_noise']}) is not one "
-                                  "RECIPE_DETECTOR_NOISE names (off, realistic); no recipe command reproduces it")
+                                       "RECIPE_DETECTOR_NOISE names (off, realistic); no recipe command reproduces it")
         words.append("RECIPE_DETECTOR_NOISE=realistic")
     if data["target_distance"] != "apparent":
         words.append(f"RECIPE_TARGET_DISTANCE={data['target_distance']}")
@@ -52,7 +52,7 @@ def recipe_variables(data: dict, fast: bool = False) -> str:
         words.append("RECIPE_WALL_STOP=off")
     if options:
         raise NotReproducibleError(f"the build's labels use rule options {options} that no recipe variable sets "
-                              "(endowam-build-dataset --gains); no recipe command reproduces them")
+                                   "(endowam-build-dataset --gains); no recipe command reproduces them")
     if fast:
         words.append("RECIPE_FAST=on")
     return "".join(w + " " for w in words)

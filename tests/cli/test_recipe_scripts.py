@@ -36,3 +36,17 @@ def test_ship_copies_the_weights_with_their_card_once_and_refuses_other_weights(
     res = _ship(other, dest)
     assert res.returncode == 1 and "already holds another checkpoint" in res.stderr
     assert (dest / "model.safetensors").read_bytes() == b"weights"  # nothing overwritten
+
+
+def test_recipe_card_once_leaves_an_existing_card_alone(tmp_path):
+    """A rerun finds the card of the run's first completion and keeps it (run where no .venv exists:
+    calling the tool would fail)."""
+    final = _checkpoint(tmp_path / "run", b"weights")
+    res = subprocess.run(["bash", "-c", f'source "{LIB}"; recipe_card_once "$1" --steps 9', "once", str(final)],
+                         capture_output=True, text=True, timeout=60, cwd=tmp_path)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert (final / "endowam_recipe.json").read_text() == '{"steps": 6}'
+    (final / "endowam_recipe.json").unlink()  # without one it calls the tool (which is not there here)
+    res = subprocess.run(["bash", "-c", f'source "{LIB}"; recipe_card_once "$1" --steps 9', "once", str(final)],
+                         capture_output=True, text=True, timeout=60, cwd=tmp_path)  # fmt: skip
+    assert res.returncode != 0 and ".venv/bin/python" in res.stderr
