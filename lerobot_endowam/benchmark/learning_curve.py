@@ -87,11 +87,15 @@ def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_siz
     frame's `phase`, `box_valid`, `state`, `frame` index (`proc`, `seed` where the build records
     them), the annotated box `obb`
     (6, as `obb_regression_target` writes it), and with a box head its prediction `pred` (6) and
-    `box_err`, the centre distance in view units (FOV radius 1)."""
+    `box_err`, the centre distance in view units (FOV radius 1); with a region-map head `map_err`,
+    the same distance for the map's probability-weighted centre (`grounding.map_centre`)."""
     from lerobot_endowam.endomotion.schema import TARGET_OBB
     from lerobot_endowam.policies.endowam.modeling_endowam import chunk_labels
 
+    from lerobot_endowam.policies.endowam.grounding import map_centre
+
     box_head = policy.model.box_head  # None without lambda_box
+    map_head = policy.model.region_map_head  # None without lambda_region_map
     cols: dict[str, list] = {}
     with torch.inference_mode():
         for batch in _heldout_batches(policy.config, root, max_samples, batch_size):
@@ -100,11 +104,15 @@ def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_siz
             with policy.precision():  # = predict_logits, sharing H
                 pred = policy.model.action_logits(feats, state).argmax(-1)
                 boxes = None if box_head is None else box_head.predict(feats)[:, 0].float()
+                centres = None if map_head is None else map_centre(map_head.predict(feats))
             out = _frame_columns(batch, pred == labels, labels, valid)
             if box_head is not None:
                 obb = batch[TARGET_OBB][:, 0].float()
                 out["pred"] = boxes
                 out["box_err"] = 2.0 * torch.linalg.vector_norm(out["pred"][:, :2] - obb[:, :2], dim=-1)
+            if centres is not None:
+                obb = batch[TARGET_OBB][:, 0].float()
+                out["map_err"] = 2.0 * torch.linalg.vector_norm(centres - obb[:, :2], dim=-1)
             for k, v in out.items():
                 cols.setdefault(k, []).append(v)
     return {k: torch.cat(v).numpy() for k, v in cols.items()}
@@ -196,16 +204,26 @@ def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 10
     for p, name in enumerate(PHASES):
         here = phase == p
         n, hit = valid[here, 0].sum(0), scored[here, 0].sum(0)
-        errs = f["box_err"][here & seen].astype(np.float64) if "box_err" in f else np.zeros(0)
         by_phase[name] = {
             "labels": int(n[0]), **{f"acc_{a}": float(hit[i] / max(n[i], 1)) for i, a in enumerate(AXES)},
-            **({"box_centre_error_median": float(np.median(errs)), "box_centre_error_p90": float(np.percentile(errs, 90)),
-                "boxes": len(errs)} if len(errs) else {}),
+            **_centre_errors(f, "box_err", "box", here & seen), **_centre_errors(f, "map_err", "map", here & seen),
         }  # fmt: skip
     first = hits[0] / np.maximum(counts[0], 1)
     chunk = hits.sum(0) / np.maximum(counts.sum(0), 1)
     return {"samples": len(f["phase"]), **{f"acc_{a}": float(first[i]) for i, a in enumerate(AXES)},
             **{f"acc_{a}_chunk": float(chunk[i]) for i, a in enumerate(AXES)}, "by_phase": by_phase}
+
+
+def _centre_errors(f: dict, column: str, name: str, rows: np.ndarray) -> dict:
+    """Median and 90th percentile of a centre-error column over rows, and how many: {} where the
+    checkpoint has no such head or no row has a detected region. The box head's keys keep the names
+    runs recorded before the region map existed (`box_centre_error_median`, `boxes`)."""
+    errs = f[column][rows].astype(np.float64) if column in f else np.zeros(0)
+    if not len(errs):
+        return {}
+    count = "boxes" if name == "box" else f"{name}s"
+    return {f"{name}_centre_error_median": float(np.median(errs)),
+            f"{name}_centre_error_p90": float(np.percentile(errs, 90)), count: len(errs)}
 
 
 def closed_loop(checkpoint: Path, out_dir: Path, episodes: int, seed: int = DEV_SEED,

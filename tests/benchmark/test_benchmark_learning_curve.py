@@ -101,7 +101,7 @@ def test_offline_accuracy_splits_the_executed_action_by_phase(mini_endomotion, t
 
     torch.set_num_threads(1)
     root = mini_endomotion
-    cfg = EndoWAMConfig(device="cpu", image_size=64, lambda_box=1.0)  # with a box head
+    cfg = EndoWAMConfig(device="cpu", image_size=64, lambda_box=1.0, lambda_region_map=1.0)  # both current-region heads
     ds = load_dataset(root, cfg)
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=ds.meta)
@@ -131,6 +131,8 @@ def test_offline_accuracy_splits_the_executed_action_by_phase(mini_endomotion, t
     for row in rows.values():
         if "boxes" in row:
             assert 0.0 <= row["box_centre_error_median"] <= row["box_centre_error_p90"]
+            # The region map's centre, on the same frames.
+            assert row["maps"] == row["boxes"] and 0.0 <= row["map_centre_error_median"] <= row["map_centre_error_p90"]
     total = sum(row["labels"] for row in rows.values())
     for axis in ("insertion", "roll", "bending"):
         pooled = sum(row["labels"] * row[f"acc_{axis}"] for row in rows.values()) / total

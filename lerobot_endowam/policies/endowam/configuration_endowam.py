@@ -158,7 +158,7 @@ class EndoWAMConfig(PreTrainedConfig):
         None with balance_action_classes: inverse bin frequencies of the training dataset
         (clipped to [0.25, 4]), computed once and written back here so checkpoints keep them.
       phase_loss_weights: None | 3 weights (entrance, traversal, localization) that scale each
-        sample's action loss and box loss (lambda_box) by the procedure phase of its current frame
+        sample's action loss, box loss (lambda_box) and region-map loss by the procedure phase of its current frame
         (`observation.phase`, recorded by EndoMotion; training only, the policy never reads it).
         Both are weighted means, so their scale stays. The final approach to the target is about
         15 % of the frames yet decides success; a weight > 1 there makes it count more.
@@ -208,6 +208,11 @@ class EndoWAMConfig(PreTrainedConfig):
     paper) builds no head. The labels are nearly a function of that box and the state (an MLP on
     them predicts the 5-bin labels of held-out episodes at 96 / 96 / 94 %), so this teaches H where
     to look long before the action loss alone does.
+    lambda_region_map: weight of a training-only loss on a dense map of that same current region:
+      each of H's current-frame tokens predicts which of its latent cells the box covers
+      (`grounding.RegionMapHead`, binary cross-entropy + Dice against the box's cell coverage);
+      0 (the paper) builds no head. Per-token supervision of H's localisation, where the box head's
+      coordinate regression stalls at a median 0.13-0.17 of the view radius on the final approach.
     fine_tokens: the action expert (and the box head) also cross-attend to the current frame's
     clean latent at the latent grid, before the DiT's 2x2 patchify (16 x 16 tokens of 8 x 8 pixels
     at 128 px), through a 3x3 convolution; the grounding branch reads H alone. False (the paper)
@@ -260,6 +265,7 @@ class EndoWAMConfig(PreTrainedConfig):
     lambda_video: float = 0.5
     lambda_ground: float = 0.5
     lambda_box: float = 0.0
+    lambda_region_map: float = 0.0
     video_tau_sampling: str = "logit_normal"  # "logit_normal" | "uniform"
     video_batch_fraction: float = 1.0
 
@@ -367,7 +373,10 @@ class EndoWAMConfig(PreTrainedConfig):
             f"image_size must be a multiple of {factor} (encoder x patch), got {self.image_size}",
         )
         need(self.crop_size % 8 == 0, f"crop_size must be a multiple of 8, got {self.crop_size}")
-        need(self.lambda_video >= 0 and self.lambda_ground >= 0 and self.lambda_box >= 0, "loss weights must be >= 0")
+        need(
+            min(self.lambda_video, self.lambda_ground, self.lambda_box, self.lambda_region_map) >= 0,
+            "loss weights (lambda_video, lambda_ground, lambda_box, lambda_region_map) must be >= 0",
+        )
         need(
             0 <= self.scheduler_warmup_steps < self.scheduler_decay_steps,
             f"need 0 <= scheduler_warmup_steps < scheduler_decay_steps, got {self.scheduler_warmup_steps}, "
@@ -439,7 +448,7 @@ class EndoWAMConfig(PreTrainedConfig):
     @property
     def uses_target_annotations(self) -> bool:
         return (self.variant in VARIANTS_NEEDING_TARGETS or (self.variant == "eg" and self.eg_source == "annotation")
-                or self.lambda_box > 0)
+                or self.lambda_box > 0 or self.lambda_region_map > 0)
 
     def architecture(self) -> dict[str, str]:
         """What the weights' meaning depends on; stored in model.safetensors and checked on load."""
@@ -453,6 +462,8 @@ class EndoWAMConfig(PreTrainedConfig):
         arch["box_head"] = json.dumps(self.lambda_box > 0)
         if self.fine_tokens:  # absent when off, so checkpoints from before the field still match
             arch["fine_tokens"] = json.dumps(True)
+        if self.lambda_region_map > 0:  # the same
+            arch["region_map_head"] = json.dumps(True)
         return arch
 
     # --- PreTrainedConfig interface ----------------------------------------------------------

@@ -27,7 +27,7 @@ from lerobot_endowam.endomotion.schema import ACTION, PHASE, TARGET_OBB, TARGET_
 
 from .action_expert import AXES, ActionExpert, action_loss, axis_accuracy
 from .configuration_endowam import EndoWAMConfig
-from .grounding import GroundingDiT, OBBHead, crop_obb, detector_boxes
+from .grounding import GroundingDiT, OBBHead, RegionMapHead, crop_obb, detector_boxes
 from .world_model import (
     BlockDCTEncoder,
     CosmosBackbone,
@@ -127,6 +127,9 @@ class EndoWAM(nn.Module):
         # Training only, like the grounding branch: the current task region's box regressed from
         # what the action expert reads (H, and the fine tokens with `fine_tokens`).
         self.box_head = OBBHead(self.world_model.dim, 1, latent_dim=latent_dim) if config.lambda_box > 0 else None
+        # Training only too: the same region as a dense map on H's current-frame tokens.
+        patch = int(config.transformer_kwargs["patch_size"][1])
+        self.region_map_head = RegionMapHead(self.world_model.dim, patch) if config.lambda_region_map > 0 else None
         weights = config.action_class_weights or [[1.0] * config.n_bins for _ in AXES]
         self.register_buffer("class_weights", torch.tensor(weights, dtype=torch.float32), persistent=False)
         self._delta = config.observation_delta_indices
@@ -196,8 +199,8 @@ class EndoWAM(nn.Module):
 
     # --- training: the losses ----------------------------------------------------------------------
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
-        """L = L_action + lambda_v L_video + lambda_r L_ground (+ lambda_box L_box), each logged on
-        its own with the per-axis accuracy: (loss, {name: number})."""
+        """L = L_action + lambda_v L_video + lambda_r L_ground (+ lambda_box L_box + lambda_region_map
+        L_map), each logged on its own with the per-axis accuracy: (loss, {name: number})."""
         cfg = self.config
         frames = batch[cfg.image_key]  # (B, T, 3, H, W) at observation_delta_indices
         pad = self._pad_mask(batch, frames)
@@ -217,16 +220,21 @@ class EndoWAM(nn.Module):
         if cfg.variant in ("fg", "cg"):
             loss_ground = self.grounding_loss(feats, targets)
             loss = loss + cfg.lambda_ground * loss_ground
-        loss_box = zero
+        loss_box, loss_map = zero, zero
+        if self.box_head is not None or self.region_map_head is not None:  # the current region's weight (B, 1)
+            seen = ((per_frame(batch, TARGET_VALID)[:, :1] > 0.5) & ~pad[:, :1]).float() * phase_w[:, None]
         if self.box_head is not None:
-            seen = (per_frame(batch, TARGET_VALID)[:, :1] > 0.5) & ~pad[:, :1]
-            loss_box = self.box_head(feats, batch[TARGET_OBB][:, :1].float(), seen.float() * phase_w[:, None])
+            loss_box = self.box_head(feats, batch[TARGET_OBB][:, :1].float(), seen)
             loss = loss + cfg.lambda_box * loss_box
+        if self.region_map_head is not None:
+            loss_map = self.region_map_head(feats, batch[TARGET_OBB][:, 0].float(), seen[:, 0])
+            loss = loss + cfg.lambda_region_map * loss_map
         info = {
             "action_loss": float(loss_action.detach()),
             "video_loss": float(loss_video.detach()),
             "ground_loss": float(loss_ground.detach()),
             "box_loss": float(loss_box.detach()),
+            "map_loss": float(loss_map.detach()),
             **axis_accuracy(logits.detach(), labels, mask),
         }
         return loss, info

@@ -7,6 +7,8 @@ except the EG crop, which is an input.
   diffusers `CosmosTransformer3DModel`: the crops of the future frames form a short video, each
   crop with its own diffusion step.
 - `OBBHead` ("cg"): regresses the future boxes (cx, cy, w, h, sin 2theta, cos 2theta) from H.
+- `RegionMapHead` (`lambda_region_map`, any variant): a dense map of where the current frame's
+  task region lies, per sub-cell of H's current-frame tokens (`box_occupancy` is its target).
 - "fg_gen" needs only `crop_obb` (its crops become extra generated frames of the world model).
 - "eg": `detector_boxes` finds the current task region in the pixels (the baseline servo's
   detector, `policies/lumen_detector.py`, stands in for a fine-tuned grounding expert), `crop_obb`
@@ -77,6 +79,68 @@ def _detector_config() -> LumenServoConfig:
     return LumenServoConfig(device="cpu")
 
 
+def box_occupancy(obb: Tensor, grid: tuple[int, int], samples: int = 4) -> Tensor:
+    """(N, 5) boxes -> (N, h, w): the share of each cell of an h x w grid over the image that the
+    rotated box covers, from samples x samples points per cell (schema.py's box convention; a
+    square image, as EndoMotion's are, so width and height fractions share one unit)."""
+    h, w = grid
+    ys = (torch.arange(h * samples, device=obb.device, dtype=torch.float32) + 0.5) / (h * samples)
+    xs = (torch.arange(w * samples, device=obb.device, dtype=torch.float32) + 0.5) / (w * samples)
+    yy, xx = torch.meshgrid(ys, xs, indexing="ij")
+    o = obb.float()
+    dx, dy = xx[None] - o[:, 0, None, None], yy[None] - o[:, 1, None, None]
+    cos, sin = torch.cos(o[:, 4])[:, None, None], torch.sin(o[:, 4])[:, None, None]
+    # The point in the box's frame: its width axis is (cos, -sin) in (x right, y down), see crop_obb.
+    u, v = dx * cos - dy * sin, dx * sin + dy * cos
+    inside = (u.abs() <= o[:, 2, None, None] / 2) & (v.abs() <= o[:, 3, None, None] / 2)
+    return inside.float().unflatten(1, (h, samples)).unflatten(3, (w, samples)).mean(dim=(2, 4))
+
+
+def map_centre(logits: Tensor) -> Tensor:
+    """(N, h, w) map logits -> (N, 2) probability-weighted cell centre (x, y) in image fractions."""
+    p = torch.sigmoid(logits.float())
+    h, w = p.shape[-2:]
+    ys = (torch.arange(h, device=p.device, dtype=p.dtype) + 0.5) / h
+    xs = (torch.arange(w, device=p.device, dtype=p.dtype) + 0.5) / w
+    mass = p.sum(dim=(1, 2)).clamp_min(1e-6)
+    return torch.stack([(p.sum(1) * xs).sum(-1) / mass, (p.sum(2) * ys).sum(-1) / mass], dim=-1)
+
+
+class RegionMapHead(nn.Module):
+    """Training-only dense grounding: each of H's current-frame tokens predicts a p x p patch of a
+    map of the current task region (p = `upsample`, the DiT's own patch size un-done, so the map
+    has the latent grid's resolution: 16 x 16 cells of 8 x 8 pixels at 128 px for the small preset).
+
+    A box regressed from a resampled summary of H (`OBBHead`) places the 6-27 pixel target to a
+    median 0.13-0.17 of the view radius from step 1,000 of training to 6,000, whatever else changed;
+    per-token supervision asks every token of H whether the region covers it, the usual remedy
+    for localisation learned through a coordinate regression."""
+
+    def __init__(self, context_dim: int, upsample: int) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(context_dim)
+        self.out = nn.Linear(context_dim, upsample * upsample)
+        self.upsample = upsample
+
+    def predict(self, feats: Features) -> Tensor:
+        """(B, h * p, w * p) logits over the current frame (H's frame `latent_frame`)."""
+        t, h, w = feats.grid
+        tokens = feats.tokens.unflatten(1, (t, h, w))[:, feats.latent_frame]  # (B, h, w, D)
+        x = self.out(self.norm(tokens)).unflatten(-1, (self.upsample, self.upsample))  # (B, h, w, p, p)
+        return x.permute(0, 1, 3, 2, 4).reshape(x.shape[0], h * self.upsample, w * self.upsample)
+
+    def forward(self, feats: Features, obb: Tensor, valid: Tensor) -> Tensor:
+        """Binary cross-entropy against `box_occupancy` plus a soft Dice term (the region is a few
+        cells of 256: the Dice term keeps the loss from settling on an empty map), averaged over the
+        samples weighted by valid (B,)."""
+        logits = self.predict(feats).float()
+        target = box_occupancy(obb, tuple(logits.shape[-2:]))
+        bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none").mean(dim=(1, 2))
+        p = torch.sigmoid(logits)
+        dice = 1 - (2 * (p * target).sum(dim=(1, 2)) + 1) / (p.sum(dim=(1, 2)) + target.sum(dim=(1, 2)) + 1)
+        return ((bce + dice) * valid).sum() / valid.sum().clamp_min(1.0)
+
+
 class Resampler(nn.Module):
     """Project H (and, with `latent_dim`, the current frame's fine tokens) and resample it to
     `n_tokens` learned queries (one cross-attention + MLP)."""
@@ -145,4 +209,7 @@ class OBBHead(nn.Module):
         return (err * valid).sum() / valid.sum().clamp_min(1.0)
 
 
-__all__ = ["GroundingDiT", "OBBHead", "crop_obb", "detector_boxes", "obb_regression_target"]
+__all__ = [
+    "GroundingDiT", "OBBHead", "RegionMapHead", "box_occupancy", "crop_obb", "detector_boxes", "map_centre",
+    "obb_regression_target",
+]

@@ -19,7 +19,13 @@ from safetensors.torch import save_file  # noqa: E402
 
 from lerobot_endowam.endomotion import schema  # noqa: E402
 from lerobot_endowam.policies.endowam.configuration_endowam import EndoWAMConfig  # noqa: E402
-from lerobot_endowam.policies.endowam.grounding import GroundingDiT, OBBHead, crop_obb  # noqa: E402
+from lerobot_endowam.policies.endowam.grounding import (  # noqa: E402
+    GroundingDiT,
+    OBBHead,
+    box_occupancy,
+    crop_obb,
+    map_centre,
+)
 from lerobot_endowam.policies.endowam.modeling_endowam import CHECKPOINT_FORMAT, EndoWAMPolicy  # noqa: E402
 from lerobot_env_endoscope.steering import to_bins
 
@@ -393,6 +399,69 @@ def test_box_loss_trains_a_head_on_the_current_region_only_when_asked(root):
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.model.box_head.parameters())
     # Its weights are part of the architecture: a checkpoint with the head does not load without it.
     assert policy.config.architecture()["box_head"] == "true"
+
+
+def test_box_occupancy_covers_the_rotated_box_and_the_map_centre_finds_it():
+    left_half = box_occupancy(torch.tensor([[0.25, 0.5, 0.5, 1.0, 0.0]]), (4, 4))[0]
+    assert torch.equal(left_half, torch.tensor([[1.0, 1.0, 0.0, 0.0]]).expand(4, 4))
+    # Turned by 90 degrees the box's width runs down the image: a 0.25-wide column, half of two cells.
+    column = box_occupancy(torch.tensor([[0.5, 0.5, 1.0, 0.25, math.pi / 2 - 1e-6]]), (4, 4))[0]
+    assert torch.allclose(column, torch.tensor([[0.0, 0.5, 0.5, 0.0]]).expand(4, 4))
+    # The share of the image a box covers is its area, also when turned.
+    box = torch.tensor([[0.4, 0.6, 0.3, 0.2, 0.7]])
+    assert box_occupancy(box, (16, 16)).mean().item() == pytest.approx(0.06, abs=0.004)
+    logits = torch.logit(box_occupancy(box, (16, 16)).clamp(1e-4, 1 - 1e-4))
+    assert torch.allclose(map_centre(logits), box[:, :2], atol=0.01)
+
+
+def test_region_map_loss_trains_a_dense_head_that_inference_never_runs(root):
+    policy, pre, _, ds = _trained_setup(root, lambda_region_map=1.0)
+    head = policy.model.region_map_head
+    assert head is not None and _trained_setup(root)[0].model.region_map_head is None
+    batch = batch_from(ds, FRAMES, pre)
+    policy.train()
+    loss, info = policy(batch)
+    assert info["map_loss"] > 0 and info["box_loss"] == 0
+    loss.backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head.parameters())
+    # A map over the current frame at the latent grid (H's tokens un-patchified).
+    feats, _ = policy.model.features(batch)
+    assert head.predict(feats).shape == (len(batch[schema.ACTION]), SIZE // 8, SIZE // 8)
+    # Training only: select_action never reads it; and its weights are part of the architecture.
+    calls = []
+    head.predict = lambda *a: calls.append(1)
+    policy.eval().reset()
+    policy.select_action(_observation(batch))
+    assert calls == [] and policy.config.architecture()["region_map_head"] == "true"
+    assert "region_map_head" not in EndoWAMConfig(device="cpu").architecture()
+
+
+def test_region_map_head_learns_where_the_box_is(root):
+    """A few steps on one batch move the map's centre towards the annotated boxes: the loss reaches
+    the head's weights with the right sign (a wrong box convention or flipped map would not)."""
+    torch.manual_seed(0)
+    policy, pre, _, ds = _trained_setup(root, lambda_region_map=1.0, lambda_video=0.0, variant="none")
+    batch = batch_from(ds, FRAMES, pre)
+    seen = batch[schema.TARGET_VALID][:, 0].reshape(-1) > 0.5
+    assert seen.sum() > 0
+    obb = batch[schema.TARGET_OBB][:, 0]
+
+    def error() -> float:
+        with torch.no_grad():
+            feats, _ = policy.model.features(batch)
+            centre = map_centre(policy.model.region_map_head.predict(feats))
+        return float((centre - obb[:, :2]).norm(dim=-1)[seen].mean())
+
+    before = error()
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    policy.train()
+    for _ in range(30):
+        loss, _ = policy(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    policy.eval()
+    assert error() < 0.5 * before
 
 
 @pytest.mark.parametrize("variant", ["fg", "fg_gen", "eg"])
