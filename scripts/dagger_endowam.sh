@@ -71,6 +71,6 @@ OMP_NUM_THREADS=1 .venv/bin/endowam-learning-curve --train-dir "$W/train" --held
 final="$W/train/checkpoints/$(printf %06d "$STEPS")/pretrained_model"
 recipe_card_once "$final" --dataset "$W/aggregate" --heldout "$R/heldout" --steps "$STEPS" --episodes "$EPISODES" \
   --batch-size 16 --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) --base "$DRIVER" \
-  --command "DAGGER_STEPS=$STEPS DAGGER_EPISODES=$EPISODES DAGGER_BETA=$BETA ./scripts/dagger_endowam.sh"
+  --command "RECIPE_DIR=$R RECIPE_EPISODES=${RECIPE_EPISODES:-20} DAGGER_DRIVER=$DRIVER DAGGER_BC_STEPS=$BC_STEPS DAGGER_STEPS=$STEPS DAGGER_EPISODES=$EPISODES DAGGER_BETA=$BETA ./scripts/dagger_endowam.sh"
 ship "$final" "$SHIP" DAGGER_SHIP || exit 0
 stamp "done"

@@ -34,7 +34,7 @@ t_train=$(date +%s)
 final="$W/train_$POLICY/checkpoints/$(printf %06d "$STEPS")/pretrained_model"
 recipe_card_once "$final" --dataset "$W/endomotion" --heldout "$W/heldout" --steps "$STEPS" --episodes "$EPISODES" \
   --batch-size "$BATCH" --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) \
-  --command "RECIPE_DIR=$W RECIPE_STEPS=$STEPS RECIPE_BATCH=$BATCH ./scripts/train_baseline.sh $POLICY"
+  --command "RECIPE_DIR=$W RECIPE_STEPS=$STEPS RECIPE_EPISODES=$EPISODES RECIPE_BATCH=$BATCH ./scripts/train_baseline.sh $POLICY"
 stamp "learning curve"
 OMP_NUM_THREADS=1 .venv/bin/endowam-learning-curve --train-dir "$W/train_$POLICY" --heldout "$W/heldout" \
   --out results/learning_curve --episodes 8 --seed 3000 --work-dir "$W/learning_curve" --label "$POLICY"

@@ -208,6 +208,12 @@ class EndoWAMConfig(PreTrainedConfig):
     paper) builds no head. The labels are nearly a function of that box and the state (an MLP on
     them predicts the 5-bin labels of held-out episodes at 96 / 96 / 94 %), so this teaches H where
     to look long before the action loss alone does.
+    state_in_world_model: with use_state, the normalised state also enters the world model, as one
+      more token of its cross-attention context (a linear map to the text width), so H and every
+      head reading it can use the insertion reading; False (the default) gives the state to the
+      action expert only. The per-pixel annotator of `endowam-perception-probe` tells the target
+      from its look-alike mostly by that reading (held-out target IoU 0.31 from the frame, 0.48
+      with it), which H cannot do without it.
     lambda_region_map: weight of a training-only loss on a dense map of that same current region:
       each of H's current-frame tokens predicts which of its latent cells the box covers
       (`grounding.RegionMapHead`, binary cross-entropy + Dice against the box's cell coverage);
@@ -234,6 +240,7 @@ class EndoWAMConfig(PreTrainedConfig):
     action_decoding: str = "argmax"
     temporal_ensemble_coeff: float | None = None
     use_state: bool = False
+    state_in_world_model: bool = False
     action_class_weights: list[list[float]] | None = None
     balance_action_classes: bool = True
     phase_loss_weights: list[float] | None = None
@@ -374,6 +381,10 @@ class EndoWAMConfig(PreTrainedConfig):
         )
         need(self.crop_size % 8 == 0, f"crop_size must be a multiple of 8, got {self.crop_size}")
         need(
+            self.use_state or not self.state_in_world_model,
+            "state_in_world_model=True reads observation.state: it needs use_state=True",
+        )
+        need(
             min(self.lambda_video, self.lambda_ground, self.lambda_box, self.lambda_region_map) >= 0,
             "loss weights (lambda_video, lambda_ground, lambda_box, lambda_region_map) must be >= 0",
         )
@@ -462,6 +473,8 @@ class EndoWAMConfig(PreTrainedConfig):
         arch["box_head"] = json.dumps(self.lambda_box > 0)
         if self.fine_tokens:  # absent when off, so checkpoints from before the field still match
             arch["fine_tokens"] = json.dumps(True)
+        if self.state_in_world_model:  # the same
+            arch["state_in_world_model"] = json.dumps(True)
         if self.lambda_region_map > 0:  # the same
             arch["region_map_head"] = json.dumps(True)
         return arch

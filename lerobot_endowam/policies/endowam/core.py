@@ -123,6 +123,9 @@ class EndoWAM(nn.Module):
             self.world_model.dim, config.chunk_size, config.n_bins, config.expert_dim, config.expert_layers,
             config.expert_heads, config.expert_dropout, state_dim, latent_dim,
         )  # fmt: skip
+        # With `state_in_world_model`: the state as one more token of the DiT's text context.
+        text_width = int(config.transformer_kwargs["text_embed_dim"])
+        self.state_context = nn.Linear(state_dim, text_width) if config.state_in_world_model else None
         self.grounding = self._build_grounding()
         # Training only, like the grounding branch: the current task region's box regressed from
         # what the action expert reads (H, and the fine tokens with `fine_tokens`).
@@ -185,6 +188,11 @@ class EndoWAM(nn.Module):
             crop = crop_obb(current, self._eg_boxes(batch, current, training), cfg.image_size)
             cond = torch.cat([wm.encoder.encode_images(crop)[:, :, None], cond], dim=2)
         context, context_mask = wm.text_context(task_list(batch, current.shape[0]), current.device)
+        if self.state_context is not None:
+            token = self.state_context(self._state(batch).to(self.state_context.weight.dtype))[:, None]
+            context = torch.cat([context, token.to(context.dtype)], dim=1)
+            if context_mask is not None:
+                context_mask = torch.cat([context_mask, context_mask.new_ones(context_mask.shape[0], 1)], dim=1)
         return cond, context, context_mask
 
     def _features(self, batch: dict[str, Any], training: bool) -> tuple[Features, tuple]:

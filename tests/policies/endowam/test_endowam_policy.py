@@ -464,6 +464,23 @@ def test_region_map_head_learns_where_the_box_is(root):
     assert error() < 0.5 * before
 
 
+def test_state_in_world_model_lets_h_read_the_state(root):
+    """H is the world model's: with state_in_world_model the insertion reading changes it (the
+    grounding and region-map heads read H only); without, only the action expert sees the state."""
+    for on in (True, False):
+        torch.manual_seed(0)
+        policy, pre, _, ds = _trained_setup(root, use_state=True, state_in_world_model=on)
+        policy.eval()
+        batch = batch_from(ds, FRAMES[:2], pre)
+        moved = dict(batch, **{schema.STATE: batch[schema.STATE] + 1.0})
+        h, h_moved = (policy.model.features(b)[0].tokens for b in (batch, moved))
+        assert (not torch.allclose(h, h_moved)) == on
+        assert (policy.model.state_context is not None) == on
+        assert ("state_in_world_model" in policy.config.architecture()) == on
+    with pytest.raises(ValueError, match="state_in_world_model=True .* needs use_state=True"):
+        EndoWAMConfig(device="cpu", state_in_world_model=True)
+
+
 @pytest.mark.parametrize("variant", ["fg", "fg_gen", "eg"])
 def test_video_loss_on_a_batch_fraction(root, variant):
     """video_batch_fraction < 1: the video pass sees only the first ceil(fraction * B) samples, with
