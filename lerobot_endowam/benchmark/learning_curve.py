@@ -90,9 +90,8 @@ def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_siz
     `box_err`, the centre distance in view units (FOV radius 1); with a region-map head `map_err`,
     the same distance for the map's probability-weighted centre (`grounding.map_centre`)."""
     from lerobot_endowam.endomotion.schema import TARGET_OBB
-    from lerobot_endowam.policies.endowam.modeling_endowam import chunk_labels
-
     from lerobot_endowam.policies.endowam.grounding import map_centre
+    from lerobot_endowam.policies.endowam.modeling_endowam import chunk_labels
 
     box_head = policy.model.box_head  # None without lambda_box
     map_head = policy.model.region_map_head  # None without lambda_region_map
