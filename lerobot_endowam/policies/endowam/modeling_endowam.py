@@ -155,7 +155,10 @@ class EndoWAMPolicy(PreTrainedPolicy):
         """(..., n_bins) logits -> (...) commands: the argmax bin's centre, or with
         `action_decoding="expectation"` the probability-weighted mean of the bin centres."""
         if self.config.action_decoding == "expectation":
-            return logits.softmax(-1) @ self.bin_centres
+            # In float32 also inside lerobot-eval's autocast (use_amp): a bfloat16 matrix product
+            # here would hand lerobot-eval a bfloat16 action, which numpy cannot take.
+            with torch.autocast(self.bin_centres.device.type, enabled=False):
+                return logits.float().softmax(-1) @ self.bin_centres
         return self.bin_centres[logits.argmax(-1)]
 
     @torch.no_grad()

@@ -625,6 +625,15 @@ def test_use_amp_runs_bfloat16_with_float32_weights_and_matches_float32(root):
     assert low.dtype == torch.float32  # decode and the losses read float32 logits
     assert (low - ref).abs().max() < 0.05 * ref.abs().max()
     assert (low.argmax(-1) == ref.argmax(-1)).float().mean() > 0.9
+    # lerobot-eval runs select_action inside its own bfloat16 autocast when use_amp is on and hands
+    # the action to numpy: both decodings return float32 there (expectation once returned bfloat16).
+    for decoding in ("argmax", "expectation"):
+        amp.config.action_decoding = decoding
+        amp.reset()
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            action = amp.select_action(obs)
+        assert action.dtype == torch.float32 and action.numpy().shape == (len(obs["task"]), 3)
+    amp.config.action_decoding = "argmax"
     # What reads H outside the policy's own passes (the learning curve's box head, the attention
     # overlay) runs under the same precision and returns float32 close to float32's.
     from lerobot_endowam.benchmark.attention import attention_map
