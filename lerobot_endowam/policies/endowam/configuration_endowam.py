@@ -513,9 +513,13 @@ class EndoWAMConfig(PreTrainedConfig):
         if self.uses_target_annotations:
             missing += [k for k in (TARGET_OBB, TARGET_VALID) if k not in dataset_features]
         if missing:
-            hint = " (or --policy.variant=none, which needs no target boxes)" if self.uses_target_annotations else ""
+            needs = [f"variant {self.variant!r}"] if self.variant in VARIANTS_NEEDING_TARGETS else []
+            needs += [f"{name} > 0" for name in ("lambda_box", "lambda_region_map") if getattr(self, name) > 0]
+            if self.variant == "eg" and self.eg_source == "annotation":
+                needs.append("eg_source='annotation'")
+            hint = f" (the boxes are read by {', '.join(needs)}; turn those off to train without them)" if needs else ""
             raise ValueError(
-                f"EndoWAM variant {self.variant!r} trains on {missing}, which this dataset does not have. "
+                f"EndoWAM trains on {missing}, which this dataset does not have. "
                 f"Use an EndoMotion dataset (lerobot_endowam.endomotion.schema){hint}."
             )
         image = dataset_features.get(self.image_key)

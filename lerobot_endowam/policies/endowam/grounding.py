@@ -97,13 +97,26 @@ def box_occupancy(obb: Tensor, grid: tuple[int, int], samples: int = 4) -> Tenso
 
 
 def map_centre(logits: Tensor) -> Tensor:
-    """(N, h, w) map logits -> (N, 2) probability-weighted cell centre (x, y) in image fractions."""
-    p = torch.sigmoid(logits.float())
-    h, w = p.shape[-2:]
-    ys = (torch.arange(h, device=p.device, dtype=p.dtype) + 0.5) / h
+    """(N, h, w) map logits -> (N, 2) centre (x, y) in image fractions of the map's peak blob: the
+    probability-weighted mean of the cell centres over the cells connected to the most probable
+    one with at least half its probability. Not the whole map's mean: the background's small
+    probabilities would pull that towards the image centre, and it would fall between two blobs."""
+    p = torch.sigmoid(logits.float())[:, None]  # (N, 1, h, w)
+    n, _, h, w = p.shape
+    peak = p.flatten(1).max(-1).values.view(n, 1, 1, 1)
+    bright = p >= 0.5 * peak
+    blob = (p == peak) & bright
+    blob = blob & (blob.flatten(1).cumsum(-1).view_as(blob) == 1)  # one peak cell where several tie
+    for _ in range(h + w):  # grow the peak's cell through its bright 8-neighbours (a flood fill)
+        grown = F.max_pool2d(blob.float(), 3, stride=1, padding=1).bool() & bright
+        if torch.equal(grown, blob):
+            break
+        blob = grown
+    weight = (p * blob)[:, 0]
+    mass = weight.sum(dim=(1, 2))
     xs = (torch.arange(w, device=p.device, dtype=p.dtype) + 0.5) / w
-    mass = p.sum(dim=(1, 2)).clamp_min(1e-6)
-    return torch.stack([(p.sum(1) * xs).sum(-1) / mass, (p.sum(2) * ys).sum(-1) / mass], dim=-1)
+    ys = (torch.arange(h, device=p.device, dtype=p.dtype) + 0.5) / h
+    return torch.stack([(weight.sum(1) * xs).sum(-1) / mass, (weight.sum(2) * ys).sum(-1) / mass], dim=-1)
 
 
 class RegionMapHead(nn.Module):

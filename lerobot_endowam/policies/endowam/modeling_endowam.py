@@ -218,7 +218,7 @@ class EndoWAMPolicy(PreTrainedPolicy):
 
     def conditioning(self, batch: dict[str, Any], training: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
         """Clean conditioning latents (B, C, n_cond, h, w) and the text context of the batch."""
-        self._check_observation(batch, state=False)
+        self._check_observation(batch, state=self.config.state_in_world_model)  # the DiT reads it then
         with self.precision():
             return self.model.conditioning(batch, training)
 

@@ -412,6 +412,17 @@ def test_box_occupancy_covers_the_rotated_box_and_the_map_centre_finds_it():
     assert box_occupancy(box, (16, 16)).mean().item() == pytest.approx(0.06, abs=0.004)
     logits = torch.logit(box_occupancy(box, (16, 16)).clamp(1e-4, 1 - 1e-4))
     assert torch.allclose(map_centre(logits), box[:, :2], atol=0.01)
+    # Counter-clockwise in the image (y down, schema.py): a long thin box at +45 degrees runs from
+    # the bottom left to the top right, as crop_obb reads it.
+    diagonal = box_occupancy(torch.tensor([[0.5, 0.5, 1.2, 0.1, math.pi / 4]]), (4, 4))[0]
+    assert diagonal[0, 3] > 0.2 and diagonal[3, 0] > 0.2 and diagonal[0, 0] == diagonal[3, 3] == 0
+    image = box_occupancy(torch.tensor([[0.5, 0.5, 1.2, 0.1, math.pi / 4]]), (32, 32))[None]
+    assert crop_obb(image, torch.tensor([[0.5, 0.5, 1.0, 0.08, math.pi / 4]]), 16).mean() > 0.9
+    # The map's centre is its peak's: a background probability of 0.01 everywhere and a second,
+    # fainter blob elsewhere do not pull it (a whole-map mean would land near the image centre).
+    small = torch.tensor([[0.8, 0.8, 0.1, 0.1, 0.0]])
+    p = (0.01 + 0.98 * box_occupancy(small, (16, 16)) + 0.5 * box_occupancy(torch.tensor([[0.2, 0.3, 0.1, 0.1, 0.0]]), (16, 16)))
+    assert torch.allclose(map_centre(torch.logit(p.clamp(max=0.999))), small[:, :2], atol=0.02)
 
 
 def test_region_map_loss_trains_a_dense_head_that_inference_never_runs(root):
@@ -477,6 +488,10 @@ def test_state_in_world_model_lets_h_read_the_state(root):
         assert (not torch.allclose(h, h_moved)) == on
         assert (policy.model.state_context is not None) == on
         assert ("state_in_world_model" in policy.config.architecture()) == on
+        if on:  # what the DiT reads is checked before it is read
+            no_state = {k: v for k, v in batch.items() if k != schema.STATE}
+            with pytest.raises(ValueError, match=schema.STATE):
+                policy.conditioning(no_state)
     with pytest.raises(ValueError, match="state_in_world_model=True .* needs use_state=True"):
         EndoWAMConfig(device="cpu", state_in_world_model=True)
 
