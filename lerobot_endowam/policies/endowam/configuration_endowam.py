@@ -513,11 +513,13 @@ class EndoWAMConfig(PreTrainedConfig):
         if self.uses_target_annotations:
             missing += [k for k in (TARGET_OBB, TARGET_VALID) if k not in dataset_features]
         if missing:
-            needs = [f"variant {self.variant!r}"] if self.variant in VARIANTS_NEEDING_TARGETS else []
-            needs += [f"{name} > 0" for name in ("lambda_box", "lambda_region_map") if getattr(self, name) > 0]
+            needs = [f"variant {self.variant!r} (--policy.variant=none needs none)"] * (
+                self.variant in VARIANTS_NEEDING_TARGETS)
+            needs += [f"{name} > 0 (--policy.{name}=0)" for name in ("lambda_box", "lambda_region_map")
+                      if getattr(self, name) > 0]  # fmt: skip
             if self.variant == "eg" and self.eg_source == "annotation":
-                needs.append("eg_source='annotation'")
-            hint = f" (the boxes are read by {', '.join(needs)}; turn those off to train without them)" if needs else ""
+                needs.append("eg_source='annotation' (--policy.eg_source=detector)")
+            hint = f"; the target boxes are read by {', '.join(needs)}" if needs else ""
             raise ValueError(
                 f"EndoWAM trains on {missing}, which this dataset does not have. "
                 f"Use an EndoMotion dataset (lerobot_endowam.endomotion.schema){hint}."

@@ -295,9 +295,12 @@ def test_bad_input_fails_clearly(root):
 def test_config_rejects_unusable_setups():
     features = {k: {"shape": (SIZE, SIZE, 3) if k == schema.IMAGE else (1,)} for k in schema.features(SIZE)}
     no_targets = {k: v for k, v in features.items() if k not in (schema.TARGET_OBB, schema.TARGET_VALID)}
-    with pytest.raises(ValueError, match=r"variant 'fg' trains on \['observation.target_obb'.*variant=none"):
+    with pytest.raises(ValueError, match=r"trains on \['observation.target_obb'.*variant 'fg' \(--policy.variant=none"):
         small_config(SIZE, variant="fg").set_dataset_feature_metadata(no_targets)
     small_config(SIZE, variant="none").set_dataset_feature_metadata(no_targets)  # fine without boxes
+    # The current-region heads read the boxes too, whatever the variant; the message names them.
+    with pytest.raises(ValueError, match=r"lambda_region_map > 0 \(--policy.lambda_region_map=0\)"):
+        small_config(SIZE, variant="none", lambda_region_map=1.0).set_dataset_feature_metadata(no_targets)
     with pytest.raises(ValueError, match="set --policy.image_size=64"):
         small_config(128).set_dataset_feature_metadata(features)
     with pytest.raises(ValueError, match="needs the camera"):
