@@ -88,7 +88,7 @@ def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_siz
     them), the annotated box `obb`
     (6, as `obb_regression_target` writes it), and with a box head its prediction `pred` (6) and
     `box_err`, the centre distance in view units (FOV radius 1); with a region-map head `map_err`,
-    the same distance for the map's probability-weighted centre (`grounding.map_centre`)."""
+    the same distance for the centre of the map's peak blob (`grounding.map_centre`)."""
     from lerobot_endowam.endomotion.schema import TARGET_OBB
     from lerobot_endowam.policies.endowam.grounding import map_centre
     from lerobot_endowam.policies.endowam.modeling_endowam import chunk_labels
@@ -105,13 +105,12 @@ def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_siz
                 boxes = None if box_head is None else box_head.predict(feats)[:, 0].float()
                 centres = None if map_head is None else map_centre(map_head.predict(feats))
             out = _frame_columns(batch, pred == labels, labels, valid)
+            centre = batch[TARGET_OBB][:, 0, :2].float()  # the annotated box's
             if box_head is not None:
-                obb = batch[TARGET_OBB][:, 0].float()
                 out["pred"] = boxes
-                out["box_err"] = 2.0 * torch.linalg.vector_norm(out["pred"][:, :2] - obb[:, :2], dim=-1)
+                out["box_err"] = 2.0 * torch.linalg.vector_norm(boxes[:, :2] - centre, dim=-1)
             if centres is not None:
-                obb = batch[TARGET_OBB][:, 0].float()
-                out["map_err"] = 2.0 * torch.linalg.vector_norm(centres - obb[:, :2], dim=-1)
+                out["map_err"] = 2.0 * torch.linalg.vector_norm(centres - centre, dim=-1)
             for k, v in out.items():
                 cols.setdefault(k, []).append(v)
     return {k: torch.cat(v).numpy() for k, v in cols.items()}

@@ -229,13 +229,14 @@ class EndoWAM(nn.Module):
             loss_ground = self.grounding_loss(feats, targets)
             loss = loss + cfg.lambda_ground * loss_ground
         loss_box, loss_map = zero, zero
-        if self.box_head is not None or self.region_map_head is not None:  # the current region's weight (B, 1)
+        if self.box_head is not None or self.region_map_head is not None:  # the current region, weighted (B, 1)
+            box = batch[TARGET_OBB][:, :1].float()
             seen = ((per_frame(batch, TARGET_VALID)[:, :1] > 0.5) & ~pad[:, :1]).float() * phase_w[:, None]
         if self.box_head is not None:
-            loss_box = self.box_head(feats, batch[TARGET_OBB][:, :1].float(), seen)
+            loss_box = self.box_head(feats, box, seen)
             loss = loss + cfg.lambda_box * loss_box
         if self.region_map_head is not None:
-            loss_map = self.region_map_head(feats, batch[TARGET_OBB][:, 0].float(), seen[:, 0])
+            loss_map = self.region_map_head(feats, box[:, 0], seen[:, 0])
             loss = loss + cfg.lambda_region_map * loss_map
         info = {
             "action_loss": float(loss_action.detach()),
