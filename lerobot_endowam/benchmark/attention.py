@@ -107,7 +107,7 @@ def attention_map(policy: Any, batch: dict) -> tuple[np.ndarray, float]:
     the weight of each cell's fine token."""
     feats, state = policy.features(batch)  # the inference pass, fixed noise seed
     with policy.precision():  # bfloat16 H under use_amp: the expert runs as it does at inference
-        _, maps = policy.model.action_expert.cross_attention(feats, state)
+        _, maps = policy.model.action_expert.cross_attention(feats, state, policy.model.region_summary(feats))
     weights = maps[-1][0].mean(dim=(0, 1)).double()  # (N,): heads and queries averaged
     t, h, w = feats.grid
     i = current_frame(policy)

@@ -106,6 +106,7 @@ class ActionExpert(nn.Module):
         dropout: float = 0.0,
         state_dim: int | None = None,
         latent_dim: int | None = None,
+        region_dim: int | None = None,
     ) -> None:
         super().__init__()
         self.chunk_size, self.n_bins = chunk_size, n_bins
@@ -113,6 +114,8 @@ class ActionExpert(nn.Module):
         self.context = ContextProjection(context_dim, dim, latent_dim)
         # Optional proprioception: one extra context token.
         self.state_proj = nn.Linear(state_dim, dim) if state_dim else None
+        # Optional region summary (grounding.map_summary, `map_token`): one more context token.
+        self.region_proj = nn.Linear(region_dim, dim) if region_dim else None
         layer = nn.TransformerDecoderLayer(
             dim, n_heads, 4 * dim, dropout, activation="gelu", batch_first=True, norm_first=True
         )
@@ -120,31 +123,35 @@ class ActionExpert(nn.Module):
         self.blocks = nn.TransformerDecoder(layer, n_layers, norm=nn.LayerNorm(dim))
         self.head = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, len(AXES) * n_bins))
 
-    def memory(self, feats: Features, state: Tensor | None = None) -> Tensor:
+    def memory(self, feats: Features, state: Tensor | None = None, region: Tensor | None = None) -> Tensor:
         """What the queries cross-attend to: H's tokens (then the fine tokens, with `latent_dim`),
-        then the state token (with `state_dim`)."""
+        then the state token (with `state_dim`), then the region token (with `region_dim`)."""
         memory = self.context(feats)
-        if self.state_proj is not None:
-            if state is None:
-                raise ValueError("this action expert was built with use_state=True but got no state")
-            memory = torch.cat([memory, self.state_proj(state)[:, None]], dim=1)
+        for proj, x, name in ((self.state_proj, state, "use_state=True"), (self.region_proj, region, "map_token=True")):
+            if proj is None:
+                continue
+            if x is None:
+                raise ValueError(f"this action expert was built with {name} but got no {name.split('=')[0]} input")
+            memory = torch.cat([memory, proj(x.to(proj.weight.dtype))[:, None].to(memory.dtype)], dim=1)
         return memory
 
-    def forward(self, feats: Features, state: Tensor | None = None) -> Tensor:
+    def forward(self, feats: Features, state: Tensor | None = None, region: Tensor | None = None) -> Tensor:
         """-> logits (B, K, 3, n_bins)."""
-        memory = self.memory(feats, state)
+        memory = self.memory(feats, state, region)
         q = self.queries[None].expand(memory.shape[0], -1, -1)
         x = self.blocks(q, memory)
         return self.head(x).unflatten(-1, (len(AXES), self.n_bins))
 
-    def cross_attention(self, feats: Features, state: Tensor | None = None) -> tuple[Tensor, list[Tensor]]:
+    def cross_attention(
+        self, feats: Features, state: Tensor | None = None, region: Tensor | None = None
+    ) -> tuple[Tensor, list[Tensor]]:
         """`forward` plus each layer's cross-attention weights, for attention maps (paper Fig. 5).
 
         -> (logits (B, K, 3, n_bins), [(B, heads, K, N) per layer]); N = H's tokens (+ the fine
-        tokens, + the state token last, when the expert has them). The norm_first decoder layer's
+        tokens, + the state token, + the region token last, when the expert has them). The norm_first decoder layer's
         computation is written out with each layer's own modules because nn.TransformerDecoderLayer discards the weights
         (need_weights=False); `forward` stays the fast path."""
-        memory = self.memory(feats, state)
+        memory = self.memory(feats, state, region)
         x = self.queries[None].expand(memory.shape[0], -1, -1)
         maps = []
         for layer in self.blocks.layers:

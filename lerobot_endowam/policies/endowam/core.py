@@ -9,7 +9,7 @@ shape, one instruction per sample, the supervision keys); it raises no input err
 One code path for H (`features`): encode the current frame (plus the EG crop), embed the task
 string, run the world model's single pass. Training (`forward`) adds, on top of the same H, the
 video co-training loss (a second, full pass at a random flow time) and the grounding loss;
-inference adds only the action expert (`action_logits`). Nothing at inference decodes frames or
+inference adds only the action expert (`action_logits`; with `map_token`, the region map it reads). Nothing at inference decodes frames or
 touches the grounding branch (`tests/policies/endowam/test_endowam_policy.py` counts the calls).
 """
 
@@ -27,7 +27,15 @@ from lerobot_endowam.endomotion.schema import ACTION, PHASE, TARGET_OBB, TARGET_
 
 from .action_expert import AXES, ActionExpert, action_loss, axis_accuracy
 from .configuration_endowam import EndoWAMConfig
-from .grounding import GroundingDiT, OBBHead, RegionMapHead, crop_obb, detector_boxes
+from .grounding import (
+    MAP_SUMMARY,
+    GroundingDiT,
+    OBBHead,
+    RegionMapHead,
+    crop_obb,
+    detector_boxes,
+    map_summary,
+)
 from .world_model import (
     BlockDCTEncoder,
     CosmosBackbone,
@@ -122,6 +130,7 @@ class EndoWAM(nn.Module):
         self.action_expert = ActionExpert(
             self.world_model.dim, config.chunk_size, config.n_bins, config.expert_dim, config.expert_layers,
             config.expert_heads, config.expert_dropout, state_dim, latent_dim,
+            len(MAP_SUMMARY) if config.map_token else None,
         )  # fmt: skip
         # With `state_in_world_model`: the state as one more token of the DiT's text context.
         text_width = int(config.transformer_kwargs["text_embed_dim"])
@@ -130,7 +139,8 @@ class EndoWAM(nn.Module):
         # Training only, like the grounding branch: the current task region's box regressed from
         # what the action expert reads (H, and the fine tokens with `fine_tokens`).
         self.box_head = OBBHead(self.world_model.dim, 1, latent_dim=latent_dim) if config.lambda_box > 0 else None
-        # Training only too: the same region as a dense map on H's current-frame tokens.
+        # The same region as a dense map on H's current-frame tokens: training only, unless the
+        # action expert reads it (`map_token`).
         patch = int(config.transformer_kwargs["patch_size"][1])
         self.region_map_head = RegionMapHead(self.world_model.dim, patch) if config.lambda_region_map > 0 else None
         weights = config.action_class_weights or [[1.0] * config.n_bins for _ in AXES]
@@ -174,9 +184,20 @@ class EndoWAM(nn.Module):
         feats, _ = self._features(batch, training=False)
         return feats, self._state(batch)
 
-    def action_logits(self, feats: Features, state: Tensor | None = None) -> Tensor:
-        """The action expert on H (and the state): (B, chunk_size, 3, n_bins) logits."""
-        return self.action_expert(feats, state)
+    def action_logits(self, feats: Features, state: Tensor | None = None, region_map: Tensor | None = None) -> Tensor:
+        """The action expert on H (and the state, and with `map_token` the region map's summary):
+        (B, chunk_size, 3, n_bins) logits. region_map: the map's logits when the caller has them
+        already (training), else predicted here."""
+        return self.action_expert(feats, state, self.region_summary(feats, region_map))
+
+    def region_summary(self, feats: Features, region_map: Tensor | None = None) -> Tensor | None:
+        """With `map_token`: `map_summary` (B, 4) of the region map on H, detached: the map learns
+        from its own loss only, the action expert reads what it found. None without."""
+        if not self.config.map_token:
+            return None
+        if region_map is None:
+            region_map = self.region_map_head.predict(feats)
+        return map_summary(region_map.detach())
 
     def conditioning(self, batch: dict[str, Any], training: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
         """Clean conditioning latents (B, C, n_cond, h, w) and the text context of the batch."""
@@ -215,7 +236,8 @@ class EndoWAM(nn.Module):
         feats, conditioning = self._features(batch, training=True)
 
         labels, mask = chunk_labels(batch, cfg.n_bins)
-        logits = self.action_logits(feats, self._state(batch))
+        region_map = self.region_map_head.predict(feats) if self.region_map_head is not None else None
+        logits = self.action_logits(feats, self._state(batch), region_map)
         phase_w = self._phase_weights(batch)  # (B,): how much each sample counts in the supervised losses
         loss_action = action_loss(logits, labels, mask * phase_w[:, None, None], self.class_weights)
 
@@ -236,7 +258,7 @@ class EndoWAM(nn.Module):
             loss_box = self.box_head(feats, box, seen)
             loss = loss + cfg.lambda_box * loss_box
         if self.region_map_head is not None:
-            loss_map = self.region_map_head(feats, box[:, 0], seen[:, 0])
+            loss_map = self.region_map_head.loss(region_map, box[:, 0], seen[:, 0])
             loss = loss + cfg.lambda_region_map * loss_map
         info = {
             "action_loss": float(loss_action.detach()),

@@ -8,7 +8,8 @@ except the EG crop, which is an input.
   crop with its own diffusion step.
 - `OBBHead` ("cg"): regresses the future boxes (cx, cy, w, h, sin 2theta, cos 2theta) from H.
 - `RegionMapHead` (`lambda_region_map`, any variant): a dense map of where the current frame's
-  task region lies, per sub-cell of H's current-frame tokens (`box_occupancy` is its target).
+  task region lies, per sub-cell of H's current-frame tokens (`box_occupancy` is its target);
+  with `map_token` it also runs at inference, and the action expert reads its `map_summary`.
 - "fg_gen" needs only `crop_obb` (its crops become extra generated frames of the world model).
 - "eg": `detector_boxes` finds the current task region in the pixels (the baseline servo's
   detector, `policies/lumen_detector.py`, stands in for a fine-tuned grounding expert), `crop_obb`
@@ -96,31 +97,60 @@ def box_occupancy(obb: Tensor, grid: tuple[int, int], samples: int = 4) -> Tenso
     return inside.float().unflatten(1, (h, samples)).unflatten(3, (w, samples)).mean(dim=(2, 4))
 
 
-def map_centre(logits: Tensor) -> Tensor:
-    """(N, h, w) map logits -> (N, 2) centre (x, y) in image fractions of the map's peak blob: the
-    probability-weighted mean of the cell centres over the cells connected to the most probable
-    one with at least half its probability. Not the whole map's mean: the background's small
-    probabilities would pull that towards the image centre, and it would fall between two blobs."""
+def _peak_blob(logits: Tensor) -> tuple[Tensor, Tensor]:
+    """(N, h, w) map logits -> (probabilities (N, h, w), the peak blob's probabilities (N, h, w),
+    zero outside it): the cells connected to the most probable one with at least half its
+    probability (a flood fill through 8-neighbours)."""
     p = torch.sigmoid(logits.float())[:, None]  # (N, 1, h, w)
     n, _, h, w = p.shape
     peak = p.flatten(1).max(-1).values.view(n, 1, 1, 1)
     bright = p >= 0.5 * peak
     blob = (p == peak) & bright
     blob = blob & (blob.flatten(1).cumsum(-1).view_as(blob) == 1)  # one peak cell where several tie
-    for _ in range(h + w):  # grow the peak's cell through its bright 8-neighbours (a flood fill)
+    for _ in range(h + w):  # grow the peak's cell through its bright 8-neighbours
         grown = F.max_pool2d(blob.float(), 3, stride=1, padding=1).bool() & bright
         if torch.equal(grown, blob):
             break
         blob = grown
-    weight = (p * blob)[:, 0]
+    return p[:, 0], (p * blob)[:, 0]
+
+
+def _blob_centre(weight: Tensor) -> Tensor:
+    """(N, h, w) non-negative weights -> (N, 2) their mean cell centre (x, y) in image fractions."""
+    h, w = weight.shape[-2:]
     mass = weight.sum(dim=(1, 2))
-    xs = (torch.arange(w, device=p.device, dtype=p.dtype) + 0.5) / w
-    ys = (torch.arange(h, device=p.device, dtype=p.dtype) + 0.5) / h
+    xs = (torch.arange(w, device=weight.device, dtype=weight.dtype) + 0.5) / w
+    ys = (torch.arange(h, device=weight.device, dtype=weight.dtype) + 0.5) / h
     return torch.stack([(weight.sum(1) * xs).sum(-1) / mass, (weight.sum(2) * ys).sum(-1) / mass], dim=-1)
 
 
+def map_centre(logits: Tensor) -> Tensor:
+    """(N, h, w) map logits -> (N, 2) centre (x, y) in image fractions of the map's peak blob: the
+    probability-weighted mean of the cell centres over the cells connected to the most probable
+    one with at least half its probability. Not the whole map's mean: the background's small
+    probabilities would pull that towards the image centre, and it would fall between two blobs."""
+    return _blob_centre(_peak_blob(logits)[1])
+
+
+MAP_SUMMARY = ("dx", "dy", "size", "peak")  # map_summary's columns
+
+
+def map_summary(logits: Tensor) -> Tensor:
+    """(N, h, w) map logits -> (N, 4) what the steering rule reads of a region, from the map's peak
+    blob: its centre's offset from the view's centre (dx, dy in view radii, x right, y down), its
+    size (the side of a square of the blob's probability mass, in view radii) and its peak
+    probability (how sure the map is). The action expert's map token (`map_token`)."""
+    _, blob = _peak_blob(logits)
+    h, w = blob.shape[-2:]
+    offset = 2.0 * _blob_centre(blob) - 1.0
+    size = 2.0 * (blob.sum(dim=(1, 2)) / (h * w)).sqrt()
+    peak = blob.flatten(1).max(-1).values
+    return torch.cat([offset, size[:, None], peak[:, None]], dim=-1)
+
+
 class RegionMapHead(nn.Module):
-    """Training-only dense grounding: each of H's current-frame tokens predicts a p x p patch of a
+    """Dense grounding (training only, unless the action expert reads it: `map_token`): each of H's
+    current-frame tokens predicts a p x p patch of a
     map of the current task region (p = `upsample`, the DiT's own patch size un-done, so the map
     has the latent grid's resolution: 16 x 16 cells of 8 x 8 pixels at 128 px for the small preset).
 
@@ -143,10 +173,15 @@ class RegionMapHead(nn.Module):
         return x.permute(0, 1, 3, 2, 4).reshape(x.shape[0], h * self.upsample, w * self.upsample)
 
     def forward(self, feats: Features, obb: Tensor, valid: Tensor) -> Tensor:
-        """Binary cross-entropy against `box_occupancy` plus a soft Dice term (the region is a few
-        cells of 256: the Dice term keeps the loss from settling on an empty map), averaged over the
-        samples weighted by valid (B,)."""
-        logits = self.predict(feats).float()
+        """`loss` of the map predicted from feats."""
+        return self.loss(self.predict(feats), obb, valid)
+
+    @staticmethod
+    def loss(logits: Tensor, obb: Tensor, valid: Tensor) -> Tensor:
+        """Binary cross-entropy of map logits (B, h, w) against `box_occupancy` of obb (B, 5) plus a
+        soft Dice term (the region is a few cells of 256: the Dice term keeps the loss from settling
+        on an empty map), averaged over the samples weighted by valid (B,)."""
+        logits = logits.float()
         target = box_occupancy(obb, tuple(logits.shape[-2:]))
         bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none").mean(dim=(1, 2))
         p = torch.sigmoid(logits)
@@ -223,6 +258,6 @@ class OBBHead(nn.Module):
 
 
 __all__ = [
-    "GroundingDiT", "OBBHead", "RegionMapHead", "box_occupancy", "crop_obb", "detector_boxes", "map_centre",
-    "obb_regression_target",
+    "MAP_SUMMARY", "GroundingDiT", "OBBHead", "RegionMapHead", "box_occupancy", "crop_obb", "detector_boxes",
+    "map_centre", "map_summary", "obb_regression_target",
 ]

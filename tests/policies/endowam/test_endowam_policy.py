@@ -25,6 +25,7 @@ from lerobot_endowam.policies.endowam.grounding import (  # noqa: E402
     box_occupancy,
     crop_obb,
     map_centre,
+    map_summary,
 )
 from lerobot_endowam.policies.endowam.modeling_endowam import CHECKPOINT_FORMAT, EndoWAMPolicy  # noqa: E402
 from lerobot_env_endoscope.steering import to_bins
@@ -301,6 +302,8 @@ def test_config_rejects_unusable_setups():
     # The current-region heads read the boxes too, whatever the variant; the message names them.
     with pytest.raises(ValueError, match=r"lambda_region_map > 0 \(--policy.lambda_region_map=0\)"):
         small_config(SIZE, variant="none", lambda_region_map=1.0).set_dataset_feature_metadata(no_targets)
+    with pytest.raises(ValueError, match=r"map_token=True reads the region map: it needs lambda_region_map > 0"):
+        small_config(SIZE, map_token=True)
     with pytest.raises(ValueError, match="set --policy.image_size=64"):
         small_config(128).set_dataset_feature_metadata(features)
     with pytest.raises(ValueError, match="needs the camera"):
@@ -476,6 +479,53 @@ def test_region_map_head_learns_where_the_box_is(root):
         opt.step()
     policy.eval()
     assert error() < 0.5 * before
+
+
+def test_map_summary_reads_offset_size_and_confidence_of_the_peak_blob():
+    """dx, dy in view radii (x right, y down), the blob's size as the side of a square of its mass,
+    its peak; a fainter second blob changes none of them."""
+    boxes = torch.tensor([[0.75, 0.25, 0.25, 0.25, 0.0], [0.5, 0.5, 0.5, 0.5, 0.0]])
+    p = 0.01 + 0.98 * box_occupancy(boxes, (16, 16))
+    p[0] += 0.4 * box_occupancy(torch.tensor([[0.2, 0.8, 0.1, 0.1, 0.0]]), (16, 16))[0]
+    s = map_summary(torch.logit(p.clamp(max=0.999)))
+    assert torch.allclose(s[:, :2], torch.tensor([[0.5, -0.5], [0.0, 0.0]]), atol=1e-3)
+    assert torch.allclose(s[:, 2], torch.tensor([0.5, 1.0]), atol=0.01)
+    assert torch.allclose(s[:, 3], torch.tensor([0.99, 0.99]), atol=1e-3)
+    faint = map_summary(torch.logit(0.3 * box_occupancy(boxes[:1], (16, 16)) + 0.01))
+    assert faint[0, 3] < 0.32 and torch.allclose(faint[0, :2], s[0, :2], atol=1e-3)
+
+
+def test_map_token_hands_the_expert_the_detached_region_map(root, tmp_path):
+    """With map_token the map head runs at inference and the actions depend on what it found; the
+    action loss does not reach the map head (detached), the token's projection does; checkpoints
+    carry it in their architecture and reload exactly."""
+    torch.manual_seed(0)
+    policy, pre, _, ds = _trained_setup(root, lambda_region_map=1.0, map_token=True, use_state=True)
+    model = policy.model
+    batch = batch_from(ds, FRAMES[:4], pre)
+    feats, state = model.features(batch)
+    region = model.region_summary(feats)
+    assert region.shape == (4, 4) and not region.requires_grad
+    model.action_logits(feats, state).sum().backward()
+    assert all(p.grad is None for p in model.region_map_head.parameters())
+    assert model.action_expert.region_proj.weight.grad.abs().sum() > 0
+    # The actions follow the map: shifting every map logit's blob moves the logits.
+    base = model.action_logits(feats, state)
+    shifted = torch.roll(model.region_map_head.predict(feats), shifts=(5, 5), dims=(1, 2))
+    assert (model.action_logits(feats, state, shifted) - base).abs().max() > 1e-4
+    # Inference runs the head (select_action), and the architecture says so.
+    calls = []
+    real = model.region_map_head.predict
+    model.region_map_head.predict = lambda *a: calls.append(1) or real(*a)
+    policy.eval().reset()
+    policy.select_action(_observation(batch))
+    assert calls and policy.config.architecture()["map_token"] == "true"
+    assert "map_token" not in small_config(SIZE, lambda_region_map=1.0).architecture()
+    model.region_map_head.predict = real
+    obs = _observation(batch)
+    before = policy.predict_action_chunk(obs)
+    policy.save_pretrained(tmp_path)
+    assert torch.equal(EndoWAMPolicy.from_pretrained(tmp_path).predict_action_chunk(obs), before)
 
 
 def test_state_in_world_model_lets_h_read_the_state(root):
