@@ -88,9 +88,13 @@ def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_siz
     them), the annotated box `obb`
     (6, as `obb_regression_target` writes it), and with a box head its prediction `pred` (6) and
     `box_err`, the centre distance in view units (FOV radius 1); with a region-map head `map_err`,
-    the same distance for the centre of the map's peak blob (`grounding.map_centre`)."""
-    from lerobot_endowam.endomotion.schema import TARGET_OBB
-    from lerobot_endowam.policies.endowam.grounding import map_centre
+    the same distance for the centre of the map's peak blob (`grounding.map_centre`); with
+    `map_conditioning`, `hit_annotated_map` (K, 3): `hit` with the annotated box's coverage in the map's
+    place where the frame has one (`box_occupancy`, the map's training target), what this action
+    expert would do with a perfect map."""
+    from lerobot_endowam.endomotion.schema import TARGET_OBB, TARGET_VALID
+    from lerobot_endowam.policies.endowam.core import per_frame
+    from lerobot_endowam.policies.endowam.grounding import box_occupancy, map_centre
     from lerobot_endowam.policies.endowam.modeling_endowam import chunk_labels
 
     box_head = policy.model.box_head  # None without lambda_box
@@ -103,8 +107,16 @@ def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_siz
             with policy.precision():  # = predict_logits, sharing H
                 pred = policy.model.action_logits(feats, state).argmax(-1)
                 boxes = None if box_head is None else box_head.predict(feats)[:, 0].float()
-                centres = None if map_head is None else map_centre(map_head.predict(feats))
+                maps = None if map_head is None else map_head.predict(feats).float()
+                if policy.config.map_conditioning:
+                    annotated = torch.logit(box_occupancy(batch[TARGET_OBB][:, 0], tuple(maps.shape[-2:])), eps=1e-3)
+                    has_box = (per_frame(batch, TARGET_VALID)[:, 0] > 0.5)[:, None, None]
+                    mixed = torch.where(has_box, annotated, maps)
+                    pred_annotated = policy.model.action_logits(feats, state, mixed).argmax(-1)
             out = _frame_columns(batch, pred == labels, labels, valid)
+            if policy.config.map_conditioning:
+                out["hit_annotated_map"] = (pred_annotated == labels).float()
+            centres = None if maps is None else map_centre(maps)
             centre = batch[TARGET_OBB][:, 0, :2].float()  # the annotated box's
             if box_head is not None:
                 out["pred"] = boxes
@@ -195,6 +207,8 @@ def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 10
     # The executed action (chunk position 0) per phase of the current frame: the final approach is a
     # small share of the frames, so the overall accuracy can hide that the policy misses it.
     phase = f["phase"].round().astype(int)
+    # With `map_conditioning`: the same with the annotated region in the map's place (`heldout_frames`).
+    annotated = f["hit_annotated_map"].astype(np.float64) * valid if "hit_annotated_map" in f else None
     # With a current-region box head: how far its box centre is from the annotated one (view units,
     # FOV radius 1), per phase: whether H knows where the region (the lumen, then the target) is.
     seen = f["box_valid"] > 0.5
@@ -205,11 +219,20 @@ def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 10
         by_phase[name] = {
             "labels": int(n[0]), **{f"acc_{a}": float(hit[i] / max(n[i], 1)) for i, a in enumerate(AXES)},
             **_centre_errors(f, "box_err", "box", here & seen), **_centre_errors(f, "map_err", "map", here & seen),
+            **({} if annotated is None else _accuracies(annotated[here, 0].sum(0), n, "_annotated_map")),
         }  # fmt: skip
     first = hits[0] / np.maximum(counts[0], 1)
     chunk = hits.sum(0) / np.maximum(counts.sum(0), 1)
+    extra = {} if annotated is None else _accuracies(annotated[:, 0].sum(0), counts[0], "_annotated_map")
     return {"samples": len(f["phase"]), **{f"acc_{a}": float(first[i]) for i, a in enumerate(AXES)},
-            **{f"acc_{a}_chunk": float(chunk[i]) for i, a in enumerate(AXES)}, "by_phase": by_phase}
+            **{f"acc_{a}_chunk": float(chunk[i]) for i, a in enumerate(AXES)}, **extra, "by_phase": by_phase}
+
+
+def _accuracies(hits: np.ndarray, counts: np.ndarray, suffix: str) -> dict:
+    """(3,) hits and label counts -> {acc_<axis><suffix>: rate}."""
+    from lerobot_endowam.policies.endowam.action_expert import AXES
+
+    return {f"acc_{a}{suffix}": float(hits[i] / max(counts[i], 1)) for i, a in enumerate(AXES)}
 
 
 def _centre_errors(f: dict, column: str, name: str, rows: np.ndarray) -> dict:
@@ -246,10 +269,12 @@ def closed_loop(checkpoint: Path, out_dir: Path, episodes: int, seed: int = DEV_
 
 def curve(train_dir: Path, heldout_root: Path, out: Path, episodes: int = 8, seed: int = DEV_SEED,
           max_samples: int = 1024, label: str = "endowam", work: Path = Path("outputs/learning_curve"),
-          step_offset: int = 0) -> dict:
+          step_offset: int = 0, refresh_offline: bool = False) -> dict:
     """Evaluate every checkpoint not in `<out>.json` yet; write the JSON and the PNG (lerobot-eval's
     folders and logs go to `work`). `step_offset`: the steps the run started from (a fine-tune, e.g.
-    DAgger from a 6000-step checkpoint, is drawn where it continues that curve)."""
+    DAgger from a 6000-step checkpoint, is drawn where it continues that curve). `refresh_offline`:
+    recompute the offline accuracy of the checkpoints already there (the same weights), keeping their
+    closed-loop results: the offline measures this version records, for seconds, not an eval."""
     if step_offset < 0:
         raise ValueError(f"step_offset must be >= 0, got {step_offset}")
     out_json = out.with_suffix(".json")
@@ -269,9 +294,12 @@ def curve(train_dir: Path, heldout_root: Path, out: Path, episodes: int = 8, see
         key, weights = str(step + step_offset), file_digest(ckpt / "model.safetensors")
         cached = rows.get(key, {})
         if cached.get("weights") == weights and cached.get("closed_loop", {}).get("seeds") == [seed, seed + episodes - 1]:
-            continue
-        row = {"weights": weights, "offline": offline_accuracy(ckpt, heldout_root, max_samples)}
-        row["closed_loop"] = closed_loop(ckpt, work / label / f"step{step + step_offset:06d}", episodes, seed)
+            if not refresh_offline:
+                continue
+            row = {**cached, "offline": offline_accuracy(ckpt, heldout_root, max_samples)}
+        else:
+            row = {"weights": weights, "offline": offline_accuracy(ckpt, heldout_root, max_samples)}
+            row["closed_loop"] = closed_loop(ckpt, work / label / f"step{step + step_offset:06d}", episodes, seed)
         rows[key] = row
         out_json.parent.mkdir(parents=True, exist_ok=True)
         out_json.write_text(json.dumps(result, indent=2) + "\n")  # after every checkpoint: resumable

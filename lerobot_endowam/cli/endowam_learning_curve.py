@@ -30,6 +30,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-samples", type=positive_int, default=1024, help="held-out frames for the offline accuracy")
     p.add_argument("--step-offset", type=int, default=0,
                    help="steps the run started from (a fine-tune such as DAgger continues the curve there)")
+    p.add_argument("--refresh-offline", action="store_true",
+                   help="recompute the offline accuracy of checkpoints already in the JSON (same weights), keeping "
+                        "their closed-loop results")
     args = p.parse_args(argv)
     if args.step_offset < 0:
         p.error(f"--step-offset must be >= 0, got {args.step_offset}")
@@ -45,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(str(e))
     try:
         result = curve(args.train_dir, args.heldout, args.out, args.episodes, args.seed, args.max_samples, args.label,
-                       args.work_dir, args.step_offset)
+                       args.work_dir, args.step_offset, args.refresh_offline)
     except ValueError as e:
         p.error(str(e))
     for label, run in result.items():

@@ -114,8 +114,14 @@ class ActionExpert(nn.Module):
         self.context = ContextProjection(context_dim, dim, latent_dim)
         # Optional proprioception: one extra context token.
         self.state_proj = nn.Linear(state_dim, dim) if state_dim else None
-        # Optional region summary (grounding.map_summary, `map_token`): one more context token.
-        self.region_proj = nn.Linear(region_dim, dim) if region_dim else None
+        # Optional region summary (grounding.map_summary, `map_conditioning`), added to every query
+        # (a memory token of it was ignored: 0.03 of the attention, a 0.005 change of the logits). The
+        # last layer starts at zero, so the expert starts as it would without it.
+        self.region_proj = None
+        if region_dim:
+            self.region_proj = nn.Sequential(nn.Linear(region_dim, dim), nn.GELU(), nn.Linear(dim, dim))
+            nn.init.zeros_(self.region_proj[-1].weight)
+            nn.init.zeros_(self.region_proj[-1].bias)
         layer = nn.TransformerDecoderLayer(
             dim, n_heads, 4 * dim, dropout, activation="gelu", batch_first=True, norm_first=True
         )
@@ -123,23 +129,30 @@ class ActionExpert(nn.Module):
         self.blocks = nn.TransformerDecoder(layer, n_layers, norm=nn.LayerNorm(dim))
         self.head = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, len(AXES) * n_bins))
 
-    def memory(self, feats: Features, state: Tensor | None = None, region: Tensor | None = None) -> Tensor:
+    def memory(self, feats: Features, state: Tensor | None = None) -> Tensor:
         """What the queries cross-attend to: H's tokens (then the fine tokens, with `latent_dim`),
-        then the state token (with `state_dim`), then the region token (with `region_dim`)."""
+        then the state token (with `state_dim`)."""
         memory = self.context(feats)
-        for proj, x, name in ((self.state_proj, state, "use_state=True"), (self.region_proj, region, "map_token=True")):
-            if proj is None:
-                continue
-            if x is None:
-                raise ValueError(f"this action expert was built with {name} but got no {name.split('=')[0]} input")
-            memory = torch.cat([memory, proj(x.to(proj.weight.dtype))[:, None].to(memory.dtype)], dim=1)
+        if self.state_proj is not None:
+            if state is None:
+                raise ValueError("this action expert was built with use_state=True but got no state")
+            memory = torch.cat([memory, self.state_proj(state)[:, None]], dim=1)
         return memory
+
+    def initial_queries(self, batch_size: int, region: Tensor | None = None) -> Tensor:
+        """(B, K, dim): the learned queries, plus the region summary's embedding on every one of them
+        (with `region_dim`)."""
+        q = self.queries[None].expand(batch_size, -1, -1)
+        if self.region_proj is None:
+            return q
+        if region is None:
+            raise ValueError("this action expert was built with map_conditioning=True but got no region summary")
+        return q + self.region_proj(region.to(self.queries.dtype))[:, None].to(q.dtype)
 
     def forward(self, feats: Features, state: Tensor | None = None, region: Tensor | None = None) -> Tensor:
         """-> logits (B, K, 3, n_bins)."""
-        memory = self.memory(feats, state, region)
-        q = self.queries[None].expand(memory.shape[0], -1, -1)
-        x = self.blocks(q, memory)
+        memory = self.memory(feats, state)
+        x = self.blocks(self.initial_queries(memory.shape[0], region), memory)
         return self.head(x).unflatten(-1, (len(AXES), self.n_bins))
 
     def cross_attention(
@@ -148,11 +161,11 @@ class ActionExpert(nn.Module):
         """`forward` plus each layer's cross-attention weights, for attention maps (paper Fig. 5).
 
         -> (logits (B, K, 3, n_bins), [(B, heads, K, N) per layer]); N = H's tokens (+ the fine
-        tokens, + the state token, + the region token last, when the expert has them). The norm_first decoder layer's
+        tokens, + the state token last, when the expert has them). The norm_first decoder layer's
         computation is written out with each layer's own modules because nn.TransformerDecoderLayer discards the weights
         (need_weights=False); `forward` stays the fast path."""
-        memory = self.memory(feats, state, region)
-        x = self.queries[None].expand(memory.shape[0], -1, -1)
+        memory = self.memory(feats, state)
+        x = self.initial_queries(memory.shape[0], region)
         maps = []
         for layer in self.blocks.layers:
             h = layer.norm1(x)

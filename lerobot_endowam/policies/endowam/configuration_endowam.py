@@ -219,13 +219,13 @@ class EndoWAMConfig(PreTrainedConfig):
       (`grounding.RegionMapHead`, binary cross-entropy + Dice against the box's cell coverage);
       0 (the paper) builds no head. Per-token supervision of H's localisation, where the box head's
       coordinate regression stalls at a median 0.13-0.17 of the view radius on the final approach.
-    map_token: with lambda_region_map > 0, the action expert also reads the region map: its peak
-      blob's offset from the view's centre, size and peak probability (`grounding.map_summary`,
-      detached, so the map learns from its own loss only) as one more context token, and the map
-      head runs at inference too. False (the default) leaves the map a training-only loss. The
-      labels are nearly a function of the region's box and the state (an MLP reads them at
-      96 / 96 / 94 %); this hands the expert the map's estimate of that box instead of leaving it
-      to find the region in H a second time.
+    map_conditioning: with lambda_region_map > 0, the action expert also reads the region map: its
+      peak blob's offset from the view's centre, size and peak probability (`grounding.map_summary`,
+      detached, so the map learns from its own loss only), embedded by a small MLP and added to
+      every action query; the map head then runs at inference too. False (the default) leaves the
+      map a training-only loss. The labels are nearly a function of the region's box and the state
+      (an MLP reads them at 96 / 96 / 94 %); this hands the expert the map's estimate of that box
+      instead of leaving it to find the region in H a second time.
     fine_tokens: the action expert (and the box head) also cross-attend to the current frame's
     clean latent at the latent grid, before the DiT's 2x2 patchify (16 x 16 tokens of 8 x 8 pixels
     at 128 px), through a 3x3 convolution; the grounding branch reads H alone. False (the paper)
@@ -289,7 +289,7 @@ class EndoWAMConfig(PreTrainedConfig):
     expert_heads: int = 8
     expert_dropout: float = 0.0
     fine_tokens: bool = False
-    map_token: bool = False
+    map_conditioning: bool = False
 
     # --- grounding
     grounding_dit: dict[str, Any] = field(default_factory=dict)
@@ -393,8 +393,8 @@ class EndoWAMConfig(PreTrainedConfig):
             "state_in_world_model=True reads observation.state: it needs use_state=True",
         )
         need(
-            self.lambda_region_map > 0 or not self.map_token,
-            "map_token=True reads the region map: it needs lambda_region_map > 0 (e.g. --policy.lambda_region_map=1.0)",
+            self.lambda_region_map > 0 or not self.map_conditioning,
+            "map_conditioning=True reads the region map: it needs lambda_region_map > 0 (e.g. --policy.lambda_region_map=1.0)",
         )
         need(
             min(self.lambda_video, self.lambda_ground, self.lambda_box, self.lambda_region_map) >= 0,
@@ -489,8 +489,8 @@ class EndoWAMConfig(PreTrainedConfig):
             arch["state_in_world_model"] = json.dumps(True)
         if self.lambda_region_map > 0:  # the same
             arch["region_map_head"] = json.dumps(True)
-        if self.map_token:  # the same
-            arch["map_token"] = json.dumps(True)
+        if self.map_conditioning:  # the same
+            arch["map_conditioning"] = json.dumps(True)
         return arch
 
     # --- PreTrainedConfig interface ----------------------------------------------------------

@@ -9,7 +9,7 @@ shape, one instruction per sample, the supervision keys); it raises no input err
 One code path for H (`features`): encode the current frame (plus the EG crop), embed the task
 string, run the world model's single pass. Training (`forward`) adds, on top of the same H, the
 video co-training loss (a second, full pass at a random flow time) and the grounding loss;
-inference adds only the action expert (`action_logits`; with `map_token`, the region map it reads). Nothing at inference decodes frames or
+inference adds only the action expert (`action_logits`; with `map_conditioning`, the region map it reads). Nothing at inference decodes frames or
 touches the grounding branch (`tests/policies/endowam/test_endowam_policy.py` counts the calls).
 """
 
@@ -130,7 +130,7 @@ class EndoWAM(nn.Module):
         self.action_expert = ActionExpert(
             self.world_model.dim, config.chunk_size, config.n_bins, config.expert_dim, config.expert_layers,
             config.expert_heads, config.expert_dropout, state_dim, latent_dim,
-            len(MAP_SUMMARY) if config.map_token else None,
+            len(MAP_SUMMARY) if config.map_conditioning else None,
         )  # fmt: skip
         # With `state_in_world_model`: the state as one more token of the DiT's text context.
         text_width = int(config.transformer_kwargs["text_embed_dim"])
@@ -140,7 +140,7 @@ class EndoWAM(nn.Module):
         # what the action expert reads (H, and the fine tokens with `fine_tokens`).
         self.box_head = OBBHead(self.world_model.dim, 1, latent_dim=latent_dim) if config.lambda_box > 0 else None
         # The same region as a dense map on H's current-frame tokens: training only, unless the
-        # action expert reads it (`map_token`).
+        # action expert reads it (`map_conditioning`).
         patch = int(config.transformer_kwargs["patch_size"][1])
         self.region_map_head = RegionMapHead(self.world_model.dim, patch) if config.lambda_region_map > 0 else None
         weights = config.action_class_weights or [[1.0] * config.n_bins for _ in AXES]
@@ -185,15 +185,15 @@ class EndoWAM(nn.Module):
         return feats, self._state(batch)
 
     def action_logits(self, feats: Features, state: Tensor | None = None, region_map: Tensor | None = None) -> Tensor:
-        """The action expert on H (and the state, and with `map_token` the region map's summary):
+        """The action expert on H (and the state, and with `map_conditioning` the region map's summary):
         (B, chunk_size, 3, n_bins) logits. region_map: the map's logits when the caller has them
         already (training), else predicted here."""
         return self.action_expert(feats, state, self.region_summary(feats, region_map))
 
     def region_summary(self, feats: Features, region_map: Tensor | None = None) -> Tensor | None:
-        """With `map_token`: `map_summary` (B, 4) of the region map on H, detached: the map learns
+        """With `map_conditioning`: `map_summary` (B, 4) of the region map on H, detached: the map learns
         from its own loss only, the action expert reads what it found. None without."""
-        if not self.config.map_token:
+        if not self.config.map_conditioning:
             return None
         if region_map is None:
             region_map = self.region_map_head.predict(feats)

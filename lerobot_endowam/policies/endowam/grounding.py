@@ -9,7 +9,7 @@ except the EG crop, which is an input.
 - `OBBHead` ("cg"): regresses the future boxes (cx, cy, w, h, sin 2theta, cos 2theta) from H.
 - `RegionMapHead` (`lambda_region_map`, any variant): a dense map of where the current frame's
   task region lies, per sub-cell of H's current-frame tokens (`box_occupancy` is its target);
-  with `map_token` it also runs at inference, and the action expert reads its `map_summary`.
+  with `map_conditioning` it also runs at inference, and the action expert reads its `map_summary`.
 - "fg_gen" needs only `crop_obb` (its crops become extra generated frames of the world model).
 - "eg": `detector_boxes` finds the current task region in the pixels (the baseline servo's
   detector, `policies/lumen_detector.py`, stands in for a fine-tuned grounding expert), `crop_obb`
@@ -139,7 +139,7 @@ def map_summary(logits: Tensor) -> Tensor:
     """(N, h, w) map logits -> (N, 4) what the steering rule reads of a region, from the map's peak
     blob: its centre's offset from the view's centre (dx, dy in view radii, x right, y down), its
     size (the side of a square of the blob's probability mass, in view radii) and its peak
-    probability (how sure the map is). The action expert's map token (`map_token`)."""
+    probability (how sure the map is). What the action expert reads with `map_conditioning`."""
     _, blob = _peak_blob(logits)
     h, w = blob.shape[-2:]
     offset = 2.0 * _blob_centre(blob) - 1.0
@@ -149,7 +149,7 @@ def map_summary(logits: Tensor) -> Tensor:
 
 
 class RegionMapHead(nn.Module):
-    """Dense grounding (training only, unless the action expert reads it: `map_token`): each of H's
+    """Dense grounding (training only, unless the action expert reads it: `map_conditioning`): each of H's
     current-frame tokens predicts a p x p patch of a
     map of the current task region (p = `upsample`, the DiT's own patch size un-done, so the map
     has the latent grid's resolution: 16 x 16 cells of 8 x 8 pixels at 128 px for the small preset).

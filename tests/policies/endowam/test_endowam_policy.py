@@ -302,8 +302,8 @@ def test_config_rejects_unusable_setups():
     # The current-region heads read the boxes too, whatever the variant; the message names them.
     with pytest.raises(ValueError, match=r"lambda_region_map > 0 \(--policy.lambda_region_map=0\)"):
         small_config(SIZE, variant="none", lambda_region_map=1.0).set_dataset_feature_metadata(no_targets)
-    with pytest.raises(ValueError, match=r"map_token=True reads the region map: it needs lambda_region_map > 0"):
-        small_config(SIZE, map_token=True)
+    with pytest.raises(ValueError, match=r"map_conditioning=True reads the region map: it needs lambda_region_map > 0"):
+        small_config(SIZE, map_conditioning=True)
     with pytest.raises(ValueError, match="set --policy.image_size=64"):
         small_config(128).set_dataset_feature_metadata(features)
     with pytest.raises(ValueError, match="needs the camera"):
@@ -495,32 +495,37 @@ def test_map_summary_reads_offset_size_and_confidence_of_the_peak_blob():
     assert faint[0, 3] < 0.32 and torch.allclose(faint[0, :2], s[0, :2], atol=1e-3)
 
 
-def test_map_token_hands_the_expert_the_detached_region_map(root, tmp_path):
-    """With map_token the map head runs at inference and the actions depend on what it found; the
+def test_map_conditioning_hands_the_expert_the_detached_region_map(root, tmp_path):
+    """With map_conditioning the map head runs at inference and the actions depend on what it found; the
     action loss does not reach the map head (detached), the token's projection does; checkpoints
     carry it in their architecture and reload exactly."""
     torch.manual_seed(0)
-    policy, pre, _, ds = _trained_setup(root, lambda_region_map=1.0, map_token=True, use_state=True)
+    policy, pre, _, ds = _trained_setup(root, lambda_region_map=1.0, map_conditioning=True, use_state=True)
     model = policy.model
     batch = batch_from(ds, FRAMES[:4], pre)
     feats, state = model.features(batch)
     region = model.region_summary(feats)
     assert region.shape == (4, 4) and not region.requires_grad
+    # The embedding's last layer starts at zero: the expert starts as it would without the map.
+    shifted = torch.roll(model.region_map_head.predict(feats), shifts=(5, 5), dims=(1, 2))
+    base = model.action_logits(feats, state)
+    assert torch.equal(model.action_logits(feats, state, shifted), base)
     model.action_logits(feats, state).sum().backward()
     assert all(p.grad is None for p in model.region_map_head.parameters())
-    assert model.action_expert.region_proj.weight.grad.abs().sum() > 0
-    # The actions follow the map: shifting every map logit's blob moves the logits.
+    assert model.action_expert.region_proj[-1].weight.grad.abs().sum() > 0
+    # Trained (here: random) embedding weights: the actions follow the map.
+    with torch.no_grad():
+        model.action_expert.region_proj[-1].weight.normal_(0, 0.1)
     base = model.action_logits(feats, state)
-    shifted = torch.roll(model.region_map_head.predict(feats), shifts=(5, 5), dims=(1, 2))
-    assert (model.action_logits(feats, state, shifted) - base).abs().max() > 1e-4
+    assert (model.action_logits(feats, state, shifted) - base).abs().max() > 1e-3
     # Inference runs the head (select_action), and the architecture says so.
     calls = []
     real = model.region_map_head.predict
     model.region_map_head.predict = lambda *a: calls.append(1) or real(*a)
     policy.eval().reset()
     policy.select_action(_observation(batch))
-    assert calls and policy.config.architecture()["map_token"] == "true"
-    assert "map_token" not in small_config(SIZE, lambda_region_map=1.0).architecture()
+    assert calls and policy.config.architecture()["map_conditioning"] == "true"
+    assert "map_conditioning" not in small_config(SIZE, lambda_region_map=1.0).architecture()
     model.region_map_head.predict = real
     obs = _observation(batch)
     before = policy.predict_action_chunk(obs)
