@@ -60,6 +60,13 @@ def test_fine_tune_continues_the_curve_and_cached_rows_are_not_rerun(tmp_path, c
     lc.curve(dagger, tmp_path, out, episodes=4, label="endowam_dagger", work=tmp_path / "work", step_offset=2000)
     assert calls["closed_loop"][4:] == ["step003000"] and calls["offline"][4:] == ["001000"]
 
+    # --refresh-offline recomputes the offline numbers of the cached rows, never their closed loop.
+    before = json.loads(out.with_suffix(".json").read_text())["endowam"]["checkpoints"]
+    lc.curve(bc, tmp_path, out, episodes=4, label="endowam", work=tmp_path / "work", refresh_offline=True)
+    after = json.loads(out.with_suffix(".json").read_text())["endowam"]["checkpoints"]
+    assert calls["offline"][5:] == ["001000", "002000"] and calls["closed_loop"][5:] == []
+    assert {k: r["closed_loop"] for k, r in after.items()} == {k: r["closed_loop"] for k, r in before.items()}
+
     with pytest.raises(ValueError, match="holds 'endowam_dagger' with step_offset 2000, not 1000"):
         lc.curve(dagger, tmp_path, out, episodes=4, label="endowam_dagger", work=tmp_path / "work", step_offset=1000)
 
@@ -137,6 +144,38 @@ def test_offline_accuracy_splits_the_executed_action_by_phase(mini_endomotion, t
     for axis in ("insertion", "roll", "bending"):
         pooled = sum(row["labels"] * row[f"acc_{axis}"] for row in rows.values()) / total
         assert pooled == pytest.approx(result[f"acc_{axis}"], abs=1e-9)
+    assert "acc_roll_annotated_map" not in result  # only a policy that reads the map has it
+
+
+def test_offline_accuracy_with_the_annotated_region_in_the_map_s_place(mini_endomotion, tmp_path):
+    """A map-conditioned policy's accuracy is also measured with the annotated box's coverage in the
+    predicted map's place: equal to the plain one while the expert ignores the map (its embedding
+    starts at zero), different once it reads it."""
+    import torch
+    from endowam_fixtures import load_dataset
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    from lerobot_endowam.policies.endowam.configuration_endowam import EndoWAMConfig
+
+    torch.set_num_threads(1)
+    cfg = EndoWAMConfig(device="cpu", image_size=64, lambda_region_map=1.0, map_conditioning=True)
+    ds = load_dataset(mini_endomotion, cfg)
+    torch.manual_seed(0)
+    policy = make_policy(cfg, ds_meta=ds.meta)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    for part in (policy, pre, post):
+        part.save_pretrained(tmp_path / "zero")
+    with torch.no_grad():
+        policy.model.action_expert.region_proj[-1].weight.normal_(0, 3.0)
+        policy.model.action_expert.head[-1].weight.mul_(30.0)  # decisive logits: the map moves the argmax
+    for part in (policy, pre, post):
+        part.save_pretrained(tmp_path / "reads")
+    zero = lc.offline_accuracy(tmp_path / "zero", mini_endomotion, max_samples=12, batch_size=6)
+    reads = lc.offline_accuracy(tmp_path / "reads", mini_endomotion, max_samples=12, batch_size=6)
+    axes = ("insertion", "roll", "bending")
+    assert all(zero[f"acc_{a}_annotated_map"] == zero[f"acc_{a}"] for a in axes)
+    assert any(reads[f"acc_{a}_annotated_map"] != reads[f"acc_{a}"] for a in axes)
+    assert all(f"acc_{a}_annotated_map" in row for row in reads["by_phase"].values() for a in axes)
 
 
 def _act_checkpoint(root: Path, out: Path) -> None:
