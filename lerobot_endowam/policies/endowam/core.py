@@ -9,8 +9,9 @@ shape, one instruction per sample, the supervision keys); it raises no input err
 One code path for H (`features`): encode the current frame (plus the EG crop), embed the task
 string, run the world model's single pass. Training (`forward`) adds, on top of the same H, the
 video co-training loss (a second, full pass at a random flow time) and the grounding loss;
-inference adds only the action expert (`action_logits`; with `map_conditioning`, the region map it reads). Nothing at inference decodes frames or
-touches the grounding branch (`tests/policies/endowam/test_endowam_policy.py` counts the calls).
+inference adds only the action expert (`action_logits`; with `map_conditioning`, the region map
+it reads). Nothing at inference decodes frames or touches the grounding branch
+(`tests/policies/endowam/test_endowam_policy.py` counts the calls).
 """
 
 from __future__ import annotations

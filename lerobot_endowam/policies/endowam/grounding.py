@@ -97,10 +97,10 @@ def box_occupancy(obb: Tensor, grid: tuple[int, int], samples: int = 4) -> Tenso
     return inside.float().unflatten(1, (h, samples)).unflatten(3, (w, samples)).mean(dim=(2, 4))
 
 
-def _peak_blob(logits: Tensor) -> tuple[Tensor, Tensor]:
-    """(N, h, w) map logits -> (probabilities (N, h, w), the peak blob's probabilities (N, h, w),
-    zero outside it): the cells connected to the most probable one with at least half its
-    probability (a flood fill through 8-neighbours)."""
+def _peak_blob(logits: Tensor) -> Tensor:
+    """(N, h, w) map logits -> (N, h, w) the peak blob's probabilities, zero outside it: the cells
+    connected to the most probable one with at least half its probability (a flood fill through
+    8-neighbours)."""
     p = torch.sigmoid(logits.float())[:, None]  # (N, 1, h, w)
     n, _, h, w = p.shape
     peak = p.flatten(1).max(-1).values.view(n, 1, 1, 1)
@@ -112,7 +112,7 @@ def _peak_blob(logits: Tensor) -> tuple[Tensor, Tensor]:
         if torch.equal(grown, blob):
             break
         blob = grown
-    return p[:, 0], (p * blob)[:, 0]
+    return (p * blob)[:, 0]
 
 
 def _blob_centre(weight: Tensor) -> Tensor:
@@ -129,7 +129,7 @@ def map_centre(logits: Tensor) -> Tensor:
     probability-weighted mean of the cell centres over the cells connected to the most probable
     one with at least half its probability. Not the whole map's mean: the background's small
     probabilities would pull that towards the image centre, and it would fall between two blobs."""
-    return _blob_centre(_peak_blob(logits)[1])
+    return _blob_centre(_peak_blob(logits))
 
 
 MAP_SUMMARY = ("dx", "dy", "size", "peak")  # map_summary's columns
@@ -140,7 +140,7 @@ def map_summary(logits: Tensor) -> Tensor:
     blob: its centre's offset from the view's centre (dx, dy in view radii, x right, y down), its
     size (the side of a square of the blob's probability mass, in view radii) and its peak
     probability (how sure the map is). What the action expert reads with `map_conditioning`."""
-    _, blob = _peak_blob(logits)
+    blob = _peak_blob(logits)
     h, w = blob.shape[-2:]
     offset = 2.0 * _blob_centre(blob) - 1.0
     size = 2.0 * (blob.sum(dim=(1, 2)) / (h * w)).sqrt()
