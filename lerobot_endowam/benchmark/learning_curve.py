@@ -104,10 +104,10 @@ def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_siz
         for batch in _heldout_batches(policy.config, root, max_samples, batch_size):
             labels, valid = chunk_labels(batch, policy.config.n_bins)
             feats, state = policy.features(preprocessor(batch))
-            with policy.precision():  # = predict_logits, sharing H
-                pred = policy.model.action_logits(feats, state).argmax(-1)
-                boxes = None if box_head is None else box_head.predict(feats)[:, 0].float()
+            with policy.precision():  # = predict_logits, sharing H (and the map, which it reads with map_conditioning)
                 maps = None if map_head is None else map_head.predict(feats).float()
+                pred = policy.model.action_logits(feats, state, maps).argmax(-1)
+                boxes = None if box_head is None else box_head.predict(feats)[:, 0].float()
                 if policy.config.map_conditioning:
                     annotated = torch.logit(box_occupancy(batch[TARGET_OBB][:, 0], tuple(maps.shape[-2:])), eps=1e-3)
                     has_box = (per_frame(batch, TARGET_VALID)[:, 0] > 0.5)[:, None, None]

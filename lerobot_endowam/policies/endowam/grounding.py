@@ -149,10 +149,11 @@ def map_summary(logits: Tensor) -> Tensor:
 
 
 class RegionMapHead(nn.Module):
-    """Dense grounding (training only, unless the action expert reads it: `map_conditioning`): each of H's
-    current-frame tokens predicts a p x p patch of a
-    map of the current task region (p = `upsample`, the DiT's own patch size un-done, so the map
-    has the latent grid's resolution: 16 x 16 cells of 8 x 8 pixels at 128 px for the small preset).
+    """Dense grounding (training only, unless the action expert reads it: `map_conditioning`): each
+    of H's current-frame tokens predicts a p x p patch of a map of the current task region (p =
+    `upsample`, the DiT's own patch size un-done, so the map has the latent grid's resolution:
+    16 x 16 cells of 8 x 8 pixels at 128 px for the small preset). `predict` gives the map, `loss`
+    scores it: EndoWAM predicts it once a step for both the loss and the action expert.
 
     A box regressed from a resampled summary of H (`OBBHead`) places the 6-27 pixel target to a
     median 0.13-0.17 of the view radius from step 1,000 of training to 6,000, whatever else changed;
@@ -171,10 +172,6 @@ class RegionMapHead(nn.Module):
         tokens = feats.tokens.unflatten(1, (t, h, w))[:, feats.latent_frame]  # (B, h, w, D)
         x = self.out(self.norm(tokens)).unflatten(-1, (self.upsample, self.upsample))  # (B, h, w, p, p)
         return x.permute(0, 1, 3, 2, 4).reshape(x.shape[0], h * self.upsample, w * self.upsample)
-
-    def forward(self, feats: Features, obb: Tensor, valid: Tensor) -> Tensor:
-        """`loss` of the map predicted from feats."""
-        return self.loss(self.predict(feats), obb, valid)
 
     @staticmethod
     def loss(logits: Tensor, obb: Tensor, valid: Tensor) -> Tensor:
