@@ -94,7 +94,7 @@ def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_siz
     expert would do with a perfect map."""
     from lerobot_endowam.endomotion.schema import TARGET_OBB, TARGET_VALID
     from lerobot_endowam.policies.endowam.core import per_frame
-    from lerobot_endowam.policies.endowam.grounding import box_occupancy, map_centre
+    from lerobot_endowam.policies.endowam.grounding import annotated_map_logits, map_centre
     from lerobot_endowam.policies.endowam.modeling_endowam import chunk_labels
 
     box_head = policy.model.box_head  # None without lambda_box
@@ -109,7 +109,7 @@ def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_siz
                 pred = policy.model.action_logits(feats, state, maps).argmax(-1)
                 boxes = None if box_head is None else box_head.predict(feats)[:, 0].float()
                 if policy.config.map_conditioning:
-                    annotated = torch.logit(box_occupancy(batch[TARGET_OBB][:, 0], tuple(maps.shape[-2:])), eps=1e-3)
+                    annotated = annotated_map_logits(batch[TARGET_OBB][:, 0], tuple(maps.shape[-2:]))
                     has_box = (per_frame(batch, TARGET_VALID)[:, 0] > 0.5)[:, None, None]
                     mixed = torch.where(has_box, annotated, maps)
                     pred_annotated = policy.model.action_logits(feats, state, mixed).argmax(-1)

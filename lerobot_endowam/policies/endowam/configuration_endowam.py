@@ -226,6 +226,12 @@ class EndoWAMConfig(PreTrainedConfig):
       map a training-only loss. The labels are nearly a function of the region's box and the state
       (an MLP reads them at 96 / 96 / 94 %); this hands the expert the map's estimate of that box
       instead of leaving it to find the region in H a second time.
+    map_teacher_forcing: with map_conditioning, the share of training samples (drawn per sample and
+      step, among those whose current region is annotated) on which the action expert reads the
+      annotated region's cell coverage instead of the predicted map (teacher forcing, as a modular
+      perception + controller stack is trained: the controller learns the rule from the true region,
+      the map head learns to find it). The map's own loss is unchanged; inference always reads the
+      predicted map. 0 (the default): the expert reads only the prediction.
     fine_tokens: the action expert (and the box head) also cross-attend to the current frame's
     clean latent at the latent grid, before the DiT's 2x2 patchify (16 x 16 tokens of 8 x 8 pixels
     at 128 px), through a 3x3 convolution; the grounding branch reads H alone. False (the paper)
@@ -290,6 +296,7 @@ class EndoWAMConfig(PreTrainedConfig):
     expert_dropout: float = 0.0
     fine_tokens: bool = False
     map_conditioning: bool = False
+    map_teacher_forcing: float = 0.0
 
     # --- grounding
     grounding_dit: dict[str, Any] = field(default_factory=dict)
@@ -395,6 +402,15 @@ class EndoWAMConfig(PreTrainedConfig):
         need(
             self.lambda_region_map > 0 or not self.map_conditioning,
             "map_conditioning=True reads the region map: it needs lambda_region_map > 0 (e.g. --policy.lambda_region_map=1.0)",
+        )
+        need(
+            0.0 <= self.map_teacher_forcing <= 1.0,
+            f"map_teacher_forcing is a share of the training samples, in [0, 1]; got {self.map_teacher_forcing}",
+        )
+        need(
+            self.map_conditioning or self.map_teacher_forcing == 0,
+            "map_teacher_forcing replaces the map the action expert reads: it needs map_conditioning=True "
+            "(e.g. --policy.map_conditioning=true)",
         )
         need(
             min(self.lambda_video, self.lambda_ground, self.lambda_box, self.lambda_region_map) >= 0,

@@ -33,6 +33,7 @@ from .grounding import (
     GroundingDiT,
     OBBHead,
     RegionMapHead,
+    annotated_map_logits,
     crop_obb,
     detector_boxes,
     map_summary,
@@ -238,7 +239,7 @@ class EndoWAM(nn.Module):
 
         labels, mask = chunk_labels(batch, cfg.n_bins)
         region_map = self.region_map_head.predict(feats) if self.region_map_head is not None else None
-        logits = self.action_logits(feats, self._state(batch), region_map)
+        logits = self.action_logits(feats, self._state(batch), self._teacher_forced(batch, region_map))
         phase_w = self._phase_weights(batch)  # (B,): how much each sample counts in the supervised losses
         loss_action = action_loss(logits, labels, mask * phase_w[:, None, None], self.class_weights)
 
@@ -270,6 +271,18 @@ class EndoWAM(nn.Module):
             **axis_accuracy(logits.detach(), labels, mask),
         }
         return loss, info
+
+    def _teacher_forced(self, batch: dict[str, Any], region_map: Tensor | None) -> Tensor | None:
+        """The map the action expert reads in training: with `map_teacher_forcing` p, the annotated
+        region's cell coverage in the predicted map's place on a random share p of the samples
+        whose current region is annotated; the map's own loss always scores the prediction."""
+        p = self.config.map_teacher_forcing
+        if p == 0 or region_map is None:
+            return region_map
+        seen = per_frame(batch, TARGET_VALID)[:, 0] > 0.5
+        chosen = seen & (torch.rand(seen.shape, device=seen.device) < p)
+        annotated = annotated_map_logits(batch[TARGET_OBB][:, 0], tuple(region_map.shape[-2:]))
+        return torch.where(chosen[:, None, None], annotated.to(region_map.dtype), region_map)
 
     def video_loss(
         self, frames: Tensor, pad: Tensor, conditioning: tuple, targets: tuple | None

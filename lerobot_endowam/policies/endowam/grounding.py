@@ -97,6 +97,13 @@ def box_occupancy(obb: Tensor, grid: tuple[int, int], samples: int = 4) -> Tenso
     return inside.float().unflatten(1, (h, samples)).unflatten(3, (w, samples)).mean(dim=(2, 4))
 
 
+def annotated_map_logits(obb: Tensor, grid: tuple[int, int]) -> Tensor:
+    """(N, 5) annotated boxes -> (N, h, w) map logits of their cell coverage (clamped at 1e-3 from 0
+    and 1): the annotated region in the region map's place, for `map_teacher_forcing` and the
+    learning curve's "with the annotated map" accuracy."""
+    return torch.logit(box_occupancy(obb, grid), eps=1e-3)
+
+
 def _peak_blob(logits: Tensor) -> Tensor:
     """(N, h, w) map logits -> (N, h, w) the peak blob's probabilities, zero outside it: the cells
     connected to the most probable one with at least half its probability (a flood fill through
@@ -255,6 +262,6 @@ class OBBHead(nn.Module):
 
 
 __all__ = [
-    "MAP_SUMMARY", "GroundingDiT", "OBBHead", "RegionMapHead", "box_occupancy", "crop_obb", "detector_boxes",
+    "MAP_SUMMARY", "GroundingDiT", "annotated_map_logits", "OBBHead", "RegionMapHead", "box_occupancy", "crop_obb", "detector_boxes",
     "map_centre", "map_summary", "obb_regression_target",
 ]

@@ -22,6 +22,7 @@ from lerobot_endowam.policies.endowam.configuration_endowam import EndoWAMConfig
 from lerobot_endowam.policies.endowam.grounding import (  # noqa: E402
     GroundingDiT,
     OBBHead,
+    annotated_map_logits,
     box_occupancy,
     crop_obb,
     map_centre,
@@ -531,6 +532,47 @@ def test_map_conditioning_hands_the_expert_the_detached_region_map(root, tmp_pat
     before = policy.predict_action_chunk(obs)
     policy.save_pretrained(tmp_path)
     assert torch.equal(EndoWAMPolicy.from_pretrained(tmp_path).predict_action_chunk(obs), before)
+
+
+def test_map_teacher_forcing_reads_the_annotated_region_in_training_only(root):
+    """map_teacher_forcing=1: in training the action expert reads the annotated box's coverage on
+    every sample whose region is annotated and the predicted map on the others; the map's loss still
+    scores the prediction; inference reads the prediction. 0 reads the prediction everywhere."""
+    torch.manual_seed(0)
+    policy, pre, _, ds = _trained_setup(
+        root, lambda_region_map=1.0, map_conditioning=True, use_state=True, map_teacher_forcing=1.0
+    )
+    model = policy.model
+    batch = batch_from(ds, FRAMES[:4], pre)
+    valid = batch[schema.TARGET_VALID].clone()
+    valid.view(4, -1)[0] = 0.0  # sample 0: no annotated region
+    valid.view(4, -1)[1:, 0] = 1.0
+    batch[schema.TARGET_VALID] = valid
+    seen, maps = [], []
+    real, real_predict = model.action_expert.forward, model.region_map_head.predict
+    model.action_expert.forward = lambda feats, state, region: seen.append(region) or real(feats, state, region)
+    model.region_map_head.predict = lambda feats: maps.append(real_predict(feats).detach()) or maps[-1]
+    map_losses = []
+    for p in (1.0, 0.0):
+        policy.config.map_teacher_forcing = p
+        policy.train()
+        map_losses.append(policy(batch)[1]["map_loss"])
+    policy.eval()
+    with torch.no_grad():
+        feats, state = model.features(batch)
+        model.action_logits(feats, state)
+    model.action_expert.forward, model.region_map_head.predict = real, real_predict
+    (forced, plain, at_inference), predicted = seen, [map_summary(m) for m in maps]
+    annotated = map_summary(annotated_map_logits(batch[schema.TARGET_OBB][:, 0], tuple(maps[0].shape[-2:])))
+    assert torch.allclose(forced[1:], annotated[1:], atol=1e-5) and torch.allclose(forced[0], predicted[0][0])
+    assert not torch.allclose(annotated[1:], predicted[0][1:], atol=1e-2)  # the test can tell them apart
+    assert torch.allclose(plain, predicted[1]) and torch.allclose(at_inference, predicted[2])
+    # The map's loss scores the prediction either way (the two training passes draw their own noise).
+    assert map_losses[0] == pytest.approx(model.region_map_head.loss(maps[0], batch[schema.TARGET_OBB][:, 0].float(), valid.view(4, -1)[:, 0]).item(), rel=1e-4)
+    with pytest.raises(ValueError, match=r"map_teacher_forcing is a share .* in \[0, 1\]; got 1.5"):
+        small_config(SIZE, lambda_region_map=1.0, map_conditioning=True, map_teacher_forcing=1.5)
+    with pytest.raises(ValueError, match="map_teacher_forcing replaces .* it needs map_conditioning=True"):
+        small_config(SIZE, lambda_region_map=1.0, map_teacher_forcing=0.5)
 
 
 def test_state_in_world_model_lets_h_read_the_state(root):
