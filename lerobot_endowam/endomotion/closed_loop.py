@@ -15,6 +15,7 @@ also work for viewpoints the 8 augmentation angles never show.
 from __future__ import annotations
 
 import collections
+from collections.abc import Callable
 
 import numpy as np
 
@@ -52,9 +53,11 @@ def annotated_command(a: FrameAnnotation, obs: dict, rule: LabelRule) -> np.ndar
 
 
 def run_episode(env: EndoscopeEnv, seed: int, rule: LabelRule | None = None, discrete: bool = False,
-                config: AnnotatorConfig = AnnotatorConfig()) -> dict:
+                config: AnnotatorConfig = AnnotatorConfig(), live_rule: Callable[..., LiveRule] = LiveRule) -> dict:
+    """One episode driven by `live_rule(env, seed, rule, config)` (a LiveRule, or a variant of it such
+    as benchmark.map_rule.MapRule)."""
     obs, info = env.reset(seed=seed)
-    live = LiveRule(env, seed, rule, config)
+    live = live_rule(env, seed, rule, config)
     rule = live.rule
     detected = searched = 0
     while True:
@@ -66,20 +69,34 @@ def run_episode(env: EndoscopeEnv, seed: int, rule: LabelRule | None = None, dis
         obs, _, term, trunc, info = env.step(cmd)
         if term or trunc:
             break
-    return {"seed": seed, "outcome": info["outcome"], "phase": info["phase"], "steps": env.steps,
-            "detection_rate": detected / env.steps, "search_steps": searched}
+    out = {"seed": seed, "outcome": info["outcome"], "phase": info["phase"], "steps": env.steps,
+           "detection_rate": detected / env.steps, "search_steps": searched}
+    if hasattr(live, "errors"):  # a rule steering on a predicted centre: how far it was off
+        out["centre_errors"] = live.errors
+    return out
 
 
 def evaluate(task: str, seeds: list[int], n_bins: int | None = None, discrete: bool = False, image_size: int = 128,
-             config: AnnotatorConfig = AnnotatorConfig(), rule_options: dict | None = None) -> dict:
-    """The rule (`rule_options`: LabelRule fields beyond its bins, e.g. roll_gain) driving `seeds`."""
+             config: AnnotatorConfig = AnnotatorConfig(), rule_options: dict | None = None,
+             live_rule: Callable[..., LiveRule] = LiveRule, progress: bool = False) -> dict:
+    """The rule (`rule_options`: LabelRule fields beyond its bins, e.g. roll_gain) driving `seeds`
+    (through `live_rule`, see run_episode)."""
     rule = LabelRule.for_task(task, n_bins, **(rule_options or {}))
     env = EndoscopeEnv(task, image_size=image_size)
+    if progress:
+        from tqdm import tqdm
+
+        seeds = tqdm(seeds, desc=task, unit="episode")
     try:
-        results = [run_episode(env, s, rule, discrete, config) for s in seeds]
+        results = [run_episode(env, s, rule, discrete, config, live_rule) for s in seeds]
     finally:
         env.close()
     counts = collections.Counter(r["outcome"] for r in results)
+    errors = [e for r in results for e in r.get("centre_errors", [])]
+    extra = {} if not errors else {
+        "centre_error_median": float(np.median(errors)), "centre_error_p90": float(np.percentile(errors, 90)),
+        "centre_error_frames": len(errors),
+    }
     return {
         "task": task, "episodes": len(results), "discrete": discrete, "bins": rule.n_bins,
         "rule_options": dict(rule_options or {}),
@@ -89,4 +106,5 @@ def evaluate(task: str, seeds: list[int], n_bins: int | None = None, discrete: b
         "detection_rate": float(np.mean([r["detection_rate"] for r in results])),
         "mean_steps": float(np.mean([r["steps"] for r in results])),
         "episodes_searched": sum(r["search_steps"] > 0 for r in results),
+        **extra,
     }
