@@ -94,7 +94,7 @@ def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_siz
     expert would do with a perfect map."""
     from lerobot_endowam.endomotion.schema import TARGET_OBB, TARGET_VALID
     from lerobot_endowam.policies.endowam.core import per_frame
-    from lerobot_endowam.policies.endowam.grounding import annotated_map_logits, map_centre
+    from lerobot_endowam.policies.endowam.grounding import map_centre, with_annotated_region
     from lerobot_endowam.policies.endowam.modeling_endowam import chunk_labels
 
     box_head = policy.model.box_head  # None without lambda_box
@@ -109,9 +109,8 @@ def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_siz
                 pred = policy.model.action_logits(feats, state, maps).argmax(-1)
                 boxes = None if box_head is None else box_head.predict(feats)[:, 0].float()
                 if policy.config.map_conditioning:
-                    annotated = annotated_map_logits(batch[TARGET_OBB][:, 0], tuple(maps.shape[-2:]))
-                    has_box = (per_frame(batch, TARGET_VALID)[:, 0] > 0.5)[:, None, None]
-                    mixed = torch.where(has_box, annotated, maps)
+                    has_box = per_frame(batch, TARGET_VALID)[:, 0] > 0.5
+                    mixed = with_annotated_region(maps, batch[TARGET_OBB][:, 0], has_box)
                     pred_annotated = policy.model.action_logits(feats, state, mixed).argmax(-1)
             out = _frame_columns(batch, pred == labels, labels, valid)
             if policy.config.map_conditioning:

@@ -39,24 +39,20 @@ def load_map_policy(path: str | Path) -> tuple[Any, Any]:
 
 
 class MapCentre:
-    """The checkpoint's region-map centre (x, y in image fractions) on one env observation, the
-    observation fed as lerobot-eval feeds it (the registered env's layout, `preprocess_observation`,
-    the checkpoint's pre-processor, the instruction)."""
+    """The checkpoint's region-map centre (x, y in image fractions) on one env observation, fed as
+    lerobot-eval feeds it (`dagger.env_batch`, then the checkpoint's pre-processor)."""
 
     def __init__(self, policy: Any, pre: Any) -> None:
         self.policy, self.pre = policy, pre
 
     def __call__(self, obs: dict, task: str) -> np.ndarray:
         import torch
-        from lerobot.envs.utils import preprocess_observation
 
+        from lerobot_endowam.endomotion.dagger import env_batch
         from lerobot_endowam.policies.endowam.grounding import map_centre
-        from lerobot_env_endoscope.config import CAMERA
 
-        batch = preprocess_observation({"pixels": {CAMERA: obs["pixels"][None]}, "agent_pos": obs["agent_pos"][None]})
-        batch["task"] = [task]
         with torch.inference_mode():
-            feats, _ = self.policy.features(self.pre(batch))
+            feats, _ = self.policy.features(self.pre(env_batch(obs, task)))
             with self.policy.precision():
                 logits = self.policy.model.region_map_head.predict(feats).float()
         return map_centre(logits)[0].numpy().astype(np.float64)
@@ -81,3 +77,6 @@ class MapRule(LiveRule):
                 self.errors.append(float(2.0 * np.linalg.norm(c - a.obb[:2])))
             a = dataclasses.replace(a, obb=np.concatenate([c, a.obb[2:]]).astype(a.obb.dtype))
         return annotated_command(a, obs, self.rule)
+
+    def episode_extras(self) -> dict:
+        return {"centre_errors": self.errors}

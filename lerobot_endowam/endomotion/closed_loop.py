@@ -45,6 +45,10 @@ class LiveRule:
         self.last = self.annotator.update(*self.env.scene.render_annotations())
         return annotated_command(self.last, obs, self.rule)
 
+    def episode_extras(self) -> dict:
+        """What a variant of the rule adds to run_episode's result (none here)."""
+        return {}
+
 
 def annotated_command(a: FrameAnnotation, obs: dict, rule: LabelRule) -> np.ndarray:
     """The rule's continuous command for one frame's annotation, at the scope's current bending
@@ -69,11 +73,8 @@ def run_episode(env: EndoscopeEnv, seed: int, rule: LabelRule | None = None, dis
         obs, _, term, trunc, info = env.step(cmd)
         if term or trunc:
             break
-    out = {"seed": seed, "outcome": info["outcome"], "phase": info["phase"], "steps": env.steps,
-           "detection_rate": detected / env.steps, "search_steps": searched}
-    if hasattr(live, "errors"):  # a rule steering on a predicted centre: how far it was off
-        out["centre_errors"] = live.errors
-    return out
+    return {"seed": seed, "outcome": info["outcome"], "phase": info["phase"], "steps": env.steps,
+            "detection_rate": detected / env.steps, "search_steps": searched, **live.episode_extras()}
 
 
 def evaluate(task: str, seeds: list[int], n_bins: int | None = None, discrete: bool = False, image_size: int = 128,

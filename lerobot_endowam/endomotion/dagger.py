@@ -64,6 +64,19 @@ def load_driver(path: str | Path, task: str):
     return PolicyDriver(path)
 
 
+def env_batch(obs: dict, task: str) -> dict:
+    """One env observation as lerobot-eval hands it to a policy's pre-processor: the registered env's
+    layout (config.NestPixels: one named camera), `preprocess_observation`, a batch of one, the
+    instruction as `task`."""
+    from lerobot.envs.utils import preprocess_observation
+
+    from lerobot_env_endoscope.config import CAMERA
+
+    batch = preprocess_observation({"pixels": {CAMERA: obs["pixels"][None]}, "agent_pos": obs["agent_pos"][None]})
+    batch["task"] = [task]
+    return batch
+
+
 class PolicyDriver:
     """A saved LeRobot policy (EndoWAM or any other) as a `rollouts.Driver`, fed exactly as
     lerobot-eval feeds it: the vector env's observation layout, `preprocess_observation`, the task
@@ -81,13 +94,6 @@ class PolicyDriver:
         self.policy.reset()
 
     def __call__(self, obs: dict, task: str) -> np.ndarray:
-        from lerobot.envs.utils import preprocess_observation
-
-        from lerobot_env_endoscope.config import CAMERA
-
-        # The registered env's layout (config.NestPixels): one named camera, a batch of one.
-        batch = preprocess_observation({"pixels": {CAMERA: obs["pixels"][None]}, "agent_pos": obs["agent_pos"][None]})
-        batch["task"] = [task]
         with self._torch.inference_mode():
-            action = self.post(self.policy.select_action(self.pre(batch)))
+            action = self.post(self.policy.select_action(self.pre(env_batch(obs, task))))
         return np.asarray(action[0].cpu().numpy(), dtype=np.float64)

@@ -33,10 +33,10 @@ from .grounding import (
     GroundingDiT,
     OBBHead,
     RegionMapHead,
-    annotated_map_logits,
     crop_obb,
     detector_boxes,
     map_summary,
+    with_annotated_region,
 )
 from .world_model import (
     BlockDCTEncoder,
@@ -280,9 +280,7 @@ class EndoWAM(nn.Module):
         if p == 0 or region_map is None:
             return region_map
         seen = per_frame(batch, TARGET_VALID)[:, 0] > 0.5
-        chosen = seen & (torch.rand(seen.shape, device=seen.device) < p)
-        annotated = annotated_map_logits(batch[TARGET_OBB][:, 0], tuple(region_map.shape[-2:]))
-        return torch.where(chosen[:, None, None], annotated.to(region_map.dtype), region_map)
+        return with_annotated_region(region_map, batch[TARGET_OBB][:, 0], seen & (torch.rand(seen.shape, device=seen.device) < p))
 
     def video_loss(
         self, frames: Tensor, pad: Tensor, conditioning: tuple, targets: tuple | None

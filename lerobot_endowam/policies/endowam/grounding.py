@@ -99,9 +99,16 @@ def box_occupancy(obb: Tensor, grid: tuple[int, int], samples: int = 4) -> Tenso
 
 def annotated_map_logits(obb: Tensor, grid: tuple[int, int]) -> Tensor:
     """(N, 5) annotated boxes -> (N, h, w) map logits of their cell coverage (clamped at 1e-3 from 0
-    and 1): the annotated region in the region map's place, for `map_teacher_forcing` and the
-    learning curve's "with the annotated map" accuracy."""
+    and 1): the annotated region as a region map would give it."""
     return torch.logit(box_occupancy(obb, grid), eps=1e-3)
+
+
+def with_annotated_region(logits: Tensor, obb: Tensor, where: Tensor) -> Tensor:
+    """(N, h, w) map logits with the annotated boxes obb (N, 5) in their place on the samples where
+    `where` (N,) is true: for `map_teacher_forcing` and the learning curve's "with the annotated
+    map" accuracy."""
+    annotated = annotated_map_logits(obb, tuple(logits.shape[-2:])).to(logits.dtype)
+    return torch.where(where[:, None, None], annotated, logits)
 
 
 def _peak_blob(logits: Tensor) -> Tensor:
@@ -262,6 +269,6 @@ class OBBHead(nn.Module):
 
 
 __all__ = [
-    "MAP_SUMMARY", "GroundingDiT", "annotated_map_logits", "OBBHead", "RegionMapHead", "box_occupancy", "crop_obb", "detector_boxes",
-    "map_centre", "map_summary", "obb_regression_target",
+    "MAP_SUMMARY", "GroundingDiT", "OBBHead", "RegionMapHead", "annotated_map_logits", "box_occupancy", "crop_obb",
+    "detector_boxes", "map_centre", "map_summary", "obb_regression_target", "with_annotated_region",
 ]
