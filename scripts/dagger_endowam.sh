@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # One DAgger iteration on top of the behaviour-cloning recipe (scripts/train_endowam.sh), on a CPU:
 #   1. the BC recipe's datasets (the same commands: a finished build is found and left alone);
-#   2. on-policy data: DAGGER_EPISODES rollouts per procedure (training seeds from 100) driven by
+#   2. on-policy data: DAGGER_EPISODES rollouts per procedure (training seeds from DAGGER_SEED, default 100) driven by
 #      DAGGER_DRIVER (default: the shipped BC checkpoint, trained on RECIPE_TARGET_DISTANCE=depth
 #      labels: give the same here, or the aggregate's labels are another rule's), the expert's command executed instead at
 #      rate DAGGER_BETA, labelled by the annotator + rule (the BC data's RECIPE_DETECTOR_NOISE), 8 rolls,
-#      merged after the BC dataset;
+#      merged after DAGGER_BASE (default the BC dataset; a later iteration gives the previous aggregate,
+#      new DAGGER_SEED and DAGGER_TRAIN_SEED, and the previous iteration's last checkpoint as DAGGER_DRIVER);
 #   3. lerobot-train fine-tunes the driver on the aggregate, DAGGER_STEPS x batch 16, one torch
 #      thread and one data-loader worker, a checkpoint every DAGGER_STEPS/4 steps;
 #   4. endowam-learning-curve (label DAGGER_LABEL, endowam_dagger, drawn after the BC run's steps);
@@ -25,6 +26,9 @@ BC_STEPS=${DAGGER_BC_STEPS:-6000}
 SHIP=${DAGGER_SHIP:-checkpoints/endowam_small_dagger}
 NOISE=${RECIPE_DETECTOR_NOISE:-off}
 LABEL=${DAGGER_LABEL:-endowam_dagger}
+SEED=${DAGGER_SEED:-100}
+TRAIN_SEED=${DAGGER_TRAIN_SEED:-2001}
+BASE=${DAGGER_BASE:-$R/endomotion}
 RECIPE_TAG=dagger
 source scripts/recipe_lib.sh
 label_args >/dev/null  # RECIPE_WALL_STOP and RECIPE_TARGET_DISTANCE checked before any work
@@ -32,15 +36,19 @@ if [ "$DRIVER" = checkpoints/endowam_small ] && [ "${RECIPE_TARGET_DISTANCE:-app
   echo "note: checkpoints/endowam_small was trained on RECIPE_TARGET_DISTANCE=depth labels; this run labels with" \
        "'${RECIPE_TARGET_DISTANCE:-apparent}' (set RECIPE_TARGET_DISTANCE=depth to fine-tune it on its own labels)" >&2
 fi
-for v in EPISODES STEPS BC_STEPS; do require_whole "DAGGER_$v" "${!v}"; done
+for v in EPISODES STEPS BC_STEPS SEED TRAIN_SEED; do require_whole "DAGGER_$v" "${!v}"; done
 if [ "$STEPS" -lt 4 ] || [ "$EPISODES" -lt 1 ]; then
   echo "error: need DAGGER_STEPS >= 4 (a checkpoint every STEPS/4) and DAGGER_EPISODES >= 1" >&2; exit 2
 fi
 case "$NOISE" in realistic|off) ;; *) echo "error: RECIPE_DETECTOR_NOISE must be realistic or off, got '$NOISE'" >&2; exit 2 ;; esac
 case "$LABEL" in ''|*[!A-Za-z0-9_]*) echo "error: DAGGER_LABEL must be letters, digits or _, got '$LABEL'" >&2; exit 2 ;; esac
-for d in "$R" "$W"; do
-  case "$d" in /*) echo "error: RECIPE_DIR and DAGGER_DIR must be relative to the checkout" >&2; exit 2 ;; esac
+for d in "$R" "$W" "$BASE"; do
+  case "$d" in /*) echo "error: RECIPE_DIR, DAGGER_DIR and DAGGER_BASE must be relative to the checkout" >&2; exit 2 ;; esac
 done
+if [ "$BASE" != "$R/endomotion" ] && [ ! -f "$BASE/meta/info.json" ]; then
+  echo "error: DAGGER_BASE=$BASE is no finished LeRobotDataset (no meta/info.json): give a previous iteration's aggregate" >&2
+  exit 2
+fi
 if [ ! -f "$DRIVER/model.safetensors" ]; then
   echo "error: DAGGER_DRIVER=$DRIVER holds no model.safetensors (a pretrained_model dir, e.g. checkpoints/endowam_small)" >&2
   exit 2
@@ -50,17 +58,17 @@ t0=$(date +%s)
 
 stamp "BC datasets (as scripts/train_endowam.sh builds them)"
 recipe_datasets "$R" "${RECIPE_EPISODES:-20}" "$NOISE"
-stamp "on-policy data: $EPISODES rollouts per procedure driven by $DRIVER (beta $BETA), merged after the BC data"
+stamp "on-policy data: $EPISODES rollouts per procedure from seed $SEED driven by $DRIVER (beta $BETA), merged after $BASE"
 .venv/bin/endowam-build-dataset $(label_args) --root "$W/aggregate" --repo-id local/endomotion_dagger \
-  --episodes-per-task "$EPISODES" --seed 100 --num-workers 2 --detector-noise "$NOISE" \
-  --driver-policy "$DRIVER" --driver-beta "$BETA" --base-dataset "$R/endomotion"
+  --episodes-per-task "$EPISODES" --seed "$SEED" --num-workers 2 --detector-noise "$NOISE" \
+  --driver-policy "$DRIVER" --driver-beta "$BETA" --base-dataset "$BASE"
 
 t_data=$(date +%s)
 stamp "fine-tuning $DRIVER on the aggregate (batch 16)"
 train_or_resume "$W/train" "$STEPS" --policy.path="$DRIVER" \
   --dataset.repo_id=local/endomotion_dagger --dataset.root="$W/aggregate" \
   --batch_size=16 --num_workers=1 --save_freq=$((STEPS / 4)) --log_freq=100 \
-  --env_eval_freq=0 --policy.device=cpu --policy.push_to_hub=false --seed=2001 --job_name=endowam_small_dagger
+  --env_eval_freq=0 --policy.device=cpu --policy.push_to_hub=false --seed="$TRAIN_SEED" --job_name=endowam_small_dagger
 
 t_train=$(date +%s)
 stamp "learning curve"
@@ -71,6 +79,6 @@ OMP_NUM_THREADS=1 .venv/bin/endowam-learning-curve --train-dir "$W/train" --held
 final="$W/train/checkpoints/$(printf %06d "$STEPS")/pretrained_model"
 recipe_card_once "$final" --dataset "$W/aggregate" --heldout "$R/heldout" --steps "$STEPS" --episodes "$EPISODES" \
   --batch-size 16 --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) --base "$DRIVER" \
-  --command "RECIPE_DIR=$R RECIPE_EPISODES=${RECIPE_EPISODES:-20} DAGGER_DRIVER=$DRIVER DAGGER_BC_STEPS=$BC_STEPS DAGGER_STEPS=$STEPS DAGGER_EPISODES=$EPISODES DAGGER_BETA=$BETA ./scripts/dagger_endowam.sh"
+  --command "RECIPE_DIR=$R RECIPE_EPISODES=${RECIPE_EPISODES:-20} DAGGER_DRIVER=$DRIVER DAGGER_BC_STEPS=$BC_STEPS DAGGER_STEPS=$STEPS DAGGER_EPISODES=$EPISODES DAGGER_BETA=$BETA DAGGER_SEED=$SEED DAGGER_TRAIN_SEED=$TRAIN_SEED DAGGER_BASE=$BASE ./scripts/dagger_endowam.sh"
 ship "$final" "$SHIP" DAGGER_SHIP || exit 0
 stamp "done"
