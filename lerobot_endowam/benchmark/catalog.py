@@ -66,6 +66,8 @@ POLICIES: tuple[PolicySpec, ...] = (
                "endowam", made_by="scripts/dagger_endowam.sh"),
     PolicySpec("endowam_map_dagger", "EndoWAM reading its region map + DAgger (1 on-policy iteration)",
                "endowam_small.json", "endowam", "endowam", made_by="scripts/dagger_endowam.sh (README: On-policy data for the map)"),
+    PolicySpec("endowam_map_dagger3", "EndoWAM reading its region map + DAgger (3 on-policy iterations)",
+               "endowam_small.json", "endowam", "endowam", made_by="scripts/dagger_endowam.sh (README: On-policy data for the map)"),
     PolicySpec("endowam_none", "EndoWAM w/o Grounding DiT", "endowam_none.json", "endowam", "ablation"),
     PolicySpec("endowam_noaug", "EndoWAM w/o viewpoint augmentation", "endowam_noaug.json", "endowam",
                "ablation", dataset="unaugmented"),

@@ -334,17 +334,26 @@ def _rows(results: dict, args, profile, builds: dict, train: dict, eval_jobs: li
             row.update(steps=profile.steps, batch_size=profile.batch_size, commands=[train[name].command_line(),
                        *row["commands"]], dataset={"repo_id": data.repo_id, "fingerprint": fingerprint(data)})
         elif given is not None:
-            row["checkpoint"] = str(given)
-            cfg = given / "train_config.json"
-            if cfg.exists():
-                trained = json.loads(cfg.read_text())
-                row.update(steps=trained.get("steps"), batch_size=trained.get("batch_size"),
-                           dataset={"repo_id": trained.get("dataset", {}).get("repo_id")})
-            card = given / "endowam_recipe.json"
-            if card.exists():
-                row["recipe"] = json.loads(card.read_text())
+            row.update(checkpoint_provenance(given))
         rows[name] = row
     return rows
+
+
+def checkpoint_provenance(given: Path) -> dict:
+    """A given checkpoint's row: its training length and data from its train_config.json, and its
+    recipe card (endowam_recipe.json) where it has one. The card's steps win: a checkpoint saved
+    before its run's end carries the whole run's --steps in train_config.json, the card its own."""
+    row = {"checkpoint": str(given)}
+    cfg = given / "train_config.json"
+    if cfg.exists():
+        trained = json.loads(cfg.read_text())
+        row.update(steps=trained.get("steps"), batch_size=trained.get("batch_size"),
+                   dataset={"repo_id": trained.get("dataset", {}).get("repo_id")})
+    card = given / "endowam_recipe.json"
+    if card.exists():
+        row["recipe"] = json.loads(card.read_text())
+        row.update({k: row["recipe"][k] for k in ("steps", "batch_size") if row["recipe"].get(k)})
+    return row
 
 
 def _cpu_name() -> str:

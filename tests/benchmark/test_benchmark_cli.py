@@ -272,6 +272,20 @@ def test_a_given_checkpoint_is_evaluated_and_merged_without_losing_other_rows(be
     assert not (tmp_path / "refused").exists() and not (tmp_path / "refused_out").exists()
 
 
+def test_a_given_checkpoints_row_counts_the_steps_its_recipe_card_records(tmp_path):
+    """A checkpoint saved before its run's end (step 3600 of a 4800-step run): train_config.json
+    says 4800, the recipe card 3600, and the row's budget is the card's."""
+    from lerobot_endowam.cli.endowam_benchmark import checkpoint_provenance
+
+    (tmp_path / "train_config.json").write_text(json.dumps({"steps": 4800, "batch_size": 16,
+                                                            "dataset": {"repo_id": "local/d"}}))
+    row = checkpoint_provenance(tmp_path)
+    assert row == {"checkpoint": str(tmp_path), "steps": 4800, "batch_size": 16, "dataset": {"repo_id": "local/d"}}
+    (tmp_path / "endowam_recipe.json").write_text(json.dumps({"steps": 3600, "batch_size": 16}))
+    row = checkpoint_provenance(tmp_path)
+    assert row["steps"] == 3600 and row["batch_size"] == 16 and row["recipe"]["steps"] == 3600
+
+
 def test_results_carry_repo_relative_paths_only():
     from lerobot_endowam.cli.endowam_benchmark import _repo_relative
 
