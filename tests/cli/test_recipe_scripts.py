@@ -50,3 +50,25 @@ def test_recipe_card_once_leaves_an_existing_card_alone(tmp_path):
     res = subprocess.run(["bash", "-c", f'source "{LIB}"; recipe_card_once "$1" --steps 9', "once", str(final)],
                          capture_output=True, text=True, timeout=60, cwd=tmp_path)  # fmt: skip
     assert res.returncode != 0 and ".venv/bin/python" in res.stderr
+
+
+def _dagger(**env: str) -> subprocess.CompletedProcess:
+    import os
+
+    script = LIB.parent / "dagger_endowam.sh"
+    return subprocess.run([str(script)], env={**os.environ, **env}, capture_output=True, text=True, timeout=300)
+
+
+def test_dagger_script_refuses_a_later_iterations_bad_base_or_seed_before_any_work():
+    """A later iteration names the previous aggregate (DAGGER_BASE) and new seeds: a base that is no
+    finished dataset, or a seed that is no whole number, stops the script before it builds anything."""
+    repo = LIB.parents[1]
+    work = "outputs/test_dagger_refused"
+    assert not (repo / work).exists()
+    res = _dagger(DAGGER_BASE="outputs/no_such_aggregate", DAGGER_DIR=work)
+    assert res.returncode == 2 and "DAGGER_BASE=outputs/no_such_aggregate is no finished LeRobotDataset" in res.stderr
+    res = _dagger(DAGGER_SEED="3oo", DAGGER_DIR=work)
+    assert res.returncode == 2 and "DAGGER_SEED must be a non-negative integer, got '3oo'" in res.stderr
+    res = _dagger(DAGGER_BASE="/elsewhere/aggregate", DAGGER_DIR=work)
+    assert res.returncode == 2 and "DAGGER_BASE must be relative to the checkout" in res.stderr
+    assert not (repo / work).exists()
