@@ -59,6 +59,30 @@ def test_shipped_checkpoints_load_every_tensor_as_saved(name):
         assert torch.equal(state[KEY_UPGRADES[fmt](k)], v), k
 
 
+@pytest.mark.parametrize("name,steps", [("endowam_small_map_dagger", 2400), ("endowam_small_map_dagger3", 3600)])
+def test_shipped_map_dagger_checkpoints_load_with_their_map_and_recipe_card(name, steps):
+    """The map + DAgger checkpoints (Table 1's rows): LeRobot pretrained_model folders of at most
+    25 MB without optimizer state, loading with the region map fed to the action expert, and a
+    recipe card whose steps are the checkpoint's own (step 3,600 of a 4,800-step run for the third)."""
+    import json
+
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
+
+    path = REPO / "checkpoints" / name
+    files = {p.name for p in path.iterdir()}
+    assert {"config.json", "model.safetensors", "policy_preprocessor.json", "endowam_recipe.json"} <= files
+    assert not any("optimizer" in f or f == "training_state" for f in files)
+    assert sum(p.stat().st_size for p in path.iterdir()) <= 25 * 2**20
+    policy = EndoWAMPolicy.from_pretrained(path)
+    cfg = policy.config
+    assert cfg.map_conditioning and cfg.map_teacher_forcing == 0.5 and cfg.n_bins == 5
+    make_pre_post_processors(cfg, pretrained_path=str(path))
+    card = json.loads((path / "endowam_recipe.json").read_text())
+    assert card["steps"] == steps and card["batch_size"] == 16 and card["dataset"]["bins"] == cfg.n_bins
+
+
 def _teacher_frames(task: str, seeds: list[int]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, str]]:
     """(frame, state, rule command, instruction) along closed-loop runs of the labelling rule
     (development seeds)."""
@@ -97,9 +121,29 @@ def _bending(policy, pre, frames: np.ndarray, states: np.ndarray, tasks: list[st
 
 
 def test_actions_follow_the_image_rotated_by_180_degrees(shipped):
+    policy, pre, _ = shipped
+    _assert_bends_with_the_image(policy, pre)  # 0.70 on its 37 frames
+
+
+def test_the_best_shipped_policy_follows_the_image_rotated_by_180_degrees():
+    """The same check on the map + 3 DAgger checkpoint (Table 1's best row), compiled off: 0.75 on
+    its 36 frames."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
+
+    path = REPO / "checkpoints" / "endowam_small_map_dagger3"
+    cfg = PreTrainedConfig.from_pretrained(path)
+    cfg.compile_model = False  # the same weights; torch.compile only costs a minute here
+    policy = EndoWAMPolicy.from_pretrained(path, config=cfg).eval()
+    pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(path))
+    _assert_bends_with_the_image(policy, pre)
+
+
+def _assert_bends_with_the_image(policy, pre) -> None:
     from lerobot_env_endoscope.steering import to_bins
 
-    policy, pre, _ = shipped
     task = "esophagoscopy"
     n = policy.config.n_bins
     picked = [(f, s, c, t) for f, s, c, t in _teacher_frames(task, [3100, 3101, 3102, 3103])
@@ -113,7 +157,7 @@ def test_actions_follow_the_image_rotated_by_180_degrees(shipped):
     turned = _bending(policy, pre, np.ascontiguousarray(frames[:, ::-1, ::-1]), states, tasks)
     # A frame counts when the policy bends the rule's way on it AND the other way on its 180-degree
     # turn. A policy blind to the image sends the same command for both (same state and task), so
-    # it scores 0 here whatever its prior; the shipped checkpoint scores 0.70 on these 37 frames.
+    # it scores 0 here whatever its prior.
     both = (np.sign(bend) == want) & (np.sign(turned) == -want)
     assert both.mean() >= 0.6, (both.mean(), np.mean(np.sign(bend) == want), np.mean(np.sign(turned) == -want))
 
