@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 from pathlib import Path
 
@@ -53,8 +54,6 @@ def test_recipe_card_once_leaves_an_existing_card_alone(tmp_path):
 
 
 def _dagger(**env: str) -> subprocess.CompletedProcess:
-    import os
-
     script = LIB.parent / "dagger_endowam.sh"
     return subprocess.run([str(script)], env={**os.environ, **env}, capture_output=True, text=True, timeout=300)
 

@@ -19,15 +19,26 @@ from endowam_fixtures import REPO, FakeHub
 SHIPPED = REPO / "checkpoints" / "endowam_small"
 
 
-@pytest.fixture(scope="module")
-def shipped():
+def _load(path: Path, compile_model: bool | None = None):
+    """A shipped folder as lerobot-eval loads it: (policy in eval mode, pre-, post-processor);
+    `compile_model` overrides the saved config's (the same weights, without torch.compile's minute)."""
+    from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_pre_post_processors
 
     from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
 
-    policy = EndoWAMPolicy.from_pretrained(SHIPPED).eval()
-    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(SHIPPED))
+    cfg = None
+    if compile_model is not None:
+        cfg = PreTrainedConfig.from_pretrained(path)
+        cfg.compile_model = compile_model
+    policy = EndoWAMPolicy.from_pretrained(path, config=cfg).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(path))
     return policy, pre, post
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return _load(SHIPPED)
 
 
 def test_shipped_checkpoint_is_a_small_lerobot_pretrained_model(shipped):
@@ -66,19 +77,13 @@ def test_shipped_map_dagger_checkpoints_load_with_their_map_and_recipe_card(name
     recipe card whose steps are the checkpoint's own (step 3,600 of a 4,800-step run for the third)."""
     import json
 
-    from lerobot.policies.factory import make_pre_post_processors
-
-    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
-
     path = REPO / "checkpoints" / name
     files = {p.name for p in path.iterdir()}
     assert {"config.json", "model.safetensors", "policy_preprocessor.json", "endowam_recipe.json"} <= files
     assert not any("optimizer" in f or f == "training_state" for f in files)
     assert sum(p.stat().st_size for p in path.iterdir()) <= 25 * 2**20
-    policy = EndoWAMPolicy.from_pretrained(path)
-    cfg = policy.config
+    cfg = _load(path, compile_model=False)[0].config
     assert cfg.map_conditioning and cfg.map_teacher_forcing == 0.5 and cfg.n_bins == 5
-    make_pre_post_processors(cfg, pretrained_path=str(path))
     card = json.loads((path / "endowam_recipe.json").read_text())
     assert card["steps"] == steps and card["batch_size"] == 16 and card["dataset"]["bins"] == cfg.n_bins
 
@@ -128,16 +133,7 @@ def test_actions_follow_the_image_rotated_by_180_degrees(shipped):
 def test_the_best_shipped_policy_follows_the_image_rotated_by_180_degrees():
     """The same check on the map + 3 DAgger checkpoint (Table 1's best row), compiled off: 0.75 on
     its 36 frames."""
-    from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import make_pre_post_processors
-
-    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
-
-    path = REPO / "checkpoints" / "endowam_small_map_dagger3"
-    cfg = PreTrainedConfig.from_pretrained(path)
-    cfg.compile_model = False  # the same weights; torch.compile only costs a minute here
-    policy = EndoWAMPolicy.from_pretrained(path, config=cfg).eval()
-    pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(path))
+    policy, pre, _ = _load(REPO / "checkpoints" / "endowam_small_map_dagger3", compile_model=False)
     _assert_bends_with_the_image(policy, pre)
 
 
