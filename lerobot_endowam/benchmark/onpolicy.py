@@ -114,6 +114,17 @@ def agreement(rule_bins: np.ndarray, policy_bins: np.ndarray, n_bins: int) -> di
     return out
 
 
+def confusion(rule_bins: np.ndarray, policy_bins: np.ndarray, n_bins: int) -> dict:
+    """Per axis the (n_bins, n_bins) counts of steps, row = the rule's bin, column = the policy's:
+    which way a policy errs (e.g. holds where the rule bends, or bends the other way)."""
+    out = {}
+    for i, axis in enumerate(AXES):
+        m = np.zeros((n_bins, n_bins), dtype=np.int64)
+        np.add.at(m, (rule_bins[:, i].astype(np.int64), policy_bins[:, i].astype(np.int64)), 1)
+        out[axis] = m.tolist()
+    return out
+
+
 def closest_approach(distance_mm: np.ndarray, offset: np.ndarray, in_view: np.ndarray, rules) -> dict:
     """An episode's closest step to the target and its steps near it (`rules`: the env's Rules)."""
     k = int(np.argmin(distance_mm))
@@ -148,6 +159,8 @@ def summarize(rollouts: list[Rollout], n_bins: int) -> dict:
             "agreement": agreement(rule, pol, n_bins),
             "agreement_by_phase": {name: agreement(rule[ph == i], pol[ph == i], n_bins)
                                    for i, name in enumerate(PHASES) if (ph == i).any()},
+            "confusion_by_phase": {name: confusion(rule[ph == i], pol[ph == i], n_bins)
+                                   for i, name in enumerate(PHASES) if (ph == i).any()},
             "episodes_detail": [{"seed": r.seed, "outcome": r.outcome, "final_phase": PHASES[int(r.phases[-1])],
                                  "steps": len(r.phases), **r.approach} for r in rs],
         }
@@ -173,6 +186,14 @@ def markdown(report: dict) -> str:
             lines.append(f"| {task} | {e['seed']} | {e['outcome']} | {e['final_phase']} | {e['closest_mm']} | "
                          f"{'out of view' if e['offset_at_closest'] is None else e['offset_at_closest']} | {e['steps_reached']} | {e['steps_centred']} | "
                          f"{e['longest_centred_run']} |")
+    n_bins = report["bins"]
+    lines += ["", "Bending, the rule's bin (rows) against the policy's (columns), steps per phase:", "",
+              "| procedure | phase | rule bin | " + " | ".join(f"policy {b}" for b in range(n_bins)) + " |",
+              "|---|---|---:|" + "---:|" * n_bins]
+    for task, t in report["per_task"].items():
+        for phase, c in t.get("confusion_by_phase", {}).items():
+            for b, row in enumerate(c["bending"]):
+                lines.append(f"| {task} | {phase} | {b} | " + " | ".join(str(x) for x in row) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -88,6 +88,16 @@ def test_agreement_counts_exact_within_one_and_the_wrong_side_of_hold():
     assert a["bending"] == {"exact": 0.5, "within_one": 1.0, "opposite": 0.0}
 
 
+def test_confusion_counts_each_step_at_the_rules_row_and_the_policys_column():
+    rule = np.array([[2, 0, 4], [3, 2, 2], [2, 0, 4]])
+    policy = np.array([[2, 4, 3], [1, 2, 2], [2, 4, 0]])
+    c = onpolicy.confusion(rule, policy, 5)
+    bend = np.array(c["bending"])
+    assert bend.sum() == 3 and bend[4, 3] == 1 and bend[2, 2] == 1 and bend[4, 0] == 1
+    assert np.array(c["roll"])[0, 4] == 2 and np.array(c["insertion"])[3, 1] == 1
+    assert onpolicy.confusion(rule[:0], policy[:0], 5)["insertion"] == [[0] * 5] * 5
+
+
 def test_closest_approach_counts_reached_and_centred_steps():
     env = EndoscopeEnv("ercp")
     rules = env.rules
@@ -123,8 +133,12 @@ def test_cli_reports_the_shipped_checkpoint(tmp_path, monkeypatch):
     assert ep["steps"] <= 25 and (ep["steps"] == 25) == (ep["outcome"] == "timeout")
     assert t["agreement"]["frames"] == ep["steps"] == sum(a["frames"] for a in t["agreement_by_phase"].values())
     assert sum(t["outcomes"].values()) == 1 and t["outcomes"][ep["outcome"]] == 1
+    conf = t["confusion_by_phase"]
+    assert conf.keys() == t["agreement_by_phase"].keys()
+    assert sum(sum(map(sum, c["bending"])) for c in conf.values()) == ep["steps"]
     md = out.with_suffix(".md").read_text()
     assert f"| esophagoscopy | 3000 | {ep['outcome']} |" in md
+    assert "| esophagoscopy | entrance | 2 |" in md  # the bending confusion's hold row
 
 
 def test_cli_reports_a_saved_pixel_probe(tmp_path):
