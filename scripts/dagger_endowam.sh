@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One DAgger iteration on top of the behaviour-cloning recipe (scripts/train_endowam.sh), on a CPU:
 #   1. the BC recipe's datasets (the same commands: a finished build is found and left alone);
-#   2. on-policy data: DAGGER_EPISODES rollouts per procedure (training seeds from DAGGER_SEED, default 100) driven by
+#   2. on-policy data: DAGGER_EPISODES rollouts per procedure of DAGGER_TASKS (default all three; one
+#      alone adds data where the policy fails) (training seeds from DAGGER_SEED, default 100) driven by
 #      DAGGER_DRIVER (default: the shipped BC checkpoint, trained on RECIPE_TARGET_DISTANCE=depth
 #      labels: give the same here, or the aggregate's labels are another rule's), the expert's command executed instead at
 #      rate DAGGER_BETA, labelled by the annotator + rule (the BC data's RECIPE_DETECTOR_NOISE), 8 rolls,
@@ -29,6 +30,7 @@ LABEL=${DAGGER_LABEL:-endowam_dagger}
 SEED=${DAGGER_SEED:-100}
 TRAIN_SEED=${DAGGER_TRAIN_SEED:-2001}
 BASE=${DAGGER_BASE:-$R/endomotion}
+TASKS=${DAGGER_TASKS:-ureteroscopy esophagoscopy ercp}
 RECIPE_TAG=dagger
 source scripts/recipe_lib.sh
 label_args >/dev/null  # RECIPE_WALL_STOP and RECIPE_TARGET_DISTANCE checked before any work
@@ -41,6 +43,12 @@ if [ "$STEPS" -lt 4 ] || [ "$EPISODES" -lt 1 ]; then
   echo "error: need DAGGER_STEPS >= 4 (a checkpoint every STEPS/4) and DAGGER_EPISODES >= 1" >&2; exit 2
 fi
 case "$NOISE" in realistic|off) ;; *) echo "error: RECIPE_DETECTOR_NOISE must be realistic or off, got '$NOISE'" >&2; exit 2 ;; esac
+for t in $TASKS; do
+  case "$t" in ureteroscopy|esophagoscopy|ercp) ;;
+    *) echo "error: DAGGER_TASKS must name procedures of ureteroscopy esophagoscopy ercp, got '$t'" >&2; exit 2 ;;
+  esac
+done
+[ -n "${TASKS// /}" ] || { echo "error: DAGGER_TASKS is empty: name at least one procedure" >&2; exit 2; }
 case "$LABEL" in ''|*[!A-Za-z0-9_]*) echo "error: DAGGER_LABEL must be letters, digits or _, got '$LABEL'" >&2; exit 2 ;; esac
 for d in "$R" "$W" "$BASE"; do
   case "$d" in /*) echo "error: RECIPE_DIR, DAGGER_DIR and DAGGER_BASE must be relative to the checkout" >&2; exit 2 ;; esac
@@ -58,9 +66,9 @@ t0=$(date +%s)
 
 stamp "BC datasets (as scripts/train_endowam.sh builds them)"
 recipe_datasets "$R" "${RECIPE_EPISODES:-20}" "$NOISE"
-stamp "on-policy data: $EPISODES rollouts per procedure from seed $SEED driven by $DRIVER (beta $BETA), merged after $BASE"
+stamp "on-policy data: $EPISODES rollouts per procedure ($TASKS) from seed $SEED driven by $DRIVER (beta $BETA), merged after $BASE"
 .venv/bin/endowam-build-dataset $(label_args) --root "$W/aggregate" --repo-id local/endomotion_dagger \
-  --episodes-per-task "$EPISODES" --seed "$SEED" --num-workers 2 --detector-noise "$NOISE" \
+  --tasks $TASKS --episodes-per-task "$EPISODES" --seed "$SEED" --num-workers 2 --detector-noise "$NOISE" \
   --driver-policy "$DRIVER" --driver-beta "$BETA" --base-dataset "$BASE"
 
 t_data=$(date +%s)
@@ -79,6 +87,6 @@ OMP_NUM_THREADS=1 .venv/bin/endowam-learning-curve --train-dir "$W/train" --held
 final="$W/train/checkpoints/$(printf %06d "$STEPS")/pretrained_model"
 recipe_card_once "$final" --dataset "$W/aggregate" --heldout "$R/heldout" --steps "$STEPS" --episodes "$EPISODES" \
   --batch-size 16 --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) --base "$DRIVER" \
-  --command "RECIPE_DIR=$R RECIPE_EPISODES=${RECIPE_EPISODES:-20} DAGGER_DRIVER=$DRIVER DAGGER_BC_STEPS=$BC_STEPS DAGGER_STEPS=$STEPS DAGGER_EPISODES=$EPISODES DAGGER_BETA=$BETA DAGGER_SEED=$SEED DAGGER_TRAIN_SEED=$TRAIN_SEED DAGGER_BASE=$BASE ./scripts/dagger_endowam.sh"
+  --command "RECIPE_DIR=$R RECIPE_EPISODES=${RECIPE_EPISODES:-20} DAGGER_DRIVER=$DRIVER DAGGER_BC_STEPS=$BC_STEPS DAGGER_STEPS=$STEPS DAGGER_EPISODES=$EPISODES DAGGER_BETA=$BETA DAGGER_SEED=$SEED DAGGER_TRAIN_SEED=$TRAIN_SEED DAGGER_BASE=$BASE DAGGER_TASKS='$TASKS' ./scripts/dagger_endowam.sh"
 ship "$final" "$SHIP" DAGGER_SHIP || exit 0
 stamp "done"

@@ -60,7 +60,7 @@ def _dagger(**env: str) -> subprocess.CompletedProcess:
 
 def test_dagger_script_refuses_a_later_iterations_bad_base_or_seed_before_any_work():
     """A later iteration names the previous aggregate (DAGGER_BASE) and new seeds: a base that is no
-    finished dataset, or a seed that is no whole number, stops the script before it builds anything."""
+    finished dataset, a seed that is no whole number, or a procedure that is none of the three, stops the script before it builds anything."""
     repo = LIB.parents[1]
     work = "outputs/test_dagger_refused"
     assert not (repo / work).exists()
@@ -68,6 +68,10 @@ def test_dagger_script_refuses_a_later_iterations_bad_base_or_seed_before_any_wo
     assert res.returncode == 2 and "DAGGER_BASE=outputs/no_such_aggregate is no finished LeRobotDataset" in res.stderr
     res = _dagger(DAGGER_SEED="3oo", DAGGER_DIR=work)
     assert res.returncode == 2 and "DAGGER_SEED must be a non-negative integer, got '3oo'" in res.stderr
+    res = _dagger(DAGGER_TASKS="ureteroscopy colonoscopy", DAGGER_DIR=work)
+    assert res.returncode == 2 and "DAGGER_TASKS must name procedures" in res.stderr and "'colonoscopy'" in res.stderr
+    res = _dagger(DAGGER_TASKS=" ", DAGGER_DIR=work)
+    assert res.returncode == 2 and "DAGGER_TASKS is empty" in res.stderr
     res = _dagger(DAGGER_BASE="/elsewhere/aggregate", DAGGER_DIR=work)
     assert res.returncode == 2 and "DAGGER_BASE must be relative to the checkout" in res.stderr
     assert not (repo / work).exists()
