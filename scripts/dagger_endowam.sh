@@ -11,7 +11,8 @@
 #   3. lerobot-train fine-tunes the driver on the aggregate, DAGGER_STEPS x batch 16, one torch
 #      thread and one data-loader worker, a checkpoint every DAGGER_STEPS/4 steps;
 #   4. endowam-learning-curve (label DAGGER_LABEL, endowam_dagger, drawn after the BC run's steps);
-#   5. the last checkpoint's pretrained_model (no optimizer state) to DAGGER_SHIP.
+#   5. the last checkpoint's pretrained_model (no optimizer state) to DAGGER_SHIP; with
+#      DAGGER_PICK=dev_best the checkpoint of the run that succeeds most on the curve's dev seeds.
 # Every stage resumes. Work files go to DAGGER_DIR (outputs/dagger), the BC data to RECIPE_DIR.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -31,6 +32,7 @@ SEED=${DAGGER_SEED:-100}
 TRAIN_SEED=${DAGGER_TRAIN_SEED:-2001}
 BASE=${DAGGER_BASE:-$R/endomotion}
 TASKS=${DAGGER_TASKS:-ureteroscopy esophagoscopy ercp}
+PICK=${DAGGER_PICK:-last}
 RECIPE_TAG=dagger
 source scripts/recipe_lib.sh
 label_args >/dev/null  # RECIPE_WALL_STOP and RECIPE_TARGET_DISTANCE checked before any work
@@ -49,6 +51,7 @@ for t in $TASKS; do
   esac
 done
 [ -n "${TASKS// /}" ] || { echo "error: DAGGER_TASKS is empty: name at least one procedure" >&2; exit 2; }
+case "$PICK" in last|dev_best) ;; *) echo "error: DAGGER_PICK must be last or dev_best, got '$PICK'" >&2; exit 2 ;; esac
 case "$LABEL" in ''|*[!A-Za-z0-9_]*) echo "error: DAGGER_LABEL must be letters, digits or _, got '$LABEL'" >&2; exit 2 ;; esac
 for d in "$R" "$W" "$BASE"; do
   case "$d" in /*) echo "error: RECIPE_DIR, DAGGER_DIR and DAGGER_BASE must be relative to the checkout" >&2; exit 2 ;; esac
@@ -84,9 +87,15 @@ OMP_NUM_THREADS=1 .venv/bin/endowam-learning-curve --train-dir "$W/train" --held
   --out results/learning_curve --episodes 8 --seed 3000 --work-dir "$W/learning_curve" \
   --label "$LABEL" --step-offset "$BC_STEPS"
 
-final="$W/train/checkpoints/$(printf %06d "$STEPS")/pretrained_model"
-recipe_card_once "$final" --dataset "$W/aggregate" --heldout "$R/heldout" --steps "$STEPS" --episodes "$EPISODES" \
+final="$W/train/checkpoints/$(printf %06d "$STEPS")/pretrained_model" step=$STEPS which=""
+if [ "$PICK" = dev_best ]; then
+  best=$(.venv/bin/python -m lerobot_endowam.benchmark.learning_curve --best results/learning_curve.json "$LABEL" "$W/train")
+  read -r step final <<< "$best"
+  which=" (this checkpoint: its step $step of $STEPS, the most successes on the learning curve's dev seeds)"
+  stamp "dev-best checkpoint: step $step"
+fi
+recipe_card_once "$final" --dataset "$W/aggregate" --heldout "$R/heldout" --steps "$step" --episodes "$EPISODES" \
   --batch-size 16 --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) --base "$DRIVER" \
-  --command "RECIPE_DIR=$R RECIPE_EPISODES=${RECIPE_EPISODES:-20} DAGGER_DRIVER=$DRIVER DAGGER_BC_STEPS=$BC_STEPS DAGGER_STEPS=$STEPS DAGGER_EPISODES=$EPISODES DAGGER_BETA=$BETA DAGGER_SEED=$SEED DAGGER_TRAIN_SEED=$TRAIN_SEED DAGGER_BASE=$BASE DAGGER_TASKS='$TASKS' ./scripts/dagger_endowam.sh"
+  --command "RECIPE_DIR=$R RECIPE_EPISODES=${RECIPE_EPISODES:-20} DAGGER_DRIVER=$DRIVER DAGGER_BC_STEPS=$BC_STEPS DAGGER_STEPS=$STEPS DAGGER_EPISODES=$EPISODES DAGGER_BETA=$BETA DAGGER_SEED=$SEED DAGGER_TRAIN_SEED=$TRAIN_SEED DAGGER_BASE=$BASE DAGGER_TASKS='$TASKS' DAGGER_PICK=$PICK ./scripts/dagger_endowam.sh$which"
 ship "$final" "$SHIP" DAGGER_SHIP || exit 0
 stamp "done"

@@ -306,6 +306,43 @@ def curve(train_dir: Path, heldout_root: Path, out: Path, episodes: int = 8, see
     return result
 
 
+def best_checkpoint(curve_json: Path, label: str, train_dir: Path) -> tuple[int, Path]:
+    """The checkpoint of `train_dir` that succeeds most on the development seeds, as `label`'s rows of
+    `curve_json` (written by `curve`) record it: (its step in the run, its pretrained_model dir). Ties
+    go to the later step (more training for the same dev result). Only rows whose weights are the
+    checkpoint's count; a checkpoint without one (not evaluated yet) is an error, not skipped."""
+    run = json.loads(Path(curve_json).read_text()).get(label)
+    if run is None:
+        raise ValueError(f"{curve_json} holds no run {label!r}; run endowam-learning-curve --label {label} first")
+    offset, rows = run.get("step_offset", 0), run["checkpoints"]
+    scored = []
+    for step, ckpt in checkpoints(train_dir):
+        row = rows.get(str(step + offset))
+        if row is None or row.get("weights") != file_digest(ckpt / "model.safetensors"):
+            raise ValueError(f"{label!r} in {curve_json} has no closed-loop result for {ckpt} (step {step}); "
+                             "run endowam-learning-curve on this train dir first")
+        scored.append((row["closed_loop"]["average"], step, ckpt))
+    _, step, ckpt = max(scored, key=lambda t: (t[0], t[1]))
+    return step, ckpt
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m lerobot_endowam.benchmark.learning_curve --best JSON LABEL TRAIN_DIR`: print the
+    dev-best checkpoint's step and folder (for scripts that ship it)."""
+    import argparse
+
+    p = argparse.ArgumentParser(description=main.__doc__)
+    p.add_argument("--best", nargs=3, metavar=("JSON", "LABEL", "TRAIN_DIR"), required=True)
+    args = p.parse_args(argv)
+    curve_json, label, train_dir = args.best
+    try:
+        step, ckpt = best_checkpoint(Path(curve_json), label, Path(train_dir))
+    except (ValueError, FileNotFoundError) as e:
+        p.error(str(e))
+    print(step, ckpt)
+    return 0
+
+
 AXIS_STYLES = {"insertion": "-", "roll": "--", "bending": ":"}
 TASK_MARKERS = dict(zip(PROCEDURES, ("^", "s", "D"), strict=True))
 OUTCOME_COLORS = {"success": "tab:green", "wall_impaction": "tab:orange", "lumen_loss": "tab:purple",
@@ -394,3 +431,6 @@ def _rel(path: Path) -> str:
             continue
     return path.name
 
+
+if __name__ == "__main__":
+    raise SystemExit(main())

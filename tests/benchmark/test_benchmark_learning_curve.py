@@ -79,6 +79,31 @@ def test_fine_tune_continues_the_curve_and_cached_rows_are_not_rerun(tmp_path, c
         lc.curve(act, tmp_path, out, episodes=4, label="endowam", work=tmp_path / "work")
 
 
+def test_best_checkpoint_is_the_most_dev_successes_later_on_a_tie_and_needs_every_row(tmp_path, calls, capsys):
+    out = tmp_path / "curve"
+    run = fake_run(tmp_path / "dagger", [400, 800, 1200])
+    lc.curve(run, tmp_path, out, episodes=4, label="d", work=tmp_path / "work", step_offset=100)
+    result = json.loads(out.with_suffix(".json").read_text())
+    for step, avg in (("500", 0.5), ("900", 0.75), ("1300", 0.75)):
+        result["d"]["checkpoints"][step]["closed_loop"]["average"] = avg
+    out.with_suffix(".json").write_text(json.dumps(result))
+    step, ckpt = lc.best_checkpoint(out.with_suffix(".json"), "d", run)
+    assert step == 1200 and ckpt == run / "checkpoints" / "001200" / "pretrained_model"  # 0.75 twice: the later
+    result["d"]["checkpoints"]["900"]["closed_loop"]["average"] = 0.8
+    out.with_suffix(".json").write_text(json.dumps(result))
+    assert lc.main(["--best", str(out.with_suffix(".json")), "d", str(run)]) == 0
+    assert capsys.readouterr().out.split() == ["800", str(run / "checkpoints" / "000800" / "pretrained_model")]
+    # retrained weights, a checkpoint not evaluated yet, or an unknown run: refused, never skipped
+    (run / "checkpoints" / "000400" / "pretrained_model" / "model.safetensors").write_bytes(b"retrained")
+    with pytest.raises(ValueError, match="no closed-loop result for .*000400"):
+        lc.best_checkpoint(out.with_suffix(".json"), "d", run)
+    with pytest.raises(ValueError, match="holds no run 'e'"):
+        lc.best_checkpoint(out.with_suffix(".json"), "e", run)
+    with pytest.raises(SystemExit):
+        lc.main(["--best", str(out.with_suffix(".json")), "e", str(run)])
+    assert "holds no run 'e'" in capsys.readouterr().err
+
+
 def test_cli_refuses_a_negative_offset_and_protocol_seeds(tmp_path, capsys):
     run = fake_run(tmp_path / "run", [10])
     held = tmp_path / "held" / "meta"

@@ -60,7 +60,7 @@ def _dagger(**env: str) -> subprocess.CompletedProcess:
 
 def test_dagger_script_refuses_a_later_iterations_bad_base_or_seed_before_any_work():
     """A later iteration names the previous aggregate (DAGGER_BASE) and new seeds: a base that is no
-    finished dataset, a seed that is no whole number, or a procedure that is none of the three, stops the script before it builds anything."""
+    finished dataset, a seed that is no whole number, a procedure that is none of the three, or an unknown way to pick the checkpoint, stops the script before it builds anything."""
     repo = LIB.parents[1]
     work = "outputs/test_dagger_refused"
     assert not (repo / work).exists()
@@ -70,6 +70,8 @@ def test_dagger_script_refuses_a_later_iterations_bad_base_or_seed_before_any_wo
     assert res.returncode == 2 and "DAGGER_SEED must be a non-negative integer, got '3oo'" in res.stderr
     res = _dagger(DAGGER_TASKS="ureteroscopy colonoscopy", DAGGER_DIR=work)
     assert res.returncode == 2 and "DAGGER_TASKS must name procedures" in res.stderr and "'colonoscopy'" in res.stderr
+    res = _dagger(DAGGER_PICK="best", DAGGER_DIR=work)
+    assert res.returncode == 2 and "DAGGER_PICK must be last or dev_best, got 'best'" in res.stderr
     res = _dagger(DAGGER_TASKS=" ", DAGGER_DIR=work)
     assert res.returncode == 2 and "DAGGER_TASKS is empty" in res.stderr
     res = _dagger(DAGGER_BASE="/elsewhere/aggregate", DAGGER_DIR=work)
