@@ -10,7 +10,8 @@
 #      new DAGGER_SEED and DAGGER_TRAIN_SEED, and the previous iteration's last checkpoint as DAGGER_DRIVER);
 #   3. lerobot-train fine-tunes the driver on the aggregate, DAGGER_STEPS x batch 16, one torch
 #      thread and one data-loader worker, a checkpoint every DAGGER_STEPS/4 steps;
-#   4. endowam-learning-curve (label DAGGER_LABEL, endowam_dagger, drawn after the BC run's steps);
+#   4. endowam-learning-curve (label DAGGER_LABEL, endowam_dagger, drawn after the BC run's steps;
+#      DAGGER_DEV_EPISODES, 8, dev seeds per procedure from 3000; into DAGGER_CURVE_OUT, results/learning_curve);
 #   5. the last checkpoint's pretrained_model (no optimizer state) to DAGGER_SHIP; with
 #      DAGGER_PICK=dev_best the checkpoint of the run that succeeds most on the curve's dev seeds.
 # Every stage resumes. Work files go to DAGGER_DIR (outputs/dagger), the BC data to RECIPE_DIR.
@@ -33,6 +34,8 @@ TRAIN_SEED=${DAGGER_TRAIN_SEED:-2001}
 BASE=${DAGGER_BASE:-$R/endomotion}
 TASKS=${DAGGER_TASKS:-ureteroscopy esophagoscopy ercp}
 PICK=${DAGGER_PICK:-last}
+DEV_EPISODES=${DAGGER_DEV_EPISODES:-8}
+CURVE=${DAGGER_CURVE_OUT:-results/learning_curve}
 RECIPE_TAG=dagger
 source scripts/recipe_lib.sh
 label_args >/dev/null  # RECIPE_WALL_STOP and RECIPE_TARGET_DISTANCE checked before any work
@@ -40,9 +43,9 @@ if [ "$DRIVER" = checkpoints/endowam_small ] && [ "${RECIPE_TARGET_DISTANCE:-app
   echo "note: checkpoints/endowam_small was trained on RECIPE_TARGET_DISTANCE=depth labels; this run labels with" \
        "'${RECIPE_TARGET_DISTANCE:-apparent}' (set RECIPE_TARGET_DISTANCE=depth to fine-tune it on its own labels)" >&2
 fi
-for v in EPISODES STEPS BC_STEPS SEED TRAIN_SEED; do require_whole "DAGGER_$v" "${!v}"; done
-if [ "$STEPS" -lt 4 ] || [ "$EPISODES" -lt 1 ]; then
-  echo "error: need DAGGER_STEPS >= 4 (a checkpoint every STEPS/4) and DAGGER_EPISODES >= 1" >&2; exit 2
+for v in EPISODES STEPS BC_STEPS SEED TRAIN_SEED DEV_EPISODES; do require_whole "DAGGER_$v" "${!v}"; done
+if [ "$STEPS" -lt 4 ] || [ "$EPISODES" -lt 1 ] || [ "$DEV_EPISODES" -lt 1 ]; then
+  echo "error: need DAGGER_STEPS >= 4 (a checkpoint every STEPS/4), DAGGER_EPISODES >= 1 and DAGGER_DEV_EPISODES >= 1" >&2; exit 2
 fi
 case "$NOISE" in realistic|off) ;; *) echo "error: RECIPE_DETECTOR_NOISE must be realistic or off, got '$NOISE'" >&2; exit 2 ;; esac
 for t in $TASKS; do
@@ -53,8 +56,8 @@ done
 [ -n "${TASKS// /}" ] || { echo "error: DAGGER_TASKS is empty: name at least one procedure" >&2; exit 2; }
 case "$PICK" in last|dev_best) ;; *) echo "error: DAGGER_PICK must be last or dev_best, got '$PICK'" >&2; exit 2 ;; esac
 case "$LABEL" in ''|*[!A-Za-z0-9_]*) echo "error: DAGGER_LABEL must be letters, digits or _, got '$LABEL'" >&2; exit 2 ;; esac
-for d in "$R" "$W" "$BASE"; do
-  case "$d" in /*) echo "error: RECIPE_DIR, DAGGER_DIR and DAGGER_BASE must be relative to the checkout" >&2; exit 2 ;; esac
+for d in "$R" "$W" "$BASE" "$CURVE"; do
+  case "$d" in /*) echo "error: RECIPE_DIR, DAGGER_DIR, DAGGER_BASE and DAGGER_CURVE_OUT must be relative to the checkout" >&2; exit 2 ;; esac
 done
 if [ "$BASE" != "$R/endomotion" ] && [ ! -f "$BASE/meta/info.json" ]; then
   echo "error: DAGGER_BASE=$BASE is no finished LeRobotDataset (no meta/info.json): give a previous iteration's aggregate" >&2
@@ -84,12 +87,12 @@ train_or_resume "$W/train" "$STEPS" --policy.path="$DRIVER" \
 t_train=$(date +%s)
 stamp "learning curve"
 OMP_NUM_THREADS=1 .venv/bin/endowam-learning-curve --train-dir "$W/train" --heldout "$R/heldout" \
-  --out results/learning_curve --episodes 8 --seed 3000 --work-dir "$W/learning_curve" \
+  --out "$CURVE" --episodes "$DEV_EPISODES" --seed 3000 --work-dir "$W/learning_curve" \
   --label "$LABEL" --step-offset "$BC_STEPS"
 
 final="$W/train/checkpoints/$(printf %06d "$STEPS")/pretrained_model" step=$STEPS which=""
 if [ "$PICK" = dev_best ]; then
-  best=$(.venv/bin/python -m lerobot_endowam.benchmark.learning_curve --best results/learning_curve.json "$LABEL" "$W/train")
+  best=$(.venv/bin/python -m lerobot_endowam.benchmark.learning_curve --best "$CURVE.json" "$LABEL" "$W/train")
   read -r step final <<< "$best"
   which=" (this checkpoint: its step $step of $STEPS, the most successes on the learning curve's dev seeds)"
   stamp "dev-best checkpoint: step $step"

@@ -75,5 +75,32 @@ def test_dagger_script_refuses_a_later_iterations_bad_base_or_seed_before_any_wo
     res = _dagger(DAGGER_TASKS=" ", DAGGER_DIR=work)
     assert res.returncode == 2 and "DAGGER_TASKS is empty" in res.stderr
     res = _dagger(DAGGER_BASE="/elsewhere/aggregate", DAGGER_DIR=work)
-    assert res.returncode == 2 and "DAGGER_BASE must be relative to the checkout" in res.stderr
+    assert res.returncode == 2 and "DAGGER_BASE and DAGGER_CURVE_OUT must be relative to the checkout" in res.stderr
+    assert not (repo / work).exists()
+
+
+def test_map_recipe_script_refuses_bad_settings_before_any_work():
+    """scripts/train_endowam_map.sh (the shipped map + DAgger checkpoint's whole recipe) checks its
+    settings before it builds or trains anything."""
+    repo = LIB.parents[1]
+    work = "outputs/test_map_refused"
+    assert not (repo / work).exists()
+
+    def run(**env: str) -> subprocess.CompletedProcess:
+        env = {**os.environ, "RECIPE_DIR": work, "RECIPE_FAST": "off", **env}
+        return subprocess.run([str(LIB.parent / "train_endowam_map.sh")], env=env, capture_output=True, text=True,
+                              timeout=300)  # fmt: skip
+
+    res = run(MAP_DAGGER_STEPS="2400 2400")
+    assert res.returncode == 2 and "MAP_DAGGER_STEPS must be three step counts" in res.stderr
+    res = run(MAP_DAGGER_STEPS="2400 2400 2")
+    assert res.returncode == 2 and "each of MAP_DAGGER_STEPS must be >= 4 (a checkpoint every steps/4), got 2" in res.stderr
+    res = run(MAP_TEACHER_STEPS="2k")
+    assert res.returncode == 2 and "MAP_TEACHER_STEPS must be a non-negative integer, got '2k'" in res.stderr
+    res = run(MAP_LABEL="map-recipe")
+    assert res.returncode == 2 and "MAP_LABEL must be letters, digits or _" in res.stderr
+    res = run(MAP_SHIP="/elsewhere/ship")
+    assert res.returncode == 2 and "MAP_SHIP and MAP_CURVE_OUT must be relative" in res.stderr
+    res = run(RECIPE_STEPS="5")
+    assert res.returncode == 2 and "RECIPE_STEPS >= 6" in res.stderr
     assert not (repo / work).exists()
