@@ -56,6 +56,7 @@ done
 [ -n "${TASKS// /}" ] || { echo "error: DAGGER_TASKS is empty: name at least one procedure" >&2; exit 2; }
 case "$PICK" in last|dev_best) ;; *) echo "error: DAGGER_PICK must be last or dev_best, got '$PICK'" >&2; exit 2 ;; esac
 case "$LABEL" in ''|*[!A-Za-z0-9_]*) echo "error: DAGGER_LABEL must be letters, digits or _, got '$LABEL'" >&2; exit 2 ;; esac
+case "$(basename "$CURVE")" in *.*) echo "error: DAGGER_CURVE_OUT names <out> of <out>.json and <out>.png, without a suffix; got '$CURVE'" >&2; exit 2 ;; esac
 for d in "$R" "$W" "$BASE" "$CURVE"; do
   case "$d" in /*) echo "error: RECIPE_DIR, DAGGER_DIR, DAGGER_BASE and DAGGER_CURVE_OUT must be relative to the checkout" >&2; exit 2 ;; esac
 done
@@ -94,11 +95,12 @@ final="$W/train/checkpoints/$(printf %06d "$STEPS")/pretrained_model" step=$STEP
 if [ "$PICK" = dev_best ]; then
   best=$(.venv/bin/python -m lerobot_endowam.benchmark.learning_curve --best "$CURVE.json" "$LABEL" "$W/train")
   read -r step final <<< "$best"
-  which=" (this checkpoint: its step $step of $STEPS, the most successes on the learning curve's dev seeds)"
+  if [ ! -f "$final/model.safetensors" ]; then echo "error: the dev-best pick gave '$best', no checkpoint" >&2; exit 1; fi
+  which="  # this checkpoint: its step $step of $STEPS, the most successes on the learning curve's dev seeds"
   stamp "dev-best checkpoint: step $step"
 fi
 recipe_card_once "$final" --dataset "$W/aggregate" --heldout "$R/heldout" --steps "$step" --episodes "$EPISODES" \
   --batch-size 16 --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) --base "$DRIVER" \
-  --command "RECIPE_DIR=$R RECIPE_EPISODES=${RECIPE_EPISODES:-20} DAGGER_DRIVER=$DRIVER DAGGER_BC_STEPS=$BC_STEPS DAGGER_STEPS=$STEPS DAGGER_EPISODES=$EPISODES DAGGER_BETA=$BETA DAGGER_SEED=$SEED DAGGER_TRAIN_SEED=$TRAIN_SEED DAGGER_BASE=$BASE DAGGER_TASKS='$TASKS' DAGGER_PICK=$PICK ./scripts/dagger_endowam.sh$which"
+  --command "RECIPE_DIR=$R RECIPE_EPISODES=${RECIPE_EPISODES:-20} DAGGER_DRIVER=$DRIVER DAGGER_BC_STEPS=$BC_STEPS DAGGER_STEPS=$STEPS DAGGER_EPISODES=$EPISODES DAGGER_BETA=$BETA DAGGER_SEED=$SEED DAGGER_TRAIN_SEED=$TRAIN_SEED DAGGER_BASE=$BASE DAGGER_TASKS='$TASKS' DAGGER_PICK=$PICK DAGGER_DIR=$W DAGGER_LABEL=$LABEL DAGGER_DEV_EPISODES=$DEV_EPISODES DAGGER_CURVE_OUT=$CURVE ./scripts/dagger_endowam.sh$which"
 ship "$final" "$SHIP" DAGGER_SHIP || exit 0
 stamp "done"

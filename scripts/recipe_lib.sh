@@ -5,7 +5,10 @@ stamp() { echo "[${RECIPE_TAG:-recipe} $(date -u +%H:%M:%S)] $*"; }
 # require_whole NAME VALUE: VALUE (what the variable NAME was set to) is a whole number, or exit 2
 # naming NAME, the variable the user sets.
 require_whole() {
-  case "$2" in ''|*[!0-9]*) echo "error: $1 must be a non-negative integer, got '$2'" >&2; exit 2 ;; esac
+  case "$2" in
+    ''|*[!0-9]*) echo "error: $1 must be a non-negative integer, got '$2'" >&2; exit 2 ;;
+    0?*) echo "error: $1 must be written without leading zeros, got '$2' (bash reads 010 as 8)" >&2; exit 2 ;;
+  esac
 }
 
 # train_or_resume DIR STEPS ARGS...: continue the lerobot-train run in DIR from its last checkpoint,

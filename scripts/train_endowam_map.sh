@@ -16,7 +16,8 @@
 #      MAP_SHIP (default RECIPE_DIR/ship_map_dagger3; nothing is overwritten).
 # Every stage draws its learning curve (MAP_CURVE_OUT, results/learning_curve, labels MAP_LABEL_cond, _teacher,
 # _dagger1, _dagger2, _dagger3; MAP_DEV_EPISODES, 8, dev seeds per procedure from 3000) and resumes:
-# rerun the same command after an interruption. MAP_DAGGER_EPISODES (20) rollouts per procedure
+# rerun the same command after an interruption (a training stopped before its first checkpoint
+# leaves a folder it cannot resume from: move that one away, nothing is deleted). MAP_DAGGER_EPISODES (20) rollouts per procedure
 # and iteration.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -37,8 +38,12 @@ SHIP=${MAP_SHIP:-$W/ship_map_dagger3}
 require_whole MAP_TEACHER_STEPS "$TEACHER_STEPS"
 require_whole MAP_DEV_EPISODES "$DEV"
 require_whole MAP_DAGGER_EPISODES "$ROLLOUTS"
-if [ "$DEV" -lt 1 ] || [ "$ROLLOUTS" -lt 1 ]; then
-  echo "error: MAP_DEV_EPISODES and MAP_DAGGER_EPISODES must be >= 1" >&2; exit 2
+if [ "$DEV" -lt 1 ] || [ "$ROLLOUTS" -lt 1 ] || [ "$ROLLOUTS" -gt 100 ]; then
+  echo "error: MAP_DEV_EPISODES must be >= 1 and MAP_DAGGER_EPISODES in 1..100 (the iterations' rollout seeds start" \
+       "100 apart), got $DEV and $ROLLOUTS" >&2; exit 2
+fi
+if [ "$BATCH" -ne 16 ]; then
+  echo "error: RECIPE_BATCH must be 16 here (scripts/dagger_endowam.sh fine-tunes at batch 16), got $BATCH" >&2; exit 2
 fi
 if [ "${#DAGGER_STEPS[@]}" -ne 3 ]; then
   echo "error: MAP_DAGGER_STEPS must be three step counts (one per DAgger iteration), got '${MAP_DAGGER_STEPS:-}'" >&2
@@ -50,6 +55,7 @@ for s in "${DAGGER_STEPS[@]}"; do
 done
 if [ "$TEACHER_STEPS" -lt 4 ]; then echo "error: MAP_TEACHER_STEPS must be >= 4, got $TEACHER_STEPS" >&2; exit 2; fi
 case "$LABEL" in ''|*[!A-Za-z0-9_]*) echo "error: MAP_LABEL must be letters, digits or _, got '$LABEL'" >&2; exit 2 ;; esac
+case "$(basename "$CURVE")" in *.*) echo "error: MAP_CURVE_OUT names <out> of <out>.json and <out>.png, without a suffix; got '$CURVE'" >&2; exit 2 ;; esac
 for d in "$SHIP" "$CURVE"; do
   case "$d" in /*) echo "error: MAP_SHIP and MAP_CURVE_OUT must be relative to the checkout" >&2; exit 2 ;; esac
 done
@@ -88,7 +94,7 @@ for i in 1 2 3; do
   stamp "DAgger iteration $i of 3"
   RECIPE_DIR=$W DAGGER_DIR=$dir DAGGER_DRIVER=$driver DAGGER_BASE=$base DAGGER_BC_STEPS=$done_steps \
     DAGGER_STEPS=$n DAGGER_EPISODES=$ROLLOUTS DAGGER_DEV_EPISODES=$DEV DAGGER_CURVE_OUT=$CURVE DAGGER_BETA=${betas[$((i - 1))]} DAGGER_SEED=$((100 * i)) \
-    DAGGER_TRAIN_SEED=$((2000 + i)) DAGGER_LABEL="${LABEL}_dagger$i" DAGGER_PICK=$pick DAGGER_SHIP=$ship \
+    DAGGER_TRAIN_SEED=$((2000 + i)) DAGGER_LABEL="${LABEL}_dagger$i" DAGGER_TASKS="ureteroscopy esophagoscopy ercp" DAGGER_PICK=$pick DAGGER_SHIP=$ship \
     ./scripts/dagger_endowam.sh
   driver=$(last "$dir/train" "$n") base="$dir/aggregate" done_steps=$((done_steps + n))
 done

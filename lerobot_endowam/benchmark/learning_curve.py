@@ -254,6 +254,14 @@ def closed_loop(checkpoint: Path, out_dir: Path, episodes: int, seed: int = DEV_
                          f"the learning curve uses development seeds ({DEV_SEED}+)")
     run = EvalRun(policy_type(checkpoint), None, out_dir, episodes, tasks, seed=seed,
                   batch_size=min(batch_size, episodes))
+    # The runner skips a finished evaluation; the weights it evaluated are stamped beside it, so a
+    # retrained checkpoint at the same step is never credited with the old weights' rollouts.
+    stamp, weights = out_dir / "weights.txt", file_digest(checkpoint / "model.safetensors")
+    if run.complete() and (not stamp.is_file() or stamp.read_text().strip() != weights):
+        raise ValueError(f"{out_dir} holds a finished lerobot-eval of other weights than {checkpoint} (or of "
+                         "unrecorded ones); move it away to evaluate these (nothing is deleted)")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stamp.write_text(weights + "\n")
     job = eval_job(run, None, checkpoint, "cpu", out_dir.parent)
     job.log = out_dir.parent / f"{out_dir.name}.log"
     run_jobs([job], parallel=1, desc=f"eval {checkpoint.parent.name}", cpus=1)
@@ -285,6 +293,9 @@ def curve(train_dir: Path, heldout_root: Path, out: Path, episodes: int = 8, see
     if run.get("policy", "endowam") != kind:
         raise ValueError(f"{out_json} holds {label!r} (policy {run.get('policy', 'endowam')}) but {train_dir} trains "
                          f"policy {kind}; use another --label")
+    if run.get("train_dir") not in (None, _rel(train_dir)):
+        raise ValueError(f"{out_json} holds {label!r} from {run['train_dir']}, not {_rel(train_dir)}; use another "
+                         "--label (a run's rows are never mixed with another's)")
     if run.get("step_offset", 0) != step_offset:
         raise ValueError(f"{out_json} holds {label!r} with step_offset {run.get('step_offset', 0)}, not {step_offset}; "
                          "use another --label")

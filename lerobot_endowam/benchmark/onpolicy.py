@@ -117,6 +117,9 @@ def agreement(rule_bins: np.ndarray, policy_bins: np.ndarray, n_bins: int) -> di
 def confusion(rule_bins: np.ndarray, policy_bins: np.ndarray, n_bins: int) -> dict:
     """Per axis the (n_bins, n_bins) counts of steps, row = the rule's bin, column = the policy's:
     which way a policy errs (e.g. holds where the rule bends, or bends the other way)."""
+    for name, b in (("rule", rule_bins), ("policy", policy_bins)):
+        if len(b) and (b.min() < 0 or b.max() >= n_bins):
+            raise ValueError(f"{name} bins outside 0..{n_bins - 1}: {np.unique(b).tolist()}")
     out = {}
     for i, axis in enumerate(AXES):
         m = np.zeros((n_bins, n_bins), dtype=np.int64)
@@ -187,6 +190,8 @@ def markdown(report: dict) -> str:
                          f"{'out of view' if e['offset_at_closest'] is None else e['offset_at_closest']} | {e['steps_reached']} | {e['steps_centred']} | "
                          f"{e['longest_centred_run']} |")
     n_bins = report["bins"]
+    if not any(t.get("confusion_by_phase") for t in report["per_task"].values()):
+        return "\n".join(lines) + "\n"  # a report from before the confusion was recorded
     lines += ["", "Bending, the rule's bin (rows) against the policy's (columns), steps per phase:", "",
               "| procedure | phase | rule bin | " + " | ".join(f"policy {b}" for b in range(n_bins)) + " |",
               "|---|---|---:|" + "---:|" * n_bins]

@@ -79,6 +79,43 @@ def test_fine_tune_continues_the_curve_and_cached_rows_are_not_rerun(tmp_path, c
         lc.curve(act, tmp_path, out, episodes=4, label="endowam", work=tmp_path / "work")
 
 
+def test_a_label_keeps_its_train_dir(tmp_path, calls):
+    out = tmp_path / "curve"
+    lc.curve(fake_run(tmp_path / "a", [10]), tmp_path, out, episodes=2, label="r", work=tmp_path / "work")
+    with pytest.raises(ValueError, match=r"holds 'r' from .*a, not .*b; use another --label"):
+        lc.curve(fake_run(tmp_path / "b", [10]), tmp_path, out, episodes=2, label="r", work=tmp_path / "work")
+    assert calls["closed_loop"] == ["step000010"]
+
+
+def test_a_finished_eval_of_other_weights_is_refused_not_reused(tmp_path, monkeypatch):
+    """The runner skips a finished lerobot-eval folder; the learning curve stamps the weights it
+    evaluated there, so a retrained checkpoint at the same step is evaluated afresh or refused."""
+    (ckpt,) = [p for _, p in lc.checkpoints(fake_run(tmp_path / "run", [5]))]
+    out_dir = tmp_path / "work" / "step000005"
+    ran = []
+
+    def fake_jobs(jobs, **kw):
+        ran.append(jobs[0].log)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "eval_info.json").write_text("{}")
+        (out_dir / "outcomes.jsonl").write_text("".join(
+            json.dumps({"seed": 3000, "task": t, "outcome": "success"}) + "\n" for t in lc.PROCEDURES))
+        jobs[0].status = "ok"
+
+    monkeypatch.setattr(lc, "run_jobs", fake_jobs)
+    monkeypatch.setattr(lc, "read_eval", lambda run: {t: {"success": 1, "trials": 1} for t in run.tasks})
+    assert lc.closed_loop(ckpt, out_dir, episodes=1)["average"] == 1.0
+    assert (out_dir / "weights.txt").read_text().split() == [lc.file_digest(ckpt / "model.safetensors")]
+    lc.closed_loop(ckpt, out_dir, episodes=1)  # the same weights: the runner may skip it
+    (ckpt / "model.safetensors").write_bytes(b"retrained")
+    with pytest.raises(ValueError, match="finished lerobot-eval of other weights"):
+        lc.closed_loop(ckpt, out_dir, episodes=1)
+    (out_dir / "weights.txt").unlink()  # unrecorded weights: refused as well
+    with pytest.raises(ValueError, match="or of unrecorded ones"):
+        lc.closed_loop(ckpt, out_dir, episodes=1)
+    assert len(ran) == 2 and (out_dir / "eval_info.json").exists()  # nothing deleted
+
+
 def test_best_checkpoint_is_the_most_dev_successes_later_on_a_tie_and_needs_every_row(tmp_path, calls, capsys):
     out = tmp_path / "curve"
     run = fake_run(tmp_path / "dagger", [400, 800, 1200])

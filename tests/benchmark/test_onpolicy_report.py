@@ -96,6 +96,8 @@ def test_confusion_counts_each_step_at_the_rules_row_and_the_policys_column():
     assert bend.sum() == 3 and bend[4, 3] == 1 and bend[2, 2] == 1 and bend[4, 0] == 1
     assert np.array(c["roll"])[0, 4] == 2 and np.array(c["insertion"])[3, 1] == 1
     assert onpolicy.confusion(rule[:0], policy[:0], 5)["insertion"] == [[0] * 5] * 5
+    with pytest.raises(ValueError, match=r"policy bins outside 0..4: \[0, 2, 3, 4, 5\]"):
+        onpolicy.confusion(rule, np.where(policy == 1, 5, policy), 5)
 
 
 def test_closest_approach_counts_reached_and_centred_steps():

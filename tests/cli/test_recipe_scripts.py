@@ -72,6 +72,10 @@ def test_dagger_script_refuses_a_later_iterations_bad_base_or_seed_before_any_wo
     assert res.returncode == 2 and "DAGGER_TASKS must name procedures" in res.stderr and "'colonoscopy'" in res.stderr
     res = _dagger(DAGGER_PICK="best", DAGGER_DIR=work)
     assert res.returncode == 2 and "DAGGER_PICK must be last or dev_best, got 'best'" in res.stderr
+    res = _dagger(DAGGER_CURVE_OUT="results/curve.v2", DAGGER_DIR=work)
+    assert res.returncode == 2 and "DAGGER_CURVE_OUT names <out> of <out>.json" in res.stderr
+    res = _dagger(DAGGER_SEED="0300", DAGGER_DIR=work)
+    assert res.returncode == 2 and "DAGGER_SEED must be written without leading zeros" in res.stderr
     res = _dagger(DAGGER_TASKS=" ", DAGGER_DIR=work)
     assert res.returncode == 2 and "DAGGER_TASKS is empty" in res.stderr
     res = _dagger(DAGGER_BASE="/elsewhere/aggregate", DAGGER_DIR=work)
@@ -101,6 +105,14 @@ def test_map_recipe_script_refuses_bad_settings_before_any_work():
     assert res.returncode == 2 and "MAP_LABEL must be letters, digits or _" in res.stderr
     res = run(MAP_SHIP="/elsewhere/ship")
     assert res.returncode == 2 and "MAP_SHIP and MAP_CURVE_OUT must be relative" in res.stderr
+    res = run(MAP_DAGGER_EPISODES="101")
+    assert res.returncode == 2 and "MAP_DAGGER_EPISODES in 1..100" in res.stderr
+    res = run(RECIPE_BATCH="32")
+    assert res.returncode == 2 and "RECIPE_BATCH must be 16 here" in res.stderr
+    res = run(MAP_TEACHER_STEPS="0800")
+    assert res.returncode == 2 and "without leading zeros, got '0800'" in res.stderr
+    res = run(MAP_CURVE_OUT="outputs/curve.json")
+    assert res.returncode == 2 and "MAP_CURVE_OUT names <out> of <out>.json and <out>.png" in res.stderr
     res = run(RECIPE_STEPS="5")
     assert res.returncode == 2 and "RECIPE_STEPS >= 6" in res.stderr
     assert not (repo / work).exists()
