@@ -254,19 +254,19 @@ def closed_loop(checkpoint: Path, out_dir: Path, episodes: int, seed: int = DEV_
                          f"the learning curve uses development seeds ({DEV_SEED}+)")
     run = EvalRun(policy_type(checkpoint), None, out_dir, episodes, tasks, seed=seed,
                   batch_size=min(batch_size, episodes))
-    # The runner skips a finished evaluation; the weights it evaluated are stamped beside it, so a
-    # retrained checkpoint at the same step is never credited with the old weights' rollouts.
+    # The runner skips a finished evaluation (and starts a half-written one over); the weights a
+    # finished one evaluated are stamped beside it, so a retrained checkpoint at the same step is
+    # never credited with the old weights' rollouts.
     stamp, weights = out_dir / "weights.txt", file_digest(checkpoint / "model.safetensors")
     if run.complete() and (not stamp.is_file() or stamp.read_text().strip() != weights):
         raise ValueError(f"{out_dir} holds a finished lerobot-eval of other weights than {checkpoint} (or of "
                          "unrecorded ones); move it away to evaluate these (nothing is deleted)")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    stamp.write_text(weights + "\n")
     job = eval_job(run, None, checkpoint, "cpu", out_dir.parent)
     job.log = out_dir.parent / f"{out_dir.name}.log"
     run_jobs([job], parallel=1, desc=f"eval {checkpoint.parent.name}", cpus=1)
     if job.status not in ("ok", "skipped"):
         raise RuntimeError(f"lerobot-eval failed for {checkpoint}; see {job.log}")
+    stamp.write_text(weights + "\n")
     per_task = read_eval(run)
     total = sum(r["success"] for r in per_task.values())
     return {"seeds": [seed, seed + episodes - 1], "per_task": per_task,

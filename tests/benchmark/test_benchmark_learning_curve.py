@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -94,9 +95,14 @@ def test_a_finished_eval_of_other_weights_is_refused_not_reused(tmp_path, monkey
     out_dir = tmp_path / "work" / "step000005"
     ran = []
 
-    def fake_jobs(jobs, **kw):
+    def fake_jobs(jobs, **kw):  # as the runner: a finished folder is skipped, any other started afresh
+        if jobs[0].done():
+            jobs[0].status = "skipped"
+            return
         ran.append(jobs[0].log)
-        out_dir.mkdir(parents=True, exist_ok=True)
+        if out_dir.exists():  # as the runner's prepare(): a fresh evaluation starts in an empty folder
+            shutil.rmtree(out_dir)
+        out_dir.mkdir(parents=True)
         (out_dir / "eval_info.json").write_text("{}")
         (out_dir / "outcomes.jsonl").write_text("".join(
             json.dumps({"seed": 3000, "task": t, "outcome": "success"}) + "\n" for t in lc.PROCEDURES))
@@ -106,14 +112,15 @@ def test_a_finished_eval_of_other_weights_is_refused_not_reused(tmp_path, monkey
     monkeypatch.setattr(lc, "read_eval", lambda run: {t: {"success": 1, "trials": 1} for t in run.tasks})
     assert lc.closed_loop(ckpt, out_dir, episodes=1)["average"] == 1.0
     assert (out_dir / "weights.txt").read_text().split() == [lc.file_digest(ckpt / "model.safetensors")]
-    lc.closed_loop(ckpt, out_dir, episodes=1)  # the same weights: the runner may skip it
+    lc.closed_loop(ckpt, out_dir, episodes=1)  # the same weights: skipped, the stamp kept
+    assert len(ran) == 1 and (out_dir / "weights.txt").is_file()
     (ckpt / "model.safetensors").write_bytes(b"retrained")
     with pytest.raises(ValueError, match="finished lerobot-eval of other weights"):
         lc.closed_loop(ckpt, out_dir, episodes=1)
     (out_dir / "weights.txt").unlink()  # unrecorded weights: refused as well
     with pytest.raises(ValueError, match="or of unrecorded ones"):
         lc.closed_loop(ckpt, out_dir, episodes=1)
-    assert len(ran) == 2 and (out_dir / "eval_info.json").exists()  # nothing deleted
+    assert len(ran) == 1 and (out_dir / "eval_info.json").exists()  # nothing deleted
 
 
 def test_best_checkpoint_is_the_most_dev_successes_later_on_a_tie_and_needs_every_row(tmp_path, calls, capsys):
