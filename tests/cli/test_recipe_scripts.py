@@ -83,36 +83,29 @@ def test_dagger_script_refuses_a_later_iterations_bad_base_or_seed_before_any_wo
     assert not (repo / work).exists()
 
 
+MAP_REFUSALS = [  # (settings, what the error says)
+    ({"MAP_DAGGER_STEPS": "2400 2400"}, "MAP_DAGGER_STEPS must be three step counts"),
+    ({"MAP_DAGGER_STEPS": "2400 2400 2"}, "each of MAP_DAGGER_STEPS must be >= 4 (a checkpoint every steps/4), got 2"),
+    ({"MAP_TEACHER_STEPS": "2k"}, "MAP_TEACHER_STEPS must be a non-negative integer, got '2k'"),
+    ({"MAP_TEACHER_STEPS": "0800"}, "without leading zeros, got '0800'"),
+    ({"MAP_LABEL": "map-recipe"}, "MAP_LABEL must be letters, digits or _"),
+    ({"MAP_SHIP": "/elsewhere/ship"}, "MAP_SHIP and MAP_CURVE_OUT must be relative"),
+    ({"MAP_CURVE_OUT": "outputs/curve.json"}, "MAP_CURVE_OUT names <out> of <out>.json and <out>.png"),
+    ({"MAP_DAGGER_EPISODES": "101"}, "MAP_DAGGER_EPISODES in 1..100"),
+    ({"RECIPE_BATCH": "32"}, "RECIPE_BATCH must be 16 here"),
+    ({"RECIPE_STEPS": "5"}, "RECIPE_STEPS >= 6"),
+]
+
+
 def test_map_recipe_script_refuses_bad_settings_before_any_work():
     """scripts/train_endowam_map.sh (the shipped map + DAgger checkpoint's whole recipe) checks its
     settings before it builds or trains anything."""
     repo = LIB.parents[1]
     work = "outputs/test_map_refused"
     assert not (repo / work).exists()
-
-    def run(**env: str) -> subprocess.CompletedProcess:
-        env = {**os.environ, "RECIPE_DIR": work, "RECIPE_FAST": "off", **env}
-        return subprocess.run([str(LIB.parent / "train_endowam_map.sh")], env=env, capture_output=True, text=True,
-                              timeout=300)  # fmt: skip
-
-    res = run(MAP_DAGGER_STEPS="2400 2400")
-    assert res.returncode == 2 and "MAP_DAGGER_STEPS must be three step counts" in res.stderr
-    res = run(MAP_DAGGER_STEPS="2400 2400 2")
-    assert res.returncode == 2 and "each of MAP_DAGGER_STEPS must be >= 4 (a checkpoint every steps/4), got 2" in res.stderr
-    res = run(MAP_TEACHER_STEPS="2k")
-    assert res.returncode == 2 and "MAP_TEACHER_STEPS must be a non-negative integer, got '2k'" in res.stderr
-    res = run(MAP_LABEL="map-recipe")
-    assert res.returncode == 2 and "MAP_LABEL must be letters, digits or _" in res.stderr
-    res = run(MAP_SHIP="/elsewhere/ship")
-    assert res.returncode == 2 and "MAP_SHIP and MAP_CURVE_OUT must be relative" in res.stderr
-    res = run(MAP_DAGGER_EPISODES="101")
-    assert res.returncode == 2 and "MAP_DAGGER_EPISODES in 1..100" in res.stderr
-    res = run(RECIPE_BATCH="32")
-    assert res.returncode == 2 and "RECIPE_BATCH must be 16 here" in res.stderr
-    res = run(MAP_TEACHER_STEPS="0800")
-    assert res.returncode == 2 and "without leading zeros, got '0800'" in res.stderr
-    res = run(MAP_CURVE_OUT="outputs/curve.json")
-    assert res.returncode == 2 and "MAP_CURVE_OUT names <out> of <out>.json and <out>.png" in res.stderr
-    res = run(RECIPE_STEPS="5")
-    assert res.returncode == 2 and "RECIPE_STEPS >= 6" in res.stderr
+    for settings, message in MAP_REFUSALS:
+        env = {**os.environ, "RECIPE_DIR": work, "RECIPE_FAST": "off", **settings}
+        res = subprocess.run([str(LIB.parent / "train_endowam_map.sh")], env=env, capture_output=True, text=True,
+                             timeout=300)  # fmt: skip
+        assert res.returncode == 2 and message in res.stderr, (settings, res.stderr)
     assert not (repo / work).exists()
