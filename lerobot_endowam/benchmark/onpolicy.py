@@ -189,9 +189,9 @@ def markdown(report: dict) -> str:
             lines.append(f"| {task} | {e['seed']} | {e['outcome']} | {e['final_phase']} | {e['closest_mm']} | "
                          f"{'out of view' if e['offset_at_closest'] is None else e['offset_at_closest']} | {e['steps_reached']} | {e['steps_centred']} | "
                          f"{e['longest_centred_run']} |")
-    n_bins = report["bins"]
     if not any(t.get("confusion_by_phase") for t in report["per_task"].values()):
         return "\n".join(lines) + "\n"  # a report from before the confusion was recorded
+    n_bins = report["bins"]
     lines += ["", "Bending, the rule's bin (rows) against the policy's (columns), steps per phase:", "",
               "| procedure | phase | rule bin | " + " | ".join(f"policy {b}" for b in range(n_bins)) + " |",
               "|---|---|---:|" + "---:|" * n_bins]
