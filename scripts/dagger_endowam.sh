@@ -55,8 +55,8 @@ for t in $TASKS; do
 done
 [ -n "${TASKS// /}" ] || { echo "error: DAGGER_TASKS is empty: name at least one procedure" >&2; exit 2; }
 case "$PICK" in last|dev_best) ;; *) echo "error: DAGGER_PICK must be last or dev_best, got '$PICK'" >&2; exit 2 ;; esac
-case "$LABEL" in ''|*[!A-Za-z0-9_]*) echo "error: DAGGER_LABEL must be letters, digits or _, got '$LABEL'" >&2; exit 2 ;; esac
-case "$(basename "$CURVE")" in *.*) echo "error: DAGGER_CURVE_OUT names <out> of <out>.json and <out>.png, without a suffix; got '$CURVE'" >&2; exit 2 ;; esac
+require_label DAGGER_LABEL "$LABEL"
+require_curve_out DAGGER_CURVE_OUT "$CURVE"
 for d in "$R" "$W" "$BASE" "$CURVE"; do
   case "$d" in /*) echo "error: RECIPE_DIR, DAGGER_DIR, DAGGER_BASE and DAGGER_CURVE_OUT must be relative to the checkout" >&2; exit 2 ;; esac
 done

@@ -11,6 +11,17 @@ require_whole() {
   esac
 }
 
+# require_label NAME VALUE: VALUE is a learning-curve run's name (letters, digits or _), or exit 2.
+require_label() {
+  case "$2" in ''|*[!A-Za-z0-9_]*) echo "error: $1 must be letters, digits or _, got '$2'" >&2; exit 2 ;; esac
+}
+
+# require_curve_out NAME VALUE: VALUE is endowam-learning-curve's --out, the <out> of <out>.json and
+# <out>.png (a suffix would be replaced there, and the scripts read <out>.json), or exit 2.
+require_curve_out() {
+  case "$(basename "$2")" in *.*) echo "error: $1 names <out> of <out>.json and <out>.png, without a suffix; got '$2'" >&2; exit 2 ;; esac
+}
+
 # train_or_resume DIR STEPS ARGS...: continue the lerobot-train run in DIR from its last checkpoint,
 # or start it with ARGS (one torch thread: on 2 cores contended threads stall); a DIR that holds
 # no checkpoint to resume from is refused, never deleted.

@@ -20,7 +20,7 @@ LABEL=${RECIPE_LABEL:-endowam}
 source scripts/recipe_lib.sh
 recipe_settings  # W EPISODES STEPS BATCH NOISE
 FAST=$(fast_args)
-case "$LABEL" in ''|*[!A-Za-z0-9_]*) echo "error: RECIPE_LABEL must be letters, digits or _, got '$LABEL'" >&2; exit 2 ;; esac
+require_label RECIPE_LABEL "$LABEL"
 mkdir -p "$W"
 t0=$(date +%s)
 recipe_datasets "$W" "$EPISODES" "$NOISE"

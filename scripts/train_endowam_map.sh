@@ -54,8 +54,8 @@ for s in "${DAGGER_STEPS[@]}"; do
   if [ "$s" -lt 4 ]; then echo "error: each of MAP_DAGGER_STEPS must be >= 4 (a checkpoint every steps/4), got $s" >&2; exit 2; fi
 done
 if [ "$TEACHER_STEPS" -lt 4 ]; then echo "error: MAP_TEACHER_STEPS must be >= 4, got $TEACHER_STEPS" >&2; exit 2; fi
-case "$LABEL" in ''|*[!A-Za-z0-9_]*) echo "error: MAP_LABEL must be letters, digits or _, got '$LABEL'" >&2; exit 2 ;; esac
-case "$(basename "$CURVE")" in *.*) echo "error: MAP_CURVE_OUT names <out> of <out>.json and <out>.png, without a suffix; got '$CURVE'" >&2; exit 2 ;; esac
+require_label MAP_LABEL "$LABEL"
+require_curve_out MAP_CURVE_OUT "$CURVE"
 for d in "$SHIP" "$CURVE"; do
   case "$d" in /*) echo "error: MAP_SHIP and MAP_CURVE_OUT must be relative to the checkout" >&2; exit 2 ;; esac
 done
