@@ -9,14 +9,18 @@ same machine in the same minutes:
 - `BEFORE`: the data layout and settings the project trained with until the labels were derived
   from the action chunk: every `observation.*` key, the camera included, loaded at the whole
   chunk (8 decoded frames a sample, of which the model reads 2), 2 torch threads with 4
-  data-loader workers, and the video loss on the whole batch.
+  data-loader workers, the video loss on the whole batch, diffusers' per-token AdaLN modulation
+  and torch's per-parameter AdamW loop.
 - `AFTER`: only the frames the model reads, 1 torch thread with 1 worker (on 2 cores, threads
-  that share a core with the workers or another job stall at every parallel region), and the
-  video loss on a quarter of the batch.
+  that share a core with the workers or another job stall at every parallel region), the video
+  loss on a quarter of the batch, the AdaLN modulation once per latent frame (`frame_modulation`)
+  and the fused AdamW (`optimizer_fused`).
 - `COMPILED`: `AFTER` with compiled transformer blocks (`compile_model`).
 - `FAST`: `COMPILED` plus bfloat16 autocast with float32 weights (`use_amp`, math SDPA kernel on
   a CPU). Only for a CPU with bfloat16 arithmetic (AVX512-BF16 or AMX): elsewhere bfloat16 runs
   in software and a step is an order of magnitude slower.
+- `FAST_OLD`: `FAST` with diffusers' per-token modulation and the per-parameter AdamW: the fastest
+  set-up before those two, beside `FAST` to show what they add.
 
 Each set-up trains its own copy of the model (same seed, same initial weights), because
 compiling changes a model in place. `endowam-speed --train --dataset-root <EndoMotion>` prints
@@ -46,17 +50,21 @@ class TrainSetup:
     decode_chunk: bool  # load every observation key at the whole action chunk (the old layout)
     amp: bool = False  # EndoWAMConfig.use_amp
     compile: bool = False  # EndoWAMConfig.compile_model
+    frame_modulation: bool = True  # EndoWAMConfig.frame_modulation
+    fused_adamw: bool = True  # EndoWAMConfig.optimizer_fused
 
     def __post_init__(self) -> None:
         if self.threads < 1 or self.workers < 0 or not 0.0 < self.video_batch_fraction <= 1.0:
             raise ValueError(f"bad TrainSetup {self}: threads >= 1, workers >= 0, fraction in (0, 1]")
 
 
-BEFORE = TrainSetup("before", threads=2, workers=4, video_batch_fraction=1.0, decode_chunk=True)
+BEFORE = TrainSetup("before", threads=2, workers=4, video_batch_fraction=1.0, decode_chunk=True,
+                    frame_modulation=False, fused_adamw=False)
 AFTER = TrainSetup("after", threads=1, workers=1, video_batch_fraction=0.25, decode_chunk=False)
 COMPILED = replace(AFTER, name="compiled", compile=True)
 FAST = replace(COMPILED, name="fast", amp=True)
-SETUPS = {s.name: s for s in (BEFORE, AFTER, COMPILED, FAST)}
+FAST_OLD = replace(FAST, name="fast_old", frame_modulation=False, fused_adamw=False)
+SETUPS = {s.name: s for s in (BEFORE, AFTER, COMPILED, FAST_OLD, FAST)}
 
 
 def default_setups() -> tuple[str, ...]:
@@ -65,7 +73,7 @@ def default_setups() -> tuple[str, ...]:
     this machine has, and the printed ratio is it over `before`."""
     from lerobot_endowam.policies.endowam.modeling_endowam import cpu_has_bfloat16
 
-    return ("before", "after", "compiled") + (("fast",) if cpu_has_bfloat16() else ())
+    return ("before", "after", "compiled") + (("fast_old", "fast") if cpu_has_bfloat16() else ())
 
 
 def _dataset(root: Path, repo_id: str, cfg: Any, decode_chunk: bool):
@@ -130,7 +138,7 @@ def _select(batch: dict, positions: list[int]) -> dict:
 
 RECIPE_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "endowam_small.json"
 # What a TrainSetup sets itself; the rest of the model comes from the recipe's config.
-SETUP_FIELDS = ("video_batch_fraction", "use_amp", "compile_model")
+SETUP_FIELDS = ("video_batch_fraction", "use_amp", "compile_model", "frame_modulation", "optimizer_fused")
 
 
 def recipe_policy_fields(path: Path = RECIPE_CONFIG) -> dict:
@@ -171,10 +179,12 @@ def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[T
     for s in setups:  # one model per set-up, all from the same initial weights
         torch.manual_seed(seed)
         c = EndoWAMConfig(device="cpu", **{**policy_fields, "video_batch_fraction": s.video_batch_fraction,
-                                           "use_amp": s.amp, "compile_model": s.compile})
+                                           "use_amp": s.amp, "compile_model": s.compile,
+                                           "frame_modulation": s.frame_modulation, "optimizer_fused": s.fused_adamw})
         policy = make_policy(c, ds_meta=meta)
         policy.train()
-        trainers[s.name] = (policy, torch.optim.AdamW(policy.get_optim_params(), lr=c.optimizer_lr))
+        # The optimizer lerobot-train builds: the policy's preset (AdamW, fused or not).
+        trainers[s.name] = (policy, c.get_optimizer_preset().build(policy.get_optim_params()))
     positions = cfg.observation_delta_indices
     old_positions = [sorted(set(range(cfg.chunk_size)) | set(positions)).index(i) for i in positions]
     results: dict[str, dict] = {s.name: {"setup": asdict(s), "samples_per_s": [], "data_wait_s": []} for s in setups}
@@ -220,10 +230,11 @@ def report(result: dict) -> str:
         s = r["setup"]
         rates = " ".join(f"{x:.1f}" for x in r["samples_per_s"])
         lines.append(
-            f"  {name:7s} {r['median_samples_per_s']:6.1f} samples/s (rounds: {rates})  "
+            f"  {name:8s} {r['median_samples_per_s']:6.1f} samples/s (rounds: {rates})  "
             f"{result['frames_per_sample'][name]} frames/sample, {s['threads']} threads, {s['workers']} workers, "
             f"video loss on {s['video_batch_fraction']:.2f} of the batch, amp {'on' if s['amp'] else 'off'}, "
-            f"compiled blocks {'on' if s['compile'] else 'off'}, data wait "
+            f"compiled blocks {'on' if s['compile'] else 'off'}, frame modulation "
+            f"{'on' if s['frame_modulation'] else 'off'}, fused AdamW {'on' if s['fused_adamw'] else 'off'}, data wait "
             f"{statistics.median(r['data_wait_s']) * 1e3:.0f} ms/step"
         )
     if "ratio" in result:

@@ -233,9 +233,9 @@ def main(argv: list[str] | None = None) -> None:
                        help="timed steps per round and set-up (after --warmup steps that drain the prefetch)")
     train.add_argument("--rounds", type=positive_int, default=2, help="alternating rounds per set-up")
     train.add_argument("--setups", nargs="+", default=None,
-                       help="set-ups of lerobot_endowam.benchmark.train_speed (before, after, compiled, fast: "
-                            "fast needs a CPU with bfloat16 arithmetic); the ratio is the last over the first; "
-                            "default before after compiled, and fast on such a CPU")
+                       help="set-ups of lerobot_endowam.benchmark.train_speed (before, after, compiled, fast_old, "
+                            "fast: the last two need a CPU with bfloat16 arithmetic); the ratio is the last over "
+                            "the first; default before after compiled, and fast_old fast on such a CPU")
     p.add_argument("--json", default=None, help="also write the numbers to this file")
     args = p.parse_args(argv)
     if args.train:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from lerobot_endowam.benchmark import train_speed
@@ -15,3 +17,12 @@ def test_bfloat16_set_ups_only_where_the_cpu_has_bfloat16_arithmetic(monkeypatch
     assert names[0] == "before" and names[-1] == last  # the printed ratio is the best here over before
     assert all(n in train_speed.SETUPS for n in names)
     assert any(train_speed.SETUPS[n].amp for n in names) == bf16
+
+
+def test_before_runs_the_old_code_path_and_fast_old_differs_from_fast_only_in_it():
+    before, fast, old = (train_speed.SETUPS[n] for n in ("before", "fast", "fast_old"))
+    assert not before.frame_modulation and not before.fused_adamw
+    assert fast.frame_modulation and fast.fused_adamw
+    assert old == dataclasses.replace(fast, name="fast_old", frame_modulation=False, fused_adamw=False)
+    # Every set-up field the speed tool sets is a config field it would otherwise take from the recipe.
+    assert not set(train_speed.SETUP_FIELDS) & set(train_speed.recipe_policy_fields())

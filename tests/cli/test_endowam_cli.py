@@ -49,3 +49,26 @@ def test_speed_cli_reports_single_pass_and_iterative(tmp_path, capsys):
     assert e["blocks_iterative"] == 4 * e["num_blocks"] + e["blocks_single"]
     assert e["single_vs_iterative"] > 0
     assert "single / iterative" in capsys.readouterr().out
+
+
+def test_the_optimizer_preset_is_lerobots_adamw_with_torchs_fused_kernel():
+    from lerobot.optim import OptimizerConfig
+
+    preset = EndoWAMConfig(device="cpu").get_optimizer_preset()
+    assert preset.type == "endowam_adamw" and preset.fused is True
+    # A train config stores it by its registered name and reads it back (resume).
+    back = draccus.decode(OptimizerConfig, draccus.encode(preset, OptimizerConfig))
+    assert type(back) is type(preset) and back == preset
+    params = {}
+    for fused in (True, False):
+        torch.manual_seed(0)
+        w = torch.nn.Parameter(torch.randn(64, 32))
+        cfg = EndoWAMConfig(device="cpu", optimizer_fused=fused).get_optimizer_preset()
+        opt = cfg.build([w])
+        assert isinstance(opt, torch.optim.AdamW) and bool(opt.defaults["fused"]) is fused
+        for _ in range(3):
+            w.grad = torch.sin(w.detach() * 3.0)
+            opt.step()
+        params[fused] = w.detach()
+    torch.testing.assert_close(params[True], params[False], rtol=1e-5, atol=1e-6)  # the same update
+    assert not torch.equal(params[True], torch.randn(64, 32, generator=torch.Generator().manual_seed(0)))

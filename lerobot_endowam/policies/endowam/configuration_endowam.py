@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
-from lerobot.optim import AdamWConfig
+from lerobot.optim import AdamWConfig, OptimizerConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import OBS_STATE
 
@@ -44,6 +44,17 @@ COSMOS_HUB_ID = "nvidia/Cosmos-Predict2.5-2B"
 COSMOS_HUB_REVISION = "diffusers/base/post-trained"
 # Attention (self + cross) and feed-forward projections of every CosmosTransformerBlock.
 LORA_TARGETS = ["to_q", "to_k", "to_v", "to_out.0", "ff.net.0.proj", "ff.net.2"]
+
+
+@OptimizerConfig.register_subclass("endowam_adamw")
+@dataclass
+class EndoWAMAdamWConfig(AdamWConfig):
+    """LeRobot's AdamW with torch's `fused` switch (AdamWConfig passes every field to
+    torch.optim.AdamW). On a CPU torch otherwise runs AdamW's per-parameter loop in Python, about 25
+    small tensor ops for each of the small preset's 259 tensors: 29 ms a step against 8 fused."""
+
+    fused: bool | None = None  # None: torch's own choice (not fused)
+
 
 # Preset data. `transformer` / `grounding_dit` are CosmosTransformer3DModel(**kwargs).
 PRESETS: dict[str, dict[str, Any]] = {
@@ -197,10 +208,16 @@ class EndoWAMConfig(PreTrainedConfig):
         Grounding DiT) in place, with static shapes (one graph per batch shape, seconds each on a
         CPU). Whole-model compilation is not offered: the instruction strings and the policy's
         Python-side checks would recompile it.
+      frame_modulation: every DiT block's AdaLN norms compute their shift, scale and gate once
+        per latent frame and broadcast them over its tokens (`world_model.backbone`), instead of
+        on diffusers' per-token copies of the frame's timestep embedding: the same numbers, a
+        quarter fewer multiply-adds in a small-preset block. False runs diffusers' per-token path
+        (what `endowam-speed --train` measures as the old one).
 
     Losses: L = L_action + lambda_video L_video + lambda_ground L_ground (L_ground is the Grounding
     DiT's loss for "fg", the OBB regression for "cg"; "fg_gen" puts its crops in L_video).
-    Optimizer: AdamW (optimizer_lr, optimizer_weight_decay, optimizer_grad_clip_norm) with a
+    Optimizer: AdamW (optimizer_lr, optimizer_weight_decay, optimizer_grad_clip_norm; optimizer_fused:
+    torch's fused kernel, the same update in one pass over all parameters) with a
     linear warm-up over scheduler_warmup_steps and a cosine decay to scheduler_decay_lr at
     scheduler_decay_steps; LeRobot shrinks both to --steps for a shorter run.
     lambda_box: weight of a training-only loss that regresses the current frame's task-relevant
@@ -280,6 +297,7 @@ class EndoWAMConfig(PreTrainedConfig):
     noise_seed: int | None = 0
     compile_model: bool = False
     compile_mode: str = "default"
+    frame_modulation: bool = True
 
     # --- losses
     lambda_video: float = 0.5
@@ -309,6 +327,7 @@ class EndoWAMConfig(PreTrainedConfig):
     optimizer_lr: float = 3e-4
     optimizer_weight_decay: float = 1e-4
     optimizer_grad_clip_norm: float = 10.0
+    optimizer_fused: bool = True
     scheduler_warmup_steps: int = 1000
     scheduler_decay_steps: int = 30000
     scheduler_decay_lr: float = 3e-5
@@ -523,9 +542,10 @@ class EndoWAMConfig(PreTrainedConfig):
     def reward_delta_indices(self) -> None:
         return None
 
-    def get_optimizer_preset(self) -> AdamWConfig:
-        return AdamWConfig(
-            lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay, grad_clip_norm=self.optimizer_grad_clip_norm
+    def get_optimizer_preset(self) -> EndoWAMAdamWConfig:
+        return EndoWAMAdamWConfig(
+            lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay, grad_clip_norm=self.optimizer_grad_clip_norm,
+            fused=self.optimizer_fused,
         )
 
     def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:

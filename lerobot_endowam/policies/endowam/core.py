@@ -59,7 +59,8 @@ def build_world_model(cfg: EndoWAMConfig) -> WorldModel:
     transformer = load_transformer(cfg.transformer_kwargs, path, rev, dtype)
     if cfg.lora_rank > 0:
         add_lora(transformer, cfg.lora_rank, cfg.lora_alpha, cfg.lora_targets)
-    backbone = CosmosBackbone(transformer, fps=cfg.rope_fps, gradient_checkpointing=cfg.gradient_checkpointing)
+    backbone = CosmosBackbone(transformer, fps=cfg.rope_fps, gradient_checkpointing=cfg.gradient_checkpointing,
+                              frame_modulation=cfg.frame_modulation)
     encoder = BlockDCTEncoder() if cfg.encoder == "dct" else WanVAEEncoder(load_vae(cfg.vae, path, rev, dtype))
     if encoder.z_dim + 1 != int(cfg.transformer_kwargs["in_channels"]):
         raise ValueError(

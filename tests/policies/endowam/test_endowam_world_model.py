@@ -51,21 +51,59 @@ def _inputs(cfg: dict, text_dim: int, b: int = 2, t: int = 3, hw: int = 8):
     [PRESETS[PRESET_SMALL]["transformer"], {**TINY_COSMOS, "extra_pos_embed_type": "learnable"}],
     ids=["small", "tiny-cosmos2.5"],
 )
-def test_block_by_block_equals_diffusers_forward(cfg):
+@pytest.mark.parametrize("frame_modulation", [False, True], ids=["per-token", "per-frame"])
+def test_block_by_block_equals_diffusers_forward(cfg, frame_modulation):
     torch.manual_seed(0)
     model = CosmosTransformer3DModel(**cfg).eval()
+    for p in model.parameters():  # diffusers zero-initialises some layers; every path must matter here
+        p.data.normal_(0.0, 0.05)
+    keys = list(model.state_dict())
     text_dim = cfg["crossattn_proj_in_channels"] if cfg.get("use_crossattn_projection") else cfg["text_embed_dim"]
     latents, cond_mask, timestep, text, text_mask = _inputs(cfg, text_dim)
-    backbone = CosmosBackbone(model)
-    with torch.no_grad():
-        ref = model(
+
+    def diffusers_forward():
+        return model(
             hidden_states=latents, timestep=timestep, encoder_hidden_states=text, attention_mask=text_mask,
             condition_mask=cond_mask, padding_mask=torch.zeros(1, 1, 64, 64), return_dict=False,
         )[0]  # fmt: skip
+
+    with torch.no_grad():
+        ref = diffusers_forward()
+        backbone = CosmosBackbone(model, frame_modulation=frame_modulation)
         inputs = backbone.prepare(latents, cond_mask, timestep, backbone.project_text(text), text_mask)
         ours = backbone.output(backbone.run(inputs), inputs)
+        after = diffusers_forward()
     assert ours.shape == ref.shape == latents.shape
-    assert torch.equal(ours, ref)
+    n_frames, n_tokens = latents.shape[2], inputs.tokens.shape[1]
+    if frame_modulation:  # one embedding per frame, the same numbers up to float rounding
+        assert inputs.temb.shape[1] == n_frames < n_tokens
+        torch.testing.assert_close(ours, ref, rtol=1e-5, atol=1e-5)
+        assert ref.std() > 0.1  # an output that would show a wrong modulation
+    else:  # diffusers' own layout: bit for bit
+        assert inputs.temb.shape[1] == n_tokens
+        assert torch.equal(ours, ref)
+    # The per-frame norms leave diffusers' own forward and the state-dict keys as they were.
+    assert torch.equal(after, ref) and list(model.state_dict()) == keys
+
+
+def test_frame_modulation_trains_the_same_gradients():
+    """The per-frame norms are the same function of the same parameters: equal gradients."""
+    cfg = PRESETS[PRESET_SMALL]["transformer"]
+    latents, cond_mask, timestep, text, text_mask = _inputs(cfg, cfg["text_embed_dim"])
+    grads = []
+    for frame_modulation in (False, True):
+        torch.manual_seed(0)
+        model = CosmosTransformer3DModel(**cfg)
+        for p in model.parameters():
+            p.data.normal_(0.0, 0.05)
+        backbone = CosmosBackbone(model, frame_modulation=frame_modulation)
+        inputs = backbone.prepare(latents, cond_mask, timestep, backbone.project_text(text), text_mask)
+        backbone.output(backbone.run(inputs), inputs).pow(2).mean().backward()
+        grads.append({n: p.grad for n, p in model.named_parameters()})
+    norm_grads = [n for n in grads[0] if ".norm" in n and "linear" in n]
+    assert norm_grads and all(grads[0][n].abs().sum() > 0 for n in norm_grads)
+    for n in grads[0]:
+        torch.testing.assert_close(grads[1][n], grads[0][n], rtol=1e-4, atol=1e-6, msg=n)
 
 
 class _Counter:
