@@ -70,6 +70,21 @@ def test_shipped_checkpoints_load_every_tensor_as_saved(name):
         assert torch.equal(state[KEY_UPGRADES[fmt](k)], v), k
 
 
+@pytest.mark.parametrize("name", sorted(p.name for p in (REPO / "checkpoints").iterdir() if p.is_dir()))
+def test_shipped_checkpoints_keep_the_per_token_modulation_they_were_evaluated_with(name):
+    """Their results were measured with diffusers' per-token AdaLN modulation. The per-frame path
+    (the default for new runs) is the same function, but under bfloat16 and compiled blocks it rounds
+    differently, and closed-loop outcomes follow (measured: ERCP 24 -> 22 of 32 protocol episodes for
+    the map + DAgger x3 checkpoint), so each config pins the path its numbers came from."""
+    import json
+
+    from lerobot.configs.policies import PreTrainedConfig
+
+    assert json.loads((REPO / "checkpoints" / name / "config.json").read_text())["frame_modulation"] is False
+    cfg = PreTrainedConfig.from_pretrained(REPO / "checkpoints" / name)
+    assert cfg.frame_modulation is False
+
+
 @pytest.mark.parametrize("name,steps", [("endowam_small_map_dagger", 2400), ("endowam_small_map_dagger3", 3600)])
 def test_shipped_map_dagger_checkpoints_load_with_their_map_and_recipe_card(name, steps):
     """The map + DAgger checkpoints (Table 1's rows): LeRobot pretrained_model folders of at most
