@@ -78,7 +78,11 @@ BY_NAME = {p.name: p for p in POLICIES}
 # The table rows of the full model and its two ablations (Table 2), and the zero-shot policies (Table 3).
 FULL, NO_GROUNDING, NO_AUGMENTATION = "endowam", "endowam_none", "endowam_noaug"
 FLOOR = "lumen_servo"  # the classical baseline every learned policy must beat, in every table
-ZERO_SHOT_POLICIES = (FULL, FLOOR)
+BEST = "endowam_map_dagger3"  # the best shipped checkpoint (checkpoints/endowam_small_map_dagger3)
+ZERO_SHOT_POLICIES = (FULL, BEST, FLOOR)
+# The rows whose first rollout per procedure is copied to the results' videos/ (every row's videos
+# stay in its lerobot-eval folder).
+VIDEO_POLICIES = (FULL, BEST, FLOOR)
 
 
 @dataclass(frozen=True)

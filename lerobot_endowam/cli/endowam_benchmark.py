@@ -289,17 +289,12 @@ def _expert_zero_shot(profile, work: Path) -> dict:
     return {**rows, "average": round(sum(r["average"] for r in rows.values()) / len(rows), 1)}
 
 
-# The rows whose rollouts are copied to videos/ when they ran: the shipped checkpoints and the servo
-# (every row's videos stay in its lerobot-eval folder).
-VIDEO_POLICIES = ("endowam", "endowam_map_dagger3", "lumen_servo")
-
-
 def _artefacts(out: Path, results: dict, evals: dict, checkpoints: dict, profile) -> dict:
     from lerobot_endowam.benchmark import catalog
 
     files = {}
     videos = out / "videos"  # only this run's files are (re)written; others stay
-    for name in VIDEO_POLICIES:  # lerobot-eval's first rollout of each procedure (task id i)
+    for name in catalog.VIDEO_POLICIES:  # lerobot-eval's first rollout of each procedure (task id i)
         for i, task in enumerate(profile.tasks):
             src = evals[name].out_dir / "videos" / f"endoscope_{i}" / "eval_episode_0.mp4" if name in evals else None
             if src is not None and src.is_file():
