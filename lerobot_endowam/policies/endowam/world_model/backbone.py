@@ -1,16 +1,18 @@
 """diffusers' `CosmosTransformer3DModel`, run block by block: its forward has no early exit, and H is
-block k's output. The transformer and its blocks are diffusers' own, used as they are.
+block k's output. The transformer and its blocks are diffusers' own, used as they are, but for the
+classes of their AdaLN norms (below).
 
 `CosmosBackbone.prepare` / `run` / `output` mirror the numbered steps of the forward (README.md), and
 `tests/policies/endowam/test_endowam_world_model.py` checks that prepare -> all blocks -> output
-equals diffusers' own forward bit for bit, so a diffusers change that breaks the mirror fails a test.
+equals diffusers' own forward (bit for bit with `frame_modulation=False`, within float rounding with
+it), so a diffusers change that breaks the mirror fails a test.
 
 Frame modulation (`frame_modulation=True`, the default): diffusers copies each latent frame's
 timestep embedding to every token of that frame, and every block's three AdaLN norms then run
 their two linear layers on all those copies (a quarter of a small-preset block's multiply-adds).
 Here the embeddings stay one per frame and the norms compute their shift, scale and gate once per
-frame, then broadcast them over the frame's tokens: the same numbers, 64x fewer of those products
-at the small preset's 8 x 8 tokens a frame. The norms become `FrameAdaLayerNormZero` /
+frame, then broadcast them over the frame's tokens: the same function (not the same float rounding),
+64x fewer of those products at the small preset's 8 x 8 tokens a frame. The norms become `FrameAdaLayerNormZero` /
 `FrameAdaLayerNorm`, subclasses of diffusers' with the same parameters and state-dict keys, which
 fall back to diffusers' forward when they are given per-token embeddings (as diffusers' own
 `forward` gives them), so that forward is unchanged too.
