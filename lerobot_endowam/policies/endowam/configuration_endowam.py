@@ -210,9 +210,11 @@ class EndoWAMConfig(PreTrainedConfig):
         Python-side checks would recompile it.
       frame_modulation: every DiT block's AdaLN norms compute their shift, scale and gate once
         per latent frame and broadcast them over its tokens (`world_model.backbone`), instead of
-        on diffusers' per-token copies of the frame's timestep embedding: the same numbers, a
-        quarter fewer multiply-adds in a small-preset block. False runs diffusers' per-token path
-        (what `endowam-speed --train` measures as the old one).
+        on diffusers' per-token copies of the frame's timestep embedding: the same function, a
+        quarter fewer multiply-adds in a small-preset block, but not the same float rounding (under
+        bfloat16 with compiled blocks closed-loop outcomes differ; the shipped checkpoints pin False,
+        the path their results were measured with). False runs diffusers' per-token path (what
+        `endowam-speed --train` measures as the old one).
 
     Losses: L = L_action + lambda_video L_video + lambda_ground L_ground (L_ground is the Grounding
     DiT's loss for "fg", the OBB regression for "cg"; "fg_gen" puts its crops in L_video).
