@@ -57,6 +57,11 @@ class TrainSetup:
         if self.threads < 1 or self.workers < 0 or not 0.0 < self.video_batch_fraction <= 1.0:
             raise ValueError(f"bad TrainSetup {self}: threads >= 1, workers >= 0, fraction in (0, 1]")
 
+    def policy_fields(self) -> dict:
+        """The EndoWAMConfig fields this set-up sets (the rest comes from the recipe's config)."""
+        return {"video_batch_fraction": self.video_batch_fraction, "use_amp": self.amp, "compile_model": self.compile,
+                "frame_modulation": self.frame_modulation, "optimizer_fused": self.fused_adamw}
+
 
 BEFORE = TrainSetup("before", threads=2, workers=4, video_batch_fraction=1.0, decode_chunk=True,
                     frame_modulation=False, fused_adamw=False)
@@ -138,7 +143,7 @@ def _select(batch: dict, positions: list[int]) -> dict:
 
 RECIPE_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "endowam_small.json"
 # What a TrainSetup sets itself; the rest of the model comes from the recipe's config.
-SETUP_FIELDS = ("video_batch_fraction", "use_amp", "compile_model", "frame_modulation", "optimizer_fused")
+SETUP_FIELDS = tuple(BEFORE.policy_fields())
 
 
 def recipe_policy_fields(path: Path = RECIPE_CONFIG) -> dict:
@@ -178,9 +183,7 @@ def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[T
     trainers = {}
     for s in setups:  # one model per set-up, all from the same initial weights
         torch.manual_seed(seed)
-        c = EndoWAMConfig(device="cpu", **{**policy_fields, "video_batch_fraction": s.video_batch_fraction,
-                                           "use_amp": s.amp, "compile_model": s.compile,
-                                           "frame_modulation": s.frame_modulation, "optimizer_fused": s.fused_adamw})
+        c = EndoWAMConfig(device="cpu", **{**policy_fields, **s.policy_fields()})
         policy = make_policy(c, ds_meta=meta)
         policy.train()
         # The optimizer lerobot-train builds: the policy's preset (AdamW, fused or not).
