@@ -161,6 +161,11 @@ class EndoWAMConfig(PreTrainedConfig):
       action_decoding: how the bins become the command: "argmax" (each axis executes its most
         probable bin's centre, what the labels encode) | "expectation" (the probability-weighted
         mean of the bin centres: a graded command where the policy hesitates between bins).
+      logit_adjustment: tau >= 0 (inference only; 0 = off). The action loss weights bin c of an axis
+        by w[c] (action_class_weights), so the trained logits estimate log(w[c] p[c]): rare bins
+        are favoured by their weight. tau = 1 subtracts tau * log(w[c]) from each axis' logits
+        before decoding, the estimate of log p[c] up to a constant (logit adjustment, Menon et al.
+        2021); 0 < tau < 1 undoes part of it. No effect without class weights (all w = 1).
       temporal_ensemble_coeff: None (default) executes each chunk's first step. A number (ACT's
         convention, 0.01 in the ACT paper; needs n_action_steps 1) averages the bin probabilities
         that the last chunk_size chunks predicted for the current step, weights exp(-coeff * i)
@@ -197,6 +202,9 @@ class EndoWAMConfig(PreTrainedConfig):
         autocasts to it.
       noise_seed: seed of the noise the single pass starts the future latents from at inference
         (None: fresh noise per call). Training always draws fresh noise.
+      noise_samples: inference only. 1 (the paper): one pass, one noise draw. N > 1 runs the pass on
+        N noise draws of every observation (one batch of B x N) and decodes the mean of their bin
+        probabilities: H depends on the noise, and so does a closed loop driven by one draw.
 
     Speed (they change no weight and no state-dict key; a checkpoint loads with either setting):
       use_amp: LeRobot's field. Training and inference run under bfloat16 autocast with float32
@@ -270,6 +278,7 @@ class EndoWAMConfig(PreTrainedConfig):
     n_action_steps: int = 4
     n_bins: int = 5  # = LabelRule.n_bins, what EndoMotion is built with (a test keeps them equal)
     action_decoding: str = "argmax"
+    logit_adjustment: float = 0.0
     temporal_ensemble_coeff: float | None = None
     use_state: bool = False
     state_in_world_model: bool = False
@@ -297,6 +306,7 @@ class EndoWAMConfig(PreTrainedConfig):
     gradient_checkpointing: bool = False
     dtype: str = "float32"
     noise_seed: int | None = 0
+    noise_samples: int = 1
     compile_model: bool = False
     compile_mode: str = "default"
     frame_modulation: bool = True
@@ -382,6 +392,12 @@ class EndoWAMConfig(PreTrainedConfig):
             self.action_decoding in ACTION_DECODINGS,
             f"action_decoding must be one of {ACTION_DECODINGS}, got {self.action_decoding!r}",
         )
+        need(
+            math.isfinite(self.logit_adjustment) and self.logit_adjustment >= 0,
+            f"logit_adjustment must be a finite number >= 0 (0 = off, 1 = the class weights' bias undone), "
+            f"got {self.logit_adjustment}",
+        )
+        need(self.noise_samples >= 1, f"noise_samples must be >= 1 (1 = one noise draw, the paper), got {self.noise_samples}")
         need(self.chunk_size >= 1, f"chunk_size must be >= 1, got {self.chunk_size}")
         need(
             1 <= self.n_action_steps <= self.chunk_size,
@@ -471,6 +487,12 @@ class EndoWAMConfig(PreTrainedConfig):
                 shape == [self.n_bins] * 3,
                 f"action_class_weights must be 3 rows of {self.n_bins} weights, got row lengths {shape}",
             )
+            if self.logit_adjustment:
+                need(
+                    all(math.isfinite(w) and w > 0 for row in self.action_class_weights for w in row),
+                    "logit_adjustment subtracts log(action_class_weights): every weight must be finite and > 0, "
+                    f"got {self.action_class_weights}",
+                )
         if self.phase_loss_weights is not None:
             w = list(self.phase_loss_weights)
             need(

@@ -71,6 +71,21 @@ def check_dataset_bins(dataset_meta: Any, n_bins: int) -> None:
         )
 
 
+def repeat_samples(batch: dict[str, Any], b: int, n: int) -> dict[str, Any]:
+    """The batch with each of its b samples n times in a row (sample i at rows i*n .. i*n+n-1):
+    every tensor and list that holds b samples along its first axis; what holds no samples (a
+    single instruction string, lerobot-eval's scalar reward, None) stays as it is."""
+    out = {}
+    for key, value in batch.items():
+        if isinstance(value, Tensor) and value.ndim > 0 and value.shape[0] == b:
+            out[key] = value.repeat_interleave(n, dim=0)
+        elif isinstance(value, (list, tuple)) and len(value) == b:
+            out[key] = [v for v in value for _ in range(n)]
+        else:
+            out[key] = value
+    return out
+
+
 def balanced_class_weights(dataset_meta: Any, n_bins: int) -> list[list[float]] | None:
     """Inverse bin frequencies per axis over the valid labels of a LeRobotDataset's parquet files,
     normalised so that the average label weighs 1, clipped to CLASS_WEIGHT_RANGE."""
@@ -152,8 +167,11 @@ class EndoWAMPolicy(PreTrainedPolicy):
         return self.decode(self.predict_logits(batch))
 
     def decode(self, logits: Tensor) -> Tensor:
-        """(..., n_bins) logits -> (...) commands: the argmax bin's centre, or with
-        `action_decoding="expectation"` the probability-weighted mean of the bin centres."""
+        """(..., 3, n_bins) logits -> (..., 3) commands: the argmax bin's centre, or with
+        `action_decoding="expectation"` the probability-weighted mean of the bin centres; with
+        `logit_adjustment` tau the class weights' log scaled by tau subtracted first."""
+        if self.config.logit_adjustment:
+            logits = logits.float() - self.config.logit_adjustment * self.model.class_weights.log()
         if self.config.action_decoding == "expectation":
             # In float32 also inside lerobot-eval's autocast (use_amp): a bfloat16 matrix product
             # here would hand lerobot-eval a bfloat16 action, which numpy cannot take.
@@ -164,9 +182,16 @@ class EndoWAMPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def predict_logits(self, batch: dict[str, Any]) -> Tensor:
         """The inference path up to the bins: (B, chunk_size, 3, n_bins) float32 logits of a
-        (preprocessed) batch."""
+        (preprocessed) batch; with `noise_samples` N > 1 the log of the mean bin probabilities over
+        N noise draws per observation."""
+        n = self.config.noise_samples
         with self.precision():  # features() enters it too: nested, the same
-            return self.model.action_logits(*self.features(batch)).float()
+            if n == 1:
+                return self.model.action_logits(*self.features(batch)).float()
+            b = self._camera(batch).shape[0]
+            logits = self.model.action_logits(*self.features(repeat_samples(batch, b, n))).float()
+        probs = logits.softmax(-1).unflatten(0, (b, n)).mean(1)
+        return probs.clamp_min(1e-12).log()
 
     def actions(self, feats: Features, state: Tensor | None = None) -> Tensor:
         """Action expert on H -> (B, chunk_size, 3) continuous commands (`decode`)."""

@@ -624,6 +624,67 @@ def test_action_decoding_argmax_or_expectation():
     assert torch.allclose(want, torch.tensor([0.5 * 0.4 + 1.0 * 0.1, -1 * 0.1 - 0.5 * 0.7]), atol=1e-6)
 
 
+def test_logit_adjustment_undoes_the_class_weights_bias():
+    """The weighted loss favours bin c by w[c]; logit_adjustment tau subtracts tau * log(w[c]) per axis
+    before decoding: a bin ahead only by its weight loses its lead, the other axes keep theirs."""
+    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
+
+    weights = [[1.0, 4.0, 1.0, 1.0, 1.0], [1.0] * 5, [0.5, 1.0, 1.0, 1.0, 2.0]]
+    probs = torch.tensor([[0.4, 0.5, 0.1, 0.0, 0.0], [0.0, 0.0, 0.3, 0.7, 0.0], [0.3, 0.0, 0.0, 0.0, 0.45]])
+    logits = probs.clamp_min(1e-12).log().view(1, 1, 3, 5)  # (B, K, axes, bins)
+
+    def decode(tau):
+        cfg = small_config(SIZE, action_class_weights=weights, logit_adjustment=tau)
+        return EndoWAMPolicy(cfg).eval().decode(logits).view(3).tolist()
+
+    assert decode(0.0) == [-0.5, 0.5, 1.0]  # the weighted argmax: bin 1, bin 3, bin 4
+    # tau 1: 0.5 / 4 < 0.4 moves insertion to bin 0; bending 0.45 / 2 < 0.3 / 0.5 moves it to bin 0
+    assert decode(1.0) == [-1.0, 0.5, -1.0]
+    # tau 0.5: 0.5 / 2 < 0.4 still moves insertion; bending 0.45 / 1.41 = 0.32 < 0.3 / 0.71 = 0.42 too
+    assert decode(0.5) == [-1.0, 0.5, -1.0]
+    assert decode(0.1) == [-0.5, 0.5, 1.0]  # 0.5 / 4 ** 0.1 = 0.44 > 0.4: a small tau leaves them
+    with pytest.raises(ValueError, match="logit_adjustment must be a finite number >= 0"):
+        small_config(SIZE, logit_adjustment=-1.0)
+    with pytest.raises(ValueError, match="every weight must be finite and > 0"):
+        small_config(SIZE, action_class_weights=[[0.0] + [1.0] * 4, [1.0] * 5, [1.0] * 5], logit_adjustment=1.0)
+
+
+def test_noise_samples_average_the_bin_probabilities_of_each_observation_over_its_draws(root):
+    """noise_samples N runs each observation N times in one batch (rows i*N .. i*N+N-1 are sample i,
+    each with its own noise) and decodes the mean of those rows' bin probabilities."""
+    policy, pre, _, ds = _trained_setup(root, noise_samples=3)
+    batch = _observation(batch_from(ds, FRAMES[:2], pre))
+    policy.eval()
+    seen = {}
+    real = policy.model.world_model.features
+
+    def features(cond, n_gen, context, context_mask, generator=None):
+        g = torch.Generator().manual_seed(0)
+        seen["cond"], seen["noise"] = cond, torch.randn(cond.shape[0], cond.shape[1], n_gen, *cond.shape[3:], generator=g)
+        return real(cond, n_gen, context, context_mask, noise=seen["noise"])
+
+    policy.model.world_model.features = features
+    logits = policy.predict_logits(batch)
+    assert logits.shape == (2, policy.config.chunk_size, 3, policy.config.n_bins)
+    cond, noise = seen["cond"], seen["noise"]
+    assert cond.shape[0] == 6 and torch.equal(cond[0], cond[2]) and torch.equal(cond[3], cond[5])
+    assert not torch.equal(cond[0], cond[3]) and not torch.equal(noise[0], noise[1])  # own sample, own draw
+    # Each row alone through the one-draw path, with the noise that row had: their mean is the answer.
+    policy.config.noise_samples = 1
+    rows = []
+    for i in range(6):
+        one = {k: (v[i // 3: i // 3 + 1] if isinstance(v, torch.Tensor) else [v[i // 3]] if isinstance(v, list) else v)
+               for k, v in batch.items()}
+        policy.model.world_model.features = (
+            lambda c, g_, x, m, generator=None, i=i: real(c, g_, x, m, noise=noise[i: i + 1]))
+        rows.append(policy.predict_logits(one).softmax(-1))
+    want = torch.cat(rows).unflatten(0, (2, 3)).mean(1)
+    assert torch.allclose(logits.exp(), want, atol=1e-5)
+    assert not torch.allclose(rows[0], rows[1], atol=1e-3)  # the draws disagree: the mean is no single one
+    with pytest.raises(ValueError, match="noise_samples must be >= 1"):
+        small_config(SIZE, noise_samples=0)
+
+
 def test_phase_loss_weights_reweight_samples_by_the_phase_of_their_current_frame(root):
     """phase_loss_weights=[0, 0, 1] is the action loss of the localization samples alone (a weighted
     mean over samples); without the field every sample counts once."""
