@@ -65,6 +65,8 @@ class OutcomeLog(gym.Wrapper):
                 "task": base.task, "seed": self._seed, "shift": base.shift,
                 "roll_offset_deg": float(base.roll_offset_deg), "outcome": info["outcome"],
                 "is_success": bool(info["is_success"]), "steps": self._steps, "phase": info.get("phase"),
+                # the instructed target ("lower" calyx, "distal" lesion, ...): rates per target
+                "target": base.lumen.target_choice,
             }
             with open(self.path, "a", encoding="utf-8") as f:
                 f.write(json.dumps(record) + "\n")

@@ -22,7 +22,8 @@ from lerobot.envs.utils import NEW_ROLLOUT_OPTION, env_to_policy_features, prepr
 
 import lerobot_policy_endowam  # noqa: E402,F401  (the plugin entry module LeRobot imports)
 from lerobot_env_endoscope.config import IMAGE_KEY, EndoscopeEnvConfig  # noqa: E402
-from lerobot_env_endoscope.procedures import PROCEDURES, SHIFTS, SPECS  # noqa: E402
+from lerobot_env_endoscope.env import EndoscopeEnv  # noqa: E402
+from lerobot_env_endoscope.procedures import PROCEDURES, SHIFTS, SPECS, TARGET_CHOICES  # noqa: E402
 
 BIN = Path(sys.executable).parent
 CLI_ENV = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
@@ -185,6 +186,11 @@ def test_lerobot_eval_several_procedures_with_outcome_log_and_video(tmp_path):
         assert r["is_success"] == success and (r["outcome"] == "success") == success
         assert r["outcome"] in ("success", "lumen_loss", "wall_impaction", "timeout") and 1 <= r["steps"] <= 15
         assert r["phase"] in ("entrance", "traversal", "localization")  # where the episode ended
+    # The instructed target of each episode: what the env draws from that seed.
+    for r in records:
+        env = EndoscopeEnv(r["task"])
+        env.reset(seed=r["seed"])
+        assert r["target"] == env.lumen.target_choice and r["target"] in TARGET_CHOICES[r["task"]]
 
 
 def test_task_list_validation():
@@ -227,8 +233,6 @@ def test_outcome_log_of_an_earlier_run_is_refused_not_appended_to(tmp_path):
     ({"episode_length": 0}, r"--env.episode_length must be >= 1 or None, got 0"),
 ])
 def test_config_refuses_what_the_env_refuses(kw, message):
-    from lerobot_env_endoscope.env import EndoscopeEnv
-
     with pytest.raises(ValueError, match=message):
         EndoscopeEnvConfig(task="ercp", **kw)
     env_kw = {"image_size": kw["image_size"]} if "image_size" in kw else {
