@@ -65,7 +65,7 @@ class EndoscopeEnvConfig(EnvConfig):
     roll_offset_deg: fixed initial roll offset; None = the viewpoint protocol derives it from the
         episode seed (lerobot-eval seeds episode k with `--seed` + k).
     outcome_log: a JSONL file that every finished episode appends one line to (procedure, seed,
-        shift, roll offset, outcome, steps, final phase). lerobot-eval's eval_info.json keeps only success per
+        shift, roll offset, outcome, steps, final phase, instructed target). lerobot-eval's eval_info.json keeps only success per
         episode; this is where the failure breakdown (lumen loss, wall impaction, timeout) of a
         lerobot-eval run is read from. It must be new or empty: a file holding episodes of an
         earlier run is refused when the envs are made, so two evaluations never mix. None = no log.

@@ -191,6 +191,7 @@ def test_lerobot_eval_several_procedures_with_outcome_log_and_video(tmp_path):
         env = EndoscopeEnv(r["task"])
         env.reset(seed=r["seed"])
         assert r["target"] == env.lumen.target_choice and r["target"] in TARGET_CHOICES[r["task"]]
+        env.close()
 
 
 def test_task_list_validation():

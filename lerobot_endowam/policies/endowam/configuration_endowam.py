@@ -165,7 +165,9 @@ class EndoWAMConfig(PreTrainedConfig):
         by w[c] (action_class_weights), so the trained logits estimate log(w[c] p[c]): rare bins
         are favoured by their weight. tau = 1 subtracts tau * log(w[c]) from each axis' logits
         before decoding, the estimate of log p[c] up to a constant (logit adjustment, Menon et al.
-        2021); 0 < tau < 1 undoes part of it. No effect without class weights (all w = 1).
+        2021); 0 < tau < 1 undoes part of it. No effect without class weights (all w = 1). Each
+        noise draw (noise_samples) and each chunk (temporal_ensemble_coeff) is adjusted before
+        they are averaged.
       temporal_ensemble_coeff: None (default) executes each chunk's first step. A number (ACT's
         convention, 0.01 in the ACT paper; needs n_action_steps 1) averages the bin probabilities
         that the last chunk_size chunks predicted for the current step, weights exp(-coeff * i)
@@ -393,11 +395,15 @@ class EndoWAMConfig(PreTrainedConfig):
             f"action_decoding must be one of {ACTION_DECODINGS}, got {self.action_decoding!r}",
         )
         need(
-            math.isfinite(self.logit_adjustment) and self.logit_adjustment >= 0,
+            isinstance(self.logit_adjustment, (int, float)) and not isinstance(self.logit_adjustment, bool)
+            and math.isfinite(self.logit_adjustment) and self.logit_adjustment >= 0,
             f"logit_adjustment must be a finite number >= 0 (0 = off, 1 = the class weights' bias undone), "
-            f"got {self.logit_adjustment}",
+            f"got {self.logit_adjustment!r}",
         )
-        need(self.noise_samples >= 1, f"noise_samples must be >= 1 (1 = one noise draw, the paper), got {self.noise_samples}")
+        need(
+            isinstance(self.noise_samples, int) and not isinstance(self.noise_samples, bool) and self.noise_samples >= 1,
+            f"noise_samples must be a whole number >= 1 (1 = one noise draw, the paper), got {self.noise_samples!r}",
+        )
         need(self.chunk_size >= 1, f"chunk_size must be >= 1, got {self.chunk_size}")
         need(
             1 <= self.n_action_steps <= self.chunk_size,

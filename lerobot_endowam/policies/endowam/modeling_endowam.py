@@ -167,11 +167,8 @@ class EndoWAMPolicy(PreTrainedPolicy):
         return self.decode(self.predict_logits(batch))
 
     def decode(self, logits: Tensor) -> Tensor:
-        """(..., 3, n_bins) logits -> (..., 3) commands: the argmax bin's centre, or with
-        `action_decoding="expectation"` the probability-weighted mean of the bin centres; with
-        `logit_adjustment` tau the class weights' log scaled by tau subtracted first."""
-        if self.config.logit_adjustment:
-            logits = logits.float() - self.config.logit_adjustment * self.model.class_weights.log()
+        """(..., n_bins) logits -> (...) commands: the argmax bin's centre, or with
+        `action_decoding="expectation"` the probability-weighted mean of the bin centres."""
         if self.config.action_decoding == "expectation":
             # In float32 also inside lerobot-eval's autocast (use_amp): a bfloat16 matrix product
             # here would hand lerobot-eval a bfloat16 action, which numpy cannot take.
@@ -187,16 +184,25 @@ class EndoWAMPolicy(PreTrainedPolicy):
         n = self.config.noise_samples
         with self.precision():  # features() enters it too: nested, the same
             if n == 1:
-                return self.model.action_logits(*self.features(batch)).float()
+                return self.adjust_logits(self.model.action_logits(*self.features(batch)).float())
             b = self._camera(batch).shape[0]
             logits = self.model.action_logits(*self.features(repeat_samples(batch, b, n))).float()
-        probs = logits.softmax(-1).unflatten(0, (b, n)).mean(1)
+        # Each draw's own distribution (adjusted first), then their mean.
+        probs = self.adjust_logits(logits).softmax(-1).unflatten(0, (b, n)).mean(1)
         return probs.clamp_min(1e-12).log()
+
+    def adjust_logits(self, logits: Tensor) -> Tensor:
+        """(..., 3, n_bins) float logits of one noise draw -> the same with `logit_adjustment` tau:
+        tau * log(class weight) subtracted per axis and bin (unchanged with tau 0). Applied to each
+        draw before draws or chunks are averaged, so the average is over unbiased distributions."""
+        if not self.config.logit_adjustment:
+            return logits
+        return logits - self.config.logit_adjustment * self.model.class_weights.log()
 
     def actions(self, feats: Features, state: Tensor | None = None) -> Tensor:
         """Action expert on H -> (B, chunk_size, 3) continuous commands (`decode`)."""
         with self.precision():
-            return self.decode(self.model.action_logits(feats, state).float())
+            return self.decode(self.adjust_logits(self.model.action_logits(feats, state).float()))
 
     def precision(self) -> contextlib.AbstractContextManager:
         """What every pass of the model runs under: with `use_amp` bfloat16 autocast (float32

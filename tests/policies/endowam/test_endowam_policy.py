@@ -634,8 +634,8 @@ def test_logit_adjustment_undoes_the_class_weights_bias():
     logits = probs.clamp_min(1e-12).log().view(1, 1, 3, 5)  # (B, K, axes, bins)
 
     def decode(tau):
-        cfg = small_config(SIZE, action_class_weights=weights, logit_adjustment=tau)
-        return EndoWAMPolicy(cfg).eval().decode(logits).view(3).tolist()
+        policy = EndoWAMPolicy(small_config(SIZE, action_class_weights=weights, logit_adjustment=tau)).eval()
+        return policy.decode(policy.adjust_logits(logits)).view(3).tolist()
 
     assert decode(0.0) == [-0.5, 0.5, 1.0]  # the weighted argmax: bin 1, bin 3, bin 4
     # tau 1: 0.5 / 4 < 0.4 moves insertion to bin 0; bending 0.45 / 2 < 0.3 / 0.5 moves it to bin 0
@@ -643,8 +643,9 @@ def test_logit_adjustment_undoes_the_class_weights_bias():
     # tau 0.5: 0.5 / 2 < 0.4 still moves insertion; bending 0.45 / 1.41 = 0.32 < 0.3 / 0.71 = 0.42 too
     assert decode(0.5) == [-1.0, 0.5, -1.0]
     assert decode(0.1) == [-0.5, 0.5, 1.0]  # 0.5 / 4 ** 0.1 = 0.44 > 0.4: a small tau leaves them
-    with pytest.raises(ValueError, match="logit_adjustment must be a finite number >= 0"):
-        small_config(SIZE, logit_adjustment=-1.0)
+    for bad in (-1.0, float("nan"), True, "1"):
+        with pytest.raises(ValueError, match="logit_adjustment must be a finite number >= 0"):
+            small_config(SIZE, logit_adjustment=bad)
     with pytest.raises(ValueError, match="every weight must be finite and > 0"):
         small_config(SIZE, action_class_weights=[[0.0] + [1.0] * 4, [1.0] * 5, [1.0] * 5], logit_adjustment=1.0)
 
@@ -652,7 +653,8 @@ def test_logit_adjustment_undoes_the_class_weights_bias():
 def test_noise_samples_average_the_bin_probabilities_of_each_observation_over_its_draws(root):
     """noise_samples N runs each observation N times in one batch (rows i*N .. i*N+N-1 are sample i,
     each with its own noise) and decodes the mean of those rows' bin probabilities."""
-    policy, pre, _, ds = _trained_setup(root, noise_samples=3)
+    weights = [[1.0, 4.0, 1.0, 1.0, 1.0], [1.0] * 5, [0.5, 1.0, 1.0, 1.0, 2.0]]
+    policy, pre, _, ds = _trained_setup(root, noise_samples=3, action_class_weights=weights, logit_adjustment=1.0)
     batch = _observation(batch_from(ds, FRAMES[:2], pre))
     policy.eval()
     seen = {}
@@ -667,9 +669,11 @@ def test_noise_samples_average_the_bin_probabilities_of_each_observation_over_it
     logits = policy.predict_logits(batch)
     assert logits.shape == (2, policy.config.chunk_size, 3, policy.config.n_bins)
     cond, noise = seen["cond"], seen["noise"]
-    assert cond.shape[0] == 6 and torch.equal(cond[0], cond[2]) and torch.equal(cond[3], cond[5])
+    assert cond.shape[0] == 6 and torch.equal(cond[0], cond[1]) and torch.equal(cond[0], cond[2])
+    assert torch.equal(cond[3], cond[5])
     assert not torch.equal(cond[0], cond[3]) and not torch.equal(noise[0], noise[1])  # own sample, own draw
-    # Each row alone through the one-draw path, with the noise that row had: their mean is the answer.
+    # Each row alone through the one-draw path (its logits adjusted by the class weights), with the
+    # noise that row had: the mean of those distributions is the answer.
     policy.config.noise_samples = 1
     rows = []
     for i in range(6):
@@ -679,10 +683,32 @@ def test_noise_samples_average_the_bin_probabilities_of_each_observation_over_it
             lambda c, g_, x, m, generator=None, i=i: real(c, g_, x, m, noise=noise[i: i + 1]))
         rows.append(policy.predict_logits(one).softmax(-1))
     want = torch.cat(rows).unflatten(0, (2, 3)).mean(1)
-    assert torch.allclose(logits.exp(), want, atol=1e-5)
+    assert torch.allclose(logits.exp(), want, atol=1e-6)
     assert not torch.allclose(rows[0], rows[1], atol=1e-3)  # the draws disagree: the mean is no single one
-    with pytest.raises(ValueError, match="noise_samples must be >= 1"):
-        small_config(SIZE, noise_samples=0)
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="noise_samples must be a whole number >= 1"):
+            small_config(SIZE, noise_samples=bad)
+
+
+def test_noise_samples_adjust_each_draw_before_averaging():
+    """With logit_adjustment and noise_samples both on, each draw's distribution is adjusted before
+    the mean: two confident draws that disagree give the early-adjusted mean, not the late one."""
+    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
+
+    weights = [[1.0, 4.0, 1.0, 1.0, 1.0], [1.0] * 5, [1.0] * 5]
+    policy = EndoWAMPolicy(small_config(SIZE, action_class_weights=weights, logit_adjustment=1.0, noise_samples=2)).eval()
+    probs = torch.full((2, 1, 3, 5), 1e-6)
+    probs[0, 0, :, 0], probs[0, 0, :, 1] = 0.9, 0.1  # draw A: bin 0
+    probs[1, 0, :, 0], probs[1, 0, :, 1] = 0.1, 0.9  # draw B: bin 1
+    draws = probs.log()
+    policy.features = lambda batch: (None, None)
+    policy.model.action_logits = lambda feats, state: draws
+    batch = {policy.config.image_key: torch.zeros(1, 3, SIZE, SIZE), "task": ["t"]}
+    got = policy.predict_logits(batch).exp()[0, 0, 0, :2]
+    # A adjusted: 0.9 : 0.1 / 4 -> 0.973; B: 0.1 : 0.9 / 4 -> 0.308; their mean 0.64 for bin 0
+    assert torch.allclose(got, torch.tensor([0.640, 0.360]), atol=2e-3)
+    # adjusting the mean (0.5 : 0.5 / 4) would give 0.8: not what it does
+    assert abs(float(got[0]) - 0.8) > 0.1
 
 
 def test_phase_loss_weights_reweight_samples_by_the_phase_of_their_current_frame(root):
