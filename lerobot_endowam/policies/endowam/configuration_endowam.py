@@ -499,6 +499,11 @@ class EndoWAMConfig(PreTrainedConfig):
                     "logit_adjustment subtracts log(action_class_weights): every weight must be finite and > 0, "
                     f"got {self.action_class_weights}",
                 )
+        need(
+            not self.logit_adjustment or self.action_class_weights is not None or self.balance_action_classes,
+            "logit_adjustment undoes the action loss's class weights, but this config has none "
+            "(action_class_weights None and balance_action_classes False): set logit_adjustment=0",
+        )
         if self.phase_loss_weights is not None:
             w = list(self.phase_loss_weights)
             need(

@@ -646,6 +646,8 @@ def test_logit_adjustment_undoes_the_class_weights_bias():
     for bad in (-1.0, float("nan"), True, "1"):
         with pytest.raises(ValueError, match="logit_adjustment must be a finite number >= 0"):
             small_config(SIZE, logit_adjustment=bad)
+    with pytest.raises(ValueError, match="this config has none"):
+        small_config(SIZE, balance_action_classes=False, logit_adjustment=1.0)
     with pytest.raises(ValueError, match="every weight must be finite and > 0"):
         small_config(SIZE, action_class_weights=[[0.0] + [1.0] * 4, [1.0] * 5, [1.0] * 5], logit_adjustment=1.0)
 
