@@ -180,12 +180,17 @@ class EndoWAM(nn.Module):
         return len(blocks)
 
     # --- inference: H and the action logits ------------------------------------------------------
-    def features(self, batch: dict[str, Any]) -> tuple[Features, Tensor | None]:
+    def features(self, batch: dict[str, Any], draws: int = 1) -> tuple[Features, Tensor | None]:
         """The inference pass's H (fixed noise seed) and the normalised state the action expert
         reads with it (None without `use_state`), for a preprocessed batch: what attention maps
-        and probes read. `action_logits` on exactly these is the policy's inference path."""
-        feats, _ = self._features(batch, training=False)
-        return feats, self._state(batch)
+        and probes read. `action_logits` on exactly these is the policy's inference path. With
+        draws > 1 (`noise_samples`) each observation is encoded once and its pass runs on `draws`
+        noise draws: rows i*draws .. i*draws+draws-1 of both are sample i."""
+        feats, _ = self._features(batch, training=False, draws=draws)
+        state = self._state(batch)
+        if state is not None and draws > 1:
+            state = state.repeat_interleave(draws, dim=0)
+        return feats, state
 
     def action_logits(self, feats: Features, state: Tensor | None = None, region_map: Tensor | None = None) -> Tensor:
         """The action expert on H (and the state, and with `map_conditioning` the region map's summary):
@@ -219,10 +224,14 @@ class EndoWAM(nn.Module):
                 context_mask = torch.cat([context_mask, context_mask.new_ones(context_mask.shape[0], 1)], dim=1)
         return cond, context, context_mask
 
-    def _features(self, batch: dict[str, Any], training: bool) -> tuple[Features, tuple]:
+    def _features(self, batch: dict[str, Any], training: bool, draws: int = 1) -> tuple[Features, tuple]:
         """H from the single pass, identical in training and inference except for the noise:
-        inference draws it from a fixed seed (reproducible actions), training fresh each step."""
+        inference draws it from a fixed seed (reproducible actions), training fresh each step.
+        draws > 1: the conditioning of each sample repeated `draws` times, one noise draw each."""
         cond, context, context_mask = conditioning = self.conditioning(batch, training)
+        if draws > 1:
+            cond, context = cond.repeat_interleave(draws, dim=0), context.repeat_interleave(draws, dim=0)
+            context_mask = None if context_mask is None else context_mask.repeat_interleave(draws, dim=0)
         generator = None
         if not training and self.config.noise_seed is not None:
             generator = torch.Generator().manual_seed(self.config.noise_seed)

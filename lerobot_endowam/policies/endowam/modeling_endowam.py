@@ -71,21 +71,6 @@ def check_dataset_bins(dataset_meta: Any, n_bins: int) -> None:
         )
 
 
-def repeat_samples(batch: dict[str, Any], b: int, n: int) -> dict[str, Any]:
-    """The batch with each of its b samples n times in a row (sample i at rows i*n .. i*n+n-1):
-    every tensor and list that holds b samples along its first axis; what holds no samples (a
-    single instruction string, lerobot-eval's scalar reward, None) stays as it is."""
-    out = {}
-    for key, value in batch.items():
-        if isinstance(value, Tensor) and value.ndim > 0 and value.shape[0] == b:
-            out[key] = value.repeat_interleave(n, dim=0)
-        elif isinstance(value, (list, tuple)) and len(value) == b:
-            out[key] = [v for v in value for _ in range(n)]
-        else:
-            out[key] = value
-    return out
-
-
 def balanced_class_weights(dataset_meta: Any, n_bins: int) -> list[list[float]] | None:
     """Inverse bin frequencies per axis over the valid labels of a LeRobotDataset's parquet files,
     normalised so that the average label weighs 1, clipped to CLASS_WEIGHT_RANGE."""
@@ -183,12 +168,11 @@ class EndoWAMPolicy(PreTrainedPolicy):
         N noise draws per observation."""
         n = self.config.noise_samples
         with self.precision():  # features() enters it too: nested, the same
-            if n == 1:
-                return self.adjust_logits(self.model.action_logits(*self.features(batch)).float())
-            b = self._camera(batch).shape[0]
-            logits = self.model.action_logits(*self.features(repeat_samples(batch, b, n))).float()
+            logits = self.adjust_logits(self.model.action_logits(*self.features(batch, draws=n)).float())
+        if n == 1:
+            return logits
         # Each draw's own distribution (adjusted first), then their mean.
-        probs = self.adjust_logits(logits).softmax(-1).unflatten(0, (b, n)).mean(1)
+        probs = logits.softmax(-1).unflatten(0, (-1, n)).mean(1)
         return probs.clamp_min(1e-12).log()
 
     def adjust_logits(self, logits: Tensor) -> Tensor:
@@ -239,13 +223,13 @@ class EndoWAMPolicy(PreTrainedPolicy):
         with self.precision():
             return self.model(batch)
 
-    def features(self, batch: dict[str, Any]) -> tuple[Features, Tensor | None]:
+    def features(self, batch: dict[str, Any], draws: int = 1) -> tuple[Features, Tensor | None]:
         """The inference pass's H (fixed noise seed) and the normalised state the action expert
         reads with it (None without `use_state`), for a preprocessed batch: what attention maps
-        and probes read. `predict_logits` is the action expert on exactly these."""
+        and probes read. `predict_logits` is the action expert on exactly these (draws: `EndoWAM.features`)."""
         self._check_observation(batch)
         with self.precision():
-            return self.model.features(batch)
+            return self.model.features(batch, draws)
 
     def conditioning(self, batch: dict[str, Any], training: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
         """Clean conditioning latents (B, C, n_cond, h, w) and the text context of the batch."""

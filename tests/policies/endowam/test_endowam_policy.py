@@ -703,7 +703,7 @@ def test_noise_samples_adjust_each_draw_before_averaging():
     probs[0, 0, :, 0], probs[0, 0, :, 1] = 0.9, 0.1  # draw A: bin 0
     probs[1, 0, :, 0], probs[1, 0, :, 1] = 0.1, 0.9  # draw B: bin 1
     draws = probs.log()
-    policy.features = lambda batch: (None, None)
+    policy.features = lambda batch, draws=1: (None, None)
     policy.model.action_logits = lambda feats, state: draws
     batch = {policy.config.image_key: torch.zeros(1, 3, SIZE, SIZE), "task": ["t"]}
     got = policy.predict_logits(batch).exp()[0, 0, 0, :2]
