@@ -175,6 +175,9 @@ class EndoscopeEnv(gym.Env):
             self.roll_offset_deg = float(rng.uniform(0.0, 360.0))
         self.task_description = spec.instruction.format(where=self.lumen.target_choice)
         self._target_k = next(i for i, lm in enumerate(self.lumen.landmarks) if lm.is_target)
+        # Where each tube's samples end in the wall samples (`Lumen.samples`' order), for `tip_tube`.
+        self._tube_names = list(self.lumen.tubes)
+        self._tube_ends = np.cumsum([len(t.points) for t in self.lumen.tubes.values()])
         self._target_size = float(self.lumen.target.size.max())
         self._wall_key = None
         self.scope = Scope(*self._initial_pose(rng), roll=math.radians(self.roll_offset_deg),
@@ -332,6 +335,16 @@ class EndoscopeEnv(gym.Env):
         if "tip_clear" not in self._cache:
             self._cache["tip_clear"] = float((self.wall_radii - self._centre_dist).max())
         return self._cache["tip_clear"]
+
+    def tip_tube(self) -> str:
+        """The tube the tip is in: the one whose contact ball around the tip reaches furthest past it
+        (the lumen is the union of the balls, see `Lumen.wall_clearance`). Near a branch's mouth the
+        wider parent tube wins until the tip is inside the branch."""
+        if "tip_tube" not in self._cache:
+            j = int(np.argmax(self.wall_radii - self._centre_dist))
+            k = int(np.searchsorted(self._tube_ends, j, side="right"))
+            self._cache["tip_tube"] = self._tube_names[k]
+        return self._cache["tip_tube"]
 
     def to_camera(self, p: np.ndarray) -> np.ndarray:
         return self.tip_frame.T @ (np.asarray(p) - self.tip_pos)

@@ -51,22 +51,30 @@ class OutcomeLog(gym.Wrapper):
         self.path = path
         self._seed: int | None = None
         self._steps = 0
+        self._tubes: list[str] = []
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         self._seed, self._steps = seed, 0
-        return self.env.reset(seed=seed, options=options)
+        out = self.env.reset(seed=seed, options=options)
+        self._tubes = [self.env.unwrapped.tip_tube()]
+        return out
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._steps += 1
+        base = self.env.unwrapped
+        tube = base.tip_tube()
+        if tube != self._tubes[-1]:
+            self._tubes.append(tube)
         if terminated or truncated:
-            base = self.env.unwrapped
             record = {
                 "task": base.task, "seed": self._seed, "shift": base.shift,
                 "roll_offset_deg": float(base.roll_offset_deg), "outcome": info["outcome"],
                 "is_success": bool(info["is_success"]), "steps": self._steps, "phase": info.get("phase"),
                 # the instructed target ("lower" calyx, "distal" lesion, ...): rates per target
                 "target": base.lumen.target_choice,
+                # the tubes the tip was in, in order ("main", then a calyx, ...): a wrong branch shows
+                "tubes": list(self._tubes),
             }
             with open(self.path, "a", encoding="utf-8") as f:
                 f.write(json.dumps(record) + "\n")

@@ -231,6 +231,41 @@ def test_calyces_leave_the_renal_pelvis():
             assert main.radius_at(env.lumen.tubes[name].parent_s) > 0.8 * pelvis, (seed, name)
 
 
+def test_outcome_log_names_the_tubes_the_tip_was_in(tmp_path):
+    """The outcome log's `tubes` is the order of tubes the tip was in: the expert enters the
+    instructed calyx (each calyx once), and steered along the middle calyx's path in a lumen whose
+    instruction names the lower one, the log shows the wrong branch it entered."""
+    import json
+
+    from lerobot_env_endoscope.anatomy import _join_path
+    from lerobot_env_endoscope.expert import Expert
+    from lerobot_env_endoscope.wrappers import OutcomeLog
+
+    log = tmp_path / "outcomes.jsonl"
+
+    def drive(seed, branch=None):
+        env = OutcomeLog(EndoscopeEnv("ureteroscopy", image_size=32, max_episode_steps=400), str(log))
+        env.reset(seed=seed)
+        lumen = env.unwrapped.lumen
+        if branch is not None:  # the path (the expert's lookahead) leads into another calyx
+            lumen.path = _join_path(lumen.main, lumen.tubes[branch])
+            lumen.target_path_s = float(lumen.path.s[-1])
+        expert, done = Expert(env, detours=True), False
+        while not done:
+            _, _, term, trunc, _ = env.step(expert.act())
+            done = term or trunc
+        env.close()
+
+    for seed in (3000, 3003, 3005):  # lower, upper, middle
+        drive(seed)
+    drive(3000, branch="middle")
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r["target"] for r in records] == ["lower", "upper", "middle", "lower"]
+    for r in records[:3]:
+        assert r["outcome"] == "success" and r["tubes"] == ["main", r["target"]], r
+    assert records[3]["outcome"] != "success" and records[3]["tubes"] == ["main", "middle"], records[3]
+
+
 def test_contact_balls_stay_inside_the_drawn_domes():
     """On a domed end the contact model's union of balls is the drawn hemisphere: no point the tip
     may reach lies beyond the cap (where it would see the wall from behind)."""
