@@ -38,7 +38,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from .optics import IMAGE_SIZE_RANGE
-from .procedures import PROCEDURES, SHIFTS, SPECS
+from .procedures import PROCEDURES, SHIFTS, SPECS, check_instruction_target
 from .wrappers import CAMERA, EnvFactory, NestPixels, OutcomeLog
 
 GYM_ID = "lerobot_env_endoscope/Endoscope-v0"
@@ -65,10 +65,14 @@ class EndoscopeEnvConfig(EnvConfig):
     roll_offset_deg: fixed initial roll offset; None = the viewpoint protocol derives it from the
         episode seed (lerobot-eval seeds episode k with `--seed` + k).
     outcome_log: a JSONL file that every finished episode appends one line to (procedure, seed,
-        shift, roll offset, outcome, steps, final phase, instructed target). lerobot-eval's eval_info.json keeps only success per
+        shift, roll offset, outcome, steps, final phase, the drawn target, the instruction's target,
+        the tubes the tip was in). lerobot-eval's eval_info.json keeps only success per
         episode; this is where the failure breakdown (lumen loss, wall impaction, timeout) of a
         lerobot-eval run is read from. It must be new or empty: a file holding episodes of an
         earlier run is refused when the envs are made, so two evaluations never mix. None = no log.
+    instruction_target: a counterfactual instruction (`EndoscopeEnv`): the instruction names this
+        target (e.g. "upper" for the upper calyx) instead of the one each seed draws; lumen and
+        success rule unchanged. It must be a target of every procedure in `task`. None = the drawn one.
     """
 
     # Procedure: ureteroscopy | esophagoscopy | ercp, or a comma-separated list of them.
@@ -86,6 +90,8 @@ class EndoscopeEnvConfig(EnvConfig):
     render_mode: str = "rgb_array"
     # JSONL file each finished episode appends its outcome to (None: no log).
     outcome_log: str | None = None
+    # Counterfactual instruction: the target it names (None: the episode's own).
+    instruction_target: str | None = None
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,)),
@@ -115,6 +121,13 @@ class EndoscopeEnvConfig(EnvConfig):
             raise ValueError(
                 f"Unknown zero-shot shift {self.shift!r}; valid choices for --env.shift: none, {', '.join(SHIFTS)}."
             )
+        if self.instruction_target is not None and str(self.instruction_target).lower() in ("", "none", "null"):
+            self.instruction_target = None
+        for task in self.tasks:
+            try:
+                check_instruction_target(task, self.instruction_target)
+            except ValueError as err:
+                raise ValueError(f"--env.{err}") from None
         if self.fps != ENV_FPS:
             raise ValueError(f"The endoscope env runs at {ENV_FPS} Hz; got --env.fps={self.fps}.")
         lo, hi = IMAGE_SIZE_RANGE
@@ -170,6 +183,7 @@ class EndoscopeEnvConfig(EnvConfig):
             "max_episode_steps": self.max_steps_for(task),
             "roll_offset_deg": self.roll_offset_deg,
             "render_mode": self.render_mode,
+            "instruction_target": self.instruction_target,
         }
 
     def create_envs(

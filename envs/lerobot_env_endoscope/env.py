@@ -22,7 +22,7 @@ from gymnasium import spaces
 from . import optics, protocol
 from .anatomy import Lumen, build_lumen
 from .deformation import Deformation
-from .procedures import ProcedureSpec, apply_shift, check_shift, check_task
+from .procedures import ProcedureSpec, apply_shift, check_instruction_target, check_shift, check_task
 from .scene import N_BUBBLES, N_DEBRIS, Scene
 from .scope import Scope
 
@@ -112,7 +112,13 @@ class EndoscopeEnv(gym.Env):
     | `max_episode_steps` | None             | step limit (None: the procedure's)                        |
     | `roll_offset_deg`   | None             | fixed camera roll (None: the protocol's, from the seed)   |
     | `render_mode`       | `"rgb_array"`    | `render()` returns the current frame                      |
+    | `instruction_target`| None             | a counterfactual instruction (below); None: the drawn one  |
     | `rules`, `hard`     | defaults         | success/failure criteria, disturbance strengths           |
+
+    `instruction_target` names another of the procedure's targets (`procedures.TARGET_CHOICES`, e.g.
+    the "upper" calyx) in the instruction than the one the seed draws, the lumen and the success
+    rule unchanged: whether a policy goes where it is told (the outcome log's `tubes`) or where the
+    stone is.
 
     LeRobot: `--env.type=endoscope` (`config.EndoscopeEnvConfig`) builds vector envs of this id.
 
@@ -124,8 +130,10 @@ class EndoscopeEnv(gym.Env):
 
     def __init__(self, task: str = "ureteroscopy", image_size: int = 128, shift: str | None = None,
                  max_episode_steps: int | None = None, roll_offset_deg: float | None = None,
-                 render_mode: str | None = "rgb_array", rules: Rules = Rules(), hard: HardParts = HardParts()):
+                 render_mode: str | None = "rgb_array", rules: Rules = Rules(), hard: HardParts = HardParts(),
+                 instruction_target: str | None = None):
         self.base_spec = check_task(task)
+        self.instruction_target = check_instruction_target(task, instruction_target)
         self.shift = check_shift(shift)
         self.spec_ = apply_shift(self.base_spec, self.shift)
         lo, hi = optics.IMAGE_SIZE_RANGE
@@ -173,7 +181,8 @@ class EndoscopeEnv(gym.Env):
             self.roll_offset_deg = protocol.roll_offset_deg(seed)
         else:
             self.roll_offset_deg = float(rng.uniform(0.0, 360.0))
-        self.task_description = spec.instruction.format(where=self.lumen.target_choice)
+        told = self.lumen.target_choice if self.instruction_target is None else self.instruction_target
+        self.task_description = spec.instruction.format(where=told)
         self._target_k = next(i for i, lm in enumerate(self.lumen.landmarks) if lm.is_target)
         # Where each tube's samples end in the wall samples (`Lumen.samples`' order), for `tip_tube`.
         self._tube_names = list(self.lumen.tubes)

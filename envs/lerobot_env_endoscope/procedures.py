@@ -179,6 +179,14 @@ def check_task(task: str) -> ProcedureSpec:
     return SPECS[task]
 
 
+def check_instruction_target(task: str, target: str | None) -> str | None:
+    """A counterfactual instruction's target: None, or one of the procedure's TARGET_CHOICES."""
+    if target is not None and target not in TARGET_CHOICES[check_task(task).name]:
+        raise ValueError(f"instruction_target {target!r} is not a target of {task}; valid choices: "
+                         f"{', '.join(TARGET_CHOICES[task])} (None: the target the seed draws).")
+    return target
+
+
 def check_shift(shift: str | None) -> str | None:
     if shift in (None, "", "none"):
         return None
@@ -216,4 +224,4 @@ def apply_shift(spec: ProcedureSpec, shift: str | None) -> ProcedureSpec:
 
 
 __all__ = ["PROCEDURES", "SHIFTS", "SPECS", "TARGET_CHOICES", "Appearance", "ProcedureSpec", "apply_shift",
-           "check_shift", "check_task"]
+           "check_instruction_target", "check_shift", "check_task"]

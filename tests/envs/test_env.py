@@ -266,6 +266,34 @@ def test_outcome_log_names_the_tubes_the_tip_was_in(tmp_path):
     assert records[3]["outcome"] != "success" and records[3]["tubes"] == ["main", "middle"], records[3]
 
 
+def test_counterfactual_instruction_names_another_calyx_and_the_log_keeps_both(tmp_path):
+    """instruction_target changes only the instruction: the same seed draws the same lumen (target,
+    frames), the task string names the other calyx, and the outcome log keeps the drawn target
+    beside the one the instruction named."""
+    import json
+
+    from lerobot_env_endoscope.wrappers import OutcomeLog
+
+    own, told = EndoscopeEnv("ureteroscopy", image_size=32), EndoscopeEnv("ureteroscopy", image_size=32,
+                                                                          instruction_target="upper")
+    obs_own, _ = own.reset(seed=3000)  # the lower calyx's seed
+    obs_told, _ = told.reset(seed=3000)
+    assert own.lumen.target_choice == told.lumen.target_choice == "lower"
+    assert np.array_equal(obs_own["pixels"], obs_told["pixels"])
+    assert "lower calyx" in own.task_description and "upper calyx" in told.task_description
+    assert own.task_description.replace("lower", "upper") == told.task_description
+    log = tmp_path / "outcomes.jsonl"
+    env = OutcomeLog(EndoscopeEnv("ureteroscopy", image_size=32, max_episode_steps=2,
+                                  instruction_target="upper"), str(log))
+    env.reset(seed=3000)
+    env.step(np.zeros(3, np.float32))
+    env.step(np.zeros(3, np.float32))
+    record = json.loads(log.read_text())
+    assert record["target"] == "lower" and record["instruction_target"] == "upper"
+    with pytest.raises(ValueError, match=r"instruction_target 'major' is not a target of ureteroscopy"):
+        EndoscopeEnv("ureteroscopy", instruction_target="major")
+
+
 def test_contact_balls_stay_inside_the_drawn_domes():
     """On a domed end the contact model's union of balls is the drawn hemisphere: no point the tip
     may reach lies beyond the cap (where it would see the wall from behind)."""

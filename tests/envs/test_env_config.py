@@ -64,8 +64,17 @@ def test_episode_length_and_gym_kwargs(task):
     cfg = EndoscopeEnvConfig(task=task, episode_length=42, shift=SHIFTS[0], roll_offset_deg=10.0)
     assert cfg.gym_kwargs == {
         "task": task, "image_size": 128, "shift": SHIFTS[0], "max_episode_steps": 42,
-        "roll_offset_deg": 10.0, "render_mode": "rgb_array",
+        "roll_offset_deg": 10.0, "render_mode": "rgb_array", "instruction_target": None,
     }
+
+
+def test_instruction_target_must_be_a_target_of_every_procedure():
+    assert EndoscopeEnvConfig(task="ureteroscopy", instruction_target="upper").gym_kwargs["instruction_target"] == "upper"
+    assert EndoscopeEnvConfig(task="ureteroscopy", instruction_target="none").instruction_target is None
+    with pytest.raises(ValueError, match=r"--env.instruction_target 'distal' is not a target of ureteroscopy.*upper, middle, lower"):
+        EndoscopeEnvConfig(task="ureteroscopy", instruction_target="distal")
+    with pytest.raises(ValueError, match=r"not a target of ercp.*major"):
+        EndoscopeEnvConfig(task="ureteroscopy,ercp", instruction_target="lower")
 
 
 def test_unknown_task_and_shift_are_rejected_early():
@@ -191,6 +200,8 @@ def test_lerobot_eval_several_procedures_with_outcome_log_and_video(tmp_path):
         env = EndoscopeEnv(r["task"])
         env.reset(seed=r["seed"])
         assert r["target"] == env.lumen.target_choice and r["target"] in TARGET_CHOICES[r["task"]]
+        assert r["instruction_target"] == r["target"]  # no counterfactual instruction asked for
+        assert r["tubes"][0] == "main" and set(r["tubes"]) <= set(env.lumen.tubes)
         env.close()
 
 
