@@ -205,6 +205,7 @@ class EvalRun:
     tasks: tuple[str, ...]
     seed: int = EVAL_SEED  # lerobot-eval --seed: the protocol's 1000, or development seeds (3000+)
     batch_size: int = 1  # lerobot-eval --eval.batch_size (envs stepped together, one batched inference)
+    instruction_target: str | None = None  # --env.instruction_target: a counterfactual instruction
 
     @property
     def outcomes(self) -> Path:
@@ -233,14 +234,18 @@ def eval_job(run: EvalRun, spec: PolicySpec, checkpoint: Path | None, device: st
     ]
     if run.shift is not None:
         cmd.append(f"--env.shift={run.shift}")
-    tag = run.policy + (f" shift={run.shift}" if run.shift else "")
+    if run.instruction_target is not None:
+        cmd.append(f"--env.instruction_target={run.instruction_target}")
+    suffix = "".join(f"_{x}" for x in (run.shift, run.instruction_target) if x)
+    tag = run.policy + (f" shift={run.shift}" if run.shift else "") + (
+        f" told={run.instruction_target}" if run.instruction_target else "")
 
     def prepare() -> None:  # a half-written evaluation is started over (the outcome log appends)
         if run.out_dir.exists():
             shutil.rmtree(run.out_dir)
         run.out_dir.mkdir(parents=True)
 
-    return Job(f"eval {tag}", cmd, work / "logs" / f"eval_{run.policy}{'_' + run.shift if run.shift else ''}.log",
+    return Job(f"eval {tag}", cmd, work / "logs" / f"eval_{run.policy}{suffix}.log",
                done=run.complete, prepare=prepare)
 
 

@@ -1,0 +1,110 @@
+"""Does a policy go where its instruction says? Counterfactual instructions in ureteroscopy.
+
+Ureteroscopy is the procedure whose instruction picks a branch: three calyces leave the renal
+pelvis, one holds the stone ("... the kidney stone in the {where} calyx."). The probe runs
+lerobot-eval once per calyx on the same development seeds with `--env.instruction_target=<calyx>`
+(the instruction names that calyx whatever the seed draws; lumen, stone and success rule unchanged)
+and reads from the env's outcome log which calyx the tip entered (`tubes`). A policy that reads its
+instruction enters the calyx it is told; one that ignores it enters the same calyx whatever it is
+told (or the one whose stone it sees).
+
+The table per told calyx: how many episodes entered each calyx (the last one the tip was in) or
+none (lost in the pelvis, or never got there), and how many entered the told one. Success is only
+possible where the told calyx is the drawn one (the stone is there); those episodes are exactly a
+plain evaluation's.
+"""
+
+from __future__ import annotations
+
+import collections
+from pathlib import Path
+
+from lerobot_env_endoscope.procedures import TARGET_CHOICES
+
+from .catalog import PolicySpec
+from .onpolicy import check_dev_seeds
+from .runner import EvalRun, Job, eval_job
+
+TASK = "ureteroscopy"
+CALYCES: tuple[str, ...] = tuple(TARGET_CHOICES[TASK])
+NONE = "none"  # no calyx entered
+
+
+def probe_runs(work: Path, episodes: int, seed: int, batch_size: int) -> list[EvalRun]:
+    """One lerobot-eval run per told calyx, each in its own folder under `work`."""
+    check_dev_seeds(seed, episodes)
+    return [EvalRun("probe", None, work / f"told_{c}", episodes, (TASK,), seed=seed, batch_size=batch_size,
+                    instruction_target=c) for c in CALYCES]
+
+
+def probe_jobs(runs: list[EvalRun], spec: PolicySpec, checkpoint: Path | None, device: str, work: Path) -> list[Job]:
+    return [eval_job(run, spec, checkpoint, device, work) for run in runs]
+
+
+def entered(record: dict) -> str:
+    """The last calyx the tip was in (a scope can leave one and enter another), or NONE."""
+    branches = [t for t in record["tubes"] if t in CALYCES]
+    return branches[-1] if branches else NONE
+
+
+def tabulate(records_by_told: dict[str, list[dict]]) -> dict:
+    """The probe's table from each told calyx's outcome-log records (one per seed, the same seeds)."""
+    seeds = None
+    table, by_drawn = {}, {}
+    for told, records in records_by_told.items():
+        if told not in CALYCES:
+            raise ValueError(f"told calyx {told!r} is not one of {CALYCES}")
+        bad = [r["seed"] for r in records if r.get("instruction_target") != told]
+        if bad:
+            raise ValueError(f"the run for {told!r} holds episodes told something else (seeds {bad[:5]})")
+        mine = sorted(r["seed"] for r in records)
+        if seeds is not None and mine != seeds:
+            raise ValueError(f"the told calyces were run on different seeds ({told!r}: {mine[:3]}...)")
+        seeds = mine
+        counts = collections.Counter(entered(r) for r in records)
+        table[told] = {
+            "episodes": len(records),
+            "entered": {c: counts[c] for c in (*CALYCES, NONE)},
+            "followed": counts[told],
+            "entered_stone_calyx": sum(entered(r) == r["target"] for r in records),
+            "successes": sum(bool(r["is_success"]) for r in records),
+        }
+        for r in records:
+            row = by_drawn.setdefault(r["target"], {}).setdefault(told, collections.Counter())
+            row[entered(r)] += 1
+    first = next(iter(records_by_told.values()), [])
+    per_seed = collections.defaultdict(set)
+    for records in records_by_told.values():
+        for r in records:
+            per_seed[r["seed"]].add(entered(r))
+    return {
+        "task": TASK, "seeds": [seeds[0], seeds[-1]] if seeds else [], "told": table,
+        "by_drawn_target": {d: {t: {c: row[c] for c in (*CALYCES, NONE)} for t, row in v.items()}
+                            for d, v in sorted(by_drawn.items())},
+        "drawn_targets": dict(collections.Counter(r["target"] for r in first)),
+        # seeds whose entered calyx changes with the instruction: 1 = the same whatever it is told
+        "seeds_by_distinct_calyces_entered": dict(sorted(collections.Counter(map(len, per_seed.values())).items())),
+        "followed_all": sum(t["followed"] for t in table.values()),
+        "episodes_all": sum(t["episodes"] for t in table.values()),
+    }
+
+
+def markdown(result: dict, title: str) -> str:
+    cols = (*CALYCES, NONE)
+    lines = [f"# {title}", "",
+             f"Ureteroscopy dev seeds {result['seeds'][0]}-{result['seeds'][1]} (drawn: "
+             + ", ".join(f"{k} {v}" for k, v in sorted(result["drawn_targets"].items())) + "), each told every calyx.",
+             "", "| told | " + " | ".join(f"entered {c}" if c != NONE else "no calyx" for c in cols)
+             + " | followed | entered the stone's calyx | successes (the stone reached, wherever it was) |",
+             "|---|" + "---:|" * (len(cols) + 3)]
+    for told, row in result["told"].items():
+        lines.append(f"| {told} | " + " | ".join(str(row["entered"][c]) for c in cols)
+                     + f" | **{row['followed']}** of {row['episodes']} | {row['entered_stone_calyx']} | {row['successes']} |")
+    lines += ["", f"Followed the instruction in {result['followed_all']} of {result['episodes_all']} episodes. "
+              "Seeds by the number of distinct calyces entered over the told calyces (1: the same whatever "
+              "it is told): " + ", ".join(f"{k}: {v}" for k, v in result["seeds_by_distinct_calyces_entered"].items())
+              + ".", "", "Per drawn target (rows: told; entered " + " / ".join(cols) + "):", ""]
+    for drawn, rows in result["by_drawn_target"].items():
+        lines.append(f"- stone in the {drawn} calyx: " + "; ".join(
+            f"told {t}: " + " / ".join(str(row[c]) for c in cols) for t, row in rows.items()))
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,85 @@
+"""endowam-instruction-probe: the counterfactual-instruction table and its guards."""
+
+import pytest
+
+from lerobot_endowam.benchmark import instruction_probe as ip
+from lerobot_endowam.benchmark.catalog import PolicySpec
+from lerobot_endowam.cli.endowam_instruction_probe import main
+
+
+def _rec(seed, target, told, tubes, success=False):
+    return {"task": "ureteroscopy", "seed": seed, "target": target, "instruction_target": told, "tubes": tubes,
+            "is_success": success, "outcome": "success" if success else "lumen_loss"}
+
+
+def _policy_that_goes_to(choose):
+    """Outcome-log records of a policy on seeds 3000-3002 (stone in lower, middle, upper) that enters
+    `choose(told, target)` (None: no calyx)."""
+    targets = {3000: "lower", 3001: "middle", 3002: "upper"}
+    out = {}
+    for told in ip.CALYCES:
+        rows = []
+        for seed, target in targets.items():
+            calyx = choose(told, target)
+            rows.append(_rec(seed, target, told, ["main"] + ([calyx] if calyx else []), calyx == target))
+        out[told] = rows
+    return out
+
+
+def test_a_policy_that_follows_its_instruction_scores_every_episode():
+    res = ip.tabulate(_policy_that_goes_to(lambda told, target: told))
+    assert res["followed_all"] == res["episodes_all"] == 9
+    for told, row in res["told"].items():
+        assert row["followed"] == 3 and row["entered"][told] == 3 and row["entered_stone_calyx"] == 1
+        assert row["successes"] == 1  # only where it was told the stone's calyx
+    assert res["seeds_by_distinct_calyces_entered"] == {3: 3}  # each seed: a different calyx per instruction
+
+
+def test_a_policy_that_ignores_its_instruction_is_caught():
+    res = ip.tabulate(_policy_that_goes_to(lambda told, target: target))  # always the stone's calyx
+    assert res["followed_all"] == 3  # only where the told calyx happens to be the stone's
+    assert all(row["entered_stone_calyx"] == 3 for row in res["told"].values())
+    assert res["seeds_by_distinct_calyces_entered"] == {1: 3}
+    assert res["by_drawn_target"]["lower"]["upper"] == {"upper": 0, "middle": 0, "lower": 1, "none": 0}
+
+
+def test_the_last_calyx_entered_counts_and_no_calyx_is_its_own_column():
+    assert ip.entered(_rec(1, "lower", "lower", ["main", "middle", "main", "lower"])) == "lower"
+    assert ip.entered(_rec(1, "lower", "lower", ["main"])) == ip.NONE
+    res = ip.tabulate(_policy_that_goes_to(lambda told, target: None))
+    assert all(row["entered"][ip.NONE] == 3 and row["followed"] == 0 for row in res["told"].values())
+    md = ip.markdown(res, "t")
+    assert "| upper | 0 | 0 | 0 | 3 | **0** of 3 |" in md
+
+
+def test_mixed_runs_are_refused():
+    runs = _policy_that_goes_to(lambda told, target: told)
+    runs["lower"][0]["instruction_target"] = "upper"  # an episode of another run
+    with pytest.raises(ValueError, match="told something else"):
+        ip.tabulate(runs)
+    runs = _policy_that_goes_to(lambda told, target: told)
+    runs["middle"] = runs["middle"][:2]
+    with pytest.raises(ValueError, match="different seeds"):
+        ip.tabulate(runs)
+
+
+def test_each_run_tells_its_calyx_to_lerobot_eval_on_dev_seeds(tmp_path):
+    runs = ip.probe_runs(tmp_path, episodes=4, seed=3000, batch_size=2)
+    jobs = ip.probe_jobs(runs, PolicySpec("probe", "servo", None, "lumen_servo", "baseline"), None, "cpu", tmp_path)
+    for calyx, job in zip(ip.CALYCES, jobs, strict=True):
+        assert f"--env.instruction_target={calyx}" in job.cmd and "--seed=3000" in job.cmd
+        assert "--env.task=ureteroscopy" in job.cmd and "--eval.n_episodes=4" in job.cmd
+    assert len({job.log for job in jobs}) == 3  # one log each, none overwritten
+    with pytest.raises(ValueError, match="evaluation protocol"):
+        ip.probe_runs(tmp_path, episodes=4, seed=1000, batch_size=2)
+
+
+def test_cli_refuses_protocol_seeds_before_running_anything(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["--policy-type", "lumen_servo", "--seed", "1990", "--episodes", "20", "--out", str(tmp_path / "x.json"),
+              "--work-dir", str(tmp_path / "w")])
+    assert "evaluation protocol" in capsys.readouterr().err
+    assert not (tmp_path / "w").exists() and not (tmp_path / "x.json").exists()
+    with pytest.raises(SystemExit):
+        main(["--checkpoint", str(tmp_path), "--out", str(tmp_path / "x.json")])
+    assert "no model.safetensors" in capsys.readouterr().err
