@@ -195,8 +195,10 @@ def ring_spacing(radius: float) -> float:
     return float(np.clip(0.45 * radius, 1.2, 4.0))
 
 
-def build_lumen(spec: ProcedureSpec, rng: np.random.Generator) -> Lumen:
-    """Draw one lumen of `spec`'s procedure (all ranges documented in procedures.py)."""
+def build_lumen(spec: ProcedureSpec, rng: np.random.Generator, target: str | None = None) -> Lumen:
+    """Draw one lumen of `spec`'s procedure (all ranges documented in procedures.py). `target`
+    replaces the drawn target choice (one of TARGET_CHOICES) after the draw, so the rest of the
+    lumen (geometry, appearance) is the one the generator's state gives without it."""
     ante_r = _u(rng, spec.antechamber_radius)
     orifice_r = _u(rng, spec.orifice_radius)
     lumen_r = _u(rng, spec.lumen_radius)
@@ -240,6 +242,10 @@ def build_lumen(spec: ProcedureSpec, rng: np.random.Generator) -> Lumen:
     landmarks: list[Landmark] = []
     choices = TARGET_CHOICES[spec.name]
     choice = choices[int(rng.integers(len(choices)))]
+    if target is not None:
+        if target not in choices:
+            raise ValueError(f"target {target!r} is not a target of {spec.name}; valid choices: {', '.join(choices)}")
+        choice = target
     tsize = _u(rng, spec.target_size) * _u(rng, spec.appearance.target_size_scale)
 
     def wall_point(tube: Tube, s_at: float, azimuth: float, size: np.ndarray, embed: float) -> tuple:

@@ -167,10 +167,16 @@ class EndoscopeEnv(gym.Env):
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """`options={"target": name}` puts the target in `name` (one of the procedure's
+        TARGET_CHOICES, e.g. the "upper" calyx) instead of the seed's draw, the rest of the lumen
+        unchanged: one anatomy, each target in turn (EndoMotion's `--every-target`)."""
+        unknown = sorted(set(options or {}) - {"target"})
+        if unknown:
+            raise ValueError(f"reset options {unknown} are not known; the env takes options={{'target': name}}")
         super().reset(seed=seed)
         rng = self.np_random
         spec: ProcedureSpec = self.spec_
-        self.lumen: Lumen = build_lumen(spec, rng)
+        self.lumen: Lumen = build_lumen(spec, rng, (options or {}).get("target"))
         self.deform = Deformation.sample(spec, rng, self.lumen.entrance_s)
         if self.scene is not None:
             self.scene.close()

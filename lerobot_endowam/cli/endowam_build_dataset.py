@@ -2,7 +2,7 @@
 
     endowam-build-dataset --root DIR --repo-id ID --episodes-per-task N --seed S [--tasks ...]
         [--rolls 8] [--num-workers W] [--shard I/N] [--push-to-hub] [--image-size 128] [--bins 5]
-        [--detector-noise realistic|off]
+        [--detector-noise realistic|off] [--every-target]
     endowam-build-dataset --benchmark        # the README's demo size in a temporary folder, timed
     endowam-build-dataset --root DIR --repo-id ID --episodes-per-task N --seed S \
         --driver-policy CKPT [--driver-beta 0.5] [--base-dataset ROOT]   # DAgger (endomotion/dagger.py)
@@ -68,6 +68,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="DAgger: chance per step that the expert's command is executed instead (default 0.5)")
     p.add_argument("--base-dataset", type=Path, default=None, metavar="ROOT",
                    help="DAgger: an EndoMotion dataset whose episodes come first in the new dataset (the aggregate)")
+    p.add_argument("--every-target", action="store_true",
+                   help="record each seed's lumen once per target of its procedure (the three calyces, the two "
+                        "lesions): one anatomy with each instruction, so only the instruction tells them apart")
     p.add_argument("--benchmark", action="store_true",
                    help="build the demo-size dataset (all procedures, 8 rolls) in a temporary folder and time it")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -95,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
             tasks=tuple(args.tasks), rolls=args.rolls, image_size=args.image_size, bins=args.bins,
             shard=parse_shard(args.shard), num_workers=args.num_workers, push_to_hub=args.push_to_hub,
             annotator=annotator_config(args.detector_noise, target_distance=args.target_distance), driver_policy=args.driver_policy,
-            driver_beta=args.driver_beta, base_dataset=args.base_dataset,
+            driver_beta=args.driver_beta, base_dataset=args.base_dataset, every_target=args.every_target,
             rule_options=options,
         )
         check(config)  # bad input fails here, before any work

@@ -67,6 +67,7 @@ class BuildConfig:
     driver_policy: Path | None = None  # DAgger: a saved policy drives the rollouts
     driver_beta: float = 0.5  # chance per step that the expert's command is executed instead
     base_dataset: Path | None = None  # DAgger: an EndoMotion dataset merged first (the aggregate)
+    every_target: bool = False  # each slot once per target of its procedure, in the same lumen
 
     def label_rule(self, task: str) -> LabelRule:
         return LabelRule.for_task(task, self.bins, **self.rule_options)
@@ -82,7 +83,7 @@ class BuildConfig:
             "seed": self.seed, "rolls": self.rolls, "image_size": self.image_size, "bins": self.bins,
             "shard": f"{self.shard[0]}/{self.shard[1]}", "fps": export.FPS, "noise": asdict(self.noise),
             "annotator": asdict(self.annotator), "labels": {t: self.label_rule(t).record() for t in self.tasks},
-            **self._dagger_plan,
+            **self._dagger_plan, **({"every_target": True} if self.every_target else {}),
         }))
 
     @functools.cached_property
@@ -101,7 +102,8 @@ class BuildConfig:
         return out
 
     def slots(self) -> list[trajectory_plan.Slot]:
-        return trajectory_plan.slots(list(self.tasks), self.episodes_per_task, self.seed, self.shard)
+        return trajectory_plan.slots(list(self.tasks), self.episodes_per_task, self.seed, self.shard,
+                                     self.every_target)
 
 
 def check(config: BuildConfig) -> str:
@@ -239,9 +241,10 @@ def build_slot(config: BuildConfig, slot: trajectory_plan.Slot) -> dict:
     driver = None if config.driver_policy is None else _driver(Path(config.driver_policy), slot.task)
     for seed in slot.seeds[:1] if driver else slot.seeds:
         if driver:
-            rec = record(env, seed, ActionNoise(burst_rate=0.0), driver=driver, beta=config.driver_beta)
+            rec = record(env, seed, ActionNoise(burst_rate=0.0), driver=driver, beta=config.driver_beta,
+                         target=slot.target)
         else:
-            rec = record(env, seed, config.noise)
+            rec = record(env, seed, config.noise, target=slot.target)
         attempts.append({"seed": seed, "outcome": rec.outcome, "frames": len(rec)})
         seconds["simulation"] += rec.seconds["simulation"]
         seconds["annotation"] += rec.seconds["annotation"]

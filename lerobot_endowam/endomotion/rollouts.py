@@ -70,14 +70,15 @@ class Driver(Protocol):
 
 
 def record(env: EndoscopeEnv, seed: int, noise: ActionNoise = ActionNoise(), driver: Driver | None = None,
-           beta: float = 0.0) -> Recording:
+           beta: float = 0.0, target: str | None = None) -> Recording:
     """Run the noisy expert (or, with `driver`, the driver mixed with the expert at rate `beta`) for
-    one episode (env at its configured roll) and record it."""
+    one episode (env at its configured roll) and record it. `target`: the seed's lumen with the
+    target placed there instead (the env's reset option)."""
     if not 0.0 <= beta <= 1.0:
         raise ValueError(f"beta (the chance per step of executing the expert's command) must be in [0, 1], got {beta}")
     rng = np.random.default_rng([seed, 0x5E1F])  # noise stream apart from the env's own seed use
     t0 = time.perf_counter()
-    obs, info = env.reset(seed=seed)
+    obs, info = env.reset(seed=seed, options=None if target is None else {"target": target})
     expert = Expert(env)
     if driver is not None:
         driver.reset()

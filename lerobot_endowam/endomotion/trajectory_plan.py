@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from lerobot_env_endoscope.procedures import PROCEDURES, check_task
+from lerobot_env_endoscope.procedures import PROCEDURES, TARGET_CHOICES, check_task
 
 EVAL_SEEDS = range(1000, 2000)
 MAX_ATTEMPTS = 4
@@ -28,10 +28,11 @@ class Slot:
     task: str
     index: int  # j: the slot within its task
     seeds: tuple[int, ...]  # the env seeds to try, in order
+    target: str | None = None  # the target placed in the seed's lumen (None: the seed's own draw)
 
     @property
     def name(self) -> str:
-        return f"{self.task}-{self.index:05d}"
+        return f"{self.task}-{self.index:05d}" + (f"-{self.target}" if self.target else "")
 
 
 def parse_shard(spec: str | None) -> tuple[int, int]:
@@ -61,8 +62,11 @@ def check_seeds(seed: int, episodes_per_task: int) -> range:
     return used
 
 
-def slots(tasks: list[str], episodes_per_task: int, seed: int, shard: tuple[int, int] = (0, 1)) -> list[Slot]:
-    """The slots of one shard, in build order."""
+def slots(tasks: list[str], episodes_per_task: int, seed: int, shard: tuple[int, int] = (0, 1),
+          every_target: bool = False) -> list[Slot]:
+    """The slots of one shard, in build order. `every_target`: each slot once per target of its
+    procedure (TARGET_CHOICES: the three calyces, the two lesions, the one papilla), the same seeds
+    each time, so one anatomy is recorded with each instruction."""
     if episodes_per_task < 1:
         raise ValueError(f"--episodes-per-task must be >= 1, got {episodes_per_task}")
     if not tasks:
@@ -73,6 +77,8 @@ def slots(tasks: list[str], episodes_per_task: int, seed: int, shard: tuple[int,
         raise ValueError(f"duplicate tasks in {tasks}")
     check_seeds(seed, episodes_per_task)
     n = episodes_per_task
-    ordered = [Slot(t, j, tuple(seed + j + a * n for a in range(MAX_ATTEMPTS))) for j in range(n) for t in tasks]
+    targets = {t: TARGET_CHOICES[t] if every_target else (None,) for t in tasks}
+    ordered = [Slot(t, j, tuple(seed + j + a * n for a in range(MAX_ATTEMPTS)), target)
+               for j in range(n) for t in tasks for target in targets[t]]
     i, count = shard
     return [s for k, s in enumerate(ordered) if k % count == i]
