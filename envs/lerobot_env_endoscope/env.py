@@ -169,10 +169,8 @@ class EndoscopeEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """`options={"target": name}` puts the target in `name` (one of the procedure's
         TARGET_CHOICES, e.g. the "upper" calyx) instead of the seed's draw, the rest of the lumen
-        unchanged: one anatomy, each target in turn (EndoMotion's `--every-target`)."""
-        unknown = sorted(set(options or {}) - {"target"})
-        if unknown:
-            raise ValueError(f"reset options {unknown} are not known; the env takes options={{'target': name}}")
+        unchanged: one anatomy, each target in turn (EndoMotion's `--every-target`). Other keys are
+        left to the wrappers that set them (LeRobot's `FreezeAfterEpisodeEnd` passes its own)."""
         super().reset(seed=seed)
         rng = self.np_random
         spec: ProcedureSpec = self.spec_

@@ -28,8 +28,9 @@ def test_the_reset_option_moves_the_target_and_keeps_the_anatomy():
     assert moved.path.points[-1].tolist() != drawn.path.points[-1].tolist()  # the path leads into the upper calyx
     with pytest.raises(ValueError, match=r"target 'distal' is not a target of ureteroscopy.*upper, middle, lower"):
         env.reset(seed=3000, options={"target": "distal"})
-    with pytest.raises(ValueError, match=r"reset options \['calyx'\] are not known"):
-        env.reset(seed=3000, options={"calyx": "upper"})
+    # Keys of wrappers (LeRobot's FreezeAfterEpisodeEnd passes one) are theirs: the seed's own target.
+    env.reset(seed=3000, options={"lerobot_new_rollout": True})
+    assert env.lumen.target_choice == "lower"
 
 
 def test_every_target_gives_each_slot_once_per_target_with_the_same_seeds():
