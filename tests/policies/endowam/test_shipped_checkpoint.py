@@ -1,10 +1,11 @@
-"""The shipped checkpoint (checkpoints/endowam_small): it loads as LeRobot loads it, and it steers by the image.
+"""The shipped checkpoints: they load as LeRobot loads them, and they steer by the image and the instruction.
 
 A policy whose actions ignore the image (the label prior of each chunk position) passes every
 shape test and fails in closed loop. Here the trained policy sees frames on which the labelling
 rule bends the tip hard one way with the roll held, and the same frames turned by 180 degrees:
 rotating the view puts the lumen on the other side of the bending axis, so the rule (and a policy
-that reads the image) bends the other way, with the same roll.
+that reads the image) bends the other way, with the same roll. Likewise a policy blind to its
+instruction: in the renal pelvis the same frames told each calyx must give other commands.
 """
 
 from __future__ import annotations
@@ -221,3 +222,63 @@ def test_push_refuses_a_folder_without_train_config(tmp_path):
     (tmp_path / "config.json").write_text("{}")
     with pytest.raises(SystemExit):
         push_checkpoint.main(["--checkpoint", str(tmp_path), "--repo-id", "someone/x"])
+
+
+def _pelvis_frames(seeds: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Frames and states where the expert enters the renal pelvis, before any calyx (dev seeds):
+    where the instruction decides which mouth to steer to."""
+    from lerobot_env_endoscope.env import EndoscopeEnv
+    from lerobot_env_endoscope.expert import Expert
+
+    env = EndoscopeEnv("ureteroscopy", image_size=128)
+    frames, states = [], []
+    try:
+        for seed in seeds:
+            obs, _ = env.reset(seed=seed)
+            first_mouth = min(env.lumen.tubes[c].parent_s for c in ("upper", "middle", "lower"))
+            expert, k = Expert(env), 0
+            for _ in range(300):
+                if env.path_position() > first_mouth - 8.0 and env.tip_tube() == "main":
+                    if k % 3 == 0:
+                        frames.append(obs["pixels"].copy())
+                        states.append(obs["agent_pos"].astype(np.float32))
+                    k += 1
+                    if k >= 18:
+                        break
+                obs, _, term, trunc, _ = env.step(expert.act())
+                if term or trunc:
+                    break
+    finally:
+        env.close()
+    return np.stack(frames), np.stack(states)
+
+
+def test_the_best_shipped_policy_steers_by_its_instruction():
+    """In the renal pelvis the instruction names the calyx to turn to. The same frames and states
+    with the instruction naming each calyx: the executed bins change with it (0.6 of the 20 frames
+    for every pair, measured), and the same instruction twice gives the same commands, so the
+    difference is the instruction's. A policy blind to its text scores 0 here.
+    (`endowam-instruction-probe` measures the same in closed loop: 38 of 96 dev episodes enter the
+    told calyx.)"""
+    from lerobot_env_endoscope.procedures import SPECS
+    from lerobot_env_endoscope.steering import to_bins
+
+    policy, pre, _ = _load(REPO / "checkpoints" / "endowam_small_map_dagger3", compile_model=False)
+    frames, states = _pelvis_frames([3100, 3101, 3102, 3103])
+    assert len(frames) >= 12, f"only {len(frames)} pelvis frames"
+
+    def bins(calyx: str) -> np.ndarray:
+        batch = {
+            "observation.images.endoscope": torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0,
+            "observation.state": torch.from_numpy(states),
+            "task": [SPECS["ureteroscopy"].instruction.format(where=calyx)] * len(frames),
+        }
+        with torch.no_grad():
+            actions = policy.predict_action_chunk(pre(batch))[:, 0].numpy()
+        return np.array([to_bins(a, policy.config.n_bins) for a in actions])
+
+    told = {c: bins(c) for c in ("upper", "middle", "lower")}
+    assert np.array_equal(bins("lower"), told["lower"])  # the noise draw is the same each call
+    for a, b in (("lower", "upper"), ("lower", "middle"), ("middle", "upper")):
+        differ = (told[a] != told[b]).any(axis=1).mean()
+        assert differ >= 0.4, (a, b, differ)
