@@ -350,13 +350,18 @@ class EndoscopeEnv(gym.Env):
         return self._cache["tip_clear"]
 
     def tip_tube(self) -> str:
-        """The tube the tip is in: the one whose contact ball around the tip reaches furthest past it
-        (the lumen is the union of the balls, see `Lumen.wall_clearance`). Near a branch's mouth the
-        wider parent tube wins until the tip is inside the branch."""
+        """The tube the tip is in: "main" while the tip is inside the main lumen's balls (the lumen
+        is the union of the balls, see `Lumen.wall_clearance`), else the branch whose ball reaches
+        furthest past it. A branch's first balls lie inside the main lumen (it starts 0.55 radii off
+        the axis), so the tip counts as in a calyx only once it has passed the main lumen's wall."""
         if "tip_tube" not in self._cache:
-            j = int(np.argmax(self.wall_radii - self._centre_dist))
-            k = int(np.searchsorted(self._tube_ends, j, side="right"))
-            self._cache["tip_tube"] = self._tube_names[k]
+            clear = self.wall_radii - self._centre_dist
+            n_main = self._tube_ends[0]  # "main" is the first tube (build_lumen)
+            if len(self._tube_names) == 1 or clear[:n_main].max() > 0.0:
+                self._cache["tip_tube"] = "main"
+            else:
+                j = n_main + int(np.argmax(clear[n_main:]))
+                self._cache["tip_tube"] = self._tube_names[int(np.searchsorted(self._tube_ends, j, side="right"))]
         return self._cache["tip_tube"]
 
     def to_camera(self, p: np.ndarray) -> np.ndarray:

@@ -71,7 +71,7 @@ class OutcomeLog(gym.Wrapper):
                 "task": base.task, "seed": self._seed, "shift": base.shift,
                 "roll_offset_deg": float(base.roll_offset_deg), "outcome": info["outcome"],
                 "is_success": bool(info["is_success"]), "steps": self._steps, "phase": info.get("phase"),
-                # the seed's target ("lower" calyx, "distal" lesion, ...): rates per target
+                # where the target is ("lower" calyx, "distal" lesion, ...; the seed's draw or the reset option)
                 "target": base.lumen.target_choice,
                 # the target the instruction named: `target` unless the env's instruction_target is set
                 "instruction_target": base.instruction_target or base.lumen.target_choice,

@@ -9,14 +9,15 @@ instruction enters the calyx it is told; one that ignores it enters the same cal
 told (or the one whose stone it sees).
 
 The table per told calyx: how many episodes entered each calyx (the last one the tip was in) or
-none (lost in the pelvis, or never got there), and how many entered the told one. Success is only
-possible where the told calyx is the drawn one (the stone is there); those episodes are exactly a
-plain evaluation's.
+none (lost in the pelvis, or never got there), and how many entered the told one. The success rule
+is the env's, on the stone, wherever the policy was told to go; the episodes told the drawn calyx
+are exactly a plain evaluation's.
 """
 
 from __future__ import annotations
 
 import collections
+import json
 from pathlib import Path
 
 from lerobot_env_endoscope.procedures import TARGET_CHOICES
@@ -37,6 +38,20 @@ def probe_runs(work: Path, episodes: int, seed: int, batch_size: int) -> list[Ev
                     instruction_target=c) for c in CALYCES]
 
 
+def claim_work_dir(work: Path, stamp: dict) -> None:
+    """A work folder serves one probe (policy, seeds, batch): its finished runs are reused only by
+    the same probe, so a second policy never gets the first one's table."""
+    path = work / "probe.json"
+    if path.is_file():
+        theirs = json.loads(path.read_text())
+        if theirs != stamp:
+            raise ValueError(f"{work} holds the runs of another probe ({theirs}); this one is {stamp}: "
+                             "choose another --work-dir or delete that folder")
+        return
+    work.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(stamp, indent=1) + "\n")
+
+
 def probe_jobs(runs: list[EvalRun], spec: PolicySpec, checkpoint: Path | None, device: str, work: Path) -> list[Job]:
     return [eval_job(run, spec, checkpoint, device, work) for run in runs]
 
@@ -47,20 +62,27 @@ def entered(record: dict) -> str:
     return branches[-1] if branches else NONE
 
 
-def tabulate(records_by_told: dict[str, list[dict]]) -> dict:
-    """The probe's table from each told calyx's outcome-log records (one per seed, the same seeds)."""
-    seeds = None
-    table, by_drawn = {}, {}
+def tabulate(records_by_told: dict[str, list[dict]], seeds: list[int] | None = None) -> dict:
+    """The probe's table from each told calyx's outcome-log records (one per seed, the same seeds:
+    `seeds` when given, and the same drawn target for a seed in every run)."""
+    table, by_drawn, drawn = {}, {}, {}
     for told, records in records_by_told.items():
         if told not in CALYCES:
             raise ValueError(f"told calyx {told!r} is not one of {CALYCES}")
         bad = [r["seed"] for r in records if r.get("instruction_target") != told]
         if bad:
             raise ValueError(f"the run for {told!r} holds episodes told something else (seeds {bad[:5]})")
-        mine = sorted(r["seed"] for r in records)
-        if seeds is not None and mine != seeds:
+        mine = [r["seed"] for r in records]
+        if None in mine or len(set(mine)) != len(mine):
+            raise ValueError(f"the run for {told!r} holds episodes without a seed or a seed twice")
+        mine = sorted(mine)
+        if seeds is not None and mine != sorted(seeds):
             raise ValueError(f"the told calyces were run on different seeds ({told!r}: {mine[:3]}...)")
         seeds = mine
+        for r in records:
+            if drawn.setdefault(r["seed"], r["target"]) != r["target"]:
+                raise ValueError(f"seed {r['seed']} drew {drawn[r['seed']]!r} in one run and {r['target']!r} in "
+                                 "another: not the same lumens")
         counts = collections.Counter(entered(r) for r in records)
         table[told] = {
             "episodes": len(records),
@@ -76,14 +98,17 @@ def tabulate(records_by_told: dict[str, list[dict]]) -> dict:
     per_seed = collections.defaultdict(set)
     for records in records_by_told.values():
         for r in records:
-            per_seed[r["seed"]].add(entered(r))
+            if entered(r) != NONE:
+                per_seed[r["seed"]].add(entered(r))
     return {
         "task": TASK, "seeds": [seeds[0], seeds[-1]] if seeds else [], "told": table,
         "by_drawn_target": {d: {t: {c: row[c] for c in (*CALYCES, NONE)} for t, row in v.items()}
                             for d, v in sorted(by_drawn.items())},
         "drawn_targets": dict(collections.Counter(r["target"] for r in first)),
-        # seeds whose entered calyx changes with the instruction: 1 = the same whatever it is told
-        "seeds_by_distinct_calyces_entered": dict(sorted(collections.Counter(map(len, per_seed.values())).items())),
+        # seeds by how many distinct calyces they entered over the told calyces (no calyx not counted):
+        # 1 = the same one whatever it is told, 0 = none ever
+        "seeds_by_distinct_calyces_entered": dict(sorted(collections.Counter(
+            len(per_seed[s]) for s in seeds or []).items())),
         "followed_all": sum(t["followed"] for t in table.values()),
         "episodes_all": sum(t["episodes"] for t in table.values()),
     }
@@ -101,8 +126,8 @@ def markdown(result: dict, title: str) -> str:
         lines.append(f"| {told} | " + " | ".join(str(row["entered"][c]) for c in cols)
                      + f" | **{row['followed']}** of {row['episodes']} | {row['entered_stone_calyx']} | {row['successes']} |")
     lines += ["", f"Followed the instruction in {result['followed_all']} of {result['episodes_all']} episodes. "
-              "Seeds by the number of distinct calyces entered over the told calyces (1: the same whatever "
-              "it is told): " + ", ".join(f"{k}: {v}" for k, v in result["seeds_by_distinct_calyces_entered"].items())
+              "Seeds by the number of distinct calyces entered over the told calyces (no calyx not counted; "
+              "1: the same whatever it is told): " + ", ".join(f"{k}: {v}" for k, v in result["seeds_by_distinct_calyces_entered"].items())
               + ".", "", "Per drawn target (rows: told; entered " + " / ".join(cols) + "):", ""]
     for drawn, rows in result["by_drawn_target"].items():
         lines.append(f"- stone in the {drawn} calyx: " + "; ".join(

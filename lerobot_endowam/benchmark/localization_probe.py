@@ -44,6 +44,9 @@ def region_kinds(heldout_root: Path) -> dict[tuple[int, int], list[str]]:
     from lerobot_env_endoscope.procedures import PROCEDURES
 
     plan = json.loads((heldout_root / BUILD_INFO).read_text())["plan"]
+    if plan.get("every_target"):  # its recordings are told apart by their target, not by their seed
+        raise ValueError(f"{heldout_root} was built with --every-target; the probe re-records each seed once: "
+                         "build the held-out set without it")
     ours = BuildConfig(root=heldout_root, repo_id=plan["repo_id"], episodes_per_task=1, image_size=plan["image_size"])
     for key in ("noise", "annotator", "labels"):
         mine = ours.plan()[key]

@@ -69,8 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--base-dataset", type=Path, default=None, metavar="ROOT",
                    help="DAgger: an EndoMotion dataset whose episodes come first in the new dataset (the aggregate)")
     p.add_argument("--every-target", action="store_true",
-                   help="record each seed's lumen once per target of its procedure (the three calyces, the two "
-                        "lesions): one anatomy with each instruction, so only the instruction tells them apart")
+                   help="each slot once per target of its procedure (the three calyces, the two lesions), trying "
+                        "the same seeds: the seed's lumen with the target (and the instruction) in each place")
     p.add_argument("--benchmark", action="store_true",
                    help="build the demo-size dataset (all procedures, 8 rolls) in a temporary folder and time it")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -43,11 +43,13 @@ def main(argv: list[str] | None = None) -> int:
     from lerobot_endowam.benchmark.catalog import PolicySpec
     from lerobot_endowam.benchmark.runner import log_tail, run_jobs
 
+    name = str(args.checkpoint) if args.checkpoint is not None else args.policy_type
     try:
         runs = ip.probe_runs(args.work_dir, args.episodes, args.seed, args.batch_size)
+        ip.claim_work_dir(args.work_dir, {"policy": os.path.abspath(name) if args.checkpoint is not None else name,
+                                          "episodes": args.episodes, "seed": args.seed, "batch_size": args.batch_size})
     except ValueError as e:
         p.error(str(e))
-    name = str(args.checkpoint) if args.checkpoint is not None else args.policy_type
     spec = PolicySpec("probe", name, None, args.policy_type or "", "baseline")
     jobs = ip.probe_jobs(runs, spec, args.checkpoint, args.device, args.work_dir)
     run_jobs(jobs, parallel=1, desc="instruction probe", cpus=args.threads)
@@ -56,8 +58,9 @@ def main(argv: list[str] | None = None) -> int:
         for j in failed:
             print(f"{j.name} failed; the end of {j.log}:\n{log_tail(j.log)}")
         return 1
-    result = ip.tabulate({run.instruction_target: run.episodes() for run in runs})
-    # Named as given, relative to here when it lies below (no machine paths in results).
+    result = ip.tabulate({run.instruction_target: run.episodes() for run in runs},
+                         seeds=list(range(args.seed, args.seed + args.episodes)))
+    # Named as given, an absolute path relative to here (no machine paths in results).
     result["policy"] = os.path.relpath(name) if args.checkpoint is not None and args.checkpoint.is_absolute() else name
     who = f"--checkpoint {result['policy']}" if args.checkpoint is not None else f"--policy-type {name}"
     result["command"] = f"endowam-instruction-probe {who} --episodes {args.episodes} --seed {args.seed}"

@@ -38,7 +38,8 @@ def statistics(root: Path) -> dict[str, dict]:
         src = sel & roll0  # one copy of each recorded frame
         bins = f[schema.ACTION_BINS][src].astype(int)
         valid = f[schema.ACTION_VALID][src][:, 0] > 0
-        trajectories = len(np.unique(f[schema.SOURCE_SEED][src]))
+        # one roll-0 episode per recorded trajectory (with --every-target several share a seed)
+        trajectories = len(np.unique(f["episode_index"][src]))
         out[PROCEDURES[int(p)]] = {
             "trajectories": trajectories,
             "episodes": len(np.unique(f["episode_index"][sel])),

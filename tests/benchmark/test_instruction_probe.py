@@ -40,6 +40,7 @@ def test_a_policy_that_ignores_its_instruction_is_caught():
     assert res["followed_all"] == 3  # only where the told calyx happens to be the stone's
     assert all(row["entered_stone_calyx"] == 3 for row in res["told"].values())
     assert res["seeds_by_distinct_calyces_entered"] == {1: 3}
+    assert ip.tabulate(_policy_that_goes_to(lambda told, target: None))["seeds_by_distinct_calyces_entered"] == {0: 3}
     assert res["by_drawn_target"]["lower"]["upper"] == {"upper": 0, "middle": 0, "lower": 1, "none": 0}
 
 
@@ -61,6 +62,27 @@ def test_mixed_runs_are_refused():
     runs["middle"] = runs["middle"][:2]
     with pytest.raises(ValueError, match="different seeds"):
         ip.tabulate(runs)
+
+
+def test_runs_of_other_lumens_or_seeds_are_refused():
+    runs = _policy_that_goes_to(lambda told, target: told)
+    runs["upper"][0]["target"] = "middle"  # seed 3000 drew lower in the other runs
+    with pytest.raises(ValueError, match="not the same lumens"):
+        ip.tabulate(runs)
+    runs = _policy_that_goes_to(lambda told, target: told)
+    with pytest.raises(ValueError, match="different seeds"):
+        ip.tabulate(runs, seeds=[3000, 3001, 3002, 3003])
+    runs["lower"][1]["seed"] = None
+    with pytest.raises(ValueError, match="without a seed"):
+        ip.tabulate(runs)
+
+
+def test_a_work_folder_serves_one_probe(tmp_path):
+    stamp = {"policy": "a", "episodes": 4, "seed": 3000, "batch_size": 2}
+    ip.claim_work_dir(tmp_path / "w", stamp)
+    ip.claim_work_dir(tmp_path / "w", stamp)  # the same probe resumes there
+    with pytest.raises(ValueError, match="holds the runs of another probe"):
+        ip.claim_work_dir(tmp_path / "w", {**stamp, "policy": "b"})
 
 
 def test_each_run_tells_its_calyx_to_lerobot_eval_on_dev_seeds(tmp_path):

@@ -7,7 +7,7 @@ import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_endowam.cli import endowam_build_dataset as build_dataset
-from lerobot_endowam.endomotion import schema
+from lerobot_endowam.endomotion import card, schema
 from lerobot_endowam.endomotion.build import BuildConfig
 from lerobot_endowam.endomotion.trajectory_plan import slots
 from lerobot_env_endoscope.env import EndoscopeEnv
@@ -58,5 +58,6 @@ def test_build_every_target_records_each_calyx_in_one_lumen(tmp_path, capsys):
     ds = LeRobotDataset("local/every", root=root, video_backend="pyav")
     tasks = {int(e): ds.meta.episodes[int(e)]["tasks"][0] for e in range(ds.num_episodes)}
     assert sorted(t.split(" calyx")[0].split()[-1] for t in tasks.values()) == ["lower", "middle", "upper"]
+    assert card.statistics(root)["ureteroscopy"]["trajectories"] == 3  # one seed, three trajectories
     seeds = ds.hf_dataset.with_format("numpy")[schema.SOURCE_SEED]
     assert len(set(np.asarray(seeds).ravel().tolist())) == 1  # the one lumen (seed 0's), each calyx

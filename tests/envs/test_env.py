@@ -266,6 +266,24 @@ def test_outcome_log_names_the_tubes_the_tip_was_in(tmp_path):
     assert records[3]["outcome"] != "success" and records[3]["tubes"] == ["main", "middle"], records[3]
 
 
+def test_the_tip_is_in_a_calyx_only_past_the_main_lumens_wall():
+    """A calyx's centreline starts inside the pelvis (0.55 radii off its axis): a tip there is still in
+    the main lumen; deep in the calyx it is in the calyx."""
+    env = EndoscopeEnv("ureteroscopy", image_size=32)
+    env.reset(seed=3000)
+
+    def tube_at(p):
+        env._centre_dist = np.linalg.norm(env.wall_centres - p, axis=1)
+        env._cache = {}
+        return env.tip_tube()
+
+    for name in ("upper", "middle", "lower"):
+        calyx = env.lumen.tubes[name]
+        assert tube_at(calyx.points[0]) == "main", name
+        assert tube_at(calyx.points[len(calyx.points) // 2]) == name, name
+    assert tube_at(env.lumen.main.points[len(env.lumen.main.points) // 3]) == "main"
+
+
 def test_counterfactual_instruction_names_another_calyx_and_the_log_keeps_both(tmp_path):
     """instruction_target changes only the instruction: the same seed draws the same lumen (target,
     frames), the task string names the other calyx, and the outcome log keeps the drawn target
