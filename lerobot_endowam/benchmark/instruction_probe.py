@@ -31,15 +31,17 @@ CALYCES: tuple[str, ...] = tuple(TARGET_CHOICES[TASK])
 NONE = "none"  # no calyx entered
 
 
-def probe_runs(work: Path, episodes: int, seed: int, batch_size: int) -> list[EvalRun]:
-    """One lerobot-eval run per told calyx, each in its own folder under `work`."""
+def probe_runs(work: Path, episodes: int, seed: int, batch_size: int,
+               policy_options: tuple[str, ...] = ()) -> list[EvalRun]:
+    """One lerobot-eval run per told calyx, each in its own folder under `work` (policy_options:
+    KEY=VALUE overrides of the policy's config, the same in every run)."""
     check_dev_seeds(seed, episodes)
     return [EvalRun("probe", None, work / f"told_{c}", episodes, (TASK,), seed=seed, batch_size=batch_size,
-                    instruction_target=c) for c in CALYCES]
+                    instruction_target=c, policy_options=policy_options) for c in CALYCES]
 
 
 def claim_work_dir(work: Path, stamp: dict) -> None:
-    """A work folder serves one probe (policy, seeds, batch): its finished runs are reused only by
+    """A work folder serves one probe (policy, its options, seeds, batch): its finished runs are reused only by
     the same probe, so a second policy never gets the first one's table."""
     path = work / "probe.json"
     if path.is_file():
@@ -118,7 +120,9 @@ def markdown(result: dict, title: str) -> str:
     cols = (*CALYCES, NONE)
     lines = [f"# {title}", "",
              f"Ureteroscopy dev seeds {result['seeds'][0]}-{result['seeds'][1]} (drawn: "
-             + ", ".join(f"{k} {v}" for k, v in sorted(result["drawn_targets"].items())) + "), each told every calyx.",
+             + ", ".join(f"{k} {v}" for k, v in sorted(result["drawn_targets"].items())) + "), each told every calyx"
+             + (f"; the policy run with {', '.join(result['policy_options'])}" if result.get("policy_options") else "")
+             + ".",
              "", "| told | " + " | ".join(f"entered {c}" if c != NONE else "no calyx" for c in cols)
              + " | followed | entered the stone's calyx | successes (the stone reached, wherever it was) |",
              "|---|" + "---:|" * (len(cols) + 3)]

@@ -206,6 +206,7 @@ class EvalRun:
     seed: int = EVAL_SEED  # lerobot-eval --seed: the protocol's 1000, or development seeds (3000+)
     batch_size: int = 1  # lerobot-eval --eval.batch_size (envs stepped together, one batched inference)
     instruction_target: str | None = None  # --env.instruction_target: a counterfactual instruction
+    policy_options: tuple[str, ...] = ()  # KEY=VALUE, passed as --policy.KEY=VALUE (e.g. use_amp=false)
 
     @property
     def outcomes(self) -> Path:
@@ -236,6 +237,7 @@ def eval_job(run: EvalRun, spec: PolicySpec, checkpoint: Path | None, device: st
         cmd.append(f"--env.shift={run.shift}")
     if run.instruction_target is not None:
         cmd.append(f"--env.instruction_target={run.instruction_target}")
+    cmd += [f"--policy.{option}" for option in run.policy_options]
     suffix = "".join(f"_{x}" for x in (run.shift, run.instruction_target) if x)
     tag = run.policy + (f" shift={run.shift}" if run.shift else "") + (
         f" told={run.instruction_target}" if run.instruction_target else "")

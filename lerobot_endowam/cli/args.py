@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 
 
 def positive_int(text: str) -> int:
@@ -17,6 +18,21 @@ def non_negative_int(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
     return value
+
+
+# What the entry points set on lerobot-eval's policy themselves; an option may not override them.
+RESERVED_POLICY_OPTIONS = ("path", "type", "device")
+
+
+def policy_option(text: str) -> str:
+    """KEY=VALUE for lerobot-eval's --policy.KEY=VALUE (e.g. use_amp=false); the value is checked by
+    LeRobot's own parser when the run starts."""
+    key, sep, value = text.partition("=")
+    if not sep or not value or not re.fullmatch(r"[A-Za-z][A-Za-z0-9_.]*", key):
+        raise argparse.ArgumentTypeError(f"must be KEY=VALUE with a config field as KEY (e.g. use_amp=false), got {text!r}")
+    if key in RESERVED_POLICY_OPTIONS:
+        raise argparse.ArgumentTypeError(f"{key} is set by this command itself (use its own flag), got {text!r}")
+    return text
 
 
 def image_size(text: str) -> int:

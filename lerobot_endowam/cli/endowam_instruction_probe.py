@@ -2,6 +2,8 @@
 
     endowam-instruction-probe --checkpoint DIR --out results/instruction/NAME.json [--episodes 32] [--seed 3000]
     endowam-instruction-probe --policy-type lumen_servo --out ...   # a policy built as is, no checkpoint
+    endowam-instruction-probe --checkpoint DIR --policy-option use_amp=false --out ...   # float32 on a CPU
+                                                                  # without bfloat16 arithmetic
 
 Runs lerobot-eval on the same ureteroscopy development seeds once per calyx, each time with the
 instruction naming that calyx (`--env.instruction_target`), and tabulates from the env's outcome
@@ -17,7 +19,7 @@ import json
 import os
 from pathlib import Path
 
-from lerobot_endowam.cli.args import positive_int
+from lerobot_endowam.cli.args import policy_option, positive_int
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,6 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=3000, help="first development seed (3000+)")
     p.add_argument("--batch-size", type=positive_int, default=8, help="lerobot-eval --eval.batch_size")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--policy-option", type=policy_option, action="append", default=[], metavar="KEY=VALUE",
+                   help="lerobot-eval --policy.KEY=VALUE in every run, recorded in the table (repeatable; e.g. "
+                        "use_amp=false: float32 where the CPU only emulates bfloat16)")
     p.add_argument("--threads", type=positive_int, default=os.cpu_count() or 1,
                    help="torch/OpenMP threads of the lerobot-eval runs (one at a time)")
     args = p.parse_args(argv)
@@ -45,9 +50,13 @@ def main(argv: list[str] | None = None) -> int:
 
     name = str(args.checkpoint) if args.checkpoint is not None else args.policy_type
     try:
-        runs = ip.probe_runs(args.work_dir, args.episodes, args.seed, args.batch_size)
-        ip.claim_work_dir(args.work_dir, {"policy": os.path.abspath(name) if args.checkpoint is not None else name,
-                                          "episodes": args.episodes, "seed": args.seed, "batch_size": args.batch_size})
+        options = tuple(args.policy_option)
+        runs = ip.probe_runs(args.work_dir, args.episodes, args.seed, args.batch_size, options)
+        stamp = {"policy": os.path.abspath(name) if args.checkpoint is not None else name,
+                 "episodes": args.episodes, "seed": args.seed, "batch_size": args.batch_size}
+        if options:  # absent without options: a folder of an earlier probe stays reusable
+            stamp["policy_options"] = list(options)
+        ip.claim_work_dir(args.work_dir, stamp)
     except ValueError as e:
         p.error(str(e))
     spec = PolicySpec("probe", name, None, args.policy_type or "", "baseline")
@@ -63,7 +72,9 @@ def main(argv: list[str] | None = None) -> int:
     # Named as given, an absolute path relative to here (no machine paths in results).
     result["policy"] = os.path.relpath(name) if args.checkpoint is not None and args.checkpoint.is_absolute() else name
     who = f"--checkpoint {result['policy']}" if args.checkpoint is not None else f"--policy-type {name}"
-    result["command"] = f"endowam-instruction-probe {who} --episodes {args.episodes} --seed {args.seed}"
+    result["policy_options"] = list(options)
+    result["command"] = f"endowam-instruction-probe {who} --episodes {args.episodes} --seed {args.seed}" + "".join(
+        f" --policy-option {o}" for o in options)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     md = ip.markdown(result, f"Which calyx {result['policy']} enters when told each one")

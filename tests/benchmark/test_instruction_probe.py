@@ -105,3 +105,31 @@ def test_cli_refuses_protocol_seeds_before_running_anything(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--checkpoint", str(tmp_path), "--out", str(tmp_path / "x.json")])
     assert "no model.safetensors" in capsys.readouterr().err
+
+
+def test_policy_options_reach_every_run_and_only_it(tmp_path):
+    spec = PolicySpec("probe", "servo", None, "lumen_servo", "baseline")
+    runs = ip.probe_runs(tmp_path, episodes=4, seed=3000, batch_size=2, policy_options=("use_amp=false",))
+    for job in ip.probe_jobs(runs, spec, None, "cpu", tmp_path):
+        assert job.cmd.count("--policy.use_amp=false") == 1
+    plain = ip.probe_jobs(ip.probe_runs(tmp_path, episodes=4, seed=3000, batch_size=2), spec, None, "cpu", tmp_path)
+    assert not any(a.startswith("--policy.use_amp") for job in plain for a in job.cmd)
+
+
+def test_cli_refuses_a_malformed_or_reserved_policy_option_before_running_anything(tmp_path, capsys):
+    for bad, says in (("use_amp", "KEY=VALUE"), ("=false", "KEY=VALUE"), ("use_amp=", "KEY=VALUE"),
+                      ("device=cuda", "set by this command")):
+        with pytest.raises(SystemExit):
+            main(["--policy-type", "lumen_servo", "--policy-option", bad, "--out", str(tmp_path / "x.json"),
+                  "--work-dir", str(tmp_path / "w")])
+        assert says in capsys.readouterr().err
+    assert not (tmp_path / "w").exists()
+
+
+def test_a_probe_with_other_policy_options_does_not_reuse_the_folder(tmp_path, capsys):
+    work = tmp_path / "w"
+    ip.claim_work_dir(work, {"policy": "lumen_servo", "episodes": 32, "seed": 3000, "batch_size": 8})
+    with pytest.raises(SystemExit):
+        main(["--policy-type", "lumen_servo", "--policy-option", "use_amp=false", "--out", str(tmp_path / "x.json"),
+              "--work-dir", str(work)])
+    assert "holds the runs of another probe" in capsys.readouterr().err
