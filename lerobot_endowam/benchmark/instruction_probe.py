@@ -122,7 +122,7 @@ def markdown(result: dict, title: str) -> str:
              f"Ureteroscopy dev seeds {result['seeds'][0]}-{result['seeds'][1]} (drawn: "
              + ", ".join(f"{k} {v}" for k, v in sorted(result["drawn_targets"].items())) + "), each told every calyx"
              + (f"; the policy run with {', '.join(result['policy_options'])}" if result.get("policy_options") else "")
-             + ".",
+             + "." + (f" Run on {result['machine']}." if result.get("machine") else ""),
              "", "| told | " + " | ".join(f"entered {c}" if c != NONE else "no calyx" for c in cols)
              + " | followed | entered the stone's calyx | successes (the stone reached, wherever it was) |",
              "|---|" + "---:|" * (len(cols) + 3)]
@@ -132,7 +132,7 @@ def markdown(result: dict, title: str) -> str:
     lines += ["", f"Followed the instruction in {result['followed_all']} of {result['episodes_all']} episodes. "
               "Seeds by the number of distinct calyces entered over the told calyces (no calyx not counted; "
               "1: the same whatever it is told): " + ", ".join(f"{k}: {v}" for k, v in result["seeds_by_distinct_calyces_entered"].items())
-              + ".", "", "Per drawn target (rows: told; entered " + " / ".join(cols) + "):", ""]
+              + "." + (f" Run on {result['machine']}." if result.get("machine") else ""), "", "Per drawn target (rows: told; entered " + " / ".join(cols) + "):", ""]
     for drawn, rows in result["by_drawn_target"].items():
         lines.append(f"- stone in the {drawn} calyx: " + "; ".join(
             f"told {t}: " + " / ".join(str(row[c]) for c in cols) for t, row in rows.items()))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -37,6 +38,28 @@ def cli(name: str) -> str:
     if not path.exists():
         raise FileNotFoundError(f"{name} is not installed in {BIN}; run ./scripts/setup.sh first.")
     return str(path)
+
+
+def cpu_name() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo), else the platform's: speeds differ across machines."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            name = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
+    except OSError:
+        name = ""
+    return name or platform.processor() or platform.machine()
+
+
+def cpu_description() -> str:
+    """cpu_name plus what decides a CPU evaluation's speed and its float rounding: the cores, torch's
+    vector capability and whether bfloat16 is hardware arithmetic or emulated. Outcomes of the same
+    seeds differ episode by episode between CPUs whose kernels round differently."""
+    import torch
+
+    from lerobot_endowam.policies.endowam.modeling_endowam import cpu_has_bfloat16
+
+    bf16 = "bfloat16 arithmetic" if cpu_has_bfloat16() else "bfloat16 emulated"
+    return f"{cpu_name()}, {os.cpu_count()} CPU cores, torch CPU capability {torch.backends.cpu.get_cpu_capability()}, {bf16}"
 
 
 @dataclass

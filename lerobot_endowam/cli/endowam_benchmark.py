@@ -21,7 +21,6 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import re
 import shutil
 import sys
@@ -356,16 +355,6 @@ def checkpoint_provenance(given: Path) -> dict:
     return row
 
 
-def _cpu_name() -> str:
-    """The CPU's model name (Linux /proc/cpuinfo), else the platform's: speeds differ across machines."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            name = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
-    except OSError:
-        name = ""
-    return name or platform.processor() or platform.machine()
-
-
 def _repo_relative(obj):
     """Every string of the results with this checkout's absolute path made repo-relative."""
     from lerobot_endowam.benchmark.runner import REPO
@@ -400,13 +389,14 @@ def _commit() -> str | None:
 def _meta(args, profile, device, data, specs, not_run, train, jobs, failed, seconds) -> dict:
     import torch
 
+    from lerobot_endowam.benchmark import runner
     from lerobot_endowam.benchmark.catalog import EVAL_SEED, TRAIN_SEED
 
     summary = data.summary
     built = json.loads(summary.read_text()) if summary.exists() else {}
     return {
         "profile": profile.name, "commit": _commit(), "date": time.strftime("%Y-%m-%d %H:%M:%S"), "seconds": round(seconds, 1),
-        "machine": f"{_cpu_name()}, {os.cpu_count()} CPU cores, "
+        "machine": f"{runner.cpu_name()}, {os.cpu_count()} CPU cores, "
                    f"device {device}" + (f" ({torch.cuda.get_device_name()})" if device == "cuda" else ""),
         "tasks": list(profile.tasks), "shifts": list(profile.shifts), "steps": profile.steps,
         "batch_size": profile.batch_size, "trials": profile.trials, "zero_shot_trials": profile.zero_shot_trials,

@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--checkpoint {args.checkpoint} holds no model.safetensors (a pretrained_model folder)")
     from lerobot_endowam.benchmark import instruction_probe as ip
     from lerobot_endowam.benchmark.catalog import PolicySpec
-    from lerobot_endowam.benchmark.runner import log_tail, run_jobs
+    from lerobot_endowam.benchmark.runner import cpu_description, log_tail, run_jobs
 
     name = str(args.checkpoint) if args.checkpoint is not None else args.policy_type
     try:
@@ -73,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     result["policy"] = os.path.relpath(name) if args.checkpoint is not None and args.checkpoint.is_absolute() else name
     who = f"--checkpoint {result['policy']}" if args.checkpoint is not None else f"--policy-type {name}"
     result["policy_options"] = list(options)
+    result["machine"] = cpu_description()  # outcomes of the same seeds differ between CPUs
     result["command"] = f"endowam-instruction-probe {who} --episodes {args.episodes} --seed {args.seed}" + "".join(
         f" --policy-option {o}" for o in options)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -133,3 +133,20 @@ def test_a_probe_with_other_policy_options_does_not_reuse_the_folder(tmp_path, c
         main(["--policy-type", "lumen_servo", "--policy-option", "use_amp=false", "--out", str(tmp_path / "x.json"),
               "--work-dir", str(work)])
     assert "holds the runs of another probe" in capsys.readouterr().err
+
+
+def test_the_record_says_whether_this_cpu_emulates_bfloat16(monkeypatch):
+    """Outcomes of the same seeds differ between CPUs (their kernels round differently), and
+    bfloat16 autocast is emulated on some: the probe's record names which kind of CPU it ran on."""
+    from lerobot_endowam.benchmark import runner
+    from lerobot_endowam.policies.endowam import modeling_endowam
+
+    for native, says in ((True, "bfloat16 arithmetic"), (False, "bfloat16 emulated")):
+        monkeypatch.setattr(modeling_endowam, "cpu_has_bfloat16", lambda native=native: native)
+        text = runner.cpu_description()
+        assert says in text and runner.cpu_name() in text and "torch CPU capability" in text
+    result = ip.tabulate({c: [] for c in ip.CALYCES}, seeds=None)
+    result.update(seeds=[3000, 3031], drawn_targets={}, machine="AMD EPYC, 2 CPU cores, bfloat16 emulated",
+                  policy_options=["use_amp=false"])
+    md = ip.markdown(result, "t")
+    assert "Run on AMD EPYC, 2 CPU cores, bfloat16 emulated." in md and "run with use_amp=false" in md
