@@ -258,8 +258,8 @@ def test_the_best_shipped_policy_steers_by_its_instruction():
     with the instruction naming each calyx: the executed bins change with it (0.6 of the 20 frames
     for every pair, measured), and the same instruction twice gives the same commands, so the
     difference is the instruction's. A policy blind to its text scores 0 here.
-    (`endowam-instruction-probe` measures the same in closed loop: 38 of 96 dev episodes enter the
-    told calyx.)"""
+    (`endowam-instruction-probe` measures the same in closed loop, where it matters less: 32 of 96
+    dev episodes enter the told calyx.)"""
     from lerobot_env_endoscope.procedures import SPECS
     from lerobot_env_endoscope.steering import to_bins
 
