@@ -9,13 +9,22 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 ./scripts/setup.sh
 export MUJOCO_GL=egl HF_HUB_OFFLINE=1
-# The checkpoint runs under bfloat16 autocast (use_amp), as it was evaluated. A CPU without bfloat16
-# arithmetic emulates it: say so before the long wait, with what was measured on such a CPU.
-if ! .venv/bin/python -c 'import sys; from lerobot_endowam.policies.endowam.modeling_endowam import cpu_has_bfloat16; sys.exit(not cpu_has_bfloat16())' 2>/dev/null; then
-  echo "[demo] this CPU has no bfloat16 arithmetic (AVX512-BF16/AMX): torch emulates it, and EndoWAM's evaluation" \
-       "runs about 3x slower than in float32 (32 ureteroscopy episodes: 882 s against 269 s on a 2-core AVX2 EPYC)," \
-       "so the demo may take up to about 45 minutes there, not 6-7. DEMO_EVAL_EPISODES=8 runs a shorter one." >&2
+# The checkpoint was trained and evaluated under bfloat16 autocast (use_amp). A CPU without bfloat16
+# arithmetic only emulates it (3.3x slower than float32 measured on a 2-core AVX2 EPYC), so there the
+# demo runs the same weights in float32 and says so; DEMO_BFLOAT16=1 keeps bfloat16 anyway.
+precision=()
+bf16_check=0
+.venv/bin/python -c 'import sys; from lerobot_endowam.policies.endowam.modeling_endowam import cpu_has_bfloat16; sys.exit(0 if cpu_has_bfloat16() else 3)' || bf16_check=$?
+[ "$bf16_check" = 0 ] || [ "$bf16_check" = 3 ] || { echo "[demo] could not read the CPU's bfloat16 support (exit $bf16_check)" >&2; exit 1; }
+if [ "$bf16_check" = 3 ]; then
+  if [ "${DEMO_BFLOAT16:-0}" = 1 ]; then
+    echo "[demo] this CPU emulates bfloat16 (no AVX512-BF16/AMX): DEMO_BFLOAT16=1 keeps it, about 3x slower" >&2
+  else
+    echo "[demo] this CPU emulates bfloat16 (no AVX512-BF16/AMX): EndoWAM runs in float32" \
+         "(--policy-option endowam_map_dagger3:use_amp=false, recorded in its row); DEMO_BFLOAT16=1 keeps bfloat16" >&2
+    precision=(--policy-option endowam_map_dagger3:use_amp=false)
+  fi
 fi
 .venv/bin/endowam-benchmark --profile demo --policies lumen_servo endowam_map_dagger3 --no-zero-shot \
   --checkpoint endowam_map_dagger3=checkpoints/endowam_small_map_dagger3 --trials "${DEMO_EVAL_EPISODES:-32}" \
-  --work-dir outputs/demo --output-dir outputs/demo/results "$@"
+  --work-dir outputs/demo --output-dir outputs/demo/results "${precision[@]}" "$@"

@@ -132,7 +132,7 @@ def markdown(result: dict, title: str) -> str:
     lines += ["", f"Followed the instruction in {result['followed_all']} of {result['episodes_all']} episodes. "
               "Seeds by the number of distinct calyces entered over the told calyces (no calyx not counted; "
               "1: the same whatever it is told): " + ", ".join(f"{k}: {v}" for k, v in result["seeds_by_distinct_calyces_entered"].items())
-              + "." + (f" Run on {result['machine']}." if result.get("machine") else ""), "", "Per drawn target (rows: told; entered " + " / ".join(cols) + "):", ""]
+              + ".", "", "Per drawn target (rows: told; entered " + " / ".join(cols) + "):", ""]
     for drawn, rows in result["by_drawn_target"].items():
         lines.append(f"- stone in the {drawn} calyx: " + "; ".join(
             f"told {t}: " + " / ".join(str(row[c]) for c in cols) for t, row in rows.items()))

@@ -79,8 +79,43 @@ def env_config(task: str, image_size: int) -> Any:
     return env_cfg
 
 
-def build_policy(policy_type: str, pretrained_path: str | Path | None, env_cfg: Any, device: str):
-    """(policy in eval mode, preprocessor, postprocessor), as lerobot-eval builds them."""
+def check_policy_options(policy_type: str, pretrained_path: str | Path | None, options: tuple[str, ...]) -> None:
+    """apply_policy_options on a throwaway copy of the config, before any work. Raises ValueError."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    cls = config_class(policy_type)
+    cfg = cls() if pretrained_path is None else PreTrainedConfig.from_pretrained(checkpoint_dir(pretrained_path))
+    apply_policy_options(cfg, options)
+
+
+def apply_policy_options(cfg: Any, options: tuple[str, ...]) -> None:
+    """KEY=VALUE options on a policy config, as lerobot-eval's --policy.KEY=VALUE sets them, for the
+    top-level fields whose value is a bool, int, float or str (the value read as that type)."""
+    fields = {f.name for f in dataclasses.fields(cfg)}
+    for option in options:
+        key, _, text = option.partition("=")
+        if key not in fields:
+            raise ValueError(f"policy option {option!r}: {type(cfg).__name__} has no field {key!r}")
+        current = getattr(cfg, key)
+        if isinstance(current, bool):
+            if text.lower() not in ("true", "false"):
+                raise ValueError(f"policy option {option!r}: {key} is a bool, give true or false")
+            value: Any = text.lower() == "true"
+        elif isinstance(current, int | float | str):
+            try:
+                value = type(current)(text)
+            except ValueError:
+                raise ValueError(f"policy option {option!r}: {key} is a {type(current).__name__}") from None
+        else:
+            raise ValueError(f"policy option {option!r}: {key} holds a {type(current).__name__}, which this "
+                             "measurement cannot set from text (bool, int, float and str fields only)")
+        setattr(cfg, key, value)
+
+
+def build_policy(policy_type: str, pretrained_path: str | Path | None, env_cfg: Any, device: str,
+                 policy_options: tuple[str, ...] = ()):
+    """(policy in eval mode, preprocessor, postprocessor), as lerobot-eval builds them (with its
+    --policy.KEY=VALUE options applied to the config first)."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
@@ -98,6 +133,7 @@ def build_policy(policy_type: str, pretrained_path: str | Path | None, env_cfg: 
             raise ValueError(f"{path} holds a {cfg.type!r} policy, not {policy_type!r}.")
         cfg.pretrained_path, cfg.device = path, device
         check_image_size(cfg, env_cfg.image_size)
+    apply_policy_options(cfg, policy_options)
     policy = make_policy(cfg, env_cfg=env_cfg).eval()
     overrides = {"device_processor": {"device": device}, "rename_observations_processor": {"rename_map": {}}}
     if path is None:
@@ -203,6 +239,7 @@ def policy_speed(
     image_size: int = 128,
     device: str = "cpu",
     rounds: int = 1,
+    policy_options: tuple[str, ...] = (),
 ) -> dict:
     """Parameters and control rate of one policy in the endoscope env (see the module docstring).
 
@@ -221,7 +258,7 @@ def policy_speed(
     if pretrained_path is not None:
         checkpoint_dir(pretrained_path)
     env_cfg = env_config(task, image_size)
-    policy, pre, post = build_policy(policy_type, pretrained_path, env_cfg, device)
+    policy, pre, post = build_policy(policy_type, pretrained_path, env_cfg, device, policy_options)
     env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
     vec = env_cfg.create_envs(n_envs=1)[env_cfg.type][0]
     try:
@@ -245,4 +282,5 @@ def policy_speed(
         "policy_ms": 1e3 * float(t["total"].mean()),
         "image_size": image_size,
         "rounds_actions_per_s": [round(steps / float(w["total"].sum()), 1) for w in windows],
+        **({"policy_options": list(policy_options)} if policy_options else {}),
     }

@@ -40,6 +40,12 @@ def cli(name: str) -> str:
     return str(path)
 
 
+def options_tag(options: tuple[str, ...]) -> str:
+    """A folder name for a set of --policy.KEY=VALUE options (in their order): readable, one path part."""
+    text = "_".join(options)
+    return "options_" + "".join(c if c.isalnum() or c in "._=-" else "-" for c in text)
+
+
 def cpu_name() -> str:
     """The CPU's model name (Linux /proc/cpuinfo), else the platform's: speeds differ across machines."""
     try:
@@ -58,7 +64,7 @@ def cpu_description() -> str:
 
     from lerobot_endowam.policies.endowam.modeling_endowam import cpu_has_bfloat16
 
-    bf16 = "bfloat16 arithmetic" if cpu_has_bfloat16() else "bfloat16 emulated"
+    bf16 = "bfloat16 arithmetic" if cpu_has_bfloat16() else "no bfloat16 arithmetic (torch emulates it)"
     return f"{cpu_name()}, {os.cpu_count()} CPU cores, torch CPU capability {torch.backends.cpu.get_cpu_capability()}, {bf16}"
 
 

@@ -27,7 +27,7 @@ import sys
 import time
 from pathlib import Path
 
-from .args import positive_int
+from .args import policy_option, positive_int
 
 
 def _args(argv: list[str] | None) -> argparse.Namespace:
@@ -47,6 +47,10 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
                    help="evaluate this pretrained_model folder as policy NAME instead of training it "
                         "(e.g. endowam=checkpoints/endowam_small); repeatable")
+    p.add_argument("--policy-option", action="append", default=[], metavar="NAME:KEY=VALUE",
+                   help="--policy.KEY=VALUE for policy NAME's evaluations and Table 4 (a --checkpoint or a policy "
+                        "built as is, not one trained here), recorded in its row; e.g. "
+                        "endowam_map_dagger3:use_amp=false (float32 on a CPU that emulates bfloat16); repeatable")
     p.add_argument("--eval-batch-size", type=int, default=8,
                    help="lerobot-eval --eval.batch_size: envs stepped together, one batched inference (default 8)")
     p.add_argument("--no-zero-shot", action="store_true", help="skip Table 3")
@@ -73,6 +77,20 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
         if not (Path(path) / "model.safetensors").is_file() or not (Path(path) / "config.json").is_file():
             p.error(f"--checkpoint {item!r}: {path} is not a pretrained_model folder (config.json, model.safetensors)")
         args.checkpoints[name] = Path(path).resolve()
+    args.policy_options = {}
+    for item in args.policy_option:
+        name, sep, option = item.partition(":")
+        if not sep or name not in BY_NAME:
+            p.error(f"--policy-option {item!r}: expected NAME:KEY=VALUE with NAME one of: {' '.join(BY_NAME)}")
+        try:
+            policy_option(option)
+        except argparse.ArgumentTypeError as e:
+            p.error(f"--policy-option {item!r}: {e}")
+        if BY_NAME[name].config is not None and name not in args.checkpoints:
+            p.error(f"--policy-option {item!r}: {name} would be trained here; options apply to a policy evaluated "
+                    f"as given (--checkpoint {name}=PATH) or built as is")
+        args.policy_options.setdefault(name, []).append(option)
+    args.policy_options = {n: tuple(o) for n, o in args.policy_options.items()}
     return args
 
 
@@ -100,6 +118,16 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         raise SystemExit(str(e)) from None
     _check_checkpoints(args.checkpoints, specs)
+    unselected = sorted(set(args.policy_options) - {s.name for s in specs})
+    if unselected:
+        raise SystemExit(f"--policy-option for {' '.join(unselected)}: not among the selected --policies.")
+    from lerobot_endowam.benchmark.policy_speed import check_policy_options
+
+    for name, opts in args.policy_options.items():
+        try:
+            check_policy_options(catalog.BY_NAME[name].policy_type, args.checkpoints.get(name), opts)
+        except ValueError as e:
+            raise SystemExit(f"--policy-option: {e}") from None
     not_run = {s.name: s.needs for s in specs if s.needs and device != "cuda"}
     specs = [s for s in specs if s.name not in not_run]
     learned = [s for s in specs if s.config is not None]
@@ -138,13 +166,17 @@ def main(argv: list[str] | None = None) -> int:
     tag = {s.name: s.name if s.config is None else f"{s.name}/step_{profile.steps:06d}" for s in specs}
     tag.update({name: f"{name}/checkpoint_{file_digest(path / 'model.safetensors')}"
                 for name, path in args.checkpoints.items()})
+    # Another option set is another evaluation: its own folder, never the plain run's.
+    tag.update({name: f"{tag[name]}/{runner.options_tag(opts)}" for name, opts in args.policy_options.items()})
+    options = args.policy_options
     bs = args.eval_batch_size
     evals = {s.name: runner.EvalRun(s.name, None, work / "eval" / tag[s.name], profile.trials, profile.tasks,
-                                    batch_size=min(bs, profile.trials))
+                                    batch_size=min(bs, profile.trials), policy_options=options.get(s.name, ()))
              for s in specs if s.config is None or s.name in checkpoints}
     zero = {} if args.no_zero_shot else {
         (p, shift): runner.EvalRun(p, shift, work / "eval_zero_shot" / tag[p] / shift, profile.zero_shot_trials,
-                                   profile.tasks, batch_size=min(bs, profile.zero_shot_trials))
+                                   profile.tasks, batch_size=min(bs, profile.zero_shot_trials),
+                                   policy_options=options.get(p, ()))
         for p in catalog.ZERO_SHOT_POLICIES if p in evals for shift in profile.shifts}
     eval_jobs = [runner.eval_job(r, catalog.BY_NAME[r.policy], checkpoints.get(r.policy), device, work)
                  for r in [*evals.values(), *zero.values()]]
@@ -165,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
         if run.complete():
             zero_rows.setdefault(policy, {})[shift] = runner.read_eval(run)
     torch.set_num_threads(args.speed_threads)
-    table4 = _speed(specs, checkpoints, profile, device, work, tag)
+    table4 = _speed(specs, checkpoints, profile, device, work, tag, options)
     results = {
         "table1": table1, "table2": tables.table2(table1), "table3": tables.table3(zero_rows, profile.tasks),
         "table4": table4, "reference": {"expert": _expert(profile, work, profile.trials),
@@ -248,7 +280,7 @@ def _chart(out: Path, results: dict, profile) -> dict:
     return {"bar_chart": _repo_relative(str(tables.bar_chart(results["table1"], profile.tasks, out / "table1.png")))}
 
 
-def _speed(specs, checkpoints: dict, profile, device: str, work: Path, tag: dict) -> dict:
+def _speed(specs, checkpoints: dict, profile, device: str, work: Path, tag: dict, options: dict) -> dict:
     """Table 4, every policy measured here, one after the other (cached per policy in the work dir)."""
     from lerobot_endowam.benchmark.policy_speed import policy_speed
 
@@ -259,7 +291,8 @@ def _speed(specs, checkpoints: dict, profile, device: str, work: Path, tag: dict
         cache = work / "speed" / f"{tag[s.name].replace('/', '_')}.json"
         if not cache.exists():
             row = policy_speed(s.policy_type, checkpoints.get(s.name), task=profile.tasks[0],
-                               steps=profile.speed_steps, device=device, rounds=3)
+                               steps=profile.speed_steps, device=device, rounds=3,
+                               policy_options=options.get(s.name, ()))
             cache.parent.mkdir(parents=True, exist_ok=True)
             cache.write_text(json.dumps(row))
         out[s.name] = json.loads(cache.read_text())
@@ -328,6 +361,8 @@ def _rows(results: dict, args, profile, builds: dict, train: dict, eval_jobs: li
                "machine": results["meta"]["machine"],  # Table 4's speeds are this machine's
                "trials": profile.trials, "commands": [j.command_line() for j in eval_jobs if
                                                       j.name in (f"eval {name}", f"train {name}")]}
+        if args.policy_options.get(name):
+            row["policy_options"] = list(args.policy_options[name])
         if name in train:
             data = builds[BY_NAME[name].dataset]
             row.update(steps=profile.steps, batch_size=profile.batch_size, commands=[train[name].command_line(),

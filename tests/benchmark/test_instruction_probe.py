@@ -141,12 +141,13 @@ def test_the_record_says_whether_this_cpu_emulates_bfloat16(monkeypatch):
     from lerobot_endowam.benchmark import runner
     from lerobot_endowam.policies.endowam import modeling_endowam
 
-    for native, says in ((True, "bfloat16 arithmetic"), (False, "bfloat16 emulated")):
+    for native, says in ((True, "CPU capability"), (False, "no bfloat16 arithmetic (torch emulates it)")):
         monkeypatch.setattr(modeling_endowam, "cpu_has_bfloat16", lambda native=native: native)
         text = runner.cpu_description()
         assert says in text and runner.cpu_name() in text and "torch CPU capability" in text
+        assert ("no bfloat16" in text) != native
     result = ip.tabulate({c: [] for c in ip.CALYCES}, seeds=None)
-    result.update(seeds=[3000, 3031], drawn_targets={}, machine="AMD EPYC, 2 CPU cores, bfloat16 emulated",
+    result.update(seeds=[3000, 3031], drawn_targets={}, machine="AMD EPYC, 2 CPU cores",
                   policy_options=["use_amp=false"])
     md = ip.markdown(result, "t")
-    assert "Run on AMD EPYC, 2 CPU cores, bfloat16 emulated." in md and "run with use_amp=false" in md
+    assert md.count("Run on AMD EPYC, 2 CPU cores.") == 1 and "run with use_amp=false" in md

@@ -114,7 +114,8 @@ class EndoWAMPolicy(PreTrainedPolicy):
         if config.use_amp and torch.device(config.device or "cpu").type == "cpu" and not cpu_has_bfloat16():
             logging.warning(
                 "EndoWAM use_amp on a CPU without bfloat16 arithmetic (no AVX512-BF16/AMX; this one: %s): torch "
-                "emulates bfloat16 here, and a training step of the small preset measured 11x slower than float32. "
+                "emulates bfloat16 here: a training step of the small preset measured 11x slower than float32, an "
+                "evaluation of the shipped map checkpoint 3.3x. "
                 "Set --policy.use_amp=false on this machine.", torch.backends.cpu.get_cpu_capability(),
             )
         if config.compile_model:
