@@ -41,7 +41,7 @@ def probe_runs(work: Path, episodes: int, seed: int, batch_size: int,
 
 
 def claim_work_dir(work: Path, stamp: dict) -> None:
-    """A work folder serves one probe (policy, its options, seeds, batch): its finished runs are reused only by
+    """A work folder serves one probe (policy, its options, device, seeds, batch): its finished runs are reused only by
     the same probe, so a second policy never gets the first one's table."""
     path = work / "probe.json"
     if path.is_file():
@@ -97,23 +97,52 @@ def tabulate(records_by_told: dict[str, list[dict]], seeds: list[int] | None = N
             row = by_drawn.setdefault(r["target"], {}).setdefault(told, collections.Counter())
             row[entered(r)] += 1
     first = next(iter(records_by_told.values()), [])
-    per_seed = collections.defaultdict(set)
-    for records in records_by_told.values():
-        for r in records:
-            if entered(r) != NONE:
-                per_seed[r["seed"]].add(entered(r))
+    lumens = lumen_kinds(records_by_told, seeds or [])
     return {
         "task": TASK, "seeds": [seeds[0], seeds[-1]] if seeds else [], "told": table,
         "by_drawn_target": {d: {t: {c: row[c] for c in (*CALYCES, NONE)} for t, row in v.items()}
                             for d, v in sorted(by_drawn.items())},
         "drawn_targets": dict(collections.Counter(r["target"] for r in first)),
-        # seeds by how many distinct calyces they entered over the told calyces (no calyx not counted):
-        # 1 = the same one whatever it is told, 0 = none ever
-        "seeds_by_distinct_calyces_entered": dict(sorted(collections.Counter(
-            len(per_seed[s]) for s in seeds or []).items())),
+        "lumens": lumens,
         "followed_all": sum(t["followed"] for t in table.values()),
         "episodes_all": sum(t["episodes"] for t in table.values()),
     }
+
+
+# What one lumen does over the told calyces, each lumen counted once, in this order of precedence.
+LUMEN_KINDS = {
+    "same_calyx_whatever_told": "enter the same calyx whatever they are told",
+    "one_calyx_under_two_instructions": "enter one calyx under two of the instructions (so at least one is wrong)",
+    "only_the_told_calyx": "enter only the told calyx, when they enter one (the rest: no calyx)",
+    "other": "enter a different calyx under each instruction that gets them into one, not always the told one",
+    "no_calyx_ever": "enter no calyx whatever they are told",
+}
+
+
+def lumen_kinds(records_by_told: dict[str, list[dict]], seeds: list[int]) -> dict[str, int]:
+    """Lumens (seeds) by what the calyces they enter under the told calyces say about the
+    instruction (LUMEN_KINDS): a lumen that enters one calyx under two instructions ignores at
+    least one of them; one that only ever enters the told calyx follows it where it gets anywhere."""
+    by_seed = {s: dict.fromkeys(records_by_told, NONE) for s in seeds}
+    for told, records in records_by_told.items():
+        for r in records:
+            by_seed[r["seed"]][told] = entered(r)
+    counts = dict.fromkeys(LUMEN_KINDS, 0)
+    for calyx_by_told in by_seed.values():
+        got = [c for c in calyx_by_told.values() if c != NONE]
+        repeats = collections.Counter(got)
+        if not got:
+            kind = "no_calyx_ever"
+        elif len(got) == len(calyx_by_told) and len(repeats) == 1:
+            kind = "same_calyx_whatever_told"
+        elif max(repeats.values()) >= 2:
+            kind = "one_calyx_under_two_instructions"
+        elif all(c in (NONE, told) for told, c in calyx_by_told.items()):
+            kind = "only_the_told_calyx"
+        else:
+            kind = "other"
+        counts[kind] += 1
+    return counts
 
 
 def markdown(result: dict, title: str) -> str:
@@ -130,9 +159,9 @@ def markdown(result: dict, title: str) -> str:
         lines.append(f"| {told} | " + " | ".join(str(row["entered"][c]) for c in cols)
                      + f" | **{row['followed']}** of {row['episodes']} | {row['entered_stone_calyx']} | {row['successes']} |")
     lines += ["", f"Followed the instruction in {result['followed_all']} of {result['episodes_all']} episodes. "
-              "Seeds by the number of distinct calyces entered over the told calyces (no calyx not counted; "
-              "1: the same whatever it is told): " + ", ".join(f"{k}: {v}" for k, v in result["seeds_by_distinct_calyces_entered"].items())
-              + ".", "", "Per drawn target (rows: told; entered " + " / ".join(cols) + "):", ""]
+              "The lumens (each counted once): " + "; ".join(
+                  f"{n} {LUMEN_KINDS[k]}" for k, n in result["lumens"].items()) + ".", "",
+              "Per drawn target (rows: told; entered " + " / ".join(cols) + "):", ""]
     for drawn, rows in result["by_drawn_target"].items():
         lines.append(f"- stone in the {drawn} calyx: " + "; ".join(
             f"told {t}: " + " / ".join(str(row[c]) for c in cols) for t, row in rows.items()))

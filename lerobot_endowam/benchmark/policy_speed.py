@@ -79,44 +79,40 @@ def env_config(task: str, image_size: int) -> Any:
     return env_cfg
 
 
-def check_policy_options(policy_type: str, pretrained_path: str | Path | None, options: tuple[str, ...]) -> None:
-    """apply_policy_options on a throwaway copy of the config, before any work. Raises ValueError."""
+def policy_config(policy_type: str, pretrained_path: str | Path | None, options: tuple[str, ...] = (),
+                  **fields: Any) -> Any:
+    """The policy's config as lerobot-eval makes it: a saved folder's config.json, or the type's
+    defaults with `fields`, and `options` (KEY=VALUE) parsed by LeRobot's own parser (draccus, what
+    --policy.KEY=VALUE goes through: YAML values, the config's own checks). Raises ValueError."""
     from lerobot.configs.policies import PreTrainedConfig
 
     cls = config_class(policy_type)
-    cfg = cls() if pretrained_path is None else PreTrainedConfig.from_pretrained(checkpoint_dir(pretrained_path))
-    apply_policy_options(cfg, options)
-
-
-def apply_policy_options(cfg: Any, options: tuple[str, ...]) -> None:
-    """KEY=VALUE options on a policy config, as lerobot-eval's --policy.KEY=VALUE sets them, for the
-    top-level fields whose value is a bool, int, float or str (the value read as that type)."""
-    fields = {f.name for f in dataclasses.fields(cfg)}
+    known = {f.name for f in dataclasses.fields(cls)}
     for option in options:
-        key, _, text = option.partition("=")
-        if key not in fields:
-            raise ValueError(f"policy option {option!r}: {type(cfg).__name__} has no field {key!r}")
-        current = getattr(cfg, key)
-        if isinstance(current, bool):
-            if text.lower() not in ("true", "false"):
-                raise ValueError(f"policy option {option!r}: {key} is a bool, give true or false")
-            value: Any = text.lower() == "true"
-        elif isinstance(current, int | float | str):
-            try:
-                value = type(current)(text)
-            except ValueError:
-                raise ValueError(f"policy option {option!r}: {key} is a {type(current).__name__}") from None
-        else:
-            raise ValueError(f"policy option {option!r}: {key} holds a {type(current).__name__}, which this "
-                             "measurement cannot set from text (bool, int, float and str fields only)")
-        setattr(cfg, key, value)
+        key = option.partition("=")[0].split(".")[0]
+        if key not in known:
+            raise ValueError(f"policy option {option!r}: {cls.__name__} has no field {key!r}")
+    if pretrained_path is not None:
+        path = checkpoint_dir(pretrained_path)
+        if not options:
+            return PreTrainedConfig.from_pretrained(path)
+    elif not options:
+        return cls(**fields)
+    import draccus
+
+    args = [f"--{option}" for option in options]
+    try:
+        if pretrained_path is not None:
+            return PreTrainedConfig.from_pretrained(path, cli_overrides=args)
+        return draccus.parse(cls, args=[*(f"--{k}={v}" for k, v in fields.items()), *args])
+    except (Exception, SystemExit) as e:  # draccus ends an unknown nested key in argparse's exit
+        raise ValueError(f"policy options {list(options)}: LeRobot's parser refused them ({e})") from None
 
 
 def build_policy(policy_type: str, pretrained_path: str | Path | None, env_cfg: Any, device: str,
                  policy_options: tuple[str, ...] = ()):
     """(policy in eval mode, preprocessor, postprocessor), as lerobot-eval builds them (with its
-    --policy.KEY=VALUE options applied to the config first)."""
-    from lerobot.configs.policies import PreTrainedConfig
+    --policy.KEY=VALUE options, `policy_config`)."""
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     cls = config_class(policy_type)
@@ -124,16 +120,15 @@ def build_policy(policy_type: str, pretrained_path: str | Path | None, env_cfg: 
         kwargs: dict[str, Any] = {"device": device}
         if "image_size" in {f.name for f in dataclasses.fields(cls)}:
             kwargs["image_size"] = env_cfg.image_size  # e.g. EndoWAM sizes its latent grid by it
-        cfg = cls(**kwargs)
+        cfg = policy_config(policy_type, None, policy_options, **kwargs)
         path = None
     else:
         path = checkpoint_dir(pretrained_path)
-        cfg = PreTrainedConfig.from_pretrained(path)
+        cfg = policy_config(policy_type, path, policy_options)
         if cfg.type != policy_type:
             raise ValueError(f"{path} holds a {cfg.type!r} policy, not {policy_type!r}.")
         cfg.pretrained_path, cfg.device = path, device
         check_image_size(cfg, env_cfg.image_size)
-    apply_policy_options(cfg, policy_options)
     policy = make_policy(cfg, env_cfg=env_cfg).eval()
     overrides = {"device_processor": {"device": device}, "rename_observations_processor": {"rename_map": {}}}
     if path is None:

@@ -41,9 +41,13 @@ def cli(name: str) -> str:
 
 
 def options_tag(options: tuple[str, ...]) -> str:
-    """A folder name for a set of --policy.KEY=VALUE options (in their order): readable, one path part."""
+    """A folder name for a set of --policy.KEY=VALUE options: readable, one path part, and a digest
+    of the exact options so that two sets the readable part writes alike never share a folder."""
+    import hashlib
+
     text = "_".join(options)
-    return "options_" + "".join(c if c.isalnum() or c in "._=-" else "-" for c in text)
+    readable = "".join(c if c.isalnum() or c in "._=-" else "-" for c in text)
+    return f"options_{readable}_{hashlib.sha1(repr(tuple(options)).encode()).hexdigest()[:8]}"
 
 
 def cpu_name() -> str:

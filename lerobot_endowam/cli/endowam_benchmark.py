@@ -87,8 +87,11 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
         except argparse.ArgumentTypeError as e:
             p.error(f"--policy-option {item!r}: {e}")
         if BY_NAME[name].config is not None and name not in args.checkpoints:
-            p.error(f"--policy-option {item!r}: {name} would be trained here; options apply to a policy evaluated "
-                    f"as given (--checkpoint {name}=PATH) or built as is")
+            p.error(f"--policy-option {item!r}: options apply to a policy evaluated as given (--checkpoint "
+                    f"{name}=PATH) or built as is, not to one trained in this run (its config is the training's)")
+        key = option.partition("=")[0]
+        if any(o.partition("=")[0] == key for o in args.policy_options.get(name, [])):
+            p.error(f"--policy-option {item!r}: {name}:{key} is given twice")
         args.policy_options.setdefault(name, []).append(option)
     args.policy_options = {n: tuple(o) for n, o in args.policy_options.items()}
     return args
@@ -121,11 +124,11 @@ def main(argv: list[str] | None = None) -> int:
     unselected = sorted(set(args.policy_options) - {s.name for s in specs})
     if unselected:
         raise SystemExit(f"--policy-option for {' '.join(unselected)}: not among the selected --policies.")
-    from lerobot_endowam.benchmark.policy_speed import check_policy_options
+    from lerobot_endowam.benchmark.policy_speed import policy_config
 
     for name, opts in args.policy_options.items():
         try:
-            check_policy_options(catalog.BY_NAME[name].policy_type, args.checkpoints.get(name), opts)
+            policy_config(catalog.BY_NAME[name].policy_type, args.checkpoints.get(name), opts)
         except ValueError as e:
             raise SystemExit(f"--policy-option: {e}") from None
     not_run = {s.name: s.needs for s in specs if s.needs and device != "cuda"}
@@ -166,8 +169,9 @@ def main(argv: list[str] | None = None) -> int:
     tag = {s.name: s.name if s.config is None else f"{s.name}/step_{profile.steps:06d}" for s in specs}
     tag.update({name: f"{name}/checkpoint_{file_digest(path / 'model.safetensors')}"
                 for name, path in args.checkpoints.items()})
-    # Another option set is another evaluation: its own folder, never the plain run's.
-    tag.update({name: f"{tag[name]}/{runner.options_tag(opts)}" for name, opts in args.policy_options.items()})
+    # Another option set is another evaluation: its own folder beside the plain run's (not inside it:
+    # an unfinished run's folder is cleared before it starts again).
+    tag.update({name: f"{tag[name]}_{runner.options_tag(opts)}" for name, opts in args.policy_options.items()})
     options = args.policy_options
     bs = args.eval_batch_size
     evals = {s.name: runner.EvalRun(s.name, None, work / "eval" / tag[s.name], profile.trials, profile.tasks,

@@ -52,10 +52,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         options = tuple(args.policy_option)
         runs = ip.probe_runs(args.work_dir, args.episodes, args.seed, args.batch_size, options)
+        if options:  # checked by LeRobot's parser now, not in each of the three runs
+            from lerobot_endowam.benchmark.policy_speed import policy_config
+
+            policy_type = args.policy_type or json.loads((args.checkpoint / "config.json").read_text()).get("type")
+            policy_config(policy_type, args.checkpoint, options)
         stamp = {"policy": os.path.abspath(name) if args.checkpoint is not None else name,
-                 "episodes": args.episodes, "seed": args.seed, "batch_size": args.batch_size}
-        if options:  # absent without options: a folder of an earlier probe stays reusable
-            stamp["policy_options"] = list(options)
+                 "episodes": args.episodes, "seed": args.seed, "batch_size": args.batch_size,
+                 "device": args.device, "policy_options": list(options)}
         ip.claim_work_dir(args.work_dir, stamp)
     except ValueError as e:
         p.error(str(e))
@@ -73,7 +77,9 @@ def main(argv: list[str] | None = None) -> int:
     result["policy"] = os.path.relpath(name) if args.checkpoint is not None and args.checkpoint.is_absolute() else name
     who = f"--checkpoint {result['policy']}" if args.checkpoint is not None else f"--policy-type {name}"
     result["policy_options"] = list(options)
-    result["machine"] = cpu_description()  # outcomes of the same seeds differ between CPUs
+    # Outcomes of the same seeds differ between CPUs; runs reused from the work folder were made
+    # wherever that folder's probe ran.
+    result["machine"] = cpu_description() if args.device == "cpu" else f"device {args.device}"
     result["command"] = f"endowam-instruction-probe {who} --episodes {args.episodes} --seed {args.seed}" + "".join(
         f" --policy-option {o}" for o in options)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -274,33 +274,48 @@ def test_a_given_checkpoint_is_evaluated_and_merged_without_losing_other_rows(be
 
 def test_a_policy_option_reaches_its_evaluation_and_table_4_and_is_recorded(bench, tmp_path, monkeypatch, capsys):
     """--policy-option NAME:KEY=VALUE: lerobot-eval gets --policy.KEY=VALUE, Table 4 measures the
-    policy so configured, the row records it, and the run has its own folder (a plain run's
-    evaluation is never reused for it)."""
+    policy so configured, the row records it, and its evaluation has its own folder, which a plain
+    run of the same checkpoint in the same work dir neither reuses nor clears."""
+    import lerobot.policies.factory as factory
+
     work, out, _ = bench
     ckpt = runner.final_checkpoint(work / "train" / "endowam", 4)
-    rc, _, err = _bench_in_process(tmp_path / "work", tmp_path / "out", "--policies", "endowam", "--no-zero-shot",
-                                   "--checkpoint", f"endowam={ckpt}", "--policy-option", "endowam:use_amp=false",
+    built = []
+    make_policy = factory.make_policy
+    monkeypatch.setattr(factory, "make_policy", lambda cfg, **kw: built.append(cfg) or make_policy(cfg, **kw))
+    given = ["--policies", "endowam", "--no-zero-shot", "--checkpoint", f"endowam={ckpt}"]
+    rc, _, err = _bench_in_process(tmp_path / "work", tmp_path / "out", *given, "--policy-option", "endowam:use_amp=false",
                                    "--policy-option", "endowam:noise_seed=7", monkeypatch=monkeypatch, capsys=capsys)
     assert rc == 0, err[-3000:]
+    assert [(c.use_amp, c.noise_seed) for c in built] == [(False, 7)]  # Table 4's policy, so configured
     results = json.loads((tmp_path / "out" / "benchmark.json").read_text())
     row = results["meta"]["rows"]["endowam"]
     assert row["policy_options"] == ["use_amp=false", "noise_seed=7"]
     evals = [c for c in row["commands"] if "lerobot-eval" in c]
     assert evals and all("--policy.use_amp=false" in c and "--policy.noise_seed=7" in c for c in evals)
     assert results["table4"]["endowam"]["policy_options"] == ["use_amp=false", "noise_seed=7"]
-    folders = list((tmp_path / "work" / "eval" / "endowam").glob("checkpoint_*/options_use_amp=false_noise_seed=7"))
-    assert len(folders) == 1 and (folders[0] / "eval_info.json").is_file()
-    # Refused before any work: malformed, unknown policy or field, wrong type, a policy trained here.
+    optioned = list((tmp_path / "work" / "eval" / "endowam").glob("checkpoint_*_options_use_amp=false_noise_seed=7_*"))
+    assert len(optioned) == 1 and (optioned[0] / "eval_info.json").is_file()
+    rc, _, err = _bench_in_process(tmp_path / "work", tmp_path / "out", *given, monkeypatch=monkeypatch, capsys=capsys)
+    assert rc == 0, err[-3000:]
+    plain = json.loads((tmp_path / "out" / "benchmark.json").read_text())["meta"]["rows"]["endowam"]
+    assert "policy_options" not in plain and not any("--policy.use_amp" in c for c in plain["commands"])
+    assert (optioned[0] / "eval_info.json").is_file()  # the plain run had its own folder
+    # Refused before any work: malformed, unknown policy or field, a value LeRobot's parser refuses,
+    # a key twice, a policy trained here or not selected.
     from lerobot_endowam.cli import endowam_benchmark as cli
 
     base = [*TINY, "--work-dir", str(tmp_path / "refused"), "--output-dir", str(tmp_path / "refused_out")]
-    given = ["--policies", "endowam", "--checkpoint", f"endowam={ckpt}"]
     for argv, message in (([*given, "--policy-option", "endowam:use_amp"], "KEY=VALUE"),
                           ([*given, "--policy-option", "gpt:use_amp=false"], "NAME:KEY=VALUE"),
                           ([*given, "--policy-option", "endowam:no_such_field=1"], "has no field 'no_such_field'"),
-                          ([*given, "--policy-option", "endowam:use_amp=maybe"], "is a bool"),
-                          (["--policy-option", "endowam:use_amp=false"], "would be trained here"),
-                          ([*given, "--policy-option", "lumen_servo:device=cpu"], "set by this command")):  # fmt: skip
+                          ([*given, "--policy-option", "endowam:use_amp=maybe"], "LeRobot's parser refused"),
+                          ([*given, "--policy-option", "endowam:n_action_steps=99"], "LeRobot's parser refused"),
+                          ([*given, "--policy-option", "endowam:use_amp=false", "--policy-option", "endowam:use_amp=true"],
+                           "given twice"),
+                          (["--policy-option", "endowam:use_amp=false"], "not to one trained in this run"),
+                          ([*given, "--policy-option", "lumen_servo:device=cpu"], "set by this command"),
+                          ([*given, "--policy-option", "lumen_servo:n_action_steps=1"], "not among the selected")):  # fmt: skip
         with pytest.raises(SystemExit) as exc:
             cli.main([*base, *argv])
         assert message in capsys.readouterr().err + str(exc.value.code), (argv, message)

@@ -32,16 +32,31 @@ def test_a_policy_that_follows_its_instruction_scores_every_episode():
     for told, row in res["told"].items():
         assert row["followed"] == 3 and row["entered"][told] == 3 and row["entered_stone_calyx"] == 1
         assert row["successes"] == 1  # only where it was told the stone's calyx
-    assert res["seeds_by_distinct_calyces_entered"] == {3: 3}  # each seed: a different calyx per instruction
+    assert res["lumens"]["only_the_told_calyx"] == 3 and sum(res["lumens"].values()) == 3
 
 
 def test_a_policy_that_ignores_its_instruction_is_caught():
     res = ip.tabulate(_policy_that_goes_to(lambda told, target: target))  # always the stone's calyx
     assert res["followed_all"] == 3  # only where the told calyx happens to be the stone's
     assert all(row["entered_stone_calyx"] == 3 for row in res["told"].values())
-    assert res["seeds_by_distinct_calyces_entered"] == {1: 3}
-    assert ip.tabulate(_policy_that_goes_to(lambda told, target: None))["seeds_by_distinct_calyces_entered"] == {0: 3}
+    assert res["lumens"]["same_calyx_whatever_told"] == 3 and sum(res["lumens"].values()) == 3
+    assert ip.tabulate(_policy_that_goes_to(lambda told, target: None))["lumens"]["no_calyx_ever"] == 3
     assert res["by_drawn_target"]["lower"]["upper"] == {"upper": 0, "middle": 0, "lower": 1, "none": 0}
+
+
+def test_lumens_that_enter_one_calyx_under_two_instructions_are_told_from_followers():
+    """Entering only the told calyx (no calyx otherwise) is following; the same calyx under two
+    instructions is not, even if it never enters a calyx under the third."""
+    def choose(told, target):  # seed 3000 (stone lower): told upper -> none, others -> lower; 3001: told only
+        if target == "lower":
+            return None if told == "upper" else "lower"
+        if target == "middle":
+            return told if told != "lower" else None
+        return {"upper": "middle", "middle": "lower", "lower": "upper"}[told]  # stone upper: each wrong
+    res = ip.tabulate(_policy_that_goes_to(choose))
+    assert res["lumens"] == {"same_calyx_whatever_told": 0, "one_calyx_under_two_instructions": 1,
+                             "only_the_told_calyx": 1, "other": 1, "no_calyx_ever": 0}
+    assert "1 enter one calyx under two of the instructions" in ip.markdown(res, "t")
 
 
 def test_the_last_calyx_entered_counts_and_no_calyx_is_its_own_column():
