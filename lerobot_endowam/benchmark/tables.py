@@ -96,18 +96,21 @@ def _rows_of(results: dict) -> dict:
 
 
 def _budget(results: dict, name: str) -> str:
+    """The row's training budget, where its checkpoint comes from, and the --policy.KEY=VALUE options
+    it was evaluated with (e.g. float32 on a CPU that emulates bfloat16)."""
     row = results["meta"].get("rows", {}).get(name, {})
+    options = row.get("policy_options")
+    run_with = f"run with {', '.join(options)}" if options else ""
     if not row.get("steps"):
-        return "—"
+        return run_with or "—"
     budget = f"{row['steps']} x {row['batch_size']}"
     base = row.get("recipe", {}).get("fine_tuned_from", {}).get("recipe")
     if base:  # a fine-tune (DAgger): its base's training counts too
         budget = f"{base['steps']} x {base['batch_size']} + {budget}"
     checkpoint = str(row.get("checkpoint") or "")
-    if not checkpoint:
-        return budget
-    # A checkpoint committed under checkpoints/ ships with the repo; another was evaluated from its run.
-    return budget + (" (shipped)" if checkpoint.startswith("checkpoints/") else " (its run's checkpoint)")
+    if checkpoint:  # one committed under checkpoints/ ships with the repo; another was evaluated from its run
+        budget += " (shipped)" if checkpoint.startswith("checkpoints/") else " (its run's checkpoint)"
+    return budget + (f", {run_with}" if run_with else "")
 
 
 def markdown(results: dict) -> str:

@@ -366,3 +366,6 @@ def test_the_budget_column_says_which_checkpoints_ship():
     assert budget({"steps": 3300, "batch_size": 16, "checkpoint": "outputs/r/train_act/checkpoints/003300/"
                    "pretrained_model"}) == "3300 x 16 (its run's checkpoint)"
     assert budget({}) == "—"
+    assert budget({"steps": 6000, "batch_size": 16, "checkpoint": "checkpoints/endowam_small",
+                   "policy_options": ["use_amp=false"]}) == "6000 x 16 (shipped), run with use_amp=false"
+    assert budget({"policy_options": ["roi_radius=0.8"]}) == "run with roi_radius=0.8"
