@@ -92,20 +92,19 @@ def policy_config(policy_type: str, pretrained_path: str | Path | None, options:
         key = option.partition("=")[0].split(".")[0]
         if key not in known:
             raise ValueError(f"policy option {option!r}: {cls.__name__} has no field {key!r}")
-    if pretrained_path is not None:
-        path = checkpoint_dir(pretrained_path)
-        if not options:
-            return PreTrainedConfig.from_pretrained(path)
-    elif not options:
+    path = None if pretrained_path is None else checkpoint_dir(pretrained_path)
+    if path is None and not options:
         return cls(**fields)
     import draccus
 
     args = [f"--{option}" for option in options]
     try:
-        if pretrained_path is not None:
+        if path is not None:
             return PreTrainedConfig.from_pretrained(path, cli_overrides=args)
         return draccus.parse(cls, args=[*(f"--{k}={v}" for k, v in fields.items()), *args])
     except (Exception, SystemExit) as e:  # draccus ends an unknown nested key in argparse's exit
+        if not options:
+            raise  # a saved config that does not parse: LeRobot's own error
         raise ValueError(f"policy options {list(options)}: LeRobot's parser refused them ({e})") from None
 
 
