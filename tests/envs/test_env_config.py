@@ -144,23 +144,41 @@ def test_seeded_reset_is_reproducible():
         vec.close()
 
 
-# ----------------------------------------------------------------------------- the installed CLIs
-def test_cli_help_lists_endoscope():
+# ----------------------------------------------------------------------------- LeRobot's CLIs
+# The two parse checks run LeRobot's own entry functions in this process (the installed scripts
+# call the same ones; their start-up, ~15 s of imports, is covered by the lerobot-eval run below).
+def _lerobot(script: str, entry: str, monkeypatch, *args: str) -> BaseException:
+    import importlib
+
+    monkeypatch.setattr(sys, "argv", [script, *args])
+    with pytest.raises(BaseException) as e:  # noqa: B017  (the parse ends in SystemExit or an error)
+        getattr(importlib.import_module(f"lerobot.scripts.{script.replace('-', '_')}"), entry)()
+    return e.value
+
+
+def test_cli_help_lists_endoscope(monkeypatch, capsys):
     # lerobot-train's; lerobot-eval reads the same registered EnvConfig (every lerobot-eval run here
     # passes --env.type=endoscope, and the unknown-task test below reads its error).
-    res = _cli("lerobot-train", "--env.type=endoscope", "--help")
-    assert res.returncode == 0, res.stderr[-3000:]
-    out = res.stdout
+    ended = _lerobot("lerobot-train", "main", monkeypatch, "--env.type=endoscope", "--help")
+    assert isinstance(ended, SystemExit) and ended.code == 0
+    out = capsys.readouterr().out
     assert "endoscope" in out and "--env.task" in out and "--env.shift" in out and "--env.image_size" in out
     for task in PROCEDURES:
         assert task in out
 
 
-def test_cli_unknown_task_fails_clearly():
-    res = _cli("lerobot-eval", "--env.type=endoscope", "--env.task=colonoscopy", "--policy.type=lumen_servo")
-    assert res.returncode != 0
-    assert "Unknown endoscope task 'colonoscopy'" in res.stderr
-    assert "ureteroscopy, esophagoscopy, ercp" in res.stderr
+def test_cli_unknown_task_fails_clearly(monkeypatch):
+    # eval_main is what lerobot-eval's main calls after setting up logging (not done here: it is global).
+    ended = _lerobot("lerobot-eval", "eval_main", monkeypatch, "--env.type=endoscope", "--env.task=colonoscopy",
+                     "--policy.type=lumen_servo")
+    chain, err = [], ended
+    while err is not None:  # draccus wraps the config's own ValueError
+        chain.append(str(err))
+        err = err.__cause__ or err.__context__
+    message = "\n".join(chain)
+    assert not isinstance(ended, SystemExit) or ended.code != 0
+    assert "Unknown endoscope task 'colonoscopy'" in message
+    assert "ureteroscopy, esophagoscopy, ercp" in message
 
 
 @pytest.mark.slow
