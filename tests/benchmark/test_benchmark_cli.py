@@ -235,17 +235,28 @@ def test_read_eval_refuses_an_inconsistent_folder(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_given_checkpoint_is_evaluated_and_merged_without_losing_other_rows(bench, tmp_path, monkeypatch, capsys):
+def test_a_given_checkpoint_with_options_is_evaluated_and_merged_without_losing_other_rows(
+    bench, tmp_path, monkeypatch, capsys
+):
     """--checkpoint NAME=PATH: no data build, no training; the run's rows join the existing
     benchmark.json (the other policies' rows stay, each with its own provenance) and files in
-    videos/ that this run did not write stay."""
+    videos/ that this run did not write stay. With --policy-option NAME:KEY=VALUE (one run for both:
+    each run costs a lerobot-eval and the expert's): lerobot-eval gets --policy.KEY=VALUE, Table 4
+    measures the policy so configured, the row records it, and its evaluation has its own folder
+    beside the plain run's, which a plain run of the same checkpoint therefore neither reuses nor clears."""
+    import lerobot.policies.factory as factory
+
     work, out, _ = bench
     ckpt = runner.final_checkpoint(work / "train" / "endowam", 4)
     keep = out / "videos" / "someone_elses.mp4"
     keep.write_bytes(b"not ours")
     before = json.loads((out / "benchmark.json").read_text())
-    rc, _, err = _bench_in_process(tmp_path / "work", out, "--policies", "endowam", "--no-zero-shot",
-                                   "--checkpoint", f"endowam={ckpt}", monkeypatch=monkeypatch, capsys=capsys)
+    built = []
+    make_policy = factory.make_policy
+    monkeypatch.setattr(factory, "make_policy", lambda cfg, **kw: built.append(cfg) or make_policy(cfg, **kw))
+    given = ["--policies", "endowam", "--no-zero-shot", "--checkpoint", f"endowam={ckpt}"]
+    rc, _, err = _bench_in_process(tmp_path / "work", out, *given, "--policy-option", "endowam:use_amp=false",
+                                   "--policy-option", "endowam:noise_seed=7", monkeypatch=monkeypatch, capsys=capsys)
     assert rc == 0, err[-3000:]
     assert not (tmp_path / "work" / "data").exists() and not (tmp_path / "work" / "train").exists()
     results = json.loads((out / "benchmark.json").read_text())
@@ -254,44 +265,14 @@ def test_a_given_checkpoint_is_evaluated_and_merged_without_losing_other_rows(be
     rows = results["meta"]["rows"]
     assert rows["endowam"]["checkpoint"].endswith("pretrained_model") and rows["endowam"]["steps"] == 4
     assert rows["lumen_servo"]["commit"] == before["meta"]["commit"]
+    assert "policy_options" not in rows["lumen_servo"]
     # Table 4's speeds of a row are its own run's: the row names the machine that measured them.
     assert rows["endowam"]["machine"] == results["meta"]["machine"] and "CPU cores" in rows["endowam"]["machine"]
     assert keep.read_bytes() == b"not ours" and (out / "videos" / "endowam_ercp.mp4").is_file()
-    # Refused before any work.
-    from lerobot_endowam.cli import endowam_benchmark as cli
-
-    base = [*TINY, "--work-dir", str(tmp_path / "refused"), "--output-dir", str(tmp_path / "refused_out")]
-    with pytest.raises(SystemExit):
-        cli.main([*base, "--checkpoint", "endowam=/nonexistent"])
-    assert "is not a pretrained_model folder" in capsys.readouterr().err
-    for argv, message in ((["--policies", "lumen_servo", "--checkpoint", f"endowam={ckpt}"], "not among the selected --policies"),
-                          (["--policies", "endowam_none", "--checkpoint", f"endowam_none={ckpt}"],
-                           "its variant is 'fg', endowam_none is 'none'")):  # fmt: skip
-        with pytest.raises(SystemExit, match=message):
-            cli.main([*base, *argv])
-    assert not (tmp_path / "refused").exists() and not (tmp_path / "refused_out").exists()
-
-
-def test_a_policy_option_reaches_its_evaluation_and_table_4_and_is_recorded(bench, tmp_path, monkeypatch, capsys):
-    """--policy-option NAME:KEY=VALUE: lerobot-eval gets --policy.KEY=VALUE, Table 4 measures the
-    policy so configured, the row records it, and its evaluation has its own folder beside the plain
-    run's, which a plain run of the same checkpoint therefore neither reuses nor clears."""
-    import lerobot.policies.factory as factory
-
-    work, out, _ = bench
-    ckpt = runner.final_checkpoint(work / "train" / "endowam", 4)
-    built = []
-    make_policy = factory.make_policy
-    monkeypatch.setattr(factory, "make_policy", lambda cfg, **kw: built.append(cfg) or make_policy(cfg, **kw))
-    given = ["--policies", "endowam", "--no-zero-shot", "--checkpoint", f"endowam={ckpt}"]
-    rc, _, err = _bench_in_process(tmp_path / "work", tmp_path / "out", *given, "--policy-option", "endowam:use_amp=false",
-                                   "--policy-option", "endowam:noise_seed=7", monkeypatch=monkeypatch, capsys=capsys)
-    assert rc == 0, err[-3000:]
-    assert [(c.use_amp, c.noise_seed) for c in built] == [(False, 7)]  # Table 4's policy, so configured
-    results = json.loads((tmp_path / "out" / "benchmark.json").read_text())
-    row = results["meta"]["rows"]["endowam"]
-    assert row["policy_options"] == ["use_amp=false", "noise_seed=7"]
-    evals = [c for c in row["commands"] if "lerobot-eval" in c]
+    # The options: Table 4's policy so configured, the row and its commands record them.
+    assert [(c.use_amp, c.noise_seed) for c in built] == [(False, 7)]
+    assert rows["endowam"]["policy_options"] == ["use_amp=false", "noise_seed=7"]
+    evals = [c for c in rows["endowam"]["commands"] if "lerobot-eval" in c]
     assert evals and all("--policy.use_amp=false" in c and "--policy.noise_seed=7" in c for c in evals)
     assert results["table4"]["endowam"]["policy_options"] == ["use_amp=false", "noise_seed=7"]
     optioned = list((tmp_path / "work" / "eval" / "endowam").glob("checkpoint_*_options_use_amp=false_noise_seed=7_*"))
@@ -299,12 +280,17 @@ def test_a_policy_option_reaches_its_evaluation_and_table_4_and_is_recorded(benc
     # Beside the plain run's folder, not inside it: a plain run clears its own folder before it starts.
     plain = optioned[0].parent / optioned[0].name.split("_options_")[0]
     assert plain.name.startswith("checkpoint_") and plain not in optioned[0].parents
-    # Refused before any work: malformed, unknown policy or field, a value LeRobot's parser refuses,
+    # Refused before any work: a checkpoint that is no pretrained_model folder, not selected, of another
+    # variant; an option malformed, of an unknown policy or field, a value LeRobot's parser refuses,
     # a key twice, a policy trained here or not selected.
     from lerobot_endowam.cli import endowam_benchmark as cli
 
     base = [*TINY, "--work-dir", str(tmp_path / "refused"), "--output-dir", str(tmp_path / "refused_out")]
-    for argv, message in (([*given, "--policy-option", "endowam:use_amp"], "KEY=VALUE"),
+    for argv, message in ((["--checkpoint", "endowam=/nonexistent"], "is not a pretrained_model folder"),
+                          (["--policies", "lumen_servo", "--checkpoint", f"endowam={ckpt}"], "not among the selected --policies"),
+                          (["--policies", "endowam_none", "--checkpoint", f"endowam_none={ckpt}"],
+                           "its variant is 'fg', endowam_none is 'none'"),
+                          ([*given, "--policy-option", "endowam:use_amp"], "KEY=VALUE"),
                           ([*given, "--policy-option", "gpt:use_amp=false"], "NAME:KEY=VALUE"),
                           ([*given, "--policy-option", "endowam:no_such_field=1"], "has no field 'no_such_field'"),
                           ([*given, "--policy-option", "endowam:use_amp=maybe"], "LeRobot's parser refused"),

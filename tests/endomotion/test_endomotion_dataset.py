@@ -140,13 +140,8 @@ def test_rerun_of_a_finished_build_does_nothing(mini, capsys):
     assert sorted(p.relative_to(mini) for p in mini.rglob("*")) == before
 
 
-def _build_cli(args, **kw):
-    return subprocess.run([str(BIN / "endowam-build-dataset"), *args, "--no-progress"], env=ENV, capture_output=True,
-                          text=True, timeout=600, **kw)
-
-
 @pytest.mark.slow
-def test_two_shards_merge_with_lerobot_edit_dataset(tmp_path, capsys):
+def test_two_shards_merge_with_lerobot_edit_dataset(tmp_path, capsys, monkeypatch):
     common = ["--repo-id", "local/endomotion_shards", "--episodes-per-task", "2", "--seed", "10", "--tasks", "ercp",
               "--rolls", "2", "--image-size", str(SIZE), "--no-progress"]
     roots = [tmp_path / f"shard{i}" for i in range(2)]
@@ -154,12 +149,14 @@ def test_two_shards_merge_with_lerobot_edit_dataset(tmp_path, capsys):
         summary, _ = run_main(["--root", str(root), "--shard", f"{i}/2", *common], capsys)
         assert summary["episodes"] == 2 and summary["shard"] == f"{i}/2"
     merged = tmp_path / "merged"
-    res = subprocess.run([str(BIN / "lerobot-edit-dataset"), "--new_repo_id=local/endomotion_merged",
-                          f"--new_root={merged}", "--operation.type=merge",
-                          "--operation.repo_ids=['local/endomotion_shards','local/endomotion_shards']",
-                          f"--operation.roots=['{roots[0]}','{roots[1]}']"],
-                         env=ENV, capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
+    # lerobot-edit-dataset's own entry function, in this process (its main adds only global logging set-up).
+    from lerobot.scripts.lerobot_edit_dataset import edit_dataset
+
+    monkeypatch.setattr(sys, "argv", ["lerobot-edit-dataset", "--new_repo_id=local/endomotion_merged",
+                                      f"--new_root={merged}", "--operation.type=merge",
+                                      "--operation.repo_ids=['local/endomotion_shards','local/endomotion_shards']",
+                                      f"--operation.roots=['{roots[0]}','{roots[1]}']"])
+    edit_dataset()
     ds = LeRobotDataset("local/endomotion_merged", root=merged, video_backend="pyav")
     eps = episode_table(ds)
     assert ds.num_episodes == 4 and sorted(eps.values()) == sorted(
@@ -173,7 +170,7 @@ def test_two_shards_merge_with_lerobot_edit_dataset(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_interrupted_build_resumes_without_duplicates(tmp_path):
+def test_interrupted_build_resumes_without_duplicates(tmp_path, capsys):
     root = tmp_path / "resume"
     args = ["--root", str(root), "--repo-id", "local/endomotion_resume", "--episodes-per-task", "3", "--seed", "20",
             "--tasks", "esophagoscopy", "--rolls", "2", "--image-size", str(SIZE)]
@@ -196,9 +193,7 @@ def test_interrupted_build_resumes_without_duplicates(tmp_path):
             proc.kill()
     assert not root.exists()  # nothing that looks complete
     assert list(parts.glob("*.tmp"))
-    res = _build_cli(args)
-    assert res.returncode == 0, res.stderr[-3000:]
-    summary = json.loads(res.stdout.strip().splitlines()[-1])
+    summary, _ = run_main([*args, "--no-progress"], capsys)  # the resumed run in this process
     assert summary["resumed_parts"] >= 1 and summary["episodes"] == 6
     ds = LeRobotDataset("local/endomotion_resume", root=root, video_backend="pyav")
     eps = episode_table(ds)
