@@ -1,6 +1,9 @@
 """Entry module found by LeRobot's plugin discovery (distribution name == module name).
 
-Importing it registers the `endoscope` env config and the EndoWAM / lumen_servo policy configs.
+Importing it registers the `endoscope` env config and the EndoWAM / lumen_servo policy configs
+(`lerobot_endowam.plugin.register`).
 """
 
-import lerobot_endowam  # noqa: F401  (registration side effects)
+from lerobot_endowam import plugin
+
+plugin.register()

@@ -1,11 +1,7 @@
 """EndoWAM LeRobot plugin.
 
-Importing it registers, with LeRobot's draccus registries, the `endoscope` env config
-(`--env.type=endoscope`) and the `endowam` and `lumen_servo` policy configs
-(`--policy.type=endowam`, `--policy.type=lumen_servo`).
+Importing this package registers nothing with LeRobot and imports no LeRobot: the registrations
+(the `endoscope` env config, the `endowam` and `lumen_servo` policy configs) are made by
+`lerobot_endowam.plugin.register()`, which LeRobot's plugin discovery runs through the entry
+module `lerobot_policy_endowam`.
 """
-
-import lerobot_env_endoscope.config  # noqa: F401  (registers EnvConfig "endoscope")
-
-from .policies.endowam import configuration_endowam  # noqa: F401  (registers PreTrainedConfig "endowam")
-from .policies.lumen_servo import configuration_lumen_servo  # noqa: F401  (registers PreTrainedConfig "lumen_servo")

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..plugin import register
 from .policy_speed import checkpoint_dir, env_config, load_saved_policy
 
 # Exact PNG geometry (pixels): every size is a whole number of inches at DPI, so savefig's
@@ -41,6 +42,7 @@ def load_endowam(path: str | Path, device: str = "cpu") -> tuple[Any, Any]:
     """(policy in eval mode, preprocessor) of a saved EndoWAM dir, on `device`."""
     from lerobot.configs.policies import PreTrainedConfig
 
+    register()
     d = checkpoint_dir(path)
     cfg = PreTrainedConfig.from_pretrained(d)
     if cfg.type != "endowam":

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from ..endomotion.fingerprint import file_digest
+from ..plugin import register
 from .catalog import PROCEDURES
 from .runner import EvalRun, eval_job, read_eval, run_jobs
 
@@ -146,6 +147,7 @@ def baseline_heldout_frames(checkpoint: Path, root: Path, max_samples: int, batc
 
     from lerobot_endowam.policies.endowam.modeling_endowam import action_labels, chunk_labels
 
+    register()
     policy = get_policy_class(policy_type(checkpoint)).from_pretrained(checkpoint).eval()
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
     n_bins, now = dataset_bins(root), current_action_index(policy.config)

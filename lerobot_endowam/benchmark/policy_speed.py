@@ -24,13 +24,17 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..plugin import register
+
 SEED = 1000  # first episode seed of the evaluation protocol; later episodes take SEED + 1, ...
 
 
 def config_class(policy_type: str) -> type:
     """The registered PreTrainedConfig subclass of policy_type, or a ValueError naming the known ones."""
-    import lerobot.policies  # noqa: F401  (registers LeRobot's own configs; ours are registered by this package)
+    import lerobot.policies  # noqa: F401  (registers LeRobot's own configs)
     from lerobot.configs.policies import PreTrainedConfig
+
+    register()  # ours
 
     known = sorted(PreTrainedConfig.get_known_choices())
     if policy_type not in known:
@@ -59,6 +63,7 @@ def load_saved_policy(path: str | Path, device: str = "cpu") -> tuple[Any, Any, 
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
+    register()  # a saved config names its type: ours must be known
     d = checkpoint_dir(path)
     cfg = PreTrainedConfig.from_pretrained(d)
     cfg.device = device

@@ -19,8 +19,10 @@ def push(checkpoint: Path, repo_id: str, private: bool = False) -> str:
     from lerobot.configs.train import TrainPipelineConfig
     from lerobot.policies.factory import make_pre_post_processors
 
+    from lerobot_endowam.plugin import register
     from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
 
+    register()  # the train config names the env type
     policy = EndoWAMPolicy.from_pretrained(checkpoint)
     policy.config.repo_id, policy.config.private = repo_id, private
     cfg = TrainPipelineConfig.from_pretrained(checkpoint)
