@@ -57,15 +57,18 @@ def checkpoint_dir(path: str | Path) -> Path:
     return d
 
 
-def load_saved_policy(path: str | Path, device: str = "cpu") -> tuple[Any, Any, Any]:
+def load_saved_policy(path: str | Path, device: str = "cpu", options: tuple[str, ...] = ()) -> tuple[Any, Any, Any]:
     """(policy in eval mode, pre-processor, post-processor) of a saved pretrained_model dir, all on
-    `device` (a GPU-trained checkpoint would otherwise load onto its training device)."""
+    `device` (a GPU-trained checkpoint would otherwise load onto its training device), its config
+    with `options` (KEY=VALUE, as lerobot-eval's --policy.KEY=VALUE; `policy_config`)."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
     register()  # a saved config names its type: ours must be known
     d = checkpoint_dir(path)
     cfg = PreTrainedConfig.from_pretrained(d)
+    if options:
+        cfg = policy_config(cfg.type, d, options)
     cfg.device = device
     policy = get_policy_class(cfg.type).from_pretrained(d, config=cfg).eval()
     pre, post = make_pre_post_processors(

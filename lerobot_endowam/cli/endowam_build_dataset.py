@@ -5,7 +5,7 @@
         [--detector-noise realistic|off] [--every-target]
     endowam-build-dataset --benchmark        # the README's demo size in a temporary folder, timed
     endowam-build-dataset --root DIR --repo-id ID --episodes-per-task N --seed S \
-        --driver-policy CKPT [--driver-beta 0.5] [--base-dataset ROOT]   # DAgger (endomotion/dagger.py)
+        --driver-policy CKPT [--driver-beta 0.5] [--base-dataset ROOT] [--driver-option use_amp=false]   # DAgger (endomotion/dagger.py)
 
 Resumable: rerun the same command after an interruption. Env seeds 1000-1999 belong to the
 evaluation protocol and are refused (see lerobot_endowam.endomotion.trajectory_plan). The per-procedure table
@@ -22,7 +22,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from .args import add_rule_options, rule_options
+from .args import add_rule_options, policy_option, rule_options
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -64,6 +64,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--driver-policy", type=Path, default=None, metavar="CKPT",
                    help="DAgger: a saved policy (pretrained_model dir, or a pixel-probe file from endowam-pixel-probe --save-net) drives the rollouts instead of the expert; "
                         "every outcome is kept and labelled by the annotator + rule")
+    p.add_argument("--driver-option", type=policy_option, action="append", default=[], metavar="KEY=VALUE",
+                   help="DAgger: an option of the driver policy's config, as lerobot-eval's --policy.KEY=VALUE "
+                        "(repeatable; e.g. use_amp=false on a CPU without bfloat16 arithmetic, where torch "
+                        "emulates it); recorded in the build plan")
     p.add_argument("--driver-beta", type=float, default=0.5,
                    help="DAgger: chance per step that the expert's command is executed instead (default 0.5)")
     p.add_argument("--base-dataset", type=Path, default=None, metavar="ROOT",
@@ -98,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             tasks=tuple(args.tasks), rolls=args.rolls, image_size=args.image_size, bins=args.bins,
             shard=parse_shard(args.shard), num_workers=args.num_workers, push_to_hub=args.push_to_hub,
             annotator=annotator_config(args.detector_noise, target_distance=args.target_distance), driver_policy=args.driver_policy,
-            driver_beta=args.driver_beta, base_dataset=args.base_dataset, every_target=args.every_target,
+            driver_beta=args.driver_beta, driver_options=tuple(args.driver_option), base_dataset=args.base_dataset, every_target=args.every_target,
             rule_options=options,
         )
         check(config)  # bad input fails here, before any work

@@ -66,6 +66,9 @@ class BuildConfig:
     annotator: AnnotatorConfig = field(default_factory=lambda: annotator_config(DATASET_DETECTOR_NOISE))
     driver_policy: Path | None = None  # DAgger: a saved policy drives the rollouts
     driver_beta: float = 0.5  # chance per step that the expert's command is executed instead
+    # DAgger: the driver's config options (KEY=VALUE, lerobot-eval's --policy.KEY=VALUE), e.g.
+    # use_amp=false on a CPU that emulates bfloat16; part of the plan (they change the rollouts).
+    driver_options: tuple[str, ...] = ()
     base_dataset: Path | None = None  # DAgger: an EndoMotion dataset merged first (the aggregate)
     every_target: bool = False  # each slot once per target of its procedure, in the same lumen
 
@@ -95,7 +98,8 @@ class BuildConfig:
         if self.driver_policy is not None:
             from .dagger import driver_digest
 
-            out["driver"] = {"weights": driver_digest(self.driver_policy), "beta": self.driver_beta}
+            out["driver"] = {"weights": driver_digest(self.driver_policy), "beta": self.driver_beta,
+                             **({"options": list(self.driver_options)} if self.driver_options else {})}
         if self.base_dataset is not None:
             out["base"] = {"fingerprint": dataset_fingerprint(self.base_dataset),
                            "plan": json.loads((Path(self.base_dataset) / export.BUILD_INFO).read_text())["plan"]}
@@ -148,12 +152,14 @@ def check(config: BuildConfig) -> str:
 def _check_dagger(config: BuildConfig) -> None:
     if config.base_dataset is not None and config.driver_policy is None:
         raise ValueError("--base-dataset aggregates on-policy data: it needs --driver-policy")
+    if config.driver_options and config.driver_policy is None:
+        raise ValueError("--driver-option configures the --driver-policy: give one")
     if config.driver_policy is None:
         return
     from .dagger import check_driver
 
     try:
-        check_driver(config.driver_policy, config.image_size)
+        check_driver(config.driver_policy, config.image_size, tuple(config.driver_options))
     except ValueError as e:
         raise ValueError(f"--driver-policy: {e}") from None
     if not isinstance(config.driver_beta, int | float) or not 0.0 <= config.driver_beta <= 1.0:
@@ -206,15 +212,15 @@ _ENVS: dict = {}
 _DRIVERS: dict = {}
 
 
-def _driver(path: Path, task: str):
+def _driver(path: Path, task: str, options: tuple[str, ...]):
     from .dagger import is_probe, load_driver
 
-    key = (path, task) if is_probe(path) else path  # a policy serves every procedure, a probe one
+    key = (path, task) if is_probe(path) else (path, options)  # a policy serves every procedure, a probe one
     if key not in _DRIVERS:
         import torch
 
         torch.set_num_threads(1)  # a build worker process: one core each
-        _DRIVERS[key] = load_driver(path, task)
+        _DRIVERS[key] = load_driver(path, task, options)
     return _DRIVERS[key]
 
 
@@ -238,7 +244,8 @@ def build_slot(config: BuildConfig, slot: trajectory_plan.Slot) -> dict:
     attempts, seconds, sim_frames = [], dict.fromkeys(STAGES, 0.0), 0
     rec = None
     # On-policy slots record once and keep any outcome: the failure is what DAgger learns from.
-    driver = None if config.driver_policy is None else _driver(Path(config.driver_policy), slot.task)
+    driver = (None if config.driver_policy is None
+              else _driver(Path(config.driver_policy), slot.task, tuple(config.driver_options)))
     for seed in slot.seeds[:1] if driver else slot.seeds:
         if driver:
             rec = record(env, seed, ActionNoise(burst_rate=0.0), driver=driver, beta=config.driver_beta,

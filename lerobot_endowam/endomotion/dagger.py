@@ -18,6 +18,7 @@ before spending a policy's training time on it.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -30,9 +31,12 @@ def is_probe(path: str | Path) -> bool:
     return Path(path).is_file()
 
 
-def check_driver(path: str | Path, image_size: int) -> None:
-    """Refuse a driver that cannot drive this build, before any rollout. Raises ValueError."""
+def check_driver(path: str | Path, image_size: int, options: tuple[str, ...] = ()) -> None:
+    """Refuse a driver that cannot drive this build, or `options` its config refuses, before any
+    rollout. Raises ValueError."""
     if is_probe(path):
+        if options:
+            raise ValueError(f"{path} is a pixel probe, which has no policy config for the options {list(options)}")
         from ..benchmark.pixel_probe import load_probe, require_current_frame
 
         net = load_probe(path)
@@ -41,12 +45,15 @@ def check_driver(path: str | Path, image_size: int) -> None:
                              f"build with --image-size {net.image_size}")  # fmt: skip
         require_current_frame(net)
         return
-    from ..benchmark.policy_speed import checkpoint_dir
+    from ..benchmark.policy_speed import checkpoint_dir, policy_config
 
     try:
         checkpoint_dir(path)
     except FileNotFoundError as e:
         raise ValueError(str(e)) from None
+    if options:  # LeRobot's own parse of the saved config with them (what the driver will load)
+        policy_type = json.loads((Path(path) / "config.json").read_text()).get("type")
+        policy_config(policy_type, path, options)
 
 
 def driver_digest(path: str | Path) -> str:
@@ -54,14 +61,14 @@ def driver_digest(path: str | Path) -> str:
     return file_digest(Path(path) if is_probe(path) else Path(path) / "model.safetensors")
 
 
-def load_driver(path: str | Path, task: str):
+def load_driver(path: str | Path, task: str, options: tuple[str, ...] = ()):
     """The `rollouts.Driver` saved at `path` for procedure `task` (a probe is told its procedure; a
-    policy reads the env's instruction)."""
+    policy reads the env's instruction), a policy's config with `options` (`check_driver`)."""
     if is_probe(path):
         from ..benchmark.pixel_probe import ProbeDriver, load_probe
 
         return ProbeDriver(load_probe(path), task)
-    return PolicyDriver(path)
+    return PolicyDriver(path, options=options)
 
 
 def env_batch(obs: dict, task: str) -> dict:
@@ -82,12 +89,12 @@ class PolicyDriver:
     lerobot-eval feeds it: the vector env's observation layout, `preprocess_observation`, the task
     string, the checkpoint's own pre- and post-processors, `select_action`."""
 
-    def __init__(self, path: str | Path, device: str = "cpu") -> None:
+    def __init__(self, path: str | Path, device: str = "cpu", options: tuple[str, ...] = ()) -> None:
         import torch
 
         from ..benchmark.policy_speed import load_saved_policy
 
-        self.policy, self.pre, self.post = load_saved_policy(path, device)
+        self.policy, self.pre, self.post = load_saved_policy(path, device, options)
         self._torch = torch
 
     def reset(self) -> None:

@@ -84,10 +84,12 @@ def test_aggregate_keeps_the_base_first_and_every_on_policy_outcome(tmp_path, ca
     policy = save_tiny_endowam(tmp_path / "policy", SIZE, use_state=True)
     agg = tmp_path / "agg"
     summary = _build(["--root", str(agg), "--repo-id", "local/agg", "--seed", "100", *common,
-                      "--driver-policy", str(policy), "--driver-beta", "0.25", "--base-dataset", str(base)], capsys)
+                      "--driver-policy", str(policy), "--driver-beta", "0.25", "--base-dataset", str(base),
+                      "--driver-option", "noise_seed=3"], capsys)
     assert summary["trajectories"] == 1 and summary["episodes"] == 2
     plan = json.loads((agg / BUILD_INFO).read_text())["plan"]
-    assert plan["driver"] == {"weights": file_digest(policy / "model.safetensors"), "beta": 0.25}
+    assert plan["driver"] == {"weights": file_digest(policy / "model.safetensors"), "beta": 0.25,
+                              "options": ["noise_seed=3"]}
     assert plan["base"]["plan"] == json.loads((base / BUILD_INFO).read_text())["plan"]
 
     ds_base = LeRobotDataset("local/base", root=base, video_backend="pyav")
@@ -150,16 +152,39 @@ def test_a_saved_pixel_probe_drives_the_recording(tmp_path):
     (["--driver-policy", "PROBE64"], "reads 64 px frames, the build renders 128; build with --image-size 64"),
     (["--driver-policy", "JUNK"], "is not a saved pixel probe"),
     (["--gains", "0.33", "0"], "--gains 0.33 0.0: roll_gain and bend_gain must be in (0, 1]"),
+    (["--driver-option", "use_amp=false"], "--driver-option configures the --driver-policy: give one"),
+    (["--driver-policy", "POLICY", "--driver-option", "no_such_field=1"], "has no field 'no_such_field'"),
+    (["--driver-policy", "POLICY", "--driver-option", "use_amp=maybe"], "LeRobot's parser refused"),
+    (["--driver-policy", "PROBE", "--driver-option", "use_amp=false"], "is a pixel probe, which has no policy config"),
 ])
 def test_bad_dagger_input_fails_before_any_work(tmp_path, capsys, extra, message):
     policy = save_tiny_endowam(tmp_path / "policy", SIZE)
     junk = tmp_path / "junk.pt"
     junk.write_text("not a network")
     subst = {"BASE": str(tmp_path / "base"), "MISSING": str(tmp_path / "missing"), "POLICY": str(policy),
-             "PROBE64": str(save_biased_probe(tmp_path / "p64.pt", [2, 2, 2], 64)), "JUNK": str(junk)}
+             "PROBE64": str(save_biased_probe(tmp_path / "p64.pt", [2, 2, 2], 64)), "JUNK": str(junk),
+             "PROBE": str(save_biased_probe(tmp_path / "p.pt", [2, 2, 2]))}
     root = tmp_path / "ds"
     with pytest.raises(SystemExit) as e:
         build_dataset.main(["--root", str(root), "--repo-id", "local/x", "--episodes-per-task", "1",
                             *[subst.get(x, x) for x in extra], "--no-progress"])
     assert e.value.code == 2 and message in capsys.readouterr().err
     assert not root.exists() and not root.with_name("ds.partial").exists()
+
+
+def test_driver_options_reach_the_driver_and_the_plan(tmp_path):
+    """--driver-option KEY=VALUE: the driver policy loads its saved config with them (LeRobot's parser,
+    as lerobot-eval's --policy.KEY=VALUE), and the build's plan records them (they change the rollouts);
+    without options the plan is what it was before the flag existed."""
+    from lerobot_endowam.endomotion.dagger import PolicyDriver
+
+    policy = save_tiny_endowam(tmp_path / "policy", SIZE)
+    saved = json.loads((policy / "config.json").read_text())
+    assert saved["use_amp"] is False and saved["noise_seed"] != 7
+    driver = PolicyDriver(policy, options=("use_amp=true", "noise_seed=7"))
+    assert driver.policy.config.use_amp is True and driver.policy.config.noise_seed == 7
+    assert PolicyDriver(policy).policy.config.noise_seed == saved["noise_seed"]
+    cfg = BuildConfig(root=tmp_path / "ds", repo_id="local/x", episodes_per_task=1, driver_policy=policy,
+                      driver_options=("use_amp=false",))
+    assert cfg.plan()["driver"] == {"weights": file_digest(policy / "model.safetensors"), "beta": 0.5,
+                                    "options": ["use_amp=false"]}
