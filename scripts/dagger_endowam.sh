@@ -14,7 +14,9 @@
 #      DAGGER_DEV_EPISODES, 8, dev seeds per procedure from 3000; into DAGGER_CURVE_OUT, results/learning_curve);
 #   5. the last checkpoint's pretrained_model (no optimizer state) to DAGGER_SHIP; with
 #      DAGGER_PICK=dev_best the checkpoint of the run that succeeds most on the curve's dev seeds.
-# Every stage resumes. Work files go to DAGGER_DIR (outputs/dagger), the BC data to RECIPE_DIR.
+# A driver saved under bfloat16 autocast runs and is fine-tuned in float32 on a CPU that emulates
+# bfloat16 (DAGGER_BFLOAT16=1 keeps it). Every stage resumes. Work files go to DAGGER_DIR
+# (outputs/dagger), the BC data to RECIPE_DIR.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ./scripts/setup.sh
@@ -68,6 +70,19 @@ if [ ! -f "$DRIVER/model.safetensors" ]; then
   echo "error: DAGGER_DRIVER=$DRIVER holds no model.safetensors (a pretrained_model dir, e.g. checkpoints/endowam_small)" >&2
   exit 2
 fi
+# A driver saved under bfloat16 autocast (the shipped map checkpoints) on a CPU that only emulates
+# bfloat16: its rollouts and the fine-tune run in float32 (the same weights; the fine-tune's
+# checkpoints then save use_amp false) and the script says so; DAGGER_BFLOAT16=1 keeps bfloat16.
+driver_opts=() train_opts=()
+if amp_emulated "$DRIVER"; then
+  if [ "${DAGGER_BFLOAT16:-0}" = 1 ]; then
+    echo "note: this CPU emulates bfloat16 (no AVX512-BF16/AMX): DAGGER_BFLOAT16=1 keeps $DRIVER's use_amp, several times slower" >&2
+  else
+    driver_opts=(--driver-option use_amp=false) train_opts=(--policy.use_amp=false)
+    echo "note: this CPU emulates bfloat16 (no AVX512-BF16/AMX): $DRIVER drives and is fine-tuned in float32" \
+         "(--driver-option use_amp=false, --policy.use_amp=false); DAGGER_BFLOAT16=1 keeps bfloat16" >&2
+  fi
+fi
 mkdir -p "$W"
 t0=$(date +%s)
 
@@ -76,14 +91,15 @@ recipe_datasets "$R" "${RECIPE_EPISODES:-20}" "$NOISE"
 stamp "on-policy data: $EPISODES rollouts per procedure ($TASKS) from seed $SEED driven by $DRIVER (beta $BETA), merged after $BASE"
 .venv/bin/endowam-build-dataset $(label_args) --root "$W/aggregate" --repo-id local/endomotion_dagger \
   --tasks $TASKS --episodes-per-task "$EPISODES" --seed "$SEED" --num-workers 2 --detector-noise "$NOISE" \
-  --driver-policy "$DRIVER" --driver-beta "$BETA" --base-dataset "$BASE"
+  --driver-policy "$DRIVER" --driver-beta "$BETA" --base-dataset "$BASE" ${driver_opts[@]+"${driver_opts[@]}"}
 
 t_data=$(date +%s)
 stamp "fine-tuning $DRIVER on the aggregate (batch 16)"
 train_or_resume "$W/train" "$STEPS" --policy.path="$DRIVER" \
   --dataset.repo_id=local/endomotion_dagger --dataset.root="$W/aggregate" \
   --batch_size=16 --num_workers=1 --save_freq=$((STEPS / 4)) --log_freq=100 \
-  --env_eval_freq=0 --policy.device=cpu --policy.push_to_hub=false --seed="$TRAIN_SEED" --job_name=endowam_small_dagger
+  --env_eval_freq=0 --policy.device=cpu --policy.push_to_hub=false --seed="$TRAIN_SEED" --job_name=endowam_small_dagger \
+  ${train_opts[@]+"${train_opts[@]}"}
 
 t_train=$(date +%s)
 stamp "learning curve"
@@ -101,6 +117,6 @@ if [ "$PICK" = dev_best ]; then
 fi
 recipe_card_once "$final" --dataset "$W/aggregate" --heldout "$R/heldout" --steps "$step" --episodes "$EPISODES" \
   --batch-size 16 --data-seconds $((t_data - t0)) --train-seconds $((t_train - t_data)) --base "$DRIVER" \
-  --command "RECIPE_DIR=$R RECIPE_EPISODES=${RECIPE_EPISODES:-20} DAGGER_DRIVER=$DRIVER DAGGER_BC_STEPS=$BC_STEPS DAGGER_STEPS=$STEPS DAGGER_EPISODES=$EPISODES DAGGER_BETA=$BETA DAGGER_SEED=$SEED DAGGER_TRAIN_SEED=$TRAIN_SEED DAGGER_BASE=$BASE DAGGER_TASKS='$TASKS' DAGGER_PICK=$PICK DAGGER_DIR=$W DAGGER_LABEL=$LABEL DAGGER_DEV_EPISODES=$DEV_EPISODES DAGGER_CURVE_OUT=$CURVE ./scripts/dagger_endowam.sh$which"
+  --command "RECIPE_DIR=$R RECIPE_EPISODES=${RECIPE_EPISODES:-20} DAGGER_DRIVER=$DRIVER DAGGER_BC_STEPS=$BC_STEPS DAGGER_STEPS=$STEPS DAGGER_EPISODES=$EPISODES DAGGER_BETA=$BETA DAGGER_SEED=$SEED DAGGER_TRAIN_SEED=$TRAIN_SEED DAGGER_BASE=$BASE DAGGER_TASKS='$TASKS' DAGGER_PICK=$PICK DAGGER_DIR=$W DAGGER_LABEL=$LABEL DAGGER_DEV_EPISODES=$DEV_EPISODES DAGGER_CURVE_OUT=$CURVE DAGGER_BFLOAT16=${DAGGER_BFLOAT16:-0} ./scripts/dagger_endowam.sh$which"
 ship "$final" "$SHIP" DAGGER_SHIP || exit 0
 stamp "done"

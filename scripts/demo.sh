@@ -15,7 +15,7 @@ export MUJOCO_GL=egl HF_HUB_OFFLINE=1
 precision=()
 bf16_check=0
 # (0: bfloat16 in hardware, or a GPU, which endowam-benchmark picks when there is one; 3: emulated)
-.venv/bin/python -c 'import sys, torch; from lerobot_endowam.policies.endowam.modeling_endowam import cpu_has_bfloat16; sys.exit(0 if torch.cuda.is_available() or cpu_has_bfloat16() else 3)' || bf16_check=$?
+.venv/bin/python -c 'import sys, torch; from lerobot_endowam.precision import cpu_has_bfloat16; sys.exit(0 if torch.cuda.is_available() or cpu_has_bfloat16() else 3)' || bf16_check=$?
 [ "$bf16_check" = 0 ] || [ "$bf16_check" = 3 ] || { echo "[demo] could not read the CPU's bfloat16 support (exit $bf16_check)" >&2; exit 1; }
 if [ "$bf16_check" = 3 ]; then
   if [ "${DEMO_BFLOAT16:-0}" = 1 ]; then

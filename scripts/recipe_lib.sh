@@ -101,13 +101,27 @@ fast_args() {
   case "${RECIPE_FAST:-off}" in
     off) ;;
     on)
-      if ! .venv/bin/python -c "from lerobot_endowam.policies.endowam.modeling_endowam import cpu_has_bfloat16 as f; raise SystemExit(not f())"; then
+      if ! .venv/bin/python -c "from lerobot_endowam.precision import cpu_has_bfloat16 as f; raise SystemExit(not f())"; then
         echo "error: RECIPE_FAST=on needs a CPU with bfloat16 arithmetic (AVX512-BF16 or AMX); this one emulates it and a step would be an order of magnitude slower" >&2
         exit 2
       fi
       echo "--policy.compile_model=true --policy.use_amp=true" ;;
     *) echo "error: RECIPE_FAST must be on or off, got '${RECIPE_FAST}'" >&2; exit 2 ;;
   esac
+}
+
+# amp_emulated CKPT: succeeds when the pretrained_model folder CKPT runs under bfloat16 autocast (its
+# config's use_amp) and this CPU has no bfloat16 arithmetic (no AVX512-BF16/AMX): torch emulates it
+# there, a training step of the small preset 11x and an evaluation 3.3x slower than float32.
+amp_emulated() {
+  [ -f "$1/config.json" ] || return 1  # a pixel-probe driver (one file) has no such config
+  .venv/bin/python - "$1/config.json" <<'PY'
+import json, sys
+if not json.load(open(sys.argv[1])).get("use_amp"):
+    sys.exit(1)
+from lerobot_endowam.precision import cpu_has_bfloat16  # torch alone
+sys.exit(0 if not cpu_has_bfloat16() else 1)
+PY
 }
 
 # label_args: the labelling rule's build options from RECIPE_WALL_STOP (on | off: the rule's

@@ -109,3 +109,24 @@ def test_map_recipe_script_refuses_bad_settings_before_any_work():
                              timeout=300)  # fmt: skip
         assert res.returncode == 2 and message in res.stderr, (settings, res.stderr)
     assert not (repo / work).exists()
+
+
+def test_amp_emulated_says_whether_a_checkpoint_would_run_emulated_bfloat16(tmp_path):
+    """recipe_lib's `amp_emulated CKPT` (what makes dagger_endowam.sh drive and fine-tune a bfloat16
+    checkpoint in float32): true only for a config with use_amp on a CPU without bfloat16 arithmetic."""
+    from lerobot_endowam.policies.endowam.modeling_endowam import cpu_has_bfloat16
+
+    def emulated(path: Path) -> bool:
+        res = subprocess.run(["bash", "-c", f'source "{LIB}"; amp_emulated "$1"', "amp", str(path)],
+                             capture_output=True, text=True, timeout=120, cwd=LIB.parents[1])
+        assert res.returncode in (0, 1), res.stderr[-2000:]
+        return res.returncode == 0
+
+    for use_amp in (True, False):
+        ckpt = tmp_path / f"amp_{use_amp}"
+        ckpt.mkdir()
+        (ckpt / "config.json").write_text(f'{{"type": "endowam", "use_amp": {str(use_amp).lower()}}}')
+        assert emulated(ckpt) == (use_amp and not cpu_has_bfloat16())
+    probe = tmp_path / "probe.pt"
+    probe.write_bytes(b"a pixel probe: one file, no config")
+    assert not emulated(probe)

@@ -30,6 +30,7 @@ from lerobot.utils.constants import OBS_STATE
 from torch import Tensor
 
 from lerobot_endowam.endomotion.schema import ACTION, PHASE, TARGET_OBB, TARGET_VALID
+from lerobot_endowam.precision import cpu_has_bfloat16  # read from here by the tests and the benchmark
 
 from .action_expert import AXES
 from .configuration_endowam import EndoWAMConfig
@@ -47,12 +48,6 @@ MODEL_PREFIX = "model."
 # Older formats whose weights this version reads, and how their keys map to today's.
 KEY_UPGRADES = {"2": lambda key: MODEL_PREFIX + key}
 CLASS_WEIGHT_RANGE = (0.25, 4.0)
-
-
-def cpu_has_bfloat16() -> bool:
-    """Whether this CPU does bfloat16 arithmetic in hardware (AVX512-BF16 or AMX); without it torch
-    emulates bfloat16 and autocast makes a step slower, not faster."""
-    return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
 
 
 def check_dataset_bins(dataset_meta: Any, n_bins: int) -> None:
