@@ -74,7 +74,9 @@ fi
 # bfloat16: its rollouts and the fine-tune run in float32 (the same weights; the fine-tune's
 # checkpoints then save use_amp false) and the script says so; DAGGER_BFLOAT16=1 keeps bfloat16.
 driver_opts=() train_opts=()
-if amp_emulated "$DRIVER"; then
+case "${DAGGER_BFLOAT16:-0}" in 0|1) ;; *) echo "error: DAGGER_BFLOAT16 must be 0 or 1, got '${DAGGER_BFLOAT16}'" >&2; exit 2 ;; esac
+emulated=$(amp_emulated "$DRIVER")
+if [ "$emulated" = yes ]; then
   if [ "${DAGGER_BFLOAT16:-0}" = 1 ]; then
     echo "note: this CPU emulates bfloat16 (no AVX512-BF16/AMX): DAGGER_BFLOAT16=1 keeps $DRIVER's use_amp, several times slower" >&2
   else

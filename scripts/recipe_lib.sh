@@ -110,18 +110,23 @@ fast_args() {
   esac
 }
 
-# amp_emulated CKPT: succeeds when the pretrained_model folder CKPT runs under bfloat16 autocast (its
-# config's use_amp) and this CPU has no bfloat16 arithmetic (no AVX512-BF16/AMX): torch emulates it
-# there, a training step of the small preset 11x and an evaluation 3.3x slower than float32.
+# amp_emulated CKPT: prints yes when the pretrained_model folder CKPT runs under bfloat16 autocast (its
+# config's use_amp) and this CPU has no bfloat16 arithmetic (no AVX512-BF16/AMX), where torch emulates
+# it (a training step of the small preset 11x, an evaluation 3.3x slower than float32), else no; a
+# config or a check that cannot be read stops the script.
 amp_emulated() {
-  [ -f "$1/config.json" ] || return 1  # a pixel-probe driver (one file) has no such config
-  .venv/bin/python - "$1/config.json" <<'PY'
+  if [ ! -f "$1/config.json" ]; then echo no; return 0; fi  # a pixel-probe driver (one file) has no such config
+  local answer
+  answer=$(.venv/bin/python - "$1/config.json" <<'PY'
 import json, sys
 if not json.load(open(sys.argv[1])).get("use_amp"):
-    sys.exit(1)
-from lerobot_endowam.precision import cpu_has_bfloat16  # torch alone
-sys.exit(0 if not cpu_has_bfloat16() else 1)
+    print("no")
+else:
+    from lerobot_endowam.precision import cpu_has_bfloat16  # torch alone
+    print("no" if cpu_has_bfloat16() else "yes")
 PY
+  ) || { echo "error: could not read $1/config.json or this CPU's bfloat16 support" >&2; exit 1; }
+  echo "$answer"
 }
 
 # label_args: the labelling rule's build options from RECIPE_WALL_STOP (on | off: the rule's

@@ -18,7 +18,6 @@ before spending a policy's training time on it.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -45,15 +44,19 @@ def check_driver(path: str | Path, image_size: int, options: tuple[str, ...] = (
                              f"build with --image-size {net.image_size}")  # fmt: skip
         require_current_frame(net)
         return
-    from ..benchmark.policy_speed import checkpoint_dir, policy_config
+    from ..benchmark.policy_speed import checkpoint_dir, load_saved_policy
 
     try:
         checkpoint_dir(path)
     except FileNotFoundError as e:
         raise ValueError(str(e)) from None
-    if options:  # LeRobot's own parse of the saved config with them (what the driver will load)
-        policy_type = json.loads((Path(path) / "config.json").read_text()).get("type")
-        policy_config(policy_type, path, options)
+    if options:
+        # Loaded once here, as the driver will be: LeRobot's parser checks the options, and an option
+        # the weights do not fit (another image_size, n_bins, ...) fails now, not in the first slot.
+        try:
+            load_saved_policy(path, "cpu", options)
+        except RuntimeError as e:
+            raise ValueError(f"the options {list(options)} do not fit {path}'s weights: {e}") from None
 
 
 def driver_digest(path: str | Path) -> str:

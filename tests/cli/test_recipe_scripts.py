@@ -116,11 +116,14 @@ def test_amp_emulated_says_whether_a_checkpoint_would_run_emulated_bfloat16(tmp_
     checkpoint in float32): true only for a config with use_amp on a CPU without bfloat16 arithmetic."""
     from lerobot_endowam.policies.endowam.modeling_endowam import cpu_has_bfloat16
 
+    def amp(path: Path) -> subprocess.CompletedProcess:
+        return subprocess.run(["bash", "-c", f'source "{LIB}"; amp_emulated "$1"', "amp", str(path)],
+                              capture_output=True, text=True, timeout=120, cwd=LIB.parents[1])
+
     def emulated(path: Path) -> bool:
-        res = subprocess.run(["bash", "-c", f'source "{LIB}"; amp_emulated "$1"', "amp", str(path)],
-                             capture_output=True, text=True, timeout=120, cwd=LIB.parents[1])
-        assert res.returncode in (0, 1), res.stderr[-2000:]
-        return res.returncode == 0
+        res = amp(path)
+        assert res.returncode == 0 and res.stdout.strip() in ("yes", "no"), res.stderr[-2000:]
+        return res.stdout.strip() == "yes"
 
     for use_amp in (True, False):
         ckpt = tmp_path / f"amp_{use_amp}"
@@ -130,3 +133,8 @@ def test_amp_emulated_says_whether_a_checkpoint_would_run_emulated_bfloat16(tmp_
     probe = tmp_path / "probe.pt"
     probe.write_bytes(b"a pixel probe: one file, no config")
     assert not emulated(probe)
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "config.json").write_text("{not json")
+    res = amp(broken)  # an unreadable config stops the script, it is not read as "no"
+    assert res.returncode != 0 and "could not read" in res.stderr

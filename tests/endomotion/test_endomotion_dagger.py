@@ -155,6 +155,7 @@ def test_a_saved_pixel_probe_drives_the_recording(tmp_path):
     (["--driver-option", "use_amp=false"], "--driver-option configures the --driver-policy: give one"),
     (["--driver-policy", "POLICY", "--driver-option", "no_such_field=1"], "has no field 'no_such_field'"),
     (["--driver-policy", "POLICY", "--driver-option", "use_amp=maybe"], "LeRobot's parser refused"),
+    (["--driver-policy", "POLICY", "--driver-option", "n_bins=3"], "do not fit"),
     (["--driver-policy", "PROBE", "--driver-option", "use_amp=false"], "is a pixel probe, which has no policy config"),
 ])
 def test_bad_dagger_input_fails_before_any_work(tmp_path, capsys, extra, message):
@@ -184,7 +185,14 @@ def test_driver_options_reach_the_driver_and_the_plan(tmp_path):
     driver = PolicyDriver(policy, options=("use_amp=true", "noise_seed=7"))
     assert driver.policy.config.use_amp is True and driver.policy.config.noise_seed == 7
     assert PolicyDriver(policy).policy.config.noise_seed == saved["noise_seed"]
+    # The build's own driver cache (what each slot drives with) gets them too.
+    from lerobot_endowam.endomotion import build
+
+    assert build._driver(policy, "ercp", ("noise_seed=5",)).policy.config.noise_seed == 5
+    assert build._driver(policy, "ercp", ()).policy.config.noise_seed == saved["noise_seed"]
     cfg = BuildConfig(root=tmp_path / "ds", repo_id="local/x", episodes_per_task=1, driver_policy=policy,
                       driver_options=("use_amp=false",))
-    assert cfg.plan()["driver"] == {"weights": file_digest(policy / "model.safetensors"), "beta": 0.5,
-                                    "options": ["use_amp=false"]}
+    weights = file_digest(policy / "model.safetensors")
+    assert cfg.plan()["driver"] == {"weights": weights, "beta": 0.5, "options": ["use_amp=false"]}
+    plain = BuildConfig(root=tmp_path / "ds", repo_id="local/x", episodes_per_task=1, driver_policy=policy)
+    assert plain.plan()["driver"] == {"weights": weights, "beta": 0.5}
