@@ -96,10 +96,12 @@ def policy_config(policy_type: str, pretrained_path: str | Path | None, options:
 
     cls = config_class(policy_type)
     known = {f.name for f in dataclasses.fields(cls)}
-    for option in options:
-        key = option.partition("=")[0].split(".")[0]
-        if key not in known:
-            raise ValueError(f"policy option {option!r}: {cls.__name__} has no field {key!r}")
+    keys = [option.partition("=")[0] for option in options]
+    for option, key in zip(options, keys, strict=True):
+        if key.split(".")[0] not in known:
+            raise ValueError(f"policy option {option!r}: {cls.__name__} has no field {key.split('.')[0]!r}")
+        if keys.count(key) > 1:  # the parser would keep the last one silently
+            raise ValueError(f"policy option {option!r}: {key} is given twice")
     path = None if pretrained_path is None else checkpoint_dir(pretrained_path)
     if path is None and not options:
         return cls(**fields)

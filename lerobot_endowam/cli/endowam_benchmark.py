@@ -89,9 +89,6 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
         if BY_NAME[name].config is not None and name not in args.checkpoints:
             p.error(f"--policy-option {item!r}: options apply to a policy evaluated as given (--checkpoint "
                     f"{name}=PATH) or built as is, not to one trained in this run (its config is the training's)")
-        key = option.partition("=")[0]
-        if any(o.partition("=")[0] == key for o in args.policy_options.get(name, [])):
-            p.error(f"--policy-option {item!r}: {name}:{key} is given twice")
         args.policy_options.setdefault(name, []).append(option)
     args.policy_options = {n: tuple(o) for n, o in args.policy_options.items()}
     return args

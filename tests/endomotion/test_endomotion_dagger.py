@@ -156,6 +156,8 @@ def test_a_saved_pixel_probe_drives_the_recording(tmp_path):
     (["--driver-policy", "POLICY", "--driver-option", "no_such_field=1"], "has no field 'no_such_field'"),
     (["--driver-policy", "POLICY", "--driver-option", "use_amp=maybe"], "LeRobot's parser refused"),
     (["--driver-policy", "POLICY", "--driver-option", "n_bins=3"], "do not fit"),
+    (["--driver-policy", "POLICY", "--driver-option", "use_amp=false", "--driver-option", "use_amp=true"],
+     "use_amp is given twice"),
     (["--driver-policy", "PROBE", "--driver-option", "use_amp=false"], "is a pixel probe, which has no policy config"),
 ])
 def test_bad_dagger_input_fails_before_any_work(tmp_path, capsys, extra, message):
