@@ -27,7 +27,10 @@ fi
 stamp=.venv/.installed-$(sha1sum pyproject.toml | cut -c1-12)
 if [ ! -f "$stamp" ]; then
   .venv/bin/python -m pip install --quiet --upgrade pip
-  .venv/bin/python -m pip install --quiet -e ".[test]"
+  # pip byte-compiles every file it installs on one core (about 2 of the 4.5 minutes here, 18,000
+  # files of torch, transformers and the CUDA wheels); compileall does the same on every core.
+  .venv/bin/python -m pip install --quiet --no-compile -e ".[test]"
+  .venv/bin/python -m compileall -q -j 0 "$(.venv/bin/python -c 'import sysconfig; print(sysconfig.get_path("purelib"))')" >/dev/null
   touch "$stamp"
 fi
 # System libraries: EGL (Mesa) for MuJoCo's offscreen rendering on CPU-only machines, and

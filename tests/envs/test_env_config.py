@@ -181,12 +181,12 @@ def test_cli_unknown_task_fails_clearly(monkeypatch):
     assert "ureteroscopy, esophagoscopy, ercp" in message
 
 
-@pytest.mark.slow
 def test_lerobot_eval_several_procedures_with_outcome_log_and_video(tmp_path):
     """--env.task=a,b runs both procedures in one lerobot-eval call (task id i = i-th procedure,
     each from --seed), --env.outcome_log records every episode's outcome, which is what the
     failure breakdown of the benchmark tables is read from, and LeRobot's own eval_info.json and
-    rollout videos are written."""
+    rollout videos are written. The installed lerobot-eval finds the env and the servo policy by
+    LeRobot's plugin discovery: the one such run CI keeps (the others are `slow`)."""
     out, log = tmp_path / "eval", tmp_path / "outcomes.jsonl"
     res = _cli(
         "lerobot-eval", "--policy.type=lumen_servo", "--policy.device=cpu", "--env.type=endoscope",
