@@ -65,8 +65,10 @@ def test_probe_frames_join_each_frame_with_its_own_box_and_labels(built, tmp_pat
     from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
 
     ckpt = save_tiny_endowam(tmp_path / "ckpt", SIZE, lambda_box=1.0, use_state=True)
-    result = lp.probe(ckpt, built, built, train_samples=10_000, heldout_samples=10_000, epochs=150)
-    assert sum(r["frames"] for r in result["rows"]) == result["heldout_frames"] == result["train_frames"]
+    # 120 of the 300 frames, evenly spaced, the same ones for both: a LeRobotDataset item costs tens of
+    # milliseconds here (the datasets library copies its features at every query).
+    result = lp.probe(ckpt, built, built, train_samples=120, heldout_samples=120, epochs=150)
+    assert sum(r["frames"] for r in result["rows"]) == result["heldout_frames"] == result["train_frames"] == 120
     lumen = [r for r in result["rows"] if r["region"] == "lumen" and r["phase"] != "localization"]
     weights = np.array([r["frames"] for r in lumen], float)
     assert np.average([np.mean(r["probe_annotated"]) for r in lumen], weights=weights) > 0.85

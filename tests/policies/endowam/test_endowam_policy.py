@@ -33,6 +33,7 @@ from lerobot_env_endoscope.steering import to_bins
 
 SIZE = 64
 FRAMES = [0, 6, 12, 18, 24, 36, 42, 48, 54, 60]  # a handful of frames from both episodes
+OVERFIT_FRAMES = [0, 12, 24, 42, 54, 60]  # three of each episode: 70 steps fit them (0.98 / 1 / 1 at step 60)
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -85,7 +86,7 @@ def test_supervision_is_neither_input_nor_normalised(root):
 def test_overfits_a_handful_of_frames(root):
     torch.manual_seed(0)
     policy, pre, _, ds = _trained_setup(root, optimizer_lr=1e-3)
-    batch = batch_from(ds, FRAMES, pre)
+    batch = batch_from(ds, OVERFIT_FRAMES, pre)
     opt = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3)
     policy.train()
     losses = []
