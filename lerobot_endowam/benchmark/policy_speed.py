@@ -16,6 +16,8 @@ after the warmup), so `steps` a multiple of the policy's n_action_steps gives wh
 from __future__ import annotations
 
 import dataclasses
+import functools
+import json
 import math
 import time
 from pathlib import Path
@@ -116,6 +118,25 @@ def policy_config(policy_type: str, pretrained_path: str | Path | None, options:
         if not options:
             raise  # a saved config that does not parse: LeRobot's own error
         raise ValueError(f"policy options {list(options)}: LeRobot's parser refused them ({e})") from None
+
+
+def canonical_options(pretrained_path: str | Path, options: tuple[str, ...]) -> tuple[str, ...]:
+    """`options` (KEY=VALUE) for a saved policy folder, each written as its parsed config holds the
+    value (JSON: `optimizer_lr=1e-3` and `optimizer_lr=.001` are both `optimizer_lr=0.001`,
+    `noise_seed=07` is `noise_seed=7`), in the order given: a record that compares equal when the
+    config does.
+    Raises ValueError as `policy_config` does."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    register()  # a saved config names its type: ours must be known
+    d = checkpoint_dir(pretrained_path)
+    cfg = policy_config(PreTrainedConfig.from_pretrained(d).type, d, options)
+    out = []
+    for option in options:
+        key = option.partition("=")[0]
+        value = functools.reduce(getattr, key.split("."), cfg)
+        out.append(f"{key}={value if isinstance(value, str) else json.dumps(value, default=str)}")
+    return tuple(out)
 
 
 def build_policy(policy_type: str, pretrained_path: str | Path | None, env_cfg: Any, device: str,

@@ -98,8 +98,11 @@ class BuildConfig:
         if self.driver_policy is not None:
             from .dagger import driver_digest
 
-            out["driver"] = {"weights": driver_digest(self.driver_policy), "beta": self.driver_beta,
-                             **({"options": list(self.driver_options)} if self.driver_options else {})}
+            out["driver"] = {"weights": driver_digest(self.driver_policy), "beta": self.driver_beta}
+            if self.driver_options:  # as the driver's config holds them: one spelling per value
+                from ..benchmark.policy_speed import canonical_options
+
+                out["driver"]["options"] = list(canonical_options(self.driver_policy, tuple(self.driver_options)))
         if self.base_dataset is not None:
             out["base"] = {"fingerprint": dataset_fingerprint(self.base_dataset),
                            "plan": json.loads((Path(self.base_dataset) / export.BUILD_INFO).read_text())["plan"]}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -196,5 +197,10 @@ def test_driver_options_reach_the_driver_and_the_plan(tmp_path):
                       driver_options=("use_amp=false",))
     weights = file_digest(policy / "model.safetensors")
     assert cfg.plan()["driver"] == {"weights": weights, "beta": 0.5, "options": ["use_amp=false"]}
+    # The plan records each value as the parsed config holds it: another spelling of the same
+    # config resumes the same build, another value does not.
+    respelt = dataclasses.replace(cfg, driver_options=("use_amp=false", "optimizer_lr=1e-3", "noise_seed=07"))
+    assert respelt.plan()["driver"]["options"] == ["use_amp=false", "optimizer_lr=0.001", "noise_seed=7"]
+    assert dataclasses.replace(cfg, driver_options=("use_amp=true",)).plan() != cfg.plan()
     plain = BuildConfig(root=tmp_path / "ds", repo_id="local/x", episodes_per_task=1, driver_policy=policy)
     assert plain.plan()["driver"] == {"weights": weights, "beta": 0.5}
