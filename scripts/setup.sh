@@ -27,10 +27,13 @@ fi
 stamp=.venv/.installed-$(sha1sum pyproject.toml | cut -c1-12)
 if [ ! -f "$stamp" ]; then
   .venv/bin/python -m pip install --quiet --upgrade pip
-  # pip byte-compiles every file it installs on one core (about 2 of the 4.5 minutes here, 18,000
-  # files of torch, transformers and the CUDA wheels); compileall does the same on every core.
+  # pip byte-compiles the 18,000 files it installs on one core; compileall does the same on every
+  # core (a fresh set-up on 2 cores: 3 min 10-20 s instead of 4 min 20-45 s).
   .venv/bin/python -m pip install --quiet --no-compile -e ".[test]"
-  .venv/bin/python -m compileall -q -j 0 "$(.venv/bin/python -c 'import sysconfig; print(sysconfig.get_path("purelib"))')" >/dev/null
+  # A file that does not compile (some packages ship such files as test data) is left as pip
+  # leaves it: Python compiles what it imports on its own.
+  .venv/bin/python -m compileall -q -j 0 "$(.venv/bin/python -c 'import sysconfig; print(sysconfig.get_path("purelib"))')" >/dev/null \
+    || echo "[setup] note: some installed files do not byte-compile (pip would have skipped them too)" >&2
   touch "$stamp"
 fi
 # System libraries: EGL (Mesa) for MuJoCo's offscreen rendering on CPU-only machines, and

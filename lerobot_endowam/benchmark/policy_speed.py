@@ -123,8 +123,8 @@ def policy_config(policy_type: str, pretrained_path: str | Path | None, options:
 def canonical_options(pretrained_path: str | Path, options: tuple[str, ...]) -> tuple[str, ...]:
     """`options` (KEY=VALUE) for a saved policy folder, each written as its parsed config holds the
     value (JSON: `optimizer_lr=1e-3` and `optimizer_lr=.001` are both `optimizer_lr=0.001`,
-    `noise_seed=07` is `noise_seed=7`), in the order given: a record that compares equal when the
-    config does.
+    `noise_seed=07` is `noise_seed=7`), sorted by key (a key twice is refused): two ways of writing
+    the same options give the same record.
     Raises ValueError as `policy_config` does."""
     from lerobot.configs.policies import PreTrainedConfig
 
@@ -132,8 +132,7 @@ def canonical_options(pretrained_path: str | Path, options: tuple[str, ...]) -> 
     d = checkpoint_dir(pretrained_path)
     cfg = policy_config(PreTrainedConfig.from_pretrained(d).type, d, options)
     out = []
-    for option in options:
-        key = option.partition("=")[0]
+    for key in sorted(option.partition("=")[0] for option in options):
         value = functools.reduce(getattr, key.split("."), cfg)
         out.append(f"{key}={value if isinstance(value, str) else json.dumps(value, default=str)}")
     return tuple(out)

@@ -200,7 +200,9 @@ def test_driver_options_reach_the_driver_and_the_plan(tmp_path):
     # The plan records each value as the parsed config holds it: another spelling of the same
     # config resumes the same build, another value does not.
     respelt = dataclasses.replace(cfg, driver_options=("use_amp=false", "optimizer_lr=1e-3", "noise_seed=07"))
-    assert respelt.plan()["driver"]["options"] == ["use_amp=false", "optimizer_lr=0.001", "noise_seed=7"]
+    assert respelt.plan()["driver"]["options"] == ["noise_seed=7", "optimizer_lr=0.001", "use_amp=false"]
+    reordered = dataclasses.replace(cfg, driver_options=("noise_seed=7", "use_amp=false", "optimizer_lr=.001"))
+    assert reordered.plan() == respelt.plan()
     assert dataclasses.replace(cfg, driver_options=("use_amp=true",)).plan() != cfg.plan()
     plain = BuildConfig(root=tmp_path / "ds", repo_id="local/x", episodes_per_task=1, driver_policy=policy)
     assert plain.plan()["driver"] == {"weights": weights, "beta": 0.5}
