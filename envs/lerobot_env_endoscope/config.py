@@ -25,6 +25,7 @@ This module must stay cheap to import (it is imported by every LeRobot command):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
 import math
@@ -236,8 +237,33 @@ class EndoscopeEnvConfig(EnvConfig):
         )
         env_fns = [EnvFactory(spec, self.disable_env_checker, self.outcome_log)] * n_envs
         if use_async_envs and n_envs > 1:
-            return gym.vector.AsyncVectorEnv(env_fns, context="forkserver", autoreset_mode=AutoresetMode.SAME_STEP)
+            with _forkserver_preloading(WORKER_IMPORTS):
+                return gym.vector.AsyncVectorEnv(env_fns, context="forkserver", autoreset_mode=AutoresetMode.SAME_STEP)
         return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
+
+
+# What every async worker imports to build its env: LeRobot's env wrappers (`lerobot.envs.utils`,
+# 10-11 s of LeRobot's imports on a 2-core CPU) and the env itself.
+WORKER_IMPORTS = ("lerobot.envs.utils", "lerobot_env_endoscope.env")
+
+
+@contextlib.contextmanager
+def _forkserver_preloading(modules: tuple[str, ...]):
+    """Let the forkserver, if this call starts it, import `modules` once, so that the workers fork
+    with them loaded instead of each importing them again (lerobot-eval with 4 async envs: 49 s
+    against 21 s synchronous, measured). The process's preload list is restored afterwards; a
+    forkserver already running is left as it is (its workers import on their own, as before)."""
+    import multiprocessing
+    import multiprocessing.forkserver as forkserver
+
+    # CPython keeps the list on its forkserver singleton; its default preloads __main__.
+    before = list(getattr(getattr(forkserver, "_forkserver", None), "_preload_modules", ["__main__"]))
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload([*before, *(m for m in modules if m not in before)])
+    try:
+        yield
+    finally:
+        ctx.set_forkserver_preload(before)
 
 
 __all__ = ["EndoscopeEnvConfig", "NestPixels", "OutcomeLog", "GYM_ID", "IMAGE_KEY", "CAMERA", "ENV_FPS"]  # wrappers re-exported

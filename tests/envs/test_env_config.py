@@ -132,6 +132,23 @@ def test_make_env_async_forkserver():
         vec.close()
 
 
+def test_async_workers_fork_from_a_server_that_preloads_their_imports():
+    """While an AsyncVectorEnv starts, the forkserver's preload list holds what every worker
+    imports (so a server started then imports it once); afterwards the process's list is as it was."""
+    import multiprocessing.forkserver as forkserver
+
+    from lerobot_env_endoscope.config import WORKER_IMPORTS, _forkserver_preloading
+
+    before = list(forkserver._forkserver._preload_modules)
+    with _forkserver_preloading(WORKER_IMPORTS):
+        during = list(forkserver._forkserver._preload_modules)
+    assert during[: len(before)] == before and set(WORKER_IMPORTS) <= set(during)
+    assert forkserver._forkserver._preload_modules == before
+    with pytest.raises(RuntimeError), _forkserver_preloading(WORKER_IMPORTS):  # restored on errors too
+        raise RuntimeError("the vector env failed to start")
+    assert forkserver._forkserver._preload_modules == before
+
+
 def test_seeded_reset_is_reproducible():
     cfg = make_env_config("endoscope", task="ureteroscopy", image_size=64)
     vec = make_env(cfg, n_envs=1)["endoscope"][0]
