@@ -28,7 +28,7 @@ stamp=.venv/.installed-$(sha1sum pyproject.toml | cut -c1-12)
 if [ ! -f "$stamp" ]; then
   .venv/bin/python -m pip install --quiet --upgrade pip
   # pip byte-compiles the 18,000 files it installs on one core; compileall does the same on every
-  # core (a fresh set-up on 2 cores: 3 min 10-20 s instead of 4 min 20-45 s).
+  # core (a fresh set-up on 2 cores: about 3 min instead of 4 min 20-45 s).
   .venv/bin/python -m pip install --quiet --no-compile -e ".[test]"
   # A file that does not compile (some packages ship such files as test data) is left as pip
   # leaves it: Python compiles what it imports on its own.
