@@ -59,18 +59,25 @@ def checkpoint_dir(path: str | Path) -> Path:
     return d
 
 
-def load_saved_policy(path: str | Path, device: str = "cpu", options: tuple[str, ...] = ()) -> tuple[Any, Any, Any]:
-    """(policy in eval mode, pre-processor, post-processor) of a saved pretrained_model dir, all on
-    `device` (a GPU-trained checkpoint would otherwise load onto its training device), its config
-    with `options` (KEY=VALUE, as lerobot-eval's --policy.KEY=VALUE; `policy_config`)."""
+def saved_config(path: str | Path, options: tuple[str, ...] = ()) -> Any:
+    """The config of a saved pretrained_model dir, with `options` (KEY=VALUE, as lerobot-eval's
+    --policy.KEY=VALUE; `policy_config`)."""
     from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
     register()  # a saved config names its type: ours must be known
     d = checkpoint_dir(path)
     cfg = PreTrainedConfig.from_pretrained(d)
-    if options:
-        cfg = policy_config(cfg.type, d, options)
+    return policy_config(cfg.type, d, options) if options else cfg
+
+
+def load_saved_policy(path: str | Path, device: str = "cpu", options: tuple[str, ...] = ()) -> tuple[Any, Any, Any]:
+    """(policy in eval mode, pre-processor, post-processor) of a saved pretrained_model dir, all on
+    `device` (a GPU-trained checkpoint would otherwise load onto its training device), its config
+    with `options` (`saved_config`)."""
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    d = checkpoint_dir(path)
+    cfg = saved_config(d, options)
     cfg.device = device
     policy = get_policy_class(cfg.type).from_pretrained(d, config=cfg).eval()
     pre, post = make_pre_post_processors(
@@ -126,11 +133,7 @@ def canonical_options(pretrained_path: str | Path, options: tuple[str, ...]) -> 
     `noise_seed=07` is `noise_seed=7`), sorted by key (a key twice is refused): two ways of writing
     the same options give the same record.
     Raises ValueError as `policy_config` does."""
-    from lerobot.configs.policies import PreTrainedConfig
-
-    register()  # a saved config names its type: ours must be known
-    d = checkpoint_dir(pretrained_path)
-    cfg = policy_config(PreTrainedConfig.from_pretrained(d).type, d, options)
+    cfg = saved_config(pretrained_path, options)
     out = []
     for key in sorted(option.partition("=")[0] for option in options):
         value = functools.reduce(getattr, key.split("."), cfg)
