@@ -23,8 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..plugin import register
-from .policy_speed import checkpoint_dir, env_config, load_saved_policy
+from .policy_speed import checkpoint_dir, env_config, load_saved_policy, saved_config
 
 # Exact PNG geometry (pixels): every size is a whole number of inches at DPI, so savefig's
 # pixel size is exactly LABEL_PX + cols * PANEL_PX by TITLE_PX + rows * PANEL_PX.
@@ -40,11 +39,8 @@ def png_size(rows: int, cols: int) -> tuple[int, int]:
 
 def load_endowam(path: str | Path, device: str = "cpu") -> tuple[Any, Any]:
     """(policy in eval mode, preprocessor) of a saved EndoWAM dir, on `device`."""
-    from lerobot.configs.policies import PreTrainedConfig
-
-    register()
     d = checkpoint_dir(path)
-    cfg = PreTrainedConfig.from_pretrained(d)
+    cfg = saved_config(d)
     if cfg.type != "endowam":
         raise ValueError(f"{d} holds a {cfg.type!r} policy; attention overlays need an EndoWAM checkpoint.")
     if not (d / "policy_preprocessor.json").is_file():
