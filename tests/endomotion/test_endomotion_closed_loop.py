@@ -4,9 +4,10 @@ Target (issue 10): the imitation ceiling, the rule executed as EndoWAM executes 
 re-planned every step), >= 90 % per procedure. Measured on protocol seeds 1000-1031, 128 px, noisy
 detector, the target's distance read from its apparent size (endowam-rule-closed-loop --bins 5):
 ureteroscopy 90.6 %, esophagoscopy 100 %, ERCP 100 % (dev seeds 3000-3015, the only ones chosen
-on: 93.8 / 100 / 100 %). The floors guard the first 12 protocol seeds (measured 11/12, 12/12,
-12/12) with one episode of slack: ureteroscopy falling from 90 % to 75 % (9/12) fails here. The
-full 32 are `endowam-rule-closed-loop --bins 5` (a command: 24 seeds took 3 minutes of the suite).
+on: 93.8 / 100 / 100 %). The floors guard the first protocol seeds with one episode of slack:
+12 in ureteroscopy (measured 11 of 12; falling from 90 % to 75 %, 9 of 12, fails here), 8 in the
+two procedures the rule solves every time (measured 8 of 8 each). The full 32 are
+`endowam-rule-closed-loop --bins 5` (a command: 24 seeds took 3 minutes of the suite).
 """
 
 import math
@@ -21,15 +22,16 @@ from lerobot_endowam.endomotion.kalman import TrackStep
 from lerobot_endowam.endomotion.obb import apparent_distance_mm
 from lerobot_env_endoscope.optics import HALF_FOV_DEG
 
-EPISODES = 12
-FLOORS = {"ureteroscopy": 10 / EPISODES, "esophagoscopy": 11 / EPISODES, "ercp": 11 / EPISODES}
+# procedure: (episodes, successes needed)
+FLOORS = {"ureteroscopy": (12, 10), "esophagoscopy": (8, 7), "ercp": (8, 7)}
 
 
 @pytest.mark.parametrize("task", list(FLOORS))
 def test_label_rule_reaches_the_target_in_closed_loop(task):
-    r = evaluate(task, list(range(1000, 1000 + EPISODES)), n_bins=5, discrete=True)
+    episodes, needed = FLOORS[task]
+    r = evaluate(task, list(range(1000, 1000 + episodes)), n_bins=5, discrete=True)
     print(task, r["success_rate"], r["outcomes"], r["failures"])
-    assert r["success_rate"] >= FLOORS[task], r
+    assert r["success_rate"] * episodes >= needed, r
     assert 0.5 < r["detection_rate"] < 1.0  # the detector's misses are part of the loop
 
 

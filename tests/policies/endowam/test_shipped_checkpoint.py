@@ -20,18 +20,23 @@ from endowam_fixtures import REPO, FakeHub
 SHIPPED = REPO / "checkpoints" / "endowam_small"
 
 
-def _load(path: Path, compile_model: bool | None = None):
-    """A shipped folder as lerobot-eval loads it: (policy in eval mode, pre-, post-processor);
-    `compile_model` overrides the saved config's (the same weights, without torch.compile's minute)."""
+def _load(path: Path, **overrides):
+    """A shipped folder as lerobot-eval loads it: (policy in eval mode, pre-, post-processor).
+    `overrides` replace saved config fields, as `--policy.KEY=VALUE` would: `compile_model=False`
+    (the same weights, without torch.compile's minute), `use_amp=False` (the float32 weights in
+    float32: on a CPU without bfloat16 arithmetic torch emulates the checkpoints' autocast, 5-7x
+    slower here)."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_pre_post_processors
 
     from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
 
     cfg = None
-    if compile_model is not None:
+    if overrides:
         cfg = PreTrainedConfig.from_pretrained(path)
-        cfg.compile_model = compile_model
+        for key, value in overrides.items():
+            assert hasattr(cfg, key), key
+            setattr(cfg, key, value)
     policy = EndoWAMPolicy.from_pretrained(path, config=cfg).eval()
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(path))
     return policy, pre, post
@@ -40,6 +45,14 @@ def _load(path: Path, compile_model: bool | None = None):
 @pytest.fixture(scope="module")
 def shipped():
     return _load(SHIPPED)
+
+
+@pytest.fixture(scope="module")
+def best():
+    """Table 1's best row (map + 3 DAgger iterations) in float32, compiled off. Its behaviour tests
+    measure the same fractions in float32 as under its bfloat16 autocast (checked on an AVX2 CPU):
+    0.61-0.65 for the instruction, 0.75 for the rotation."""
+    return _load(REPO / "checkpoints" / "endowam_small_map_dagger3", compile_model=False, use_amp=False)
 
 
 def test_shipped_checkpoint_is_a_small_lerobot_pretrained_model(shipped):
@@ -146,10 +159,9 @@ def test_actions_follow_the_image_rotated_by_180_degrees(shipped):
     _assert_bends_with_the_image(policy, pre)  # 0.70 on its 37 frames
 
 
-def test_the_best_shipped_policy_follows_the_image_rotated_by_180_degrees():
-    """The same check on the map + 3 DAgger checkpoint (Table 1's best row), compiled off: 0.75 on
-    its 36 frames."""
-    policy, pre, _ = _load(REPO / "checkpoints" / "endowam_small_map_dagger3", compile_model=False)
+def test_the_best_shipped_policy_follows_the_image_rotated_by_180_degrees(best):
+    """The same check on the map + 3 DAgger checkpoint (Table 1's best row): 0.75 on its 36 frames."""
+    policy, pre, _ = best
     _assert_bends_with_the_image(policy, pre)
 
 
@@ -253,9 +265,9 @@ def _pelvis_frames(seeds: list[int]) -> tuple[np.ndarray, np.ndarray]:
     return np.stack(frames), np.stack(states)
 
 
-def test_the_best_shipped_policy_steers_by_its_instruction():
+def test_the_best_shipped_policy_steers_by_its_instruction(best):
     """In the renal pelvis the instruction names the calyx to turn to. The same frames and states
-    with the instruction naming each calyx: the executed bins change with it (0.6 of the 20 frames
+    with the instruction naming each calyx: the executed bins change with it (0.61-0.65 of the 23 frames
     for every pair, measured), and the same instruction twice gives the same commands, so the
     difference is the instruction's. A policy blind to its text scores 0 here.
     (`endowam-instruction-probe` measures the same in closed loop, where it matters less: 32 of 96
@@ -263,7 +275,7 @@ def test_the_best_shipped_policy_steers_by_its_instruction():
     from lerobot_env_endoscope.procedures import SPECS
     from lerobot_env_endoscope.steering import to_bins
 
-    policy, pre, _ = _load(REPO / "checkpoints" / "endowam_small_map_dagger3", compile_model=False)
+    policy, pre, _ = best
     frames, states = _pelvis_frames([3100, 3101, 3102, 3103])
     assert len(frames) >= 12, f"only {len(frames)} pelvis frames"
 
