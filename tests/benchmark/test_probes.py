@@ -55,8 +55,8 @@ def test_region_kinds_refuse_a_build_with_other_annotator_settings(built, tmp_pa
 
 
 def test_probe_frames_join_each_frame_with_its_own_box_and_labels(built, tmp_path):
-    """Trained and evaluated on the same frames, the MLP on the annotated box + state recovers the
-    labels (they are a function of them); each probed frame carries its own stored box and bins."""
+    """Each probed frame carries its own stored box and bins; the probe books every frame it reads
+    into its rows (one epoch: the wiring, not the fit, which the slow test below checks)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_pre_post_processors
 
@@ -65,13 +65,9 @@ def test_probe_frames_join_each_frame_with_its_own_box_and_labels(built, tmp_pat
     from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
 
     ckpt = save_tiny_endowam(tmp_path / "ckpt", SIZE, lambda_box=1.0, use_state=True)
-    # 120 of the 300 frames, evenly spaced, the same ones for both: a LeRobotDataset item costs tens of
-    # milliseconds here (the datasets library copies its features at every query).
-    result = lp.probe(ckpt, built, built, train_samples=120, heldout_samples=120, epochs=150)
-    assert sum(r["frames"] for r in result["rows"]) == result["heldout_frames"] == result["train_frames"] == 120
-    lumen = [r for r in result["rows"] if r["region"] == "lumen" and r["phase"] != "localization"]
-    weights = np.array([r["frames"] for r in lumen], float)
-    assert np.average([np.mean(r["probe_annotated"]) for r in lumen], weights=weights) > 0.85
+    result = lp.probe(ckpt, built, built, train_samples=32, heldout_samples=24, epochs=1)
+    assert sum(r["frames"] for r in result["rows"]) == result["heldout_frames"] == 24
+    assert result["train_frames"] == 32
     policy = EndoWAMPolicy.from_pretrained(ckpt).eval()
     pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
     got = heldout_frames(policy, pre, built, max_samples=3)  # evenly spaced: first, middle, last
@@ -82,6 +78,20 @@ def test_probe_frames_join_each_frame_with_its_own_box_and_labels(built, tmp_pat
     np.testing.assert_allclose(got["obb"], obb_regression_target(torch.as_tensor(stored_obb)).numpy(), atol=1e-6)
     np.testing.assert_array_equal(got["bins"][:, 0], np.stack([np.asarray(r[schema.ACTION_BINS]) for r in table]))
     np.testing.assert_array_equal(got["frame"], [int(r["frame_index"]) for r in table])
+
+
+@pytest.mark.slow
+def test_box_probe_recovers_the_labels_from_the_annotated_box(built, tmp_path):
+    """Trained and evaluated on the same frames, the MLP on the annotated box + state recovers the
+    labels (they are a function of them): lumen fit about 0.92 against the 0.85 floor."""
+    ckpt = save_tiny_endowam(tmp_path / "ckpt", SIZE, lambda_box=1.0, use_state=True)
+    # 120 of the 300 frames, evenly spaced, the same ones for both: a LeRobotDataset item costs tens of
+    # milliseconds here (the datasets library copies its features at every query).
+    result = lp.probe(ckpt, built, built, train_samples=120, heldout_samples=120, epochs=150)
+    assert sum(r["frames"] for r in result["rows"]) == result["heldout_frames"] == result["train_frames"] == 120
+    lumen = [r for r in result["rows"] if r["region"] == "lumen" and r["phase"] != "localization"]
+    weights = np.array([r["frames"] for r in lumen], float)
+    assert np.average([np.mean(r["probe_annotated"]) for r in lumen], weights=weights) > 0.85
 
 
 def test_probe_refuses_a_checkpoint_without_a_box_head(built, tmp_path):
@@ -137,30 +147,21 @@ def test_first_trajectories_keeps_the_lowest_seeds_of_each_procedure():
         first_trajectories(proc, seed, 3)
 
 
-def test_pixel_probe_reads_each_frames_own_labels(built):
-    """The frames come with their own stored labels, and the CNN, trained and scored on them, fits
-    them well above the majority-class prior (a frame/label mix-up would stay at the prior)."""
+def test_pixel_probe_frames_carry_their_own_labels_and_its_driver_executes_the_net(built):
+    """The frames come with their own stored labels, one epoch of training is booked as such, and a
+    net drives the env: the executed bins are its argmax on the env's frame and state."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_endowam.benchmark.pixel_probe import load_frames, train_probe
+    from lerobot_endowam.benchmark.onpolicy import rollout
+    from lerobot_endowam.benchmark.pixel_probe import PixelProbeNet, ProbeDriver, load_frames, train_probe
+    from lerobot_env_endoscope.env import EndoscopeEnv
 
     frames = load_frames(built, stride=1, progress=False)
     table = LeRobotDataset("local/probe", root=built).hf_dataset.with_format("numpy")[:]
     np.testing.assert_array_equal(frames["bins"].numpy(), np.stack(table[schema.ACTION_BINS]).astype(np.int64))
     np.testing.assert_array_equal(frames["phase"].numpy(), np.asarray(table[schema.PHASE]).ravel().astype(np.int64))
-    curve, net = train_probe(frames, frames, n_bins=5, epochs=25, batch_size=32, fit_frames=100, log=lambda _: None)
-    bins = frames["bins"].numpy()
-    prior = np.array([np.bincount(bins[:, a]).max() / len(bins) for a in range(3)])
-    fit = np.array(curve[-1]["heldout"]["all"])
-    assert (fit > prior + 0.15).all(), (fit, prior)
-    fit_first = np.array(curve[-1]["train_fit"]["all"])  # scored on the first 100 frames only
-    assert (fit_first > 0.5).all()
-    assert len(curve) == 25 and curve[-1]["samples"] == 25 * (len(bins) // 32) * 32
-    # The trained CNN drives the env: the executed bins are its argmax on the env's frame and state.
-    from lerobot_endowam.benchmark.onpolicy import rollout
-    from lerobot_endowam.benchmark.pixel_probe import PixelProbeNet, ProbeDriver
-    from lerobot_env_endoscope.env import EndoscopeEnv
-
+    curve, net = train_probe(frames, frames, n_bins=5, epochs=1, batch_size=32, fit_frames=100, log=lambda _: None)
+    assert len(curve) == 1 and curve[0]["samples"] == (len(frames["bins"]) // 32) * 32
     side = frames["image"].shape[-1]
     env = EndoscopeEnv("esophagoscopy", image_size=side, max_episode_steps=4)
     try:
@@ -177,6 +178,23 @@ def test_pixel_probe_reads_each_frames_own_labels(built):
     net_h = PixelProbeNet(side, net.state_mean, net.state_std, 5, in_channels=6)
     with pytest.raises(ValueError, match="history"):
         ProbeDriver(net_h, "ercp")
+
+
+@pytest.mark.slow
+def test_pixel_probe_fits_each_frames_own_labels(built):
+    """Trained and scored on the frames, the CNN fits their labels well above the majority-class
+    prior: a frame/label mix-up would stay at the prior (25 epochs: about 40 s on 2 cores)."""
+    from lerobot_endowam.benchmark.pixel_probe import load_frames, train_probe
+
+    frames = load_frames(built, stride=1, progress=False)
+    curve, _ = train_probe(frames, frames, n_bins=5, epochs=25, batch_size=32, fit_frames=100, log=lambda _: None)
+    bins = frames["bins"].numpy()
+    prior = np.array([np.bincount(bins[:, a]).max() / len(bins) for a in range(3)])
+    fit = np.array(curve[-1]["heldout"]["all"])
+    assert (fit > prior + 0.15).all(), (fit, prior)
+    fit_first = np.array(curve[-1]["train_fit"]["all"])  # scored on the first 100 frames only
+    assert (fit_first > 0.5).all()
+    assert len(curve) == 25 and curve[-1]["samples"] == 25 * (len(bins) // 32) * 32
 
 
 def test_a_saved_pixel_probe_is_the_same_network(tmp_path):

@@ -522,7 +522,8 @@ def _twin_rollout(fast, ref, seed, policy):
     return r1[4]["outcome"], fast.steps
 
 
-@pytest.mark.parametrize("task", TASKS)
+# Ureteroscopy (its calyces, the most branches) in every run; the two others with --all (12 s each).
+@pytest.mark.parametrize("task", [t if t == "ureteroscopy" else pytest.param(t, marks=pytest.mark.slow) for t in TASKS])
 def test_fast_geometry_matches_the_brute_force_reference(task):
     """The vectorised clearance / line of sight and the per-step memos change nothing: the expert
     and fixed command sequences give the same frames, outcomes and step counts as brute force."""

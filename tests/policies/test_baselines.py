@@ -21,6 +21,8 @@ save_episode/finalize`) with `schema.features(128)` and random frames; it does n
 
 # No `from __future__ import annotations`: `parser.wrap` reads the real annotation type.
 
+import copy
+import functools
 import json
 import os
 import subprocess
@@ -78,8 +80,15 @@ def parse_train_config(name: str, *overrides: str) -> TrainPipelineConfig:
     """`lerobot-train --config_path=configs/<name> <overrides>` up to (and including) `cfg.validate()`.
 
     The same decorator `lerobot-train` uses (`lerobot.configs.parser.wrap`, reading `sys.argv`), so
-    draccus decodes the JSON exactly as the CLI does, path fields and plugin configs included.
+    draccus decodes the JSON exactly as the CLI does, path fields and plugin configs included. Each
+    test gets its own copy of one parse per arguments (draccus spends seconds on every parse,
+    building the help text of every policy type).
     """
+    return copy.deepcopy(_parse_train_config(name, *overrides))
+
+
+@functools.cache
+def _parse_train_config(name: str, *overrides: str) -> TrainPipelineConfig:
     captured: dict = {}
 
     @parser.wrap()
