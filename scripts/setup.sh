@@ -20,48 +20,33 @@ find_python() {
 }
 
 # uv resolves as pip does and downloads and unpacks in parallel (a fresh install on 2 cores: 43 s
-# instead of pip's 2 min 27 s). It reads no pip configuration, so it gets the indexes, links,
-# constraints and certificate pip would use (scripts/uv_args_from_pip.py). If uv cannot be
-# installed or fails, pip installs as before.
+# instead of pip's 2 min 27 s). It reads no pip configuration, so it gets what `pip install` would
+# use here (scripts/uv_args_from_pip.py, through pip's own parser). Where uv cannot be installed,
+# pip's configuration holds a setting that script does not map, or uv fails, pip installs.
 install_project() {
   local settings
-  if .venv/bin/python -m pip install --quiet "uv>=0.9,<1" >/dev/null 2>&1 \
-      && settings=$(.venv/bin/python scripts/uv_args_from_pip.py); then
-    local args=() cert="" flag value
+  if ! .venv/bin/python -m pip install --quiet "uv>=0.9,<1" >/dev/null 2>&1; then
+    echo "[setup] note: uv could not be installed; pip installs the project (slower)" >&2
+  elif ! settings=$(.venv/bin/python scripts/uv_args_from_pip.py); then
+    echo "[setup] note: pip's settings could not be handed to uv; pip installs the project (slower)" >&2
+  else
+    local args=() env_vars=(UV_NO_CACHE="${UV_NO_CACHE:-1}") flag value
     while IFS= read -r flag && IFS= read -r value; do
-      if [ "$flag" = --cert ]; then cert=$value; else args+=("$flag" "$value"); fi
+      case "$flag" in
+        --cert) env_vars+=(SSL_CERT_FILE="$value") ;;  # pip's certificate, as pip would use it
+        --no-index) args+=("$flag") ;;
+        *) args+=("$flag" "$value") ;;
+      esac
     done <<< "$settings"
     # pip's index semantics (every index's versions count); no download cache left behind (uv's
-    # would hold another 5.7 GB) unless UV_NO_CACHE says otherwise.
-    if UV_NO_CACHE=${UV_NO_CACHE:-1} SSL_CERT_FILE=${SSL_CERT_FILE:-$cert} .venv/bin/uv pip install --quiet \
-        --python .venv/bin/python --index-strategy unsafe-best-match "${args[@]}" -e ".[test]"; then
+    # would hold another 5.7 GB) unless UV_NO_CACHE=0.
+    if env "${env_vars[@]}" .venv/bin/uv pip install --quiet --python .venv/bin/python \
+        --index-strategy unsafe-best-match "${args[@]}" -e ".[test]"; then
       return 0
     fi
     echo "[setup] note: uv could not install the project; pip installs it instead" >&2
   fi
   .venv/bin/python -m pip install --quiet --no-compile -e ".[test]"
-}
-
-# Byte-compile what the commands and the tests import (pyc files beside the sources), not all
-# 18,000 installed files (compileall: 1-2 min on 2 cores): in a shell with PYTHONDONTWRITEBYTECODE
-# set, every process would compile them again (an `import lerobot...` 42 s instead of 17 s).
-warm_bytecode() {
-  env -u PYTHONDONTWRITEBYTECODE .venv/bin/python - <<'PY' || echo "[setup] note: the bytecode warm-up failed; Python compiles on import instead" >&2
-import importlib
-import pkgutil
-
-import lerobot_endowam
-import lerobot_env_endoscope
-
-modules = ["lerobot_policy_endowam", "lerobot.scripts.lerobot_train", "lerobot.scripts.lerobot_eval",
-           "lerobot.policies.act.modeling_act", "lerobot.policies.diffusion.modeling_diffusion",
-           "lerobot.policies.pi05.modeling_pi05", "torch._dynamo", "torch._inductor.compile_fx",
-           "matplotlib.pyplot", "pytest", "xdist", "pytest_timeout"]
-for pkg in (lerobot_endowam, lerobot_env_endoscope):
-    modules += [m.name for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + ".")]
-for name in modules:
-    importlib.import_module(name)
-PY
 }
 
 if [ ! -x .venv/bin/python ]; then
@@ -88,7 +73,9 @@ stamp=.venv/.installed-$(sha1sum pyproject.toml | cut -c1-12)
 if [ ! -f "$stamp" ]; then
   .venv/bin/python -m pip install --quiet --upgrade pip
   install_project
-  warm_bytecode
+  # What the commands and tests import, byte-compiled (scripts/warm_bytecode.py); a module of
+  # this project that does not import stops the set-up here, before the stamp.
+  env -u PYTHONDONTWRITEBYTECODE .venv/bin/python scripts/warm_bytecode.py
   touch "$stamp"
 fi
 echo "[setup] ok: $(.venv/bin/python --version), lerobot $(.venv/bin/python -c 'import importlib.metadata as m; print(m.version("lerobot"))')"

@@ -1,33 +1,45 @@
-"""The pip settings uv needs, as uv's command-line flags, one per line (flag, then value).
+"""The pip settings uv needs, as uv's command-line flags, one per line (flag, then value; "true"
+for --no-index, which takes none).
 
-uv reads no pip configuration, so `scripts/setup.sh` hands it the indexes, find-links,
-constraints and certificate pip would use here: pip's configuration files and PIP_* variables,
-merged with pip's own precedence for `pip install`: the later file or variable wins, and in a
-file the [install] section over [global]; other commands' sections do not count. Run with the .venv's Python:
+uv reads no pip configuration, so `scripts/setup.sh` hands it what `pip install` would use here:
+the options of pip's own install command after pip has read its configuration files and PIP_*
+variables (pip's parser, so its precedence and its handling of empty values hold). A setting that
+changes what pip installs or how it connects and has no mapping here exits with status 3 and says
+which, and setup.sh lets pip install instead. Run with the .venv's Python:
     .venv/bin/python scripts/uv_args_from_pip.py
 """
 
-from pip._internal.configuration import Configuration
+import sys
 
-# pip option -> uv flag; each value may be a space-separated list, as in pip.conf.
-FLAGS = {"index-url": "--index-url", "extra-index-url": "--extra-index-url", "find-links": "--find-links",
-         "constraint": "--constraint", "cert": "--cert"}
+from pip._internal.commands import create_command
+
+# pip install's option (its parsed name) -> uv's flag; lists give one flag a value.
+LISTS = {"extra_index_urls": "--extra-index-url", "find_links": "--find-links", "constraints": "--constraints",
+         "trusted_hosts": "--allow-insecure-host"}
+# Settings uv would not get from this script: only their defaults are allowed.
+UNMAPPED = {"client_cert": None, "proxy": "", "pre": False, "require_hashes": False}
 
 
-def main() -> None:
-    conf = Configuration(isolated=False)
-    conf.load()
-    last = {}
-    for _, values in conf.items():  # pip's override order: global, user, site files, then PIP_* variables
-        for section in ("global", "install", ":env:"):
-            for key, value in values.items():
-                if key.startswith(section + "."):
-                    last[key.removeprefix(section + ".")] = value
-    for key, flag in FLAGS.items():
-        for value in last.get(key, "").split():
-            print(flag)
-            print(value)
+def main() -> int:
+    options, _ = create_command("install").parse_args([])
+    given = {name: getattr(options, name) for name in UNMAPPED if getattr(options, name) not in (UNMAPPED[name], None)}
+    control = options.format_control
+    if control.no_binary or control.only_binary:
+        given["no-binary / only-binary"] = f"{sorted(control.no_binary)} / {sorted(control.only_binary)}"
+    if given:
+        print(f"pip's configuration sets {given}, which this set-up does not hand to uv", file=sys.stderr)
+        return 3
+    lines = ["--index-url", options.index_url]
+    for name, flag in LISTS.items():
+        for value in getattr(options, name) or []:
+            lines += [flag, value]
+    if options.no_index:
+        lines += ["--no-index", "true"]
+    if options.cert:
+        lines += ["--cert", options.cert]  # setup.sh passes it as SSL_CERT_FILE
+    print("\n".join(lines))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
