@@ -83,21 +83,36 @@ def test_supervision_is_neither_input_nor_normalised(root):
     assert w.shape == (3, cfg.n_bins) and (w >= 0.25).all() and (w <= 4.0).all()
 
 
-def test_overfits_a_handful_of_frames(root):
+def _fit(root: Path, steps: int):
+    """`steps` AdamW steps of the small preset on OVERFIT_FRAMES: (policy, batch, action losses, last info)."""
     torch.manual_seed(0)
     policy, pre, _, ds = _trained_setup(root, optimizer_lr=1e-3)
     batch = batch_from(ds, OVERFIT_FRAMES, pre)
     opt = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3)
     policy.train()
     losses = []
-    for _ in range(70):
+    for _ in range(steps):
         loss, info = policy(batch)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
         opt.step()
         losses.append(info["action_loss"])
+    return policy, batch, losses, info
+
+
+def test_a_few_steps_lower_the_action_loss(root):
+    """20 steps on six frames: the action loss falls to well under 0.7 of its start (measured 0.35
+    and 0.5 of it for torch seeds 0 and 1); a policy whose gradients do not reach its weights stays
+    at the start. The full fit is the slow test below."""
+    _, _, losses, info = _fit(root, 20)
     assert set(info) >= {"action_loss", "video_loss", "ground_loss", "acc_insertion", "acc_roll", "acc_bending"}
+    assert sum(losses[-5:]) / 5 < 0.7 * sum(losses[:5]) / 5, losses
+
+
+@pytest.mark.slow
+def test_overfits_a_handful_of_frames(root):
+    policy, batch, losses, _ = _fit(root, 70)
     assert sum(losses[-5:]) / 5 < 0.3 * sum(losses[:5]) / 5
     # Accuracy of the inference path (fixed noise seed, bin centres back to bins) on those frames.
     policy.eval()
