@@ -11,7 +11,9 @@ import importlib
 import pkgutil
 import sys
 
-OURS = ("lerobot_policy_endowam", "lerobot_endowam", "lerobot_env_endoscope")
+ENTRY = "lerobot_policy_endowam"  # the module LeRobot's plugin discovery imports
+PACKAGES = ("lerobot_endowam", "lerobot_env_endoscope")
+OURS = (ENTRY, *PACKAGES)
 THEIRS = ("lerobot.scripts.lerobot_train", "lerobot.scripts.lerobot_eval", "lerobot.policies.act.modeling_act",
           "lerobot.policies.diffusion.modeling_diffusion", "lerobot.policies.pi05.modeling_pi05", "torch._dynamo",
           "torch._inductor.compile_fx", "matplotlib.pyplot", "pytest", "xdist", "pytest_timeout")
@@ -19,7 +21,7 @@ THEIRS = ("lerobot.scripts.lerobot_train", "lerobot.scripts.lerobot_eval", "lero
 
 def ours() -> list[str]:
     names = list(OURS)
-    for top in OURS[1:]:
+    for top in PACKAGES:
         package = importlib.import_module(top)
         names += [m.name for m in pkgutil.walk_packages(package.__path__, top + ".")]
     return names

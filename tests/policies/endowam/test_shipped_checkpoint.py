@@ -22,7 +22,8 @@ SHIPPED = REPO / "checkpoints" / "endowam_small"
 
 def _load(path: Path, **overrides):
     """A shipped folder as lerobot-eval loads it: (policy in eval mode, pre-, post-processor).
-    `overrides` replace saved config fields, as `--policy.KEY=VALUE` would: `compile_model=False`
+    `overrides` set saved config fields directly (not through LeRobot's parser, which
+    `policy_speed.load_saved_policy` uses and which costs seconds a parse): `compile_model=False`
     (the same weights, without torch.compile's minute), `use_amp=False` (the float32 weights in
     float32: on a CPU without bfloat16 arithmetic torch emulates the checkpoints' autocast, 5-7x
     slower here)."""
