@@ -115,3 +115,26 @@ def lineage_figure(curves: dict, path: Path) -> Path:
         ax.legend(fontsize=8, loc="upper left")
     fig.tight_layout()
     return _save(fig, path)
+
+
+def rollout_strip(video: Path, path: Path, frames: int = 8) -> Path:
+    """`frames` evenly spaced frames of a rollout video side by side (the README's picture)."""
+    import av
+    import numpy as np
+
+    video = Path(video)
+    if not video.is_file():
+        raise FileNotFoundError(f"{video} does not exist; endowam-benchmark writes one rollout video per "
+                                "procedure and policy to its results' videos/")
+    with av.open(str(video)) as container:
+        images = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    if len(images) < frames:
+        raise ValueError(f"{video} holds {len(images)} frames, fewer than the {frames} asked for")
+    picks = np.linspace(0, len(images) - 1, frames).round().astype(int)
+    fig = _figure((1.6 * frames, 1.9))
+    for ax, i in zip(fig.subplots(1, frames), picks, strict=True):
+        ax.imshow(images[i])
+        ax.set_title(f"step {i}", fontsize=8)
+        ax.axis("off")
+    fig.tight_layout(pad=0.3)
+    return _save(fig, path)

@@ -251,8 +251,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--results", type=Path, default=Path("results/benchmark.json"))
     parser.add_argument("--files", type=Path, nargs="+", default=[Path(f) for f in GENERATED_FILES])
     parser.add_argument("--check", action="store_true", help="change nothing; exit 1 where a table differs")
-    parser.add_argument("--figure", type=Path, default=Path("results/table1.png"),
-                        help="where to draw Table 1 (not with --check)")
+    parser.add_argument("--figures", type=Path, default=Path("results"),
+                        help="where to draw table1.png and learning_curve.png (not with --check)")
+    parser.add_argument("--curves", type=Path, default=Path("results/learning_curve.json"),
+                        help="the learning curves the shipped lineages are drawn from")
     args = parser.parse_args(argv)
     if not args.results.is_file():
         parser.error(f"{args.results} does not exist; run endowam-benchmark first or pass --results")
@@ -274,10 +276,12 @@ def main(argv: list[str] | None = None) -> int:
         for path in stale:
             print(f"{path}: its tables differ from {args.results}; run python -m lerobot_endowam.benchmark.report")
         return 1 if stale else 0
-    from .figures import table1_figure
+    from .figures import lineage_figure, table1_figure
 
-    table1_figure(results, args.figure)
-    print(f"updated {', '.join(map(str, stale)) or 'nothing'}; drew {args.figure}")
+    drawn = [table1_figure(results, args.figures / "table1.png")]
+    if args.curves.is_file():
+        drawn.append(lineage_figure(json.loads(args.curves.read_text()), args.figures / "learning_curve.png"))
+    print(f"updated {', '.join(map(str, stale)) or 'nothing'}; drew {', '.join(map(str, drawn))}")
     return 0
 
 
