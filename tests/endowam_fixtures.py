@@ -192,7 +192,7 @@ class FakeHub:
 def save_biased_probe(path: Path, bins, image_size: int = 64, n_bins: int = 5) -> Path:
     """A pixel probe whose head always picks `bins` (insertion, roll, bending), saved at `path`
     (pixel_probe.save_probe): a controller whose commands a test knows in advance."""
-    from lerobot_endowam.benchmark.pixel_probe import PixelProbeNet, save_probe
+    from lerobot_endowam.analysis.pixel_probe import PixelProbeNet, save_probe
 
     net = PixelProbeNet(image_size, torch.zeros(3), torch.ones(3), n_bins)
     with torch.no_grad():

@@ -63,8 +63,8 @@ def test_the_scoped_llvmpipe_default_reaches_mesa_and_a_user_value_wins():
 def test_the_env_only_commands_import_no_lerobot():
     """`lerobot_endowam` registers nothing on import (`lerobot_endowam.plugin.register` does, run by the
     entry module LeRobot discovers), so the expert's command starts without LeRobot's imports."""
-    code = ("import sys, lerobot_endowam.cli.endowam_expert, lerobot_endowam.cli.endowam_env_bench, "
-            "lerobot_endowam.cli.endowam_env_grid; "
+    code = ("import sys, lerobot_endowam.cli.endowam_expert, lerobot_endowam.cli.endowam_speed, "
+            "lerobot_endowam.benchmark.env_speed, lerobot_endowam.analysis.env_grid, lerobot_endowam.cli.endowam_analyze; "
             "print([m for m in sys.modules if m.split('.')[0] in ('lerobot', 'torch', 'draccus')])")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr[-3000:]

@@ -1,4 +1,7 @@
-"""endowam-env-grid: one frame per procedure for the nominal env and each zero-shot shift (PNG)."""
+"""One frame per procedure for the nominal env and each zero-shot shift, as one PNG (docs/env_grid.png).
+
+    endowam-analyze env_grid [--out docs/env_grid.png] [--seed 1000] [--size 160]
+"""
 
 from __future__ import annotations
 
@@ -30,7 +33,7 @@ def frame_near_target(task: str, shift: str | None, seed: int, size: int) -> np.
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__)
+    p = argparse.ArgumentParser(prog="endowam-analyze env_grid", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="docs/env_grid.png")
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--size", type=int, default=160)

@@ -12,19 +12,30 @@ The table per told calyx: how many episodes entered each calyx (the last one the
 none (lost in the pelvis, or never got there), and how many entered the told one. The success rule
 is the env's, on the stone, wherever the policy was told to go; the episodes told the drawn calyx
 are exactly a plain evaluation's.
+
+    endowam-analyze instruction_probe --checkpoint DIR --out results/analysis/instruction/NAME.json \
+        [--episodes 32] [--seed 3000]
+    endowam-analyze instruction_probe --policy-type lumen_servo --out ...   # a policy built as is
+    endowam-analyze instruction_probe --checkpoint DIR --policy-option use_amp=false --out ...
+
+Writes <out> (JSON) and <out> with .md; each lerobot-eval run lands in --work-dir (a finished one
+is kept and reused, so an interrupted probe resumes).
 """
 
 from __future__ import annotations
 
+import argparse
 import collections
 import json
+import os
 from pathlib import Path
 
+from lerobot_endowam.cli.args import policy_option, positive_int
 from lerobot_env_endoscope.procedures import TARGET_CHOICES
 
-from .catalog import PolicySpec
+from ..benchmark.catalog import PolicySpec
+from ..benchmark.runner import EvalRun, Job, eval_job
 from .onpolicy import check_dev_seeds
-from .runner import EvalRun, Job, eval_job
 
 TASK = "ureteroscopy"
 CALYCES: tuple[str, ...] = tuple(TARGET_CHOICES[TASK])
@@ -166,3 +177,74 @@ def markdown(result: dict, title: str) -> str:
         lines.append(f"- stone in the {drawn} calyx: " + "; ".join(
             f"told {t}: " + " / ".join(str(row[c]) for c in cols) for t, row in rows.items()))
     return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="endowam-analyze instruction_probe", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--checkpoint", type=Path, help="a pretrained_model folder (lerobot-eval --policy.path)")
+    who.add_argument("--policy-type", help="a registered policy type built without weights (lerobot-eval --policy.type)")
+    p.add_argument("--out", type=Path, required=True, help="writes <out> (JSON) and <out> with .md (the table)")
+    p.add_argument("--work-dir", type=Path, default=Path("outputs/instruction_probe"),
+                   help="lerobot-eval's output folders, one per told calyx (default outputs/instruction_probe)")
+    p.add_argument("--episodes", type=positive_int, default=32, help="seeds per told calyx")
+    p.add_argument("--seed", type=int, default=3000, help="first development seed (3000+)")
+    p.add_argument("--batch-size", type=positive_int, default=8, help="lerobot-eval --eval.batch_size")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--policy-option", type=policy_option, action="append", default=[], metavar="KEY=VALUE",
+                   help="lerobot-eval --policy.KEY=VALUE in every run, recorded in the table (repeatable; e.g. "
+                        "use_amp=false: float32 where the CPU only emulates bfloat16)")
+    p.add_argument("--threads", type=positive_int, default=os.cpu_count() or 1,
+                   help="torch/OpenMP threads of the lerobot-eval runs (one at a time)")
+    args = p.parse_args(argv)
+    if args.out.suffix != ".json":
+        p.error(f"--out must name a .json file, got {args.out}")
+    if args.checkpoint is not None and not (args.checkpoint / "model.safetensors").is_file():
+        p.error(f"--checkpoint {args.checkpoint} holds no model.safetensors (a pretrained_model folder)")
+    from lerobot_endowam.benchmark.runner import cpu_description, log_tail, run_jobs
+
+    name = str(args.checkpoint) if args.checkpoint is not None else args.policy_type
+    try:
+        options = tuple(args.policy_option)
+        runs = probe_runs(args.work_dir, args.episodes, args.seed, args.batch_size, options)
+        if options:  # checked by LeRobot's parser now, not in each of the three runs
+            from lerobot_endowam.policies.loading import policy_config
+
+            policy_type = args.policy_type or json.loads((args.checkpoint / "config.json").read_text()).get("type")
+            policy_config(policy_type, args.checkpoint, options)
+        stamp = {"policy": os.path.abspath(name) if args.checkpoint is not None else name,
+                 "episodes": args.episodes, "seed": args.seed, "batch_size": args.batch_size,
+                 "device": args.device, "policy_options": list(options)}
+        claim_work_dir(args.work_dir, stamp)
+    except ValueError as e:
+        p.error(str(e))
+    spec = PolicySpec("probe", name, None, args.policy_type or "", "baseline")
+    jobs = probe_jobs(runs, spec, args.checkpoint, args.device, args.work_dir)
+    run_jobs(jobs, parallel=1, desc="instruction probe", cpus=args.threads)
+    failed = [j for j in jobs if j.status == "failed"]
+    if failed:
+        for j in failed:
+            print(f"{j.name} failed; the end of {j.log}:\n{log_tail(j.log)}")
+        return 1
+    result = tabulate({run.instruction_target: run.episodes() for run in runs},
+                         seeds=list(range(args.seed, args.seed + args.episodes)))
+    # Named as given, an absolute path relative to here (no machine paths in results).
+    result["policy"] = os.path.relpath(name) if args.checkpoint is not None and args.checkpoint.is_absolute() else name
+    who = f"--checkpoint {result['policy']}" if args.checkpoint is not None else f"--policy-type {name}"
+    result["policy_options"] = list(options)
+    # Outcomes of the same seeds differ between CPUs; runs reused from the work folder were made
+    # wherever that folder's probe ran.
+    result["machine"] = cpu_description() if args.device == "cpu" else f"device {args.device}"
+    result["command"] = f"endowam-analyze instruction_probe {who} --episodes {args.episodes} --seed {args.seed}" + "".join(
+        f" --policy-option {o}" for o in options)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    md = markdown(result, f"Which calyx {result['policy']} enters when told each one")
+    args.out.with_suffix(".md").write_text(md)
+    print(md, end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

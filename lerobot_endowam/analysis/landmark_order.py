@@ -9,7 +9,7 @@ where the two landmarks lie along the lumen past its orifice, and finds per inst
 depth threshold that puts the most lumens' target on the instructed side and their look-alike on
 the other: the share it separates is what a per-frame learner given the depth could read.
 
-    python -m lerobot_endowam.benchmark.landmark_order --seeds 3000 1000 --out results/landmark_order.json
+    endowam-analyze landmark_order --seeds 3000 1000 --out results/analysis/landmark_order.json
 
 The episode's start lies 22-30 mm before the orifice (`EndoscopeEnv._initial_pose`), so the
 insertion reading there is the depth past the orifice plus that offset (8 mm of spread the
@@ -75,8 +75,8 @@ def summary(task: str, seeds: range) -> dict:
     return out
 
 
-def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="endowam-analyze landmark_order", description=__doc__.split("\n")[0])
     p.add_argument("--seeds", nargs=2, type=int, default=(3000, 1000), metavar=("START", "COUNT"),
                    help="lumens from these seeds (development seeds by default)")
     p.add_argument("--out", type=Path, default=None, help="also write the numbers to this JSON file")
@@ -94,7 +94,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=2) + "\n")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -1,6 +1,5 @@
 """Why the final approach fails: a checkpoint's held-out accuracy and box error split by the
-annotator's region, and how well the labels can be read off its box head (the library behind
-`endowam-localization-probe`).
+annotator's region, and how well the labels can be read off its box head.
 
 EndoMotion stores the env's phase of each frame, not which region the annotator steered to. The
 two differ: the annotator turns to the target only once it is confirmed and within 25 mm
@@ -17,16 +16,24 @@ each frame's region, then reports for the checkpoint:
   boxes of frames it was fitted on and has no detection flag (the annotated one sees a zero box
   where the region was not detected), so the gap bounds, rather than isolates, what the box
   head's imprecision costs.
+
+    endowam-analyze localization_probe --checkpoint checkpoints/endowam_small \
+        --heldout outputs/recipe_clean/heldout --train outputs/recipe_clean/endomotion \
+        [--out results/analysis/localization_probe.json]
+
+Prints a Markdown table; re-records the held-out build's trajectories to recover each frame's region.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from lerobot_endowam.cli.args import positive_int
 from lerobot_endowam.endomotion import schema
 
 REGION_KINDS = ("lumen", "target", "branch", "search", "none")
@@ -113,7 +120,7 @@ def probe(checkpoint: Path, heldout_root: Path, train_root: Path, train_samples:
     from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
     from lerobot_env_endoscope.env import PHASES
 
-    from .learning_curve import heldout_frames
+    from ..benchmark.learning_curve import heldout_frames
 
     policy = EndoWAMPolicy.from_pretrained(checkpoint).eval()
     if policy.model.box_head is None:
@@ -157,3 +164,35 @@ def print_table(result: dict) -> None:
     for r in result["rows"]:
         print(f"| {r['phase']} | {r['region']} | {r['frames']} | {fmt(r['accuracy'])} | "
               f"{fmt(r['box_centre_error_median'])} | {fmt(r['probe_annotated'])} | {fmt(r['probe_predicted'])} |")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="endowam-analyze localization_probe", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", type=Path, required=True, help="an EndoWAM pretrained_model with a box head")
+    p.add_argument("--heldout", type=Path, required=True, help="held-out EndoMotion build (re-recorded for regions)")
+    p.add_argument("--train", type=Path, required=True, help="the training build (the probe's training frames)")
+    p.add_argument("--train-samples", type=positive_int, default=6000)
+    p.add_argument("--heldout-samples", type=positive_int, default=4000)
+    p.add_argument("--epochs", type=positive_int, default=100, help="probe MLP epochs")
+    p.add_argument("--out", type=Path, help="also write the result as JSON here")
+    args = p.parse_args(argv)
+    if not (args.checkpoint / "model.safetensors").is_file():
+        p.error(f"--checkpoint {args.checkpoint} is not a pretrained_model folder (no model.safetensors)")
+    for name in ("heldout", "train"):
+        if not (getattr(args, name) / "meta" / "info.json").is_file():
+            p.error(f"--{name} {getattr(args, name)} is not a LeRobotDataset (no meta/info.json)")
+    try:
+        result = probe(args.checkpoint, args.heldout, args.train, args.train_samples, args.heldout_samples,
+                       args.epochs)
+    except ValueError as e:
+        p.error(str(e))
+    print_table(result)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -2,7 +2,7 @@
 
 Offline accuracy (learning_curve.py) is measured on the states the expert visits; in closed loop a
 policy visits its own. This report drives the env with a saved policy on development seeds, fed
-exactly as lerobot-eval feeds it (dagger.PolicyDriver), and labels every frame it visits with the
+exactly as lerobot-eval feeds it (policies.loading.PolicyDriver), and labels every frame it visits with the
 camera-side annotator + rule that labels EndoMotion (closed_loop.LiveRule, observing only). It says:
 
 - per procedure and phase, per axis: how often the policy's bin is the rule's (`exact`), at most one
@@ -17,27 +17,34 @@ got near without centring the target; `Rules.hold_steps` consecutive centred ste
 success (`longest_centred_run` counts the recorded frames, which stop before the step that ends the
 episode, and ignores the line of sight).
 
-    endowam-onpolicy-report --checkpoint DIR --episodes 8 --seed 3000 --out results/onpolicy/NAME.json
+    endowam-analyze onpolicy --checkpoint DIR --out results/analysis/onpolicy/NAME.json [--episodes 8] \
+        [--seed 3000] [--oracle-axes roll]
+
+DIR is a pretrained_model folder, or a frame CNN saved by `endowam-analyze pixel_probe --save-net`.
+The evaluation protocol's seeds 1000-1999 are refused. Writes <out>.json and <out>.md.
 """
 
 from __future__ import annotations
 
+import argparse
 import collections
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
+from lerobot_endowam.cli.args import add_rule_options, image_size, positive_int, rule_options
 from lerobot_env_endoscope.env import OUTCOMES, PHASES, EndoscopeEnv
 from lerobot_env_endoscope.procedures import PROCEDURES
 from lerobot_env_endoscope.steering import AXES, from_bins, to_bins
 
+from ..benchmark.learning_curve import DEV_SEED
 from ..endomotion.annotate import AnnotatorConfig
 from ..endomotion.closed_loop import LiveRule
 from ..endomotion.labels import LabelRule
-from .learning_curve import DEV_SEED
 
 Act = Callable[[dict, str], np.ndarray]  # (observation, task description) -> command in [-1, 1]^3
 
@@ -219,15 +226,14 @@ def report(checkpoint: Path, tasks: tuple[str, ...] = PROCEDURES, episodes: int 
            config: AnnotatorConfig = AnnotatorConfig(), image_size: int = 128, max_episode_steps: int | None = None,
            progress: bool = True, oracle_axes: tuple[str, ...] = (), rule_options: dict | None = None) -> dict:
     """Roll the saved policy at `checkpoint` (a pretrained_model folder, or a frame CNN saved by
-    endowam-pixel-probe --save-net) out on `episodes` seeds per procedure from `seed`
+    endowam-analyze pixel_probe --save-net) out on `episodes` seeds per procedure from `seed`
     (`max_episode_steps`: cut each episode short there, a timeout; None: the procedure's limit;
     `oracle_axes`: the rule drives those axes; `rule_options`: the rule's; see `rollout`)."""
-    from ..endomotion.dagger import PolicyDriver, is_probe
+    from ..policies.loading import PolicyDriver
+    from .pixel_probe import ProbeDriver, is_probe_file, load_probe
 
     check_run(seed, episodes, oracle_axes, rule_options)  # before any weights are loaded
-    if is_probe(checkpoint):
-        from .pixel_probe import ProbeDriver, load_probe
-
+    if is_probe_file(checkpoint):
         net = load_probe(checkpoint)
         return drive(lambda task: ProbeDriver(net, task), str(checkpoint), net.n_bins, tasks, episodes, seed, config,
                      image_size, max_episode_steps, progress, oracle_axes, rule_options)  # fmt: skip
@@ -271,3 +277,56 @@ def write(rep: dict, out: Path) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rep, indent=1) + "\n")
     out.with_suffix(".md").write_text(markdown(rep))
+
+
+def main(argv: list[str] | None = None) -> int:
+    from lerobot_endowam.endomotion.annotate import DETECTOR_NOISE
+    from lerobot_env_endoscope.procedures import PROCEDURES
+    from lerobot_env_endoscope.steering import AXES
+
+    p = argparse.ArgumentParser(prog="endowam-analyze onpolicy", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model folder (config + model.safetensors) or a saved pixel probe file")
+    p.add_argument("--out", type=Path, required=True, help="writes <out> (JSON) and <out> with .md (tables)")
+    p.add_argument("--tasks", nargs="+", default=list(PROCEDURES), choices=PROCEDURES, metavar="TASK")
+    p.add_argument("--episodes", type=positive_int, default=8, help="rollouts per procedure")
+    p.add_argument("--seed", type=int, default=3000, help="first development seed (3000+)")
+    p.add_argument("--detector-noise", choices=sorted(DETECTOR_NOISE), default="realistic",
+                   help="the observing annotator's detector errors (default realistic, as endowam-analyze rule_closed_loop)")
+    p.add_argument("--image-size", type=image_size, default=128, help="the env's render size (the registered env's 128)")
+    p.add_argument("--max-episode-steps", type=positive_int, default=None,
+                   help="cut each episode short (a timeout) for a quick look; default the procedure's limit")
+    p.add_argument("--oracle-axes", nargs="+", default=[], choices=AXES, metavar="AXIS",
+                   help="the rule drives these axes instead of the policy (insertion, roll, bending): which "
+                        "axis's errors cost the episodes; the policy's own bins are still the ones compared")
+    add_rule_options(p)  # the rule that observes (and drives --oracle-axes): the one the policy's labels came from
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    options = rule_options(p, args)
+    if args.out.suffix != ".json":
+        p.error(f"--out must name a .json file, got {args.out}")
+    if not (args.checkpoint.is_file() or (args.checkpoint / "model.safetensors").is_file()):
+        p.error(f"--checkpoint {args.checkpoint} holds no model.safetensors (a pretrained_model folder) "
+                "and is no file (a frame CNN saved by endowam-analyze pixel_probe --save-net)")
+    from lerobot_endowam.endomotion.annotate import annotator_config
+
+    try:
+        check_dev_seeds(args.seed, args.episodes)
+    except ValueError as e:
+        p.error(str(e))
+    # The report names the checkpoint as given, relative to here when it lies below (no machine paths).
+    ckpt = Path(os.path.relpath(args.checkpoint)) if args.checkpoint.is_absolute() else args.checkpoint
+    try:
+        rep = report(ckpt, tuple(args.tasks), args.episodes, args.seed, annotator_config(args.detector_noise),
+                     args.image_size, args.max_episode_steps, progress=not args.no_progress,
+                     oracle_axes=tuple(args.oracle_axes), rule_options=options)
+    except ValueError as e:  # a file that is no saved probe, or one of another image size
+        p.error(str(e))
+    rep["detector_noise"] = args.detector_noise
+    write(rep, args.out)
+    print(markdown(rep), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,9 +1,7 @@
-"""Is what the rule needs in the frame? A learned camera-side annotator drives the env (the library
-behind `endowam-perception-probe`).
+"""Is what the rule needs in the frame? A learned camera-side annotator drives the env.
 
-The labelling rule reaches 46-48 of 48 development episodes with the annotator reading the rendered
-segmentation and depth; every learned policy so far, which sees only the RGB frame, reaches at most 11.
-This probe splits that gap in two. `PerceptionNet` learns the annotator's inputs from the RGB frame
+The labelling rule, with the annotator reading the rendered segmentation and depth, navigates far
+more often than a learned policy that sees only the RGB frame. This probe splits that gap in two. `PerceptionNet` learns the annotator's inputs from the RGB frame
 and the instruction: each pixel's class (`SEG_CLASSES`: the instructed target, its look-alike, the
 instructed branch's wall, lens debris, ...) and its depth. The unchanged annotator (detector, Kalman
 tracks, region choice, search) and rule then drive the env on those predictions, with the detector's
@@ -11,19 +9,31 @@ simulated noise off (the net's errors are the noise); the env's renders are neve
 navigates, the frame holds what the commands need and a policy's failure lies in learning the
 control law (its history, its steep thresholds) from demonstrations; if it does not, the frame does
 not show it well enough at this size. `PerceivedRule(true_renders=...)` hands one render back, which
-says which of the two (classes or depth) the episodes are lost on: on development seeds the
-classes (the README and results/perception_probe/ have the numbers).
+says which of the two (classes or depth) the episodes are lost on (results/analysis/perception_probe/
+holds the runs).
 
-The net (343,639 parameters at 128 px) is fully convolutional: a 4 x 4 patchify to 32 x 32, two stride-2
+The net is fully convolutional: a 4 x 4 patchify to 32 x 32, two stride-2
 stages to 8 x 8, an instruction embedding added at 16 x 16 (which calyx, which lesion: the grounding
 a prompted detector gets from its prompt), a U-Net-style decoder back to 32 x 32, and its class
 logits and log-depth upsampled bilinearly to the frame. It trains on expert recordings
 (`rollouts.record`: frames with their renders, action-noise bursts included) at the env's random
 camera rolls of non-protocol seeds.
+
+    endowam-analyze perception_probe --train-seeds 0 40 --epochs 6 --save-net outputs/perception/net.pt \
+        --closed-loop-episodes 16 --out results/analysis/perception_probe/probe.json
+    endowam-analyze perception_probe --load-net outputs/perception/net.pt --closed-loop-episodes 16 --out ...
+
+Records expert episodes of `--train-seeds FIRST COUNT` per procedure (and `--heldout-seeds`, scored
+per epoch), trains `PerceptionNet` on their renders, then drives `--closed-loop-episodes` development
+seeds per procedure (from `--closed-loop-seed`, 3000) with the annotator + rule on the net's
+predictions, reported as `endowam-analyze onpolicy` does (into <out> with .onpolicy.json / .onpolicy.md).
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -31,6 +41,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
+from lerobot_endowam.cli.args import add_rule_options, non_negative_int, positive_int, rule_options
 from lerobot_env_endoscope.procedures import PROCEDURES, SPECS, TARGET_CHOICES
 from lerobot_env_endoscope.scene import (
     SEG_BRANCH,
@@ -54,7 +65,7 @@ _CLASS_OF_SEG[_SEG_OF_CLASS] = np.arange(len(SEG_CLASSES), dtype=np.uint8)
 DEPTH_RANGE_MM = (0.3, 400.0)  # the depth target is clipped to this (400: the renderer's far clip)
 # Every instruction the env gives: (procedure, the instructed target's description), in a fixed order.
 INSTRUCTIONS = tuple((p, where) for p in PROCEDURES for where in TARGET_CHOICES[p])
-PROBE_FORMAT = "endowam-perception-probe/1"  # the saved file's layout (save_net / load_net)
+PROBE_FORMAT = "endowam-perception-probe/1"  # the saved file's layout tag (save_net / load_net); saved files carry it
 
 # (pixels HWC, instruction, the scope's insertion reading in mm) -> (seg, depth)
 Eyes = Callable[[np.ndarray, str, float], "tuple[np.ndarray, np.ndarray]"]
@@ -310,10 +321,10 @@ def save_net(net: PerceptionNet, path) -> None:
 
 
 def load_net(path) -> PerceptionNet:
-    """A net saved by `save_net` (endowam-perception-probe --save-net), in eval mode."""
+    """A net saved by `save_net` (endowam-analyze perception_probe --save-net), in eval mode."""
     from .pixel_probe import read_saved_net
 
-    blob = read_saved_net(path, PROBE_FORMAT, "perception probe", "endowam-perception-probe --save-net")
+    blob = read_saved_net(path, PROBE_FORMAT, "perception probe", "endowam-analyze perception_probe --save-net")
     net = PerceptionNet(blob["image_size"], bool(blob.get("reads_insertion", False)))  # older files: frame only
     net.load_state_dict(blob["state_dict"])
     return net.eval()
@@ -404,3 +415,116 @@ def parameters(net: nn.Module) -> int:
 
 __all__ = ["CLASS_NAMES", "DEPTH_RANGE_MM", "INSTRUCTIONS", "RENDERS", "SEG_CLASSES", "PerceivedRule", "PerceptionNet", "heldout_scores",
            "instruction_index", "load_net", "name_blobs", "overlay", "predict_classes", "region_scores", "record_views", "save_net", "seg_to_class", "train_net"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="endowam-analyze perception_probe", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--train-seeds", type=non_negative_int, nargs=2, metavar=("FIRST", "COUNT"),
+                     help="record and train on COUNT expert episodes per procedure from seed FIRST")
+    src.add_argument("--load-net", type=Path, metavar="FILE", help="drive with a net saved by --save-net instead")
+    p.add_argument("--heldout-seeds", type=non_negative_int, nargs=2, default=(5000, 4), metavar=("FIRST", "COUNT"),
+                   help="episodes per procedure scored after each epoch (default 5000 4)")
+    p.add_argument("--epochs", type=positive_int, default=6)
+    p.add_argument("--seed", type=int, default=0, help="the net's initial weights and batch order")
+    p.add_argument("--insertion", action="store_true",
+                   help="the net also reads the scope's insertion reading (agent_pos[0]) beside the instruction: "
+                        "the target and its look-alike are told apart by their order along the lumen")
+    p.add_argument("--save-net", type=Path, default=None, metavar="FILE", help="keep the trained net here")
+    p.add_argument("--closed-loop-episodes", type=non_negative_int, default=0,
+                   help="drive this many development seeds per procedure with the learned annotator (needs --out)")
+    p.add_argument("--closed-loop-seed", type=int, default=3000, help="first development seed of that (3000+)")
+    p.add_argument("--out", type=Path, help="write the result (args + per-epoch curve) as JSON here")
+    p.add_argument("--overlay", type=Path, default=None, metavar="PNG",
+                   help="also draw frames of the first held-out episode per procedure over the rendered and the "
+                        "predicted classes (rows: frame, render, net)")
+    p.add_argument("--region-scores", action="store_true",
+                   help="score the net on the held-out seeds per procedure, region by region as the annotator's "
+                        "detector reads them (recall, precision, centre error of the target and branch boxes)")
+    p.add_argument("--true-renders", nargs="+", default=[], choices=["seg", "depth", "identity"],
+                   help="drive with the env's own segmentation and/or depth in place of the net's (which of the two "
+                        "costs the episodes); identity: only which of the net's own target and look-alike blobs is "
+                        "the target, by the render")
+    add_rule_options(p)
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    options = rule_options(p, args)
+    if args.save_net is not None and args.save_net.exists():
+        p.error(f"--save-net {args.save_net} exists; choose another file or remove it (nothing is overwritten)")
+    if args.load_net is not None and args.save_net is not None:
+        p.error("--save-net keeps a net trained here; with --load-net there is none")
+    if args.load_net is not None and args.insertion:
+        p.error("--insertion is how a net is trained; a loaded net reads the insertion if it was trained to")
+    if args.train_seeds is not None and args.train_seeds[1] < 1:
+        p.error("--train-seeds: COUNT must be >= 1")
+    if {"seg", "identity"} <= set(args.true_renders):
+        p.error("--true-renders seg already holds the render's identity of every blob: drop identity")
+    if args.closed_loop_episodes:
+        from lerobot_endowam.analysis.onpolicy import check_dev_seeds
+
+        if args.out is None:
+            p.error("--closed-loop-episodes writes its report beside --out; give --out")
+        try:
+            check_dev_seeds(args.closed_loop_seed, args.closed_loop_episodes)
+        except ValueError as e:
+            p.error(str(e))
+    elif args.load_net is not None and args.overlay is None and not args.region_scores:
+        p.error("--load-net only drives, draws or scores: give --closed-loop-episodes, --overlay or --region-scores")
+    if args.region_scores and args.out is None:
+        p.error("--region-scores writes its scores into --out; give --out")
+    import torch
+
+    from lerobot_endowam.endomotion.labels import LabelRule
+    from lerobot_env_endoscope.procedures import PROCEDURES
+
+    torch.set_num_threads(2)
+    result: dict = {"rule_options": options, "true_renders": args.true_renders}
+    try:
+        if args.load_net is not None:
+            net = load_net(args.load_net)
+            result["net"] = str(args.load_net)
+            result["reads_insertion"] = net.reads_insertion
+        else:
+            first, count = args.train_seeds
+            hfirst, hcount = args.heldout_seeds
+            train = record_views(tuple(PROCEDURES), range(first, first + count), progress=not args.no_progress)
+            heldout = record_views(tuple(PROCEDURES), range(hfirst, hfirst + hcount),
+                                      progress=not args.no_progress)  # fmt: skip
+            curve, net = train_net(train, heldout, args.epochs, seed=args.seed, reads_insertion=args.insertion)
+            result.update(reads_insertion=args.insertion, train_seeds=[first, count], heldout_seeds=[hfirst, hcount], train_frames=len(train["image"]),
+                          heldout_frames=len(heldout["image"]), epochs=args.epochs, seed=args.seed,
+                          parameters=parameters(net), curve=curve)  # fmt: skip
+            del train, heldout
+            if args.save_net is not None:
+                save_net(net, args.save_net)
+    except ValueError as e:
+        p.error(str(e))
+    if args.overlay is not None:
+        overlay(net, args.heldout_seeds[0], args.overlay)
+    if args.region_scores:
+        hfirst, hcount = args.heldout_seeds
+        result["region_scores"] = {"heldout_seeds": [hfirst, hcount]}
+        for task in PROCEDURES:
+            views = record_views((task,), range(hfirst, hfirst + hcount), net.image_size, progress=False)
+            result["region_scores"][task] = region_scores(predict_classes(net, views), views["cls"].numpy())
+            print(f"{task}: {result['region_scores'][task]}")
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=1) + "\n")
+    if args.closed_loop_episodes:
+        from lerobot_endowam.analysis.onpolicy import drive, markdown, write
+
+        true = f", the env's own {' + '.join(args.true_renders)}" if args.true_renders else ""
+        name = f"learned annotator + rule ({args.out.name}{true})"
+        rep = drive(lambda task: PerceivedRule(net.perceive, task, net.image_size, rule_options=options,
+                                                     true_renders=tuple(args.true_renders)), name,
+                    LabelRule.n_bins, seed=args.closed_loop_seed, episodes=args.closed_loop_episodes,
+                    image_size=net.image_size, progress=not args.no_progress, rule_options=options)  # fmt: skip
+        write(rep, args.out.with_suffix(".onpolicy.json"))
+        print(markdown(rep), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

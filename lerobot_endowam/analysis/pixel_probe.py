@@ -1,8 +1,7 @@
 """Can the labels be read off the pixels at all? A plain CNN on the current frame (+ state and
-procedure) trained on a training build and scored on a held-out build, per phase (the library
-behind `endowam-pixel-probe`).
+procedure) trained on a training build and scored on a held-out build, per phase.
 
-`endowam-localization-probe` asks how well the labels follow from the annotated box; this asks the
+`localization_probe` asks how well the labels follow from the annotated box; this asks the
 question a one-frame policy faces: from the image. Its two knobs separate the causes of a policy's
 low accuracy in the final approach:
 
@@ -19,18 +18,31 @@ The CNN (about 1.7 M parameters, 4 x 4 patchify, four 3 x 3 convolutions to an 8
 128 px, an MLP head with the state and a procedure one-hot) sees each frame as it is stored (the
 rolls are the build's augmentation). Trained, it can also drive the env (`ProbeDriver`, the
 command's `--closed-loop-episodes`): whether a frame classifier of a given offline accuracy
-navigates at all, reported like a policy's rollouts (benchmark/onpolicy.py).
+navigates at all, reported like a policy's rollouts (analysis/onpolicy.py).
+
+    endowam-analyze pixel_probe --train outputs/recipe_clean/endomotion --heldout outputs/recipe_clean/heldout \
+        [--lowpass-luma 4] [--trajectories 10] [--history 3] [--epochs 8] [--stride 3] \
+        [--out results/analysis/pixel_probe/NAME.json]
+
+`--closed-loop-episodes N` lets the trained CNN drive N development seeds per procedure (from
+`--closed-loop-seed`, 3000) and reports them as `endowam-analyze onpolicy` does (into <out> with
+.onpolicy.json / .onpolicy.md). `--save-net F` keeps the trained CNN, which
+`endowam-build-dataset --driver-policy F` can roll out for DAgger (scripts/dagger_pixel_probe.sh).
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor, nn
 
+from lerobot_endowam.cli.args import non_negative_int, positive_int
 from lerobot_endowam.endomotion import schema
 from lerobot_env_endoscope.env import PHASES
 
@@ -187,7 +199,7 @@ def train_probe(train: dict[str, Tensor], heldout: dict[str, Tensor], n_bins: in
     return curve, net.eval()
 
 
-PROBE_FORMAT = "endowam-pixel-probe/1"  # the saved file's layout (save_probe / load_probe)
+PROBE_FORMAT = "endowam-pixel-probe/1"  # the saved file's layout tag (save_probe / load_probe); saved files carry it
 
 
 def save_probe(net: PixelProbeNet, path) -> None:
@@ -214,8 +226,8 @@ def read_saved_net(path, layout: str, what: str, writer: str) -> dict:
 
 
 def load_probe(path) -> PixelProbeNet:
-    """A CNN saved by `save_probe` (endowam-pixel-probe --save-net), in eval mode."""
-    blob = read_saved_net(path, PROBE_FORMAT, "pixel probe", "endowam-pixel-probe --save-net")
+    """A CNN saved by `save_probe` (endowam-analyze pixel_probe --save-net), in eval mode."""
+    blob = read_saved_net(path, PROBE_FORMAT, "pixel probe", "endowam-analyze pixel_probe --save-net")
     sd = blob["state_dict"]
     net = PixelProbeNet(blob["image_size"], sd["state_mean"], sd["state_std"], blob["n_bins"], blob["in_channels"])
     net.load_state_dict(sd)
@@ -259,6 +271,19 @@ class ProbeDriver:
         return from_bins(bins, self.net.n_bins)
 
 
+def probe_driver(path, task: str) -> ProbeDriver:
+    """The `ProbeDriver` of procedure `task` from the probe saved at `path`: a module-level factory,
+    so that a DAgger build's worker processes can receive it (endomotion.dagger.DriverSpec)."""
+    return ProbeDriver(load_probe(path), task)
+
+
+def is_probe_file(path) -> bool:
+    """A driver given as one file is a saved pixel probe; a folder is a LeRobot pretrained_model."""
+    from pathlib import Path
+
+    return Path(path).is_file()
+
+
 def _fmt(v) -> str:
     return "-" if v is None else " / ".join(f"{x:.2f}" for x in v)
 
@@ -270,3 +295,82 @@ def print_table(result: dict) -> None:
     print("|---|---|---|---|---|")
     for key, name in (("heldout", "held-out build"), ("train_fit", "its training frames (fit)")):
         print(f"| {name} | " + " | ".join(_fmt(last[key][k]) for k in ("all", *PHASES)) + " |")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="endowam-analyze pixel_probe", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--train", type=Path, required=True, help="the training EndoMotion build")
+    p.add_argument("--heldout", type=Path, required=True, help="the held-out EndoMotion build (every frame is scored)")
+    p.add_argument("--stride", type=positive_int, default=3, help="use every n-th training frame")
+    p.add_argument("--trajectories", type=positive_int, default=None,
+                   help="train on the first N trajectories per procedure (default: all)")
+    p.add_argument("--lowpass-luma", type=int, default=None, choices=range(1, 16), metavar="{1..15}",
+                   help="keep only luma DCT diagonals u+v < this (chroma u+v < 2), 4 = the small preset's encoder")
+    p.add_argument("--history", type=non_negative_int, default=0,
+                   help="also show the CNN frame t - HISTORY of the same episode (default 0: the current frame only)")
+    p.add_argument("--epochs", type=positive_int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, help="also write the result (args + per-epoch curve) as JSON here")
+    p.add_argument("--closed-loop-episodes", type=non_negative_int, default=0,
+                   help="after training, drive this many development seeds per procedure with the CNN (needs --out)")
+    p.add_argument("--closed-loop-seed", type=int, default=3000, help="first development seed of that (3000+)")
+    p.add_argument("--save-net", type=Path, default=None, metavar="FILE",
+                   help="save the trained CNN here (a DAgger driver for endowam-build-dataset --driver-policy)")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    if args.save_net is not None and args.save_net.exists():
+        p.error(f"--save-net {args.save_net} exists; choose another file or remove it (nothing is overwritten)")
+    if args.closed_loop_episodes:
+        from lerobot_endowam.analysis.onpolicy import check_dev_seeds
+
+        if args.out is None:
+            p.error("--closed-loop-episodes writes its report beside --out; give --out")
+        if args.history:
+            p.error("--closed-loop-episodes: only a current-frame CNN (--history 0) can drive the env")
+        if args.lowpass_luma is not None:
+            p.error("--closed-loop-episodes: the env's frames are not low-passed; drop --lowpass-luma")
+        try:
+            check_dev_seeds(args.closed_loop_seed, args.closed_loop_episodes)
+        except ValueError as e:
+            p.error(str(e))
+    for name in ("train", "heldout"):
+        if not (getattr(args, name) / "meta" / "info.json").is_file():
+            p.error(f"--{name} {getattr(args, name)} is not a LeRobotDataset (no meta/info.json)")
+    from lerobot_endowam.benchmark.learning_curve import dataset_bins
+
+    bins = {name: dataset_bins(getattr(args, name)) for name in ("train", "heldout")}
+    if bins["train"] != bins["heldout"]:
+        p.error(f"the builds were labelled with different bins per axis: --train {bins['train']}, "
+                f"--heldout {bins['heldout']}; rebuild one with --bins to match")
+    try:
+        train = load_frames(args.train, args.stride, args.trajectories, args.lowpass_luma, not args.no_progress,
+                            args.history)
+        heldout = load_frames(args.heldout, 1, None, args.lowpass_luma, not args.no_progress, args.history)
+        curve, net = train_probe(train, heldout, bins["train"], args.epochs, seed=args.seed)
+    except ValueError as e:
+        p.error(str(e))
+    result = {"train": str(args.train), "heldout": str(args.heldout), "stride": args.stride,
+              "trajectories": args.trajectories, "lowpass_luma": args.lowpass_luma, "history": args.history, "n_bins": bins["train"],
+              "train_frames": len(train["bins"]), "heldout_frames": len(heldout["bins"]), "curve": curve}  # fmt: skip
+    print_table(result)
+    if args.save_net is not None:
+        save_probe(net, args.save_net)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=1) + "\n")
+    if args.closed_loop_episodes:
+        side = int(train["image"].shape[-1])
+        del train, heldout  # the frames (gigabytes at full size) are not needed to drive
+        from lerobot_endowam.analysis.onpolicy import drive, markdown, write
+
+        rep = drive(lambda task: ProbeDriver(net, task), f"pixel probe ({args.out.name})", bins["train"],
+                    seed=args.closed_loop_seed, episodes=args.closed_loop_episodes, image_size=side,
+                    progress=not args.no_progress)
+        write(rep, args.out.with_suffix(".onpolicy.json"))
+        print(markdown(rep), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

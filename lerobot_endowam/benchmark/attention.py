@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from .policy_speed import checkpoint_dir, env_config, load_saved_policy, saved_config
+from ..policies.loading import checkpoint_dir, load_saved_policy, saved_config
+from .policy_speed import env_config
 
 # Exact PNG geometry (pixels): every size is a whole number of inches at DPI, so savefig's
 # pixel size is exactly LABEL_PX + cols * PANEL_PX by TITLE_PX + rows * PANEL_PX.

@@ -1,18 +1,13 @@
-"""endowam-env-bench: env steps per second (full step with its rendered frame), one process."""
+"""The env's own speed: steps per second of a full step with its rendered frame, in one process
+(`endowam-speed --env`)."""
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
 import time
 
 import numpy as np
 
 from lerobot_env_endoscope.env import EndoscopeEnv
-from lerobot_env_endoscope.procedures import PROCEDURES
-
-from .args import image_size, positive_int
 
 
 def bench(task: str, size: int, steps: int, seed: int = 0) -> tuple[float, float]:
@@ -35,24 +30,3 @@ def bench(task: str, size: int, steps: int, seed: int = 0) -> tuple[float, float
     dt = time.perf_counter() - t0
     env.close()
     return steps / dt, reset_ms
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--sizes", type=image_size, nargs="+", default=[128, 224])
-    p.add_argument("--steps", type=positive_int, default=1000)
-    p.add_argument("--tasks", nargs="+", default=list(PROCEDURES), choices=PROCEDURES)
-    args = p.parse_args(argv)
-    rows, resets = {}, {}
-    for s in args.sizes:
-        for t in args.tasks:
-            sps, reset_ms = bench(t, s, args.steps)
-            rows[f"{t}@{s}"], resets[f"{t}@{s}"] = round(sps, 1), round(reset_ms, 1)
-            print(f"{t + '@' + str(s):24s} {sps:8.1f} steps/s   reset {reset_ms:6.1f} ms")
-    # This CPU is shared: the load average says how far to trust the numbers.
-    print(json.dumps({"steps_per_s": rows, "reset_ms": resets, "loadavg_1min": round(os.getloadavg()[0], 2)}))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -26,7 +26,7 @@ RESERVED_POLICY_OPTIONS = ("path", "type", "device")
 
 def policy_option(text: str) -> str:
     """KEY=VALUE for lerobot-eval's --policy.KEY=VALUE (e.g. use_amp=false), its form only; the
-    entry points check the value against the policy's config (policy_speed.policy_config)."""
+    entry points check the value against the policy's config (policies.loading.policy_config)."""
     key, sep, value = text.partition("=")
     if not sep or not value or not re.fullmatch(r"[A-Za-z][A-Za-z0-9_.]*", key):
         raise argparse.ArgumentTypeError(f"must be KEY=VALUE with a config field as KEY (e.g. use_amp=false), got {text!r}")

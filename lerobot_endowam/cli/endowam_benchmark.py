@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     unselected = sorted(set(args.policy_options) - {s.name for s in specs})
     if unselected:
         raise SystemExit(f"--policy-option for {' '.join(unselected)}: not among the selected --policies.")
-    from lerobot_endowam.benchmark.policy_speed import policy_config
+    from lerobot_endowam.policies.loading import policy_config
 
     for name, opts in args.policy_options.items():
         try:

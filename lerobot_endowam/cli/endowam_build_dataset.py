@@ -7,7 +7,7 @@
     endowam-build-dataset --root DIR --repo-id ID --episodes-per-task N --seed S \
         --driver-policy CKPT [--driver-beta 0.5] [--base-dataset ROOT] [--driver-option use_amp=false]   # DAgger (endomotion/dagger.py)
 
-Resumable: rerun the same command after an interruption. Env seeds 1000-1999 belong to the
+Resumable: rerun the same command after an interruption (Ctrl-C says so and exits with 130). Env seeds 1000-1999 belong to the
 evaluation protocol and are refused (see lerobot_endowam.endomotion.trajectory_plan). The per-procedure table
 goes to stdout; the last stdout line is one JSON object (episodes, frames, frames_per_s, root,
 per-stage frames/s, ...).
@@ -16,13 +16,59 @@ per-stage frames/s, ...).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+import shlex
 import shutil
 import sys
 import tempfile
 from pathlib import Path
 
 from .args import add_rule_options, policy_option, rule_options
+
+INTERRUPTED = 130  # the shell's exit status of a command stopped by Ctrl-C (128 + SIGINT)
+
+
+def driver_spec(path: Path, image_size: int, options: tuple[str, ...] = ()):
+    """The `dagger.DriverSpec` of a DAgger build's --driver-policy: a saved pixel probe (one file,
+    from `endowam-analyze pixel_probe --save-net`) or a LeRobot pretrained_model folder, loaded and
+    checked here, before any rollout (the builder never loads a policy). Raises ValueError."""
+    from lerobot_endowam.endomotion.dagger import DriverSpec
+    from lerobot_endowam.endomotion.fingerprint import file_digest
+
+    if path.is_file():
+        if options:
+            raise ValueError(f"{path} is a pixel probe, which has no policy config for the options {list(options)}")
+        from lerobot_endowam.analysis.pixel_probe import load_probe, probe_driver, require_current_frame
+
+        net = load_probe(path)
+        if net.image_size != image_size:
+            raise ValueError(f"the probe {path} reads {net.image_size} px frames, the build renders {image_size}; "
+                             f"build with --image-size {net.image_size}")  # fmt: skip
+        require_current_frame(net)
+        return DriverSpec(functools.partial(probe_driver, path), file_digest(path), per_task=True)
+    from lerobot_endowam.policies.loading import (
+        canonical_options,
+        checkpoint_dir,
+        load_saved_policy,
+        policy_driver,
+    )
+
+    try:
+        checkpoint_dir(path)
+    except FileNotFoundError as e:
+        raise ValueError(str(e)) from None
+    recorded: tuple[str, ...] = ()
+    if options:
+        # Loaded once here, as the driver will be: LeRobot's parser checks the options, and an option
+        # the weights do not fit (another image_size, n_bins, ...) fails now, not in the first slot.
+        try:
+            load_saved_policy(path, "cpu", options)
+        except RuntimeError as e:
+            raise ValueError(f"the options {list(options)} do not fit {path}'s weights: {e}") from None
+        recorded = canonical_options(path, options)  # as the driver's config holds them: one spelling per value
+    return DriverSpec(functools.partial(policy_driver, path, options), file_digest(path / "model.safetensors"),
+                      recorded)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
                         "what the frame shows; default) or depth (the depth map; the labels before the apparent "
                         "distance, which the shipped checkpoints/endowam_small was trained on)")
     p.add_argument("--driver-policy", type=Path, default=None, metavar="CKPT",
-                   help="DAgger: a saved policy (pretrained_model dir, or a pixel-probe file from endowam-pixel-probe --save-net) drives the rollouts instead of the expert; "
+                   help="DAgger: a saved policy (pretrained_model dir, or a pixel-probe file from endowam-analyze pixel_probe "
+                        "--save-net) drives the rollouts instead of the expert; "
                         "every outcome is kept and labelled by the annotator + rule")
     p.add_argument("--driver-option", type=policy_option, action="append", default=[], metavar="KEY=VALUE",
                    help="DAgger: an option of the driver policy's config, as lerobot-eval's --policy.KEY=VALUE "
@@ -96,20 +143,38 @@ def main(argv: list[str] | None = None) -> int:
     missing = [f"--{k.replace('_', '-')}" for k in ("root", "repo_id", "episodes_per_task") if getattr(args, k) is None]
     if missing:
         p.error(f"missing {', '.join(missing)} (or use --benchmark)")
+    if args.driver_option and args.driver_policy is None:
+        p.error("--driver-option configures the --driver-policy: give one")
     try:
+        driver = None
+        if args.driver_policy is not None:
+            try:
+                driver = driver_spec(args.driver_policy, args.image_size, tuple(args.driver_option))
+            except ValueError as e:
+                raise ValueError(f"--driver-policy: {e}") from None
         config = BuildConfig(
             root=args.root.resolve(), repo_id=args.repo_id, episodes_per_task=args.episodes_per_task, seed=args.seed,
             tasks=tuple(args.tasks), rolls=args.rolls, image_size=args.image_size, bins=args.bins,
             shard=parse_shard(args.shard), num_workers=args.num_workers, push_to_hub=args.push_to_hub,
-            annotator=annotator_config(args.detector_noise, target_distance=args.target_distance), driver_policy=args.driver_policy,
-            driver_beta=args.driver_beta, driver_options=tuple(args.driver_option), base_dataset=args.base_dataset, every_target=args.every_target,
+            annotator=annotator_config(args.detector_noise, target_distance=args.target_distance), driver=driver,
+            driver_beta=args.driver_beta, base_dataset=args.base_dataset, every_target=args.every_target,
             rule_options=options,
         )
         check(config)  # bad input fails here, before any work
     except ValueError as e:
         p.exit(2, f"endowam-build-dataset: error: {e}\n")
     try:
-        summary = build(config, progress=not args.no_progress)
+        try:
+            summary = build(config, progress=not args.no_progress)
+        except KeyboardInterrupt:
+            if tmp is not None:
+                print("\nendowam-build-dataset: interrupted; the --benchmark build's temporary folder is removed",
+                      file=sys.stderr)
+            else:
+                command = shlex.join(["endowam-build-dataset", *(sys.argv[1:] if argv is None else argv)])
+                print(f"\nendowam-build-dataset: interrupted; the build is resumable (finished parts are kept in "
+                      f"{config.work}): rerun the same command to resume it: {command}", file=sys.stderr)
+            return INTERRUPTED
         print(card.table(card.statistics(config.root)))
         if args.benchmark:
             summary["benchmark"] = {"episodes_per_task": config.episodes_per_task, "rolls": config.rolls,

@@ -22,6 +22,12 @@ write the numbers.
 --train measures training throughput instead (lerobot_endowam.benchmark.train_speed): full training
 steps of the small preset on an EndoMotion dataset, the old data layout and thread settings against
 the current ones, in alternating rounds of one run, and prints both and their ratio.
+
+    endowam-speed --env [--sizes 128 224] [--env-steps 1000] [--tasks ...]   # the env's steps/s
+
+--env measures the env alone (lerobot_endowam.benchmark.env_speed): steps per second of a full step
+with its rendered frame and the time of a reset, per procedure and image size; no torch or LeRobot
+is imported.
 """
 
 from __future__ import annotations
@@ -32,10 +38,12 @@ import os
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import torch
+from lerobot_endowam.cli.args import image_size, positive_int
 
-from lerobot_endowam.cli.args import positive_int
+if TYPE_CHECKING:  # torch is imported where a measurement needs it: --env starts without it
+    import torch
 
 TASK = "Navigate the ureteroscope up the ureter into the renal pelvis and reach the kidney stone in the upper calyx."
 
@@ -51,6 +59,8 @@ def _features(image_size: int) -> tuple[dict, dict]:
 
 def _rate(fn: Callable[[], object], iters: int, warmup: int, device: str) -> float:
     """Calls per second of fn (after warmup; synchronised on CUDA)."""
+    import torch
+
     for _ in range(warmup):
         fn()
     if device.startswith("cuda"):
@@ -68,6 +78,8 @@ def _params(module: torch.nn.Module) -> int:
 
 
 def build_endowam(args: argparse.Namespace):
+    import torch
+
     from lerobot_endowam.policies.endowam.configuration_endowam import EndoWAMConfig
     from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
 
@@ -83,6 +95,8 @@ def build_endowam(args: argparse.Namespace):
 
 
 def endowam_rates(policy, args: argparse.Namespace) -> dict:
+    import torch
+
     device = args.device
     obs = {"observation.images.endoscope": torch.rand(1, 3, args.image_size, args.image_size, device=device),
            "observation.state": torch.zeros(1, 3, device=device), "task": [TASK]}  # fmt: skip
@@ -141,6 +155,7 @@ def _blocks_run(fn: Callable[[], object], blocks: torch.nn.ModuleList) -> int:
 
 
 def diffusion_rates(args: argparse.Namespace) -> dict:
+    import torch
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
@@ -166,6 +181,8 @@ def diffusion_rates(args: argparse.Namespace) -> dict:
 
 
 def run(args: argparse.Namespace) -> dict:
+    import torch
+
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -203,7 +220,26 @@ def report(result: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> None:
+def env_speed(p: argparse.ArgumentParser, args: argparse.Namespace) -> dict:
+    """The --env measurement: steps/s and reset ms per procedure and size, printed as a table."""
+    from lerobot_endowam.benchmark.env_speed import bench
+    from lerobot_env_endoscope.procedures import PROCEDURES
+
+    tasks = args.tasks or list(PROCEDURES)
+    unknown = [t for t in tasks if t not in PROCEDURES]
+    if unknown:
+        p.error(f"--tasks: unknown procedures {unknown}; choose from {list(PROCEDURES)}")
+    rows, resets = {}, {}
+    for size in args.sizes:
+        for task in tasks:
+            sps, reset_ms = bench(task, size, args.env_steps)
+            rows[f"{task}@{size}"], resets[f"{task}@{size}"] = round(sps, 1), round(reset_ms, 1)
+            print(f"{task + '@' + str(size):24s} {sps:8.1f} steps/s   reset {reset_ms:6.1f} ms")
+    # On a shared CPU the load average says how far to trust the numbers.
+    return {"steps_per_s": rows, "reset_ms": resets, "loadavg_1min": round(os.getloadavg()[0], 2)}
+
+
+def main(argv: list[str] | None = None) -> int:
     # Nothing is ever downloaded here: every policy is built from a config or a local folder.
     # Set before LeRobot (and huggingface_hub) are imported below, so a stray Hub call fails at once.
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -236,9 +272,18 @@ def main(argv: list[str] | None = None) -> None:
                        help="set-ups of lerobot_endowam.benchmark.train_speed (before, after, compiled, fast_old, "
                             "fast: the last two need a CPU with bfloat16 arithmetic); the ratio is the last over "
                             "the first; default before after compiled, and fast_old fast on such a CPU")
+    env = p.add_argument_group("the env's own speed (--env)")
+    env.add_argument("--env", action="store_true", help="measure env steps/s (with the rendered frame) instead")
+    env.add_argument("--sizes", type=image_size, nargs="+", default=[128, 224], help="image sizes (default 128 224)")
+    env.add_argument("--env-steps", type=positive_int, default=1000, help="timed env steps per procedure and size")
+    env.add_argument("--tasks", nargs="+", default=None, metavar="TASK", help="procedures (default all)")
     p.add_argument("--json", default=None, help="also write the numbers to this file")
     args = p.parse_args(argv)
-    if args.train:
+    if args.env and args.train:
+        p.error("--env and --train measure different things: give one")
+    if args.env:
+        result = env_speed(p, args)
+    elif args.train:
         from lerobot_endowam.benchmark import train_speed
 
         if args.dataset_root is None:
@@ -259,7 +304,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=2)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

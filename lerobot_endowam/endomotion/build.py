@@ -10,9 +10,10 @@
 `<root>` only ever appears complete. Rerunning an interrupted build continues from the finished
 parts; rerunning a finished one reports it and does nothing.
 
-DAgger (dagger.py): with `driver_policy`, a trained policy drives each slot's single rollout
-(mixed with the expert at `driver_beta`), every outcome is kept, and with `base_dataset` the
-merge puts that dataset's episodes first, so `<root>` is the aggregate to train on.
+DAgger (dagger.py): with `driver` (a `dagger.DriverSpec`, made by the command that runs the build),
+a trained policy drives each slot's single rollout (mixed with the expert at `driver_beta`), every
+outcome is kept, and with `base_dataset` the merge puts that dataset's episodes first, so `<root>`
+is the aggregate to train on.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from lerobot_env_endoscope.procedures import PROCEDURES
 
 from . import card, export, trajectory_plan
 from .annotate import AnnotatorConfig, annotator_config, detector_noise_name
+from .dagger import DriverSpec
 from .episodes import annotate, augment
 from .fingerprint import dataset_fingerprint
 from .labels import LATER_FIELDS, LabelRule
@@ -64,11 +66,10 @@ class BuildConfig:
     # The dataset's labels come from the noise-free detector (a careful offline annotation): with the
     # realistic one, the noise draw decides a quarter to a half of them (annotate.DETECTOR_NOISE).
     annotator: AnnotatorConfig = field(default_factory=lambda: annotator_config(DATASET_DETECTOR_NOISE))
-    driver_policy: Path | None = None  # DAgger: a saved policy drives the rollouts
+    # DAgger: what drives the rollouts (a saved policy or probe, loaded by the command that runs the
+    # build); its weights and config options are part of the plan (they change the rollouts).
+    driver: DriverSpec | None = None
     driver_beta: float = 0.5  # chance per step that the expert's command is executed instead
-    # DAgger: the driver's config options (KEY=VALUE, lerobot-eval's --policy.KEY=VALUE), e.g.
-    # use_amp=false on a CPU that emulates bfloat16; part of the plan (they change the rollouts).
-    driver_options: tuple[str, ...] = ()
     base_dataset: Path | None = None  # DAgger: an EndoMotion dataset merged first (the aggregate)
     every_target: bool = False  # each slot once per target of its procedure, in the same lumen
 
@@ -95,14 +96,8 @@ class BuildConfig:
         Computed once per config: `plan()` is asked several times a build, and the base's
         fingerprint reads its whole frame table."""
         out = {}
-        if self.driver_policy is not None:
-            from .dagger import driver_digest
-
-            out["driver"] = {"weights": driver_digest(self.driver_policy), "beta": self.driver_beta}
-            if self.driver_options:  # as the driver's config holds them: one spelling per value
-                from ..benchmark.policy_speed import canonical_options
-
-                out["driver"]["options"] = list(canonical_options(self.driver_policy, tuple(self.driver_options)))
+        if self.driver is not None:
+            out["driver"] = self.driver.plan(self.driver_beta)
         if self.base_dataset is not None:
             out["base"] = {"fingerprint": dataset_fingerprint(self.base_dataset),
                            "plan": json.loads((Path(self.base_dataset) / export.BUILD_INFO).read_text())["plan"]}
@@ -138,33 +133,51 @@ def check(config: BuildConfig) -> str:
             done = json.loads(info_path.read_text())["plan"] if info_path.is_file() else None
             if done == config.plan():
                 return "complete"
-            raise ValueError(f"{root} already holds a different dataset; choose another --root or delete it")
+            if done is None:
+                raise ValueError(f"{root} already holds a dataset that is no EndoMotion build (no "
+                                 f"{export.BUILD_INFO}); choose another --root or delete it")
+            raise ValueError(f"{root} already holds a build with other settings ({plan_changes(done, config.plan())}); "
+                             "rerun with its settings, choose another --root or delete it")
         if not root.is_dir() or any(root.iterdir()):
             raise ValueError(f"{root} exists and is not a LeRobot dataset; choose another --root or delete it")
     plan_path = config.work / "plan.json"
     if plan_path.is_file():
-        if json.loads(plan_path.read_text()) != config.plan():
-            raise ValueError(f"{config.work} holds an unfinished build with different arguments "
-                             f"({plan_path}); rerun with the same arguments to resume it, or delete it")
+        started = json.loads(plan_path.read_text())
+        if started != config.plan():
+            raise ValueError(f"{config.work} holds an unfinished build with other settings "
+                             f"({plan_changes(started, config.plan())}); rerun with its settings to resume it, "
+                             "or delete it")
         return "resume"
     if config.work.exists():
         raise ValueError(f"{config.work} exists but is not an EndoMotion build folder; delete it")
     return "new"
 
 
-def _check_dagger(config: BuildConfig) -> None:
-    if config.base_dataset is not None and config.driver_policy is None:
-        raise ValueError("--base-dataset aggregates on-policy data: it needs --driver-policy")
-    if config.driver_options and config.driver_policy is None:
-        raise ValueError("--driver-option configures the --driver-policy: give one")
-    if config.driver_policy is None:
-        return
-    from .dagger import check_driver
+def plan_changes(old: dict, new: dict) -> str:
+    """Each setting in which two plans differ, as `key: old -> new` (nested settings dotted, e.g.
+    `labels.ercp.roll_gain: 1.0 -> 0.33`; a setting one plan lacks reads `(none)`)."""
 
-    try:
-        check_driver(config.driver_policy, config.image_size, tuple(config.driver_options))
-    except ValueError as e:
-        raise ValueError(f"--driver-policy: {e}") from None
+    def flat(d: dict, prefix: str = "") -> dict:
+        out = {}
+        for k, v in d.items():
+            if isinstance(v, dict) and v:
+                out.update(flat(v, f"{prefix}{k}."))
+            else:
+                out[f"{prefix}{k}"] = v
+        return out
+
+    a, b = flat(old), flat(new)
+    missing = "(none)"
+    changes = [f"{k}: {json.dumps(a[k]) if k in a else missing} -> {json.dumps(b[k]) if k in b else missing}"
+               for k in sorted(set(a) | set(b)) if a.get(k, missing) != b.get(k, missing)]
+    return "; ".join(changes)
+
+
+def _check_dagger(config: BuildConfig) -> None:
+    if config.base_dataset is not None and config.driver is None:
+        raise ValueError("--base-dataset aggregates on-policy data: it needs --driver-policy")
+    if config.driver is None:
+        return
     if not isinstance(config.driver_beta, int | float) or not 0.0 <= config.driver_beta <= 1.0:
         raise ValueError(f"--driver-beta must be in [0, 1] (the chance of the expert's command), got {config.driver_beta!r}")
     base = config.base_dataset
@@ -210,20 +223,28 @@ def quiet_logs() -> None:
     logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
 
 
+def _worker_init() -> None:
+    """A build worker: quiet logs, and Ctrl-C left to the parent (which stops the workers and says how
+    to resume), so that no worker prints a KeyboardInterrupt traceback of its own."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    quiet_logs()
+
+
 # ---------------------------------------------------------------------- one slot (runs in a worker)
 _ENVS: dict = {}
 _DRIVERS: dict = {}
 
 
-def _driver(path: Path, task: str, options: tuple[str, ...]):
-    from .dagger import is_probe, load_driver
-
-    key = (path, task) if is_probe(path) else (path, options)  # a policy serves every procedure, a probe one
+def _driver(spec: DriverSpec, task: str):
+    """The driver of `task`, made once per worker process (per procedure for a per-task driver)."""
+    key = (spec.weights, spec.options, task if spec.per_task else None)
     if key not in _DRIVERS:
         import torch
 
         torch.set_num_threads(1)  # a build worker process: one core each
-        _DRIVERS[key] = load_driver(path, task, options)
+        _DRIVERS[key] = spec.make(task)
     return _DRIVERS[key]
 
 
@@ -247,8 +268,7 @@ def build_slot(config: BuildConfig, slot: trajectory_plan.Slot) -> dict:
     attempts, seconds, sim_frames = [], dict.fromkeys(STAGES, 0.0), 0
     rec = None
     # On-policy slots record once and keep any outcome: the failure is what DAgger learns from.
-    driver = (None if config.driver_policy is None
-              else _driver(Path(config.driver_policy), slot.task, tuple(config.driver_options)))
+    driver = None if config.driver is None else _driver(config.driver, slot.task)
     for seed in slot.seeds[:1] if driver else slot.seeds:
         if driver:
             rec = record(env, seed, ActionNoise(burst_rate=0.0), driver=driver, beta=config.driver_beta,
@@ -341,9 +361,16 @@ def _run(config: BuildConfig, todo: list[trajectory_plan.Slot], progress: bool) 
         else:
             # spawn: every worker opens its own GL context (none may be inherited from the parent).
             ctx = get_context("spawn")
-            with ProcessPoolExecutor(config.num_workers, mp_context=ctx, initializer=quiet_logs) as pool:
-                for fut in as_completed([pool.submit(build_slot, config, s) for s in todo]):
-                    done(fut.result())
+            with ProcessPoolExecutor(config.num_workers, mp_context=ctx, initializer=_worker_init) as pool:
+                try:
+                    for fut in as_completed([pool.submit(build_slot, config, s) for s in todo]):
+                        done(fut.result())
+                except KeyboardInterrupt:
+                    # Unfinished parts (<slot>.tmp) are rebuilt on resume: the workers stop now.
+                    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                        proc.terminate()
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    raise
     finally:
         bar.close()
     return infos

@@ -1,10 +1,10 @@
-"""endowam-instruction-probe: the counterfactual-instruction table and its guards."""
+"""endowam-analyze instruction_probe: the counterfactual-instruction table and its guards."""
 
 import pytest
 
-from lerobot_endowam.benchmark import instruction_probe as ip
+from lerobot_endowam.analysis import instruction_probe as ip
+from lerobot_endowam.analysis.instruction_probe import main
 from lerobot_endowam.benchmark.catalog import PolicySpec
-from lerobot_endowam.cli.endowam_instruction_probe import main
 
 
 def _rec(seed, target, told, tubes, success=False):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lerobot_endowam.benchmark import landmark_order
+from lerobot_endowam.analysis import landmark_order
 
 
 def test_best_threshold_puts_the_target_on_its_side_and_counts_the_rest():

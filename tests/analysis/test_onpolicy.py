@@ -1,4 +1,4 @@
-"""endowam-onpolicy-report: a policy's own rollouts, labelled by the annotator + rule that observe them."""
+"""endowam-analyze onpolicy: a policy's own rollouts, labelled by the annotator + rule that observe them."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from endowam_fixtures import REPO
 
-from lerobot_endowam.benchmark import onpolicy
-from lerobot_endowam.cli import endowam_onpolicy_report as cli
+from lerobot_endowam.analysis import onpolicy
+from lerobot_endowam.analysis import onpolicy as cli
 from lerobot_endowam.endomotion.closed_loop import LiveRule, run_episode
 from lerobot_env_endoscope.env import EndoscopeEnv
 from lerobot_env_endoscope.steering import from_bins, to_bins
@@ -144,7 +144,7 @@ def test_cli_reports_the_shipped_checkpoint(tmp_path, monkeypatch):
 
 
 def test_cli_reports_a_saved_pixel_probe(tmp_path):
-    """A frame CNN saved by endowam-pixel-probe --save-net is reported like a policy: one biased to
+    """A frame CNN saved by endowam-analyze pixel_probe --save-net is reported like a policy: one biased to
     full advance comes closer to the target in 6 steps than one biased to hold; a file that is no
     saved probe is a usage error."""
     from endowam_fixtures import save_biased_probe
@@ -179,7 +179,7 @@ def test_the_oracle_axes_and_the_rule_options_reach_the_rollouts_of_a_probe_and_
     saved probe and for a pretrained_model alike, and the report records them."""
     from endowam_fixtures import save_biased_probe
 
-    from lerobot_endowam.endomotion import dagger
+    from lerobot_endowam.policies import loading
 
     seen = []
 
@@ -192,7 +192,7 @@ def test_the_oracle_axes_and_the_rule_options_reach_the_rollouts_of_a_probe_and_
             self.policy = SimpleNamespace(config=SimpleNamespace(n_bins=5))
 
     monkeypatch.setattr(onpolicy, "drive", drive)
-    monkeypatch.setattr(dagger, "PolicyDriver", StandIn)
+    monkeypatch.setattr(loading, "PolicyDriver", StandIn)
     probe = save_biased_probe(tmp_path / "p.pt", [2, 2, 2], image_size=128)
     weights = tmp_path / "policy"
     weights.mkdir()

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_endowam.benchmark import perception_probe as pp
-from lerobot_endowam.cli import endowam_perception_probe as cli
+from lerobot_endowam.analysis import perception_probe as cli
+from lerobot_endowam.analysis import perception_probe as pp
 from lerobot_endowam.endomotion.annotate import annotator_config
 from lerobot_endowam.endomotion.closed_loop import LiveRule
 from lerobot_endowam.endomotion.labels import LabelRule
@@ -194,7 +194,7 @@ def test_cli_refuses_bad_runs_before_any_work(argv, message, capsys):
 
 
 def test_the_on_policy_report_hands_the_env_to_a_controller_that_reads_it():
-    from lerobot_endowam.benchmark.onpolicy import drive
+    from lerobot_endowam.analysis.onpolicy import drive
 
     rep = drive(lambda task: pp.PerceivedRule(_blind, task, 32, true_renders=("seg", "depth")), "true renders", 5,
                 tasks=("esophagoscopy",), episodes=1, seed=3004, config=annotator_config("off"), image_size=32,

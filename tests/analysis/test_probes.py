@@ -1,6 +1,6 @@
-"""The probes on one small build: endowam-localization-probe (the held-out frames' annotator regions
+"""The probes on one small build: endowam-analyze localization_probe (the held-out frames' annotator regions
 re-recorded from the build's own seeds, the box probe wired to the right labels) and
-endowam-pixel-probe (the block-DCT low-pass, the trajectory subset, the stacked past frame, a CNN
+endowam-analyze pixel_probe (the block-DCT low-pass, the trajectory subset, the stacked past frame, a CNN
 that reads the frames' own labels)."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 import torch
 from endowam_fixtures import save_tiny_endowam  # noqa: E402
 
-from lerobot_endowam.benchmark import localization_probe as lp  # noqa: E402
+from lerobot_endowam.analysis import localization_probe as lp  # noqa: E402
 from lerobot_endowam.cli import endowam_build_dataset as build_dataset  # noqa: E402
 from lerobot_endowam.endomotion import schema  # noqa: E402
 from lerobot_endowam.endomotion.export import BUILD_INFO  # noqa: E402
@@ -101,7 +101,7 @@ def test_probe_refuses_a_checkpoint_without_a_box_head(built, tmp_path):
 
 
 def test_cli_refuses_bad_paths(built, tmp_path, capsys):
-    from lerobot_endowam.cli import endowam_localization_probe as cli
+    from lerobot_endowam.analysis import localization_probe as cli
 
     with pytest.raises(SystemExit) as e:
         cli.main(["--checkpoint", str(tmp_path), "--heldout", str(built), "--train", str(built)])
@@ -137,7 +137,7 @@ def test_block_dct_lowpass_is_what_the_small_encoder_keeps():
 
 
 def test_first_trajectories_keeps_the_lowest_seeds_of_each_procedure():
-    from lerobot_endowam.benchmark.pixel_probe import first_trajectories
+    from lerobot_endowam.analysis.pixel_probe import first_trajectories
 
     proc = np.array([0, 0, 0, 0, 1, 1, 1])
     seed = np.array([7, 3, 3, 9, 12, 11, 11])
@@ -152,8 +152,8 @@ def test_pixel_probe_frames_carry_their_own_labels_and_its_driver_executes_the_n
     net drives the env: the executed bins are its argmax on the env's frame and state."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_endowam.benchmark.onpolicy import rollout
-    from lerobot_endowam.benchmark.pixel_probe import PixelProbeNet, ProbeDriver, load_frames, train_probe
+    from lerobot_endowam.analysis.onpolicy import rollout
+    from lerobot_endowam.analysis.pixel_probe import PixelProbeNet, ProbeDriver, load_frames, train_probe
     from lerobot_env_endoscope.env import EndoscopeEnv
 
     frames = load_frames(built, stride=1, progress=False)
@@ -184,7 +184,7 @@ def test_pixel_probe_frames_carry_their_own_labels_and_its_driver_executes_the_n
 def test_pixel_probe_fits_each_frames_own_labels(built):
     """Trained and scored on the frames, the CNN fits their labels well above the majority-class
     prior: a frame/label mix-up would stay at the prior (25 epochs: about 40 s on 2 cores)."""
-    from lerobot_endowam.benchmark.pixel_probe import load_frames, train_probe
+    from lerobot_endowam.analysis.pixel_probe import load_frames, train_probe
 
     frames = load_frames(built, stride=1, progress=False)
     curve, _ = train_probe(frames, frames, n_bins=5, epochs=25, batch_size=32, fit_frames=100, log=lambda _: None)
@@ -200,7 +200,7 @@ def test_pixel_probe_fits_each_frames_own_labels(built):
 def test_a_saved_pixel_probe_is_the_same_network(tmp_path):
     """save_probe / load_probe keep the weights, the normalisation and the sizes; any other file is
     refused with what to do."""
-    from lerobot_endowam.benchmark.pixel_probe import PixelProbeNet, load_probe, save_probe
+    from lerobot_endowam.analysis.pixel_probe import PixelProbeNet, load_probe, save_probe
 
     torch.manual_seed(0)
     net = PixelProbeNet(32, torch.tensor([1.0, 2.0, 3.0]), torch.tensor([0.5, 1.0, 2.0]), 7).eval()
@@ -217,7 +217,7 @@ def test_a_saved_pixel_probe_is_the_same_network(tmp_path):
 
 
 def test_pixel_probe_cli_refuses_a_folder_that_is_no_dataset(built, tmp_path, capsys):
-    from lerobot_endowam.cli import endowam_pixel_probe as cli
+    from lerobot_endowam.analysis import pixel_probe as cli
 
     with pytest.raises(SystemExit) as e:
         cli.main(["--train", str(built), "--heldout", str(tmp_path)])
@@ -239,7 +239,7 @@ def test_pixel_probe_cli_refuses_a_folder_that_is_no_dataset(built, tmp_path, ca
 def test_pixel_probe_history_stacks_the_same_episodes_earlier_frame(built):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_endowam.benchmark.pixel_probe import load_frames
+    from lerobot_endowam.analysis.pixel_probe import load_frames
 
     now = load_frames(built, progress=False)["image"]
     both = load_frames(built, progress=False, history=2)["image"]

@@ -1,4 +1,4 @@
-"""The rule steering on a predicted region centre (benchmark/map_rule.py, endowam-rule-closed-loop --map-policy)."""
+"""The rule steering on a predicted region centre (endowam-analyze rule_closed_loop --map-policy)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from endowam_fixtures import save_tiny_endowam
 
-from lerobot_endowam.benchmark.map_rule import STEERED_KINDS, MapCentre, MapRule, load_map_policy
-from lerobot_endowam.cli import endowam_rule_closed_loop as cli
+from lerobot_endowam.analysis import rule_closed_loop as cli
+from lerobot_endowam.analysis.rule_closed_loop import STEERED_KINDS, MapCentre, MapRule, load_map_policy
 from lerobot_endowam.endomotion.annotate import AnnotatorConfig
 from lerobot_endowam.endomotion.closed_loop import annotated_command, run_episode
 from lerobot_env_endoscope.env import EndoscopeEnv

@@ -4,16 +4,18 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import pickle
 
 import numpy as np
 import pytest
 from endowam_fixtures import save_biased_probe, save_tiny_endowam  # noqa: E402
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from lerobot_endowam.analysis.pixel_probe import probe_driver
 from lerobot_endowam.cli import endowam_build_dataset as build_dataset  # noqa: E402
+from lerobot_endowam.cli.endowam_build_dataset import driver_spec
 from lerobot_endowam.endomotion import schema  # noqa: E402
 from lerobot_endowam.endomotion.build import BuildConfig
-from lerobot_endowam.endomotion.dagger import load_driver
 from lerobot_endowam.endomotion.export import BUILD_INFO  # noqa: E402
 from lerobot_endowam.endomotion.fingerprint import file_digest  # noqa: E402
 from lerobot_endowam.endomotion.rollouts import ActionNoise, record  # noqa: E402
@@ -128,20 +130,21 @@ def test_aggregate_keeps_the_base_first_and_every_on_policy_outcome(tmp_path, ca
 
 
 def test_a_saved_pixel_probe_drives_the_recording(tmp_path):
-    """--driver-policy also takes a frame CNN saved by endowam-pixel-probe --save-net: its bins are
+    """--driver-policy also takes a frame CNN saved by endowam-analyze pixel_probe --save-net: its bins are
     the commands executed (full advance moves the tip in, hold keeps it), and its weights, not its
     path, are what the build's plan records."""
     env = EndoscopeEnv("ercp", image_size=SIZE, roll_offset_deg=0.0, max_episode_steps=6)
     try:
         advance = save_biased_probe(tmp_path / "advance.pt", [4, 2, 2])
-        rec = record(env, seed=100, driver=load_driver(advance, "ercp"), beta=0.0)
+        rec = record(env, seed=100, driver=probe_driver(advance, "ercp"), beta=0.0)
         assert rec.noisy.all() and (np.diff(rec.states[:, 0]) > 0).all()
-        hold = record(env, seed=100, driver=load_driver(save_biased_probe(tmp_path / "hold.pt", [2, 2, 2]), "ercp"),
+        hold = record(env, seed=100, driver=probe_driver(save_biased_probe(tmp_path / "hold.pt", [2, 2, 2]), "ercp"),
                       beta=0.0)
         np.testing.assert_allclose(hold.states[:, 0], hold.states[0, 0])
     finally:
         env.close()
-    cfg = BuildConfig(root=tmp_path / "ds", repo_id="local/x", episodes_per_task=1, driver_policy=advance, driver_beta=0.5)
+    cfg = BuildConfig(root=tmp_path / "ds", repo_id="local/x", episodes_per_task=1, driver=driver_spec(advance, SIZE),
+                      driver_beta=0.5)
     assert cfg.plan()["driver"] == {"weights": file_digest(advance), "beta": 0.5}
 
 
@@ -180,7 +183,7 @@ def test_driver_options_reach_the_driver_and_the_plan(tmp_path):
     """--driver-option KEY=VALUE: the driver policy loads its saved config with them (LeRobot's parser,
     as lerobot-eval's --policy.KEY=VALUE), and the build's plan records them (they change the rollouts);
     without options the plan is what it was before the flag existed."""
-    from lerobot_endowam.endomotion.dagger import PolicyDriver
+    from lerobot_endowam.policies.loading import PolicyDriver
 
     policy = save_tiny_endowam(tmp_path / "policy", SIZE)
     saved = json.loads((policy / "config.json").read_text())
@@ -191,18 +194,23 @@ def test_driver_options_reach_the_driver_and_the_plan(tmp_path):
     # The build's own driver cache (what each slot drives with) gets them too.
     from lerobot_endowam.endomotion import build
 
-    assert build._driver(policy, "ercp", ("noise_seed=5",)).policy.config.noise_seed == 5
-    assert build._driver(policy, "ercp", ()).policy.config.noise_seed == saved["noise_seed"]
-    cfg = BuildConfig(root=tmp_path / "ds", repo_id="local/x", episodes_per_task=1, driver_policy=policy,
-                      driver_options=("use_amp=false",))
+    assert build._driver(driver_spec(policy, SIZE, ("noise_seed=5",)), "ercp").policy.config.noise_seed == 5
+    assert build._driver(driver_spec(policy, SIZE), "ercp").policy.config.noise_seed == saved["noise_seed"]
+    # A build's worker processes receive the driver's factory pickled (spawn): it arrives whole.
+    spec = pickle.loads(pickle.dumps(driver_spec(policy, SIZE, ("noise_seed=6",))))
+    assert spec.make("ercp").policy.config.noise_seed == 6
+    cfg = BuildConfig(root=tmp_path / "ds", repo_id="local/x", episodes_per_task=1,
+                      driver=driver_spec(policy, SIZE, ("use_amp=false",)))
     weights = file_digest(policy / "model.safetensors")
     assert cfg.plan()["driver"] == {"weights": weights, "beta": 0.5, "options": ["use_amp=false"]}
     # The plan records each value as the parsed config holds it: another spelling of the same
     # config resumes the same build, another value does not.
-    respelt = dataclasses.replace(cfg, driver_options=("use_amp=false", "optimizer_lr=1e-3", "noise_seed=07"))
+    respelt = dataclasses.replace(cfg, driver=driver_spec(policy, SIZE, ("use_amp=false", "optimizer_lr=1e-3",
+                                                                        "noise_seed=07")))
     assert respelt.plan()["driver"]["options"] == ["noise_seed=7", "optimizer_lr=0.001", "use_amp=false"]
-    reordered = dataclasses.replace(cfg, driver_options=("noise_seed=7", "use_amp=false", "optimizer_lr=.001"))
+    reordered = dataclasses.replace(cfg, driver=driver_spec(policy, SIZE, ("noise_seed=7", "use_amp=false",
+                                                                          "optimizer_lr=.001")))
     assert reordered.plan() == respelt.plan()
-    assert dataclasses.replace(cfg, driver_options=("use_amp=true",)).plan() != cfg.plan()
-    plain = BuildConfig(root=tmp_path / "ds", repo_id="local/x", episodes_per_task=1, driver_policy=policy)
+    assert dataclasses.replace(cfg, driver=driver_spec(policy, SIZE, ("use_amp=true",))).plan() != cfg.plan()
+    plain = BuildConfig(root=tmp_path / "ds", repo_id="local/x", episodes_per_task=1, driver=driver_spec(policy, SIZE))
     assert plain.plan()["driver"] == {"weights": weights, "beta": 0.5}

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lerobot_endowam.analysis.label_agreement import agreement, labels_of
 from lerobot_endowam.endomotion.annotate import DETECTOR_NOISE, annotator_config
 from lerobot_endowam.endomotion.build import BuildConfig
 from lerobot_endowam.endomotion.detect import DetectorNoise
-from lerobot_endowam.endomotion.label_agreement import agreement, labels_of
 from lerobot_endowam.endomotion.labels import LabelRule
 from lerobot_endowam.endomotion.rollouts import ActionNoise, record
 from lerobot_env_endoscope.env import EndoscopeEnv
@@ -72,13 +72,13 @@ def test_build_dataset_hands_the_target_distance_to_the_annotator(tmp_path, monk
     assert [c.plan()["annotator"]["target_distance"] for c in seen] == ["apparent", "depth"]
 
 
-@pytest.mark.parametrize("command", ["endowam_build_dataset", "endowam_rule_closed_loop"])
+@pytest.mark.parametrize("command", ["cli.endowam_build_dataset", "analysis.rule_closed_loop"])
 def test_clis_refuse_an_unknown_detector_noise(command, capsys, tmp_path):
     import importlib
 
-    main = importlib.import_module(f"lerobot_endowam.cli.{command}").main
+    main = importlib.import_module(f"lerobot_endowam.{command}").main
     argv = ["--detector-noise", "none"]
-    if command == "endowam_build_dataset":
+    if command == "cli.endowam_build_dataset":
         argv += ["--root", str(tmp_path / "d"), "--repo-id", "local/d", "--episodes-per-task", "1"]
     with pytest.raises(SystemExit) as e:
         main(argv)
@@ -96,7 +96,7 @@ def test_agreement_reports_the_noise_share_per_axis():
 
 
 def test_label_agreement_refuses_protocol_seeds(capsys):
-    from lerobot_endowam.cli.endowam_label_agreement import main
+    from lerobot_endowam.analysis.label_agreement import main
 
     with pytest.raises(SystemExit) as e:
         main(["--seed", "998", "--episodes", "3"])
