@@ -5,8 +5,7 @@
 LeRobot's plugin discovery imports `lerobot_policy_endowam`, which calls it; code in this package
 that resolves a policy or env type by its name calls it first. Importing `lerobot_endowam` alone
 registers nothing and imports no LeRobot, so commands that need only the env and the expert
-(`endowam-expert`, `endowam-env-bench`, `endowam-env-grid`) start in about a second instead of
-LeRobot's 10-15 s of imports.
+(`endowam-expert`) start without LeRobot's long imports.
 """
 
 

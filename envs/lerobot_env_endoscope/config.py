@@ -243,15 +243,15 @@ class EndoscopeEnvConfig(EnvConfig):
 
 
 # What every async worker imports to build its env: LeRobot's env wrappers (`lerobot.envs.utils`,
-# 10-11 s of LeRobot's imports on a 2-core CPU) and the env itself.
+# most of LeRobot's import time) and the env itself.
 WORKER_IMPORTS = ("lerobot.envs.utils", "lerobot_env_endoscope.env")
 
 
 @contextlib.contextmanager
 def _forkserver_preloading(modules: tuple[str, ...]):
     """Let the forkserver, if this call starts it, import `modules` once, so that the workers fork
-    with them loaded instead of each importing them again (lerobot-eval with 4 async envs: 49 s
-    against 21 s synchronous, measured). The process's preload list is restored afterwards; a
+    with them loaded instead of each importing them again (docs/performance.md has the timings).
+    The process's preload list is restored afterwards; a
     forkserver already running is left as it is (its workers import on their own, as before)."""
     import multiprocessing
     import multiprocessing.forkserver as forkserver

@@ -35,7 +35,7 @@ _LOS_K = np.arange(float(LOS_SAMPLES))  # np.linspace's own ramp, reused
 
 @dataclass(frozen=True)
 class Rules:
-    """Success and failure criteria (documented in the README)."""
+    """Success and failure criteria (docs/env.md)."""
 
     hold_steps: int = 5  # consecutive steps the target must stay reached and centred
     centred_radius: float = 0.30  # normalised image offset counted as centred

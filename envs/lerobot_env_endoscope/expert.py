@@ -43,10 +43,9 @@ def angular_offset(c: np.ndarray, tan_half_fov: float, limit: float = 2.5) -> tu
 class Expert:
     """detours: recover from stalls (see STALL_STEPS). The reference runs (`run_episode`,
     `endowam-expert`, the benchmark's expert rows) use them: without them the geometry shift pins
-    the expert in 14 of 32 ureteroscopy lumens (dev seeds 3000-3031). EndoMotion's recordings do
-    not: detours would change 13 of the recipe build's 60 recordings (under the recording's action
-    noise a 20-step stall is often a slow approach that ends well), so every build, its
-    fingerprint and every checkpoint trained on it would change."""
+    the expert in many ureteroscopy lumens. EndoMotion's recordings do not: under the recording's
+    action noise a stall is often a slow approach that ends well, and detours would change the
+    recordings, so every build, its fingerprint and every checkpoint trained on it would change."""
 
     def __init__(self, env: EndoscopeEnv, detours: bool = False):
         self.env = env.unwrapped if hasattr(env, "unwrapped") else env

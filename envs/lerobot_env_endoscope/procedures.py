@@ -1,7 +1,7 @@
 """The three procedures and the zero-shot shifts, as data.
 
-Every randomised quantity of the simulator has its range here, in one place, so the README
-and the docs can quote them and a shift changes numbers, not code. Lengths are millimetres,
+Every randomised quantity of the simulator has its range here, in one place, so the docs can
+quote them and a shift changes numbers, not code. Lengths are millimetres,
 angles degrees, times seconds.
 """
 

@@ -337,10 +337,10 @@ class Scene:
     def _ensure_renderer(self) -> _TipRenderer:
         # Created on first use so vector-env workers each open their own GL context.
         if self._renderer is None:
-            # max_geom: MjvScene preallocates per geom; the default 10000 costs ~40 ms a reset.
+            # max_geom: MjvScene preallocates per geom, so the default 10000 makes every reset slow.
             # LP_NUM_THREADS=0 (read by Mesa's llvmpipe when the first context opens the display):
-            # rasterise in the calling thread. At 128x128 its worker threads cost more in
-            # synchronisation than they save (measured: 0.8 ms vs 1.8 ms a frame on 2 cores).
+            # rasterise in the calling thread. At small frames its worker threads cost more in
+            # synchronisation than they save.
             with _defaults_while(LP_NUM_THREADS="0"):
                 self._renderer = _TipRenderer(self.model, self.image_size, max_geom=self.model.ngeom + 8,
                                               camera="tip")

@@ -86,9 +86,9 @@ class AnnotatorConfig:
 
 # The detector's error models by name (`--detector-noise` of the build and the rule check).
 # "realistic" simulates a live detector (jitter, misses, bursts, outliers); "off" reads the
-# rendered segmentation and depth exactly, like a careful offline annotator: two realistic
-# annotations of the same recordings agree on only 71-74 / 74-82 / 52-54 % of their 5-bin labels
-# (insertion / roll / bending; `endowam-label-agreement`), which caps what a policy can learn from a frame.
+# rendered segmentation and depth exactly, like a careful offline annotator. Two realistic
+# annotations of the same recordings disagree on many of their labels (`endowam-analyze
+# label_agreement`), which caps what a policy can learn from a frame.
 DETECTOR_NOISE = {"realistic": DetectorNoise(), "off": DetectorNoise.off()}
 
 

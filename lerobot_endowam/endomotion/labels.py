@@ -79,15 +79,13 @@ class LabelRule:
     search_bend_deg: float = 30.0  # ... with the tip bent this far: the view sweeps a cone
     bend_stop_radii: tuple[float, float] = (0.6, 1.6)  # (a, b) of the wall stop on deflecting further
     # steer's gains: the share of the roll / bending error one step's command corrects. With 1 (the
-    # expert's) a 1.2-degree offset already asks for a half bend and 3.6 for a full one; with 0.33
-    # the bands are 3.6 / 10.9 degrees wide. The rule reaches 46 of 48 dev episodes with 1 and 48 with
-    # 0.33 (5 bins); a frame CNN trained on 0.33-labels did no better in closed loop (2 against 6 of
-    # 48, README), so the default stays the expert's.
+    # expert's) a small offset already asks for a full bend; lower gains widen the bands. Lower
+    # gains did not help a learner (docs/experiments.md), so the default stays the expert's.
     roll_gain: float = 1.0
     bend_gain: float = 1.0
     # The wall stop on advancing (point 3) reads the nearest wall from the depth map, which the
-    # policy's frame does not show. Without it the rule reaches 48 of 48 dev episodes (46 with; 44
-    # without the bend stop as well, which therefore stays).
+    # policy's frame does not show; `--no-wall-stop` labels without it (docs/experiments.md
+    # compares the two).
     wall_stop: bool = True
 
     def __post_init__(self):

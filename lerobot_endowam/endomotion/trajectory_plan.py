@@ -1,6 +1,6 @@
 """Which trajectories a build makes: tasks x slots, their seeds, and the shard that owns each.
 
-Seeds. The evaluation protocol owns env seeds 1000-1999 (`lerobot-eval --seed 1000`, the README's
+Seeds. The evaluation protocol owns env seeds 1000-1999 (`lerobot-eval --seed 1000`,
 `endowam-expert --seed 1000`; protocol.py gives seed n the roll offset of n mod 32). Training data
 never uses them. Slot j (0 <= j < N, N = episodes per task) of every task tries the env seeds
 S + j, S + j + N, S + j + 2N, ... (at most MAX_ATTEMPTS), keeping the first rollout the expert
