@@ -1,8 +1,7 @@
 """Config of EndoWAM (`--policy.type=endowam`): presets, grounding variant, tau_v, block k, losses.
 
-Every field is a `--policy.<field>` flag of `lerobot-train` / `lerobot-eval`. A preset is data: the
-`CosmosTransformer3DModel` arguments and the choice of latent encoder and text embedder. Fields left
-None take the preset's value in `__post_init__`, so a saved `config.json` states every number.
+Every field is a `--policy.<field>` flag of `lerobot-train` / `lerobot-eval` (`EndoWAMConfig`'s
+docstring lists them).
 
 What the policy reads from an EndoMotion batch (`lerobot_endowam.endomotion.schema`): the camera
 image, the task string, optionally `observation.state`, and for training the continuous `action`
@@ -20,7 +19,6 @@ supervision keys are removed from `input_features` as soon as the dataset is kno
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -50,8 +48,8 @@ LORA_TARGETS = ["to_q", "to_k", "to_v", "to_out.0", "ff.net.0.proj", "ff.net.2"]
 @dataclass
 class EndoWAMAdamWConfig(AdamWConfig):
     """LeRobot's AdamW with torch's `fused` switch (AdamWConfig passes every field to
-    torch.optim.AdamW). On a CPU torch otherwise runs AdamW's per-parameter loop in Python, about 25
-    small tensor ops for each of the small preset's 259 tensors: 29 ms a step against 8 fused."""
+    torch.optim.AdamW). Without it torch runs AdamW's per-parameter loop on a CPU: a few small
+    tensor ops for each of the model's tensors, where the fused kernel makes one pass."""
 
     fused: bool | None = None  # None: torch's own choice (not fused)
 
@@ -144,151 +142,152 @@ PRESETS: dict[str, dict[str, Any]] = {
 @PreTrainedConfig.register_subclass("endowam")
 @dataclass
 class EndoWAMConfig(PreTrainedConfig):
-    """EndoWAM: single-pass video-DiT features -> discrete action expert, + Grounding DiT in training.
+    """Configuration class for EndoWAM, the grounded World-Action Model.
 
-    Preset and variant:
-      preset: "small" (CPU, from scratch) | "cosmos-predict2.5-2b" (LoRA on the 2B Cosmos DiT).
-      variant: "fg" future grounding with the Grounding DiT (the paper's EndoWAM) | "cg" regress
-        future OBBs from H | "fg_gen" future target crops inside the world model's generative
-        target | "eg" explicit input grounding (a crop of the current task region as an extra
-        conditioning frame) | "none" (no grounding branch).
+    One denoising pass of a video DiT (the world model) turns the current frame and the instruction
+    into features H (the output of block `feature_block`); a discrete action expert reads H and
+    predicts a chunk of per-axis bins (insertion, roll, bending); in training a Grounding DiT
+    reconstructs the future target crops from H. Defaults are the paper's EndoWAM at the small
+    preset, which trains from scratch on a CPU; `preset="cosmos-predict2.5-2b"` is the paper's
+    LoRA on Cosmos-Predict2.5-2B. Fields left None take the preset's value in `__post_init__`, so
+    a saved `config.json` states every number.
 
-    Control:
-      chunk_size actions are predicted per inference, n_action_steps of them are executed
-      before the next one (LeRobot's action queue). Each axis (insertion, roll, bending) is a
-      categorical over n_bins bins whose centres (lerobot_env_endoscope.steering.bin_centres) are
-      the continuous commands sent to the env.
-      action_decoding: how the bins become the command: "argmax" (each axis executes its most
-        probable bin's centre, what the labels encode) | "expectation" (the probability-weighted
-        mean of the bin centres: a graded command where the policy hesitates between bins).
-      logit_adjustment: tau >= 0 (inference only; 0 = off). The action loss weights bin c of an axis
-        by w[c] (action_class_weights), so the trained logits estimate log(w[c] p[c]): rare bins
-        are favoured by their weight. tau = 1 subtracts tau * log(w[c]) from each axis' logits
-        before decoding, the estimate of log p[c] up to a constant (logit adjustment, Menon et al.
-        2021); 0 < tau < 1 undoes part of it. No effect without class weights (all w = 1). Each
-        noise draw (noise_samples) and each chunk (temporal_ensemble_coeff) is adjusted before
-        they are averaged.
-      temporal_ensemble_coeff: None (default) executes each chunk's first step. A number (ACT's
-        convention, 0.01 in the ACT paper; needs n_action_steps 1) averages the bin probabilities
-        that the last chunk_size chunks predicted for the current step, weights exp(-coeff * i)
-        from the oldest, and decodes the average (`temporal_ensemble.BinEnsembler`). Inference only.
-      action_class_weights: per axis, n_bins class weights of the cross-entropy (w_a in the paper).
-        None with balance_action_classes: inverse bin frequencies of the training dataset
-        (clipped to [0.25, 4]), computed once and written back here so checkpoints keep them.
-      phase_loss_weights: None | 3 weights (entrance, traversal, localization) that scale each
-        sample's action loss, box loss (lambda_box) and region-map loss by the procedure phase of its current frame
-        (`observation.phase`, recorded by EndoMotion; training only, the policy never reads it).
-        Both are weighted means, so their scale stays. The final approach to the target is about
-        15 % of the frames yet decides success; a weight > 1 there makes it count more.
+    The fields marked "(extension)" are this project's additions to the paper, grouped last under
+    their own comment header. Those that change what is trained are off at their defaults, where
+    the model is the paper's; those of precision and speed change no weight. Each shipped
+    checkpoint's `configs/<model>.json` turns on what it uses.
 
-    World model (None = the preset's value):
-      transformer: overrides of the preset's CosmosTransformer3DModel arguments.
-      feature_block: 0-based index of the block whose output is H.
-      tau_v: flow time of the single pass (DiT4DiT uses ~0.995 on Cosmos-Predict2.5).
-      cond_timestep: timestep label of the clean conditioning frames (the Cosmos 2.5 pipeline's
-        conditional_frame_timestep).
-      n_future_latents / future_stride: future latents generated after the current frame; with
-        the DCT encoder latent j is frame t + stride * (j + 1), with the Wan VAE latent j covers
-        frames t + 4j + 1 .. t + 4j + 4 (stride must be 4).
-      world_model_path / world_model_revision: a local diffusers-format folder or a Hub id with
-        transformer/ and vae/ (and text_encoder/, tokenizer/) subfolders; None = random init.
-        Nothing is downloaded unless this is set. Frozen weights that come from it are not
-        written to model.safetensors (they are reloaded from here). For nvidia/Cosmos-Predict2.5-2B
-        the revision defaults to its diffusers branch.
-      vae: AutoencoderKLWan arguments of a randomly initialised VAE (only without world_model_path).
-      text_encoder: "hashed" (parameter-free word embedding) | "cosmos" (Qwen2.5-VL from
-        world_model_path's text_encoder/ and tokenizer/); text_max_tokens pads/truncates.
-      lora_rank: 0 trains the transformer's own weights; > 0 freezes them and trains peft LoRA
-        adapters (rank, lora_alpha) on lora_targets.
-      dtype: weights dtype of the world model ("float32" | "bfloat16"); lerobot-train also
-        autocasts to it.
-      noise_seed: seed of the noise the single pass starts the future latents from at inference
-        (None: fresh noise per call). Training always draws fresh noise.
-      noise_samples: inference only. 1 (the paper): one pass, one noise draw. N > 1 runs the pass on
-        N noise draws of every observation (one batch of B x N) and decodes the mean of their bin
-        probabilities: H depends on the noise, and so does a closed loop driven by one draw.
-
-    Speed (they change no weight and no state-dict key; a checkpoint loads with either setting):
-      use_amp: LeRobot's field. Training and inference run under bfloat16 autocast with float32
-        weights and optimizer state (dtype="bfloat16" would store the weights in bfloat16, where
-        AdamW's small updates round away). The policy applies it itself, because lerobot-train
-        reads `dtype` instead for a policy that has one. On a CPU attention then runs on torch's
-        math SDPA kernel: the bfloat16 flash kernel's backward is slower there than float32's.
-      compile_model / compile_mode: torch.compile each Cosmos transformer block (world model and
-        Grounding DiT) in place, with static shapes (one graph per batch shape, seconds each on a
-        CPU). Whole-model compilation is not offered: the instruction strings and the policy's
-        Python-side checks would recompile it.
-      frame_modulation: every DiT block's AdaLN norms compute their shift, scale and gate once
-        per latent frame and broadcast them over its tokens (`world_model.backbone`), instead of
-        on diffusers' per-token copies of the frame's timestep embedding: the same function, a
-        quarter fewer multiply-adds in a small-preset block, but not the same float rounding (under
-        bfloat16 with compiled blocks closed-loop outcomes differ; the shipped checkpoints pin False,
-        the path their results were measured with). False runs diffusers' per-token path (what
-        `endowam-speed --train` measures as the old one).
-
-    Losses: L = L_action + lambda_video L_video + lambda_ground L_ground (L_ground is the Grounding
-    DiT's loss for "fg", the OBB regression for "cg"; "fg_gen" puts its crops in L_video).
-    Optimizer: AdamW (optimizer_lr, optimizer_weight_decay, optimizer_grad_clip_norm; optimizer_fused:
-    torch's fused kernel, the same update in one pass over all parameters) with a
-    linear warm-up over scheduler_warmup_steps and a cosine decay to scheduler_decay_lr at
-    scheduler_decay_steps; LeRobot shrinks both to --steps for a shorter run.
-    lambda_box: weight of a training-only loss that regresses the current frame's task-relevant
-    box (`observation.target_obb` at t, where detected) from H with a small resampler head; 0 (the
-    paper) builds no head. The labels are nearly a function of that box and the state (an MLP on
-    them predicts the 5-bin labels of held-out episodes at 96 / 96 / 94 %), so this teaches H where
-    to look long before the action loss alone does.
-    state_in_world_model: with use_state, the normalised state also enters the world model, as one
-      more token of its cross-attention context (a linear map to the text width), so H and every
-      head reading it can use the insertion reading; False (the default) gives the state to the
-      action expert only. The per-pixel annotator of `endowam-perception-probe` tells the target
-      from its look-alike mostly by that reading (held-out target IoU 0.31 from the frame, 0.48
-      with it), which H cannot do without it.
-    lambda_region_map: weight of a training-only loss on a dense map of that same current region:
-      each of H's current-frame tokens predicts which of its latent cells the box covers
-      (`grounding.RegionMapHead`, binary cross-entropy + Dice against the box's cell coverage);
-      0 (the paper) builds no head. Per-token supervision of H's localisation, where the box head's
-      coordinate regression stalls at a median 0.13-0.17 of the view radius on the final approach.
-    map_conditioning: with lambda_region_map > 0, the action expert also reads the region map: its
-      peak blob's offset from the view's centre, size and peak probability (`grounding.map_summary`,
-      detached, so the map learns from its own loss only), embedded by a small MLP and added to
-      every action query; the map head then runs at inference too. False (the default) leaves the
-      map a training-only loss. The labels are nearly a function of the region's box and the state
-      (an MLP reads them at 96 / 96 / 94 %); this hands the expert the map's estimate of that box
-      instead of leaving it to find the region in H a second time.
-    map_teacher_forcing: with map_conditioning, the share of training samples (drawn per sample and
-      step, among those whose current region is annotated) on which the action expert reads the
-      annotated region's cell coverage instead of the predicted map (teacher forcing, as a modular
-      perception + controller stack is trained: the controller learns the rule from the true region,
-      the map head learns to find it). The map's own loss is unchanged; inference always reads the
-      predicted map. 0 (the default): the expert reads only the prediction.
-    fine_tokens: the action expert (and the box head) also cross-attend to the current frame's
-    clean latent at the latent grid, before the DiT's 2x2 patchify (16 x 16 tokens of 8 x 8 pixels
-    at 128 px), through a 3x3 convolution; the grounding branch reads H alone. False (the paper)
-    reads H only. H's 16 x 16-pixel tokens place a 6-27 pixel target to a median 0.15 of the view
-    radius, half the success tolerance.
-    video_batch_fraction: L_video is estimated on this fraction of each batch (a random subset, at
-    least one sample). Its pass runs every block, so on a CPU this is the cheapest way to spend
-    more of a step on the action loss; 1.0 = the whole batch.
+    Args:
+        n_obs_steps: Environment steps of observations the policy reads; EndoWAM conditions on the
+            current frame only, so it must be 1.
+        input_features: The camera (`image_key`) and, with `use_state`, `observation.state`.
+        output_features: The 3-DoF `action` (insertion, roll, bending), commands in [-1, 1].
+        normalization_mapping: Per feature type; VISUAL and ACTION must stay IDENTITY (the encoders
+            take images in [0, 1]; bin centres already are the env's units).
+        image_key: The camera the world model reads.
+        image_size: Side of the square camera frame in pixels, a multiple of 8 x the DiT's patch.
+        chunk_size: Actions predicted per inference, in environment steps (the action queries).
+        n_action_steps: Actions of a chunk executed before the next inference (LeRobot's action
+            queue); at most chunk_size.
+        preset: "small" (a small Cosmos-architecture DiT trained from scratch) or
+            "cosmos-predict2.5-2b" (LoRA on the pretrained 2B DiT). A preset is data: the
+            `CosmosTransformer3DModel` arguments, the latent encoder and the text embedder.
+        variant: Grounding variant (paper Sec. 3.4): "fg" future grounding with the Grounding DiT
+            (EndoWAM), "cg" regress the future boxes from H, "fg_gen" future target crops inside
+            the video target, "eg" a crop of the current task region as an extra conditioning
+            frame, "none" no grounding branch.
+        transformer: Overrides of the preset's `CosmosTransformer3DModel` arguments.
+        feature_block: 0-based index of the DiT block whose output is H; later blocks do not run
+            at inference.
+        encoder: Latent encoder of the frames: "dct" (parameter-free 8 x 8 block DCT) or "wan-vae"
+            (`AutoencoderKLWan`, frozen).
+        vae: `AutoencoderKLWan` arguments of a randomly initialised VAE (without world_model_path).
+        text_encoder: "hashed" (parameter-free word embedding) or "cosmos" (Qwen2.5-VL from
+            world_model_path's text_encoder/ and tokenizer/).
+        text_max_tokens: Instruction tokens, padded or truncated to this length.
+        world_model_path: A local diffusers-format folder or a Hub id with transformer/ and vae/
+            (and text_encoder/, tokenizer/); None initialises at random and downloads nothing.
+            Frozen weights from it are not written to model.safetensors but reloaded from here.
+        world_model_revision: Revision of world_model_path; for nvidia/Cosmos-Predict2.5-2B it
+            defaults to its diffusers branch.
+        tau_v: Flow time of the single pass from which H is taken (tau_v in the paper).
+        cond_timestep: Timestep label of the clean conditioning frame (the Cosmos 2.5 pipeline's
+            conditional_frame_timestep).
+        n_future_latents: Future latents the world model generates after the current frame.
+        future_stride: With the DCT encoder latent j is frame t + stride * (j + 1); the Wan VAE
+            packs 4 frames per latent, so it needs 4.
+        rope_fps: Frame rate handed to the DiT's rotary position embedding; None: diffusers' default.
+        lora_rank: 0 trains the transformer's own weights; > 0 freezes them and trains peft LoRA
+            adapters of this rank on lora_targets.
+        lora_alpha: LoRA scaling; None: lora_rank (1 without LoRA).
+        lora_targets: Module names of every DiT block that get LoRA adapters (attention and
+            feed-forward projections).
+        gradient_checkpointing: Recompute each DiT block's activations in the backward pass.
+        dtype: Weight dtype of the world model ("float32", "bfloat16" or "float16").
+        noise_seed: Seed of the noise the single pass starts the future latents from at inference
+            (reproducible actions); None draws fresh noise per call. Training always draws fresh noise.
+        n_bins: Bins per action axis; each bin's centre (`steering.bin_centres`) is the command
+            sent to the env. It must match the EndoMotion build's.
+        action_decoding: How the bins become a command: "argmax" (the most probable bin's centre)
+            or "expectation" (the probability-weighted mean of the bin centres).
+        expert_dim: Width of the action expert's transformer.
+        expert_layers: Transformer blocks of the action expert (self-attention over the action
+            queries, cross-attention to H).
+        expert_heads: Attention heads of the action expert; expert_dim must be divisible by it.
+        expert_dropout: Dropout in the action expert's blocks.
+        grounding_dit: Overrides of the preset's Grounding DiT (`CosmosTransformer3DModel`) arguments.
+        crop_size: Side in pixels of the target crops the Grounding DiT reconstructs (and of "eg"'s
+            conditioning crop), a multiple of 8.
+        grounding_tokens: Tokens H is resampled to before it conditions the Grounding DiT.
+        grounding_steps: Timesteps of the Grounding DiT's cosine noise schedule (epsilon prediction).
+        eg_source: Where "eg"'s input crop comes from in training: "detector" (as at inference) or
+            "annotation" (the annotated box; the detector still at inference).
+        lambda_video: Weight of the video co-training loss L_video (lambda_v in the paper).
+        lambda_ground: Weight of the grounding loss L_ground (lambda_r in the paper): the Grounding
+            DiT's loss for "fg", the box regression for "cg"; "fg_gen" puts its crops in L_video.
+        video_tau_sampling: Flow time of L_video per sample: "logit_normal" or "uniform".
+        action_class_weights: Per axis, n_bins class weights of the action cross-entropy (w_a in
+            the paper); None with balance_action_classes computes them from the dataset.
+        balance_action_classes: With action_class_weights None, use the training dataset's inverse
+            bin frequencies (clipped to [0.25, 4]), written back here so a checkpoint keeps them.
+        optimizer_lr: AdamW learning rate, the peak of the schedule.
+        optimizer_weight_decay: AdamW weight decay.
+        optimizer_grad_clip_norm: Gradient norm clip.
+        scheduler_warmup_steps: Linear warm-up steps; LeRobot shrinks warm-up and decay to --steps
+            for a shorter run.
+        scheduler_decay_steps: Step at which the cosine decay reaches scheduler_decay_lr.
+        scheduler_decay_lr: Learning rate at the end of the decay.
+        use_state: (extension) The action expert also reads the normalised `observation.state`
+            (insertion, roll, bending readings) as one more token.
+        state_in_world_model: (extension) With use_state, the state also enters the world model as
+            one more token of its cross-attention context, so H can use it.
+        lambda_box: (extension) Weight of a training-only loss that regresses the current task
+            region's box from H with a small head; 0 builds no head.
+        fine_tokens: (extension) The action expert and the box head also cross-attend to the current
+            frame's clean latent at the latent grid (before the DiT's patchify), through a 3x3 conv.
+        lambda_region_map: (extension) Weight of a loss on a dense map of the current task region:
+            each current-frame token of H predicts which latent cells the box covers
+            (`grounding.RegionMapHead`, binary cross-entropy + Dice); 0 builds no head.
+        map_conditioning: (extension) With lambda_region_map > 0 the action expert also reads the
+            region map's peak blob (`grounding.map_summary`, detached); the map head then runs at
+            inference too.
+        map_teacher_forcing: (extension) With map_conditioning, the share of training samples with
+            an annotated region on which the expert reads that region instead of the predicted map.
+        video_batch_fraction: (extension) L_video is estimated on this fraction of each batch (a
+            random subset, at least one sample); 1.0 is the whole batch.
+        use_amp: (LeRobot's field, applied by the policy itself) Training and inference run under
+            bfloat16 autocast with float32 weights; on a CPU attention then uses torch's math kernel.
+        compile_model: (extension) torch.compile every Cosmos transformer block in place, with static
+            shapes; weights and state-dict keys stay as they are.
+        compile_mode: torch.compile's mode for compile_model.
+        frame_modulation: (extension) The DiT blocks' AdaLN computes shift, scale and gate once per
+            latent frame instead of on diffusers' per-token copies: the same function, other float
+            rounding. The shipped checkpoints pin False, the path they were evaluated with.
+        optimizer_fused: (extension) torch's fused AdamW kernel: the same update in one pass over
+            all parameters.
     """
 
+    # Input / output structure.
     n_obs_steps: int = 1
-    preset: str = PRESET_SMALL
-    variant: str = "fg"
     image_key: str = IMAGE
     image_size: int = 128
     chunk_size: int = 8
     n_action_steps: int = 4
-    n_bins: int = 5  # = LabelRule.n_bins, what EndoMotion is built with (a test keeps them equal)
-    action_decoding: str = "argmax"
-    logit_adjustment: float = 0.0
-    temporal_ensemble_coeff: float | None = None
-    use_state: bool = False
-    state_in_world_model: bool = False
-    action_class_weights: list[list[float]] | None = None
-    balance_action_classes: bool = True
-    phase_loss_weights: list[float] | None = None
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            # Images stay in [0, 1]: each encoder maps them itself. Actions are bin centres in
+            # [-1, 1], already the env's units.
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
 
-    # --- world model
+    # Preset and grounding variant.
+    preset: str = PRESET_SMALL
+    variant: str = "fg"
+
+    # World model (None: the preset's value).
     transformer: dict[str, Any] = field(default_factory=dict)
     feature_block: int | None = None
     encoder: str | None = None
@@ -308,53 +307,56 @@ class EndoWAMConfig(PreTrainedConfig):
     gradient_checkpointing: bool = False
     dtype: str = "float32"
     noise_seed: int | None = 0
-    noise_samples: int = 1
-    compile_model: bool = False
-    compile_mode: str = "default"
-    frame_modulation: bool = True
 
-    # --- losses
-    lambda_video: float = 0.5
-    lambda_ground: float = 0.5
-    lambda_box: float = 0.0
-    lambda_region_map: float = 0.0
-    video_tau_sampling: str = "logit_normal"  # "logit_normal" | "uniform"
-    video_batch_fraction: float = 1.0
-
-    # --- action expert
+    # Action expert.
+    n_bins: int = 5  # = LabelRule.n_bins, what EndoMotion is built with (a test keeps them equal)
+    action_decoding: str = "argmax"
     expert_dim: int = 256
     expert_layers: int = 2
     expert_heads: int = 8
     expert_dropout: float = 0.0
-    fine_tokens: bool = False
-    map_conditioning: bool = False
-    map_teacher_forcing: float = 0.0
 
-    # --- grounding
+    # Grounding DiT (None: the preset's value).
     grounding_dit: dict[str, Any] = field(default_factory=dict)
     crop_size: int | None = None
     grounding_tokens: int = 16
     grounding_steps: int = 1000
     eg_source: str = "detector"  # "detector" (train and inference) | "annotation" (train; detector at inference)
 
-    # --- optimizer
+    # Losses: L = L_action + lambda_video L_video + lambda_ground L_ground.
+    lambda_video: float = 0.5
+    lambda_ground: float = 0.5
+    video_tau_sampling: str = "logit_normal"  # "logit_normal" | "uniform"
+    action_class_weights: list[list[float]] | None = None
+    balance_action_classes: bool = True
+
+    # Training presets.
     optimizer_lr: float = 3e-4
     optimizer_weight_decay: float = 1e-4
     optimizer_grad_clip_norm: float = 10.0
-    optimizer_fused: bool = True
     scheduler_warmup_steps: int = 1000
     scheduler_decay_steps: int = 30000
     scheduler_decay_lr: float = 3e-5
 
-    normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {
-            # Images stay in [0, 1]: each encoder maps them itself. Actions are bin centres in
-            # [-1, 1], already the env's units.
-            "VISUAL": NormalizationMode.IDENTITY,
-            "STATE": NormalizationMode.MEAN_STD,
-            "ACTION": NormalizationMode.IDENTITY,
-        }
-    )
+    # --- Extensions of the paper (this project's additions; the defaults leave them off) ---
+    # State input.
+    use_state: bool = False
+    state_in_world_model: bool = False
+    # Current-region box head (training only).
+    lambda_box: float = 0.0
+    fine_tokens: bool = False
+    # Region-map head and the action expert reading it.
+    lambda_region_map: float = 0.0
+    map_conditioning: bool = False
+    # Teacher forcing of the map the action expert reads.
+    map_teacher_forcing: float = 0.0
+    # Cost of the video loss.
+    video_batch_fraction: float = 1.0
+    # Precision and speed: no weight and no state-dict key depends on these.
+    compile_model: bool = False
+    compile_mode: str = "default"
+    frame_modulation: bool = True
+    optimizer_fused: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -394,31 +396,11 @@ class EndoWAMConfig(PreTrainedConfig):
             self.action_decoding in ACTION_DECODINGS,
             f"action_decoding must be one of {ACTION_DECODINGS}, got {self.action_decoding!r}",
         )
-        need(
-            isinstance(self.logit_adjustment, (int, float)) and not isinstance(self.logit_adjustment, bool)
-            and math.isfinite(self.logit_adjustment) and self.logit_adjustment >= 0,
-            f"logit_adjustment must be a finite number >= 0 (0 = off, 1 = the class weights' bias undone), "
-            f"got {self.logit_adjustment!r}",
-        )
-        need(
-            isinstance(self.noise_samples, int) and not isinstance(self.noise_samples, bool) and self.noise_samples >= 1,
-            f"noise_samples must be a whole number >= 1 (1 = one noise draw, the paper), got {self.noise_samples!r}",
-        )
         need(self.chunk_size >= 1, f"chunk_size must be >= 1, got {self.chunk_size}")
         need(
             1 <= self.n_action_steps <= self.chunk_size,
             f"n_action_steps must be in [1, chunk_size={self.chunk_size}], got {self.n_action_steps}",
         )
-        if self.temporal_ensemble_coeff is not None:
-            need(
-                math.isfinite(self.temporal_ensemble_coeff),
-                f"temporal_ensemble_coeff must be a finite number or None, got {self.temporal_ensemble_coeff}",
-            )
-            need(
-                self.n_action_steps == 1,
-                "temporal_ensemble_coeff ensembles the chunks of every step, which needs n_action_steps=1 "
-                f"(got {self.n_action_steps}); set --policy.n_action_steps=1",
-            )
         need(0.0 < self.tau_v <= 1.0, f"tau_v must be in (0, 1], got {self.tau_v}")
         need(0.0 <= self.cond_timestep < self.tau_v, f"cond_timestep must be in [0, tau_v), got {self.cond_timestep}")
         need(self.n_future_latents >= 1, f"n_future_latents must be >= 1, got {self.n_future_latents}")
@@ -493,24 +475,6 @@ class EndoWAMConfig(PreTrainedConfig):
                 shape == [self.n_bins] * 3,
                 f"action_class_weights must be 3 rows of {self.n_bins} weights, got row lengths {shape}",
             )
-            if self.logit_adjustment:
-                need(
-                    all(math.isfinite(w) and w > 0 for row in self.action_class_weights for w in row),
-                    "logit_adjustment subtracts log(action_class_weights): every weight must be finite and > 0, "
-                    f"got {self.action_class_weights}",
-                )
-        need(
-            not self.logit_adjustment or self.action_class_weights is not None or self.balance_action_classes,
-            "logit_adjustment undoes the action loss's class weights, but this config has none "
-            "(action_class_weights None and balance_action_classes False): set logit_adjustment=0",
-        )
-        if self.phase_loss_weights is not None:
-            w = list(self.phase_loss_weights)
-            need(
-                len(w) == 3 and all(math.isfinite(x) and x >= 0 for x in w) and sum(w) > 0,
-                "phase_loss_weights must be 3 finite weights >= 0 (entrance, traversal, localization), not all 0; "
-                f"got {w}",
-            )
 
     # --- resolved preset pieces --------------------------------------------------------------
     @property
@@ -553,13 +517,14 @@ class EndoWAMConfig(PreTrainedConfig):
         arch["transformer"] = json.dumps(self.transformer_kwargs, sort_keys=True)
         arch["input_features"] = json.dumps(inputs, sort_keys=True)
         arch["box_head"] = json.dumps(self.lambda_box > 0)
-        if self.fine_tokens:  # absent when off, so checkpoints from before the field still match
+        # The extensions enter only when on: a model without them has the paper's architecture keys.
+        if self.fine_tokens:
             arch["fine_tokens"] = json.dumps(True)
-        if self.state_in_world_model:  # the same
+        if self.state_in_world_model:
             arch["state_in_world_model"] = json.dumps(True)
-        if self.lambda_region_map > 0:  # the same
+        if self.lambda_region_map > 0:
             arch["region_map_head"] = json.dumps(True)
-        if self.map_conditioning:  # the same
+        if self.map_conditioning:
             arch["map_conditioning"] = json.dumps(True)
         return arch
 

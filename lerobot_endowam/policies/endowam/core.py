@@ -24,7 +24,7 @@ from lerobot.utils.constants import OBS_STATE
 from torch import Tensor, nn
 
 from lerobot_endowam.endomotion.labels import LOST_COMMAND
-from lerobot_endowam.endomotion.schema import ACTION, PHASE, TARGET_OBB, TARGET_VALID
+from lerobot_endowam.endomotion.schema import ACTION, TARGET_OBB, TARGET_VALID
 
 from .action_expert import AXES, ActionExpert, action_loss, axis_accuracy
 from .configuration_endowam import EndoWAMConfig
@@ -115,11 +115,6 @@ def task_list(batch: dict[str, Any], b: int) -> list[str]:
     return [task] * b if isinstance(task, str) else [str(t) for t in task]
 
 
-def current_phase(batch: dict[str, Any]) -> Tensor:
-    """(B,) float: the `PHASE` of each sample's current frame (the first delta index)."""
-    return per_frame(batch, PHASE)[:, 0].float()
-
-
 class EndoWAM(nn.Module):
     """Grounded World-Action Model: video-DiT features from one denoising pass -> action logits,
     plus the training losses (action, video co-training, grounding, box)."""
@@ -180,17 +175,12 @@ class EndoWAM(nn.Module):
         return len(blocks)
 
     # --- inference: H and the action logits ------------------------------------------------------
-    def features(self, batch: dict[str, Any], draws: int = 1) -> tuple[Features, Tensor | None]:
+    def features(self, batch: dict[str, Any]) -> tuple[Features, Tensor | None]:
         """The inference pass's H (fixed noise seed) and the normalised state the action expert
         reads with it (None without `use_state`), for a preprocessed batch: what attention maps
-        and probes read. `action_logits` on exactly these is the policy's inference path. With
-        draws > 1 (`noise_samples`) each observation is encoded once and its pass runs on `draws`
-        noise draws: rows i*draws .. i*draws+draws-1 of both are sample i."""
-        feats, _ = self._features(batch, training=False, draws=draws)
-        state = self._state(batch)
-        if state is not None and draws > 1:
-            state = state.repeat_interleave(draws, dim=0)
-        return feats, state
+        and probes read. `action_logits` on exactly these is the policy's inference path."""
+        feats, _ = self._features(batch, training=False)
+        return feats, self._state(batch)
 
     def action_logits(self, feats: Features, state: Tensor | None = None, region_map: Tensor | None = None) -> Tensor:
         """The action expert on H (and the state, and with `map_conditioning` the region map's summary):
@@ -224,14 +214,10 @@ class EndoWAM(nn.Module):
                 context_mask = torch.cat([context_mask, context_mask.new_ones(context_mask.shape[0], 1)], dim=1)
         return cond, context, context_mask
 
-    def _features(self, batch: dict[str, Any], training: bool, draws: int = 1) -> tuple[Features, tuple]:
+    def _features(self, batch: dict[str, Any], training: bool) -> tuple[Features, tuple]:
         """H from the single pass, identical in training and inference except for the noise:
-        inference draws it from a fixed seed (reproducible actions), training fresh each step.
-        draws > 1: the conditioning of each sample repeated `draws` times, one noise draw each."""
+        inference draws it from a fixed seed (reproducible actions), training fresh each step."""
         cond, context, context_mask = conditioning = self.conditioning(batch, training)
-        if draws > 1:
-            cond, context = cond.repeat_interleave(draws, dim=0), context.repeat_interleave(draws, dim=0)
-            context_mask = None if context_mask is None else context_mask.repeat_interleave(draws, dim=0)
         generator = None
         if not training and self.config.noise_seed is not None:
             generator = torch.Generator().manual_seed(self.config.noise_seed)
@@ -250,8 +236,7 @@ class EndoWAM(nn.Module):
         labels, mask = chunk_labels(batch, cfg.n_bins)
         region_map = self.region_map_head.predict(feats) if self.region_map_head is not None else None
         logits = self.action_logits(feats, self._state(batch), self._teacher_forced(batch, region_map))
-        phase_w = self._phase_weights(batch)  # (B,): how much each sample counts in the supervised losses
-        loss_action = action_loss(logits, labels, mask * phase_w[:, None, None], self.class_weights)
+        loss_action = action_loss(logits, labels, mask, self.class_weights)
 
         targets = self._future_targets(batch, frames, pad) if cfg.uses_target_annotations else None
         zero = loss_action.new_zeros(())
@@ -263,9 +248,9 @@ class EndoWAM(nn.Module):
             loss_ground = self.grounding_loss(feats, targets)
             loss = loss + cfg.lambda_ground * loss_ground
         loss_box, loss_map = zero, zero
-        if self.box_head is not None or self.region_map_head is not None:  # the current region, weighted (B, 1)
+        if self.box_head is not None or self.region_map_head is not None:  # the current region (B, 1)
             box = batch[TARGET_OBB][:, :1].float()
-            seen = ((per_frame(batch, TARGET_VALID)[:, :1] > 0.5) & ~pad[:, :1]).float() * phase_w[:, None]
+            seen = ((per_frame(batch, TARGET_VALID)[:, :1] > 0.5) & ~pad[:, :1]).float()
         if self.box_head is not None:
             loss_box = self.box_head(feats, box, seen)
             loss = loss + cfg.lambda_box * loss_box
@@ -371,15 +356,6 @@ class EndoWAM(nn.Module):
         state = batch[OBS_STATE]
         return (state[:, 0] if state.ndim == 3 else state).float()
 
-    def _phase_weights(self, batch: dict[str, Any]) -> Tensor:
-        """(B,) weight of each sample's action and box loss from the phase of its current frame (1
-        without `phase_loss_weights`)."""
-        weights = self.config.phase_loss_weights
-        if weights is None:
-            return batch[ACTION].new_ones(batch[ACTION].shape[0]).float()
-        index = current_phase(batch).round().long()
-        return torch.as_tensor(weights, dtype=torch.float32, device=index.device)[index]
-
     def _pad_mask(self, batch: dict[str, Any], frames: Tensor) -> Tensor:
         """(B, T) True where the delta index lies past the episode (all observation keys share it)."""
         for key in (f"{self.config.image_key}_is_pad", f"{TARGET_VALID}_is_pad"):
@@ -388,4 +364,4 @@ class EndoWAM(nn.Module):
         return torch.zeros(frames.shape[:2], dtype=torch.bool, device=frames.device)
 
 
-__all__ = ["EndoWAM", "action_labels", "build_world_model", "chunk_labels", "current_phase", "per_frame", "task_list"]
+__all__ = ["EndoWAM", "action_labels", "build_world_model", "chunk_labels", "per_frame", "task_list"]

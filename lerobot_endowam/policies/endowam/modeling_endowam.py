@@ -29,24 +29,20 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import OBS_STATE
 from torch import Tensor
 
-from lerobot_endowam.endomotion.schema import ACTION, PHASE, TARGET_OBB, TARGET_VALID
+from lerobot_endowam.endomotion.schema import ACTION, TARGET_OBB, TARGET_VALID
 from lerobot_endowam.precision import cpu_has_bfloat16  # read from here by the tests and the benchmark
 
 from .action_expert import AXES
 from .configuration_endowam import EndoWAMConfig
-from .core import EndoWAM, action_labels, build_world_model, chunk_labels, current_phase, task_list
-from .temporal_ensemble import BinEnsembler
+from .core import EndoWAM, action_labels, build_world_model, chunk_labels, task_list
 from .world_model import Features, WanVAEEncoder
 
 ARCH_PREFIX = "endowam."
-# Version of the checkpoint layout (state-dict keys and what the weights were trained to read).
-# 2: labels from the action chunk, 5 bins by default, state input; written as endowam.format.
-# 3: format 2's weights under the policy's `model.` (the core module `EndoWAM`).
+# Version of the checkpoint layout (state-dict keys and what the weights were trained to read),
+# written as endowam.format: the core module `EndoWAM`'s weights under the policy's `model.`.
 CHECKPOINT_FORMAT = "3"
 # The state-dict prefix of the core module in the policy.
 MODEL_PREFIX = "model."
-# Older formats whose weights this version reads, and how their keys map to today's.
-KEY_UPGRADES = {"2": lambda key: MODEL_PREFIX + key}
 CLASS_WEIGHT_RANGE = (0.25, 4.0)
 
 
@@ -139,8 +135,6 @@ class EndoWAMPolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         self._action_queue: deque[Tensor] = deque([], maxlen=self.config.n_action_steps)
-        coeff = self.config.temporal_ensemble_coeff
-        self._ensembler = None if coeff is None else BinEnsembler(coeff, self.config.chunk_size)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Any], **kwargs: Any) -> Tensor:
@@ -160,29 +154,14 @@ class EndoWAMPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def predict_logits(self, batch: dict[str, Any]) -> Tensor:
         """The inference path up to the bins: (B, chunk_size, 3, n_bins) float32 logits of a
-        (preprocessed) batch; with `noise_samples` N > 1 the log of the mean bin probabilities over
-        N noise draws per observation."""
-        n = self.config.noise_samples
+        (preprocessed) batch."""
         with self.precision():  # features() enters it too: nested, the same
-            logits = self.adjust_logits(self.model.action_logits(*self.features(batch, draws=n)).float())
-        if n == 1:
-            return logits
-        # Each draw's own distribution (adjusted first), then their mean.
-        probs = logits.softmax(-1).unflatten(0, (-1, n)).mean(1)
-        return probs.clamp_min(1e-12).log()
-
-    def adjust_logits(self, logits: Tensor) -> Tensor:
-        """(..., 3, n_bins) float logits of one noise draw -> the same with `logit_adjustment` tau:
-        tau * log(class weight) subtracted per axis and bin (unchanged with tau 0). Applied to each
-        draw before draws or chunks are averaged, so the average is over unbiased distributions."""
-        if not self.config.logit_adjustment:
-            return logits
-        return logits - self.config.logit_adjustment * self.model.class_weights.log()
+            return self.model.action_logits(*self.features(batch)).float()
 
     def actions(self, feats: Features, state: Tensor | None = None) -> Tensor:
         """Action expert on H -> (B, chunk_size, 3) continuous commands (`decode`)."""
         with self.precision():
-            return self.decode(self.adjust_logits(self.model.action_logits(feats, state).float()))
+            return self.decode(self.model.action_logits(feats, state).float())
 
     def precision(self) -> contextlib.AbstractContextManager:
         """What every pass of the model runs under: with `use_amp` bfloat16 autocast (float32
@@ -201,9 +180,6 @@ class EndoWAMPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Any], **kwargs: Any) -> Tensor:
-        if self._ensembler is not None:  # every step: this chunk joins the earlier ones' predictions
-            probs = self._ensembler.update(self.predict_logits(batch).softmax(-1))
-            return self.decode(probs.clamp_min(1e-12).log())
         if len(self._action_queue) == 0:
             chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
             self._action_queue.extend(chunk.transpose(0, 1))
@@ -219,13 +195,13 @@ class EndoWAMPolicy(PreTrainedPolicy):
         with self.precision():
             return self.model(batch)
 
-    def features(self, batch: dict[str, Any], draws: int = 1) -> tuple[Features, Tensor | None]:
+    def features(self, batch: dict[str, Any]) -> tuple[Features, Tensor | None]:
         """The inference pass's H (fixed noise seed) and the normalised state the action expert
         reads with it (None without `use_state`), for a preprocessed batch: what attention maps
-        and probes read. `predict_logits` is the action expert on exactly these (draws: `EndoWAM.features`)."""
+        and probes read. `predict_logits` is the action expert on exactly these."""
         self._check_observation(batch)
         with self.precision():
-            return self.model.features(batch, draws)
+            return self.model.features(batch)
 
     def conditioning(self, batch: dict[str, Any], training: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
         """Clean conditioning latents (B, C, n_cond, h, w) and the text context of the batch."""
@@ -249,7 +225,7 @@ class EndoWAMPolicy(PreTrainedPolicy):
 
     def _check_training_batch(self, batch: dict[str, Any]) -> None:
         """What `EndoWAM.forward` reads on top of the observation: the frames at the delta indices,
-        the action chunk, the target annotations and the phases when the config trains on them."""
+        the action chunk and the target annotations when the config trains on them."""
         cfg = self.config
         frames = self._camera(batch)
         if frames.ndim != 5:
@@ -267,18 +243,6 @@ class EndoWAMPolicy(PreTrainedPolicy):
                 f"action_delta_indices; got shape {tuple(action.shape)}."
             )
         self._check_observation(batch)
-        if cfg.phase_loss_weights is not None:
-            self._check_phases(batch, len(cfg.phase_loss_weights))
-
-    def _check_phases(self, batch: dict[str, Any], n_phases: int) -> None:
-        self._require(batch, [PHASE])
-        phase = current_phase(batch)
-        index = phase.round().long()
-        if bool(((index < 0) | (index >= n_phases) | (phase != index)).any()):
-            raise ValueError(
-                f"{PHASE} must hold phase indices 0..{n_phases - 1} (entrance, traversal, localization); "
-                f"got values {sorted(set(phase.tolist()))[:8]}. Rebuild the dataset with endowam-build-dataset."
-            )
 
     def _camera(self, batch: dict[str, Any]) -> Tensor:
         key, s = self.config.image_key, self.config.image_size
@@ -329,17 +293,22 @@ class EndoWAMPolicy(PreTrainedPolicy):
     def _load_as_safetensor(
         cls, model: EndoWAMPolicy, model_file: str, map_location: str, strict: bool
     ) -> EndoWAMPolicy:
-        """Strict in every case: architecture, key set (less the frozen pretrained keys) and shapes.
-        A checkpoint of an older format in KEY_UPGRADES loads with its keys renamed."""
-        from safetensors import safe_open
+        """Strict in every case: a readable file, architecture, format, key set (less the frozen
+        pretrained keys) and shapes."""
+        from safetensors import SafetensorError, safe_open
         from safetensors.torch import load_file
 
-        with safe_open(model_file, framework="pt") as f:
-            metadata = f.metadata() or {}
-        fmt = model._check_architecture(metadata, model_file)
-        state = load_file(model_file, device="cpu")
-        if fmt != CHECKPOINT_FORMAT:
-            state = {KEY_UPGRADES[fmt](k): v for k, v in state.items()}
+        try:
+            with safe_open(model_file, framework="pt") as f:
+                metadata = f.metadata() or {}
+            model._check_architecture(metadata, model_file)
+            state = load_file(model_file, device="cpu")
+        except SafetensorError as e:
+            raise RuntimeError(
+                f"{model_file} is damaged: it is truncated or not a safetensors file ({e}). Get it again: "
+                "re-download the checkpoint (huggingface-cli download <repo_id> --local-dir <dir>) or re-clone "
+                "the repository with git (git lfs pull where it uses Git LFS), or retrain it."
+            ) from e
         expected = {k: v for k, v in model.state_dict().items() if k not in model._frozen_keys}
         missing = sorted(set(expected) - set(state))
         unexpected = sorted(set(state) - set(expected))
@@ -352,24 +321,23 @@ class EndoWAMPolicy(PreTrainedPolicy):
         model.load_state_dict(state, strict=False)
         return model
 
-    def _check_architecture(self, metadata: dict[str, str], model_file: str) -> str:
-        """Refuses a checkpoint of another architecture or of a format this version cannot read;
-        -> its format (CHECKPOINT_FORMAT or one of KEY_UPGRADES)."""
+    def _check_architecture(self, metadata: dict[str, str], model_file: str) -> None:
+        """Refuses a checkpoint of another architecture or of another format than CHECKPOINT_FORMAT."""
         saved = {k[len(ARCH_PREFIX) :]: v for k, v in metadata.items() if k.startswith(ARCH_PREFIX)}
         if not saved:
             raise RuntimeError(f"{model_file} is not an EndoWAM checkpoint (no {ARCH_PREFIX}* metadata).")
         fmt = saved.pop("format", "1")
-        readable = " and ".join([CHECKPOINT_FORMAT, *KEY_UPGRADES])
-        if fmt.isdigit() and int(fmt) > int(CHECKPOINT_FORMAT):
+        if fmt != CHECKPOINT_FORMAT:
+            if fmt.isdigit() and int(fmt) > int(CHECKPOINT_FORMAT):
+                raise RuntimeError(
+                    f"{model_file} is in EndoWAM checkpoint format {fmt}, newer than the format "
+                    f"{CHECKPOINT_FORMAT} this lerobot-endowam reads: update lerobot-endowam to load it."
+                )
             raise RuntimeError(
-                f"{model_file} was saved by a newer lerobot-endowam (checkpoint format {fmt}, this version "
-                f"reads {readable}); update lerobot-endowam to load it."
-            )
-        if fmt != CHECKPOINT_FORMAT and fmt not in KEY_UPGRADES:
-            raise RuntimeError(
-                f"{model_file} was saved by an older lerobot-endowam (checkpoint format {fmt}, this version "
-                f"reads {readable}); its weights cannot be converted (other labels and inputs). Retrain it "
-                "with scripts/train_endowam.sh, or use the shipped checkpoints/endowam_small."
+                f"{model_file} is in EndoWAM checkpoint format {fmt}, an older or unknown one; this "
+                f"lerobot-endowam reads format {CHECKPOINT_FORMAT} only. Download the checkpoint again "
+                "(the shipped checkpoints/ and their Hub copies are in the current format) or retrain it "
+                "with this version."
             )
         ours = self.config.architecture()
         diff = [name for name in sorted(set(saved) | set(ours)) if saved.get(name) != ours.get(name)]
@@ -380,7 +348,6 @@ class EndoWAMPolicy(PreTrainedPolicy):
                 "Load it with its own config (--policy.path=<checkpoint>/pretrained_model, or "
                 "EndoWAMPolicy.from_pretrained(<dir>) without config=), or train this config from scratch."
             )
-        return fmt
 
 
 def _short(value: str | None, limit: int = 120) -> str:

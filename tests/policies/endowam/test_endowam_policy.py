@@ -200,9 +200,9 @@ def test_foreign_or_partial_checkpoint_fails_clearly(tmp_path):
         EndoWAMPolicy.from_pretrained(tmp_path)
     state = {k: v for k, v in policy.state_dict().items() if not k.startswith("model.action_expert.")}
     arch = {f"endowam.{k}": v for k, v in policy.config.architecture().items()}
-    save_file(state, str(tmp_path / "model.safetensors"), metadata=arch)  # no format: an older layout
-    older = "older lerobot-endowam.*format 1, this version reads 3 and 2.*Retrain it with scripts/train_endowam"
-    with pytest.raises(RuntimeError, match=older):
+    save_file(state, str(tmp_path / "model.safetensors"), metadata=arch)  # no format: the first layout
+    older = "model.safetensors is in EndoWAM checkpoint format 1, an older or unknown one.*reads format 3 only"
+    with pytest.raises(RuntimeError, match=older + ".*Download the checkpoint again.*or retrain it"):
         EndoWAMPolicy.from_pretrained(tmp_path)
     save_file(state, str(tmp_path / "model.safetensors"), metadata={**arch, "endowam.format": CHECKPOINT_FORMAT})
     with pytest.raises(RuntimeError, match="missing keys"):
@@ -213,14 +213,11 @@ def _rewrite(path: Path, state: dict, metadata: dict, fmt: str) -> None:
     save_file(state, str(path), metadata={**metadata, "endowam.format": fmt})
 
 
-def test_format_2_checkpoint_loads_with_identical_weights(tmp_path):
-    """Format 2 (before the core module) stored the same tensors without the `model.` prefix: it
-    loads into EndoWAMPolicy.model with every tensor equal and the same logits."""
-    torch.manual_seed(0)
-    policy = EndoWAMPolicy(small_config(SIZE, use_state=True, lambda_box=1.0)).eval()
-    with torch.no_grad():
-        for p in policy.parameters():
-            p.add_(0.01 * torch.randn_like(p))  # not the init: a load that skipped a tensor shows
+def test_other_checkpoint_formats_are_refused_with_what_to_do(tmp_path):
+    """Only CHECKPOINT_FORMAT loads: an older format (2 stored the same tensors without the core's
+    `model.` prefix) or a newer one is refused before any weight is read, naming the file and both
+    formats; the format decides the keys, so format-2 keys under format 3 do not fit either."""
+    policy = EndoWAMPolicy(small_config(SIZE, use_state=True))
     policy.save_pretrained(tmp_path)
     path = tmp_path / "model.safetensors"
     with safe_open(str(path), "pt") as f:
@@ -228,27 +225,41 @@ def test_format_2_checkpoint_loads_with_identical_weights(tmp_path):
     assert metadata["endowam.format"] == CHECKPOINT_FORMAT == "3"
     assert set(state) == set(policy.state_dict()) and all(k.startswith("model.") for k in state)
     old = {k.removeprefix("model."): v for k, v in state.items()}
-    assert "action_expert.queries" in old and "box_head.out.weight" in old
+
     _rewrite(path, old, metadata, "2")
-
-    loaded = EndoWAMPolicy.from_pretrained(tmp_path)
-    assert set(loaded.state_dict()) == set(policy.state_dict())
-    for k, v in policy.state_dict().items():
-        assert torch.equal(loaded.state_dict()[k], v), k
-    batch = {schema.IMAGE: torch.rand(2, 3, SIZE, SIZE), schema.STATE: torch.randn(2, 3),
-             "task": ["reach the stone", "reach the papilla"]}  # fmt: skip
-    assert torch.equal(loaded.predict_logits(batch), policy.predict_logits(batch))
-
-    # The format decides the keys: format-3 keys under format 2, or format-2 keys under format 3, do not fit.
-    _rewrite(path, state, metadata, "2")
-    with pytest.raises(RuntimeError, match=r"missing keys.*unexpected \['model\.model\."):
+    with pytest.raises(RuntimeError, match=r"model\.safetensors is in EndoWAM checkpoint format 2, an older.*format 3 "
+                       r"only\. Download the checkpoint again .*retrain it"):  # fmt: skip
         EndoWAMPolicy.from_pretrained(tmp_path)
     _rewrite(path, old, metadata, CHECKPOINT_FORMAT)
     with pytest.raises(RuntimeError, match=r"missing keys \['model\..*unexpected \['action_expert\."):
         EndoWAMPolicy.from_pretrained(tmp_path)
     _rewrite(path, state, metadata, "4")
-    with pytest.raises(RuntimeError, match="newer lerobot-endowam.*format 4.*reads 3 and 2"):
+    with pytest.raises(RuntimeError, match="model.safetensors is in EndoWAM checkpoint format 4, newer than the "
+                       "format 3 this lerobot-endowam reads: update lerobot-endowam"):  # fmt: skip
         EndoWAMPolicy.from_pretrained(tmp_path)
+    _rewrite(path, state, metadata, CHECKPOINT_FORMAT)
+    loaded = EndoWAMPolicy.from_pretrained(tmp_path)
+    assert all(torch.equal(loaded.state_dict()[k], v) for k, v in state.items())
+
+
+@pytest.mark.parametrize("keep", [0, 7, 100, -4096])
+def test_a_damaged_model_file_is_refused_with_how_to_get_it_again(tmp_path, keep):
+    """A truncated model.safetensors (cut inside its length field, its header or its tensors) is
+    named as damaged, with how to get it again, instead of safetensors' header traceback."""
+    policy = EndoWAMPolicy(small_config(SIZE))
+    policy.save_pretrained(tmp_path / "good")
+    data = (tmp_path / "good" / "model.safetensors").read_bytes()
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "config.json").write_bytes((tmp_path / "good" / "config.json").read_bytes())
+    (bad / "model.safetensors").write_bytes(data[:keep])
+    with pytest.raises(RuntimeError) as info:
+        EndoWAMPolicy.from_pretrained(bad)
+    msg = str(info.value)
+    assert str(bad / "model.safetensors") in msg and "is damaged: it is truncated or not a safetensors file" in msg
+    assert "huggingface-cli download" in msg and "re-clone" in msg and "retrain" in msg
+    # The intact file loads, so the message is about the file, not the model.
+    EndoWAMPolicy.from_pretrained(tmp_path / "good")
 
 
 def test_core_is_a_plain_module_behind_the_policy():
@@ -640,143 +651,6 @@ def test_action_decoding_argmax_or_expectation():
     assert torch.allclose(want, torch.tensor([0.5 * 0.4 + 1.0 * 0.1, -1 * 0.1 - 0.5 * 0.7]), atol=1e-6)
 
 
-def test_logit_adjustment_undoes_the_class_weights_bias():
-    """The weighted loss favours bin c by w[c]; logit_adjustment tau subtracts tau * log(w[c]) per axis
-    before decoding: a bin ahead only by its weight loses its lead, the other axes keep theirs."""
-    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
-
-    weights = [[1.0, 4.0, 1.0, 1.0, 1.0], [1.0] * 5, [0.5, 1.0, 1.0, 1.0, 2.0]]
-    probs = torch.tensor([[0.4, 0.5, 0.1, 0.0, 0.0], [0.0, 0.0, 0.3, 0.7, 0.0], [0.3, 0.0, 0.0, 0.0, 0.45]])
-    logits = probs.clamp_min(1e-12).log().view(1, 1, 3, 5)  # (B, K, axes, bins)
-
-    def decode(tau):
-        policy = EndoWAMPolicy(small_config(SIZE, action_class_weights=weights, logit_adjustment=tau)).eval()
-        return policy.decode(policy.adjust_logits(logits)).view(3).tolist()
-
-    assert decode(0.0) == [-0.5, 0.5, 1.0]  # the weighted argmax: bin 1, bin 3, bin 4
-    # tau 1: 0.5 / 4 < 0.4 moves insertion to bin 0; bending 0.45 / 2 < 0.3 / 0.5 moves it to bin 0
-    assert decode(1.0) == [-1.0, 0.5, -1.0]
-    # tau 0.5: 0.5 / 2 < 0.4 still moves insertion; bending 0.45 / 1.41 = 0.32 < 0.3 / 0.71 = 0.42 too
-    assert decode(0.5) == [-1.0, 0.5, -1.0]
-    assert decode(0.1) == [-0.5, 0.5, 1.0]  # 0.5 / 4 ** 0.1 = 0.44 > 0.4: a small tau leaves them
-    for bad in (-1.0, float("nan"), True, "1"):
-        with pytest.raises(ValueError, match="logit_adjustment must be a finite number >= 0"):
-            small_config(SIZE, logit_adjustment=bad)
-    with pytest.raises(ValueError, match="this config has none"):
-        small_config(SIZE, balance_action_classes=False, logit_adjustment=1.0)
-    with pytest.raises(ValueError, match="every weight must be finite and > 0"):
-        small_config(SIZE, action_class_weights=[[0.0] + [1.0] * 4, [1.0] * 5, [1.0] * 5], logit_adjustment=1.0)
-
-
-def test_noise_samples_average_the_bin_probabilities_of_each_observation_over_its_draws(root):
-    """noise_samples N runs each observation N times in one batch (rows i*N .. i*N+N-1 are sample i,
-    each with its own noise) and decodes the mean of those rows' bin probabilities."""
-    weights = [[1.0, 4.0, 1.0, 1.0, 1.0], [1.0] * 5, [0.5, 1.0, 1.0, 1.0, 2.0]]
-    policy, pre, _, ds = _trained_setup(root, noise_samples=3, action_class_weights=weights, logit_adjustment=1.0)
-    batch = _observation(batch_from(ds, FRAMES[:2], pre))
-    policy.eval()
-    seen = {}
-    real = policy.model.world_model.features
-
-    def features(cond, n_gen, context, context_mask, generator=None):
-        g = torch.Generator().manual_seed(0)
-        seen["cond"], seen["noise"] = cond, torch.randn(cond.shape[0], cond.shape[1], n_gen, *cond.shape[3:], generator=g)
-        return real(cond, n_gen, context, context_mask, noise=seen["noise"])
-
-    policy.model.world_model.features = features
-    logits = policy.predict_logits(batch)
-    assert logits.shape == (2, policy.config.chunk_size, 3, policy.config.n_bins)
-    cond, noise = seen["cond"], seen["noise"]
-    assert cond.shape[0] == 6 and torch.equal(cond[0], cond[1]) and torch.equal(cond[0], cond[2])
-    assert torch.equal(cond[3], cond[5])
-    assert not torch.equal(cond[0], cond[3]) and not torch.equal(noise[0], noise[1])  # own sample, own draw
-    # Each row alone through the one-draw path (its logits adjusted by the class weights), with the
-    # noise that row had: the mean of those distributions is the answer.
-    policy.config.noise_samples = 1
-    rows = []
-    for i in range(6):
-        one = {k: (v[i // 3: i // 3 + 1] if isinstance(v, torch.Tensor) else [v[i // 3]] if isinstance(v, list) else v)
-               for k, v in batch.items()}
-        policy.model.world_model.features = (
-            lambda c, g_, x, m, generator=None, i=i: real(c, g_, x, m, noise=noise[i: i + 1]))
-        rows.append(policy.predict_logits(one).softmax(-1))
-    want = torch.cat(rows).unflatten(0, (2, 3)).mean(1)
-    assert torch.allclose(logits.exp(), want, atol=1e-6)
-    assert not torch.allclose(rows[0], rows[1], atol=1e-3)  # the draws disagree: the mean is no single one
-    for bad in (0, 2.5, True):
-        with pytest.raises(ValueError, match="noise_samples must be a whole number >= 1"):
-            small_config(SIZE, noise_samples=bad)
-
-
-def test_noise_samples_adjust_each_draw_before_averaging():
-    """With logit_adjustment and noise_samples both on, each draw's distribution is adjusted before
-    the mean: two confident draws that disagree give the early-adjusted mean, not the late one."""
-    from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
-
-    weights = [[1.0, 4.0, 1.0, 1.0, 1.0], [1.0] * 5, [1.0] * 5]
-    policy = EndoWAMPolicy(small_config(SIZE, action_class_weights=weights, logit_adjustment=1.0, noise_samples=2)).eval()
-    probs = torch.full((2, 1, 3, 5), 1e-6)
-    probs[0, 0, :, 0], probs[0, 0, :, 1] = 0.9, 0.1  # draw A: bin 0
-    probs[1, 0, :, 0], probs[1, 0, :, 1] = 0.1, 0.9  # draw B: bin 1
-    draws = probs.log()
-    policy.features = lambda batch, draws=1: (None, None)
-    policy.model.action_logits = lambda feats, state: draws
-    batch = {policy.config.image_key: torch.zeros(1, 3, SIZE, SIZE), "task": ["t"]}
-    got = policy.predict_logits(batch).exp()[0, 0, 0, :2]
-    # A adjusted: 0.9 : 0.1 / 4 -> 0.973; B: 0.1 : 0.9 / 4 -> 0.308; their mean 0.64 for bin 0
-    assert torch.allclose(got, torch.tensor([0.640, 0.360]), atol=2e-3)
-    # adjusting the mean (0.5 : 0.5 / 4) would give 0.8: not what it does
-    assert abs(float(got[0]) - 0.8) > 0.1
-
-
-def test_phase_loss_weights_reweight_samples_by_the_phase_of_their_current_frame(root):
-    """phase_loss_weights=[0, 0, 1] is the action loss of the localization samples alone (a weighted
-    mean over samples); without the field every sample counts once."""
-    from lerobot_endowam.policies.endowam.action_expert import action_loss
-    from lerobot_endowam.policies.endowam.modeling_endowam import chunk_labels
-
-    torch.manual_seed(0)  # the initial weights: a fixed draw, whichever tests ran before
-    policy, pre, _, ds = _trained_setup(root, phase_loss_weights=[0.0, 0.0, 1.0], lambda_video=0.0, lambda_box=1.0)
-    batch = batch_from(ds, FRAMES[:6], pre)
-    phase = torch.tensor([0.0, 2.0, 1.0, 2.0, 0.0, 2.0])
-    shape = batch[schema.PHASE].shape  # (B, T) or (B, T, 1): the current frame first
-    batch[schema.PHASE] = phase.view(-1, *[1] * (len(shape) - 1)).expand(shape).clone()
-    model = policy.model  # EndoWAM: the action expert and the box head the losses call
-    seen = []
-    real = model.action_expert.forward
-    model.action_expert.forward = lambda *a, **k: seen.append(real(*a, **k)) or seen[-1]
-    box_valid = []
-    real_box = model.box_head.forward
-    model.box_head.forward = lambda feats, obb, valid: box_valid.append(valid) or real_box(feats, obb, valid)
-    policy.train()
-    torch.manual_seed(0)
-    _, info = policy(batch)
-    labels, mask = chunk_labels(batch, policy.config.n_bins)
-    local = phase == 2
-    want = action_loss(seen[-1][local], labels[local], mask[local], model.class_weights)
-    every = action_loss(seen[-1], labels, mask, model.class_weights)
-    assert info["action_loss"] == pytest.approx(float(want.detach()), rel=1e-5)
-    assert abs(float(want.detach()) - float(every.detach())) > 1e-3  # the weighting changed the loss
-    # The box loss is weighted the same way: only the localization samples' boxes count.
-    boxed = (batch[schema.TARGET_VALID].reshape(6, -1)[:, 0] > 0.5).float()
-    assert boxed[local].sum() > 0
-    assert torch.equal(box_valid[-1][:, 0], boxed * local.float())
-    policy.config.phase_loss_weights = None
-    torch.manual_seed(0)
-    _, info = policy(batch)
-    assert info["action_loss"] == pytest.approx(float(action_loss(seen[-1], labels, mask, model.class_weights)))
-    policy.config.phase_loss_weights = [1.0, 1.0, 1.0]
-    batch[schema.PHASE] = batch[schema.PHASE] + 0.5
-    with pytest.raises(ValueError, match="phase indices 0..2"):
-        policy(batch)
-
-
-@pytest.mark.parametrize("weights", [[1.0, 2.0], [1.0, -1.0, 1.0], [0.0, 0.0, 0.0], [1.0, float("nan"), 1.0]])
-def test_phase_loss_weights_refuses_bad_weights(weights):
-    with pytest.raises(ValueError, match="phase_loss_weights must be 3 finite weights"):
-        EndoWAMConfig(phase_loss_weights=weights)
-
-
 def test_fine_tokens_let_the_expert_and_box_head_read_the_current_latent(root, tmp_path):
     """fine_tokens: the action expert and the box head also read the current frame's clean latent
     at the latent grid (twice H's resolution per side), at positions in H's token units; the
@@ -918,38 +792,3 @@ def test_use_amp_warns_on_a_cpu_that_emulates_bfloat16(monkeypatch, caplog, nati
     assert len(warned) == (0 if native else 1)
     if warned:
         assert "--policy.use_amp=false" in warned[0].getMessage()
-
-
-def test_temporal_ensemble_averages_the_chunks_predictions_for_the_current_step(monkeypatch):
-    """Each step's chunk predicts the next chunk_size steps; with temporal_ensemble_coeff the action
-    at step t decodes the exp-weighted mean (oldest weighs exp(0)) of the bin probabilities that the
-    chunks of steps t-K+1..t gave for t; reset() forgets them; without it the first step executes."""
-    k, n_bins, coeff = 3, 5, 0.5
-    cfg = small_config(SIZE, chunk_size=k, n_action_steps=1, temporal_ensemble_coeff=coeff)
-    policy = EndoWAMPolicy(cfg).eval()
-    torch.manual_seed(0)
-    chunks = [torch.randn(2, k, 3, n_bins) * 3 for _ in range(5)]
-    calls = iter(chunks)
-    monkeypatch.setattr(policy, "predict_logits", lambda batch: next(calls))
-    got = [policy.select_action({}) for _ in range(5)]
-    for t in range(5):
-        ages = range(min(t + 1, k))  # chunk of step t - a predicted step t at its position a
-        oldest_first = sorted(ages, reverse=True)
-        w = torch.tensor([math.exp(-coeff * i) for i in range(len(oldest_first))])
-        mean = sum(wi * chunks[t - a][:, a].softmax(-1) for wi, a in zip(w, oldest_first, strict=True)) / w.sum()
-        assert torch.equal(got[t], policy.bin_centres[mean.argmax(-1)])
-    # A step whose ensemble overrules the newest chunk's own first bin: ensembling changes actions.
-    assert any(not torch.equal(got[t], policy.bin_centres[chunks[t][:, 0].argmax(-1)]) for t in range(1, 5))
-    policy.reset()
-    calls = iter(chunks)
-    assert torch.equal(policy.select_action({}), policy.bin_centres[chunks[0][:, 0].argmax(-1)])  # history gone
-    calls = iter([torch.randn(3, k, 3, n_bins)])
-    with pytest.raises(ValueError, match="batch changed from 2 to 3 envs without reset"):
-        policy.select_action({})
-
-
-def test_temporal_ensemble_needs_single_step_replanning():
-    with pytest.raises(ValueError, match="needs n_action_steps=1 .*got 4"):
-        small_config(SIZE, n_action_steps=4, temporal_ensemble_coeff=0.01)
-    with pytest.raises(ValueError, match="finite number or None, got nan"):
-        small_config(SIZE, n_action_steps=1, temporal_ensemble_coeff=float("nan"))

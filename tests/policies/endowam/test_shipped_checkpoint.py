@@ -66,31 +66,30 @@ def test_shipped_checkpoint_is_a_small_lerobot_pretrained_model(shipped):
     assert (cfg.preset, cfg.variant, cfg.use_state, cfg.n_bins, cfg.n_action_steps) == ("small", "fg", True, 5, 1)
 
 
-@pytest.mark.parametrize("name", ["endowam_small", "endowam_small_dagger"])
-def test_shipped_checkpoints_load_every_tensor_as_saved(name):
-    """Both shipped checkpoints were written in format 2, before the core module: every tensor of
-    the file is the loaded policy's, under the core's `model.` prefix, and nothing else is."""
+@pytest.mark.parametrize("name", sorted(p.name for p in (REPO / "checkpoints").iterdir() if p.is_dir()))
+def test_shipped_checkpoints_are_in_the_current_format_and_load_every_tensor_as_saved(name):
+    """Every shipped checkpoint is written in CHECKPOINT_FORMAT: every tensor of the file is the
+    loaded policy's, and nothing else is."""
     from safetensors import safe_open
 
-    from lerobot_endowam.policies.endowam.modeling_endowam import KEY_UPGRADES, EndoWAMPolicy
+    from lerobot_endowam.policies.endowam.modeling_endowam import CHECKPOINT_FORMAT
 
     path = REPO / "checkpoints" / name
     with safe_open(str(path / "model.safetensors"), "pt") as f:
         fmt = f.metadata()["endowam.format"]
         saved = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
-    assert fmt == "2" and "action_expert.queries" in saved  # the shipped files are not rewritten
-    state = EndoWAMPolicy.from_pretrained(path).state_dict()
-    assert set(state) == {KEY_UPGRADES[fmt](k) for k in saved} and all(k.startswith("model.") for k in state)
+    assert fmt == CHECKPOINT_FORMAT
+    state = _load(path, compile_model=False)[0].state_dict()
+    assert set(state) == set(saved) and all(k.startswith("model.") for k in state)
     for k, v in saved.items():
-        assert torch.equal(state[KEY_UPGRADES[fmt](k)], v), k
+        assert torch.equal(state[k], v), k
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in (REPO / "checkpoints").iterdir() if p.is_dir()))
 def test_shipped_checkpoints_keep_the_per_token_modulation_they_were_evaluated_with(name):
     """Their results were measured with diffusers' per-token AdaLN modulation. The per-frame path
     (the default for new runs) is the same function, but under bfloat16 and compiled blocks it rounds
-    differently, and closed-loop outcomes follow (measured: ERCP 24 -> 22 of 32 protocol episodes for
-    the map + DAgger x3 checkpoint), so each config pins the path its numbers came from."""
+    differently and closed-loop outcomes follow, so each config pins the path its numbers came from."""
     import json
 
     from lerobot.configs.policies import PreTrainedConfig
