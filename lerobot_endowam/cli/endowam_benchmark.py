@@ -41,7 +41,8 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--work-dir", type=Path, help="datasets, checkpoints, eval folders, logs "
                                                  "(default outputs/benchmark/<profile>)")
     p.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
-    p.add_argument("--jobs", type=int, default=2, help="subprocesses at a time (CPU threads are split among them)")
+    p.add_argument("--jobs", type=positive_int, default=2,
+                   help="subprocesses at a time, >= 1 (CPU threads are split among them)")
     p.add_argument("--dataset-root", type=Path, help="an EndoMotion build to use instead of building one")
     p.add_argument("--dataset-repo-id", default=None, help="its repo id (with --dataset-root)")
     p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
@@ -51,23 +52,24 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
                    help="--policy.KEY=VALUE for policy NAME's evaluations and Table 4 (a --checkpoint or a policy "
                         "built as is, not one trained here), recorded in its row; e.g. "
                         "endowam_map_dagger3:use_amp=false (float32 on a CPU that emulates bfloat16); repeatable")
-    p.add_argument("--eval-batch-size", type=int, default=8,
+    p.add_argument("--eval-batch-size", type=positive_int, default=8,
                    help="lerobot-eval --eval.batch_size: envs stepped together, one batched inference (default 8)")
     p.add_argument("--no-zero-shot", action="store_true", help="skip Table 3")
     p.add_argument("--tasks", nargs="+", metavar="TASK", help="procedures (default all three)")
     p.add_argument("--shifts", nargs="+", metavar="SHIFT", help="zero-shot shifts (default all six)")
     p.add_argument("--speed-threads", type=positive_int, default=1,
                    help="torch threads for Table 4 (default 1: the same for every policy, robust to a busy machine)")
-    for name in ("episodes_per_task", "steps", "batch_size", "trials", "zero_shot_trials", "speed_steps"):
-        p.add_argument(f"--{name.replace('_', '-')}", type=int, default=None, help="override the profile")
+    for name in ("episodes_per_task", "steps", "batch_size", "trials", "speed_steps"):
+        p.add_argument(f"--{name.replace('_', '-')}", type=positive_int, default=None,
+                       help="override the profile (an int >= 1)")
+    p.add_argument("--zero-shot-trials", type=positive_int, default=None,
+                   help="override the profile (an int >= 1; --no-zero-shot skips Table 3)")
     args = p.parse_args(argv)
     if args.quick and args.profile not in (None, "quick"):
         p.error("--quick and --profile disagree")
     args.profile = "quick" if args.quick else (args.profile or "cpu")
     if args.dataset_root is not None and not args.dataset_repo_id:
         p.error("--dataset-root needs --dataset-repo-id (the id the dataset was built with)")
-    if args.eval_batch_size < 1:
-        p.error(f"--eval-batch-size must be >= 1, got {args.eval_batch_size}")
     args.checkpoints = {}
     for item in args.checkpoint:
         name, sep, path = item.partition("=")
@@ -213,22 +215,38 @@ def main(argv: list[str] | None = None) -> int:
     results["meta"]["seconds"] = round(time.perf_counter() - t_start, 1)
     results["meta"]["rows"] = _rows(results, args, profile, {"augmented": augmented, "unaugmented": unaugmented},
                                     train, eval_jobs)
-    previous = out / "benchmark.json"
-    try:
-        results = tables.merge(json.loads(previous.read_text()) if previous.exists() else {}, results)
-    except ValueError as e:
-        raise SystemExit(f"{previous}: {e}") from None
-    results = _repo_relative(results)
-    results["meta"]["files"].update(_chart(out, results, profile))
-    previous.write_text(json.dumps(results, indent=2) + "\n")
-    md = tables.markdown(results)
-    (out / "tables.md").write_text(md)
+    results, md = write_results(out, results, profile, failed=bool(failed))
     print(md)
     summary = {"output_dir": str(out), "profile": profile.name, "seconds": results["meta"]["seconds"],
                "average_success": {n: r["average"] for n, r in table1.items()},
                "failed_jobs": [j.name for j in failed]}
     print(json.dumps(summary))
     return 1 if failed else 0
+
+
+def write_results(out: Path, results: dict, profile, failed: bool) -> tuple[dict, str]:
+    """Merge this run's `results` into <out>/benchmark.json (tables.merge) and write it with
+    tables.md; -> (the merged results, the tables' Markdown). The top-level meta says how the file's
+    last whole run was made: a run with failed jobs adds the rows it finished (each with its own
+    meta.rows entry) and leaves the earlier meta as it was. Every table is made before any file is
+    written, so a run that fails there leaves both files as they were."""
+    from lerobot_endowam.benchmark import tables
+
+    previous = out / "benchmark.json"
+    before = json.loads(previous.read_text()) if previous.exists() else {}
+    try:
+        results = tables.merge(before, results)
+    except ValueError as e:
+        raise SystemExit(f"{previous}: {e}") from None
+    if failed and before.get("meta"):
+        results["meta"] = {**before["meta"], "rows": results["meta"]["rows"]}
+        results["meta"]["files"] = dict(before["meta"].get("files", {}))
+    results = _repo_relative(results)
+    md = tables.markdown(results)
+    results["meta"]["files"].update(_chart(out, results, profile))
+    previous.write_text(json.dumps(results, indent=2) + "\n")
+    (out / "tables.md").write_text(md)
+    return results, md
 
 
 def _check_checkpoints(given: dict, specs: list) -> None:

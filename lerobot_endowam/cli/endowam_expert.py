@@ -22,10 +22,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=positive_int, default=32)
     p.add_argument("--seed", type=non_negative_int, default=1000,
                    help="first episode seed (viewpoint protocol: seed mod 32)")
-    p.add_argument("--shift", default=None, choices=[None, "none", *SHIFTS])
+    p.add_argument("--shift", default="none", choices=["none", *SHIFTS],
+                   help="a zero-shot shift of the env's appearance (default: none, the nominal env)")
     p.add_argument("--image-size", type=image_size, default=128)
     p.add_argument("--video", default=None, help="write the rollouts as one mp4")
     args = p.parse_args(argv)
+    args.shift = None if args.shift == "none" else args.shift  # the env's and the summary's nominal
     env = EndoscopeEnv(args.task, image_size=args.image_size, shift=args.shift)
     frames: list | None = [] if args.video else None
     results = []

@@ -353,3 +353,49 @@ def test_the_budget_column_says_which_checkpoints_ship():
     assert budget({"steps": 6000, "batch_size": 16, "checkpoint": "checkpoints/endowam_small",
                    "policy_options": ["use_amp=false"]}) == "6000 x 16 (shipped), run with use_amp=false"
     assert budget({"policy_options": ["roi_radius=0.8"]}) == "run with roi_radius=0.8"
+
+
+def _a_run(tasks: list, **meta) -> dict:
+    """A run's results as endowam-benchmark's main hands them to `write_results`: no rows finished."""
+    return {"table1": {}, "table2": {}, "table3": {}, "table4": {}, "reference": {}, "per_policy": {},
+            "meta": {"profile": "t", "tasks": tasks, "shifts": [], "trials": 0, "parallel_jobs": 0,
+                     "files": {}, "rows": {}, **meta}}
+
+
+def test_a_failed_run_leaves_the_provenance_of_rows_it_did_not_produce(tmp_path):
+    """A run with failed jobs adds only the rows it finished: the file's top-level meta (how its
+    rows' run was made: trials, jobs, commands) stays as it was, every row stays, and tables.md is
+    rewritten from the same rows."""
+    from endowam_fixtures import REPO
+
+    from lerobot_endowam.cli.endowam_benchmark import write_results
+
+    committed = json.loads((REPO / "results" / "benchmark.json").read_text())
+    (tmp_path / "benchmark.json").write_text(json.dumps(committed))
+    profile = catalog.PROFILES["quick"]
+    merged, _ = write_results(tmp_path, _a_run(committed["meta"]["tasks"]), profile, failed=True)
+    written = json.loads((tmp_path / "benchmark.json").read_text())
+    assert written == merged
+    assert {k: v for k, v in written["meta"].items() if k != "files"} == \
+        {k: v for k, v in committed["meta"].items() if k != "files"}
+    assert written["table1"] == committed["table1"] and written["meta"]["trials"] == committed["meta"]["trials"]
+    # A run that completes is the file's last whole run: its meta is the top-level one.
+    run = {**committed["meta"], "trials": 3, "parallel_jobs": 1, "files": {}, "rows": {}}
+    merged, _ = write_results(tmp_path, _a_run(run.pop("tasks"), **run), profile, failed=False)
+    assert merged["meta"]["trials"] == 3 and merged["table1"] == committed["table1"]
+
+
+def test_a_table_that_fails_writes_no_file(tmp_path, monkeypatch):
+    from lerobot_endowam.cli.endowam_benchmark import write_results
+
+    previous = {"table1": {}, "meta": {"tasks": ["ercp"], "trials": 32, "rows": {}}}
+    (tmp_path / "benchmark.json").write_text(json.dumps(previous))
+
+    def fails(results):
+        raise KeyError("ercp")
+
+    monkeypatch.setattr(tables, "markdown", fails)
+    with pytest.raises(KeyError):
+        write_results(tmp_path, _a_run(["ercp"]), catalog.PROFILES["quick"], failed=False)
+    assert json.loads((tmp_path / "benchmark.json").read_text()) == previous
+    assert not (tmp_path / "tables.md").exists()

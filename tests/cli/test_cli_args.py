@@ -5,17 +5,25 @@ from __future__ import annotations
 import pytest
 
 from lerobot_endowam.cli import endowam_benchmark as benchmark
-from lerobot_endowam.cli import endowam_env_bench as env_bench
 from lerobot_endowam.cli import endowam_expert as expert
+from lerobot_endowam.cli import endowam_speed as speed
 
 
 @pytest.mark.parametrize("main,argv,message", [
     (expert.main, ["--task", "ercp", "--seed", "-5"], "argument --seed: must be >= 0, got -5"),
     (expert.main, ["--task", "ercp", "--episodes", "0"], "argument --episodes: must be >= 1, got 0"),
     (expert.main, ["--task", "ercp", "--image-size", "16"], "argument --image-size: must be an image side in [32, 1024]"),
-    (env_bench.main, ["--sizes", "7"], "argument --sizes: must be an image side in [32, 1024] pixels, got 7"),
-    (env_bench.main, ["--steps", "0"], "argument --steps: must be >= 1, got 0"),
+    (speed.main, ["--env", "--sizes", "7"], "argument --sizes: must be an image side in [32, 1024] pixels, got 7"),
+    (speed.main, ["--env", "--env-steps", "0"], "argument --env-steps: must be >= 1, got 0"),
+    (speed.main, ["--env", "--tasks", "colonoscopy"], "--tasks: unknown procedures ['colonoscopy']"),
+    (speed.main, ["--env", "--train"], "--env and --train measure different things"),
     (benchmark.main, ["--speed-threads", "0"], "argument --speed-threads: must be >= 1, got 0"),
+    # Refused before any job runs (a run with no trials or no job slot would record them as its protocol).
+    (benchmark.main, ["--trials", "0"], "argument --trials: must be >= 1, got 0"),
+    (benchmark.main, ["--zero-shot-trials", "-1"], "argument --zero-shot-trials: must be >= 1, got -1"),
+    (benchmark.main, ["--jobs", "0"], "argument --jobs: must be >= 1, got 0"),
+    (benchmark.main, ["--steps", "-3"], "argument --steps: must be >= 1, got -3"),
+    (benchmark.main, ["--eval-batch-size", "0"], "argument --eval-batch-size: must be >= 1, got 0"),
 ])
 def test_bad_argument_is_a_usage_error(main, argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # nothing may be written; a stray output folder would show here
@@ -26,7 +34,7 @@ def test_bad_argument_is_a_usage_error(main, argv, message, capsys, tmp_path, mo
 
 
 def test_rule_closed_loop_arguments(capsys):
-    from lerobot_endowam.cli import endowam_rule_closed_loop as rule_closed_loop
+    from lerobot_endowam.analysis import rule_closed_loop
 
     for argv, message in ((["--bins", "1"], "--bins: n_bins must be an int >= 2"),
                           (["--tasks", "colonoscopy"], "invalid choice: 'colonoscopy'"),
@@ -35,3 +43,20 @@ def test_rule_closed_loop_arguments(capsys):
         with pytest.raises(SystemExit) as e:
             rule_closed_loop.main(argv)
         assert e.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_expert_help_lists_the_real_shift_choices(capsys):
+    """--shift's choices are the env's shifts and `none`; leaving it out is the nominal env, and the
+    help says so (no `None` among the choices)."""
+    from lerobot_env_endoscope.procedures import SHIFTS
+
+    with pytest.raises(SystemExit) as e:
+        expert.main(["--help"])
+    out = capsys.readouterr().out
+    assert e.value.code == 0
+    assert "None" not in out
+    assert "{" + ",".join(["none", *SHIFTS]) + "}" in out
+    assert "default: none, the nominal env" in " ".join(out.split())
+    with pytest.raises(SystemExit) as e:
+        expert.main(["--task", "ercp", "--shift", "None"])
+    assert e.value.code == 2 and "invalid choice: 'None'" in capsys.readouterr().err
