@@ -6,13 +6,31 @@ LeRobot's own path, as at the end of `lerobot-train --policy.push_to_hub=true`: 
 `push_model_to_hub(train_config)` (weights, config, train config, model card) and the pre- and
 post-processor pipelines' `push_to_hub`. Afterwards `lerobot-eval --policy.path=<user>/endowam_small`
 loads it from the Hub (or from a local cache with HF_HUB_OFFLINE=1). Needs a Hub token
-(`huggingface-cli login` or HF_TOKEN) and network; nothing else in this project uploads.
+(`hf auth login` or HF_TOKEN) and the network: both are checked first, before anything is loaded;
+nothing else in this project uploads.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
+
+NO_HUB = 2  # exit status when the Hub cannot be reached or written to (as argparse's usage errors)
+
+
+def hub_problem() -> str | None:
+    """What stops an upload before it starts (offline mode, no token), with what to do; None if nothing."""
+    from huggingface_hub import constants, get_token
+
+    problems = []
+    offline = os.environ.get("HF_HUB_OFFLINE", "").strip().upper() in ("1", "ON", "YES", "TRUE")
+    if constants.HF_HUB_OFFLINE or offline:
+        problems.append("HF_HUB_OFFLINE is set, so nothing can be uploaded: unset it (`unset HF_HUB_OFFLINE`)")
+    if not get_token():
+        problems.append("no Hugging Face token is found: log in with `hf auth login` (a token with write "
+                        "access) or set HF_TOKEN")
+    return "; ".join(problems) + ", then run this command again" if problems else None
 
 
 def push(checkpoint: Path, repo_id: str, private: bool = False) -> str:
@@ -46,6 +64,9 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--checkpoint {args.checkpoint} has no {name}: pass a lerobot-train pretrained_model folder")
     if args.repo_id.count("/") != 1 or not all(args.repo_id.split("/")):
         p.error(f"--repo-id {args.repo_id!r}: expected <user or org>/<name>")
+    problem = hub_problem()
+    if problem:
+        p.exit(NO_HUB, f"endowam-push-checkpoint: cannot push to the Hub: {problem}.\n")
     print(f"pushed to https://huggingface.co/{push(args.checkpoint, args.repo_id, args.private)}")
     return 0
 

@@ -1,4 +1,4 @@
-"""The `lerobot-train --config_path` files of EndoWAM and the `endowam-speed` benchmark (smoke run)."""
+"""The `lerobot-train --config_path` files of EndoWAM, `endowam-speed` (smoke runs) and the push's Hub checks."""
 
 from __future__ import annotations
 
@@ -72,3 +72,46 @@ def test_the_optimizer_preset_is_lerobots_adamw_with_torchs_fused_kernel():
         params[fused] = w.detach()
     torch.testing.assert_close(params[True], params[False], rtol=1e-5, atol=1e-6)  # the same update
     assert not torch.equal(params[True], torch.randn(64, 32, generator=torch.Generator().manual_seed(0)))
+
+
+def test_speed_env_measures_the_env_and_writes_its_numbers(tmp_path, capsys):
+    out = tmp_path / "env.json"
+    assert speed.main(["--env", "--sizes", "64", "--env-steps", "5", "--tasks", "ercp", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert list(result["steps_per_s"]) == ["ercp@64"] and result["steps_per_s"]["ercp@64"] > 0
+    assert result["reset_ms"]["ercp@64"] > 0 and "ercp@64" in capsys.readouterr().out
+
+
+def _pushable(tmp_path):
+    for name in ("config.json", "model.safetensors", "train_config.json"):
+        (tmp_path / name).write_text("{}")
+    return tmp_path
+
+
+@pytest.mark.parametrize("offline,token,says", [
+    (True, "hf_x", ["HF_HUB_OFFLINE is set", "unset HF_HUB_OFFLINE"]),
+    (False, None, ["no Hugging Face token", "hf auth login", "HF_TOKEN"]),
+    (True, None, ["unset HF_HUB_OFFLINE", "hf auth login"]),
+])
+def test_push_checkpoint_says_what_to_do_when_it_cannot_reach_the_hub(tmp_path, monkeypatch, capsys, offline,
+                                                                      token, says):
+    """Offline mode and a missing token are checked first: one message with what to do, exit 2, and
+    nothing is loaded or uploaded (no traceback of LeRobot's or the Hub's)."""
+    import huggingface_hub.constants
+
+    from lerobot_endowam.cli import endowam_push_checkpoint as push_checkpoint
+
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", offline)
+    monkeypatch.setattr(huggingface_hub.constants, "HF_TOKEN_PATH", str(tmp_path / "no_token"))
+    for key in ("HF_HUB_OFFLINE", "HF_TOKEN", "HUGGING_FACE_HUB_TOKEN"):
+        monkeypatch.delenv(key, raising=False)
+    if offline:
+        monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    if token:
+        monkeypatch.setenv("HF_TOKEN", token)
+    monkeypatch.setattr(push_checkpoint, "push", lambda *a, **k: pytest.fail("pushed despite no Hub"))
+    with pytest.raises(SystemExit) as e:
+        push_checkpoint.main(["--checkpoint", str(_pushable(tmp_path)), "--repo-id", "someone/x"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert all(s in err for s in says), err
