@@ -212,6 +212,7 @@ def test_push_then_pull_by_repo_id_offline(tmp_path, monkeypatch):
     monkeypatch.setattr(lerobot.utils.hub, "HfApi", hub)  # the processors' push_to_hub (LeRobot's HubMixin)
     # LeRobot's generate_model_card validates the card against huggingface.co: not here.
     monkeypatch.setattr(huggingface_hub.repocard.RepoCard, "validate", lambda self, *a, **k: None)
+    monkeypatch.setattr(push_checkpoint, "hub_problem", lambda: None)  # the fake Hub needs no network or token
     assert push_checkpoint.main(["--checkpoint", str(SHIPPED), "--repo-id", "someone/endowam_small"]) == 0
     pushed = tmp_path / "hub" / "someone" / "endowam_small"
     assert {"config.json", "model.safetensors", "train_config.json", "README.md", "policy_preprocessor.json",
