@@ -47,8 +47,8 @@ CLASS_WEIGHT_RANGE = (0.25, 4.0)
 
 
 def check_dataset_bins(dataset_meta: Any, n_bins: int) -> None:
-    """An EndoMotion build records its n_bins (meta/endomotion_build.json); the labelling rule was
-    measured executed at that many bins, so training another n_bins on it is refused."""
+    """An EndoMotion build records its n_bins (meta/endomotion_build.json); its labels are that
+    many bins per axis, so training another n_bins on it is refused."""
     root = getattr(dataset_meta, "root", None)
     build = Path(root) / "meta" / "endomotion_build.json" if root else None
     if build is None or not build.is_file():
@@ -105,8 +105,7 @@ class EndoWAMPolicy(PreTrainedPolicy):
         if config.use_amp and torch.device(config.device or "cpu").type == "cpu" and not cpu_has_bfloat16():
             logging.warning(
                 "EndoWAM use_amp on a CPU without bfloat16 arithmetic (no AVX512-BF16/AMX; this one: %s): torch "
-                "emulates bfloat16 here: a training step of the small preset measured 11x slower than float32, an "
-                "evaluation of the shipped map checkpoint 3.3x. "
+                "emulates bfloat16 here, which makes training and evaluation several times slower than float32. "
                 "Set --policy.use_amp=false on this machine.", torch.backends.cpu.get_cpu_capability(),
             )
         if config.compile_model:
