@@ -39,11 +39,20 @@ NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
 OVERRIDE_KEY = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
 # lerobot-train flags a stage sets from its own fields (or --fast does): never an override.
 OWNED_FLAGS = {
-    "config_path": "config", "policy.path": "from", "resume": "the resume logic", "steps": "steps",
-    "batch_size": "batch_size", "save_freq": "save_freq", "seed": "seed", "job_name": "job_name",
-    "output_dir": "--work-dir", "dataset.repo_id": "the stage's data", "dataset.root": "the stage's data",
-    "policy.compile_model": "--fast", "policy.use_amp": "--fast",
-}  # fmt: skip
+    "config_path": "config",
+    "policy.path": "from",
+    "resume": "the resume logic",
+    "steps": "steps",
+    "batch_size": "batch_size",
+    "save_freq": "save_freq",
+    "seed": "seed",
+    "job_name": "job_name",
+    "output_dir": "--work-dir",
+    "dataset.repo_id": "the stage's data",
+    "dataset.root": "the stage's data",
+    "policy.compile_model": "--fast",
+    "policy.use_amp": "--fast",
+}
 FAST_FLAGS = ("--policy.compile_model=true", "--policy.use_amp=true")
 FLOAT32_FLAG = "--policy.use_amp=false"
 SHIPPED_FILES = ("config.json", "model.safetensors", "train_config.json")  # and the processors
@@ -53,6 +62,10 @@ STAGE_RECORD = "endowam_stage.json"
 
 class RecipeError(ValueError):
     """A recipe, a --set or a work folder that the command refuses, before any work."""
+
+
+class StageError(RuntimeError):
+    """A command of a stage failed; rerunning the same endowam-recipe command resumes."""
 
 
 @dataclass
@@ -127,8 +140,13 @@ def _make(cls, data, where: str):
                 raise RecipeError(f"{where}: missing key {key!r}")
             continue
         value, kind = data[key], str(f.type)
-        ok = {"int": _is_int(value), "str": isinstance(value, str), "bool": isinstance(value, bool),
-              "dict": isinstance(value, dict), "float": _is_int(value) or isinstance(value, float)}  # fmt: skip
+        ok = {
+            "int": _is_int(value),
+            "str": isinstance(value, str),
+            "bool": isinstance(value, bool),
+            "dict": isinstance(value, dict),
+            "float": _is_int(value) or isinstance(value, float),
+        }
         base = kind.split(" | ")[0]
         if not (ok.get(base, isinstance(value, list)) or (value is None and "None" in kind)):
             raise RecipeError(f"{where}: {key} must be {kind.replace(' | None', ' or null')}, got {value!r}")
@@ -177,14 +195,18 @@ def find(name_or_path: str) -> Path:
             raise RecipeError(f"no recipe file {given}")
         return given
     if not NAME.fullmatch(name_or_path):
-        raise RecipeError(f"a recipe name is letters, digits or _ (or give a path to a .json), got {name_or_path!r}")
+        raise RecipeError(
+            f"a recipe name is letters, digits or _ (or give a path to a .json), got {name_or_path!r}"
+        )
     places = [Path.cwd() / "recipes", Path(__file__).resolve().parent / "recipes"]
     for place in places:
         if (place / f"{name_or_path}.json").is_file():
             return place / f"{name_or_path}.json"
     known = sorted({p.stem for place in places if place.is_dir() for p in place.glob("*.json")})
-    raise RecipeError(f"no recipe {name_or_path!r} (recipes: {', '.join(known) or 'none found'}; "
-                      "run from the checkout, where recipes/ is, or give the file's path)")
+    raise RecipeError(
+        f"no recipe {name_or_path!r} (recipes: {', '.join(known) or 'none found'}; "
+        "run from the checkout, where recipes/ is, or give the file's path)"
+    )
 
 
 def apply_set(data: dict, assignment: str) -> None:
@@ -194,8 +216,10 @@ def apply_set(data: dict, assignment: str) -> None:
     key, sep, text = assignment.partition("=")
     parts = key.split(".")
     if not sep or len(parts) < 2 or not all(parts):
-        raise RecipeError(f"--set must be STAGE.FIELD=VALUE (or datasets.NAME.FIELD, build.FIELD, dev.FIELD), "
-                          f"got {assignment!r}")
+        raise RecipeError(
+            f"--set must be STAGE.FIELD=VALUE (or datasets.NAME.FIELD, build.FIELD, dev.FIELD), "
+            f"got {assignment!r}"
+        )
     try:
         value = json.loads(text)
     except json.JSONDecodeError:
@@ -211,9 +235,11 @@ def apply_set(data: dict, assignment: str) -> None:
     elif head in stages and len(rest) == 1:
         target = stages[head]
     else:
-        raise RecipeError(f"--set {key}: no such setting (stages: {', '.join(map(str, stages))}; sections: build, "
-                          f"dev, datasets.{'|'.join(data.get('datasets', {}))}; a stage's lerobot-train flag is "
-                          "STAGE.overrides.FLAG)")
+        raise RecipeError(
+            f"--set {key}: no such setting (stages: {', '.join(map(str, stages))}; sections: build, "
+            f"dev, datasets.{'|'.join(data.get('datasets', {}))}; a stage's lerobot-train flag is "
+            "STAGE.overrides.FLAG)"
+        )
     target[rest[0]] = value
 
 
@@ -238,13 +264,19 @@ def load(name_or_path: str, sets: tuple[str, ...] = ()) -> Recipe:
     if not isinstance(stages, list) or not stages:
         raise RecipeError(f"{path}: stages must be a non-empty list")
     recipe = Recipe(
-        name=path.stem, path=path, raw=data, description=data.get("description", ""),
-        reproduces=data.get("reproduces"), build=_make(Build, data.get("build", {}), f"{path}: build"),
+        name=path.stem,
+        path=path,
+        raw=data,
+        description=data.get("description", ""),
+        reproduces=data.get("reproduces"),
+        build=_make(Build, data.get("build", {}), f"{path}: build"),
         dev=_make(Dev, data.get("dev", {}), f"{path}: dev"),
         datasets={k: _make(Dataset, v, f"{path}: datasets.{k}") for k, v in datasets.items()},
-        stages=[_make(Stage, s, f"{path}: stage {i + 1} ({s.get('name', '?') if isinstance(s, dict) else s})")
-                for i, s in enumerate(stages)],
-    )  # fmt: skip
+        stages=[
+            _make(Stage, s, f"{path}: stage {i + 1} ({s.get('name', '?') if isinstance(s, dict) else s})")
+            for i, s in enumerate(stages)
+        ],
+    )
     check(recipe)
     return recipe
 
@@ -254,8 +286,10 @@ def _seeds_clear(first: int, count: int, what: str, where: str) -> None:
         raise RecipeError(f"{where}: {what} must be >= 0, got {first}")
     last = first + count - 1
     if first <= PROTOCOL_SEEDS[-1] and last >= PROTOCOL_SEEDS[0]:
-        raise RecipeError(f"{where}: {what} {first}-{last} reach the evaluation protocol's seeds 1000-1999; "
-                          "use seeds outside them (builds from 0, development seeds from 3000)")
+        raise RecipeError(
+            f"{where}: {what} {first}-{last} reach the evaluation protocol's seeds 1000-1999; "
+            "use seeds outside them (builds from 0, development seeds from 3000)"
+        )
 
 
 def check(recipe: Recipe) -> None:
@@ -273,7 +307,9 @@ def check(recipe: Recipe) -> None:
         raise RecipeError(f"{p}: build.num_workers must be >= 1, got {b.num_workers}")
     for key, d in recipe.datasets.items():
         if d.episodes_per_task < 1:
-            raise RecipeError(f"{p}: datasets.{key}.episodes_per_task must be >= 1, got {d.episodes_per_task}")
+            raise RecipeError(
+                f"{p}: datasets.{key}.episodes_per_task must be >= 1, got {d.episodes_per_task}"
+            )
         _seeds_clear(d.seed, d.episodes_per_task, "seeds", f"{p}: datasets.{key}")
     if recipe.dev.episodes < 1:
         raise RecipeError(f"{p}: dev.episodes must be >= 1, got {recipe.dev.episodes}")
@@ -282,7 +318,9 @@ def check(recipe: Recipe) -> None:
     for i, s in enumerate(recipe.stages):
         where, last = f"{p}: stage {s.name!r}", i == len(recipe.stages) - 1
         if not NAME.fullmatch(s.name) or s.name in ("build", "dev", "datasets", "ship"):
-            raise RecipeError(f"{where}: a stage name is letters, digits or _ and none of build, dev, datasets, ship")
+            raise RecipeError(
+                f"{where}: a stage name is letters, digits or _ and none of build, dev, datasets, ship"
+            )
         if s.name in seen:
             raise RecipeError(f"{where}: two stages have this name")
         if s.kind not in KINDS:
@@ -291,59 +329,90 @@ def check(recipe: Recipe) -> None:
             if getattr(s, key) < 1:
                 raise RecipeError(f"{where}: {key} must be a positive integer, got {getattr(s, key)}")
         if s.save_freq > s.steps:
-            raise RecipeError(f"{where}: save_freq ({s.save_freq}) is more than steps ({s.steps}): the run would save "
-                              "only its last checkpoint; give save_freq <= steps")
+            raise RecipeError(
+                f"{where}: save_freq ({s.save_freq}) is more than steps ({s.steps}): the run would save "
+                "only its last checkpoint; give save_freq <= steps"
+            )
         if s.seed < 0:
             raise RecipeError(f"{where}: seed must be >= 0, got {s.seed}")
         if (s.config is None) == (s.from_ is None):
-            raise RecipeError(f"{where}: give exactly one of 'config' (a configs/<model>.json to train from) and "
-                              "'from' (the stage it fine-tunes)")
+            raise RecipeError(
+                f"{where}: give exactly one of 'config' (a configs/<model>.json to train from) and "
+                "'from' (the stage it fine-tunes)"
+            )
         if s.kind == "dagger" and s.from_ is None:
-            raise RecipeError(f"{where}: a dagger stage needs 'from': the stage whose last checkpoint drives its rollouts")
+            raise RecipeError(
+                f"{where}: a dagger stage needs 'from': the stage whose last checkpoint drives its rollouts"
+            )
         if s.from_ is not None and s.from_ not in seen:
-            later = " (it comes later: stages run in order)" if s.from_ in {t.name for t in recipe.stages} else ""
-            raise RecipeError(f"{where} starts from {s.from_!r}, which is no earlier stage of the recipe{later} "
-                              f"(earlier stages: {', '.join(seen) or 'none'})")
+            later = (
+                " (it comes later: stages run in order)" if s.from_ in {t.name for t in recipe.stages} else ""
+            )
+            raise RecipeError(
+                f"{where} starts from {s.from_!r}, which is no earlier stage of the recipe{later} "
+                f"(earlier stages: {', '.join(seen) or 'none'})"
+            )
         if s.config is not None and not (recipe.root / s.config).is_file():
             raise RecipeError(f"{where}: config file {s.config} not found under {recipe.root}")
         if s.fast and s.config is None:
-            raise RecipeError(f"{where}: 'fast' belongs to a stage that trains from a config; a fine-tune keeps the "
-                              "precision its checkpoint was saved with")
+            raise RecipeError(
+                f"{where}: 'fast' belongs to a stage that trains from a config; a fine-tune keeps the "
+                "precision its checkpoint was saved with"
+            )
         for key, value in s.overrides.items():
             if not OVERRIDE_KEY.fullmatch(key):
-                raise RecipeError(f"{where}: override {key!r} is no lerobot-train flag (write it without '--', "
-                                  "e.g. policy.map_conditioning)")
+                raise RecipeError(
+                    f"{where}: override {key!r} is no lerobot-train flag (write it without '--', "
+                    "e.g. policy.map_conditioning)"
+                )
             if key in OWNED_FLAGS:
-                raise RecipeError(f"{where}: override {key!r} is set by the stage's {OWNED_FLAGS[key]}, not an override")
+                raise RecipeError(
+                    f"{where}: override {key!r} is set by the stage's {OWNED_FLAGS[key]}, not an override"
+                )
             if not isinstance(value, str | int | float | bool):
-                raise RecipeError(f"{where}: override {key} must be a string, number or boolean, got {value!r}")
+                raise RecipeError(
+                    f"{where}: override {key} must be a string, number or boolean, got {value!r}"
+                )
         if s.job_name is not None and not NAME.fullmatch(s.job_name):
             raise RecipeError(f"{where}: job_name must be letters, digits or _, got {s.job_name!r}")
-        dagger = {"rollout_seed": s.rollout_seed, "beta": s.beta, "episodes_per_task": s.episodes_per_task,
-                  "tasks": s.tasks, "repo_id": s.repo_id}  # fmt: skip
+        dagger = {
+            "rollout_seed": s.rollout_seed,
+            "beta": s.beta,
+            "episodes_per_task": s.episodes_per_task,
+            "tasks": s.tasks,
+            "repo_id": s.repo_id,
+        }
         if s.kind == "dagger":
             if missing := [k for k in ("rollout_seed", "beta", "episodes_per_task") if dagger[k] is None]:
                 raise RecipeError(f"{where}: a dagger stage needs {', '.join(missing)}")
             if not 0 <= s.beta <= 1:
-                raise RecipeError(f"{where}: beta (the share of steps the expert's command is executed) must be in "
-                                  f"[0, 1], got {s.beta}")
+                raise RecipeError(
+                    f"{where}: beta (the share of steps the expert's command is executed) must be in "
+                    f"[0, 1], got {s.beta}"
+                )
             if s.episodes_per_task < 1:
                 raise RecipeError(f"{where}: episodes_per_task must be >= 1, got {s.episodes_per_task}")
             _seeds_clear(s.rollout_seed, s.episodes_per_task, "rollout seeds", where)
-            if s.tasks is not None and (not s.tasks or not set(s.tasks) <= set(PROCEDURES)):
-                raise RecipeError(f"{where}: tasks must name one or more of {', '.join(PROCEDURES)}, got {s.tasks}")
+            if s.tasks is not None and (not s.tasks or not all(t in PROCEDURES for t in s.tasks)):
+                raise RecipeError(
+                    f"{where}: tasks must name one or more of {', '.join(PROCEDURES)}, got {s.tasks}"
+                )
         elif given := [k for k, v in dagger.items() if v is not None]:
             raise RecipeError(f"{where}: {', '.join(given)} belong to dagger stages only")
         if not last and (s.pick is not None or s.ship is not None):
-            raise RecipeError(f"{where}: pick and ship belong to the last stage (a later stage starts from this one's "
-                              "last checkpoint)")
+            raise RecipeError(
+                f"{where}: pick and ship belong to the last stage (a later stage starts from this one's "
+                "last checkpoint)"
+            )
         if s.pick is not None and s.pick not in PICKS:
             raise RecipeError(f"{where}: pick must be last or dev_best, got {s.pick!r}")
         seen.append(s.name)
     last = recipe.stages[-1]
     if stray := [s.name for s in recipe.stages if s not in recipe.chain(last)]:
-        raise RecipeError(f"{p}: stage(s) {', '.join(stray)} are not in the last stage's lineage ({last.name} does not "
-                          "descend from them): each stage after the first starts from the one before it")
+        raise RecipeError(
+            f"{p}: stage(s) {', '.join(stray)} are not in the last stage's lineage ({last.name} does not "
+            "descend from them): each stage after the first starts from the one before it"
+        )
 
 
 # --- the commands -------------------------------------------------------------------------------------------
@@ -382,7 +451,12 @@ class StagePlan:
         return self.dir / "train"
 
     def checkpoint(self, step: int | None = None) -> Path:
-        return self.train_dir / "checkpoints" / f"{self.stage.steps if step is None else step:06d}" / "pretrained_model"
+        return (
+            self.train_dir
+            / "checkpoints"
+            / f"{self.stage.steps if step is None else step:06d}"
+            / "pretrained_model"
+        )
 
 
 @dataclass
@@ -404,15 +478,25 @@ def _show(path: Path) -> str:
         return str(path)
 
 
+def _args(**options) -> list[str]:
+    """`--key value` words, in the given order (key_name -> --key-name)."""
+    return [w for k, v in options.items() for w in (f"--{k.replace('_', '-')}", str(v))]
+
+
 def _build_args(b: Build) -> list[str]:
-    args = ["--rolls", str(b.rolls), "--bins", str(b.bins), "--num-workers", str(b.num_workers),
-            "--detector-noise", b.detector_noise, "--target-distance", b.target_distance]  # fmt: skip
-    return args + ([] if b.wall_stop else ["--no-wall-stop"])
+    words = _args(
+        rolls=b.rolls,
+        bins=b.bins,
+        num_workers=b.num_workers,
+        detector_noise=b.detector_noise,
+        target_distance=b.target_distance,
+    )
+    return words + ([] if b.wall_stop else ["--no-wall-stop"])
 
 
 def _dataset_command(recipe: Recipe, root: Path, d: Dataset) -> Command:
-    return Command(["endowam-build-dataset", "--root", str(root), "--repo-id", d.repo_id,
-                    "--episodes-per-task", str(d.episodes_per_task), "--seed", str(d.seed), *_build_args(recipe.build)])  # fmt: skip
+    words = _args(root=root, repo_id=d.repo_id, episodes_per_task=d.episodes_per_task, seed=d.seed)
+    return Command(["endowam-build-dataset", *words, *_build_args(recipe.build)])
 
 
 def uses_amp(checkpoint: Path) -> bool:
@@ -429,8 +513,14 @@ def _cpu_has_bfloat16() -> bool:
     return cpu_has_bfloat16()
 
 
-def plan(recipe: Recipe, work: Path, fast: bool, curve_out: Path | None = None, ship: Path | None = None,
-         has_bfloat16=None) -> Plan:
+def plan(
+    recipe: Recipe,
+    work: Path,
+    fast: bool,
+    curve_out: Path | None = None,
+    ship: Path | None = None,
+    has_bfloat16=None,
+) -> Plan:
     """The commands of every stage under `work`. `fast`: compiled blocks + bfloat16 autocast for the
     stages that train from a config with `fast` set. `has_bfloat16` (a callable, asked only when a
     stage's starting checkpoint exists and runs under bfloat16): False makes that stage drive and
@@ -447,32 +537,75 @@ def plan(recipe: Recipe, work: Path, fast: bool, curve_out: Path | None = None, 
         d = Path(w) / s.name
         up = plans.get(s.from_) if s.from_ else None
         parent = up.checkpoint() if up else None
-        float32 = parent is not None and (parent / "config.json").is_file() and uses_amp(parent) and not (
-            has_bfloat16 or _cpu_has_bfloat16)()
+        float32 = (
+            parent is not None
+            and (parent / "config.json").is_file()
+            and uses_amp(parent)
+            and not (has_bfloat16 or _cpu_has_bfloat16)()
+        )
         if s.kind == "dagger":
             data, base, repo = d / "aggregate", up.data, s.repo_id or f"local/endomotion_{s.name}"
-            argv = ["endowam-build-dataset", "--root", str(data), "--repo-id", repo,
-                    "--episodes-per-task", str(s.episodes_per_task), "--seed", str(s.rollout_seed)]  # fmt: skip
+            argv = [
+                "endowam-build-dataset",
+                *_args(root=data, repo_id=repo, episodes_per_task=s.episodes_per_task, seed=s.rollout_seed),
+            ]
             argv += ["--tasks", *s.tasks] if s.tasks else []
-            argv += [*_build_args(recipe.build), "--driver-policy", str(parent), "--driver-beta", str(s.beta),
-                     "--base-dataset", str(base)]  # fmt: skip
+            argv += [
+                *_build_args(recipe.build),
+                *_args(driver_policy=parent, driver_beta=s.beta, base_dataset=base),
+            ]
             build = Command(argv + (["--driver-option", "use_amp=false"] if float32 else []))
         else:
-            data, repo = (up.data, up.repo_id) if up else (data_roots["train"], recipe.datasets["train"].repo_id)
+            data, repo = (
+                (up.data, up.repo_id) if up else (data_roots["train"], recipe.datasets["train"].repo_id)
+            )
             base, build = None, None
-        start = [f"--config_path={_show(recipe.root / s.config)}"] if s.config else [f"--policy.path={parent}"]
-        flags = {"dataset.repo_id": repo, "dataset.root": str(data), "batch_size": s.batch_size, "num_workers": 1,
-                 "save_freq": s.save_freq, "log_freq": 100, "env_eval_freq": 0, "policy.device": "cpu",
-                 "policy.push_to_hub": False, "seed": s.seed, "job_name": s.job_name or f"{recipe.name}_{s.name}"}  # fmt: skip
+        start = (
+            [f"--config_path={_show(recipe.root / s.config)}"] if s.config else [f"--policy.path={parent}"]
+        )
+        flags = {
+            "dataset.repo_id": repo,
+            "dataset.root": str(data),
+            "batch_size": s.batch_size,
+            "num_workers": 1,
+            "save_freq": s.save_freq,
+            "log_freq": 100,
+            "env_eval_freq": 0,
+            "policy.device": "cpu",
+            "policy.push_to_hub": False,
+            "seed": s.seed,
+            "job_name": s.job_name or f"{recipe.name}_{s.name}",
+        }
         flags.update(s.overrides)
         extra = list(FAST_FLAGS) if fast and s.fast else [FLOAT32_FLAG] if float32 else []
-        train = Command(["lerobot-train", *start, *(_flag(k, v) for k, v in flags.items()), *extra,
-                         f"--steps={s.steps}", f"--output_dir={d / 'train'}"], {"OMP_NUM_THREADS": "1"})  # fmt: skip
+        train = Command(
+            [
+                "lerobot-train",
+                *start,
+                *(_flag(k, v) for k, v in flags.items()),
+                *extra,
+                f"--steps={s.steps}",
+                f"--output_dir={d / 'train'}",
+            ],
+            {"OMP_NUM_THREADS": "1"},
+        )
         offset = recipe.step_offset(s)
-        curve = Command(["endowam-learning-curve", "--train-dir", str(d / "train"), "--heldout", str(data_roots["heldout"]),
-                         "--out", _show(curve_out), "--episodes", str(recipe.dev.episodes), "--seed", str(recipe.dev.seed),
-                         "--work-dir", str(d / "learning_curve"), "--label", s.name, "--step-offset", str(offset)],
-                        {"OMP_NUM_THREADS": "1"})  # fmt: skip
+        curve = Command(
+            [
+                "endowam-learning-curve",
+                *_args(
+                    train_dir=d / "train",
+                    heldout=data_roots["heldout"],
+                    out=_show(curve_out),
+                    episodes=recipe.dev.episodes,
+                    seed=recipe.dev.seed,
+                    work_dir=d / "learning_curve",
+                    label=s.name,
+                    step_offset=offset,
+                ),
+            ],
+            {"OMP_NUM_THREADS": "1"},
+        )
         sp = StagePlan(s, i, d, data, base, parent, repo, offset, build, train, curve, "starts")
         sp.state = stage_state(sp)
         plans[s.name] = sp
@@ -482,8 +615,10 @@ def plan(recipe: Recipe, work: Path, fast: bool, curve_out: Path | None = None, 
 def resume_command(sp: StagePlan) -> Command:
     """lerobot-train continuing a stage from its last checkpoint, as its first part was configured."""
     last = sp.train_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-    return Command(["lerobot-train", f"--config_path={last}", "--resume=true", f"--steps={sp.stage.steps}"],
-                   {"OMP_NUM_THREADS": "1"})
+    return Command(
+        ["lerobot-train", f"--config_path={last}", "--resume=true", f"--steps={sp.stage.steps}"],
+        {"OMP_NUM_THREADS": "1"},
+    )
 
 
 def stage_state(sp: StagePlan) -> str:
@@ -494,8 +629,10 @@ def stage_state(sp: StagePlan) -> str:
     if (sp.train_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json").is_file():
         return "resumes"
     if sp.train_dir.exists():
-        raise RecipeError(f"stage {sp.stage.name}: {sp.train_dir} exists but holds no checkpoint to resume from (a "
-                          "training stopped before its first save); move it away and rerun (nothing is deleted)")
+        raise RecipeError(
+            f"stage {sp.stage.name}: {sp.train_dir} exists but holds no checkpoint to resume from (a "
+            "training stopped before its first save); move it away and rerun (nothing is deleted)"
+        )
     return "starts"
 
 
@@ -516,27 +653,38 @@ def check_ship(p: Plan) -> str | None:
     weights = ship / "model.safetensors"
     if not weights.is_file():
         if any(ship.iterdir()):
-            raise RecipeError(f"the ship folder {ship} holds other files and no checkpoint; pass --ship <dir> or move "
-                              "it away (nothing is overwritten)")
+            raise RecipeError(
+                f"the ship folder {ship} holds other files and no checkpoint; pass --ship <dir> or move "
+                "it away (nothing is overwritten)"
+            )
         return None
     ckpts = p.stages[-1].train_dir / "checkpoints"
-    ours = {_digest(m) for m in ckpts.glob("[0-9]*/pretrained_model/model.safetensors")} if ckpts.is_dir() else set()
+    ours = (
+        {_digest(m) for m in ckpts.glob("[0-9]*/pretrained_model/model.safetensors")}
+        if ckpts.is_dir()
+        else set()
+    )
     if _digest(weights) in ours:
         return "shipped"
-    raise RecipeError(f"the ship folder {ship} already holds other weights (not a checkpoint of this run's "
-                      f"{p.stages[-1].stage.name} stage); pass --ship <dir> or move it away (nothing is overwritten)")
+    raise RecipeError(
+        f"the ship folder {ship} already holds other weights (not a checkpoint of this run's "
+        f"{p.stages[-1].stage.name} stage); pass --ship <dir> or move it away (nothing is overwritten)"
+    )
 
 
 def dry_run_lines(p: Plan) -> list[str]:
     """What `--dry-run` prints: every stage's exact commands, in order, with its state."""
     r = p.recipe
     lines = [f"# recipe {r.name} ({_show(r.path)}): work dir {p.work}, fast {'on' if p.fast else 'off'}"]
+    lines += [f"# {r.description}"] if r.description else []
     lines += ["# datasets (a finished build is found and left alone)", *map(str, p.datasets.values())]
     for sp in p.stages:
         s = sp.stage
         source = s.config if s.config else f"{s.from_}'s last checkpoint"
-        lines.append(f"# stage {sp.index + 1}/{len(p.stages)} {s.name} ({s.kind}, from {source}, {s.steps} x "
-                     f"{s.batch_size}, steps {sp.step_offset}-{sp.step_offset + s.steps} of the lineage): {sp.state}")
+        lines.append(
+            f"# stage {sp.index + 1}/{len(p.stages)} {s.name} ({s.kind}, from {source}, {s.steps} x "
+            f"{s.batch_size}, steps {sp.step_offset}-{sp.step_offset + s.steps} of the lineage): {sp.state}"
+        )
         if sp.build is not None:
             lines.append(str(sp.build))
         if sp.state != "done":
@@ -544,8 +692,12 @@ def dry_run_lines(p: Plan) -> list[str]:
         lines.append(str(sp.curve))
     last = p.stages[-1]
     pick = last.stage.pick or "last"
-    how = (f"the checkpoint of {last.stage.name} with the most successes on dev seeds {r.dev.seed}-"
-           f"{r.dev.seed + r.dev.episodes - 1}" if pick == "dev_best" else f"{last.checkpoint()}")
+    how = (
+        f"the checkpoint of {last.stage.name} with the most successes on dev seeds {r.dev.seed}-"
+        f"{r.dev.seed + r.dev.episodes - 1}"
+        if pick == "dev_best"
+        else f"{last.checkpoint()}"
+    )
     lines.append(f"# pick {pick}: {how} -> ship {p.ship} (weights, config, processors, train config, {CARD})")
     return lines
 
@@ -573,8 +725,10 @@ class Runner:
         beside = Path(sys.executable).parent / name
         found = str(beside) if beside.is_file() else shutil.which(name)
         if found is None:
-            raise RecipeError(f"{name} not found beside {sys.executable} or on PATH; run ./scripts/setup.sh and use "
-                              "the venv's endowam-recipe")
+            raise RecipeError(
+                f"{name} not found beside {sys.executable} or on PATH; run ./scripts/setup.sh and use "
+                "the venv's endowam-recipe"
+            )
         return found
 
     def call(self, cmd: Command, what: str) -> float:
@@ -583,8 +737,10 @@ class Runner:
         t0 = time.monotonic()
         res = subprocess.run([self.executable(cmd.argv[0]), *cmd.argv[1:]], env={**self.env, **cmd.env})
         if res.returncode != 0:
-            raise RecipeError(f"{what} failed (exit {res.returncode}): {cmd}\nfix the cause and rerun the same "
-                              "endowam-recipe command: finished stages are kept and this one resumes")
+            raise StageError(
+                f"{what} failed (exit {res.returncode}): {cmd}\nfix the cause and rerun the same "
+                "endowam-recipe command: finished stages are kept and this one resumes"
+            )
         return time.monotonic() - t0
 
     def record(self, sp: StagePlan, **add: float) -> dict:
@@ -603,8 +759,11 @@ class Runner:
         for name in ("lerobot-train", "endowam-build-dataset", "endowam-learning-curve"):
             self.executable(name)
         shipped = check_ship(p)
-        self.stamp(f"recipe {p.recipe.name}: {len(p.stages)} stage(s) in {p.work}, fast {'on' if p.fast else 'off'}, "
-                   f"ship {p.ship}")
+        self.stamp(
+            f"recipe {p.recipe.name}: {len(p.stages)} stage(s) in {p.work}, "
+            f"fast {'on' if p.fast else 'off'}, "
+            f"ship {p.ship}"
+        )
         p.work.mkdir(parents=True, exist_ok=True)
         for key, cmd in p.datasets.items():
             self.call(cmd, f"dataset {key}")
@@ -614,9 +773,14 @@ class Runner:
             sp.dir.mkdir(parents=True, exist_ok=True)
             if sp.build is not None:
                 if "--driver-option" in sp.build.argv:
-                    self.stamp(f"{head}: this CPU emulates bfloat16; {sp.parent} drives and is fine-tuned in float32")
-                self.call(sp.build, f"{head}: on-policy data ({s.episodes_per_task} rollouts per procedure from seed "
-                                    f"{s.rollout_seed}, expert beta {s.beta})")
+                    self.stamp(
+                        f"{head}: this CPU emulates bfloat16; {sp.parent} drives and is fine-tuned in float32"
+                    )
+                self.call(
+                    sp.build,
+                    f"{head}: on-policy data ({s.episodes_per_task} rollouts per procedure from seed "
+                    f"{s.rollout_seed}, expert beta {s.beta})",
+                )
             state = stage_state(sp)
             if state == "done":
                 self.stamp(f"{head}: its {s.steps} steps are trained ({sp.checkpoint()})")
@@ -624,7 +788,11 @@ class Runner:
                 cmd = sp.train if state == "starts" else resume_command(sp)
                 t0 = time.monotonic()
                 try:
-                    self.call(cmd, f"{head}: training {s.steps} x {s.batch_size}" + (" (resuming)" if state == "resumes" else ""))
+                    self.call(
+                        cmd,
+                        f"{head}: training {s.steps} x {s.batch_size}"
+                        + (" (resuming)" if state == "resumes" else ""),
+                    )
                 finally:
                     self.record(sp, train_seconds=time.monotonic() - t0)
             t0 = time.monotonic()
@@ -647,7 +815,12 @@ class Runner:
             return last.stage.steps, last.checkpoint()
         from lerobot_endowam.benchmark.learning_curve import best_checkpoint
 
-        step, ckpt = best_checkpoint(self.p.curve_out.with_suffix(".json"), last.stage.name, last.train_dir)
+        try:
+            step, ckpt = best_checkpoint(
+                self.p.curve_out.with_suffix(".json"), last.stage.name, last.train_dir
+            )
+        except (ValueError, FileNotFoundError) as e:
+            raise StageError(f"the dev-best pick of {last.stage.name}: {e}") from None
         self.stamp(f"dev-best checkpoint of {last.stage.name}: step {step} of {last.stage.steps}")
         return step, ckpt
 
@@ -679,12 +852,19 @@ def build_record(root: Path) -> dict:
     info = json.loads((root / "meta" / "endomotion_build.json").read_text())
     build, totals = info["plan"], json.loads((root / "meta" / "info.json").read_text())
     rules = list(build.get("labels", {}).values())
-    return {"fingerprint": dataset_fingerprint(root), "episodes": totals["total_episodes"],
-            "frames": totals["total_frames"], "episodes_per_task": build["episodes_per_task"], "seed": build["seed"],
-            "rolls": build["rolls"], "bins": build["bins"], "detector_noise": detector_noise_name(build["annotator"]["noise"]),
-            "target_distance": build["annotator"].get("target_distance", "depth"),
-            "label_options": {k: v for k, v in (rules[0] if rules else {}).items() if k in LATER_FIELDS},
-            "build_seconds": info["summary"]["seconds"]}  # fmt: skip
+    return {
+        "fingerprint": dataset_fingerprint(root),
+        "episodes": totals["total_episodes"],
+        "frames": totals["total_frames"],
+        "episodes_per_task": build["episodes_per_task"],
+        "seed": build["seed"],
+        "rolls": build["rolls"],
+        "bins": build["bins"],
+        "detector_noise": detector_noise_name(build["annotator"]["noise"]),
+        "target_distance": build["annotator"].get("target_distance", "depth"),
+        "label_options": {k: v for k, v in (rules[0] if rules else {}).items() if k in LATER_FIELDS},
+        "build_seconds": info["summary"]["seconds"],
+    }
 
 
 def lineage(p: Plan, step: int, final: Path, invocation: str) -> dict:
@@ -692,42 +872,87 @@ def lineage(p: Plan, step: int, final: Path, invocation: str) -> dict:
     time, and, at the top level as for a single run, the shipped stage's data, steps and cost."""
     data = {str(p.work / "endomotion"): build_record(p.work / "endomotion")}
     heldout = build_record(p.work / "heldout")
-    stages = [{"kind": "data", "name": k, "command": str(p.datasets[k]), **(data[str(p.work / "endomotion")]
-               if k == "train" else heldout)} for k in ("train", "heldout")]  # fmt: skip
+    stages = [
+        {
+            "kind": "data",
+            "name": k,
+            "command": str(p.datasets[k]),
+            **(data[str(p.work / "endomotion")] if k == "train" else heldout),
+        }
+        for k in ("train", "heldout")
+    ]
     train_seconds = 0.0
     for sp in p.stages:
         s, rec = sp.stage, json.loads((sp.dir / STAGE_RECORD).read_text())
         if sp.build is not None:
             data[str(sp.data)] = build_record(sp.data)
-            stages.append({"kind": "data", "name": s.name, "command": str(sp.build), "driver": str(sp.parent),
-                           "driver_weights": _digest(sp.parent / "model.safetensors"), "rollout_seed": s.rollout_seed,
-                           "beta": s.beta, **data[str(sp.data)]})  # fmt: skip
+            stages.append(
+                {
+                    "kind": "data",
+                    "name": s.name,
+                    "command": str(sp.build),
+                    "driver": str(sp.parent),
+                    "driver_weights": _digest(sp.parent / "model.safetensors"),
+                    "rollout_seed": s.rollout_seed,
+                    "beta": s.beta,
+                    **data[str(sp.data)],
+                }
+            )
         is_last = sp is p.stages[-1]
         trained = step if is_last else s.steps
-        stages.append({"kind": "train", "name": s.name, "from": s.config or s.from_, "command": str(sp.train),
-                       "steps": trained, "steps_run": s.steps, "batch_size": s.batch_size, "seed": s.seed,
-                       "overrides": s.overrides, "fast": p.fast and s.fast, "dataset": data[str(sp.data)]["fingerprint"],
-                       "step_offset": sp.step_offset, "train_seconds": round(rec["train_seconds"]),
-                       "learning_curve": {"out": _show(p.curve_out), "label": s.name},
-                       **({"pick": f"{s.pick or 'last'}: step {step} of {s.steps}"} if is_last else {})})  # fmt: skip
+        stages.append(
+            {
+                "kind": "train",
+                "name": s.name,
+                "from": s.config or s.from_,
+                "command": str(sp.train),
+                "steps": trained,
+                "steps_run": s.steps,
+                "batch_size": s.batch_size,
+                "seed": s.seed,
+                "overrides": s.overrides,
+                "fast": p.fast and s.fast,
+                "dataset": data[str(sp.data)]["fingerprint"],
+                "step_offset": sp.step_offset,
+                "train_seconds": round(rec["train_seconds"]),
+                "learning_curve": {"out": _show(p.curve_out), "label": s.name},
+                **({"pick": f"{s.pick or 'last'}: step {step} of {s.steps}"} if is_last else {}),
+            }
+        )
         train_seconds += rec["train_seconds"]
     last = p.stages[-1]
     data_seconds = sum(d["build_seconds"] for d in data.values()) + heldout["build_seconds"]
     policy = json.loads((final / "train_config.json").read_text()).get("policy", {})
     batches = sorted({s.batch_size for s in p.recipe.stages})
     card = {
-        "recipe": p.recipe.name, "recipe_file": _show(p.recipe.path), "settings": p.recipe.raw, "command": invocation,
-        "dataset": data[str(last.data)], "heldout": heldout,
-        "commands": [" && ".join(str(c) for c in (last.build, last.train) if c is not None)
-                     + f" (this checkpoint: its step {step} of {last.stage.steps}, pick {last.stage.pick or 'last'})"],
-        "steps": step, "batch_size": last.stage.batch_size,
+        "recipe": p.recipe.name,
+        "recipe_file": _show(p.recipe.path),
+        "settings": p.recipe.raw,
+        "command": invocation,
+        "dataset": data[str(last.data)],
+        "heldout": heldout,
+        "commands": [
+            " && ".join(str(c) for c in (last.build, last.train) if c is not None)
+            + f" (this checkpoint: its step {step} of {last.stage.steps}, pick {last.stage.pick or 'last'})"
+        ],
+        "steps": step,
+        "batch_size": last.stage.batch_size,
         "fast": bool(policy.get("use_amp")) and bool(policy.get("compile_model")),
-        "wall_seconds": {"data": round(data_seconds), "train": round(train_seconds),
-                         "total": round(data_seconds + train_seconds)},
-        "lineage": {"stages": stages, "steps": p.recipe.step_offset(last.stage) + step,
-                    "batch_size": batches[0] if len(batches) == 1 else batches},
-    }  # fmt: skip
+        "wall_seconds": {
+            "data": round(data_seconds),
+            "train": round(train_seconds),
+            "total": round(data_seconds + train_seconds),
+        },
+        "lineage": {
+            "stages": stages,
+            "steps": p.recipe.step_offset(last.stage) + step,
+            "batch_size": batches[0] if len(batches) == 1 else batches,
+        },
+    }
     if last.parent is not None:
-        card["fine_tuned_from"] = {"path": str(last.parent), "weights": _digest(last.parent / "model.safetensors"),
-                                   "recipe": None}
+        card["fine_tuned_from"] = {
+            "path": str(last.parent),
+            "weights": _digest(last.parent / "model.safetensors"),
+            "recipe": None,
+        }
     return card

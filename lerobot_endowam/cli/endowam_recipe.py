@@ -21,15 +21,17 @@ import shlex
 import sys
 from pathlib import Path
 
-from lerobot_endowam.recipe import RecipeError, Runner, dry_run_lines, load, plan
+from lerobot_endowam.recipe import RecipeError, Runner, StageError, dry_run_lines, load, plan
 
 INTERRUPTED = 130  # the shell's exit status of a command stopped by Ctrl-C (128 + SIGINT)
 
 
 def _relative(p: argparse.ArgumentParser, flag: str, value: Path | None) -> None:
     if value is not None and value.is_absolute():
-        p.error(f"{flag} must be relative to the working folder (it is written into the shipped train config "
-                f"and lineage), got {value}")
+        p.error(
+            f"{flag} must be relative to the working folder (it is written into the shipped train config "
+            f"and lineage), got {value}"
+        )
 
 
 def fast_mode(choice: str, dry_run: bool, has_bfloat16) -> tuple[bool, str | None]:
@@ -39,10 +41,17 @@ def fast_mode(choice: str, dry_run: bool, has_bfloat16) -> tuple[bool, str | Non
         return False, None
     hardware = has_bfloat16()
     if choice == "auto":
-        return hardware, None if hardware else "fast off: this CPU has no bfloat16 arithmetic (the stages train in float32)"
+        return (
+            hardware,
+            None
+            if hardware
+            else "fast off: this CPU has no bfloat16 arithmetic (the stages train in float32)",
+        )
     if not hardware:
-        message = ("--fast on needs a CPU with bfloat16 arithmetic (AVX512-BF16 or AMX); this one emulates it and a "
-                   "step would be an order of magnitude slower: use --fast off or auto")
+        message = (
+            "--fast on needs a CPU with bfloat16 arithmetic (AVX512-BF16 or AMX); this one emulates it and a "
+            "step would be an order of magnitude slower: use --fast off or auto"
+        )
         if not dry_run:
             raise RecipeError(message)
         return True, f"note: {message} (shown, since this is a dry run)"
@@ -50,27 +59,60 @@ def fast_mode(choice: str, dry_run: bool, has_bfloat16) -> tuple[bool, str | Non
 
 
 def main(argv: list[str] | None = None, has_bfloat16=None) -> int:
-    p = argparse.ArgumentParser(prog="endowam-recipe", description=__doc__.split("\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__[__doc__.index("\n"):])
+    p = argparse.ArgumentParser(
+        prog="endowam-recipe",
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__[__doc__.index("\n") :],
+    )
     p.add_argument("recipe", help="a recipe name (recipes/<name>.json) or the path to a recipe file")
-    p.add_argument("--work-dir", type=Path, default=None,
-                   help="datasets, stage folders, learning curves (default outputs/recipes/<name>)")
-    p.add_argument("--fast", choices=("auto", "on", "off"), default="auto",
-                   help="compiled blocks + bfloat16 autocast for the stages the recipe marks fast: on (refused on a CPU "
-                        "without bfloat16 arithmetic), off (float32), auto (on where the CPU has it; default)")
-    p.add_argument("--set", dest="sets", action="append", default=[], metavar="STAGE.FIELD=VALUE",
-                   help="change one setting (repeatable): STAGE.steps=3000, STAGE.overrides.policy.device=cuda, "
-                        "datasets.train.episodes_per_task=4, build.num_workers=1, dev.episodes=4")
-    p.add_argument("--ship", type=Path, default=None,
-                   help="where the picked checkpoint goes (default: the recipe's, else <work-dir>/ship); never overwritten")
-    p.add_argument("--curve-out", type=Path, default=None,
-                   help="endowam-learning-curve's --out, <out>.json and <out>.png (default <work-dir>/learning_curve)")
+    p.add_argument(
+        "--work-dir",
+        type=Path,
+        default=None,
+        help="datasets, stage folders, learning curves (default outputs/recipes/<name>)",
+    )
+    p.add_argument(
+        "--fast",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="compiled blocks + bfloat16 autocast for the stages the recipe marks fast: on (refused on a CPU "
+        "without bfloat16 arithmetic), off (float32), auto (on where the CPU has it; default)",
+    )
+    p.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="STAGE.FIELD=VALUE",
+        help="change one setting (repeatable): STAGE.steps=3000, STAGE.overrides.policy.device=cuda, "
+        "datasets.train.episodes_per_task=4, build.num_workers=1, dev.episodes=4",
+    )
+    p.add_argument(
+        "--ship",
+        type=Path,
+        default=None,
+        help="where the picked checkpoint goes (default: the recipe's, else <work-dir>/ship); never "
+        "overwritten",
+    )
+    p.add_argument(
+        "--curve-out",
+        type=Path,
+        default=None,
+        help="endowam-learning-curve's --out, <out>.json and <out>.png (default <work-dir>/learning_curve)",
+    )
     p.add_argument("--dry-run", action="store_true", help="print every stage's exact commands; run nothing")
     args = p.parse_args(argv)
-    for flag, value in (("--work-dir", args.work_dir), ("--ship", args.ship), ("--curve-out", args.curve_out)):
+    for flag, value in (
+        ("--work-dir", args.work_dir),
+        ("--ship", args.ship),
+        ("--curve-out", args.curve_out),
+    ):
         _relative(p, flag, value)
     if args.curve_out is not None and args.curve_out.suffix:
-        p.error(f"--curve-out names <out> of <out>.json and <out>.png, without a suffix; got {args.curve_out}")
+        p.error(
+            f"--curve-out names <out> of <out>.json and <out>.png, without a suffix; got {args.curve_out}"
+        )
     if has_bfloat16 is None:
         from lerobot_endowam.precision import cpu_has_bfloat16 as has_bfloat16
     try:
@@ -94,9 +136,14 @@ def main(argv: list[str] | None = None, has_bfloat16=None) -> int:
     except RecipeError as e:
         print(f"endowam-recipe: error: {e}", file=sys.stderr)
         return 2
+    except StageError as e:
+        print(f"endowam-recipe: error: {e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
-        print("\nendowam-recipe: interrupted; rerun the same command to resume (finished stages are kept)",
-              file=sys.stderr)
+        print(
+            "\nendowam-recipe: interrupted; rerun the same command to resume (finished stages are kept)",
+            file=sys.stderr,
+        )
         return INTERRUPTED
     return 0
 

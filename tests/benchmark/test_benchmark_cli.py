@@ -331,10 +331,10 @@ def test_results_carry_repo_relative_paths_only():
 
 def test_a_row_made_outside_the_benchmark_is_only_evaluated_from_its_checkpoint():
     dagger = catalog.BY_NAME["endowam_dagger"]
-    assert dagger.made_by == "scripts/dagger_endowam.sh" and dagger.policy_type == "endowam"
+    assert dagger.made_by == "endowam-recipe endowam_small_dagger" and dagger.policy_type == "endowam"
     assert "endowam_dagger" not in [s.name for s in catalog.select(None)]  # a default run cannot make it
     assert "endowam_dagger" in [s.name for s in catalog.select(None, ("endowam_dagger",))]
-    with pytest.raises(ValueError, match=r"endowam_dagger is made by scripts/dagger_endowam.sh.*--checkpoint"):
+    with pytest.raises(ValueError, match=r"endowam_dagger is made by endowam-recipe endowam_small_dagger.*--checkpoint"):
         catalog.select(["lumen_servo", "endowam_dagger"])
     assert [s.name for s in catalog.select(["endowam_dagger"], ("endowam_dagger",))] == ["endowam_dagger"]
 
