@@ -4,9 +4,10 @@
     endowam-recipe endowam_small_map_dagger3 --dry-run  # every stage's exact commands, nothing run
     endowam-recipe endowam_small --work-dir outputs/recipes/mine --fast off --set bc.steps=3000
 
-Recipes: endowam_small (behaviour cloning), endowam_small_map_dagger (region map, teacher forcing,
-one DAgger iteration), endowam_small_map_dagger3 (three), act, diffusion (the baselines). Their
-defaults reproduce the shipped checkpoints' lineage. It builds the datasets (endowam-build-dataset),
+Recipes (recipes/*.json): endowam_small (behaviour cloning), endowam_small_dagger (BC on
+realistic-detector labels + one DAgger iteration), endowam_small_map_dagger (region map, teacher
+forcing, one DAgger iteration), endowam_small_map_dagger3 (three), act and diffusion (the baselines).
+Their defaults reproduce the shipped checkpoints' lineage. It builds the datasets (endowam-build-dataset),
 trains each stage (lerobot-train), draws each stage's learning curve on development seeds
 (endowam-learning-curve, which runs lerobot-eval), picks the checkpoint and copies it with its
 lineage (endowam_recipe.json) to the ship folder. Rerun the same command after an interruption:
@@ -49,8 +50,8 @@ def fast_mode(choice: str, dry_run: bool, has_bfloat16) -> tuple[bool, str | Non
         )
     if not hardware:
         message = (
-            "--fast on needs a CPU with bfloat16 arithmetic (AVX512-BF16 or AMX); this one emulates it and a "
-            "step would be an order of magnitude slower: use --fast off or auto"
+            "--fast on needs a CPU with bfloat16 arithmetic (AVX512-BF16 or AMX); this one emulates it, "
+            "slower than float32: use --fast off or auto"
         )
         if not dry_run:
             raise RecipeError(message)
@@ -123,14 +124,11 @@ def main(argv: list[str] | None = None, has_bfloat16=None) -> int:
         def make_plan():
             return plan(recipe, work, fast, args.curve_out, args.ship, has_bfloat16)
 
-        if args.dry_run:
-            current = make_plan()
-            if note:
-                print(note, file=sys.stderr)
-            print("\n".join(dry_run_lines(current)))
-            return 0
         if note:
             print(note, file=sys.stderr)
+        if args.dry_run:
+            print("\n".join(dry_run_lines(make_plan())))
+            return 0
         invocation = shlex.join(["endowam-recipe", *(sys.argv[1:] if argv is None else argv)])
         Runner(make_plan, invocation).run()
     except RecipeError as e:

@@ -4,6 +4,7 @@ refusals before any work, and the resume and ship logic on fake folders (nothing
 from __future__ import annotations
 
 import json
+import re
 import shlex
 from pathlib import Path
 
@@ -712,3 +713,45 @@ def test_a_run_resumes_after_an_interruption_ships_the_dev_best_checkpoint_once_
         )
         == 3
     )
+
+
+def _help(capsys, module) -> str:
+    with pytest.raises(SystemExit):
+        module.main(["--help"])
+    return capsys.readouterr().out
+
+
+def test_every_recipes_commands_use_only_flags_their_tools_know(capsys):
+    """Each dry-run command of every recipe: endowam-build-dataset's and endowam-learning-curve's flags
+    are in their --help, lerobot-train's are fields of its pipeline config and of the policy's config."""
+    import dataclasses
+
+    from lerobot.configs.train import TrainPipelineConfig
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    from lerobot_endowam.cli import endowam_build_dataset, endowam_learning_curve
+    from lerobot_endowam.policies.endowam.configuration_endowam import EndoWAMConfig
+
+    helps = {
+        "endowam-build-dataset": _help(capsys, endowam_build_dataset),
+        "endowam-learning-curve": _help(capsys, endowam_learning_curve),
+    }
+    fields = {f.name: f.type for f in dataclasses.fields(TrainPipelineConfig)}
+    policies = {"endowam": EndoWAMConfig, "act": ACTConfig, "diffusion": DiffusionConfig}
+    for path in sorted((REPO / "recipes").glob("*.json")):
+        policy = {
+            f.name for f in dataclasses.fields(policies["endowam" if "endowam" in path.stem else path.stem])
+        }
+        for commands in dry(capsys, path.stem, "--work-dir", WORK, "--fast", "on").values():
+            for argv in commands:
+                for key in (w[2:].split("=", 1)[0] for w in argv[1:] if w.startswith("--")):
+                    if argv[0] in helps:
+                        assert re.search(rf"--{re.escape(key)}\b", helps[argv[0]]), (path.stem, argv[0], key)
+                        continue
+                    top, _, sub = key.partition(".")
+                    assert top in fields or top == "config_path", (path.stem, key)
+                    if top == "policy":
+                        assert sub in policy | {"path"}, (path.stem, key)
+                    elif sub:
+                        assert sub in {f.name for f in dataclasses.fields(fields[top])}, (path.stem, key)
