@@ -166,7 +166,11 @@ def plan_changes(old: dict, new: dict) -> str:
                 out[f"{prefix}{k}"] = v
         return out
 
-    a, b = flat(old), flat(new)
+    def filled(plan: dict) -> dict:  # a rule records its later fields only where they differ (LabelRule.record)
+        labels = {t: {**LATER_FIELDS, **r} for t, r in plan.get("labels", {}).items()}
+        return {**plan, "labels": labels} if "labels" in plan else plan
+
+    a, b = flat(filled(old)), flat(filled(new))
     missing = "(none)"
     changes = [f"{k}: {json.dumps(a[k]) if k in a else missing} -> {json.dumps(b[k]) if k in b else missing}"
                for k in sorted(set(a) | set(b)) if a.get(k, missing) != b.get(k, missing)]
@@ -367,9 +371,10 @@ def _run(config: BuildConfig, todo: list[trajectory_plan.Slot], progress: bool) 
                         done(fut.result())
                 except KeyboardInterrupt:
                     # Unfinished parts (<slot>.tmp) are rebuilt on resume: the workers stop now.
+                    pool.shutdown(wait=False, cancel_futures=True)
                     for proc in list((getattr(pool, "_processes", None) or {}).values()):
                         proc.terminate()
-                    pool.shutdown(wait=False, cancel_futures=True)
+                        proc.join()
                     raise
     finally:
         bar.close()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shlex
 
 import draccus
 import pytest
@@ -115,3 +116,52 @@ def test_push_checkpoint_says_what_to_do_when_it_cannot_reach_the_hub(tmp_path, 
     err = capsys.readouterr().err
     assert e.value.code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert all(s in err for s in says), err
+
+
+def _build_argv(root, *extra):
+    return ["--root", str(root), "--repo-id", "local/d", "--episodes-per-task", "1", "--tasks", "ercp",
+            "--image-size", "64", "--no-progress", *extra]
+
+
+@pytest.mark.parametrize("finished", [True, False])
+def test_build_dataset_names_each_setting_a_root_was_built_with_otherwise(tmp_path, capsys, finished):
+    """A --root holding a build (finished, or unfinished in <root>.partial) with other settings is
+    refused before any work, naming each setting that differs as old -> new."""
+    from lerobot_endowam.cli import endowam_build_dataset as build_dataset
+    from lerobot_endowam.endomotion.build import BuildConfig
+    from lerobot_endowam.endomotion.export import BUILD_INFO
+
+    root = tmp_path / "d"
+    old = BuildConfig(root=root, repo_id="local/d", episodes_per_task=1, tasks=("ercp",), image_size=64, rolls=8)
+    if finished:  # what a finished build leaves: a dataset whose build record holds its plan
+        (root / "meta").mkdir(parents=True)
+        (root / "meta" / "info.json").write_text("{}")
+        (root / BUILD_INFO).write_text(json.dumps({"plan": old.plan()}))
+    else:
+        old.work.mkdir()
+        (old.work / "plan.json").write_text(json.dumps(old.plan()))
+    with pytest.raises(SystemExit) as e:
+        build_dataset.main(_build_argv(root, "--seed", "3", "--rolls", "2", "--gains", "0.5", "1"))
+    err = capsys.readouterr().err
+    assert e.value.code == 2
+    assert "seed: 0 -> 3" in err and "rolls: 8 -> 2" in err and "labels.ercp.roll_gain: 1.0 -> 0.5" in err, err
+    assert "episodes_per_task" not in err and "bend_gain" not in err  # only what differs
+    assert not (tmp_path / "d.partial" / "parts").exists()
+
+
+def test_build_dataset_ctrl_c_says_how_to_resume(tmp_path, capsys, monkeypatch):
+    """Ctrl-C during a build: no traceback, one line saying the build is resumable and the command that
+    resumes it (the same command), exit status 130."""
+    from lerobot_endowam.cli import endowam_build_dataset as build_dataset
+    from lerobot_endowam.endomotion import build as build_module
+
+    def interrupted(config, progress):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(build_module, "build", interrupted)
+    argv = _build_argv(tmp_path / "my data")
+    assert build_dataset.main(argv) == 130
+    got = capsys.readouterr()
+    lines = got.err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in got.err and got.out == ""
+    assert "resumable" in lines[0] and lines[0].endswith("endowam-build-dataset " + shlex.join(argv))
