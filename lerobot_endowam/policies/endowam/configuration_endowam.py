@@ -155,7 +155,8 @@ class EndoWAMConfig(PreTrainedConfig):
     The fields marked "(extension)" are this project's additions to the paper, grouped last under
     their own comment header. Those that change what is trained are off at their defaults, where
     the model is the paper's; those of precision and speed change no weight. Each shipped
-    checkpoint's `configs/<model>.json` turns on what it uses.
+    checkpoint's `configs/<model>.json` turns on what it uses. LeRobot's own fields (`device`,
+    `push_to_hub`, `repo_id`, `pretrained_path`, ...) work as for every policy.
 
     Args:
         n_obs_steps: Environment steps of observations the policy reads; EndoWAM conditions on the

@@ -10,8 +10,9 @@ model's (core.py).
 Checkpoints: `model.safetensors` holds the trainable weights plus anything that cannot be rebuilt
 (random-init world models), with the architecture (`EndoWAMConfig.architecture`) in its metadata.
 Frozen weights loaded from `world_model_path` (the Wan VAE; the Cosmos transformer under LoRA) are
-left out and reloaded from that path. Loading checks architecture, keys and shapes and fails with
-a clear error, because LeRobot's `from_pretrained` loads non-strictly.
+left out and reloaded from that path. Loading checks the file, its format (CHECKPOINT_FORMAT), the
+architecture, keys and shapes and fails with a clear error, because LeRobot's `from_pretrained`
+loads non-strictly.
 """
 
 from __future__ import annotations
