@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# DAgger with a frame CNN as the learner (endowam-pixel-probe): a cheap try of an aggregation
+# DAgger with a frame CNN as the learner (endowam-analyze pixel_probe): a cheap try of an aggregation
 # schedule before spending EndoWAM's training time on it. On a CPU:
 #   0. the BC recipe's datasets (as scripts/train_endowam.sh builds them; a finished build is left alone),
 #      then the CNN trained on the BC build (every frame, PROBE_EPOCHS epochs) and driven on
@@ -17,7 +17,7 @@ cd "$(dirname "$0")/.."
 export MUJOCO_GL=egl HF_HUB_OFFLINE=1
 R=${RECIPE_DIR:-outputs/recipe_app}
 W=${PROBE_DAGGER_DIR:-outputs/dagger_probe}
-OUT=${PROBE_DAGGER_OUT:-results/pixel_probe/dagger}
+OUT=${PROBE_DAGGER_OUT:-results/analysis/pixel_probe/dagger}
 ITERS=${PROBE_DAGGER_ITERATIONS:-2}
 EPISODES=${PROBE_DAGGER_EPISODES:-20}
 EPOCHS=${PROBE_EPOCHS:-4}
@@ -61,7 +61,7 @@ probe() {
     exit 2
   fi
   stamp "iteration $i: the CNN on $data (stride $stride), $EPOCHS epochs, then $DEV dev seeds per procedure"
-  OMP_NUM_THREADS=2 .venv/bin/endowam-pixel-probe --train "$data" --heldout "$R/heldout" --stride "$stride" \
+  OMP_NUM_THREADS=2 .venv/bin/endowam-analyze pixel_probe --train "$data" --heldout "$R/heldout" --stride "$stride" \
     --epochs "$EPOCHS" --out "$OUT/iter$i.json" --save-net "$net" --closed-loop-episodes "$DEV" --no-progress
 }
 
