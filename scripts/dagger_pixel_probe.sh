@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # DAgger with a frame CNN as the learner (endowam-analyze pixel_probe): a cheap try of an aggregation
 # schedule before spending EndoWAM's training time on it. On a CPU:
-#   0. the BC recipe's datasets (as scripts/train_endowam.sh builds them; a finished build is left alone),
+#   0. the BC datasets (20 trajectories per procedure x 8 rolls and a held-out build; a finished build is left alone),
 #      then the CNN trained on the BC build (every frame, PROBE_EPOCHS epochs) and driven on
 #      PROBE_DAGGER_DEV_EPISODES dev seeds per procedure (16: 3000-3015; 8 cannot tell 4 from 6 of 24);
 #   i. (i = 1..PROBE_DAGGER_ITERATIONS) iteration i-1's CNN rolls out PROBE_DAGGER_EPISODES training
@@ -24,8 +24,41 @@ EPOCHS=${PROBE_EPOCHS:-4}
 BETA=${PROBE_DAGGER_BETA:-0.5}
 DEV=${PROBE_DAGGER_DEV_EPISODES:-16}
 NOISE=${RECIPE_DETECTOR_NOISE:-off}
-RECIPE_TAG=dagger_probe
-source scripts/recipe_lib.sh
+
+stamp() { echo "[dagger_probe $(date -u +%H:%M:%S)] $*"; }
+
+# require_whole NAME VALUE: VALUE (what the variable NAME was set to) is a whole number, or exit 2.
+require_whole() {
+  case "$2" in
+    ''|*[!0-9]*) echo "error: $1 must be a non-negative integer, got '$2'" >&2; exit 2 ;;
+    0?*) echo "error: $1 must be written without leading zeros, got '$2' (bash reads 010 as 8)" >&2; exit 2 ;;
+  esac
+}
+
+# The label options of every build here (RECIPE_WALL_STOP on|off, RECIPE_TARGET_DISTANCE apparent|depth).
+label_args() {
+  case "${RECIPE_WALL_STOP:-on}" in
+    on) ;;
+    off) echo "--no-wall-stop" ;;
+    *) echo "error: RECIPE_WALL_STOP must be on or off, got '${RECIPE_WALL_STOP}'" >&2; exit 2 ;;
+  esac
+  case "${RECIPE_TARGET_DISTANCE:-apparent}" in
+    apparent|depth) echo "--target-distance ${RECIPE_TARGET_DISTANCE:-apparent}" ;;
+    *) echo "error: RECIPE_TARGET_DISTANCE must be apparent or depth, got '${RECIPE_TARGET_DISTANCE}'" >&2; exit 2 ;;
+  esac
+}
+
+# recipe_datasets DIR EPISODES NOISE: the BC build (EPISODES trajectories per procedure from seed 0 x 8
+# rolls) and its held-out build (2 per procedure from seed 5000) under DIR; a finished build is left
+# alone, an interrupted one resumes.
+recipe_datasets() {
+  local dir=$1 episodes=$2 noise=$3 labels
+  labels=$(label_args)
+  .venv/bin/endowam-build-dataset --root "$dir/endomotion" --repo-id local/endomotion \
+    --episodes-per-task "$episodes" --seed 0 --num-workers 2 --detector-noise "$noise" $labels
+  .venv/bin/endowam-build-dataset --root "$dir/heldout" --repo-id local/heldout \
+    --episodes-per-task 2 --seed 5000 --num-workers 2 --detector-noise "$noise" $labels
+}
 label_args >/dev/null  # RECIPE_WALL_STOP and RECIPE_TARGET_DISTANCE checked before any work
 require_whole PROBE_DAGGER_ITERATIONS "$ITERS"
 require_whole PROBE_DAGGER_EPISODES "$EPISODES"
@@ -42,7 +75,7 @@ for d in "$R" "$W" "$OUT"; do
 done
 mkdir -p "$W" "$OUT"
 
-stamp "BC datasets (as scripts/train_endowam.sh builds them)"
+stamp "BC datasets"
 recipe_datasets "$R" "${RECIPE_EPISODES:-20}" "$NOISE"
 
 # probe ITERATION DATASET STRIDE: train, save and drive one CNN, unless its report exists.
