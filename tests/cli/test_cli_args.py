@@ -60,3 +60,41 @@ def test_expert_help_lists_the_real_shift_choices(capsys):
     with pytest.raises(SystemExit) as e:
         expert.main(["--task", "ercp", "--shift", "None"])
     assert e.value.code == 2 and "invalid choice: 'None'" in capsys.readouterr().err
+
+
+def test_the_public_surface_is_a_few_commands_and_the_analysis_tools_behind_one():
+    """[project.scripts] holds at most 8 commands, each an importable main; every analysis tool runs
+    through `endowam-analyze NAME` and as `python -m lerobot_endowam.analysis.NAME` (a main of its own)."""
+    import importlib
+    import tomllib
+
+    from endowam_fixtures import REPO
+
+    from lerobot_endowam.cli import endowam_analyze
+
+    scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
+    assert len(scripts) <= 8 and "endowam-analyze" in scripts, sorted(scripts)
+    for target in scripts.values():
+        module, _, func = target.partition(":")
+        assert callable(getattr(importlib.import_module(module), func)), target
+    tools = sorted(p.stem for p in (REPO / "lerobot_endowam" / "analysis").glob("*.py") if p.stem != "__init__")
+    assert sorted(endowam_analyze.TOOLS) == tools
+    for name in tools:
+        source = (REPO / "lerobot_endowam" / "analysis" / f"{name}.py").read_text()
+        assert 'if __name__ == "__main__":' in source and callable(
+            importlib.import_module(f"lerobot_endowam.analysis.{name}").main), name
+
+
+def test_endowam_analyze_lists_its_tools_and_refuses_an_unknown_one(capsys):
+    from lerobot_endowam.cli import endowam_analyze
+
+    assert endowam_analyze.main([]) == 0
+    listed = capsys.readouterr().out
+    assert all(f"  {name} " in listed for name in endowam_analyze.TOOLS)
+    assert endowam_analyze.main(["pixel-probes"]) == 2
+    assert "unknown tool 'pixel-probes'" in capsys.readouterr().err
+    # A tool's own usage error, through the dispatcher (hyphens read as underscores).
+    with pytest.raises(SystemExit) as e:
+        endowam_analyze.main(["rule-closed-loop", "--episodes", "0"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "endowam-analyze rule_closed_loop" in err and "must be >= 1, got 0" in err
