@@ -11,7 +11,7 @@ The target's distance is read from what the frame shows (`target_distance="appar
 apparent size, as if it were the procedure's largest target (`ProcedureSpec.largest_target_mm`,
 obb.apparent_distance_mm). A policy sees the box but not the depth map, so labels that switch and
 hold on the depth map's distance are not a function of its input: a frame classifier got only
-half of the final approach's labels right (`endowam-pixel-probe`). Assuming the largest size makes
+half of the final approach's labels right (`endowam-analyze pixel_probe`). Assuming the largest size makes
 a smaller target look farther, so it is approached closer: every target is held within the env's
 reach distance. `target_distance="depth"` reads the depth map (the median depth of the target's
 pixels), as EndoMotion was labelled before.

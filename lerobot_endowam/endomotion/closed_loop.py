@@ -6,7 +6,7 @@ what the annotator sees (frame segmentation and depth), annotates it (detector n
 and executes the rule's command (continuous, or its bins mapped back with steering.from_bins,
 as a discrete policy such as EndoWAM executes them).
 
-    endowam-rule-closed-loop --episodes 32 --seed 1000 [--bins N] [--continuous]   (cli/endowam_rule_closed_loop.py)
+    endowam-analyze rule_closed_loop --episodes 32 --seed 1000 [--bins N] [--continuous]
 
 The default seeds are the evaluation protocol's (1000...), with its roll offsets: the rule must
 also work for viewpoints the 8 augmentation angles never show.
@@ -31,7 +31,7 @@ class LiveRule:
     shows now and returns the rule's continuous command for it (the label EndoMotion would give it).
     One per episode (the annotator tracks across frames); its detector noise is seeded by the
     episode's seed. It drives here (run_episode) and observes a policy's rollout in
-    benchmark/onpolicy.py."""
+    analysis/onpolicy.py."""
 
     def __init__(self, env: EndoscopeEnv, seed: int, rule: LabelRule | None = None,
                  config: AnnotatorConfig = AnnotatorConfig()) -> None:
@@ -59,7 +59,7 @@ def annotated_command(a: FrameAnnotation, obs: dict, rule: LabelRule) -> np.ndar
 def run_episode(env: EndoscopeEnv, seed: int, rule: LabelRule | None = None, discrete: bool = False,
                 config: AnnotatorConfig = AnnotatorConfig(), live_rule: Callable[..., LiveRule] = LiveRule) -> dict:
     """One episode driven by `live_rule(env, seed, rule, config)` (a LiveRule, or a variant of it such
-    as benchmark.map_rule.MapRule)."""
+    as analysis.rule_closed_loop.MapRule)."""
     obs, info = env.reset(seed=seed)
     live = live_rule(env, seed, rule, config)
     rule = live.rule

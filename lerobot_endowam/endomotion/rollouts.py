@@ -60,7 +60,8 @@ class Recording:
 
 
 class Driver(Protocol):
-    """A controller that drives the recording instead of the expert (dagger.PolicyDriver)."""
+    """A controller that drives the recording instead of the expert (a saved policy or probe, made by
+    the command that runs the build: dagger.DriverSpec)."""
 
     def reset(self) -> None:
         """Start a new episode (clear any action queue)."""
