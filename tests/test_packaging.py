@@ -38,8 +38,20 @@ def test_wheel_holds_every_config_and_both_packages(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
     configs = sorted(p.name for p in (ROOT / "configs").iterdir() if p.suffix in (".json", ".md"))
     assert configs and all(f"lerobot_endowam/configs/{c}" in names for c in configs), configs
-    assert {"lerobot_policy_endowam.py", "lerobot_endowam/benchmark/runner.py",
-            "lerobot_env_endoscope/env.py"} <= names
+    assert {"lerobot_policy_endowam.py", "lerobot_endowam/benchmark/runner.py", "lerobot_endowam/analysis/onpolicy.py",
+            "lerobot_endowam/policies/loading.py", "lerobot_env_endoscope/env.py"} <= names
+
+
+def test_wheel_installs_the_few_commands_of_the_plugin(wheel):
+    """The installed console scripts are pyproject's (at most 8), the probes behind endowam-analyze."""
+    import configparser
+
+    archive = zipfile.ZipFile(wheel)
+    (entry_points,) = [n for n in archive.namelist() if n.endswith(".dist-info/entry_points.txt")]
+    parser = configparser.ConfigParser()
+    parser.read_string(archive.read(entry_points).decode())
+    scripts = dict(parser["console_scripts"])
+    assert len(scripts) <= 8 and scripts["endowam-analyze"] == "lerobot_endowam.cli.endowam_analyze:main", scripts
 
 
 def test_an_installed_copy_finds_its_configs_outside_any_checkout(wheel, tmp_path):
