@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The main job on a CPU: set up, then evaluate the best shipped EndoWAM checkpoint
-# (checkpoints/endowam_small_map_dagger3, made by scripts/train_endowam_map.sh) with lerobot-eval
+# (checkpoints/endowam_small_map_dagger3, made by endowam-recipe recipes/endowam_small_map_dagger3.json) with lerobot-eval
 # under the viewpoint protocol (32 episodes per procedure, seeds 1000-1031), next to the classical
 # lumen_servo and the privileged expert, measure parameters and control rate, and print Table 1.
 # Work files land in outputs/demo, the tables and one rollout video per procedure and policy in
@@ -10,7 +10,7 @@ cd "$(dirname "$0")/.."
 ./scripts/setup.sh
 export MUJOCO_GL=egl HF_HUB_OFFLINE=1
 # The checkpoint was trained and evaluated under bfloat16 autocast (use_amp). A CPU without bfloat16
-# arithmetic only emulates it (3.3x slower than float32 measured on a 2-core AVX2 EPYC), so there the
+# arithmetic only emulates it (several times slower than float32; docs/performance.md), so there the
 # demo runs the same weights in float32 and says so; DEMO_BFLOAT16=1 keeps bfloat16 anyway.
 precision=()
 bf16_check=0

@@ -27,7 +27,7 @@ navigates at all, reported like a policy's rollouts (analysis/onpolicy.py).
 `--closed-loop-episodes N` lets the trained CNN drive N development seeds per procedure (from
 `--closed-loop-seed`, 3000) and reports them as `endowam-analyze onpolicy` does (into <out> with
 .onpolicy.json / .onpolicy.md). `--save-net F` keeps the trained CNN, which
-`endowam-build-dataset --driver-policy F` can roll out for DAgger (scripts/dagger_pixel_probe.sh).
+`endowam-build-dataset --driver-policy F` can roll out for DAgger (scripts/analysis/dagger_pixel_probe.sh).
 """
 
 from __future__ import annotations

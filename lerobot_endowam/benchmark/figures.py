@@ -40,12 +40,14 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def table1_figure(results: dict, path: Path) -> Path:
-    """Success per procedure and on average for each Table 1 row, with 95 % Wilson intervals."""
+def table1_figure(results: dict, path: Path, names: list[str] | None = None) -> Path:
+    """Success per procedure and on average for each Table 1 row (or each of `names`), with 95 %
+    Wilson intervals."""
     import numpy as np
 
     tasks = tuple(results["meta"]["tasks"])
-    names = [n for n in results["table1"] if on_protocol(results, n)]
+    on = all(on_protocol(results, n) for n in names) if names else True
+    names = list(names) if names else [n for n in results["table1"] if on_protocol(results, n)]
     per = results["per_policy"]
     names.sort(key=lambda n: sum(per[n][t]["success"] for t in tasks))
     cols = [*tasks, "average"]
@@ -64,8 +66,9 @@ def table1_figure(results: dict, path: Path) -> Path:
         ax.barh(y + (i - (len(cols) - 1) / 2) * height, rate, height, xerr=err, capsize=2,
                 label=TASK_NAMES.get(col, col), edgecolor="black" if col == "average" else None, linewidth=0.6)
     ax.set_yticks(y, [label(results, n) for n in names], fontsize=8)
-    ax.set(xlabel="success % (95 % Wilson interval)", xlim=(0, 100),
-           title="Table 1: success under the viewpoint protocol (32 episodes per procedure)")
+    title = "Table 1: success under the viewpoint protocol (32 episodes per procedure)" if on else (
+        "success (rows not on the whole protocol)")
+    ax.set(xlabel="success % (95 % Wilson interval)", xlim=(0, 100), title=title)
     ax.legend(fontsize=8, loc="lower right")
     ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()

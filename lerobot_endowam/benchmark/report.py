@@ -22,6 +22,7 @@ import sys
 from pathlib import Path
 
 from .catalog import BY_NAME, EVAL_SEED
+from .runner import CONFIGS
 
 PROTOCOL_TRIALS = 32  # episodes per procedure: the viewpoint protocol's roll offsets span 360 degrees
 Z95 = 1.959963984540054  # the two-sided 95 % normal quantile
@@ -75,19 +76,47 @@ def label(results: dict, name: str) -> str:
 
 
 def uses(results: dict, name: str) -> str:
-    """What the policy uses beyond the frame and the instruction ("?" when its lineage is not recorded)."""
+    """What the policy uses beyond the frame and the instruction: its lineage's record, else what its
+    training config reads ("?" when neither says)."""
     lineage = _lineage(results, name)
-    if lineage is None:
-        return "?"
-    return ", ".join(lineage["uses"]) or "nothing"
+    if lineage is not None:
+        return ", ".join(lineage["uses"]) or "nothing"
+    spec = BY_NAME.get(name)
+    if spec is None or spec.made_by:
+        return "?"  # a checkpoint made outside the benchmark: its data loop is not recorded here
+    if spec.config is None:
+        return "state" if spec.policy_type == "lumen_servo" else "?"
+    return ", ".join(config_uses(json.loads((CONFIGS / spec.config).read_text())["policy"])) or "nothing"
+
+
+def config_uses(policy: dict) -> list[str]:
+    """The inputs beyond the frame and the instruction a policy config reads, and its training aids."""
+    out = []
+    if policy.get("use_state") or "observation.state" in policy.get("input_features", {}):
+        out.append("state")
+    if policy.get("map_conditioning"):
+        out.append("region map at inference")
+    if policy.get("map_teacher_forcing"):
+        out.append("teacher forcing")
+    return out
 
 
 def budget(results: dict, name: str) -> str:
-    """The whole lineage's training steps x batch, its stages and its wall time (data + training)."""
+    """The whole lineage's training steps x batch, its stages and its wall time (data + training),
+    and the --policy.KEY=VALUE options the row was evaluated with."""
+    options = results["meta"].get("rows", {}).get(name, {}).get("policy_options")
+    text = _budget(results, name)
+    return f"{text}; evaluated with {', '.join(options)}" if options else text
+
+
+def _budget(results: dict, name: str) -> str:
     lineage = _lineage(results, name)
     if lineage is None:
         row = results["meta"].get("rows", {}).get(name, {})
-        return f"{row['steps']:,} x {row['batch_size']} (last stage only)" if row.get("steps") else "—"
+        if not row.get("steps"):
+            return "—"
+        fine_tune = (row.get("recipe") or {}).get("fine_tuned_from")
+        return f"{row['steps']:,} x {row['batch_size']}" + (" (last stage only)" if fine_tune else "")
     if not lineage["steps"]:
         return "no training"
     trains = [s for s in lineage["stages"] if s["kind"] == "train"]
@@ -204,16 +233,33 @@ def data_header(results: dict) -> str:
     first = {}
     for n in rows:
         for s in (_lineage(results, n) or {}).get("stages", []):
-            if s["kind"] == "data" and "fingerprint" in s and s["name"].startswith("EndoMotion"):
-                first.setdefault(s["fingerprint"], (s, []))[1].append(label(results, n))
-    data = "; ".join(f"`{fp}` ({s['frames']:,} frames, {s['source']}): {', '.join(who)}"
-                     for fp, (s, who) in first.items())
+            if s["kind"] == "data" and s["name"].startswith("EndoMotion"):
+                first.setdefault(s.get("fingerprint"), (s, []))[1].append(label(results, n))
+                break
+    data = "; ".join((f"`{fp}` ({s['frames']:,} frames, {s['source']})" if fp else s["source"]) + f": {', '.join(who)}"
+                     for fp, (s, who) in first.items()) or "each row's `meta.rows.<name>.dataset`"
     meta = results["meta"]
     return (f"Evaluation: `lerobot-eval`, {PROTOCOL_TRIALS} episodes per procedure (env seeds "
             f"{EVAL_SEED}-{EVAL_SEED + PROTOCOL_TRIALS - 1}, roll offsets over 360 degrees), rates in % with "
             f"95 % Wilson intervals. Expert data of the rows (EndoMotion build fingerprint): {data}. "
             "DAgger rows add on-policy builds; every stage is in `meta.rows.<name>.lineage` of "
             f"`results/benchmark.json` (results as of {meta['date'][:10]}).\n")
+
+
+def markdown(results: dict) -> str:
+    """A benchmark run's tables.md: every table of this module under its heading."""
+    meta = results["meta"]
+    machine = meta.get("machine", "?")
+    parts = [f"# EndoWAM benchmark ({meta.get('profile', '?')} profile)", "",
+             f"Machine: {machine}; date {meta.get('date', '?')}.", "", data_header(results),
+             "## Table 1: success under the viewpoint protocol", "", table1(results),
+             "## Rows not on the whole protocol", "", off_protocol(results),
+             "## Table 2: ablations", "", table2(results)]
+    if results.get("table3"):
+        parts += ["## Table 3: zero-shot shifts", "", table3(results)]
+    if results.get("table4"):
+        parts += ["## Table 4: parameters and control frequency", "", table4(results)]
+    return "\n".join(parts)
 
 
 def _row(cells: list[str]) -> str:
@@ -249,7 +295,8 @@ def main(argv: list[str] | None = None) -> int:
         description="Rewrite the result tables in the README and docs from results/benchmark.json "
         "(between <!-- endowam:NAME --> markers), or check that they match it.")
     parser.add_argument("--results", type=Path, default=Path("results/benchmark.json"))
-    parser.add_argument("--files", type=Path, nargs="+", default=[Path(f) for f in GENERATED_FILES])
+    parser.add_argument("--files", type=Path, nargs="*", default=[Path(f) for f in GENERATED_FILES],
+                        help="pages whose marked tables to rewrite (none: only the tables.md beside --results)")
     parser.add_argument("--check", action="store_true", help="change nothing; exit 1 where a table differs")
     parser.add_argument("--figures", type=Path, default=Path("results"),
                         help="where to draw table1.png and learning_curve.png (not with --check)")
@@ -272,6 +319,11 @@ def main(argv: list[str] | None = None) -> int:
             stale.append(path)
             if not args.check:
                 path.write_text(new)
+    tables_md = args.results.parent / "tables.md"  # the benchmark's own Markdown beside its results
+    if tables_md.is_file() and tables_md.read_text() != markdown(results):
+        stale.append(tables_md)
+        if not args.check:
+            tables_md.write_text(markdown(results))
     if args.check:
         for path in stale:
             print(f"{path}: its tables differ from {args.results}; run python -m lerobot_endowam.benchmark.report")

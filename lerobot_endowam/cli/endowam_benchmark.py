@@ -230,7 +230,7 @@ def write_results(out: Path, results: dict, profile, failed: bool) -> tuple[dict
     last whole run was made: a run with failed jobs adds the rows it finished (each with its own
     meta.rows entry) and leaves the earlier meta as it was. Every table is made before any file is
     written, so a run that fails there leaves both files as they were."""
-    from lerobot_endowam.benchmark import tables
+    from lerobot_endowam.benchmark import report, tables
 
     previous = out / "benchmark.json"
     before = json.loads(previous.read_text()) if previous.exists() else {}
@@ -242,7 +242,7 @@ def write_results(out: Path, results: dict, profile, failed: bool) -> tuple[dict
         results["meta"] = {**before["meta"], "rows": results["meta"]["rows"]}
         results["meta"]["files"] = dict(before["meta"].get("files", {}))
     results = _repo_relative(results)
-    md = tables.markdown(results)
+    md = report.markdown(results)
     results["meta"]["files"].update(_chart(out, results, profile))
     previous.write_text(json.dumps(results, indent=2) + "\n")
     (out / "tables.md").write_text(md)
@@ -291,12 +291,15 @@ def _abort(failed: list) -> int:
 
 
 def _chart(out: Path, results: dict, profile) -> dict:
-    """Table 1's bar chart, drawn from the merged rows (every policy the file holds)."""
-    from lerobot_endowam.benchmark import tables
+    """Table 1's chart with its intervals, drawn from the merged rows: those on the whole protocol, or
+    every row where none is (a short run)."""
+    from lerobot_endowam.benchmark.figures import table1_figure
+    from lerobot_endowam.benchmark.report import on_protocol
 
     if not results["table1"]:
         return {}
-    return {"bar_chart": _repo_relative(str(tables.bar_chart(results["table1"], profile.tasks, out / "table1.png")))}
+    names = [n for n in results["table1"] if on_protocol(results, n)] or list(results["table1"])
+    return {"bar_chart": _repo_relative(str(table1_figure(results, out / "table1.png", names)))}
 
 
 def _speed(specs, checkpoints: dict, profile, device: str, work: Path, tag: dict, options: dict) -> dict:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_endowam.benchmark import catalog, runner, tables
+from lerobot_endowam.benchmark import catalog, report, runner, tables
 
 BIN = Path(sys.executable).parent
 CLI_ENV = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
@@ -96,7 +96,7 @@ def test_benchmark_writes_the_tables_and_files(bench):
     md = (out / "tables.md").read_text()
     assert "Table 1" in md and "## Table 2" in md and "Table 4" in md
     table3 = md[md.index("## Table 3"):md.index("## Table 4")]
-    assert "| *privileged expert (reference)* | 100.0 | 100.0 |" in table3 and "| texture | 100.0 |" in table3
+    assert "| *privileged expert (reference)* | 100.0 (" in table3
     # the checkpoint EndoWAM was evaluated from is the final one of the matched budget
     assert runner.final_checkpoint(work / "train" / "endowam", 4).joinpath("model.safetensors").is_file()
 
@@ -192,13 +192,19 @@ def test_tables_from_counts():
     assert t3["endowam"]["average"] == pytest.approx((87.5 + 37.5) / 2)
     with pytest.raises(ValueError, match="different trial counts"):
         tables.success_row({"ureteroscopy": _per_task(1, 4), "ercp": _per_task(1, 3)}, tasks)
-    # Table 2 in tables.md: the ablation under its paper name, its change against the full model.
-    meta = {"profile": "t", "tasks": list(tasks), "shifts": [], "machine": "m", "date": "d", "seconds": 60,
-            "dataset": {"repo_id": "local/x", "root": "r"}, "train_seed": 0, "episodes_per_task": 1,
-            "eval_seed": catalog.EVAL_SEED}
-    md = tables.markdown({"meta": meta, "table1": t1, "table2": tables.table2(t1), "table3": {}, "table4": {}})
-    table2 = md[md.index("## Table 2"):]
-    assert "| EndoWAM w/o Grounding DiT | 25.0 | 50.0 | 37.5 | -50.0 |" in table2
+    # tables.md of a short run: its rows are not on the whole protocol, so Table 1 holds none of them,
+    # they are listed apart with their intervals, and Table 2 says it was not measured.
+    meta = {"profile": "t", "tasks": list(tasks), "shifts": [], "machine": "m", "date": "2026-01-01",
+            "seconds": 60, "rows": {}}
+    per_policy = {"endowam": {t: {**full[t], "seeds": [1000, 1001, 1002, 1003]} for t in tasks},
+                  "endowam_none": {t: {**none[t], "seeds": [1000, 1001, 1002, 1003]} for t in tasks}}
+    md = report.markdown({"meta": meta, "table1": t1, "table2": tables.table2(t1), "table3": {}, "table4": {},
+                          "per_policy": per_policy})
+    table1 = md[md.index("## Table 1"):md.index("## Rows not on")]
+    apart = md[md.index("## Rows not on"):md.index("## Table 2")]
+    assert "EndoWAM w/o Grounding DiT" not in table1
+    assert "| EndoWAM w/o Grounding DiT | 25.0 (5-70) | 50.0 (15-85) | 37.5 (14-69) | 4 (1000-1003) |" in apart
+    assert md[md.index("## Table 2"):].startswith("## Table 2: ablations\n\nNot measured")
 
 
 def test_an_expert_summary_from_before_the_detours_is_run_again(tmp_path):
@@ -339,20 +345,19 @@ def test_a_row_made_outside_the_benchmark_is_only_evaluated_from_its_checkpoint(
     assert [s.name for s in catalog.select(["endowam_dagger"], ("endowam_dagger",))] == ["endowam_dagger"]
 
 
-def test_the_budget_column_says_which_checkpoints_ship():
-    from lerobot_endowam.benchmark.tables import _budget
+def test_the_budget_column_is_the_whole_lineage_or_says_it_is_not():
+    from lerobot_endowam.benchmark.report import budget
 
-    def budget(row):
-        return _budget({"meta": {"rows": {"p": row}}}, "p")
+    def of(row):
+        return budget({"meta": {"rows": {"p": row}}}, "p")
 
-    assert budget({"steps": 300, "batch_size": 16}) == "300 x 16"
-    assert budget({"steps": 6000, "batch_size": 16, "checkpoint": "checkpoints/endowam_small"}) == "6000 x 16 (shipped)"
-    assert budget({"steps": 3300, "batch_size": 16, "checkpoint": "outputs/r/train_act/checkpoints/003300/"
-                   "pretrained_model"}) == "3300 x 16 (its run's checkpoint)"
-    assert budget({}) == "—"
-    assert budget({"steps": 6000, "batch_size": 16, "checkpoint": "checkpoints/endowam_small",
-                   "policy_options": ["use_amp=false"]}) == "6000 x 16 (shipped), run with use_amp=false"
-    assert budget({"policy_options": ["roi_radius=0.8"]}) == "run with roi_radius=0.8"
+    assert of({"steps": 300, "batch_size": 16}) == "300 x 16"  # trained from scratch in one run
+    assert of({"steps": 2400, "batch_size": 16, "recipe": {"fine_tuned_from": {"path": "x"}}}) == (
+        "2,400 x 16 (last stage only)")
+    assert of({}) == "—"
+    lineage = {"steps": 8000, "batch_size": 16, "wall_minutes": 95.0, "uses": [],
+               "stages": [{"kind": "train"}, {"kind": "data"}, {"kind": "train"}]}
+    assert of({"steps": 2000, "batch_size": 16, "lineage": lineage}) == "8,000 x 16, 2 stages; 1 h 35 min"
 
 
 def _a_run(tasks: list, **meta) -> dict:
@@ -394,7 +399,7 @@ def test_a_table_that_fails_writes_no_file(tmp_path, monkeypatch):
     def fails(results):
         raise KeyError("ercp")
 
-    monkeypatch.setattr(tables, "markdown", fails)
+    monkeypatch.setattr(report, "markdown", fails)
     with pytest.raises(KeyError):
         write_results(tmp_path, _a_run(["ercp"]), catalog.PROFILES["quick"], failed=False)
     assert json.loads((tmp_path / "benchmark.json").read_text()) == previous

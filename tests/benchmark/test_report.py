@@ -110,3 +110,22 @@ def test_the_readme_states_results_only_in_generated_tables():
     prose = report.MARKER.sub("", readme)
     rates = re.findall(r"\b\d{1,3}\.\d ?%", prose)
     assert not rates, f"README states result numbers outside the generated tables: {rates}"
+
+
+@pytest.mark.parametrize("results", ["results/benchmark.json", "results/cpu_avx2_float32/benchmark.json"])
+def test_the_committed_tables_md_is_what_its_results_give(results):
+    data = json.loads((ROOT / results).read_text())
+    assert (ROOT / results).with_name("tables.md").read_text() == report.markdown(data)
+
+
+def test_a_re_evaluated_checkpoint_keeps_its_lineage():
+    from lerobot_endowam.benchmark import tables
+
+    name = "endowam_map_dagger3"
+    new = copy.deepcopy(RESULTS)
+    row = {k: v for k, v in new["meta"]["rows"][name].items() if k != "lineage"}
+    new["meta"]["rows"] = {name: row}
+    merged = tables.merge(RESULTS, new)
+    assert merged["meta"]["rows"][name]["lineage"] == RESULTS["meta"]["rows"][name]["lineage"]
+    new["meta"]["rows"][name] = {**row, "checkpoint": "outputs/another/pretrained_model"}
+    assert "lineage" not in tables.merge(RESULTS, new)["meta"]["rows"][name]  # another checkpoint's row

@@ -12,7 +12,7 @@
 # Each iteration's curve and closed-loop report go to PROBE_DAGGER_OUT/iter<i>.json / .onpolicy.json|md;
 # work files (datasets, the saved CNNs) to PROBE_DAGGER_DIR. Every stage resumes.
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 ./scripts/setup.sh
 export MUJOCO_GL=egl HF_HUB_OFFLINE=1
 R=${RECIPE_DIR:-outputs/recipe_app}
