@@ -251,8 +251,8 @@ RARE_CLASSES = tuple(CLASS_NAMES.index(c) for c in ("target", "distractor", "occ
 
 def soft_dice_loss(logits: Tensor, cls: Tensor) -> Tensor:
     """1 - soft Dice over the batch, averaged over RARE_CLASSES. Per-pixel cross-entropy alone is
-    ruled by the wall's pixels: a first net trained on it alone found 31-54 % of the target's pixels
-    on held-out episodes and called 44 % of the stones' pixels lens debris."""
+    is ruled by the wall's pixels, which outnumber the target's by far: the rare classes get lost
+    (docs/experiments.md has the numbers)."""
     p = logits.softmax(1)
     losses = []
     for k in RARE_CLASSES:

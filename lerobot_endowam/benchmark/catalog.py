@@ -102,13 +102,13 @@ class Profile:
 
 
 PROFILES = {
-    # Under 15 minutes on 2 CPU cores: the whole chain, numbers without meaning (policies barely trained).
+    # The whole chain at toy size: numbers without meaning (policies barely trained).
     "quick": Profile("quick", episodes_per_task=2, steps=20, batch_size=4, trials=2, zero_shot_trials=1,
                      speed_steps=24, num_workers=0),
-    # The README's demo (scripts/demo.sh, with --policies lumen_servo endowam --no-zero-shot).
+    # The demo (scripts/demo.sh names its policies and checkpoint).
     "demo": Profile("demo", episodes_per_task=4, steps=300, batch_size=16, trials=8, zero_shot_trials=0,
                     speed_steps=40),
-    # What the README's tables come from: about 50 minutes on this 2-core machine.
+    # Every policy a CPU can train, at a size a CPU finishes in about an hour.
     "cpu": Profile("cpu", episodes_per_task=6, steps=300, batch_size=16, trials=12, zero_shot_trials=3,
                    speed_steps=120),
     # The paper's matched protocol (configs/README.md): for a GPU machine.

@@ -121,7 +121,7 @@ def lineage_figure(curves: dict, path: Path) -> Path:
 
 
 def rollout_strip(video: Path, path: Path, frames: int = 8) -> Path:
-    """`frames` evenly spaced frames of a rollout video side by side (the README's picture)."""
+    """`frames` evenly spaced frames of a rollout video side by side (the picture at the top of the README)."""
     import av
     import numpy as np
 

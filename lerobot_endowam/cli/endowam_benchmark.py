@@ -1,7 +1,7 @@
 """`endowam-benchmark`: the paper's comparison in simulation, with LeRobot's own train and eval CLIs.
 
-    endowam-benchmark --quick                  # the whole chain in under 15 min on 2 CPU cores
-    endowam-benchmark --profile cpu            # what the README's tables come from (about 1 h on 2 cores)
+    endowam-benchmark --quick                  # the whole chain at toy size
+    endowam-benchmark --profile cpu            # every policy a CPU can train, 300 steps x 16
     endowam-benchmark --profile full --device cuda   # the matched protocol of configs/README.md
 
 For every policy the machine can run (see `lerobot_endowam.benchmark.catalog`): build EndoMotion

@@ -3,7 +3,7 @@
     endowam-build-dataset --root DIR --repo-id ID --episodes-per-task N --seed S [--tasks ...]
         [--rolls 8] [--num-workers W] [--shard I/N] [--push-to-hub] [--image-size 128] [--bins 5]
         [--detector-noise realistic|off] [--every-target]
-    endowam-build-dataset --benchmark        # the README's demo size in a temporary folder, timed
+    endowam-build-dataset --benchmark        # the demo's size in a temporary folder, timed
     endowam-build-dataset --root DIR --repo-id ID --episodes-per-task N --seed S \
         --driver-policy CKPT [--driver-beta 0.5] [--base-dataset ROOT] [--driver-option use_amp=false]   # DAgger (endomotion/dagger.py)
 

@@ -44,7 +44,7 @@ from .rotate import roll_angles
 
 STAGES = ("simulation", "annotation", "augmentation", "encoding")
 DATASET_DETECTOR_NOISE = "off"  # the builder's default (--detector-noise)
-DEMO_EPISODES_PER_TASK = 4  # the README's demo-size dataset: 3 procedures x 4 trajectories x 8 rolls
+DEMO_EPISODES_PER_TASK = 4  # the demo-size dataset: 3 procedures x 4 trajectories x 8 rolls
 
 
 @dataclass(frozen=True)
