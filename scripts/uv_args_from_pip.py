@@ -14,15 +14,23 @@ import sys
 from pip._internal.commands import create_command
 
 # pip install's option (its parsed name) -> uv's flag; lists give one flag a value.
-LISTS = {"extra_index_urls": "--extra-index-url", "find_links": "--find-links", "constraints": "--constraints",
-         "trusted_hosts": "--allow-insecure-host"}
+LISTS = {
+    "extra_index_urls": "--extra-index-url",
+    "find_links": "--find-links",
+    "constraints": "--constraints",
+    "trusted_hosts": "--allow-insecure-host",
+}
 # Settings uv would not get from this script: only their defaults are allowed.
 UNMAPPED = {"client_cert": None, "proxy": "", "pre": False, "require_hashes": False}
 
 
 def main() -> int:
     options, _ = create_command("install").parse_args([])
-    given = {name: getattr(options, name) for name in UNMAPPED if getattr(options, name) not in (UNMAPPED[name], None)}
+    given = {
+        name: getattr(options, name)
+        for name in UNMAPPED
+        if getattr(options, name) not in (UNMAPPED[name], None)
+    }
     control = options.format_control
     if control.no_binary or control.only_binary:
         given["no-binary / only-binary"] = f"{sorted(control.no_binary)} / {sorted(control.only_binary)}"

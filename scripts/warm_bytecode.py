@@ -14,9 +14,19 @@ import sys
 ENTRY = "lerobot_policy_endowam"  # the module LeRobot's plugin discovery imports
 PACKAGES = ("lerobot_endowam", "lerobot_env_endoscope")
 OURS = (ENTRY, *PACKAGES)
-THEIRS = ("lerobot.scripts.lerobot_train", "lerobot.scripts.lerobot_eval", "lerobot.policies.act.modeling_act",
-          "lerobot.policies.diffusion.modeling_diffusion", "lerobot.policies.pi05.modeling_pi05", "torch._dynamo",
-          "torch._inductor.compile_fx", "matplotlib.pyplot", "pytest", "xdist", "pytest_timeout")
+THEIRS = (
+    "lerobot.scripts.lerobot_train",
+    "lerobot.scripts.lerobot_eval",
+    "lerobot.policies.act.modeling_act",
+    "lerobot.policies.diffusion.modeling_diffusion",
+    "lerobot.policies.pi05.modeling_pi05",
+    "torch._dynamo",
+    "torch._inductor.compile_fx",
+    "matplotlib.pyplot",
+    "pytest",
+    "xdist",
+    "pytest_timeout",
+)
 
 
 def ours() -> list[str]:
@@ -40,8 +50,11 @@ def main() -> int:
             if name.split(".")[0] in OURS:
                 broken.append((name, e))
             else:
-                print(f"[setup] note: {name} does not import ({type(e).__name__}: {e}); it compiles when "
-                      "first imported", file=sys.stderr)
+                print(
+                    f"[setup] note: {name} does not import ({type(e).__name__}: {e}); it compiles when "
+                    "first imported",
+                    file=sys.stderr,
+                )
     for name, e in broken:
         print(f"[setup] error: {name} does not import: {type(e).__name__}: {e}", file=sys.stderr)
     return 1 if broken else 0

@@ -33,7 +33,13 @@ from lerobot_endowam.policies.endowam.configuration_endowam import EndoWAMConfig
 REPO = Path(__file__).resolve().parents[1]  # the checkout (tests/ sits at its top level)
 BIN = Path(sys.executable).parent
 # One thread per process: the test machine's two cores are shared, and contended threads are slower.
-CLI_ENV = {"OMP_NUM_THREADS": "1", **os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+CLI_ENV = {
+    "OMP_NUM_THREADS": "1",
+    **os.environ,
+    "MUJOCO_GL": "egl",
+    "HF_HUB_OFFLINE": "1",
+    "WANDB_MODE": "disabled",
+}
 PHASES = {"entrance": 0.0, "traversal": 1.0, "localization": 2.0}
 # Two short episodes of different procedures and seeds: two instructions, a few dozen frames.
 EPISODES = (("ureteroscopy", 0), ("esophagoscopy", 1))
@@ -57,7 +63,11 @@ def build_mini_endomotion(root: Path, image_size: int = 64, frames_per_episode: 
     from lerobot_env_endoscope.steering import to_bins
 
     ds = LeRobotDataset.create(
-        repo_id="local/mini_endomotion", fps=10, features=schema.features(image_size), root=root, robot_type="endoscope"
+        repo_id="local/mini_endomotion",
+        fps=10,
+        features=schema.features(image_size),
+        root=root,
+        robot_type="endoscope",
     )
     for task, seed in episodes:
         env = EndoscopeEnv(task=task, image_size=image_size)
@@ -107,7 +117,10 @@ def load_dataset(root: Path, cfg: EndoWAMConfig):
 
     meta = LeRobotDatasetMetadata("local/mini_endomotion", root=root)
     return LeRobotDataset(
-        "local/mini_endomotion", root=root, delta_timestamps=resolve_delta_timestamps(cfg, meta), video_backend="pyav"
+        "local/mini_endomotion",
+        root=root,
+        delta_timestamps=resolve_delta_timestamps(cfg, meta),
+        video_backend="pyav",
     )
 
 
@@ -122,7 +135,9 @@ def env_features(image_size: int) -> tuple[dict, dict]:
 def small_config(image_size: int = 64, **kw) -> EndoWAMConfig:
     """A small-preset config with the features set (as make_policy would), ready for EndoWAMPolicy."""
     inputs, outputs = env_features(image_size)
-    return EndoWAMConfig(device="cpu", image_size=image_size, input_features=inputs, output_features=outputs, **kw)
+    return EndoWAMConfig(
+        device="cpu", image_size=image_size, input_features=inputs, output_features=outputs, **kw
+    )
 
 
 def save_tiny_endowam(out: Path, image_size: int = 64, **kw) -> Path:
@@ -147,7 +162,12 @@ def batch_from(dataset, indices, preprocessor=None) -> dict:
 
 def run_cli(*args: str, timeout: int = 600, cwd: Path | None = None) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [str(BIN / args[0]), *args[1:]], capture_output=True, text=True, timeout=timeout, env=CLI_ENV, cwd=cwd or "/tmp"
+        [str(BIN / args[0]), *args[1:]],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=CLI_ENV,
+        cwd=cwd or "/tmp",
     )
 
 
@@ -172,12 +192,17 @@ class FakeHub:
         from types import SimpleNamespace
 
         for f in Path(folder_path).rglob("*"):
-            if f.is_file() and (allow_patterns is None or any(fnmatch.fnmatch(f.name, p) for p in allow_patterns)):
+            if f.is_file() and (
+                allow_patterns is None or any(fnmatch.fnmatch(f.name, p) for p in allow_patterns)
+            ):
                 dest = self.root / repo_id / f.relative_to(folder_path)
                 dest.parent.mkdir(parents=True, exist_ok=True)
                 shutil.copy(f, dest)
-        return SimpleNamespace(repo_url=SimpleNamespace(url=f"https://huggingface.co/{repo_id}"), oid="0" * 40,
-                               commit_url=f"https://huggingface.co/{repo_id}/commit/0")
+        return SimpleNamespace(
+            repo_url=SimpleNamespace(url=f"https://huggingface.co/{repo_id}"),
+            oid="0" * 40,
+            commit_url=f"https://huggingface.co/{repo_id}/commit/0",
+        )
 
     def create_branch(self, *, repo_id: str, branch: str, **kwargs):
         self.branches = [*getattr(self, "branches", []), (repo_id, branch)]

@@ -41,7 +41,9 @@ def history_lines() -> list[str]:
 
 def test_code_carries_at_most_a_few_lines_of_measurement_history():
     hits = history_lines()
-    assert len(hits) <= ALLOWED, "measurement history in code (move it to docs/experiments.md):\n" + "\n".join(hits)
+    assert len(hits) <= ALLOWED, (
+        "measurement history in code (move it to docs/experiments.md):\n" + "\n".join(hits)
+    )
 
 
 def test_the_check_finds_history():

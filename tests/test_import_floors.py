@@ -47,9 +47,14 @@ def imported(tree: ast.AST, module: str, is_package: bool) -> list[tuple[int, st
             out.append((node.lineno, name))
             if not climbs(name):  # `from pkg import sub` may name a submodule: `from .. import benchmark`
                 out += [(node.lineno, f"{name}.{alias.name}") for alias in node.names]
-        elif (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
-              and node.func.attr == "import_module" and node.args and isinstance(node.args[0], ast.Constant)
-              and isinstance(node.args[0].value, str)):
+        elif (
+            isinstance(node, ast.Call)
+            and isinstance(node.func, ast.Attribute)
+            and node.func.attr == "import_module"
+            and node.args
+            and isinstance(node.args[0], ast.Constant)
+            and isinstance(node.args[0].value, str)
+        ):
             out.append((node.lineno, node.args[0].value))
     return out
 
@@ -78,13 +83,19 @@ def test_no_lower_floor_imports_the_benchmark_the_analysis_or_the_commands(packa
     assert not found, "imports that climb a floor:\n" + "\n".join(found)
 
 
-@pytest.mark.parametrize("source,expected", [
-    ("from ..benchmark.policy_speed import x", ["lerobot_endowam.benchmark.policy_speed"]),
-    ("from .. import analysis", ["lerobot_endowam.analysis"]),
-    ("def f():\n    import lerobot_endowam.cli.args", ["lerobot_endowam.cli.args"]),
-    ("import importlib\nimportlib.import_module('lerobot_endowam.analysis.onpolicy')", ["lerobot_endowam.analysis.onpolicy"]),
-    ("from .schema import IMAGE\nfrom lerobot_env_endoscope.env import PHASES", []),
-])
+@pytest.mark.parametrize(
+    "source,expected",
+    [
+        ("from ..benchmark.policy_speed import x", ["lerobot_endowam.benchmark.policy_speed"]),
+        ("from .. import analysis", ["lerobot_endowam.analysis"]),
+        ("def f():\n    import lerobot_endowam.cli.args", ["lerobot_endowam.cli.args"]),
+        (
+            "import importlib\nimportlib.import_module('lerobot_endowam.analysis.onpolicy')",
+            ["lerobot_endowam.analysis.onpolicy"],
+        ),
+        ("from .schema import IMAGE\nfrom lerobot_env_endoscope.env import PHASES", []),
+    ],
+)
 def test_the_walk_sees_every_kind_of_import(source, expected):
     """The walker resolves relative imports against the module's package and finds function-local ones."""
     tree = ast.parse(source)
@@ -97,6 +108,10 @@ def test_a_climbing_import_is_named_with_its_module_and_line(tmp_path):
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
     (pkg / "good.py").write_text("from .schema import IMAGE\n")
-    (pkg / "bad.py").write_text("import numpy\n\n\ndef f():\n    from ..benchmark.pixel_probe import load_probe\n")
+    (pkg / "bad.py").write_text(
+        "import numpy\n\n\ndef f():\n    from ..benchmark.pixel_probe import load_probe\n"
+    )
     found = violations("lerobot_endowam.endomotion", pkg, repo=tmp_path)
-    assert found == ["endomotion/bad.py:5: lerobot_endowam.endomotion.bad imports lerobot_endowam.benchmark.pixel_probe"]
+    assert found == [
+        "endomotion/bad.py:5: lerobot_endowam.endomotion.bad imports lerobot_endowam.benchmark.pixel_probe"
+    ]

@@ -38,10 +38,18 @@ print(json.dumps({"import": diff(before, after_import), "render": diff(before, a
 
 
 def probe(*argv: str, **extra: str) -> dict:
-    clean = {k: v for k, v in os.environ.items()
-             if k not in ("MUJOCO_GL", "LP_NUM_THREADS", "HF_HUB_OFFLINE", "PYOPENGL_PLATFORM")}
-    res = subprocess.run([sys.executable, "-c", PROBE, *argv], env={**clean, **extra}, capture_output=True,
-                         text=True, timeout=300)
+    clean = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("MUJOCO_GL", "LP_NUM_THREADS", "HF_HUB_OFFLINE", "PYOPENGL_PLATFORM")
+    }
+    res = subprocess.run(
+        [sys.executable, "-c", PROBE, *argv],
+        env={**clean, **extra},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     return json.loads(res.stdout.strip().splitlines()[-1])
 
@@ -63,9 +71,11 @@ def test_the_scoped_llvmpipe_default_reaches_mesa_and_a_user_value_wins():
 def test_the_env_only_commands_import_no_lerobot():
     """`lerobot_endowam` registers nothing on import (`lerobot_endowam.plugin.register` does, run by the
     entry module LeRobot discovers), so the expert's command starts without LeRobot's imports."""
-    code = ("import sys, lerobot_endowam.cli.endowam_expert, lerobot_endowam.cli.endowam_speed, "
-            "lerobot_endowam.benchmark.env_speed, lerobot_endowam.analysis.env_grid, lerobot_endowam.cli.endowam_analyze; "
-            "print([m for m in sys.modules if m.split('.')[0] in ('lerobot', 'torch', 'draccus')])")
+    code = (
+        "import sys, lerobot_endowam.cli.endowam_expert, lerobot_endowam.cli.endowam_speed, "
+        "lerobot_endowam.benchmark.env_speed, lerobot_endowam.analysis.env_grid, lerobot_endowam.cli.endowam_analyze; "
+        "print([m for m in sys.modules if m.split('.')[0] in ('lerobot', 'torch', 'draccus')])"
+    )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr[-3000:]
     assert res.stdout.strip() == "[]"

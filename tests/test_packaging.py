@@ -23,12 +23,29 @@ def wheel(tmp_path_factory) -> Path:
     for name in SOURCES:
         path = ROOT / name
         if path.is_dir():
-            shutil.copytree(path, src / name, symlinks=True, ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+            shutil.copytree(
+                path, src / name, symlinks=True, ignore=shutil.ignore_patterns("__pycache__", "*.egg-info")
+            )
         else:
             shutil.copy2(path, src / name)
     out = tmp_path_factory.mktemp("dist")
-    res = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
-                          str(out), str(src)], capture_output=True, text=True, timeout=600)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(out),
+            str(src),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     (found,) = out.glob("lerobot_policy_endowam-*.whl")
     return found
@@ -38,8 +55,13 @@ def test_wheel_holds_every_config_and_both_packages(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
     configs = sorted(p.name for p in (ROOT / "configs").iterdir() if p.suffix in (".json", ".md"))
     assert configs and all(f"lerobot_endowam/configs/{c}" in names for c in configs), configs
-    assert {"lerobot_policy_endowam.py", "lerobot_endowam/benchmark/runner.py", "lerobot_endowam/analysis/onpolicy.py",
-            "lerobot_endowam/policies/loading.py", "lerobot_env_endoscope/env.py"} <= names
+    assert {
+        "lerobot_policy_endowam.py",
+        "lerobot_endowam/benchmark/runner.py",
+        "lerobot_endowam/analysis/onpolicy.py",
+        "lerobot_endowam/policies/loading.py",
+        "lerobot_env_endoscope/env.py",
+    } <= names
 
 
 def test_wheel_installs_the_few_commands_of_the_plugin(wheel):
@@ -51,16 +73,21 @@ def test_wheel_installs_the_few_commands_of_the_plugin(wheel):
     parser = configparser.ConfigParser()
     parser.read_string(archive.read(entry_points).decode())
     scripts = dict(parser["console_scripts"])
-    assert len(scripts) <= 8 and scripts["endowam-analyze"] == "lerobot_endowam.cli.endowam_analyze:main", scripts
+    assert len(scripts) <= 8 and scripts["endowam-analyze"] == "lerobot_endowam.cli.endowam_analyze:main", (
+        scripts
+    )
 
 
 def test_an_installed_copy_finds_its_configs_outside_any_checkout(wheel, tmp_path):
     site = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(site)
-    probe = ("import sys; sys.path.insert(0, sys.argv[1]); from lerobot_endowam.benchmark import runner; "
-             "print(runner.CONFIGS); print(runner.REPO)")
-    res = subprocess.run([sys.executable, "-c", probe, str(site)], capture_output=True, text=True, cwd=tmp_path,
-                         timeout=300)
+    probe = (
+        "import sys; sys.path.insert(0, sys.argv[1]); from lerobot_endowam.benchmark import runner; "
+        "print(runner.CONFIGS); print(runner.REPO)"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", probe, str(site)], capture_output=True, text=True, cwd=tmp_path, timeout=300
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     configs, repo = (Path(line) for line in res.stdout.strip().splitlines()[-2:])
     assert configs == site / "lerobot_endowam" / "configs" and (configs / "endowam_small.json").is_file()

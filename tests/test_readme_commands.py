@@ -60,7 +60,9 @@ def test_the_readme_has_commands():
     assert {"./scripts/demo.sh", "./scripts/test.sh", "lerobot-eval", "lerobot-train"} <= names
 
 
-@pytest.mark.parametrize("words", [c for c in COMMANDS if c[0].startswith("./")], ids=lambda c: " ".join(c)[:60])
+@pytest.mark.parametrize(
+    "words", [c for c in COMMANDS if c[0].startswith("./")], ids=lambda c: " ".join(c)[:60]
+)
 def test_scripts_exist(words):
     script = ROOT / words[0]
     assert script.is_file() and script.stat().st_mode & 0o111, f"{words[0]} is not an executable script"
@@ -98,8 +100,10 @@ def check_lerobot(words: list[str]) -> None:
     from lerobot_env_endoscope.config import EndoscopeEnvConfig
 
     pipeline = {"lerobot-train": TrainPipelineConfig, "lerobot-eval": EvalPipelineConfig}[words[0]]
-    nested = {"env": _fields(EndoscopeEnvConfig) | {"type"}, "policy": _fields(EndoWAMConfig) | _fields(LumenServoConfig)
-              | {"path", "type"}}
+    nested = {
+        "env": _fields(EndoscopeEnvConfig) | {"type"},
+        "policy": _fields(EndoWAMConfig) | _fields(LumenServoConfig) | {"path", "type"},
+    }
     for flag in _flags(words[1:]):
         key = flag[2:]
         top, _, sub = key.partition(".")
@@ -132,13 +136,16 @@ def test_lerobot_commands_know_their_flags_and_files(words):
     check_lerobot(words)
 
 
-@pytest.mark.parametrize("words", [
-    ["endowam-expert", "--task", "ercp", "--bogus-flag", "1"],
-    ["endowam-no-such-command"],
-    ["lerobot-eval", "--policy.path=checkpoints/no_such_checkpoint", "--env.type=endoscope"],
-    ["lerobot-eval", "--policy.path=checkpoints/endowam_small", "--env.no_such_field=1"],
-    ["lerobot-train", "--config_path=configs/endowam_small.json", "--no_such_option=1"],
-])
+@pytest.mark.parametrize(
+    "words",
+    [
+        ["endowam-expert", "--task", "ercp", "--bogus-flag", "1"],
+        ["endowam-no-such-command"],
+        ["lerobot-eval", "--policy.path=checkpoints/no_such_checkpoint", "--env.type=endoscope"],
+        ["lerobot-eval", "--policy.path=checkpoints/endowam_small", "--env.no_such_field=1"],
+        ["lerobot-train", "--config_path=configs/endowam_small.json", "--no_such_option=1"],
+    ],
+)
 def test_the_checks_catch_a_wrong_command(words):
     with pytest.raises(AssertionError):
         (check_lerobot if words[0].startswith("lerobot-") else check_ours)(words)

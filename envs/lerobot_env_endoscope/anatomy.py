@@ -123,8 +123,9 @@ class Lumen:
     def target(self) -> Landmark:
         return next(lm for lm in self.landmarks if lm.is_target)
 
-    def wall_clearance(self, points: np.ndarray, centres: np.ndarray | None = None,
-                       radii: np.ndarray | None = None) -> np.ndarray:
+    def wall_clearance(
+        self, points: np.ndarray, centres: np.ndarray | None = None, radii: np.ndarray | None = None
+    ) -> np.ndarray:
         """Signed distance from each point to the wall of the union of tubes (positive = inside).
 
         A tube is the union of balls (`Tube.balls`) around its (finely sampled) centreline, so the
@@ -143,14 +144,16 @@ class Lumen:
         out = np.empty(len(pts))
         rows = max(1, _CLEARANCE_BLOCK // len(centres))  # bounds the (rows, N, 3) temporary
         for a in range(0, len(pts), rows):
-            diff = pts[a:a + rows, None, :] - centres[None, :, :]
-            out[a:a + rows] = (radii[None, :] - np.sqrt(np.add.reduce(diff * diff, axis=2))).max(axis=1)
+            diff = pts[a : a + rows, None, :] - centres[None, :, :]
+            out[a : a + rows] = (radii[None, :] - np.sqrt(np.add.reduce(diff * diff, axis=2))).max(axis=1)
         return out
 
     def samples(self) -> tuple[np.ndarray, np.ndarray]:
         """Centreline samples and ball radii of all tubes, concatenated (undeformed)."""
-        return (np.concatenate([t.points for t in self.tubes.values()]),
-                np.concatenate([t.balls for t in self.tubes.values()]))
+        return (
+            np.concatenate([t.points for t in self.tubes.values()]),
+            np.concatenate([t.balls for t in self.tubes.values()]),
+        )
 
 
 # ----------------------------------------------------------------------------- construction
@@ -166,8 +169,9 @@ def _profile(s: np.ndarray, knots: list[tuple[float, float]]) -> np.ndarray:
     return out
 
 
-def _domed(s: np.ndarray, r: np.ndarray, start_dome: float | None, end_dome: float,
-           balls: bool = False) -> np.ndarray:
+def _domed(
+    s: np.ndarray, r: np.ndarray, start_dome: float | None, end_dome: float, balls: bool = False
+) -> np.ndarray:
     """Close the tube ends with spherical caps of the given radius R.
 
     The drawn rings follow the cap: radius sqrt(R^2 - x^2) at x mm into it. The contact model's
@@ -175,6 +179,7 @@ def _domed(s: np.ndarray, r: np.ndarray, start_dome: float | None, end_dome: flo
     touches it at the tip, so their union is that sphere. Balls of the ring radius would bulge
     up to 0.41 R past the drawn cap, where the tip could go and see the wall from behind.
     """
+
     def cap(x: np.ndarray, radius: float) -> np.ndarray:
         return radius - x if balls else np.sqrt(np.clip(radius**2 - x**2, 0.0, None))
 
@@ -212,8 +217,16 @@ def build_lumen(spec: ProcedureSpec, rng: np.random.Generator, target: str | Non
     s_end0 = s_lumen + length
     end_len = 2.2 * end_r
     s_total = s_end0 + end_len
-    knots = [(0.0, ante_r), (ante_len, ante_r), (s_orifice, orifice_r), (s_orifice + 2.0, orifice_r),
-             (s_lumen + 4.0, lumen_r), (s_end0 - 6.0, lumen_r), (s_end0 + 4.0, end_r), (s_total, end_r)]
+    knots = [
+        (0.0, ante_r),
+        (ante_len, ante_r),
+        (s_orifice, orifice_r),
+        (s_orifice + 2.0, orifice_r),
+        (s_lumen + 4.0, lumen_r),
+        (s_end0 - 6.0, lumen_r),
+        (s_end0 + 4.0, end_r),
+        (s_total, end_r),
+    ]
 
     # Fine samples: the contact check takes the max over the samples' balls (the mesh uses a
     # subset of them as rings, see lumen_mesh.LumenMesh).
@@ -244,7 +257,9 @@ def build_lumen(spec: ProcedureSpec, rng: np.random.Generator, target: str | Non
     choice = choices[int(rng.integers(len(choices)))]
     if target is not None:
         if target not in choices:
-            raise ValueError(f"target {target!r} is not a target of {spec.name}; valid choices: {', '.join(choices)}")
+            raise ValueError(
+                f"target {target!r} is not a target of {spec.name}; valid choices: {', '.join(choices)}"
+            )
         choice = target
     tsize = _u(rng, spec.target_size) * _u(rng, spec.appearance.target_size_scale)
 
@@ -261,24 +276,49 @@ def build_lumen(spec: ProcedureSpec, rng: np.random.Generator, target: str | Non
         # The radius profile's knots are in the centreline's parameter s (its axial coordinate);
         # _branch takes arc length, which the bends make longer: convert, or the calyces leave
         # the ureter before the pelvis (wider than the ureter, they broke its wall open).
-        s_branch = {name: float(np.interp(at, s, main.s)) for name, at in
-                    (("upper", s_total - 0.9 * end_r), ("middle", s_end0 + 0.7 * end_r),
-                     ("lower", s_end0 + 1.1 * end_r))}
+        s_branch = {
+            name: float(np.interp(at, s, main.s))
+            for name, at in (
+                ("upper", s_total - 0.9 * end_r),
+                ("middle", s_end0 + 0.7 * end_r),
+                ("lower", s_end0 + 1.1 * end_r),
+            )
+        }
         base_az = rng.uniform(0, 2 * np.pi)
         az_of = {"upper": base_az, "middle": base_az + np.pi * 0.6, "lower": base_az + np.pi * 1.3}
         angle_of = {"upper": rng.uniform(15.0, 28.0)}
         for name in spec.branches:
             ang = np.radians(angle_of.get(name, _u(rng, spec.branch_angle)))
-            tubes[name] = _branch(main, name, s_branch[name], az_of[name], ang, _u(rng, spec.branch_radius),
-                                  _u(rng, spec.branch_length), rng)
-        distractor_calyx = [c for c in spec.branches if c != choice][int(rng.integers(len(spec.branches) - 1))]
+            tubes[name] = _branch(
+                main,
+                name,
+                s_branch[name],
+                az_of[name],
+                ang,
+                _u(rng, spec.branch_radius),
+                _u(rng, spec.branch_length),
+                rng,
+            )
+        distractor_calyx = [c for c in spec.branches if c != choice][
+            int(rng.integers(len(spec.branches) - 1))
+        ]
         for calyx, is_target in ((choice, True), (distractor_calyx, False)):
             tube = tubes[calyx]
             size = np.array([0.8, 1.0, 0.9]) * (tsize if is_target else tsize * _u(rng, (0.85, 1.1)))
             s_at = tube.s[-1] - tube.radius.max() * 1.1
             pos, nrm = wall_point(tube, s_at, rng.uniform(0, 2 * np.pi), size, embed=0.2)
-            landmarks.append(Landmark("stone" if is_target else "stone_lookalike", "stone", calyx, s_at, pos, nrm,
-                                      size, is_target))
+            landmarks.append(
+                Landmark(
+                    "stone" if is_target else "stone_lookalike",
+                    "stone",
+                    calyx,
+                    s_at,
+                    pos,
+                    nrm,
+                    size,
+                    is_target,
+                )
+            )
         path = _join_path(main, tubes[choice])
     else:
         if spec.name == "esophagoscopy":
@@ -296,9 +336,16 @@ def build_lumen(spec: ProcedureSpec, rng: np.random.Generator, target: str | Non
             d_size = np.array([0.8, 0.75, 0.8]) * tsize
             kinds = ("papilla", "papilla_minor")
             s_div = s_target - rng.uniform(8.0, 12.0)
-            tubes["diverticulum"] = _branch(main, "diverticulum", s_div, rng.uniform(0, 2 * np.pi),
-                                            np.radians(_u(rng, spec.branch_angle)), _u(rng, spec.branch_radius),
-                                            _u(rng, spec.branch_length), rng)
+            tubes["diverticulum"] = _branch(
+                main,
+                "diverticulum",
+                s_div,
+                rng.uniform(0, 2 * np.pi),
+                np.radians(_u(rng, spec.branch_angle)),
+                _u(rng, spec.branch_radius),
+                _u(rng, spec.branch_length),
+                rng,
+            )
         az_t = rng.uniform(0, 2 * np.pi)
         az_d = az_t + rng.uniform(-0.8, 0.8)
         pos, nrm = wall_point(main, s_target, az_t, t_size, embed=0.3)
@@ -313,8 +360,16 @@ def build_lumen(spec: ProcedureSpec, rng: np.random.Generator, target: str | Non
     return Lumen(spec.name, tubes, landmarks, choice, s_orifice, path, float(path.s[i]))
 
 
-def _branch(main: Tube, name: str, s_at: float, azimuth: float, angle: float, radius: float, length: float,
-            rng: np.random.Generator) -> Tube:
+def _branch(
+    main: Tube,
+    name: str,
+    s_at: float,
+    azimuth: float,
+    angle: float,
+    radius: float,
+    length: float,
+    rng: np.random.Generator,
+) -> Tube:
     """A side branch leaving `main` at arc length s_at, tilted `angle` from its axis."""
     i = int(np.clip(np.searchsorted(main.s, s_at), 0, len(main.s) - 1))
     t, n, b = main.tangent[i], main.normal[i], main.binormal[i]
@@ -330,8 +385,14 @@ def _branch(main: Tube, name: str, s_at: float, azimuth: float, angle: float, ra
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     pts = start + np.concatenate([[np.zeros(3)], np.cumsum(dirs[1:] * np.diff(tt)[:, None], axis=0)])
     r = np.full(m, radius)
-    tube = Tube(name, pts, _domed(tt, r, start_dome=None, end_dome=radius), path_offset=float(main.s[i]),
-                parent_s=float(main.s[i]), balls=_domed(tt, r, start_dome=None, end_dome=radius, balls=True))
+    tube = Tube(
+        name,
+        pts,
+        _domed(tt, r, start_dome=None, end_dome=radius),
+        path_offset=float(main.s[i]),
+        parent_s=float(main.s[i]),
+        balls=_domed(tt, r, start_dome=None, end_dome=radius, balls=True),
+    )
     return tube
 
 

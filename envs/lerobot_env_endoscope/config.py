@@ -122,7 +122,11 @@ class EndoscopeEnvConfig(EnvConfig):
             raise ValueError(
                 f"Unknown zero-shot shift {self.shift!r}; valid choices for --env.shift: none, {', '.join(SHIFTS)}."
             )
-        if self.instruction_target is not None and str(self.instruction_target).lower() in ("", "none", "null"):
+        if self.instruction_target is not None and str(self.instruction_target).lower() in (
+            "",
+            "none",
+            "null",
+        ):
             self.instruction_target = None
         for task in self.tasks:
             try:
@@ -133,10 +137,14 @@ class EndoscopeEnvConfig(EnvConfig):
             raise ValueError(f"The endoscope env runs at {ENV_FPS} Hz; got --env.fps={self.fps}.")
         lo, hi = IMAGE_SIZE_RANGE
         if not isinstance(self.image_size, int) or not lo <= self.image_size <= hi:
-            raise ValueError(f"--env.image_size must be an int in [{lo}, {hi}] pixels, got {self.image_size!r}.")
+            raise ValueError(
+                f"--env.image_size must be an int in [{lo}, {hi}] pixels, got {self.image_size!r}."
+            )
         if self.roll_offset_deg is not None and not math.isfinite(self.roll_offset_deg):
-            raise ValueError(f"--env.roll_offset_deg must be a finite angle in degrees or None (the viewpoint "
-                             f"protocol's offsets), got {self.roll_offset_deg!r}.")
+            raise ValueError(
+                f"--env.roll_offset_deg must be a finite angle in degrees or None (the viewpoint "
+                f"protocol's offsets), got {self.roll_offset_deg!r}."
+            )
         if self.episode_length is not None and self.episode_length < 1:
             raise ValueError(f"--env.episode_length must be >= 1 or None, got {self.episode_length}.")
         if self.render_mode != "rgb_array":
@@ -169,7 +177,9 @@ class EndoscopeEnvConfig(EnvConfig):
 
     def _single_task(self) -> str:
         if len(self.tasks) != 1:
-            raise ValueError(f"--env.task={self.task!r} lists several procedures; ask per procedure (gym_kwargs_for).")
+            raise ValueError(
+                f"--env.task={self.task!r} lists several procedures; ask per procedure (gym_kwargs_for)."
+            )
         return self.tasks[0]
 
     @property
@@ -209,7 +219,11 @@ class EndoscopeEnvConfig(EnvConfig):
                 raise gym.error.NameNotFound(
                     f"Environment '{self.gym_id}' not registered after importing '{self.package_name}'."
                 )
-        return {self.type: {i: self._vector_env(task, n_envs, use_async_envs) for i, task in enumerate(self.tasks)}}
+        return {
+            self.type: {
+                i: self._vector_env(task, n_envs, use_async_envs) for i, task in enumerate(self.tasks)
+            }
+        }
 
     def _check_outcome_log(self) -> None:
         """One outcome log per run: episodes of two evaluations must never mix in one file."""
@@ -217,7 +231,9 @@ class EndoscopeEnvConfig(EnvConfig):
             return
         path = Path(self.outcome_log)
         if path.is_dir():
-            raise ValueError(f"--env.outcome_log={path} is a folder; give a file path (e.g. {path}/outcomes.jsonl).")
+            raise ValueError(
+                f"--env.outcome_log={path} is a folder; give a file path (e.g. {path}/outcomes.jsonl)."
+            )
         if path.exists() and path.stat().st_size > 0:
             n = sum(1 for line in path.read_text(encoding="utf-8").splitlines() if line.strip())
             raise ValueError(
@@ -233,12 +249,16 @@ class EndoscopeEnvConfig(EnvConfig):
         # own `max_episode_steps` argument never reaches the constructor) and to TimeLimit.
         base = gym.spec(self.gym_id)
         spec = dataclasses.replace(
-            base, kwargs={**base.kwargs, **self.gym_kwargs_for(task)}, max_episode_steps=self.max_steps_for(task)
+            base,
+            kwargs={**base.kwargs, **self.gym_kwargs_for(task)},
+            max_episode_steps=self.max_steps_for(task),
         )
         env_fns = [EnvFactory(spec, self.disable_env_checker, self.outcome_log)] * n_envs
         if use_async_envs and n_envs > 1:
             with _forkserver_preloading(WORKER_IMPORTS):
-                return gym.vector.AsyncVectorEnv(env_fns, context="forkserver", autoreset_mode=AutoresetMode.SAME_STEP)
+                return gym.vector.AsyncVectorEnv(
+                    env_fns, context="forkserver", autoreset_mode=AutoresetMode.SAME_STEP
+                )
         return gym.vector.SyncVectorEnv(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
 
 
@@ -266,4 +286,12 @@ def _forkserver_preloading(modules: tuple[str, ...]):
         ctx.set_forkserver_preload(before)
 
 
-__all__ = ["EndoscopeEnvConfig", "NestPixels", "OutcomeLog", "GYM_ID", "IMAGE_KEY", "CAMERA", "ENV_FPS"]  # wrappers re-exported
+__all__ = [
+    "EndoscopeEnvConfig",
+    "NestPixels",
+    "OutcomeLog",
+    "GYM_ID",
+    "IMAGE_KEY",
+    "CAMERA",
+    "ENV_FPS",
+]  # wrappers re-exported

@@ -31,9 +31,17 @@ class Deformation:
         d[0] *= 0.3  # mostly lateral
         d /= np.linalg.norm(d)
         u = lambda r: float(rng.uniform(*r))  # noqa: E731
-        return cls(u(spec.peristalsis_amplitude), u(spec.peristalsis_wavelength), u(spec.peristalsis_period),
-                   float(rng.uniform(0, 2 * np.pi)), u(spec.breathing_amplitude), u(spec.breathing_period),
-                   float(rng.uniform(0, 2 * np.pi)), tuple(float(x) for x in d), onset_s)
+        return cls(
+            u(spec.peristalsis_amplitude),
+            u(spec.peristalsis_wavelength),
+            u(spec.peristalsis_period),
+            float(rng.uniform(0, 2 * np.pi)),
+            u(spec.breathing_amplitude),
+            u(spec.breathing_period),
+            float(rng.uniform(0, 2 * np.pi)),
+            tuple(float(x) for x in d),
+            onset_s,
+        )
 
     def still(self, path_s: np.ndarray) -> np.ndarray:
         """True where the wall never moves: up to the onset both peristalsis and breathing are 0."""
@@ -50,7 +58,9 @@ class Deformation:
         return x * x * (3.0 - 2.0 * x)
 
     def radius_scale(self, path_s: np.ndarray, t: float) -> np.ndarray:
-        wave = np.sin(2 * np.pi * (np.asarray(path_s) / self.peri_wavelength - t / self.peri_period) + self.peri_phase)
+        wave = np.sin(
+            2 * np.pi * (np.asarray(path_s) / self.peri_wavelength - t / self.peri_period) + self.peri_phase
+        )
         return 1.0 + self.peri_amp * wave * self._weight(path_s)
 
     def offset(self, path_s: np.ndarray, t: float) -> np.ndarray:

@@ -128,10 +128,18 @@ class EndoscopeEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, task: str = "ureteroscopy", image_size: int = 128, shift: str | None = None,
-                 max_episode_steps: int | None = None, roll_offset_deg: float | None = None,
-                 render_mode: str | None = "rgb_array", rules: Rules = Rules(), hard: HardParts = HardParts(),
-                 instruction_target: str | None = None):
+    def __init__(
+        self,
+        task: str = "ureteroscopy",
+        image_size: int = 128,
+        shift: str | None = None,
+        max_episode_steps: int | None = None,
+        roll_offset_deg: float | None = None,
+        render_mode: str | None = "rgb_array",
+        rules: Rules = Rules(),
+        hard: HardParts = HardParts(),
+        instruction_target: str | None = None,
+    ):
         self.base_spec = check_task(task)
         self.instruction_target = check_instruction_target(task, instruction_target)
         self.shift = check_shift(shift)
@@ -140,23 +148,31 @@ class EndoscopeEnv(gym.Env):
         if not isinstance(image_size, int) or not lo <= image_size <= hi:
             raise ValueError(f"image_size must be an int in [{lo}, {hi}], got {image_size!r}")
         if roll_offset_deg is not None and not math.isfinite(roll_offset_deg):
-            raise ValueError(f"roll_offset_deg must be a finite angle in degrees or None (the protocol's), "
-                             f"got {roll_offset_deg!r}")
+            raise ValueError(
+                f"roll_offset_deg must be a finite angle in degrees or None (the protocol's), "
+                f"got {roll_offset_deg!r}"
+            )
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
         self.task = task
         self.image_size = image_size
-        if max_episode_steps is not None and (not isinstance(max_episode_steps, int) or max_episode_steps < 1):
-            raise ValueError(f"max_episode_steps must be an int >= 1 (None: the procedure's own "
-                             f"{self.spec_.max_steps}), got {max_episode_steps!r}")
+        if max_episode_steps is not None and (
+            not isinstance(max_episode_steps, int) or max_episode_steps < 1
+        ):
+            raise ValueError(
+                f"max_episode_steps must be an int >= 1 (None: the procedure's own "
+                f"{self.spec_.max_steps}), got {max_episode_steps!r}"
+            )
         self.max_episode_steps = self.spec_.max_steps if max_episode_steps is None else max_episode_steps
         self.fixed_roll_deg = roll_offset_deg
         self.render_mode = render_mode
         self.rules, self.hard = rules, hard
-        self.observation_space = spaces.Dict({
-            "pixels": spaces.Box(0, 255, (image_size, image_size, 3), np.uint8),
-            "agent_pos": spaces.Box(-np.inf, np.inf, (3,), np.float32),
-        })
+        self.observation_space = spaces.Dict(
+            {
+                "pixels": spaces.Box(0, 255, (image_size, image_size, 3), np.uint8),
+                "agent_pos": spaces.Box(-np.inf, np.inf, (3,), np.float32),
+            }
+        )
         self.action_space = spaces.Box(-1.0, 1.0, (3,), np.float32)
         self._mask = optics.fov_mask(image_size)
         self._mask_u16 = np.round(self._mask * 256).astype(np.uint16)
@@ -193,8 +209,11 @@ class EndoscopeEnv(gym.Env):
         self._tube_ends = np.cumsum([len(t.points) for t in self.lumen.tubes.values()])
         self._target_size = float(self.lumen.target.size.max())
         self._wall_key = None
-        self.scope = Scope(*self._initial_pose(rng), roll=math.radians(self.roll_offset_deg),
-                           insertion_step_mm=spec.insertion_mm_per_step)
+        self.scope = Scope(
+            *self._initial_pose(rng),
+            roll=math.radians(self.roll_offset_deg),
+            insertion_step_mm=spec.insertion_mm_per_step,
+        )
         self._events_rng = np.random.default_rng(rng.integers(2**63))
         self.steps = 0
         self._lost = 0
@@ -230,8 +249,13 @@ class EndoscopeEnv(gym.Env):
         if not terminated and self.steps >= self.max_episode_steps:
             self.outcome = "timeout"
             truncated = True
-        return obs, 0.0 if not terminated else float(self.outcome == "success"), terminated, truncated, self._info(
-            self.outcome == "success")
+        return (
+            obs,
+            0.0 if not terminated else float(self.outcome == "success"),
+            terminated,
+            truncated,
+            self._info(self.outcome == "success"),
+        )
 
     def render(self):
         return self._frame
@@ -281,13 +305,24 @@ class EndoscopeEnv(gym.Env):
         if len(self._occluders) < N_BUBBLES and rng.random() < hard.occlusion_rate:
             kind = "bubble" if rng.random() < 0.65 else "debris"
             used = {o["name"] for o in self._occluders}
-            free = [f"{kind}{k}" for k in range(N_BUBBLES if kind == "bubble" else N_DEBRIS) if f"{kind}{k}" not in used]
+            free = [
+                f"{kind}{k}"
+                for k in range(N_BUBBLES if kind == "bubble" else N_DEBRIS)
+                if f"{kind}{k}" not in used
+            ]
             if free:
                 n = int(rng.integers(*hard.occlusion_steps, endpoint=True))
                 start = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(1.5, 4.0)])
                 vel = -start[:2] / n * 2.0
-                self._occluders.append({"name": free[0], "local": start, "vel": vel, "left": n,
-                                        "size": float(rng.uniform(0.3, 0.9))})
+                self._occluders.append(
+                    {
+                        "name": free[0],
+                        "local": start,
+                        "vel": vel,
+                        "left": n,
+                        "size": float(rng.uniform(0.3, 0.9)),
+                    }
+                )
         for o in self._occluders:
             o["local"][:2] += o["vel"]
             o["left"] -= 1
@@ -295,7 +330,10 @@ class EndoscopeEnv(gym.Env):
         if left > 0:
             self._smear = (left - 1, strength)
         elif rng.random() < hard.smear_rate:
-            self._smear = (int(rng.integers(*hard.smear_steps, endpoint=True)), float(rng.uniform(*hard.smear_strength)))
+            self._smear = (
+                int(rng.integers(*hard.smear_steps, endpoint=True)),
+                float(rng.uniform(*hard.smear_strength)),
+            )
 
     def _update_world(self) -> None:
         every = self.hard.wall_update_every
@@ -324,7 +362,9 @@ class EndoscopeEnv(gym.Env):
         self.scene.hide_occluders()
         for o in self._occluders:
             loc = o["local"]
-            world = self.tip_pos + self.tip_frame @ np.array([loc[0] * loc[2] * 0.5, loc[1] * loc[2] * 0.5, loc[2]])
+            world = self.tip_pos + self.tip_frame @ np.array(
+                [loc[0] * loc[2] * 0.5, loc[1] * loc[2] * 0.5, loc[2]]
+            )
             self.scene.place_occluder(o["name"], world, o["size"])
 
     def _observe(self) -> dict:
@@ -361,7 +401,9 @@ class EndoscopeEnv(gym.Env):
                 self._cache["tip_tube"] = "main"
             else:
                 j = n_main + int(np.argmax(clear[n_main:]))
-                self._cache["tip_tube"] = self._tube_names[int(np.searchsorted(self._tube_ends, j, side="right"))]
+                self._cache["tip_tube"] = self._tube_names[
+                    int(np.searchsorted(self._tube_ends, j, side="right"))
+                ]
         return self._cache["tip_tube"]
 
     def to_camera(self, p: np.ndarray) -> np.ndarray:
@@ -427,7 +469,11 @@ class EndoscopeEnv(gym.Env):
         tgt = self.target_position()
         tdx, tdy, _, in_fov = self._in_view(tgt, self._target_size)
         v = tgt - self.tip_pos
-        return math.sqrt(float(v.dot(v))) - self._target_size, math.hypot(tdx, tdy), in_fov  # np.linalg.norm(v)
+        return (
+            math.sqrt(float(v.dot(v))) - self._target_size,
+            math.hypot(tdx, tdy),
+            in_fov,
+        )  # np.linalg.norm(v)
 
     def phase(self) -> str:
         """Current phase from the tip's progress along the path, with 10 mm of hysteresis so
@@ -453,7 +499,9 @@ class EndoscopeEnv(gym.Env):
         path = self.lumen.path
         r = path.radius_at(s_tip)
         s_look = min(s_tip + float(np.clip(3.0 * r, 8.0, 24.0)), path.s[-1] - path.radius[-1])
-        return path.point_at(s_look) + self.deform.offset(np.array([s_look]), self.scene.wall_t)[0], path.radius_at(s_look)
+        return path.point_at(s_look) + self.deform.offset(np.array([s_look]), self.scene.wall_t)[
+            0
+        ], path.radius_at(s_look)
 
     def task_region(self) -> dict:
         """The phase's task-relevant region: the orifice, the lumen ahead, or the target."""
@@ -499,5 +547,10 @@ class EndoscopeEnv(gym.Env):
         return False
 
     def _info(self, success: bool) -> dict:
-        return {"is_success": bool(success), "outcome": self.outcome, "phase": self.phase(),
-                "steps": self.steps, "roll_offset_deg": self.roll_offset_deg}
+        return {
+            "is_success": bool(success),
+            "outcome": self.outcome,
+            "phase": self.phase(),
+            "steps": self.steps,
+            "roll_offset_deg": self.roll_offset_deg,
+        }

@@ -87,13 +87,26 @@ class Expert:
         else:
             # Pure pursuit of the centreline: converges onto the axis before the orifice.
             r = env.lumen.path.radius_at(s_tip)
-            s_look = s_tip + (float(np.clip(r, 3.0, 10.0)) if self._detour > 0 else
-                              float(np.clip(2.0 * r, self.look_min, 20.0)))
-            point = env.lumen.path.point_at(s_look) + env.deform.offset(np.array([s_look]), env.scene.wall_t)[0]
+            s_look = s_tip + (
+                float(np.clip(r, 3.0, 10.0))
+                if self._detour > 0
+                else float(np.clip(2.0 * r, self.look_min, 20.0))
+            )
+            point = (
+                env.lumen.path.point_at(s_look) + env.deform.offset(np.array([s_look]), env.scene.wall_t)[0]
+            )
         c = env.to_camera(point)
         dx, dy = angular_offset(c, self._tan)
-        cmd = steer(dx, dy, rad, half_fov_deg=HALF_FOV_DEG, roll_step_deg=ROLL_STEP_DEG,
-                    bend_step_deg=BEND_STEP_DEG, advance=advance, bend_rad=env.scope.bend)
+        cmd = steer(
+            dx,
+            dy,
+            rad,
+            half_fov_deg=HALF_FOV_DEG,
+            roll_step_deg=ROLL_STEP_DEG,
+            bend_step_deg=BEND_STEP_DEG,
+            advance=advance,
+            bend_rad=env.scope.bend,
+        )
         if self._backoff == 0 and advance and self.detours and self._stalled(s_tip):
             self._backoff, self._detour = 5, DETOUR_STEPS  # this step and 4 more
         if self._backoff > 0:  # recovering from a blocked approach or a stall: back off straight
@@ -107,7 +120,9 @@ class Expert:
 
     def _target_gap(self) -> float:
         """Distance (mm) from the tip to the target's surface (its centre minus its size)."""
-        return float(np.linalg.norm(self.env.target_position() - self.env.tip_pos)) - float(self.env.lumen.target.size.max())
+        return float(np.linalg.norm(self.env.target_position() - self.env.tip_pos)) - float(
+            self.env.lumen.target.size.max()
+        )
 
     def _stalled(self, s_tip: float) -> bool:
         """One step meant to advance: True once STALL_STEPS of them took the tip neither STALL_MM
@@ -126,9 +141,14 @@ class Expert:
     def _safe(self, cmd: np.ndarray) -> np.ndarray:
         """Privileged wall sense: try the command on a copy of the scope, fall back if unsafe."""
         env = self.env
-        fallbacks = [cmd, np.array([cmd[0], cmd[1], 0.0]), np.array([0.0, cmd[1], cmd[2]]),
-                     np.array([-0.6, cmd[1], cmd[2]]),
-                     np.array([-0.6, cmd[1], 0.0]), np.array([-1.0, 0.0, 0.0])]
+        fallbacks = [
+            cmd,
+            np.array([cmd[0], cmd[1], 0.0]),
+            np.array([0.0, cmd[1], cmd[2]]),
+            np.array([-0.6, cmd[1], cmd[2]]),
+            np.array([-0.6, cmd[1], 0.0]),
+            np.array([-1.0, 0.0, 0.0]),
+        ]
         for cand in fallbacks:
             trial = copy.copy(env.scope)
             trial._path = list(env.scope._path)

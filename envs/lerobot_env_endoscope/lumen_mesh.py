@@ -23,7 +23,10 @@ def _ring_indices(tube: Tube) -> np.ndarray:
     """Subset of the fine centreline samples drawn as rings (always both ends)."""
     out, last = [0], 0.0
     for i in range(1, len(tube.s) - 1):
-        if tube.s[i] - last >= ring_spacing(float(tube.radius[i])) or tube.radius[i] < 0.5 * tube.radius[out[-1]]:
+        if (
+            tube.s[i] - last >= ring_spacing(float(tube.radius[i]))
+            or tube.radius[i] < 0.5 * tube.radius[out[-1]]
+        ):
             out.append(i)
             last = tube.s[i]
     out.append(len(tube.s) - 1)
@@ -33,8 +36,15 @@ def _ring_indices(tube: Tube) -> np.ndarray:
 class LumenMesh:
     """Vertex data of the lumen as rings around every tube's centreline (faces point inward)."""
 
-    def __init__(self, lumen: Lumen, segments_main: int = 18, segments_branch: int = 12, tex_repeat: float = 8.0,
-                 chunk_rings: int = CHUNK_RINGS, join_margin: float = JOIN_MARGIN_MM):
+    def __init__(
+        self,
+        lumen: Lumen,
+        segments_main: int = 18,
+        segments_branch: int = 12,
+        tex_repeat: float = 8.0,
+        chunk_rings: int = CHUNK_RINGS,
+        join_margin: float = JOIN_MARGIN_MM,
+    ):
         centres, radials, radius, path_s, texc, faces, face_chunk = [], [], [], [], [], [], []
         n_chunks, chunk_info = 0, []
         self.portals = np.zeros(0, int)  # main-tube samples of the rings between main chunks
@@ -45,8 +55,10 @@ class LumenMesh:
             ang = 2 * np.pi * np.arange(m) / m
             nr = len(rings)
             c = np.repeat(tube.points[rings], m, axis=0)
-            rad = (np.cos(ang)[None, :, None] * tube.normal[rings][:, None, :]
-                   + np.sin(ang)[None, :, None] * tube.binormal[rings][:, None, :]).reshape(-1, 3)
+            rad = (
+                np.cos(ang)[None, :, None] * tube.normal[rings][:, None, :]
+                + np.sin(ang)[None, :, None] * tube.binormal[rings][:, None, :]
+            ).reshape(-1, 3)
             centres.append(c)
             radials.append(rad)
             radius.append(np.repeat(tube.radius[rings], m))
@@ -59,7 +71,9 @@ class LumenMesh:
             a = (base + i * m + j).ravel()
             b = (base + i * m + (j + 1) % m).ravel()
             # Two triangles per quad between consecutive rings.
-            faces.append(np.stack([np.stack([a, b, b + m], 1), np.stack([a, b + m, a + m], 1)], 1).reshape(-1, 3))
+            faces.append(
+                np.stack([np.stack([a, b, b + m], 1), np.stack([a, b + m, a + m], 1)], 1).reshape(-1, 3)
+            )
             # Chunk of each quad row (rows k*chunk_rings.. of this tube; a short tail joins the last).
             nc = max(1, int(round((nr - 1) / chunk_rings)))
             face_chunk.append(n_chunks + np.repeat(np.minimum(i.ravel() // chunk_rings, nc - 1), 2))

@@ -47,8 +47,10 @@ def _box_blur(img: np.ndarray, r: int) -> np.ndarray:
         pad[axis] = (r + 1, r)
         c = np.cumsum(np.pad(out, pad, mode="edge"), axis=axis)
         n = out.shape[axis]
-        out = (np.take(c, np.arange(2 * r + 1, 2 * r + 1 + n), axis=axis)
-               - np.take(c, np.arange(0, n), axis=axis)) / (2 * r + 1)
+        out = (
+            np.take(c, np.arange(2 * r + 1, 2 * r + 1 + n), axis=axis)
+            - np.take(c, np.arange(0, n), axis=axis)
+        ) / (2 * r + 1)
     return out
 
 

@@ -182,8 +182,10 @@ def check_task(task: str) -> ProcedureSpec:
 def check_instruction_target(task: str, target: str | None) -> str | None:
     """A counterfactual instruction's target: None, or one of the procedure's TARGET_CHOICES."""
     if target is not None and target not in TARGET_CHOICES[check_task(task).name]:
-        raise ValueError(f"instruction_target {target!r} is not a target of {task}; valid choices: "
-                         f"{', '.join(TARGET_CHOICES[task])} (None: the target the seed draws).")
+        raise ValueError(
+            f"instruction_target {target!r} is not a target of {task}; valid choices: "
+            f"{', '.join(TARGET_CHOICES[task])} (None: the target the seed draws)."
+        )
     return target
 
 
@@ -223,5 +225,15 @@ def apply_shift(spec: ProcedureSpec, shift: str | None) -> ProcedureSpec:
     raise AssertionError(shift)
 
 
-__all__ = ["PROCEDURES", "SHIFTS", "SPECS", "TARGET_CHOICES", "Appearance", "ProcedureSpec", "apply_shift",
-           "check_instruction_target", "check_shift", "check_task"]
+__all__ = [
+    "PROCEDURES",
+    "SHIFTS",
+    "SPECS",
+    "TARGET_CHOICES",
+    "Appearance",
+    "ProcedureSpec",
+    "apply_shift",
+    "check_instruction_target",
+    "check_shift",
+    "check_task",
+]

@@ -116,8 +116,9 @@ class _TipRenderer:
             mujoco.mjr_uploadMesh(self._model, self._con, i)
 
     def update_scene(self, data: mujoco.MjData) -> None:
-        mujoco.mjv_updateScene(self._model, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value,
-                               self._scn)
+        mujoco.mjv_updateScene(
+            self._model, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value, self._scn
+        )
 
     def _draw(self, rgb: np.ndarray | None, depth: np.ndarray | None, ids: bool) -> None:
         """Draw the scene (segment ids as colours with `ids`) and read it back, bottom row first."""
@@ -172,8 +173,9 @@ class _TipRenderer:
 class Scene:
     """Compiled model, data and a lazily created offscreen renderer (one per process)."""
 
-    def __init__(self, lumen: Lumen, app: Appearance, deform: Deformation, rng: np.random.Generator,
-                 image_size: int):
+    def __init__(
+        self, lumen: Lumen, app: Appearance, deform: Deformation, rng: np.random.Generator, image_size: int
+    ):
         self.lumen, self.deform, self.image_size = lumen, deform, image_size
         self.mesh = LumenMesh(lumen, tex_repeat=float(rng.uniform(*app.texture_scale)))
         spec = mujoco.MjSpec()
@@ -192,45 +194,93 @@ class Scene:
         vis.map.zfar = 2.0
         spec.stat.extent = 200.0
 
-        tex = spec.add_texture(name="mucosa", type=mujoco.mjtTexture.mjTEXTURE_2D, width=TEX_SIZE,
-                               height=TEX_SIZE, nchannel=3)
+        tex = spec.add_texture(
+            name="mucosa", type=mujoco.mjtTexture.mjTEXTURE_2D, width=TEX_SIZE, height=TEX_SIZE, nchannel=3
+        )
         tex.data = mucosa_texture(app, rng).tobytes()
-        mat = spec.add_material(name="mucosa", specular=float(rng.uniform(*app.specular)),
-                                shininess=float(rng.uniform(*app.shininess)), reflectance=0.0)
+        mat = spec.add_material(
+            name="mucosa",
+            specular=float(rng.uniform(*app.specular)),
+            shininess=float(rng.uniform(*app.shininess)),
+            reflectance=0.0,
+        )
         mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "mucosa"
 
         verts = self.mesh.vertices(deform, 0.0)
         self._chunk_names = [f"lumen{c}" for c in range(len(self.mesh.chunks))]
         for name, (idx, faces) in zip(self._chunk_names, self.mesh.chunks, strict=True):
-            spec.add_mesh(name=name, uservert=verts[idx].reshape(-1).tolist(),
-                          usernormal=(-self.mesh.radial[idx]).reshape(-1).tolist(),
-                          usertexcoord=self.mesh.texcoord[idx].reshape(-1).tolist(),
-                          userface=faces.reshape(-1).tolist(), inertia=mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL)
-            spec.worldbody.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=name, material="mucosa",
-                                    contype=0, conaffinity=0, group=0)
+            spec.add_mesh(
+                name=name,
+                uservert=verts[idx].reshape(-1).tolist(),
+                usernormal=(-self.mesh.radial[idx]).reshape(-1).tolist(),
+                usertexcoord=self.mesh.texcoord[idx].reshape(-1).tolist(),
+                userface=faces.reshape(-1).tolist(),
+                inertia=mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL,
+            )
+            spec.worldbody.add_geom(
+                name=name,
+                type=mujoco.mjtGeom.mjGEOM_MESH,
+                meshname=name,
+                material="mucosa",
+                contype=0,
+                conaffinity=0,
+                group=0,
+            )
 
         tip = spec.worldbody.add_body(name="tip", mocap=True)
         tip.add_camera(name="tip", fovy=2 * HALF_FOV_DEG)
-        tip.add_light(name="tip_light", type=mujoco.mjtLightType.mjLIGHT_SPOT, castshadow=False, dir=[0, 0, -1],
-                      pos=[0, 0, 0], range=1000.0, cutoff=75.0, exponent=3.0, attenuation=[0.15, 0.0, 0.0025],
-                      diffuse=[1.0, 0.97, 0.92], specular=[0.6, 0.6, 0.6], ambient=[0.02, 0.02, 0.02])
+        tip.add_light(
+            name="tip_light",
+            type=mujoco.mjtLightType.mjLIGHT_SPOT,
+            castshadow=False,
+            dir=[0, 0, -1],
+            pos=[0, 0, 0],
+            range=1000.0,
+            cutoff=75.0,
+            exponent=3.0,
+            attenuation=[0.15, 0.0, 0.0025],
+            diffuse=[1.0, 0.97, 0.92],
+            specular=[0.6, 0.6, 0.6],
+            ambient=[0.02, 0.02, 0.02],
+        )
 
         self.landmark_geoms: list[int] = []
-        shape = {"ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID, "box": mujoco.mjtGeom.mjGEOM_BOX,
-                 "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER}[app.target_shape]
+        shape = {
+            "ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+            "box": mujoco.mjtGeom.mjGEOM_BOX,
+            "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
+        }[app.target_shape]
         for k, lm in enumerate(lumen.landmarks):
             body = spec.worldbody.add_body(name=f"lm{k}", mocap=True)
             rgb = np.array(app.target_rgb) * (1.0 if lm.is_target else rng.uniform(0.92, 1.08))
-            body.add_geom(name=f"lm{k}", type=shape, size=[lm.size[1], lm.size[2], lm.size[0]], rgba=[*np.clip(rgb, 0, 1), 1.0],
-                          contype=0, conaffinity=0)
+            body.add_geom(
+                name=f"lm{k}",
+                type=shape,
+                size=[lm.size[1], lm.size[2], lm.size[0]],
+                rgba=[*np.clip(rgb, 0, 1), 1.0],
+                contype=0,
+                conaffinity=0,
+            )
         for k in range(N_BUBBLES):
             b = spec.worldbody.add_body(name=f"bubble{k}", mocap=True)
-            b.add_geom(name=f"bubble{k}", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.5, 0, 0],
-                       rgba=[0.92, 0.95, 1.0, 0.22], contype=0, conaffinity=0)
+            b.add_geom(
+                name=f"bubble{k}",
+                type=mujoco.mjtGeom.mjGEOM_SPHERE,
+                size=[0.5, 0, 0],
+                rgba=[0.92, 0.95, 1.0, 0.22],
+                contype=0,
+                conaffinity=0,
+            )
         for k in range(N_DEBRIS):
             b = spec.worldbody.add_body(name=f"debris{k}", mocap=True)
-            b.add_geom(name=f"debris{k}", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=[0.6, 0.35, 0.25],
-                       rgba=[0.35, 0.22, 0.12, 1.0], contype=0, conaffinity=0)
+            b.add_geom(
+                name=f"debris{k}",
+                type=mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+                size=[0.6, 0.35, 0.25],
+                rgba=[0.35, 0.22, 0.12, 1.0],
+                contype=0,
+                conaffinity=0,
+            )
 
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
@@ -239,20 +289,31 @@ class Scene:
         self._cam_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "tip")
         self._samples = lumen.samples()  # the rest centreline samples and balls of `wall_state`
         self._samples_ps = np.concatenate([t.path_offset + t.s for t in lumen.tubes.values()])
-        self._geom_ids = {name: mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, name)
-                          for name in [f"lm{k}" for k in range(len(lumen.landmarks))]
-                          + [f"bubble{k}" for k in range(N_BUBBLES)] + [f"debris{k}" for k in range(N_DEBRIS)]}
-        self._mocap = {name: self.model.body_mocapid[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)]
-                       for name in ["tip"] + [f"lm{k}" for k in range(len(lumen.landmarks))]
-                       + [f"bubble{k}" for k in range(N_BUBBLES)] + [f"debris{k}" for k in range(N_DEBRIS)]}
-        self._occluder_alpha = {name: float(self.model.geom_rgba[gid, 3]) for name, gid in self._geom_ids.items()
-                                if name.startswith(("bubble", "debris"))}
+        self._geom_ids = {
+            name: mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, name)
+            for name in [f"lm{k}" for k in range(len(lumen.landmarks))]
+            + [f"bubble{k}" for k in range(N_BUBBLES)]
+            + [f"debris{k}" for k in range(N_DEBRIS)]
+        }
+        self._mocap = {
+            name: self.model.body_mocapid[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)]
+            for name in ["tip"]
+            + [f"lm{k}" for k in range(len(lumen.landmarks))]
+            + [f"bubble{k}" for k in range(N_BUBBLES)]
+            + [f"debris{k}" for k in range(N_DEBRIS)]
+        }
+        self._occluder_alpha = {
+            name: float(self.model.geom_rgba[gid, 3])
+            for name, gid in self._geom_ids.items()
+            if name.startswith(("bubble", "debris"))
+        }
         self._occluder_gids = np.array([self._geom_ids[name] for name in self._occluder_alpha], int)
         lms = lumen.landmarks
         self._lm_mocap = np.array([self._mocap[f"lm{k}"] for k in range(len(lms))], int)
         self._lm_ps = np.array([lumen.tubes[lm.tube].path_offset + lm.s for lm in lms], float)
-        self._lm_centre = np.array([lumen.tubes[lm.tube].points[lumen.tubes[lm.tube].nearest(lm.position)[0]]
-                                    for lm in lms], float).reshape(-1, 3)
+        self._lm_centre = np.array(
+            [lumen.tubes[lm.tube].points[lumen.tubes[lm.tube].nearest(lm.position)[0]] for lm in lms], float
+        ).reshape(-1, 3)
         self._lm_position = np.array([lm.position for lm in lms], float).reshape(-1, 3)
         self.data.mocap_quat[self._lm_mocap] = np.array([_quat_z_to(lm.normal) for lm in lms]).reshape(-1, 4)
         self._renderer: _TipRenderer | None = None
@@ -267,10 +328,18 @@ class Scene:
         """Per-row tables of the chunk meshes in `model.mesh_vert` (all of it is the wall)."""
         m, chunks = self.model, self.mesh.chunks
         ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_MESH, n) for n in self._chunk_names]
-        self._chunk_geoms = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in self._chunk_names])
+        self._chunk_geoms = np.array(
+            [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in self._chunk_names]
+        )
         branch = self.lumen.target.tube
-        self._branch_geoms = np.array([g for g, (tube, _, _) in zip(self._chunk_geoms, self.mesh.chunk_span, strict=True)
-                                       if tube == branch and branch != "main"], int)
+        self._branch_geoms = np.array(
+            [
+                g
+                for g, (tube, _, _) in zip(self._chunk_geoms, self.mesh.chunk_span, strict=True)
+                if tube == branch and branch != "main"
+            ],
+            int,
+        )
         self._chunk_meshes = ids
         src, pos, rot = [], [], []
         for mid, (idx, _) in zip(ids, chunks, strict=True):
@@ -315,7 +384,9 @@ class Scene:
             ps = self._lm_ps
             scale = self.deform.radius_scale(ps, wall_t)[:, None]
             c = self._lm_centre
-            self.data.mocap_pos[self._lm_mocap] = c + (self._lm_position - c) * scale + self.deform.offset(ps, wall_t)
+            self.data.mocap_pos[self._lm_mocap] = (
+                c + (self._lm_position - c) * scale + self.deform.offset(ps, wall_t)
+            )
 
     def set_tip(self, position: np.ndarray, frame: np.ndarray) -> None:
         mid = self._mocap["tip"]
@@ -342,8 +413,9 @@ class Scene:
             # rasterise in the calling thread. At small frames its worker threads cost more in
             # synchronisation than they save.
             with _defaults_while(LP_NUM_THREADS="0"):
-                self._renderer = _TipRenderer(self.model, self.image_size, max_geom=self.model.ngeom + 8,
-                                              camera="tip")
+                self._renderer = _TipRenderer(
+                    self.model, self.image_size, max_geom=self.model.ngeom + 8, camera="tip"
+                )
         return self._renderer
 
     def chunks_in_view(self, portals: bool = True) -> np.ndarray:
@@ -355,7 +427,11 @@ class Scene:
 
     def _prepare_wall(self, renderer: _TipRenderer) -> None:
         """Re-shape and re-upload the stale chunks in view; draw only the chunks in view."""
-        show = self.chunks_in_view(self.portal_cull) if self.partial_upload else np.ones(len(self._chunk_t), bool)
+        show = (
+            self.chunks_in_view(self.portal_cull)
+            if self.partial_upload
+            else np.ones(len(self._chunk_t), bool)
+        )
         stale = show & (self._chunk_t != self.wall_t) & ~self._chunk_still
         if self._shown is None or not np.array_equal(show, self._shown):
             self.model.geom_group[self._chunk_geoms] = np.where(show, 0, _HIDDEN_GROUP)
@@ -365,8 +441,11 @@ class Scene:
         rows = np.repeat(stale, self._chunk_nvert)
         deform, t = self.deform, self.wall_t
         s = self._row_s[rows]
-        self.model.mesh_vert[rows] = (self._row_c[rows] + deform.offset_along(s, t)[:, None] * self._row_d[rows]
-                                      + self._row_q[rows] * deform.radius_scale(s, t)[:, None])
+        self.model.mesh_vert[rows] = (
+            self._row_c[rows]
+            + deform.offset_along(s, t)[:, None] * self._row_d[rows]
+            + self._row_q[rows] * deform.radius_scale(s, t)[:, None]
+        )
         self._chunk_t[stale] = t
         renderer.upload_meshes(self._chunk_meshes[c] for c in np.flatnonzero(stale))
 
@@ -406,8 +485,10 @@ class Scene:
         """Centreline samples (displaced) and contact-ball radii (Tube.balls) of all tubes at the wall time."""
         if self._wall_state_t != self.wall_t:
             ps, (centres, radii) = self._samples_ps, self._samples
-            self._wall_state = (centres + self.deform.offset(ps, self.wall_t),
-                                radii * self.deform.radius_scale(ps, self.wall_t))
+            self._wall_state = (
+                centres + self.deform.offset(ps, self.wall_t),
+                radii * self.deform.radius_scale(ps, self.wall_t),
+            )
             self._wall_state_t = self.wall_t
             self.culler.set_wall(self._wall_state[0], self.wall_t)  # for `chunks_in_view`
         return self._wall_state
@@ -416,5 +497,14 @@ class Scene:
         return self.data.mocap_pos[self._mocap[f"lm{k}"]].copy()
 
 
-__all__ = ["N_BUBBLES", "N_DEBRIS", "SEG_BRANCH", "SEG_DISTRACTOR", "SEG_NONE", "SEG_OCCLUDER", "SEG_TARGET",
-           "SEG_WALL", "Scene"]
+__all__ = [
+    "N_BUBBLES",
+    "N_DEBRIS",
+    "SEG_BRANCH",
+    "SEG_DISTRACTOR",
+    "SEG_NONE",
+    "SEG_OCCLUDER",
+    "SEG_TARGET",
+    "SEG_WALL",
+    "Scene",
+]

@@ -47,8 +47,13 @@ def _arc(length: float, bend: float) -> tuple[np.ndarray, np.ndarray]:
 class Scope:
     """State (insertion, roll, bending) and the resulting tip pose."""
 
-    def __init__(self, position: np.ndarray, frame: np.ndarray, roll: float = 0.0,
-                 insertion_step_mm: float = INSERTION_STEP_MM):
+    def __init__(
+        self,
+        position: np.ndarray,
+        frame: np.ndarray,
+        roll: float = 0.0,
+        insertion_step_mm: float = INSERTION_STEP_MM,
+    ):
         self.insertion_step_mm = insertion_step_mm
         self.insertion = 0.0  # mm since the episode start (the robot's encoder zero)
         self.roll = 0.0  # rad, relative to the episode start

@@ -19,8 +19,9 @@ from .lumen_mesh import LumenMesh
 _CULL_HALF_ANGLE = np.radians(66.0)
 
 
-def in_cones(centre: np.ndarray, radius: np.ndarray, apex: np.ndarray, axis: np.ndarray,
-             sin_half: np.ndarray | float) -> np.ndarray:
+def in_cones(
+    centre: np.ndarray, radius: np.ndarray, apex: np.ndarray, axis: np.ndarray, sin_half: np.ndarray | float
+) -> np.ndarray:
     """(spheres, cones) bool: sphere (centre, radius) meets the cone from `apex` along unit `axis`
     with half-angle asin(sin_half). The distance to the cone's surface is bounded below by
     perp cos - along sin (exact beside the cone, smaller behind the apex): conservative."""
@@ -58,9 +59,12 @@ class ViewCuller:
             v, ps = rest[idx], mesh.path_s[idx]
             self._chunk_centre[c] = 0.5 * (v.min(0) + v.max(0))
             self._chunk_mid_s[c] = 0.5 * (ps.min() + ps.max())
-            self._chunk_bound[c] = (np.linalg.norm(v - self._chunk_centre[c], axis=1).max()
-                                    + abs(deform.peri_amp) * float(mesh.radius[idx].max())
-                                    + abs(deform.breath_amp) * 0.5 * float(ps.max() - ps.min()) / 60.0 + 1e-3)
+            self._chunk_bound[c] = (
+                np.linalg.norm(v - self._chunk_centre[c], axis=1).max()
+                + abs(deform.peri_amp) * float(mesh.radius[idx].max())
+                + abs(deform.breath_amp) * 0.5 * float(ps.max() - ps.min()) / 60.0
+                + 1e-3
+            )
         main = lumen.main
         self._portal_i = mesh.portals
         self._portal_s = main.s[mesh.portals]
@@ -97,8 +101,9 @@ class ViewCuller:
         self._portal_r = self._portal_rest_r * self.deform.radius_scale(self._portal_ps, t) + 0.05
         self._chunk_centre_t = self._chunk_centre + self.deform.offset(self._chunk_mid_s, t)
 
-    def in_view(self, pos: np.ndarray, fwd: np.ndarray, centres: np.ndarray, radii: np.ndarray,
-                portals: bool = True) -> np.ndarray:
+    def in_view(
+        self, pos: np.ndarray, fwd: np.ndarray, centres: np.ndarray, radii: np.ndarray, portals: bool = True
+    ) -> np.ndarray:
         """Per chunk, whether it can have a pixel from a camera at `pos` looking along unit `fwd`;
         `centres`, `radii`: the wall state at the time of the last `set_wall`."""
         axes, sins, beyond = fwd[None], np.array([np.sin(_CULL_HALF_ANGLE)]), None
@@ -113,8 +118,9 @@ class ViewCuller:
             show &= ~(beyond & ~inside[:, 1:]).any(1)
         return show
 
-    def _portal_cones(self, pos: np.ndarray, centres: np.ndarray,
-                      radii: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    def _portal_cones(
+        self, pos: np.ndarray, centres: np.ndarray, radii: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """(axes, sines of the half-angles, chunk-beyond-ring mask) of the usable rings."""
         d = centres - pos
         clear = radii - np.sqrt(np.einsum("ij,ij->i", d, d))

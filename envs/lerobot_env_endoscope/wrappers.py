@@ -68,9 +68,14 @@ class OutcomeLog(gym.Wrapper):
             self._tubes.append(tube)
         if terminated or truncated:
             record = {
-                "task": base.task, "seed": self._seed, "shift": base.shift,
-                "roll_offset_deg": float(base.roll_offset_deg), "outcome": info["outcome"],
-                "is_success": bool(info["is_success"]), "steps": self._steps, "phase": info.get("phase"),
+                "task": base.task,
+                "seed": self._seed,
+                "shift": base.shift,
+                "roll_offset_deg": float(base.roll_offset_deg),
+                "outcome": info["outcome"],
+                "is_success": bool(info["is_success"]),
+                "steps": self._steps,
+                "phase": info.get("phase"),
                 # where the target is ("lower" calyx, "distal" lesion, ...; the seed's draw or the reset option)
                 "target": base.lumen.target_choice,
                 # the target the instruction named: `target` unless the env's instruction_target is set
@@ -86,7 +91,9 @@ class OutcomeLog(gym.Wrapper):
 class EnvFactory:
     """Picklable env constructor (AsyncVectorEnv sends it to forkserver workers)."""
 
-    def __init__(self, spec: gym.envs.registration.EnvSpec, disable_env_checker: bool, outcome_log: str | None = None):
+    def __init__(
+        self, spec: gym.envs.registration.EnvSpec, disable_env_checker: bool, outcome_log: str | None = None
+    ):
         self.spec = spec
         self.disable_env_checker = disable_env_checker
         self.outcome_log = outcome_log

@@ -1,6 +1,6 @@
 """One frame per procedure for the nominal env and each zero-shot shift, as one PNG (docs/env_grid.png).
 
-    endowam-analyze env_grid [--out docs/env_grid.png] [--seed 1000] [--size 160]
+endowam-analyze env_grid [--out docs/env_grid.png] [--seed 1000] [--size 160]
 """
 
 from __future__ import annotations

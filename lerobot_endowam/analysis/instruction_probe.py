@@ -42,13 +42,26 @@ CALYCES: tuple[str, ...] = tuple(TARGET_CHOICES[TASK])
 NONE = "none"  # no calyx entered
 
 
-def probe_runs(work: Path, episodes: int, seed: int, batch_size: int,
-               policy_options: tuple[str, ...] = ()) -> list[EvalRun]:
+def probe_runs(
+    work: Path, episodes: int, seed: int, batch_size: int, policy_options: tuple[str, ...] = ()
+) -> list[EvalRun]:
     """One lerobot-eval run per told calyx, each in its own folder under `work` (policy_options:
     KEY=VALUE overrides of the policy's config, the same in every run)."""
     check_dev_seeds(seed, episodes)
-    return [EvalRun("probe", None, work / f"told_{c}", episodes, (TASK,), seed=seed, batch_size=batch_size,
-                    instruction_target=c, policy_options=policy_options) for c in CALYCES]
+    return [
+        EvalRun(
+            "probe",
+            None,
+            work / f"told_{c}",
+            episodes,
+            (TASK,),
+            seed=seed,
+            batch_size=batch_size,
+            instruction_target=c,
+            policy_options=policy_options,
+        )
+        for c in CALYCES
+    ]
 
 
 def claim_work_dir(work: Path, stamp: dict) -> None:
@@ -58,14 +71,18 @@ def claim_work_dir(work: Path, stamp: dict) -> None:
     if path.is_file():
         theirs = json.loads(path.read_text())
         if theirs != stamp:
-            raise ValueError(f"{work} holds the runs of another probe ({theirs}); this one is {stamp}: "
-                             "choose another --work-dir or delete that folder")
+            raise ValueError(
+                f"{work} holds the runs of another probe ({theirs}); this one is {stamp}: "
+                "choose another --work-dir or delete that folder"
+            )
         return
     work.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(stamp, indent=1) + "\n")
 
 
-def probe_jobs(runs: list[EvalRun], spec: PolicySpec, checkpoint: Path | None, device: str, work: Path) -> list[Job]:
+def probe_jobs(
+    runs: list[EvalRun], spec: PolicySpec, checkpoint: Path | None, device: str, work: Path
+) -> list[Job]:
     return [eval_job(run, spec, checkpoint, device, work) for run in runs]
 
 
@@ -94,8 +111,10 @@ def tabulate(records_by_told: dict[str, list[dict]], seeds: list[int] | None = N
         seeds = mine
         for r in records:
             if drawn.setdefault(r["seed"], r["target"]) != r["target"]:
-                raise ValueError(f"seed {r['seed']} drew {drawn[r['seed']]!r} in one run and {r['target']!r} in "
-                                 "another: not the same lumens")
+                raise ValueError(
+                    f"seed {r['seed']} drew {drawn[r['seed']]!r} in one run and {r['target']!r} in "
+                    "another: not the same lumens"
+                )
         counts = collections.Counter(entered(r) for r in records)
         table[told] = {
             "episodes": len(records),
@@ -110,9 +129,13 @@ def tabulate(records_by_told: dict[str, list[dict]], seeds: list[int] | None = N
     first = next(iter(records_by_told.values()), [])
     lumens = lumen_kinds(records_by_told, seeds or [])
     return {
-        "task": TASK, "seeds": [seeds[0], seeds[-1]] if seeds else [], "told": table,
-        "by_drawn_target": {d: {t: {c: row[c] for c in (*CALYCES, NONE)} for t, row in v.items()}
-                            for d, v in sorted(by_drawn.items())},
+        "task": TASK,
+        "seeds": [seeds[0], seeds[-1]] if seeds else [],
+        "told": table,
+        "by_drawn_target": {
+            d: {t: {c: row[c] for c in (*CALYCES, NONE)} for t, row in v.items()}
+            for d, v in sorted(by_drawn.items())
+        },
         "drawn_targets": dict(collections.Counter(r["target"] for r in first)),
         "lumens": lumens,
         "followed_all": sum(t["followed"] for t in table.values()),
@@ -158,45 +181,88 @@ def lumen_kinds(records_by_told: dict[str, list[dict]], seeds: list[int]) -> dic
 
 def markdown(result: dict, title: str) -> str:
     cols = (*CALYCES, NONE)
-    lines = [f"# {title}", "",
-             f"Ureteroscopy dev seeds {result['seeds'][0]}-{result['seeds'][1]} (drawn: "
-             + ", ".join(f"{k} {v}" for k, v in sorted(result["drawn_targets"].items())) + "), each told every calyx"
-             + (f"; the policy run with {', '.join(result['policy_options'])}" if result.get("policy_options") else "")
-             + "." + (f" Run on {result['machine']}." if result.get("machine") else ""),
-             "", "| told | " + " | ".join(f"entered {c}" if c != NONE else "no calyx" for c in cols)
-             + " | followed | entered the stone's calyx | successes (the stone reached, wherever it was) |",
-             "|---|" + "---:|" * (len(cols) + 3)]
+    lines = [
+        f"# {title}",
+        "",
+        f"Ureteroscopy dev seeds {result['seeds'][0]}-{result['seeds'][1]} (drawn: "
+        + ", ".join(f"{k} {v}" for k, v in sorted(result["drawn_targets"].items()))
+        + "), each told every calyx"
+        + (
+            f"; the policy run with {', '.join(result['policy_options'])}"
+            if result.get("policy_options")
+            else ""
+        )
+        + "."
+        + (f" Run on {result['machine']}." if result.get("machine") else ""),
+        "",
+        "| told | "
+        + " | ".join(f"entered {c}" if c != NONE else "no calyx" for c in cols)
+        + " | followed | entered the stone's calyx | successes (the stone reached, wherever it was) |",
+        "|---|" + "---:|" * (len(cols) + 3),
+    ]
     for told, row in result["told"].items():
-        lines.append(f"| {told} | " + " | ".join(str(row["entered"][c]) for c in cols)
-                     + f" | **{row['followed']}** of {row['episodes']} | {row['entered_stone_calyx']} | {row['successes']} |")
-    lines += ["", f"Followed the instruction in {result['followed_all']} of {result['episodes_all']} episodes. "
-              "The lumens (each counted once): " + "; ".join(
-                  f"{n} {LUMEN_KINDS[k]}" for k, n in result["lumens"].items()) + ".", "",
-              "Per drawn target (rows: told; entered " + " / ".join(cols) + "):", ""]
+        lines.append(
+            f"| {told} | "
+            + " | ".join(str(row["entered"][c]) for c in cols)
+            + f" | **{row['followed']}** of {row['episodes']} | {row['entered_stone_calyx']} | {row['successes']} |"
+        )
+    lines += [
+        "",
+        f"Followed the instruction in {result['followed_all']} of {result['episodes_all']} episodes. "
+        "The lumens (each counted once): "
+        + "; ".join(f"{n} {LUMEN_KINDS[k]}" for k, n in result["lumens"].items())
+        + ".",
+        "",
+        "Per drawn target (rows: told; entered " + " / ".join(cols) + "):",
+        "",
+    ]
     for drawn, rows in result["by_drawn_target"].items():
-        lines.append(f"- stone in the {drawn} calyx: " + "; ".join(
-            f"told {t}: " + " / ".join(str(row[c]) for c in cols) for t, row in rows.items()))
+        lines.append(
+            f"- stone in the {drawn} calyx: "
+            + "; ".join(f"told {t}: " + " / ".join(str(row[c]) for c in cols) for t, row in rows.items())
+        )
     return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="endowam-analyze instruction_probe", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="endowam-analyze instruction_probe",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument("--checkpoint", type=Path, help="a pretrained_model folder (lerobot-eval --policy.path)")
-    who.add_argument("--policy-type", help="a registered policy type built without weights (lerobot-eval --policy.type)")
-    p.add_argument("--out", type=Path, required=True, help="writes <out> (JSON) and <out> with .md (the table)")
-    p.add_argument("--work-dir", type=Path, default=Path("outputs/instruction_probe"),
-                   help="lerobot-eval's output folders, one per told calyx (default outputs/instruction_probe)")
+    who.add_argument(
+        "--policy-type", help="a registered policy type built without weights (lerobot-eval --policy.type)"
+    )
+    p.add_argument(
+        "--out", type=Path, required=True, help="writes <out> (JSON) and <out> with .md (the table)"
+    )
+    p.add_argument(
+        "--work-dir",
+        type=Path,
+        default=Path("outputs/instruction_probe"),
+        help="lerobot-eval's output folders, one per told calyx (default outputs/instruction_probe)",
+    )
     p.add_argument("--episodes", type=positive_int, default=32, help="seeds per told calyx")
     p.add_argument("--seed", type=int, default=3000, help="first development seed (3000+)")
     p.add_argument("--batch-size", type=positive_int, default=8, help="lerobot-eval --eval.batch_size")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--policy-option", type=policy_option, action="append", default=[], metavar="KEY=VALUE",
-                   help="lerobot-eval --policy.KEY=VALUE in every run, recorded in the table (repeatable; e.g. "
-                        "use_amp=false: float32 where the CPU only emulates bfloat16)")
-    p.add_argument("--threads", type=positive_int, default=os.cpu_count() or 1,
-                   help="torch/OpenMP threads of the lerobot-eval runs (one at a time)")
+    p.add_argument(
+        "--policy-option",
+        type=policy_option,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="lerobot-eval --policy.KEY=VALUE in every run, recorded in the table (repeatable; e.g. "
+        "use_amp=false: float32 where the CPU only emulates bfloat16)",
+    )
+    p.add_argument(
+        "--threads",
+        type=positive_int,
+        default=os.cpu_count() or 1,
+        help="torch/OpenMP threads of the lerobot-eval runs (one at a time)",
+    )
     args = p.parse_args(argv)
     if args.out.suffix != ".json":
         p.error(f"--out must name a .json file, got {args.out}")
@@ -211,11 +277,18 @@ def main(argv: list[str] | None = None) -> int:
         if options:  # checked by LeRobot's parser now, not in each of the three runs
             from lerobot_endowam.policies.loading import policy_config
 
-            policy_type = args.policy_type or json.loads((args.checkpoint / "config.json").read_text()).get("type")
+            policy_type = args.policy_type or json.loads((args.checkpoint / "config.json").read_text()).get(
+                "type"
+            )
             policy_config(policy_type, args.checkpoint, options)
-        stamp = {"policy": os.path.abspath(name) if args.checkpoint is not None else name,
-                 "episodes": args.episodes, "seed": args.seed, "batch_size": args.batch_size,
-                 "device": args.device, "policy_options": list(options)}
+        stamp = {
+            "policy": os.path.abspath(name) if args.checkpoint is not None else name,
+            "episodes": args.episodes,
+            "seed": args.seed,
+            "batch_size": args.batch_size,
+            "device": args.device,
+            "policy_options": list(options),
+        }
         claim_work_dir(args.work_dir, stamp)
     except ValueError as e:
         p.error(str(e))
@@ -227,17 +300,23 @@ def main(argv: list[str] | None = None) -> int:
         for j in failed:
             print(f"{j.name} failed; the end of {j.log}:\n{log_tail(j.log)}")
         return 1
-    result = tabulate({run.instruction_target: run.episodes() for run in runs},
-                         seeds=list(range(args.seed, args.seed + args.episodes)))
+    result = tabulate(
+        {run.instruction_target: run.episodes() for run in runs},
+        seeds=list(range(args.seed, args.seed + args.episodes)),
+    )
     # Named as given, an absolute path relative to here (no machine paths in results).
-    result["policy"] = os.path.relpath(name) if args.checkpoint is not None and args.checkpoint.is_absolute() else name
+    result["policy"] = (
+        os.path.relpath(name) if args.checkpoint is not None and args.checkpoint.is_absolute() else name
+    )
     who = f"--checkpoint {result['policy']}" if args.checkpoint is not None else f"--policy-type {name}"
     result["policy_options"] = list(options)
     # Outcomes of the same seeds differ between CPUs; runs reused from the work folder were made
     # wherever that folder's probe ran.
     result["machine"] = cpu_description() if args.device == "cpu" else f"device {args.device}"
-    result["command"] = f"endowam-analyze instruction_probe {who} --episodes {args.episodes} --seed {args.seed}" + "".join(
-        f" --policy-option {o}" for o in options)
+    result["command"] = (
+        f"endowam-analyze instruction_probe {who} --episodes {args.episodes} --seed {args.seed}"
+        + "".join(f" --policy-option {o}" for o in options)
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     md = markdown(result, f"Which calyx {result['policy']} enters when told each one")

@@ -29,9 +29,13 @@ from ..endomotion.rollouts import ActionNoise, Recording, record
 AXES = ("insertion", "roll", "bending")
 
 
-def labels_of(rec: Recording, detector_noise: str, noise_seed: int, rule: LabelRule) -> tuple[np.ndarray, np.ndarray]:
+def labels_of(
+    rec: Recording, detector_noise: str, noise_seed: int, rule: LabelRule
+) -> tuple[np.ndarray, np.ndarray]:
     """(T, 3) bins and (T,) validity of one annotation of a recording, as the builder labels it."""
-    _, labels = roll_labels(rec, annotate(rec, annotator_config(detector_noise), stream=noise_seed), 0.0, rule)
+    _, labels = roll_labels(
+        rec, annotate(rec, annotator_config(detector_noise), stream=noise_seed), 0.0, rule
+    )
     return labels.bins, labels.valid[:, 0] > 0
 
 
@@ -47,8 +51,15 @@ def agreement(task: str, seeds: list[int], image_size: int = 128, n_bins: int | 
         for seed in seeds:
             rec = record(env, seed, ActionNoise())
             frames += len(rec)
-            draws = {name: labels_of(rec, noise, k, rule)
-                     for name, noise, k in (("a", "realistic", 1), ("b", "realistic", 2), ("o1", "off", 3), ("o2", "off", 4))}
+            draws = {
+                name: labels_of(rec, noise, k, rule)
+                for name, noise, k in (
+                    ("a", "realistic", 1),
+                    ("b", "realistic", 2),
+                    ("o1", "off", 3),
+                    ("o2", "off", 4),
+                )
+            }
             for pair, (x, y) in zip(pairs, (("a", "b"), ("a", "o1"), ("o1", "o2")), strict=True):
                 (bx, vx), (by, vy) = draws[x], draws[y]
                 both = vx & vy
@@ -76,7 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     seeds = list(range(args.seed, args.seed + args.episodes))
     if any(s in EVAL_SEEDS for s in seeds):
-        p.error(f"--seed/--episodes reach the evaluation protocol's seeds {EVAL_SEEDS.start}-{EVAL_SEEDS.stop - 1}")
+        p.error(
+            f"--seed/--episodes reach the evaluation protocol's seeds {EVAL_SEEDS.start}-{EVAL_SEEDS.stop - 1}"
+        )
     for task in args.tasks:
         print(json.dumps(agreement(task, seeds, args.image_size, args.bins)), flush=True)
     return 0

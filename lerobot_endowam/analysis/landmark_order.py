@@ -35,8 +35,10 @@ def landmark_depths(task: str, seeds: range) -> list[dict]:
     from lerobot_env_endoscope.procedures import check_task
 
     if task not in ORDERED_TASKS:
-        raise ValueError(f"{task!r}: the look-alike is told apart by order only in {ORDERED_TASKS} "
-                         "(ureteroscopy's lies in another calyx, named by the branch)")
+        raise ValueError(
+            f"{task!r}: the look-alike is told apart by order only in {ORDERED_TASKS} "
+            "(ureteroscopy's lies in another calyx, named by the branch)"
+        )
     spec = check_task(task)
     rows = []
     for seed in seeds:
@@ -45,8 +47,14 @@ def landmark_depths(task: str, seeds: range) -> list[dict]:
         lookalike = next(lm for lm in lumen.landmarks if not lm.is_target)
         if target.tube != "main" or lookalike.tube != "main":
             raise ValueError(f"{task} seed {seed}: a landmark off the main lumen; its depth is not an order")
-        rows.append({"seed": seed, "choice": lumen.target_choice, "target_mm": target.s - lumen.entrance_s,
-                     "lookalike_mm": lookalike.s - lumen.entrance_s})
+        rows.append(
+            {
+                "seed": seed,
+                "choice": lumen.target_choice,
+                "target_mm": target.s - lumen.entrance_s,
+                "lookalike_mm": lookalike.s - lumen.entrance_s,
+            }
+        )
     return rows
 
 
@@ -70,27 +78,42 @@ def summary(task: str, seeds: range) -> dict:
         sel = [r for r in rows if r["choice"] == choice]
         t = np.array([r["target_mm"] for r in sel])
         d = np.array([r["lookalike_mm"] for r in sel])
-        out[choice] = {"lumens": len(sel), "target_mm": [float(t.min()), float(t.max())],
-                       "lookalike_mm": [float(d.min()), float(d.max())], **best_threshold(t, d)}
+        out[choice] = {
+            "lumens": len(sel),
+            "target_mm": [float(t.min()), float(t.max())],
+            "lookalike_mm": [float(d.min()), float(d.max())],
+            **best_threshold(t, d),
+        }
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="endowam-analyze landmark_order", description=__doc__.split("\n")[0])
-    p.add_argument("--seeds", nargs=2, type=int, default=(3000, 1000), metavar=("START", "COUNT"),
-                   help="lumens from these seeds (development seeds by default)")
+    p.add_argument(
+        "--seeds",
+        nargs=2,
+        type=int,
+        default=(3000, 1000),
+        metavar=("START", "COUNT"),
+        help="lumens from these seeds (development seeds by default)",
+    )
     p.add_argument("--out", type=Path, default=None, help="also write the numbers to this JSON file")
     args = p.parse_args(argv)
     start, count = args.seeds
     if count < 1 or start < 0:
         p.error("--seeds START COUNT: START >= 0, COUNT >= 1")
     seeds = range(start, start + count)
-    result = {"seeds": [start, start + count - 1], "tasks": {task: summary(task, seeds) for task in ORDERED_TASKS}}
+    result = {
+        "seeds": [start, start + count - 1],
+        "tasks": {task: summary(task, seeds) for task in ORDERED_TASKS},
+    }
     for task, per_choice in result["tasks"].items():
         for choice, r in per_choice.items():
-            print(f"{task:13s} {choice:8s} {r['lumens']:4d} lumens: target {r['target_mm'][0]:.0f}-{r['target_mm'][1]:.0f} mm, "
-                  f"look-alike {r['lookalike_mm'][0]:.0f}-{r['lookalike_mm'][1]:.0f} mm past the orifice; "
-                  f"one threshold at {r['threshold_mm']:.1f} mm separates {100 * r['separated']:.1f} %")
+            print(
+                f"{task:13s} {choice:8s} {r['lumens']:4d} lumens: target {r['target_mm'][0]:.0f}-{r['target_mm'][1]:.0f} mm, "
+                f"look-alike {r['lookalike_mm'][0]:.0f}-{r['lookalike_mm'][1]:.0f} mm past the orifice; "
+                f"one threshold at {r['threshold_mm']:.1f} mm separates {100 * r['separated']:.1f} %"
+            )
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=2) + "\n")

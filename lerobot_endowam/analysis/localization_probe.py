@@ -52,17 +52,25 @@ def region_kinds(heldout_root: Path) -> dict[tuple[int, int], list[str]]:
 
     plan = json.loads((heldout_root / BUILD_INFO).read_text())["plan"]
     if plan.get("every_target"):  # its recordings are told apart by their target, not by their seed
-        raise ValueError(f"{heldout_root} was built with --every-target; the probe re-records each seed once: "
-                         "build the held-out set without it")
-    ours = BuildConfig(root=heldout_root, repo_id=plan["repo_id"], episodes_per_task=1, image_size=plan["image_size"])
+        raise ValueError(
+            f"{heldout_root} was built with --every-target; the probe re-records each seed once: "
+            "build the held-out set without it"
+        )
+    ours = BuildConfig(
+        root=heldout_root, repo_id=plan["repo_id"], episodes_per_task=1, image_size=plan["image_size"]
+    )
     for key in ("noise", "annotator", "labels"):
         mine = ours.plan()[key]
         if key == "labels" and not set(plan[key]) <= set(mine):
-            raise ValueError(f"{heldout_root} holds tasks this version does not know: {sorted(set(plan[key]) - set(mine))}")
+            raise ValueError(
+                f"{heldout_root} holds tasks this version does not know: {sorted(set(plan[key]) - set(mine))}"
+            )
         mine = {t: mine[t] for t in plan[key]} if key == "labels" else mine
         if mine != plan[key]:
-            raise ValueError(f"{heldout_root} was built with another {key} than this version's defaults; "
-                             "rebuild it with endowam-build-dataset to probe it")  # fmt: skip
+            raise ValueError(
+                f"{heldout_root} was built with another {key} than this version's defaults; "
+                "rebuild it with endowam-build-dataset to probe it"
+            )
     frames = pd.concat(pd.read_parquet(f) for f in sorted((heldout_root / "data").glob("*/*.parquet")))
     roll0 = frames[frames[schema.ROLL_INDEX] == 0]
     lengths = roll0.groupby([schema.PROCEDURE, schema.SOURCE_SEED]).size()
@@ -73,14 +81,17 @@ def region_kinds(heldout_root: Path) -> dict[tuple[int, int], list[str]]:
         rec = record(env, int(seed), ours.noise)
         env.close()
         if len(rec) != n:
-            raise RuntimeError(f"re-recording {PROCEDURES[int(proc)]} seed {seed} gave {len(rec)} frames, the build "
-                               f"has {n}: not the same simulation; rebuild {heldout_root} with this version")  # fmt: skip
+            raise RuntimeError(
+                f"re-recording {PROCEDURES[int(proc)]} seed {seed} gave {len(rec)} frames, the build "
+                f"has {n}: not the same simulation; rebuild {heldout_root} with this version"
+            )
         out[(int(proc), int(seed))] = list(annotate(rec, ours.annotator).kinds)
     return out
 
 
 def _probe(train: dict, test: dict, which: str, epochs: int, seed: int = 0) -> np.ndarray:
     """MLP(box + state + procedure) -> 5-bin labels, trained on `train`; (N_test, 3) hits on `test`."""
+
     def inputs(d):
         box = d["pred"] if which == "predicted" else d["obb"] * d["box_valid"][:, None]
         proc = np.eye(3, dtype=np.float32)[d["proc"].astype(int)]
@@ -89,8 +100,13 @@ def _probe(train: dict, test: dict, which: str, epochs: int, seed: int = 0) -> n
     g = torch.Generator().manual_seed(seed)
     x, y, m = inputs(train), torch.as_tensor(train["bins"]).long(), torch.as_tensor(train["label_valid"])
     mu, sd = x.mean(0), x.std(0) + 1e-6
-    net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], 128), torch.nn.GELU(), torch.nn.Linear(128, 128),
-                              torch.nn.GELU(), torch.nn.Linear(128, 15))  # fmt: skip
+    net = torch.nn.Sequential(
+        torch.nn.Linear(x.shape[1], 128),
+        torch.nn.GELU(),
+        torch.nn.Linear(128, 128),
+        torch.nn.GELU(),
+        torch.nn.Linear(128, 15),
+    )
     torch.nn.init.zeros_(net[-1].bias)
     opt = torch.optim.Adam(net.parameters(), 1e-3)
     for _ in range(epochs):
@@ -113,8 +129,14 @@ def _acc(hits: np.ndarray, valid: np.ndarray) -> list[float] | None:
     return None if (n == 0).all() else [round(float(v), 3) for v in (hits * valid).sum(0) / np.maximum(n, 1)]
 
 
-def probe(checkpoint: Path, heldout_root: Path, train_root: Path, train_samples: int = 6000,
-          heldout_samples: int = 4000, epochs: int = 100) -> dict:  # fmt: skip
+def probe(
+    checkpoint: Path,
+    heldout_root: Path,
+    train_root: Path,
+    train_samples: int = 6000,
+    heldout_samples: int = 4000,
+    epochs: int = 100,
+) -> dict:
     from lerobot.policies.factory import make_pre_post_processors
 
     from lerobot_endowam.policies.endowam.modeling_endowam import EndoWAMPolicy
@@ -134,7 +156,12 @@ def probe(checkpoint: Path, heldout_root: Path, train_root: Path, train_samples:
 
     kinds = region_kinds(heldout_root)
     test, train = load(heldout_root, heldout_samples), load(train_root, train_samples)
-    region = np.array([kinds[(int(p), int(s))][int(f)] for p, s, f in zip(test["proc"], test["seed"], test["frame"], strict=True)])
+    region = np.array(
+        [
+            kinds[(int(p), int(s))][int(f)]
+            for p, s, f in zip(test["proc"], test["seed"], test["frame"], strict=True)
+        ]
+    )
     err = test["box_err"]
     probes = {w: _probe(train, test, w, epochs) for w in ("annotated", "predicted")}
     rows = []
@@ -144,34 +171,57 @@ def probe(checkpoint: Path, heldout_root: Path, train_root: Path, train_samples:
             if not sel.any():
                 continue
             boxed = sel & (test["box_valid"] > 0.5)
-            rows.append({
-                "phase": phase, "region": kind, "frames": int(sel.sum()),
-                "accuracy": _acc(test["hit"][sel], test["label_valid"][sel]),
-                "box_centre_error_median": round(float(np.median(err[boxed])), 4) if boxed.any() else None,
-                "probe_annotated": _acc(probes["annotated"][sel], test["label_valid"][sel]),
-                "probe_predicted": _acc(probes["predicted"][sel], test["label_valid"][sel]),
-            })  # fmt: skip
-    return {"checkpoint": str(checkpoint), "heldout_frames": len(region), "train_frames": len(train["phase"]),
-            "rows": rows}  # fmt: skip
+            rows.append(
+                {
+                    "phase": phase,
+                    "region": kind,
+                    "frames": int(sel.sum()),
+                    "accuracy": _acc(test["hit"][sel], test["label_valid"][sel]),
+                    "box_centre_error_median": round(float(np.median(err[boxed])), 4)
+                    if boxed.any()
+                    else None,
+                    "probe_annotated": _acc(probes["annotated"][sel], test["label_valid"][sel]),
+                    "probe_predicted": _acc(probes["predicted"][sel], test["label_valid"][sel]),
+                }
+            )
+    return {
+        "checkpoint": str(checkpoint),
+        "heldout_frames": len(region),
+        "train_frames": len(train["phase"]),
+        "rows": rows,
+    }
 
 
 def print_table(result: dict) -> None:
     def fmt(v):
         return "-" if v is None else " / ".join(f"{x:.2f}" for x in v) if isinstance(v, list) else f"{v:.3f}"
 
-    print("| phase | region | frames | accuracy | box error | probe on annotated box | probe on predicted box |")
+    print(
+        "| phase | region | frames | accuracy | box error | probe on annotated box | probe on predicted box |"
+    )
     print("|---|---|---:|---|---:|---|---|")
     for r in result["rows"]:
-        print(f"| {r['phase']} | {r['region']} | {r['frames']} | {fmt(r['accuracy'])} | "
-              f"{fmt(r['box_centre_error_median'])} | {fmt(r['probe_annotated'])} | {fmt(r['probe_predicted'])} |")
+        print(
+            f"| {r['phase']} | {r['region']} | {r['frames']} | {fmt(r['accuracy'])} | "
+            f"{fmt(r['box_centre_error_median'])} | {fmt(r['probe_annotated'])} | {fmt(r['probe_predicted'])} |"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="endowam-analyze localization_probe", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", type=Path, required=True, help="an EndoWAM pretrained_model with a box head")
-    p.add_argument("--heldout", type=Path, required=True, help="held-out EndoMotion build (re-recorded for regions)")
-    p.add_argument("--train", type=Path, required=True, help="the training build (the probe's training frames)")
+    p = argparse.ArgumentParser(
+        prog="endowam-analyze localization_probe",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--checkpoint", type=Path, required=True, help="an EndoWAM pretrained_model with a box head"
+    )
+    p.add_argument(
+        "--heldout", type=Path, required=True, help="held-out EndoMotion build (re-recorded for regions)"
+    )
+    p.add_argument(
+        "--train", type=Path, required=True, help="the training build (the probe's training frames)"
+    )
     p.add_argument("--train-samples", type=positive_int, default=6000)
     p.add_argument("--heldout-samples", type=positive_int, default=4000)
     p.add_argument("--epochs", type=positive_int, default=100, help="probe MLP epochs")
@@ -183,8 +233,9 @@ def main(argv: list[str] | None = None) -> int:
         if not (getattr(args, name) / "meta" / "info.json").is_file():
             p.error(f"--{name} {getattr(args, name)} is not a LeRobotDataset (no meta/info.json)")
     try:
-        result = probe(args.checkpoint, args.heldout, args.train, args.train_samples, args.heldout_samples,
-                       args.epochs)
+        result = probe(
+            args.checkpoint, args.heldout, args.train, args.train_samples, args.heldout_samples, args.epochs
+        )
     except ValueError as e:
         p.error(str(e))
     print_table(result)

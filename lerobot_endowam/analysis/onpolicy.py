@@ -65,8 +65,15 @@ class Rollout:
     approach: dict  # closest_approach() under the env's Rules
 
 
-def rollout(env: EndoscopeEnv, seed: int, act: Act, n_bins: int, config: AnnotatorConfig = AnnotatorConfig(),
-            oracle_axes: tuple[str, ...] = (), rule_options: dict | None = None) -> Rollout:
+def rollout(
+    env: EndoscopeEnv,
+    seed: int,
+    act: Act,
+    n_bins: int,
+    config: AnnotatorConfig = AnnotatorConfig(),
+    oracle_axes: tuple[str, ...] = (),
+    rule_options: dict | None = None,
+) -> Rollout:
     """Drive one episode with `act` (its `reset()` first, if it has one), labelling each frame it
     sees with the rule (`n_bins` per axis; `rule_options`: LabelRule fields beyond the bins, those a
     policy's labels were built with). On `oracle_axes` the env executes the rule's bins instead of
@@ -86,15 +93,27 @@ def rollout(env: EndoscopeEnv, seed: int, act: Act, n_bins: int, config: Annotat
         in_view.append(v)
         cmd = np.asarray(act(obs, env.task_description), dtype=np.float64)
         if cmd.shape != (3,) or not np.isfinite(cmd).all():
-            raise ValueError(f"the policy returned {cmd!r}; expected 3 finite numbers (insertion, roll, bending)")
+            raise ValueError(
+                f"the policy returned {cmd!r}; expected 3 finite numbers (insertion, roll, bending)"
+            )
         policy_bins.append(to_bins(np.clip(cmd, -1.0, 1.0), n_bins))
         cmd[oracle] = from_bins(rule_bins[-1], n_bins)[oracle]
         obs, _, term, trunc, info = env.step(cmd.astype(np.float32))
         if term or trunc:
             break
     dist, offset, in_view = np.asarray(dist), np.asarray(offset), np.asarray(in_view)
-    return Rollout(env.task, seed, info["outcome"], np.asarray(phases), np.stack(rule_bins), np.stack(policy_bins),
-                   dist, offset, in_view, closest_approach(dist, offset, in_view, env.rules))
+    return Rollout(
+        env.task,
+        seed,
+        info["outcome"],
+        np.asarray(phases),
+        np.stack(rule_bins),
+        np.stack(policy_bins),
+        dist,
+        offset,
+        in_view,
+        closest_approach(dist, offset, in_view, env.rules),
+    )
 
 
 def check_oracle_axes(axes: tuple[str, ...]) -> list[int]:
@@ -146,9 +165,13 @@ def closest_approach(distance_mm: np.ndarray, offset: np.ndarray, in_view: np.nd
         longest = max(longest, run)
     return {
         "closest_mm": round(float(distance_mm[k]), 2),
-        "offset_at_closest": round(float(offset[k]), 3) if in_view[k] else None,  # None: out of the field of view
-        "in_view_at_closest": bool(in_view[k]), "steps_reached": int(reached.sum()),
-        "steps_centred": int(centred.sum()), "longest_centred_run": longest,
+        "offset_at_closest": round(float(offset[k]), 3)
+        if in_view[k]
+        else None,  # None: out of the field of view
+        "in_view_at_closest": bool(in_view[k]),
+        "steps_reached": int(reached.sum()),
+        "steps_centred": int(centred.sum()),
+        "longest_centred_run": longest,
     }
 
 
@@ -164,15 +187,30 @@ def summarize(rollouts: list[Rollout], n_bins: int) -> dict:
         ph = np.concatenate([r.phases for r in rs])
         counts = collections.Counter(r.outcome for r in rs)
         out[task] = {
-            "episodes": len(rs), "success_rate": counts["success"] / len(rs),
+            "episodes": len(rs),
+            "success_rate": counts["success"] / len(rs),
             "outcomes": {k: counts.get(k, 0) for k in OUTCOMES if k != "running"},
             "agreement": agreement(rule, pol, n_bins),
-            "agreement_by_phase": {name: agreement(rule[ph == i], pol[ph == i], n_bins)
-                                   for i, name in enumerate(PHASES) if (ph == i).any()},
-            "confusion_by_phase": {name: confusion(rule[ph == i], pol[ph == i], n_bins)
-                                   for i, name in enumerate(PHASES) if (ph == i).any()},
-            "episodes_detail": [{"seed": r.seed, "outcome": r.outcome, "final_phase": PHASES[int(r.phases[-1])],
-                                 "steps": len(r.phases), **r.approach} for r in rs],
+            "agreement_by_phase": {
+                name: agreement(rule[ph == i], pol[ph == i], n_bins)
+                for i, name in enumerate(PHASES)
+                if (ph == i).any()
+            },
+            "confusion_by_phase": {
+                name: confusion(rule[ph == i], pol[ph == i], n_bins)
+                for i, name in enumerate(PHASES)
+                if (ph == i).any()
+            },
+            "episodes_detail": [
+                {
+                    "seed": r.seed,
+                    "outcome": r.outcome,
+                    "final_phase": PHASES[int(r.phases[-1])],
+                    "steps": len(r.phases),
+                    **r.approach,
+                }
+                for r in rs
+            ],
         }
     return out
 
@@ -180,28 +218,49 @@ def summarize(rollouts: list[Rollout], n_bins: int) -> dict:
 def markdown(report: dict) -> str:
     """The report as two tables: agreement per procedure and phase, and the near misses."""
     oracle = report.get("oracle_axes") or []
-    lines = [f"{report['checkpoint']}, seeds {report['seeds'][0]}-{report['seeds'][1]}"
-             + (f", the rule driving {' + '.join(oracle)}" if oracle else "") + ": success "
-             + ", ".join(f"{task} {t['outcomes']['success']}/{t['episodes']}" for task, t in report["per_task"].items()),
-             "", "| procedure | phase | frames | exact ins/roll/bend | opposite ins/roll/bend |", "|---|---|---:|---|---|"]
+    lines = [
+        f"{report['checkpoint']}, seeds {report['seeds'][0]}-{report['seeds'][1]}"
+        + (f", the rule driving {' + '.join(oracle)}" if oracle else "")
+        + ": success "
+        + ", ".join(
+            f"{task} {t['outcomes']['success']}/{t['episodes']}" for task, t in report["per_task"].items()
+        ),
+        "",
+        "| procedure | phase | frames | exact ins/roll/bend | opposite ins/roll/bend |",
+        "|---|---|---:|---|---|",
+    ]
     for task, t in report["per_task"].items():
         for phase, a in t["agreement_by_phase"].items():
-            lines.append(f"| {task} | {phase} | {a['frames']} | "
-                         + "/".join(f"{a[x]['exact']:.2f}" for x in AXES) + " | "
-                         + "/".join(f"{a[x]['opposite']:.2f}" for x in AXES) + " |")
-    lines += ["", "| procedure | seed | outcome | final phase | closest mm | offset there | steps reached | centred "
-              "| longest centred run |", "|---|---:|---|---|---:|---:|---:|---:|---:|"]
+            lines.append(
+                f"| {task} | {phase} | {a['frames']} | "
+                + "/".join(f"{a[x]['exact']:.2f}" for x in AXES)
+                + " | "
+                + "/".join(f"{a[x]['opposite']:.2f}" for x in AXES)
+                + " |"
+            )
+    lines += [
+        "",
+        "| procedure | seed | outcome | final phase | closest mm | offset there | steps reached | centred "
+        "| longest centred run |",
+        "|---|---:|---|---|---:|---:|---:|---:|---:|",
+    ]
     for task, t in report["per_task"].items():
         for e in t["episodes_detail"]:
-            lines.append(f"| {task} | {e['seed']} | {e['outcome']} | {e['final_phase']} | {e['closest_mm']} | "
-                         f"{'out of view' if e['offset_at_closest'] is None else e['offset_at_closest']} | {e['steps_reached']} | {e['steps_centred']} | "
-                         f"{e['longest_centred_run']} |")
+            lines.append(
+                f"| {task} | {e['seed']} | {e['outcome']} | {e['final_phase']} | {e['closest_mm']} | "
+                f"{'out of view' if e['offset_at_closest'] is None else e['offset_at_closest']} | {e['steps_reached']} | {e['steps_centred']} | "
+                f"{e['longest_centred_run']} |"
+            )
     if not any(t.get("confusion_by_phase") for t in report["per_task"].values()):
         return "\n".join(lines) + "\n"  # a report from before the confusion was recorded
     n_bins = report["bins"]
-    lines += ["", "Bending, the rule's bin (rows) against the policy's (columns), steps per phase:", "",
-              "| procedure | phase | rule bin | " + " | ".join(f"policy {b}" for b in range(n_bins)) + " |",
-              "|---|---|---:|" + "---:|" * n_bins]
+    lines += [
+        "",
+        "Bending, the rule's bin (rows) against the policy's (columns), steps per phase:",
+        "",
+        "| procedure | phase | rule bin | " + " | ".join(f"policy {b}" for b in range(n_bins)) + " |",
+        "|---|---|---:|" + "---:|" * n_bins,
+    ]
     for task, t in report["per_task"].items():
         for phase, c in t.get("confusion_by_phase", {}).items():
             for b, row in enumerate(c["bending"]):
@@ -211,8 +270,10 @@ def markdown(report: dict) -> str:
 
 def check_dev_seeds(seed: int, episodes: int) -> None:
     if seed < 2000 and seed + episodes > 1000:
-        raise ValueError(f"seeds {seed}..{seed + episodes - 1} overlap the evaluation protocol's 1000-1999; "
-                         f"diagnose on development seeds ({DEV_SEED}+) so that no choice reads the protocol")
+        raise ValueError(
+            f"seeds {seed}..{seed + episodes - 1} overlap the evaluation protocol's 1000-1999; "
+            f"diagnose on development seeds ({DEV_SEED}+) so that no choice reads the protocol"
+        )
 
 
 def check_run(seed: int, episodes: int, oracle_axes: tuple[str, ...], rule_options: dict | None) -> None:
@@ -222,9 +283,18 @@ def check_run(seed: int, episodes: int, oracle_axes: tuple[str, ...], rule_optio
     LabelRule(**(rule_options or {}))
 
 
-def report(checkpoint: Path, tasks: tuple[str, ...] = PROCEDURES, episodes: int = 8, seed: int = DEV_SEED,
-           config: AnnotatorConfig = AnnotatorConfig(), image_size: int = 128, max_episode_steps: int | None = None,
-           progress: bool = True, oracle_axes: tuple[str, ...] = (), rule_options: dict | None = None) -> dict:
+def report(
+    checkpoint: Path,
+    tasks: tuple[str, ...] = PROCEDURES,
+    episodes: int = 8,
+    seed: int = DEV_SEED,
+    config: AnnotatorConfig = AnnotatorConfig(),
+    image_size: int = 128,
+    max_episode_steps: int | None = None,
+    progress: bool = True,
+    oracle_axes: tuple[str, ...] = (),
+    rule_options: dict | None = None,
+) -> dict:
     """Roll the saved policy at `checkpoint` (a pretrained_model folder, or a frame CNN saved by
     endowam-analyze pixel_probe --save-net) out on `episodes` seeds per procedure from `seed`
     (`max_episode_steps`: cut each episode short there, a timeout; None: the procedure's limit;
@@ -235,18 +305,54 @@ def report(checkpoint: Path, tasks: tuple[str, ...] = PROCEDURES, episodes: int 
     check_run(seed, episodes, oracle_axes, rule_options)  # before any weights are loaded
     if is_probe_file(checkpoint):
         net = load_probe(checkpoint)
-        return drive(lambda task: ProbeDriver(net, task), str(checkpoint), net.n_bins, tasks, episodes, seed, config,
-                     image_size, max_episode_steps, progress, oracle_axes, rule_options)  # fmt: skip
+        return drive(
+            lambda task: ProbeDriver(net, task),
+            str(checkpoint),
+            net.n_bins,
+            tasks,
+            episodes,
+            seed,
+            config,
+            image_size,
+            max_episode_steps,
+            progress,
+            oracle_axes,
+            rule_options,
+        )
     driver = PolicyDriver(checkpoint)
-    n_bins = int(getattr(driver.policy.config, "n_bins", LabelRule.n_bins))  # a continuous policy: the rule's bins
-    return drive(lambda task: driver, str(checkpoint), n_bins, tasks, episodes, seed, config, image_size,
-                 max_episode_steps, progress, oracle_axes, rule_options)
+    n_bins = int(
+        getattr(driver.policy.config, "n_bins", LabelRule.n_bins)
+    )  # a continuous policy: the rule's bins
+    return drive(
+        lambda task: driver,
+        str(checkpoint),
+        n_bins,
+        tasks,
+        episodes,
+        seed,
+        config,
+        image_size,
+        max_episode_steps,
+        progress,
+        oracle_axes,
+        rule_options,
+    )
 
 
-def drive(make_act: Callable[[str], Act], name: str, n_bins: int, tasks: tuple[str, ...] = PROCEDURES,
-          episodes: int = 8, seed: int = DEV_SEED, config: AnnotatorConfig = AnnotatorConfig(), image_size: int = 128,
-          max_episode_steps: int | None = None, progress: bool = True, oracle_axes: tuple[str, ...] = (),
-          rule_options: dict | None = None) -> dict:
+def drive(
+    make_act: Callable[[str], Act],
+    name: str,
+    n_bins: int,
+    tasks: tuple[str, ...] = PROCEDURES,
+    episodes: int = 8,
+    seed: int = DEV_SEED,
+    config: AnnotatorConfig = AnnotatorConfig(),
+    image_size: int = 128,
+    max_episode_steps: int | None = None,
+    progress: bool = True,
+    oracle_axes: tuple[str, ...] = (),
+    rule_options: dict | None = None,
+) -> dict:
     """The report of any controller: `make_act(task)` gives the one that drives that procedure."""
     from tqdm import tqdm
 
@@ -267,9 +373,15 @@ def drive(make_act: Callable[[str], Act], name: str, n_bins: int, tasks: tuple[s
                     bar.update()
             finally:
                 env.close()
-    return {"checkpoint": name, "seeds": [seed, seed + episodes - 1], "bins": n_bins, "oracle_axes": list(oracle_axes),
-            "rule_options": dict(rule_options or {}),
-            "max_episode_steps": max_episode_steps, "per_task": summarize(rollouts, n_bins)}
+    return {
+        "checkpoint": name,
+        "seeds": [seed, seed + episodes - 1],
+        "bins": n_bins,
+        "oracle_axes": list(oracle_axes),
+        "rule_options": dict(rule_options or {}),
+        "max_episode_steps": max_episode_steps,
+        "per_task": summarize(rollouts, n_bins),
+    }
 
 
 def write(rep: dict, out: Path) -> None:
@@ -284,30 +396,58 @@ def main(argv: list[str] | None = None) -> int:
     from lerobot_env_endoscope.procedures import PROCEDURES
     from lerobot_env_endoscope.steering import AXES
 
-    p = argparse.ArgumentParser(prog="endowam-analyze onpolicy", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model folder (config + model.safetensors) or a saved pixel probe file")
+    p = argparse.ArgumentParser(
+        prog="endowam-analyze onpolicy",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--checkpoint",
+        type=Path,
+        required=True,
+        help="a pretrained_model folder (config + model.safetensors) or a saved pixel probe file",
+    )
     p.add_argument("--out", type=Path, required=True, help="writes <out> (JSON) and <out> with .md (tables)")
     p.add_argument("--tasks", nargs="+", default=list(PROCEDURES), choices=PROCEDURES, metavar="TASK")
     p.add_argument("--episodes", type=positive_int, default=8, help="rollouts per procedure")
     p.add_argument("--seed", type=int, default=3000, help="first development seed (3000+)")
-    p.add_argument("--detector-noise", choices=sorted(DETECTOR_NOISE), default="realistic",
-                   help="the observing annotator's detector errors (default realistic, as endowam-analyze rule_closed_loop)")
-    p.add_argument("--image-size", type=image_size, default=128, help="the env's render size (the registered env's 128)")
-    p.add_argument("--max-episode-steps", type=positive_int, default=None,
-                   help="cut each episode short (a timeout) for a quick look; default the procedure's limit")
-    p.add_argument("--oracle-axes", nargs="+", default=[], choices=AXES, metavar="AXIS",
-                   help="the rule drives these axes instead of the policy (insertion, roll, bending): which "
-                        "axis's errors cost the episodes; the policy's own bins are still the ones compared")
-    add_rule_options(p)  # the rule that observes (and drives --oracle-axes): the one the policy's labels came from
+    p.add_argument(
+        "--detector-noise",
+        choices=sorted(DETECTOR_NOISE),
+        default="realistic",
+        help="the observing annotator's detector errors (default realistic, as endowam-analyze rule_closed_loop)",
+    )
+    p.add_argument(
+        "--image-size", type=image_size, default=128, help="the env's render size (the registered env's 128)"
+    )
+    p.add_argument(
+        "--max-episode-steps",
+        type=positive_int,
+        default=None,
+        help="cut each episode short (a timeout) for a quick look; default the procedure's limit",
+    )
+    p.add_argument(
+        "--oracle-axes",
+        nargs="+",
+        default=[],
+        choices=AXES,
+        metavar="AXIS",
+        help="the rule drives these axes instead of the policy (insertion, roll, bending): which "
+        "axis's errors cost the episodes; the policy's own bins are still the ones compared",
+    )
+    add_rule_options(
+        p
+    )  # the rule that observes (and drives --oracle-axes): the one the policy's labels came from
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     options = rule_options(p, args)
     if args.out.suffix != ".json":
         p.error(f"--out must name a .json file, got {args.out}")
     if not (args.checkpoint.is_file() or (args.checkpoint / "model.safetensors").is_file()):
-        p.error(f"--checkpoint {args.checkpoint} holds no model.safetensors (a pretrained_model folder) "
-                "and is no file (a frame CNN saved by endowam-analyze pixel_probe --save-net)")
+        p.error(
+            f"--checkpoint {args.checkpoint} holds no model.safetensors (a pretrained_model folder) "
+            "and is no file (a frame CNN saved by endowam-analyze pixel_probe --save-net)"
+        )
     from lerobot_endowam.endomotion.annotate import annotator_config
 
     try:
@@ -317,9 +457,18 @@ def main(argv: list[str] | None = None) -> int:
     # The report names the checkpoint as given, relative to here when it lies below (no machine paths).
     ckpt = Path(os.path.relpath(args.checkpoint)) if args.checkpoint.is_absolute() else args.checkpoint
     try:
-        rep = report(ckpt, tuple(args.tasks), args.episodes, args.seed, annotator_config(args.detector_noise),
-                     args.image_size, args.max_episode_steps, progress=not args.no_progress,
-                     oracle_axes=tuple(args.oracle_axes), rule_options=options)
+        rep = report(
+            ckpt,
+            tuple(args.tasks),
+            args.episodes,
+            args.seed,
+            annotator_config(args.detector_noise),
+            args.image_size,
+            args.max_episode_steps,
+            progress=not args.no_progress,
+            oracle_axes=tuple(args.oracle_axes),
+            rule_options=options,
+        )
     except ValueError as e:  # a file that is no saved probe, or one of another image size
         p.error(str(e))
     rep["detector_noise"] = args.detector_noise

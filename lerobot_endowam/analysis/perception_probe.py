@@ -60,12 +60,16 @@ from ..endomotion.labels import LabelRule
 SEG_CLASSES = (SEG_WALL, SEG_TARGET, SEG_DISTRACTOR, SEG_OCCLUDER, SEG_BRANCH, SEG_NONE)  # the net's class k
 CLASS_NAMES = ("wall", "target", "distractor", "occluder", "branch", "none")  # SEG_CLASSES by name
 _SEG_OF_CLASS = np.asarray(SEG_CLASSES, dtype=np.uint8)  # the net's class index -> SEG_* (the render's)
-_CLASS_OF_SEG = np.zeros(256, dtype=np.uint8)  # SEG_* -> the net's class index (seg_to_class checks the classes)
+_CLASS_OF_SEG = np.zeros(
+    256, dtype=np.uint8
+)  # SEG_* -> the net's class index (seg_to_class checks the classes)
 _CLASS_OF_SEG[_SEG_OF_CLASS] = np.arange(len(SEG_CLASSES), dtype=np.uint8)
 DEPTH_RANGE_MM = (0.3, 400.0)  # the depth target is clipped to this (400: the renderer's far clip)
 # Every instruction the env gives: (procedure, the instructed target's description), in a fixed order.
 INSTRUCTIONS = tuple((p, where) for p in PROCEDURES for where in TARGET_CHOICES[p])
-PROBE_FORMAT = "endowam-perception-probe/1"  # the saved file's layout tag (save_net / load_net); saved files carry it
+PROBE_FORMAT = (
+    "endowam-perception-probe/1"  # the saved file's layout tag (save_net / load_net); saved files carry it
+)
 
 # (pixels HWC, instruction, the scope's insertion reading in mm) -> (seg, depth)
 Eyes = Callable[[np.ndarray, str, float], "tuple[np.ndarray, np.ndarray]"]
@@ -78,16 +82,20 @@ def instruction_index(description: str) -> int:
     for k, (proc, where) in enumerate(INSTRUCTIONS):
         if SPECS[proc].instruction.format(where=where) == description:
             return k
-    raise ValueError(f"{description!r} is none of the env's instructions; the perception probe knows the "
-                     f"{len(INSTRUCTIONS)} of {list(PROCEDURES)} (procedures.TARGET_CHOICES)")  # fmt: skip
+    raise ValueError(
+        f"{description!r} is none of the env's instructions; the perception probe knows the "
+        f"{len(INSTRUCTIONS)} of {list(PROCEDURES)} (procedures.TARGET_CHOICES)"
+    )
 
 
 def seg_to_class(seg: np.ndarray) -> np.ndarray:
     """Render classes (SEG_*) -> the net's class indices (uint8)."""
     known = np.isin(seg, SEG_CLASSES)
     if not known.all():
-        raise ValueError(f"segmentation classes {sorted(set(np.unique(seg[~known]).tolist()))} are not in SEG_CLASSES "
-                         f"{SEG_CLASSES}; extend SEG_CLASSES (and retrain) when the scene gains a class")
+        raise ValueError(
+            f"segmentation classes {sorted(set(np.unique(seg[~known]).tolist()))} are not in SEG_CLASSES "
+            f"{SEG_CLASSES}; extend SEG_CLASSES (and retrain) when the scene gains a class"
+        )
     return _CLASS_OF_SEG[seg]
 
 
@@ -102,8 +110,10 @@ def record_views(tasks: tuple[str, ...], seeds: range, image_size: int = 128, pr
     from ..endomotion.rollouts import record
 
     if any(1000 <= s < 2000 for s in seeds):
-        raise ValueError(f"seeds {seeds.start}..{seeds.stop - 1} overlap the evaluation protocol's 1000-1999; "
-                         "train the perception probe on other seeds")  # fmt: skip
+        raise ValueError(
+            f"seeds {seeds.start}..{seeds.stop - 1} overlap the evaluation protocol's 1000-1999; "
+            "train the perception probe on other seeds"
+        )
     out: dict[str, list] = {"image": [], "cls": [], "logdepth": [], "instr": [], "insertion": []}
     with tqdm(total=len(tasks) * len(seeds), desc="recording views", disable=not progress) as bar:
         for task in tasks:
@@ -113,7 +123,9 @@ def record_views(tasks: tuple[str, ...], seeds: range, image_size: int = 128, pr
                     rec = record(env, seed)
                     out["image"].append(torch.from_numpy(rec.frames).permute(0, 3, 1, 2).contiguous())
                     out["cls"].append(torch.from_numpy(seg_to_class(rec.seg)))
-                    out["logdepth"].append(torch.from_numpy(np.log(np.clip(rec.depth, *DEPTH_RANGE_MM))).half())
+                    out["logdepth"].append(
+                        torch.from_numpy(np.log(np.clip(rec.depth, *DEPTH_RANGE_MM))).half()
+                    )
                     out["instr"].append(torch.full((len(rec),), instruction_index(rec.instruction)))
                     out["insertion"].append(torch.from_numpy(rec.states[:, 0].astype(np.float32)))
                     bar.update()
@@ -153,8 +165,12 @@ class PerceptionNet(nn.Module):
         context = self.instruction(instr)
         if self.reads_insertion:
             if insertion is None:
-                raise ValueError("this perception net reads the insertion reading: pass insertion (mm) per frame")
-            context = context + self.context(torch.cat([context, insertion.float()[:, None] / INSERTION_SCALE_MM], 1))
+                raise ValueError(
+                    "this perception net reads the insertion reading: pass insertion (mm) per frame"
+                )
+            context = context + self.context(
+                torch.cat([context, insertion.float()[:, None] / INSERTION_SCALE_MM], 1)
+            )
         s4 = self.stem(image.float() / 255.0 - 0.5)
         s8 = self.down1(s4) + context[:, :, None, None]
         s16 = self.down2(s8)
@@ -163,14 +179,17 @@ class PerceptionNet(nn.Module):
         out = F.interpolate(self.head(x), size=image.shape[-2:], mode="bilinear")
         return out[:, :-1], out[:, -1]
 
-    def perceive(self, pixels: np.ndarray, description: str,
-                 insertion_mm: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def perceive(
+        self, pixels: np.ndarray, description: str, insertion_mm: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """An env frame (H, W, 3 uint8), its instruction and the insertion reading (`agent_pos[0]`;
         needed by a net that `reads_insertion`, unread otherwise) -> (SEG_* classes, depth mm), as
         the env's `render_annotations` returns them."""
         if pixels.shape != (self.image_size, self.image_size, 3):
-            raise ValueError(f"the perception probe reads {self.image_size} px RGB frames, got {pixels.shape}; "
-                             f"make the env at image_size={self.image_size}")
+            raise ValueError(
+                f"the perception probe reads {self.image_size} px RGB frames, got {pixels.shape}; "
+                f"make the env at image_size={self.image_size}"
+            )
         image = torch.from_numpy(np.ascontiguousarray(pixels)).permute(2, 0, 1)[None]
         with torch.inference_mode():
             insertion = None if insertion_mm is None else torch.tensor([float(insertion_mm)])
@@ -205,7 +224,10 @@ def heldout_scores(net: PerceptionNet, views: dict) -> dict:
             inter[k] += ((pred == k) & (true == k)).sum().item()
             union[k] += ((pred == k) | (true == k)).sum().item()
         errors.append((logdepth - views["logdepth"][p].float()).abs().flatten()[::7])
-    iou = {name: (round(float(inter[k] / union[k]), 3) if union[k] else None) for k, name in enumerate(CLASS_NAMES)}
+    iou = {
+        name: (round(float(inter[k] / union[k]), 3) if union[k] else None)
+        for k, name in enumerate(CLASS_NAMES)
+    }
     return {"iou": iou, "depth_log_error_median_x100": round(float(torch.cat(errors).median()) * 100, 1)}
 
 
@@ -234,10 +256,14 @@ def region_scores(pred: np.ndarray, true: np.ndarray) -> dict:
                 both += 1
                 dist.append(float(np.hypot(*np.subtract(view_offset(a.obb), view_offset(b.obb)))))
         if shown or found:
-            out[name] = {"frames_shown": shown, "recall": round(both / shown, 3) if shown else None,
-                         "found_not_shown": found - both, "precision": round(both / found, 3) if found else None,
-                         "centre_error_median": round(float(np.median(dist)), 3) if dist else None,
-                         "centre_error_above_0.2": int(np.sum(np.asarray(dist) > 0.2))}  # fmt: skip
+            out[name] = {
+                "frames_shown": shown,
+                "recall": round(both / shown, 3) if shown else None,
+                "found_not_shown": found - both,
+                "precision": round(both / found, 3) if found else None,
+                "centre_error_median": round(float(np.median(dist)), 3) if dist else None,
+                "centre_error_above_0.2": int(np.sum(np.asarray(dist) > 0.2)),
+            }
     return out
 
 
@@ -246,7 +272,9 @@ def predict_classes(net: PerceptionNet, views: dict) -> np.ndarray:
     return torch.cat([logits.argmax(1).byte() for _, logits, _ in _predictions(net, views)]).numpy()
 
 
-RARE_CLASSES = tuple(CLASS_NAMES.index(c) for c in ("target", "distractor", "occluder", "branch"))  # a few % of pixels
+RARE_CLASSES = tuple(
+    CLASS_NAMES.index(c) for c in ("target", "distractor", "occluder", "branch")
+)  # a few % of pixels
 
 
 def soft_dice_loss(logits: Tensor, cls: Tensor) -> Tensor:
@@ -261,8 +289,16 @@ def soft_dice_loss(logits: Tensor, cls: Tensor) -> Tensor:
     return torch.stack(losses).mean()
 
 
-def train_net(train: dict, heldout: dict, epochs: int = 4, batch_size: int = 32, lr: float = 2e-3, seed: int = 0,
-              log=print, reads_insertion: bool = False) -> tuple[list[dict], PerceptionNet]:  # fmt: skip
+def train_net(
+    train: dict,
+    heldout: dict,
+    epochs: int = 4,
+    batch_size: int = 32,
+    lr: float = 2e-3,
+    seed: int = 0,
+    log=print,
+    reads_insertion: bool = False,
+) -> tuple[list[dict], PerceptionNet]:
     """Per-pixel cross-entropy + soft Dice on the classes, L1 on log-depth (AdamW, one-cycle); -> per epoch the
     held-out scores, and the trained net (eval mode; `reads_insertion` as PerceptionNet's)."""
     if len(train["image"]) < batch_size:
@@ -276,16 +312,29 @@ def train_net(train: dict, heldout: dict, epochs: int = 4, batch_size: int = 32,
     def loss_of(i: Tensor) -> Tensor:
         logits, logdepth = net(train["image"][i], train["instr"][i], train["insertion"][i])
         cls = train["cls"][i].long()
-        return (F.cross_entropy(logits, cls) + soft_dice_loss(logits, cls)
-                + (logdepth - train["logdepth"][i].float()).abs().mean())  # fmt: skip
+        return (
+            F.cross_entropy(logits, cls)
+            + soft_dice_loss(logits, cls)
+            + (logdepth - train["logdepth"][i].float()).abs().mean()
+        )
 
     curve = []
-    for epoch, samples, seconds in one_cycle_epochs(net, len(train["image"]), loss_of, epochs, batch_size, lr, seed):
-        row = {"epoch": epoch, "samples": samples, "heldout": heldout_scores(net, heldout), "seconds": seconds}
+    for epoch, samples, seconds in one_cycle_epochs(
+        net, len(train["image"]), loss_of, epochs, batch_size, lr, seed
+    ):
+        row = {
+            "epoch": epoch,
+            "samples": samples,
+            "heldout": heldout_scores(net, heldout),
+            "seconds": seconds,
+        }
         curve.append(row)
         h = row["heldout"]
-        log(f"epoch {epoch}: held-out IoU " + ", ".join(f"{k} {v}" for k, v in h["iou"].items() if v is not None)
-            + f"; depth error {h['depth_log_error_median_x100']} %, {row['seconds']:.0f} s")
+        log(
+            f"epoch {epoch}: held-out IoU "
+            + ", ".join(f"{k} {v}" for k, v in h["iou"].items() if v is not None)
+            + f"; depth error {h['depth_log_error_median_x100']} %, {row['seconds']:.0f} s"
+        )
     return curve, net.eval()
 
 
@@ -306,8 +355,15 @@ def overlay(net: PerceptionNet, seed: int, path, at: tuple[float, ...] = (0.5, 0
         idx = [min(int(len(views["image"]) * f), len(views["image"]) - 1) for f in at]
         views = {k: v[idx] for k, v in views.items()}
         frames = views["image"].permute(0, 2, 3, 1).numpy()
-        rows.append(np.concatenate([np.concatenate([f, PALETTE[t], PALETTE[q]], 0) for f, t, q
-                                    in zip(frames, views["cls"].numpy(), predict_classes(net, views), strict=True)], 1))
+        rows.append(
+            np.concatenate(
+                [
+                    np.concatenate([f, PALETTE[t], PALETTE[q]], 0)
+                    for f, t, q in zip(frames, views["cls"].numpy(), predict_classes(net, views), strict=True)
+                ],
+                1,
+            )
+        )
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(np.concatenate(rows, 0)).save(path)
 
@@ -316,16 +372,27 @@ def save_net(net: PerceptionNet, path) -> None:
     from pathlib import Path
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"format": PROBE_FORMAT, "image_size": net.image_size, "reads_insertion": net.reads_insertion,
-                "state_dict": net.state_dict()}, path)
+    torch.save(
+        {
+            "format": PROBE_FORMAT,
+            "image_size": net.image_size,
+            "reads_insertion": net.reads_insertion,
+            "state_dict": net.state_dict(),
+        },
+        path,
+    )
 
 
 def load_net(path) -> PerceptionNet:
     """A net saved by `save_net` (endowam-analyze perception_probe --save-net), in eval mode."""
     from .pixel_probe import read_saved_net
 
-    blob = read_saved_net(path, PROBE_FORMAT, "perception probe", "endowam-analyze perception_probe --save-net")
-    net = PerceptionNet(blob["image_size"], bool(blob.get("reads_insertion", False)))  # older files: frame only
+    blob = read_saved_net(
+        path, PROBE_FORMAT, "perception probe", "endowam-analyze perception_probe --save-net"
+    )
+    net = PerceptionNet(
+        blob["image_size"], bool(blob.get("reads_insertion", False))
+    )  # older files: frame only
     net.load_state_dict(blob["state_dict"])
     return net.eval()
 
@@ -352,8 +419,14 @@ def name_blobs(seg: np.ndarray, true_seg: np.ndarray) -> np.ndarray:
         target = ndimage.sum(true_seg == SEG_TARGET, labels, index)
         lookalike = ndimage.sum(true_seg == SEG_DISTRACTOR, labels, index)
         # per blob (0 = background): the render's name, or 0 where it calls the blob neither
-        named = np.concatenate([[0], np.where(target + lookalike == 0, 0,
-                                              np.where(target >= lookalike, SEG_TARGET, SEG_DISTRACTOR))])[labels]
+        named = np.concatenate(
+            [
+                [0],
+                np.where(
+                    target + lookalike == 0, 0, np.where(target >= lookalike, SEG_TARGET, SEG_DISTRACTOR)
+                ),
+            ]
+        )[labels]
         out[named > 0] = named[named > 0]
     return out
 
@@ -367,14 +440,23 @@ class PerceivedRule:
     true_renders: RENDERS the env's own render replaces the eyes' (a diagnostic: which of the two the
     episodes are lost on); the env must then be given with `attach(env)` (onpolicy.drive does)."""
 
-    def __init__(self, eyes: Eyes, task: str, image_size: int, n_bins: int = LabelRule.n_bins,
-                 rule_options: dict | None = None, config: AnnotatorConfig | None = None,
-                 true_renders: tuple[str, ...] = ()) -> None:  # fmt: skip
+    def __init__(
+        self,
+        eyes: Eyes,
+        task: str,
+        image_size: int,
+        n_bins: int = LabelRule.n_bins,
+        rule_options: dict | None = None,
+        config: AnnotatorConfig | None = None,
+        true_renders: tuple[str, ...] = (),
+    ) -> None:
         unknown = sorted(set(true_renders) - set(RENDERS))
         if unknown:
             raise ValueError(f"true_renders {unknown}: choose from {list(RENDERS)}")
         if {"seg", "identity"} <= set(true_renders):
-            raise ValueError("true_renders 'seg' already holds the render's identity of every blob: drop 'identity'")
+            raise ValueError(
+                "true_renders 'seg' already holds the render's identity of every blob: drop 'identity'"
+            )
         self.eyes, self.task, self.image_size, self.true_renders = eyes, task, image_size, tuple(true_renders)
         self.rule = LabelRule.for_task(task, n_bins, **(rule_options or {}))
         self.config = config or annotator_config("off")
@@ -389,8 +471,12 @@ class PerceivedRule:
 
     def reset(self) -> None:
         if self.true_renders and self.env is None:
-            raise RuntimeError(f"true_renders {list(self.true_renders)} reads the env's renders: attach(env) first")
-        self.annotator = Annotator(self.image_size, np.random.default_rng(0), self.config, **procedure_args(self.task))
+            raise RuntimeError(
+                f"true_renders {list(self.true_renders)} reads the env's renders: attach(env) first"
+            )
+        self.annotator = Annotator(
+            self.image_size, np.random.default_rng(0), self.config, **procedure_args(self.task)
+        )
 
     def see(self, pixels: np.ndarray, description: str, insertion_mm: float) -> tuple[np.ndarray, np.ndarray]:
         seg, depth = self.eyes(pixels, description, insertion_mm)
@@ -403,7 +489,9 @@ class PerceivedRule:
 
     def __call__(self, obs: dict, description: str) -> np.ndarray:
         if self.annotator is None:
-            raise RuntimeError("call reset() at the start of each episode (the annotator tracks across frames)")
+            raise RuntimeError(
+                "call reset() at the start of each episode (the annotator tracks across frames)"
+            )
         seen = self.see(obs["pixels"], description, float(obs["agent_pos"][0]))
         cmd = annotated_command(self.annotator.update(*seen), obs, self.rule)
         return from_bins(to_bins(cmd, self.rule.n_bins), self.rule.n_bins)
@@ -413,45 +501,103 @@ def parameters(net: nn.Module) -> int:
     return sum(p.numel() for p in net.parameters())
 
 
-__all__ = ["CLASS_NAMES", "DEPTH_RANGE_MM", "INSTRUCTIONS", "RENDERS", "SEG_CLASSES", "PerceivedRule", "PerceptionNet", "heldout_scores",
-           "instruction_index", "load_net", "name_blobs", "overlay", "predict_classes", "region_scores", "record_views", "save_net", "seg_to_class", "train_net"]
+__all__ = [
+    "CLASS_NAMES",
+    "DEPTH_RANGE_MM",
+    "INSTRUCTIONS",
+    "RENDERS",
+    "SEG_CLASSES",
+    "PerceivedRule",
+    "PerceptionNet",
+    "heldout_scores",
+    "instruction_index",
+    "load_net",
+    "name_blobs",
+    "overlay",
+    "predict_classes",
+    "region_scores",
+    "record_views",
+    "save_net",
+    "seg_to_class",
+    "train_net",
+]
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="endowam-analyze perception_probe", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="endowam-analyze perception_probe",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--train-seeds", type=non_negative_int, nargs=2, metavar=("FIRST", "COUNT"),
-                     help="record and train on COUNT expert episodes per procedure from seed FIRST")
-    src.add_argument("--load-net", type=Path, metavar="FILE", help="drive with a net saved by --save-net instead")
-    p.add_argument("--heldout-seeds", type=non_negative_int, nargs=2, default=(5000, 4), metavar=("FIRST", "COUNT"),
-                   help="episodes per procedure scored after each epoch (default 5000 4)")
+    src.add_argument(
+        "--train-seeds",
+        type=non_negative_int,
+        nargs=2,
+        metavar=("FIRST", "COUNT"),
+        help="record and train on COUNT expert episodes per procedure from seed FIRST",
+    )
+    src.add_argument(
+        "--load-net", type=Path, metavar="FILE", help="drive with a net saved by --save-net instead"
+    )
+    p.add_argument(
+        "--heldout-seeds",
+        type=non_negative_int,
+        nargs=2,
+        default=(5000, 4),
+        metavar=("FIRST", "COUNT"),
+        help="episodes per procedure scored after each epoch (default 5000 4)",
+    )
     p.add_argument("--epochs", type=positive_int, default=6)
     p.add_argument("--seed", type=int, default=0, help="the net's initial weights and batch order")
-    p.add_argument("--insertion", action="store_true",
-                   help="the net also reads the scope's insertion reading (agent_pos[0]) beside the instruction: "
-                        "the target and its look-alike are told apart by their order along the lumen")
+    p.add_argument(
+        "--insertion",
+        action="store_true",
+        help="the net also reads the scope's insertion reading (agent_pos[0]) beside the instruction: "
+        "the target and its look-alike are told apart by their order along the lumen",
+    )
     p.add_argument("--save-net", type=Path, default=None, metavar="FILE", help="keep the trained net here")
-    p.add_argument("--closed-loop-episodes", type=non_negative_int, default=0,
-                   help="drive this many development seeds per procedure with the learned annotator (needs --out)")
-    p.add_argument("--closed-loop-seed", type=int, default=3000, help="first development seed of that (3000+)")
+    p.add_argument(
+        "--closed-loop-episodes",
+        type=non_negative_int,
+        default=0,
+        help="drive this many development seeds per procedure with the learned annotator (needs --out)",
+    )
+    p.add_argument(
+        "--closed-loop-seed", type=int, default=3000, help="first development seed of that (3000+)"
+    )
     p.add_argument("--out", type=Path, help="write the result (args + per-epoch curve) as JSON here")
-    p.add_argument("--overlay", type=Path, default=None, metavar="PNG",
-                   help="also draw frames of the first held-out episode per procedure over the rendered and the "
-                        "predicted classes (rows: frame, render, net)")
-    p.add_argument("--region-scores", action="store_true",
-                   help="score the net on the held-out seeds per procedure, region by region as the annotator's "
-                        "detector reads them (recall, precision, centre error of the target and branch boxes)")
-    p.add_argument("--true-renders", nargs="+", default=[], choices=["seg", "depth", "identity"],
-                   help="drive with the env's own segmentation and/or depth in place of the net's (which of the two "
-                        "costs the episodes); identity: only which of the net's own target and look-alike blobs is "
-                        "the target, by the render")
+    p.add_argument(
+        "--overlay",
+        type=Path,
+        default=None,
+        metavar="PNG",
+        help="also draw frames of the first held-out episode per procedure over the rendered and the "
+        "predicted classes (rows: frame, render, net)",
+    )
+    p.add_argument(
+        "--region-scores",
+        action="store_true",
+        help="score the net on the held-out seeds per procedure, region by region as the annotator's "
+        "detector reads them (recall, precision, centre error of the target and branch boxes)",
+    )
+    p.add_argument(
+        "--true-renders",
+        nargs="+",
+        default=[],
+        choices=["seg", "depth", "identity"],
+        help="drive with the env's own segmentation and/or depth in place of the net's (which of the two "
+        "costs the episodes); identity: only which of the net's own target and look-alike blobs is "
+        "the target, by the render",
+    )
     add_rule_options(p)
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     options = rule_options(p, args)
     if args.save_net is not None and args.save_net.exists():
-        p.error(f"--save-net {args.save_net} exists; choose another file or remove it (nothing is overwritten)")
+        p.error(
+            f"--save-net {args.save_net} exists; choose another file or remove it (nothing is overwritten)"
+        )
     if args.load_net is not None and args.save_net is not None:
         p.error("--save-net keeps a net trained here; with --load-net there is none")
     if args.load_net is not None and args.insertion:
@@ -470,7 +616,9 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as e:
             p.error(str(e))
     elif args.load_net is not None and args.overlay is None and not args.region_scores:
-        p.error("--load-net only drives, draws or scores: give --closed-loop-episodes, --overlay or --region-scores")
+        p.error(
+            "--load-net only drives, draws or scores: give --closed-loop-episodes, --overlay or --region-scores"
+        )
     if args.region_scores and args.out is None:
         p.error("--region-scores writes its scores into --out; give --out")
     import torch
@@ -488,13 +636,26 @@ def main(argv: list[str] | None = None) -> int:
         else:
             first, count = args.train_seeds
             hfirst, hcount = args.heldout_seeds
-            train = record_views(tuple(PROCEDURES), range(first, first + count), progress=not args.no_progress)
-            heldout = record_views(tuple(PROCEDURES), range(hfirst, hfirst + hcount),
-                                      progress=not args.no_progress)  # fmt: skip
-            curve, net = train_net(train, heldout, args.epochs, seed=args.seed, reads_insertion=args.insertion)
-            result.update(reads_insertion=args.insertion, train_seeds=[first, count], heldout_seeds=[hfirst, hcount], train_frames=len(train["image"]),
-                          heldout_frames=len(heldout["image"]), epochs=args.epochs, seed=args.seed,
-                          parameters=parameters(net), curve=curve)  # fmt: skip
+            train = record_views(
+                tuple(PROCEDURES), range(first, first + count), progress=not args.no_progress
+            )
+            heldout = record_views(
+                tuple(PROCEDURES), range(hfirst, hfirst + hcount), progress=not args.no_progress
+            )
+            curve, net = train_net(
+                train, heldout, args.epochs, seed=args.seed, reads_insertion=args.insertion
+            )
+            result.update(
+                reads_insertion=args.insertion,
+                train_seeds=[first, count],
+                heldout_seeds=[hfirst, hcount],
+                train_frames=len(train["image"]),
+                heldout_frames=len(heldout["image"]),
+                epochs=args.epochs,
+                seed=args.seed,
+                parameters=parameters(net),
+                curve=curve,
+            )
             del train, heldout
             if args.save_net is not None:
                 save_net(net, args.save_net)
@@ -517,10 +678,22 @@ def main(argv: list[str] | None = None) -> int:
 
         true = f", the env's own {' + '.join(args.true_renders)}" if args.true_renders else ""
         name = f"learned annotator + rule ({args.out.name}{true})"
-        rep = drive(lambda task: PerceivedRule(net.perceive, task, net.image_size, rule_options=options,
-                                                     true_renders=tuple(args.true_renders)), name,
-                    LabelRule.n_bins, seed=args.closed_loop_seed, episodes=args.closed_loop_episodes,
-                    image_size=net.image_size, progress=not args.no_progress, rule_options=options)  # fmt: skip
+        rep = drive(
+            lambda task: PerceivedRule(
+                net.perceive,
+                task,
+                net.image_size,
+                rule_options=options,
+                true_renders=tuple(args.true_renders),
+            ),
+            name,
+            LabelRule.n_bins,
+            seed=args.closed_loop_seed,
+            episodes=args.closed_loop_episodes,
+            image_size=net.image_size,
+            progress=not args.no_progress,
+            rule_options=options,
+        )
         write(rep, args.out.with_suffix(".onpolicy.json"))
         print(markdown(rep), end="")
     return 0

@@ -46,8 +46,10 @@ def load_map_policy(path: str | Path) -> tuple[Any, Any]:
 
     policy, pre, _ = load_saved_policy(path)
     if getattr(policy.model, "region_map_head", None) is None:
-        raise ValueError(f"{path} has no region map (an EndoWAM trained with lambda_region_map > 0 has one); "
-                         "--map-policy needs one")
+        raise ValueError(
+            f"{path} has no region map (an EndoWAM trained with lambda_region_map > 0 has one); "
+            "--map-policy needs one"
+        )
     return policy, pre
 
 
@@ -76,8 +78,15 @@ class MapRule(LiveRule):
     frame where the annotator detected the region it steers to, the distance from the map's centre
     to the annotated one in view radii (the learning curve's `map_err`)."""
 
-    def __init__(self, env: EndoscopeEnv, seed: int, rule: LabelRule | None = None,
-                 config: AnnotatorConfig = AnnotatorConfig(), *, centre: MapCentre) -> None:
+    def __init__(
+        self,
+        env: EndoscopeEnv,
+        seed: int,
+        rule: LabelRule | None = None,
+        config: AnnotatorConfig = AnnotatorConfig(),
+        *,
+        centre: MapCentre,
+    ) -> None:
         super().__init__(env, seed, rule, config)
         self.centre = centre
         self.errors: list[float] = []
@@ -104,13 +113,24 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="endowam-analyze rule_closed_loop", description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", nargs="+", default=list(PROCEDURES), choices=PROCEDURES, metavar="TASK")
     p.add_argument("--episodes", type=positive_int, default=32)
-    p.add_argument("--seed", type=non_negative_int, default=1000, help="first episode seed (default: the protocol's)")
-    p.add_argument("--bins", type=n_bins, default=LabelRule.n_bins, help="bins per axis the rule is executed as")
+    p.add_argument(
+        "--seed", type=non_negative_int, default=1000, help="first episode seed (default: the protocol's)"
+    )
+    p.add_argument(
+        "--bins", type=n_bins, default=LabelRule.n_bins, help="bins per axis the rule is executed as"
+    )
     p.add_argument("--continuous", action="store_true", help="execute the continuous command, not its bins")
-    p.add_argument("--detector-noise", choices=sorted(DETECTOR_NOISE), default="realistic",
-                   help="the live annotator's detector errors (default realistic)")
-    p.add_argument("--map-policy", metavar="CHECKPOINT",
-                   help="steer to this EndoWAM checkpoint's region-map centre (a pretrained_model dir with a map head)")
+    p.add_argument(
+        "--detector-noise",
+        choices=sorted(DETECTOR_NOISE),
+        default="realistic",
+        help="the live annotator's detector errors (default realistic)",
+    )
+    p.add_argument(
+        "--map-policy",
+        metavar="CHECKPOINT",
+        help="steer to this EndoWAM checkpoint's region-map centre (a pretrained_model dir with a map head)",
+    )
     add_rule_options(p)
     args = p.parse_args(argv)
     options = rule_options(p, args)
@@ -124,8 +144,16 @@ def main(argv: list[str] | None = None) -> int:
             p.error(str(e))
         live_rule, extra = functools.partial(MapRule, centre=centre), {"map_policy": args.map_policy}
     for task in args.tasks:
-        result = evaluate(task, seeds, args.bins, discrete=not args.continuous, config=annotator_config(args.detector_noise),
-                          rule_options=options, live_rule=live_rule, progress=bool(args.map_policy))
+        result = evaluate(
+            task,
+            seeds,
+            args.bins,
+            discrete=not args.continuous,
+            config=annotator_config(args.detector_noise),
+            rule_options=options,
+            live_rule=live_rule,
+            progress=bool(args.map_policy),
+        )
         print(json.dumps({**result, **extra}), flush=True)
     return 0
 

@@ -150,20 +150,40 @@ def draw_grid(
     font = 12
     for c, step in enumerate(steps):
         x = (LABEL_PX + c * PANEL_PX) / width
-        fig.text(x + PANEL_PX / width / 2, 1 - TITLE_PX / height / 2, f"step {step}", ha="center", va="center",
-                 fontsize=font)  # fmt: skip
+        fig.text(
+            x + PANEL_PX / width / 2,
+            1 - TITLE_PX / height / 2,
+            f"step {step}",
+            ha="center",
+            va="center",
+            fontsize=font,
+        )
     for r, label in enumerate(labels):
         y = 1 - (TITLE_PX + (r + 1) * PANEL_PX) / height
-        fig.text(LABEL_PX / width / 2, y + PANEL_PX / height / 2, label, ha="center", va="center", fontsize=font,
-                 wrap=True)  # fmt: skip
+        fig.text(
+            LABEL_PX / width / 2,
+            y + PANEL_PX / height / 2,
+            label,
+            ha="center",
+            va="center",
+            fontsize=font,
+            wrap=True,
+        )
         for c in range(cols):
             ax = fig.add_axes(((LABEL_PX + c * PANEL_PX) / width, y, PANEL_PX / width, PANEL_PX / height))
             ax.imshow(overlay(images[c], maps[r][c]), interpolation="bilinear")
             ax.set_axis_off()
             # Colours are scaled to each panel's peak; this says how peaked it is (1x = uniform).
             peak = float(maps[r][c].max()) * maps[r][c].size
-            ax.text(0.03, 0.03, f"peak {peak:.1f}x", transform=ax.transAxes, fontsize=9, color="white",
-                    bbox={"facecolor": "black", "alpha": 0.5, "pad": 1.5, "linewidth": 0})  # fmt: skip
+            ax.text(
+                0.03,
+                0.03,
+                f"peak {peak:.1f}x",
+                transform=ax.transAxes,
+                fontsize=9,
+                color="white",
+                bbox={"facecolor": "black", "alpha": 0.5, "pad": 1.5, "linewidth": 0},
+            )
     out_png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_png, dpi=DPI)
 
@@ -206,7 +226,10 @@ def attention_overlays(
     draw_grid(out_png, labels, steps, images, maps)
     np.savez(
         out_png.with_suffix(".npz"),
-        labels=np.array(labels), steps=np.array(steps), images=np.stack(images),
-        **{f"maps_{i}": m for i, m in enumerate(maps)}, **{f"mass_{i}": s for i, s in enumerate(masses)},
-    )  # fmt: skip
+        labels=np.array(labels),
+        steps=np.array(steps),
+        images=np.stack(images),
+        **{f"maps_{i}": m for i, m in enumerate(maps)},
+        **{f"mass_{i}": s for i, s in enumerate(masses)},
+    )
     return out_png

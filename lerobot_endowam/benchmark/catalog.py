@@ -45,34 +45,94 @@ class PolicySpec:
 POLICIES: tuple[PolicySpec, ...] = (
     PolicySpec("lumen_servo", "Lumen servo (classical)", None, "lumen_servo", "baseline"),
     PolicySpec(
-        "diffusion", "Diffusion Policy", "diffusion.json", "diffusion", "baseline",
+        "diffusion",
+        "Diffusion Policy",
+        "diffusion.json",
+        "diffusion",
+        "baseline",
         # LeRobot's default U-Net (263M parameters, 100 DDPM steps) is out of reach on a CPU:
         # a 3-stage 64/128/256 U-Net and 10 DDIM steps at inference keep the same policy family.
-        cpu_overrides=("--policy.down_dims=[64,128,256]", "--policy.noise_scheduler_type=DDIM",
-                       "--policy.num_inference_steps=10"),
+        cpu_overrides=(
+            "--policy.down_dims=[64,128,256]",
+            "--policy.noise_scheduler_type=DDIM",
+            "--policy.num_inference_steps=10",
+        ),
     ),
     PolicySpec(
-        "act", "ACT", "act.json", "act", "baseline",
-        cpu_overrides=("--policy.dim_model=256", "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=2"),
+        "act",
+        "ACT",
+        "act.json",
+        "act",
+        "baseline",
+        cpu_overrides=(
+            "--policy.dim_model=256",
+            "--policy.dim_feedforward=1024",
+            "--policy.n_encoder_layers=2",
+        ),
     ),
-    PolicySpec("pi05", "pi0.5 (from lerobot/pi05_base)", "pi05.json", "pi05", "baseline",
-               needs="a CUDA GPU and Hub access (lerobot/pi05_base, google/paligemma-3b-pt-224)"),
+    PolicySpec(
+        "pi05",
+        "pi0.5 (from lerobot/pi05_base)",
+        "pi05.json",
+        "pi05",
+        "baseline",
+        needs="a CUDA GPU and Hub access (lerobot/pi05_base, google/paligemma-3b-pt-224)",
+    ),
     PolicySpec("endowam_cg", "EndoWAM-CG (regress future OBBs)", "endowam_cg.json", "endowam", "endowam"),
-    PolicySpec("endowam_fg_gen", "EndoWAM-FG-Gen (crops in the video target)", "endowam_fg_gen.json",
-               "endowam", "endowam"),
-    PolicySpec("endowam_eg", "EndoWAM-EG (explicit input grounding)", "endowam_eg.json", "endowam", "endowam"),
-    PolicySpec("endowam", "EndoWAM (future grounding, Grounding DiT)", "endowam_small.json", "endowam", "endowam"),
-    PolicySpec("endowam_dagger", "EndoWAM + DAgger (1 on-policy iteration)", "endowam_small.json", "endowam",
-               "endowam", made_by="endowam-recipe endowam_small_dagger"),
-    PolicySpec("endowam_map_dagger", "EndoWAM reading its region map + DAgger (1 on-policy iteration)",
-               "endowam_small.json", "endowam", "endowam", made_by="endowam-recipe endowam_small_map_dagger"),
-    PolicySpec("endowam_map_dagger3", "EndoWAM reading its region map + DAgger (3 on-policy iterations)",
-               "endowam_small.json", "endowam", "endowam", made_by="endowam-recipe endowam_small_map_dagger3"),
+    PolicySpec(
+        "endowam_fg_gen",
+        "EndoWAM-FG-Gen (crops in the video target)",
+        "endowam_fg_gen.json",
+        "endowam",
+        "endowam",
+    ),
+    PolicySpec(
+        "endowam_eg", "EndoWAM-EG (explicit input grounding)", "endowam_eg.json", "endowam", "endowam"
+    ),
+    PolicySpec(
+        "endowam", "EndoWAM (future grounding, Grounding DiT)", "endowam_small.json", "endowam", "endowam"
+    ),
+    PolicySpec(
+        "endowam_dagger",
+        "EndoWAM + DAgger (1 on-policy iteration)",
+        "endowam_small.json",
+        "endowam",
+        "endowam",
+        made_by="endowam-recipe endowam_small_dagger",
+    ),
+    PolicySpec(
+        "endowam_map_dagger",
+        "EndoWAM reading its region map + DAgger (1 on-policy iteration)",
+        "endowam_small.json",
+        "endowam",
+        "endowam",
+        made_by="endowam-recipe endowam_small_map_dagger",
+    ),
+    PolicySpec(
+        "endowam_map_dagger3",
+        "EndoWAM reading its region map + DAgger (3 on-policy iterations)",
+        "endowam_small.json",
+        "endowam",
+        "endowam",
+        made_by="endowam-recipe endowam_small_map_dagger3",
+    ),
     PolicySpec("endowam_none", "EndoWAM w/o Grounding DiT", "endowam_none.json", "endowam", "ablation"),
-    PolicySpec("endowam_noaug", "EndoWAM w/o viewpoint augmentation", "endowam_noaug.json", "endowam",
-               "ablation", dataset="unaugmented"),
-    PolicySpec("endowam_cosmos2b", "EndoWAM, Cosmos-Predict2.5-2B preset", "endowam_cosmos2b.json", "endowam",
-               "endowam", needs="a CUDA GPU and Hub access (nvidia/Cosmos-Predict2.5-2B)"),
+    PolicySpec(
+        "endowam_noaug",
+        "EndoWAM w/o viewpoint augmentation",
+        "endowam_noaug.json",
+        "endowam",
+        "ablation",
+        dataset="unaugmented",
+    ),
+    PolicySpec(
+        "endowam_cosmos2b",
+        "EndoWAM, Cosmos-Predict2.5-2B preset",
+        "endowam_cosmos2b.json",
+        "endowam",
+        "endowam",
+        needs="a CUDA GPU and Hub access (nvidia/Cosmos-Predict2.5-2B)",
+    ),
 )
 BY_NAME = {p.name: p for p in POLICIES}
 # The table rows of the full model and its two ablations (Table 2), and the zero-shot policies (Table 3).
@@ -103,17 +163,35 @@ class Profile:
 
 PROFILES = {
     # The whole chain at toy size: numbers without meaning (policies barely trained).
-    "quick": Profile("quick", episodes_per_task=2, steps=20, batch_size=4, trials=2, zero_shot_trials=1,
-                     speed_steps=24, num_workers=0),
+    "quick": Profile(
+        "quick",
+        episodes_per_task=2,
+        steps=20,
+        batch_size=4,
+        trials=2,
+        zero_shot_trials=1,
+        speed_steps=24,
+        num_workers=0,
+    ),
     # The demo (scripts/demo.sh names its policies and checkpoint).
-    "demo": Profile("demo", episodes_per_task=4, steps=300, batch_size=16, trials=8, zero_shot_trials=0,
-                    speed_steps=40),
+    "demo": Profile(
+        "demo", episodes_per_task=4, steps=300, batch_size=16, trials=8, zero_shot_trials=0, speed_steps=40
+    ),
     # Every policy a CPU can train, at a size a CPU finishes in about an hour.
-    "cpu": Profile("cpu", episodes_per_task=6, steps=300, batch_size=16, trials=12, zero_shot_trials=3,
-                   speed_steps=120),
+    "cpu": Profile(
+        "cpu", episodes_per_task=6, steps=300, batch_size=16, trials=12, zero_shot_trials=3, speed_steps=120
+    ),
     # The paper's matched protocol (configs/README.md): for a GPU machine.
-    "full": Profile("full", episodes_per_task=170, steps=30000, batch_size=32, trials=32, zero_shot_trials=32,
-                    speed_steps=200, num_workers=4),
+    "full": Profile(
+        "full",
+        episodes_per_task=170,
+        steps=30000,
+        batch_size=32,
+        trials=32,
+        zero_shot_trials=32,
+        speed_steps=200,
+        num_workers=4,
+    ),
 }
 
 
@@ -126,8 +204,10 @@ def select(names: list[str] | None, checkpoints: tuple[str, ...] = ()) -> list[P
     missing = [n for n in names if n in BY_NAME and BY_NAME[n].made_by and n not in checkpoints]
     if missing:
         n = missing[0]
-        raise ValueError(f"{n} is made by {BY_NAME[n].made_by}, not by the benchmark: evaluate it with "
-                         f"--checkpoint {n}=<its pretrained_model folder>.")
+        raise ValueError(
+            f"{n} is made by {BY_NAME[n].made_by}, not by the benchmark: evaluate it with "
+            f"--checkpoint {n}=<its pretrained_model folder>."
+        )
     unknown = [n for n in names if n not in BY_NAME]
     if unknown:
         raise ValueError(f"Unknown policy {unknown}; choose from {', '.join(BY_NAME)}.")

@@ -17,10 +17,20 @@ from .report import TASK_NAMES, label, on_protocol, wilson
 SHIPPED_LINEAGES: dict[str, tuple[tuple[str, ...], int]] = {
     "checkpoints/endowam_small": (("endowam_clean",), 6000),
     "checkpoints/endowam_small_dagger": (("endowam", "endowam_dagger"), 8400),
-    "checkpoints/endowam_small_map_dagger": (("endowam_map_cond", "endowam_map_teacher", "endowam_map_dagger"), 10400),
+    "checkpoints/endowam_small_map_dagger": (
+        ("endowam_map_cond", "endowam_map_teacher", "endowam_map_dagger"),
+        10400,
+    ),
     "checkpoints/endowam_small_map_dagger3": (
-        ("endowam_map_cond", "endowam_map_teacher", "endowam_map_dagger", "endowam_map_dagger2",
-         "endowam_map_dagger3"), 16400),
+        (
+            "endowam_map_cond",
+            "endowam_map_teacher",
+            "endowam_map_dagger",
+            "endowam_map_dagger2",
+            "endowam_map_dagger3",
+        ),
+        16400,
+    ),
 }
 
 
@@ -56,18 +66,40 @@ def table1_figure(results: dict, path: Path, names: list[str] | None = None) -> 
     height = 0.8 / len(cols)
     y = np.arange(len(names))
     for i, col in enumerate(cols):
-        k = [sum(per[n][t]["success"] for t in tasks) if col == "average" else per[n][col]["success"] for n in names]
-        trials = [sum(per[n][t]["trials"] for t in tasks) if col == "average" else per[n][col]["trials"]
-                  for n in names]
+        k = [
+            sum(per[n][t]["success"] for t in tasks) if col == "average" else per[n][col]["success"]
+            for n in names
+        ]
+        trials = [
+            sum(per[n][t]["trials"] for t in tasks) if col == "average" else per[n][col]["trials"]
+            for n in names
+        ]
         rate = [100 * a / b for a, b in zip(k, trials, strict=True)]
         lo_hi = [wilson(a, b) for a, b in zip(k, trials, strict=True)]
-        err = np.clip([[r - lo for r, (lo, _) in zip(rate, lo_hi, strict=True)],
-                       [hi - r for r, (_, hi) in zip(rate, lo_hi, strict=True)]], 0, None)
-        ax.barh(y + (i - (len(cols) - 1) / 2) * height, rate, height, xerr=err, capsize=2,
-                label=TASK_NAMES.get(col, col), edgecolor="black" if col == "average" else None, linewidth=0.6)
+        err = np.clip(
+            [
+                [r - lo for r, (lo, _) in zip(rate, lo_hi, strict=True)],
+                [hi - r for r, (_, hi) in zip(rate, lo_hi, strict=True)],
+            ],
+            0,
+            None,
+        )
+        ax.barh(
+            y + (i - (len(cols) - 1) / 2) * height,
+            rate,
+            height,
+            xerr=err,
+            capsize=2,
+            label=TASK_NAMES.get(col, col),
+            edgecolor="black" if col == "average" else None,
+            linewidth=0.6,
+        )
     ax.set_yticks(y, [label(results, n) for n in names], fontsize=8)
-    title = "Table 1: success under the viewpoint protocol (32 episodes per procedure)" if on else (
-        "success (rows not on the whole protocol)")
+    title = (
+        "Table 1: success under the viewpoint protocol (32 episodes per procedure)"
+        if on
+        else ("success (rows not on the whole protocol)")
+    )
     ax.set(xlabel="success % (95 % Wilson interval)", xlim=(0, 100), title=title)
     ax.legend(fontsize=8, loc="lower right")
     ax.grid(axis="x", alpha=0.3)
@@ -94,13 +126,21 @@ def lineage_figure(curves: dict, path: Path) -> Path:
                 points.append((s, row))
         points = [(s, row) for s, row in points if s <= step]
         steps = [s for s, _ in points]
-        acc = [sum(row["offline"][f"acc_{a}"] for a in ("insertion", "roll", "bending")) / 3 for _, row in points]
+        acc = [
+            sum(row["offline"][f"acc_{a}"] for a in ("insertion", "roll", "bending")) / 3 for _, row in points
+        ]
         k = [sum(t["success"] for t in row["closed_loop"]["per_task"].values()) for _, row in points]
         n = [sum(t["trials"] for t in row["closed_loop"]["per_task"].values()) for _, row in points]
         rate = [100 * a / b for a, b in zip(k, n, strict=True)]
         bounds = [wilson(a, b) for a, b in zip(k, n, strict=True)]
-        err = np.clip([[r - lo for r, (lo, _) in zip(rate, bounds, strict=True)],
-                       [hi - r for r, (_, hi) in zip(rate, bounds, strict=True)]], 0, None)
+        err = np.clip(
+            [
+                [r - lo for r, (lo, _) in zip(rate, bounds, strict=True)],
+                [hi - r for r, (_, hi) in zip(rate, bounds, strict=True)],
+            ],
+            0,
+            None,
+        )
         name, color = ship.split("/")[-1], f"C{i}"
         # A lineage that another one continues is drawn by that one; its checkpoint keeps its star.
         continued = any(other[: len(runs)] == runs and len(other) > len(runs) for _, (other, _) in items)
@@ -109,10 +149,18 @@ def lineage_figure(curves: dict, path: Path) -> Path:
             ax_dev.errorbar(steps, rate, yerr=err, fmt="-o", ms=3, capsize=2, color=color)
         ax_acc.plot([steps[-1]], [acc[-1]], "*", ms=13, color=color, label=name, zorder=3)
         ax_dev.plot([steps[-1]], [rate[-1]], "*", ms=13, color=color, label=name, zorder=3)
-    ax_acc.set(xlabel="training step (whole lineage)", ylabel="accuracy, mean of the 3 axes",
-               title="offline: held-out episodes", ylim=(0, 1))
-    ax_dev.set(xlabel="training step (whole lineage)", ylabel="success % (95 % Wilson interval)",
-               title="closed loop: development seeds (stars: the shipped checkpoints)", ylim=(0, 100))
+    ax_acc.set(
+        xlabel="training step (whole lineage)",
+        ylabel="accuracy, mean of the 3 axes",
+        title="offline: held-out episodes",
+        ylim=(0, 1),
+    )
+    ax_dev.set(
+        xlabel="training step (whole lineage)",
+        ylabel="success % (95 % Wilson interval)",
+        title="closed loop: development seeds (stars: the shipped checkpoints)",
+        ylim=(0, 100),
+    )
     for ax in (ax_acc, ax_dev):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="upper left")
@@ -127,8 +175,10 @@ def rollout_strip(video: Path, path: Path, frames: int = 8) -> Path:
 
     video = Path(video)
     if not video.is_file():
-        raise FileNotFoundError(f"{video} does not exist; endowam-benchmark writes one rollout video per "
-                                "procedure and policy to its results' videos/")
+        raise FileNotFoundError(
+            f"{video} does not exist; endowam-benchmark writes one rollout video per "
+            "procedure and policy to its results' videos/"
+        )
     with av.open(str(video)) as container:
         images = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
     if len(images) < frames:

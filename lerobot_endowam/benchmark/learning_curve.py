@@ -53,7 +53,7 @@ def _heldout_batches(config, root: Path, max_samples: int, batch_size: int):
     ds = LeRobotDataset("local/heldout", root=root, delta_timestamps=resolve_delta_timestamps(config, meta))
     idx = np.linspace(0, len(ds) - 1, min(max_samples, len(ds))).round().astype(int)
     for start in range(0, len(idx), batch_size):
-        yield torch.utils.data.default_collate([ds[int(i)] for i in idx[start:start + batch_size]])
+        yield torch.utils.data.default_collate([ds[int(i)] for i in idx[start : start + batch_size]])
 
 
 def _frame_columns(batch: dict, hit, labels, valid, now: int = 0) -> dict:
@@ -71,17 +71,25 @@ def _frame_columns(batch: dict, hit, labels, valid, now: int = 0) -> dict:
     from lerobot_endowam.policies.endowam.grounding import obb_regression_target
 
     b = len(labels)
-    out = {"hit": hit.float(), "valid": valid, "bins": labels, "phase": per_frame(batch, PHASE)[:, now].float(),
-           "box_valid": per_frame(batch, TARGET_VALID)[:, now], "state": batch[STATE].reshape(b, -1, 3)[:, now],
-           "frame": per_frame(batch, "frame_index")[:, 0],  # not an observation key: the current frame's
-           "obb": obb_regression_target(batch[TARGET_OBB].reshape(b, -1, 5)[:, now].float())}  # fmt: skip
+    out = {
+        "hit": hit.float(),
+        "valid": valid,
+        "bins": labels,
+        "phase": per_frame(batch, PHASE)[:, now].float(),
+        "box_valid": per_frame(batch, TARGET_VALID)[:, now],
+        "state": batch[STATE].reshape(b, -1, 3)[:, now],
+        "frame": per_frame(batch, "frame_index")[:, 0],  # not an observation key: the current frame's
+        "obb": obb_regression_target(batch[TARGET_OBB].reshape(b, -1, 5)[:, now].float()),
+    }
     for key, name in ((PROCEDURE, "proc"), (SOURCE_SEED, "seed")):  # builder datasets record them
         if key in batch:
             out[name] = per_frame(batch, key)[:, 0]
     return out
 
 
-def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_size: int = 64) -> dict[str, np.ndarray]:
+def heldout_frames(
+    policy, preprocessor, root: Path, max_samples: int, batch_size: int = 64
+) -> dict[str, np.ndarray]:
     """One inference pass of `policy` over up to `max_samples` frames of an EndoMotion build (evenly
     spaced), loaded as lerobot-train loads them. Per frame, as numpy arrays: `hit` and `valid`
     (K, 3) (the predicted bin is the label's, the label counts), `bins` (K, 3) labels, the current
@@ -105,7 +113,9 @@ def heldout_frames(policy, preprocessor, root: Path, max_samples: int, batch_siz
         for batch in _heldout_batches(policy.config, root, max_samples, batch_size):
             labels, valid = chunk_labels(batch, policy.config.n_bins)
             feats, state = policy.features(preprocessor(batch))
-            with policy.precision():  # = predict_logits, sharing H (and the map, which it reads with map_conditioning)
+            with (
+                policy.precision()
+            ):  # = predict_logits, sharing H (and the map, which it reads with map_conditioning)
                 maps = None if map_head is None else map_head.predict(feats).float()
                 pred = policy.model.action_logits(feats, state, maps).argmax(-1)
                 boxes = None if box_head is None else box_head.predict(feats)[:, 0].float()
@@ -159,8 +169,9 @@ def baseline_heldout_frames(checkpoint: Path, root: Path, max_samples: int, batc
             chunk = post(policy.predict_action_chunk(pre(dict(batch))))  # (B, K', 3) env commands
             k = min(chunk.shape[1], labels.shape[1])
             pred = action_labels(chunk[:, :k].float(), n_bins)[0]
-            out = _frame_columns(batch, pred == labels[:, :k], labels[:, :k], valid[:, :k],
-                                 current_frame_index(policy.config))
+            out = _frame_columns(
+                batch, pred == labels[:, :k], labels[:, :k], valid[:, :k], current_frame_index(policy.config)
+            )
             for key, v in out.items():
                 cols.setdefault(key, []).append(v)
     return {k: torch.cat(v).numpy() for k, v in cols.items()}
@@ -171,7 +182,9 @@ def current_action_index(config) -> int:
     ACT and EndoWAM, n_obs_steps - 1 for Diffusion Policy (its actions start with the history's)."""
     indices = list(config.action_delta_indices)
     if 0 not in indices:
-        raise ValueError(f"{config.type}'s action_delta_indices {indices[:4]}... do not include the current step 0")
+        raise ValueError(
+            f"{config.type}'s action_delta_indices {indices[:4]}... do not include the current step 0"
+        )
     return indices.index(0)
 
 
@@ -187,7 +200,9 @@ def policy_type(checkpoint: Path) -> str:
     return json.loads((Path(checkpoint) / "config.json").read_text())["type"]
 
 
-def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 1024, batch_size: int = 64) -> dict:
+def offline_accuracy(
+    checkpoint: Path, heldout_root: Path, max_samples: int = 1024, batch_size: int = 64
+) -> dict:
     """Per-axis accuracy of the predicted bins on held-out frames (evenly spaced over the dataset):
     EndoWAM's argmax bins, or a continuous policy's commands binned like the labels."""
     from lerobot.policies.factory import make_pre_post_processors
@@ -218,15 +233,22 @@ def offline_accuracy(checkpoint: Path, heldout_root: Path, max_samples: int = 10
         here = phase == p
         n, hit = valid[here, 0].sum(0), scored[here, 0].sum(0)
         by_phase[name] = {
-            "labels": int(n[0]), **{f"acc_{a}": float(hit[i] / max(n[i], 1)) for i, a in enumerate(AXES)},
-            **_centre_errors(f, "box_err", "box", here & seen), **_centre_errors(f, "map_err", "map", here & seen),
+            "labels": int(n[0]),
+            **{f"acc_{a}": float(hit[i] / max(n[i], 1)) for i, a in enumerate(AXES)},
+            **_centre_errors(f, "box_err", "box", here & seen),
+            **_centre_errors(f, "map_err", "map", here & seen),
             **({} if annotated is None else _accuracies(annotated[here, 0].sum(0), n, "_annotated_map")),
-        }  # fmt: skip
+        }
     first = hits[0] / np.maximum(counts[0], 1)
     chunk = hits.sum(0) / np.maximum(counts.sum(0), 1)
     extra = {} if annotated is None else _accuracies(annotated[:, 0].sum(0), counts[0], "_annotated_map")
-    return {"samples": len(f["phase"]), **{f"acc_{a}": float(first[i]) for i, a in enumerate(AXES)},
-            **{f"acc_{a}_chunk": float(chunk[i]) for i, a in enumerate(AXES)}, **extra, "by_phase": by_phase}
+    return {
+        "samples": len(f["phase"]),
+        **{f"acc_{a}": float(first[i]) for i, a in enumerate(AXES)},
+        **{f"acc_{a}_chunk": float(chunk[i]) for i, a in enumerate(AXES)},
+        **extra,
+        "by_phase": by_phase,
+    }
 
 
 def _accuracies(hits: np.ndarray, counts: np.ndarray, suffix: str) -> dict:
@@ -244,25 +266,45 @@ def _centre_errors(f: dict, column: str, name: str, rows: np.ndarray) -> dict:
     if not len(errs):
         return {}
     count = "boxes" if name == "box" else f"{name}s"
-    return {f"{name}_centre_error_median": float(np.median(errs)),
-            f"{name}_centre_error_p90": float(np.percentile(errs, 90)), count: len(errs)}
+    return {
+        f"{name}_centre_error_median": float(np.median(errs)),
+        f"{name}_centre_error_p90": float(np.percentile(errs, 90)),
+        count: len(errs),
+    }
 
 
-def closed_loop(checkpoint: Path, out_dir: Path, episodes: int, seed: int = DEV_SEED,
-                tasks: tuple[str, ...] = PROCEDURES, batch_size: int = 8) -> dict:
+def closed_loop(
+    checkpoint: Path,
+    out_dir: Path,
+    episodes: int,
+    seed: int = DEV_SEED,
+    tasks: tuple[str, ...] = PROCEDURES,
+    batch_size: int = 8,
+) -> dict:
     """lerobot-eval on `episodes` seeds per procedure from `seed`; per procedure success and outcomes."""
     if seed < 2000 and seed + episodes > 1000:
-        raise ValueError(f"seeds {seed}..{seed + episodes - 1} overlap the evaluation protocol's 1000-1999; "
-                         f"the learning curve uses development seeds ({DEV_SEED}+)")
-    run = EvalRun(policy_type(checkpoint), None, out_dir, episodes, tasks, seed=seed,
-                  batch_size=min(batch_size, episodes))
+        raise ValueError(
+            f"seeds {seed}..{seed + episodes - 1} overlap the evaluation protocol's 1000-1999; "
+            f"the learning curve uses development seeds ({DEV_SEED}+)"
+        )
+    run = EvalRun(
+        policy_type(checkpoint),
+        None,
+        out_dir,
+        episodes,
+        tasks,
+        seed=seed,
+        batch_size=min(batch_size, episodes),
+    )
     # The runner skips a finished evaluation (and starts a half-written one over); the weights a
     # finished one evaluated are stamped beside it, so a retrained checkpoint at the same step is
     # never credited with the old weights' rollouts.
     stamp, weights = out_dir / "weights.txt", file_digest(checkpoint / "model.safetensors")
     if run.complete() and (not stamp.is_file() or stamp.read_text().strip() != weights):
-        raise ValueError(f"{out_dir} holds a finished lerobot-eval of other weights than {checkpoint} (or of "
-                         "unrecorded ones); move it away to evaluate these (nothing is deleted)")
+        raise ValueError(
+            f"{out_dir} holds a finished lerobot-eval of other weights than {checkpoint} (or of "
+            "unrecorded ones); move it away to evaluate these (nothing is deleted)"
+        )
     job = eval_job(run, None, checkpoint, "cpu", out_dir.parent)
     job.log = out_dir.parent / f"{out_dir.name}.log"
     run_jobs([job], parallel=1, desc=f"eval {checkpoint.parent.name}", cpus=1)
@@ -271,14 +313,26 @@ def closed_loop(checkpoint: Path, out_dir: Path, episodes: int, seed: int = DEV_
     stamp.write_text(weights + "\n")
     per_task = read_eval(run)
     total = sum(r["success"] for r in per_task.values())
-    return {"seeds": [seed, seed + episodes - 1], "per_task": per_task,
-            "success_rate": {t: r["success"] / r["trials"] for t, r in per_task.items()},
-            "average": total / (episodes * len(tasks))}
+    return {
+        "seeds": [seed, seed + episodes - 1],
+        "per_task": per_task,
+        "success_rate": {t: r["success"] / r["trials"] for t, r in per_task.items()},
+        "average": total / (episodes * len(tasks)),
+    }
 
 
-def curve(train_dir: Path, heldout_root: Path, out: Path, episodes: int = 8, seed: int = DEV_SEED,
-          max_samples: int = 1024, label: str = "endowam", work: Path = Path("outputs/learning_curve"),
-          step_offset: int = 0, refresh_offline: bool = False) -> dict:
+def curve(
+    train_dir: Path,
+    heldout_root: Path,
+    out: Path,
+    episodes: int = 8,
+    seed: int = DEV_SEED,
+    max_samples: int = 1024,
+    label: str = "endowam",
+    work: Path = Path("outputs/learning_curve"),
+    step_offset: int = 0,
+    refresh_offline: bool = False,
+) -> dict:
     """Evaluate every checkpoint not in `<out>.json` yet; write the JSON and the PNG (lerobot-eval's
     folders and logs go to `work`). `step_offset`: the steps the run started from (a fine-tune, e.g.
     DAgger from a 6000-step checkpoint, is drawn where it continues that curve). `refresh_offline`:
@@ -289,29 +343,48 @@ def curve(train_dir: Path, heldout_root: Path, out: Path, episodes: int = 8, see
     out_json = out.with_suffix(".json")
     result = json.loads(out_json.read_text()) if out_json.exists() else {}
     kind = policy_type(checkpoints(train_dir)[0][1])
-    run = result.setdefault(label, {"policy": kind, "train_dir": _rel(train_dir), "heldout": _rel(heldout_root),
-                                    "dev_seeds": [seed, seed + episodes - 1], "checkpoints": {},
-                                    **({"step_offset": step_offset} if step_offset else {})})
+    run = result.setdefault(
+        label,
+        {
+            "policy": kind,
+            "train_dir": _rel(train_dir),
+            "heldout": _rel(heldout_root),
+            "dev_seeds": [seed, seed + episodes - 1],
+            "checkpoints": {},
+            **({"step_offset": step_offset} if step_offset else {}),
+        },
+    )
     if run.get("policy", "endowam") != kind:
-        raise ValueError(f"{out_json} holds {label!r} (policy {run.get('policy', 'endowam')}) but {train_dir} trains "
-                         f"policy {kind}; use another --label")
+        raise ValueError(
+            f"{out_json} holds {label!r} (policy {run.get('policy', 'endowam')}) but {train_dir} trains "
+            f"policy {kind}; use another --label"
+        )
     if run.get("train_dir") not in (None, _rel(train_dir)):
-        raise ValueError(f"{out_json} holds {label!r} from {run['train_dir']}, not {_rel(train_dir)}; use another "
-                         "--label (a run's rows are never mixed with another's)")
+        raise ValueError(
+            f"{out_json} holds {label!r} from {run['train_dir']}, not {_rel(train_dir)}; use another "
+            "--label (a run's rows are never mixed with another's)"
+        )
     if run.get("step_offset", 0) != step_offset:
-        raise ValueError(f"{out_json} holds {label!r} with step_offset {run.get('step_offset', 0)}, not {step_offset}; "
-                         "use another --label")
+        raise ValueError(
+            f"{out_json} holds {label!r} with step_offset {run.get('step_offset', 0)}, not {step_offset}; "
+            "use another --label"
+        )
     rows = run["checkpoints"]
     for step, ckpt in checkpoints(train_dir):
         key, weights = str(step + step_offset), file_digest(ckpt / "model.safetensors")
         cached = rows.get(key, {})
-        if cached.get("weights") == weights and cached.get("closed_loop", {}).get("seeds") == [seed, seed + episodes - 1]:
+        if cached.get("weights") == weights and cached.get("closed_loop", {}).get("seeds") == [
+            seed,
+            seed + episodes - 1,
+        ]:
             if not refresh_offline:
                 continue
             row = {**cached, "offline": offline_accuracy(ckpt, heldout_root, max_samples)}
         else:
             row = {"weights": weights, "offline": offline_accuracy(ckpt, heldout_root, max_samples)}
-            row["closed_loop"] = closed_loop(ckpt, work / label / f"step{step + step_offset:06d}", episodes, seed)
+            row["closed_loop"] = closed_loop(
+                ckpt, work / label / f"step{step + step_offset:06d}", episodes, seed
+            )
         rows[key] = row
         out_json.parent.mkdir(parents=True, exist_ok=True)
         out_json.write_text(json.dumps(result, indent=2) + "\n")  # after every checkpoint: resumable
@@ -326,14 +399,18 @@ def best_checkpoint(curve_json: Path, label: str, train_dir: Path) -> tuple[int,
     checkpoint's count; a checkpoint without one (not evaluated yet) is an error, not skipped."""
     run = json.loads(Path(curve_json).read_text()).get(label)
     if run is None:
-        raise ValueError(f"{curve_json} holds no run {label!r}; run endowam-learning-curve --label {label} first")
+        raise ValueError(
+            f"{curve_json} holds no run {label!r}; run endowam-learning-curve --label {label} first"
+        )
     offset, rows = run.get("step_offset", 0), run["checkpoints"]
     scored = []
     for step, ckpt in checkpoints(train_dir):
         row = rows.get(str(step + offset))
         if row is None or row.get("weights") != file_digest(ckpt / "model.safetensors"):
-            raise ValueError(f"{label!r} in {curve_json} has no closed-loop result for {ckpt} (step {step}); "
-                             "run endowam-learning-curve on this train dir first")
+            raise ValueError(
+                f"{label!r} in {curve_json} has no closed-loop result for {ckpt} (step {step}); "
+                "run endowam-learning-curve on this train dir first"
+            )
         scored.append((row["closed_loop"]["average"], step, ckpt))
     _, step, ckpt = max(scored, key=lambda t: (t[0], t[1]))
     return step, ckpt
@@ -358,8 +435,12 @@ def main(argv: list[str] | None = None) -> int:
 
 AXIS_STYLES = {"insertion": "-", "roll": "--", "bending": ":"}
 TASK_MARKERS = dict(zip(PROCEDURES, ("^", "s", "D"), strict=True))
-OUTCOME_COLORS = {"success": "tab:green", "wall_impaction": "tab:orange", "lumen_loss": "tab:purple",
-                  "timeout": "tab:red"}  # fmt: skip
+OUTCOME_COLORS = {
+    "success": "tab:green",
+    "wall_impaction": "tab:orange",
+    "lumen_loss": "tab:purple",
+    "timeout": "tab:red",
+}
 
 
 def plot(result: dict, path: Path) -> Path:
@@ -382,16 +463,31 @@ def plot(result: dict, path: Path) -> Path:
         steps = sorted(int(s) for s in run["checkpoints"])
         rows = [run["checkpoints"][str(s)] for s in steps]
         # Rows evaluated before the per-phase split was recorded have no localization point.
-        local = [(s, r["offline"]["by_phase"]["localization"]) for s, r in zip(steps, rows, strict=True)
-                 if "by_phase" in r["offline"]]
+        local = [
+            (s, r["offline"]["by_phase"]["localization"])
+            for s, r in zip(steps, rows, strict=True)
+            if "by_phase" in r["offline"]
+        ]
         for axis, style in AXIS_STYLES.items():
             ax1.plot(steps, [r["offline"][f"acc_{axis}"] for r in rows], style, color=c, marker="o", ms=3)
             if local:
-                ax4.plot([s for s, _ in local], [row[f"acc_{axis}"] for _, row in local], style, color=c, marker="o",
-                         ms=3)  # fmt: skip
+                ax4.plot(
+                    [s for s, _ in local],
+                    [row[f"acc_{axis}"] for _, row in local],
+                    style,
+                    color=c,
+                    marker="o",
+                    ms=3,
+                )
         for task, marker in TASK_MARKERS.items():
-            ax2.plot(steps, [100 * r["closed_loop"]["success_rate"].get(task, np.nan) for r in rows], marker,
-                     color=c, alpha=0.5, ms=4)  # fmt: skip
+            ax2.plot(
+                steps,
+                [100 * r["closed_loop"]["success_rate"].get(task, np.nan) for r in rows],
+                marker,
+                color=c,
+                alpha=0.5,
+                ms=4,
+            )
         ax2.plot(steps, [100 * r["closed_loop"]["average"] for r in rows], "-", color=c, lw=2)
     # How the dev-seed episodes ended, checkpoint by checkpoint: why a target is missed. Every EndoWAM
     # run whose steps do not repeat an earlier run's (a fine-tune continues the curve; a side run
@@ -411,23 +507,53 @@ def plot(result: dict, path: Path) -> Path:
         n = np.array([sum(t["outcomes"][kind] for t in row) for row in rows], dtype=float)
         ax3.bar(steps, n, width=0.6 * gap, bottom=bottom, label=kind, color=color)
         bottom += n
-    ax1.set(xlabel="training step", ylabel="accuracy (held-out episodes)", title="offline, executed action",
-            ylim=(0, 1))
-    ax4.set(xlabel="training step", ylabel="accuracy (held-out localization frames)",
-            title="offline, executed action, final approach", ylim=(0, 1))
-    ax2.set(xlabel="training step", ylabel="success %", title="closed loop, development seeds (line: average)",
-            ylim=(0, 100))
-    ax3.set(xlabel="training step", ylabel="episodes (all procedures)", title="how the dev-seed episodes ended (EndoWAM)")
+    ax1.set(
+        xlabel="training step",
+        ylabel="accuracy (held-out episodes)",
+        title="offline, executed action",
+        ylim=(0, 1),
+    )
+    ax4.set(
+        xlabel="training step",
+        ylabel="accuracy (held-out localization frames)",
+        title="offline, executed action, final approach",
+        ylim=(0, 1),
+    )
+    ax2.set(
+        xlabel="training step",
+        ylabel="success %",
+        title="closed loop, development seeds (line: average)",
+        ylim=(0, 100),
+    )
+    ax3.set(
+        xlabel="training step",
+        ylabel="episodes (all procedures)",
+        title="how the dev-seed episodes ended (EndoWAM)",
+    )
     for ax in (ax1, ax4, ax2, ax3):
         ax.grid(alpha=0.3)
     ax3.legend(fontsize=8)
     runs = [Line2D([], [], color=colors[label], lw=2, label=label) for label in result]
     keys = [Line2D([], [], color="k", ls=style, label=axis) for axis, style in AXIS_STYLES.items()]
     keys += [Line2D([], [], color="k", ls="", marker=m, label=task) for task, m in TASK_MARKERS.items()]
-    fig.legend(handles=runs, loc="lower left", ncol=min(len(runs), 6), fontsize=8, title="run", frameon=False,
-               bbox_to_anchor=(0.01, 0.0))  # fmt: skip
-    fig.legend(handles=keys, loc="lower right", ncol=len(keys), fontsize=8, title="axis (line) / procedure (marker)",
-               frameon=False, bbox_to_anchor=(0.99, 0.0))  # fmt: skip
+    fig.legend(
+        handles=runs,
+        loc="lower left",
+        ncol=min(len(runs), 6),
+        fontsize=8,
+        title="run",
+        frameon=False,
+        bbox_to_anchor=(0.01, 0.0),
+    )
+    fig.legend(
+        handles=keys,
+        loc="lower right",
+        ncol=len(keys),
+        fontsize=8,
+        title="axis (line) / procedure (marker)",
+        frameon=False,
+        bbox_to_anchor=(0.99, 0.0),
+    )
     fig.tight_layout(rect=(0, 0.14, 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)

@@ -39,8 +39,13 @@ def env_config(task: str, image_size: int) -> Any:
     return env_cfg
 
 
-def build_policy(policy_type: str, pretrained_path: str | Path | None, env_cfg: Any, device: str,
-                 policy_options: tuple[str, ...] = ()):
+def build_policy(
+    policy_type: str,
+    pretrained_path: str | Path | None,
+    env_cfg: Any,
+    device: str,
+    policy_options: tuple[str, ...] = (),
+):
     """(policy in eval mode, preprocessor, postprocessor), as lerobot-eval builds them (with its
     --policy.KEY=VALUE options, `policy_config`)."""
     from lerobot.policies.factory import make_policy, make_pre_post_processors
@@ -178,7 +183,9 @@ def policy_speed(
     from lerobot.envs.factory import make_env_pre_post_processors
 
     if steps < 1 or warmup < 0 or rounds < 1:
-        raise ValueError(f"steps must be >= 1, rounds >= 1 and warmup >= 0, got {steps=}, {rounds=}, {warmup=}.")
+        raise ValueError(
+            f"steps must be >= 1, rounds >= 1 and warmup >= 0, got {steps=}, {rounds=}, {warmup=}."
+        )
     config_class(policy_type)  # before the env: a typo fails in milliseconds
     if pretrained_path is not None:
         checkpoint_dir(pretrained_path)
@@ -187,8 +194,10 @@ def policy_speed(
     env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
     vec = env_cfg.create_envs(n_envs=1)[env_cfg.type][0]
     try:
-        windows = [timed_rollout(policy, pre, post, env_pre, env_post, vec, steps, warmup, device)
-                   for _ in range(rounds)]
+        windows = [
+            timed_rollout(policy, pre, post, env_pre, env_post, vec, steps, warmup, device)
+            for _ in range(rounds)
+        ]
     finally:
         vec.close()
     t = min(windows, key=lambda w: float(w["total"].sum()))

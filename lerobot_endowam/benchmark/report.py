@@ -26,7 +26,9 @@ from .runner import CONFIGS
 
 PROTOCOL_TRIALS = 32  # episodes per procedure: the viewpoint protocol's roll offsets span 360 degrees
 Z95 = 1.959963984540054  # the two-sided 95 % normal quantile
-MARKER = re.compile(r"(<!-- endowam:(?P<name>[a-z0-9_]+) -->\n)(?P<body>.*?)(<!-- /endowam:(?P=name) -->)", re.S)
+MARKER = re.compile(
+    r"(<!-- endowam:(?P<name>[a-z0-9_]+) -->\n)(?P<body>.*?)(<!-- /endowam:(?P=name) -->)", re.S
+)
 GENERATED_FILES = ("README.md", "docs/benchmark.md")
 TASK_NAMES = {"ureteroscopy": "ureteroscopy", "esophagoscopy": "esophagoscopy", "ercp": "ERCP"}
 
@@ -134,23 +136,47 @@ def table1(results: dict) -> str:
     tasks = tuple(results["meta"]["tasks"])
     names = [n for n in results["table1"] if on_protocol(results, n)]
     names.sort(key=lambda n: -sum(k for k, _ in _counts(results, n, tasks).values()))
-    head = ["policy", "uses beyond frame + instruction", *(TASK_NAMES.get(t, t) for t in tasks), "average",
-            "lumen loss / wall / timeout", "training (whole lineage)"]
+    head = [
+        "policy",
+        "uses beyond frame + instruction",
+        *(TASK_NAMES.get(t, t) for t in tasks),
+        "average",
+        "lumen loss / wall / timeout",
+        "training (whole lineage)",
+    ]
     lines = [_row(head), "|---|---|" + "---:|" * (len(tasks) + 1) + "---|---|"]
     for n in names:
         counts = _counts(results, n, tasks)
         k, trials = sum(c[0] for c in counts.values()), sum(c[1] for c in counts.values())
         f = results["table1"][n]["failures"]
-        lines.append(_row([label(results, n), uses(results, n), *(_rate(*counts[t]) for t in tasks),
-                           f"**{_rate(k, trials)}**", f"{f['lumen_loss']} / {f['wall_impaction']} / {f['timeout']}",
-                           budget(results, n)]))
+        lines.append(
+            _row(
+                [
+                    label(results, n),
+                    uses(results, n),
+                    *(_rate(*counts[t]) for t in tasks),
+                    f"**{_rate(k, trials)}**",
+                    f"{f['lumen_loss']} / {f['wall_impaction']} / {f['timeout']}",
+                    budget(results, n),
+                ]
+            )
+        )
     expert = results.get("reference", {}).get("expert")
     if expert:
         oc = expert["outcomes"]
         k = sum(oc[t]["success"] for t in tasks)
-        lines.append(_row(["*privileged expert (reference)*", "the centreline and the target's pose",
-                           *(_rate(oc[t]["success"], expert["trials"]) for t in tasks),
-                           _rate(k, expert["trials"] * len(tasks)), "", "scripted"]))
+        lines.append(
+            _row(
+                [
+                    "*privileged expert (reference)*",
+                    "the centreline and the target's pose",
+                    *(_rate(oc[t]["success"], expert["trials"]) for t in tasks),
+                    _rate(k, expert["trials"] * len(tasks)),
+                    "",
+                    "scripted",
+                ]
+            )
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -160,14 +186,33 @@ def off_protocol(results: dict) -> str:
     names = [n for n in results["table1"] if not on_protocol(results, n)]
     if not names:
         return "Every row is on the whole protocol.\n"
-    lines = [_row(["policy", *(TASK_NAMES.get(t, t) for t in tasks), "average", "trials per procedure (seeds)",
-                   "training (last stage)"]), "|---|" + "---:|" * (len(tasks) + 1) + "---|---|"]
+    lines = [
+        _row(
+            [
+                "policy",
+                *(TASK_NAMES.get(t, t) for t in tasks),
+                "average",
+                "trials per procedure (seeds)",
+                "training (last stage)",
+            ]
+        ),
+        "|---|" + "---:|" * (len(tasks) + 1) + "---|---|",
+    ]
     for n in names:
         counts = _counts(results, n, tasks)
         k, trials = sum(c[0] for c in counts.values()), sum(c[1] for c in counts.values())
         seeds = results["per_policy"][n][tasks[0]]["seeds"]
-        lines.append(_row([label(results, n), *(_rate(*counts[t]) for t in tasks), _rate(k, trials),
-                           f"{len(seeds)} ({seeds[0]}-{seeds[-1]})", budget(results, n)]))
+        lines.append(
+            _row(
+                [
+                    label(results, n),
+                    *(_rate(*counts[t]) for t in tasks),
+                    _rate(k, trials),
+                    f"{len(seeds)} ({seeds[0]}-{seeds[-1]})",
+                    budget(results, n),
+                ]
+            )
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -178,27 +223,47 @@ def table2(results: dict) -> str:
     if not on_protocol(results, FULL):
         return "Not measured: the full model has no row on the whole protocol.\n"
     full = _lineage(results, FULL)
-    matched = [n for n in (NO_GROUNDING, NO_AUGMENTATION) if on_protocol(results, n) and full is not None
-               and (_lineage(results, n) or {}).get("steps") == full["steps"]]
+    matched = [
+        n
+        for n in (NO_GROUNDING, NO_AUGMENTATION)
+        if on_protocol(results, n)
+        and full is not None
+        and (_lineage(results, n) or {}).get("steps") == full["steps"]
+    ]
     if not matched:
-        return ("Not measured at a matched budget: no ablation has a row on the whole protocol at the full "
-                "model's budget (the ablation rows above are from a 300-step run on 12 trials).\n")
+        return (
+            "Not measured at a matched budget: no ablation has a row on the whole protocol at the full "
+            "model's budget (the ablation rows above are from a 300-step run on 12 trials).\n"
+        )
     tasks = tuple(results["meta"]["tasks"])
-    lines = [_row(["model", *(TASK_NAMES.get(t, t) for t in tasks), "average", "change (points)"]),
-             "|---|" + "---:|" * (len(tasks) + 2)]
+    lines = [
+        _row(["model", *(TASK_NAMES.get(t, t) for t in tasks), "average", "change (points)"]),
+        "|---|" + "---:|" * (len(tasks) + 2),
+    ]
     base = results["table1"][FULL]["average"]
     for n in (FULL, *matched):
         counts = _counts(results, n, tasks)
         k, trials = sum(c[0] for c in counts.values()), sum(c[1] for c in counts.values())
-        lines.append(_row([label(results, n), *(_rate(*counts[t]) for t in tasks), _rate(k, trials),
-                           f"{results['table1'][n]['average'] - base:+.1f}"]))
+        lines.append(
+            _row(
+                [
+                    label(results, n),
+                    *(_rate(*counts[t]) for t in tasks),
+                    _rate(k, trials),
+                    f"{results['table1'][n]['average'] - base:+.1f}",
+                ]
+            )
+        )
     return "\n".join(lines) + "\n"
 
 
 def table3(results: dict) -> str:
     """Zero-shot success (mean over procedures, %) under each shift, with its 95 % interval."""
     shifts, tasks = list(results["meta"]["shifts"]), tuple(results["meta"]["tasks"])
-    lines = [_row(["policy", *(s.replace("_", " ") for s in shifts), "average"]), "|---|" + "---:|" * (len(shifts) + 1)]
+    lines = [
+        _row(["policy", *(s.replace("_", " ") for s in shifts), "average"]),
+        "|---|" + "---:|" * (len(shifts) + 1),
+    ]
     for n, by_shift in results.get("table3", {}).items():
         cells = []
         for s in shifts:
@@ -211,19 +276,36 @@ def table3(results: dict) -> str:
         cells = []
         for s in shifts:
             r = expert.get(s)
-            cells.append("—" if r is None else _rate(sum(r["outcomes"][t]["success"] for t in r["outcomes"]),
-                                                   r["trials"] * len(r["outcomes"])))
+            cells.append(
+                "—"
+                if r is None
+                else _rate(
+                    sum(r["outcomes"][t]["success"] for t in r["outcomes"]), r["trials"] * len(r["outcomes"])
+                )
+            )
         lines.append(_row(["*privileged expert (reference)*", *cells, f"{expert.get('average', 0.0):.1f}"]))
     return "\n".join(lines) + "\n"
 
 
 def table4(results: dict) -> str:
     """Parameters and control frequency, each row as the run that evaluated it measured it."""
-    lines = [_row(["policy", "parameters", "trainable", "actions/s", "inference (ms)", "threads"]),
-             "|---|---:|---:|---:|---:|---:|"]
+    lines = [
+        _row(["policy", "parameters", "trainable", "actions/s", "inference (ms)", "threads"]),
+        "|---|---:|---:|---:|---:|---:|",
+    ]
     for n, r in results.get("table4", {}).items():
-        lines.append(_row([label(results, n), f"{r['params'] / 1e6:.2f}M", f"{r['trainable_params'] / 1e6:.2f}M",
-                           f"{r['actions_per_s']:.0f}", f"{r['inference_ms']:.1f}", str(r["threads"])]))
+        lines.append(
+            _row(
+                [
+                    label(results, n),
+                    f"{r['params'] / 1e6:.2f}M",
+                    f"{r['trainable_params'] / 1e6:.2f}M",
+                    f"{r['actions_per_s']:.0f}",
+                    f"{r['inference_ms']:.1f}",
+                    str(r["threads"]),
+                ]
+            )
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -236,25 +318,43 @@ def data_header(results: dict) -> str:
             if s["kind"] == "data" and s["name"].startswith("EndoMotion"):
                 first.setdefault(s.get("fingerprint"), (s, []))[1].append(label(results, n))
                 break
-    data = "; ".join((f"`{fp}` ({s['frames']:,} frames, {s['source']})" if fp else s["source"]) + f": {', '.join(who)}"
-                     for fp, (s, who) in first.items()) or "each row's `meta.rows.<name>.dataset`"
+    data = (
+        "; ".join(
+            (f"`{fp}` ({s['frames']:,} frames, {s['source']})" if fp else s["source"]) + f": {', '.join(who)}"
+            for fp, (s, who) in first.items()
+        )
+        or "each row's `meta.rows.<name>.dataset`"
+    )
     meta = results["meta"]
-    return (f"Evaluation: `lerobot-eval`, {PROTOCOL_TRIALS} episodes per procedure (env seeds "
-            f"{EVAL_SEED}-{EVAL_SEED + PROTOCOL_TRIALS - 1}, roll offsets over 360 degrees), rates in % with "
-            f"95 % Wilson intervals. Expert data of the rows (EndoMotion build fingerprint): {data}. "
-            "DAgger rows add on-policy builds; every stage is in `meta.rows.<name>.lineage` of "
-            f"`results/benchmark.json` (results as of {meta['date'][:10]}).\n")
+    return (
+        f"Evaluation: `lerobot-eval`, {PROTOCOL_TRIALS} episodes per procedure (env seeds "
+        f"{EVAL_SEED}-{EVAL_SEED + PROTOCOL_TRIALS - 1}, roll offsets over 360 degrees), rates in % with "
+        f"95 % Wilson intervals. Expert data of the rows (EndoMotion build fingerprint): {data}. "
+        "DAgger rows add on-policy builds; every stage is in `meta.rows.<name>.lineage` of "
+        f"`results/benchmark.json` (results as of {meta['date'][:10]}).\n"
+    )
 
 
 def markdown(results: dict) -> str:
     """A benchmark run's tables.md: every table of this module under its heading."""
     meta = results["meta"]
     machine = meta.get("machine", "?")
-    parts = [f"# EndoWAM benchmark ({meta.get('profile', '?')} profile)", "",
-             f"Machine: {machine}; date {meta.get('date', '?')}.", "", data_header(results),
-             "## Table 1: success under the viewpoint protocol", "", table1(results),
-             "## Rows not on the whole protocol", "", off_protocol(results),
-             "## Table 2: ablations", "", table2(results)]
+    parts = [
+        f"# EndoWAM benchmark ({meta.get('profile', '?')} profile)",
+        "",
+        f"Machine: {machine}; date {meta.get('date', '?')}.",
+        "",
+        data_header(results),
+        "## Table 1: success under the viewpoint protocol",
+        "",
+        table1(results),
+        "## Rows not on the whole protocol",
+        "",
+        off_protocol(results),
+        "## Table 2: ablations",
+        "",
+        table2(results),
+    ]
     if results.get("table3"):
         parts += ["## Table 3: zero-shot shifts", "", table3(results)]
     if results.get("table4"):
@@ -293,15 +393,29 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m lerobot_endowam.benchmark.report",
         description="Rewrite the result tables in the README and docs from results/benchmark.json "
-        "(between <!-- endowam:NAME --> markers), or check that they match it.")
+        "(between <!-- endowam:NAME --> markers), or check that they match it.",
+    )
     parser.add_argument("--results", type=Path, default=Path("results/benchmark.json"))
-    parser.add_argument("--files", type=Path, nargs="*", default=[Path(f) for f in GENERATED_FILES],
-                        help="pages whose marked tables to rewrite (none: only the tables.md beside --results)")
+    parser.add_argument(
+        "--files",
+        type=Path,
+        nargs="*",
+        default=[Path(f) for f in GENERATED_FILES],
+        help="pages whose marked tables to rewrite (none: only the tables.md beside --results)",
+    )
     parser.add_argument("--check", action="store_true", help="change nothing; exit 1 where a table differs")
-    parser.add_argument("--figures", type=Path, default=Path("results"),
-                        help="where to draw table1.png and learning_curve.png (not with --check)")
-    parser.add_argument("--curves", type=Path, default=Path("results/learning_curve.json"),
-                        help="the learning curves the shipped lineages are drawn from")
+    parser.add_argument(
+        "--figures",
+        type=Path,
+        default=Path("results"),
+        help="where to draw table1.png and learning_curve.png (not with --check)",
+    )
+    parser.add_argument(
+        "--curves",
+        type=Path,
+        default=Path("results/learning_curve.json"),
+        help="the learning curves the shipped lineages are drawn from",
+    )
     args = parser.parse_args(argv)
     if not args.results.is_file():
         parser.error(f"{args.results} does not exist; run endowam-benchmark first or pass --results")
@@ -326,7 +440,9 @@ def main(argv: list[str] | None = None) -> int:
             tables_md.write_text(markdown(results))
     if args.check:
         for path in stale:
-            print(f"{path}: its tables differ from {args.results}; run python -m lerobot_endowam.benchmark.report")
+            print(
+                f"{path}: its tables differ from {args.results}; run python -m lerobot_endowam.benchmark.report"
+            )
         return 1 if stale else 0
     from .figures import lineage_figure, table1_figure
 

@@ -119,8 +119,11 @@ def _run(job: Job, threads: int) -> None:
     if job.prepare is not None:
         job.prepare()
     env = {
-        **os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "HF_HUB_OFFLINE": os.environ.get(
-            "HF_HUB_OFFLINE", "1"), "WANDB_MODE": "disabled", "OMP_NUM_THREADS": str(threads),
+        **os.environ,
+        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+        "HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1"),
+        "WANDB_MODE": "disabled",
+        "OMP_NUM_THREADS": str(threads),
         "MKL_NUM_THREADS": str(threads),
     }
     t0 = time.perf_counter()
@@ -151,7 +154,6 @@ class DatasetBuild:
     root: Path
     rolls: int
 
-
     @property
     def summary(self) -> Path:
         """The builder's JSON summary (its last stdout line), written when the build finished."""
@@ -161,14 +163,30 @@ class DatasetBuild:
 def dataset_job(build: DatasetBuild, profile: Profile, logs: Path) -> Job:
     raw = logs / f"dataset_rolls{build.rolls}.out"
     cmd = [
-        cli("endowam-build-dataset"), "--root", str(build.root), "--repo-id", build.repo_id,
-        "--episodes-per-task", str(profile.episodes_per_task), "--seed", str(TRAIN_SEED),
-        "--tasks", *profile.tasks, "--rolls", str(build.rolls), "--num-workers", "2", "--no-progress",
+        cli("endowam-build-dataset"),
+        "--root",
+        str(build.root),
+        "--repo-id",
+        build.repo_id,
+        "--episodes-per-task",
+        str(profile.episodes_per_task),
+        "--seed",
+        str(TRAIN_SEED),
+        "--tasks",
+        *profile.tasks,
+        "--rolls",
+        str(build.rolls),
+        "--num-workers",
+        "2",
+        "--no-progress",
     ]
     # Done once the summary line is kept: a build cut short is simply rerun (the builder resumes).
     return Job(
-        f"dataset {build.repo_id} (rolls {build.rolls})", cmd, logs / f"dataset_rolls{build.rolls}.log",
-        done=lambda: build.summary.exists() or _keep_summary(raw, build.summary, build.root), stdout_to=raw,
+        f"dataset {build.repo_id} (rolls {build.rolls})",
+        cmd,
+        logs / f"dataset_rolls{build.rolls}.log",
+        done=lambda: build.summary.exists() or _keep_summary(raw, build.summary, build.root),
+        stdout_to=raw,
         prepare=lambda: build.root.parent.mkdir(parents=True, exist_ok=True),
     )
 
@@ -197,29 +215,49 @@ def train_job(spec: PolicySpec, profile: Profile, data: DatasetBuild, work: Path
     ckpt = final_checkpoint(out_dir, profile.steps)
     last = out_dir / "checkpoints" / "last" / "pretrained_model"
     cmd = [
-        cli("lerobot-train"), f"--config_path={CONFIGS / spec.config}", f"--dataset.repo_id={data.repo_id}",
-        f"--dataset.root={data.root}", "--dataset.video_backend=pyav", f"--steps={profile.steps}",
-        f"--batch_size={profile.batch_size}", f"--save_freq={max(1, profile.steps // 4)}", "--env_eval_freq=0",
-        f"--num_workers={profile.num_workers}", f"--log_freq={max(1, min(100, profile.steps // 10))}",
-        f"--policy.device={device}", f"--output_dir={out_dir}", f"--job_name=benchmark_{spec.name}",
+        cli("lerobot-train"),
+        f"--config_path={CONFIGS / spec.config}",
+        f"--dataset.repo_id={data.repo_id}",
+        f"--dataset.root={data.root}",
+        "--dataset.video_backend=pyav",
+        f"--steps={profile.steps}",
+        f"--batch_size={profile.batch_size}",
+        f"--save_freq={max(1, profile.steps // 4)}",
+        "--env_eval_freq=0",
+        f"--num_workers={profile.num_workers}",
+        f"--log_freq={max(1, min(100, profile.steps // 10))}",
+        f"--policy.device={device}",
+        f"--output_dir={out_dir}",
+        f"--job_name=benchmark_{spec.name}",
     ]
     if device == "cpu":
         cmd += list(spec.cpu_overrides)
-    job = Job(f"train {spec.name}", cmd, work / "logs" / f"train_{spec.name}.log",
-              done=lambda: (ckpt / "model.safetensors").exists())
+    job = Job(
+        f"train {spec.name}",
+        cmd,
+        work / "logs" / f"train_{spec.name}.log",
+        done=lambda: (ckpt / "model.safetensors").exists(),
+    )
 
     def prepare() -> None:
         # Resume from LeRobot's last checkpoint when there is one (also to extend a finished run to
         # more --steps); a run that died before its first checkpoint is started over (lerobot-train
         # refuses an existing output dir otherwise).
         if (last / "train_config.json").exists():
-            job.cmd = [cli("lerobot-train"), f"--config_path={last / 'train_config.json'}", "--resume=true",
-                       f"--steps={profile.steps}", f"--save_freq={max(1, profile.steps // 4)}"]
+            job.cmd = [
+                cli("lerobot-train"),
+                f"--config_path={last / 'train_config.json'}",
+                "--resume=true",
+                f"--steps={profile.steps}",
+                f"--save_freq={max(1, profile.steps // 4)}",
+            ]
         elif out_dir.exists():
             kept = sorted((out_dir / "checkpoints").glob("*/pretrained_model/model.safetensors"))
             if kept:
-                raise RuntimeError(f"{out_dir} holds checkpoints ({kept[-1].parent.parent.name}) but no 'last' link "
-                                   "to resume from; move the folder away (nothing is deleted) and rerun")
+                raise RuntimeError(
+                    f"{out_dir} holds checkpoints ({kept[-1].parent.parent.name}) but no 'last' link "
+                    "to resume from; move the folder away (nothing is deleted) and rerun"
+                )
             shutil.rmtree(out_dir)  # a run that died before its first checkpoint: nothing to keep
 
     job.prepare = prepare
@@ -259,12 +297,21 @@ class EvalRun:
 
 
 def eval_job(run: EvalRun, spec: PolicySpec, checkpoint: Path | None, device: str, work: Path) -> Job:
-    policy = [f"--policy.path={checkpoint}"] if checkpoint is not None else [f"--policy.type={spec.policy_type}"]
+    policy = (
+        [f"--policy.path={checkpoint}"] if checkpoint is not None else [f"--policy.type={spec.policy_type}"]
+    )
     cmd = [
-        cli("lerobot-eval"), *policy, f"--policy.device={device}", "--env.type=endoscope",
-        f"--env.task={','.join(run.tasks)}", f"--env.outcome_log={run.outcomes}",
-        f"--eval.n_episodes={run.trials}", f"--eval.batch_size={run.batch_size}", "--eval.use_async_envs=false",
-        f"--seed={run.seed}", f"--output_dir={run.out_dir}",
+        cli("lerobot-eval"),
+        *policy,
+        f"--policy.device={device}",
+        "--env.type=endoscope",
+        f"--env.task={','.join(run.tasks)}",
+        f"--env.outcome_log={run.outcomes}",
+        f"--eval.n_episodes={run.trials}",
+        f"--eval.batch_size={run.batch_size}",
+        "--eval.use_async_envs=false",
+        f"--seed={run.seed}",
+        f"--output_dir={run.out_dir}",
     ]
     if run.shift is not None:
         cmd.append(f"--env.shift={run.shift}")
@@ -272,23 +319,33 @@ def eval_job(run: EvalRun, spec: PolicySpec, checkpoint: Path | None, device: st
         cmd.append(f"--env.instruction_target={run.instruction_target}")
     cmd += [f"--policy.{option}" for option in run.policy_options]
     suffix = "".join(f"_{x}" for x in (run.shift, run.instruction_target) if x)
-    tag = run.policy + (f" shift={run.shift}" if run.shift else "") + (
-        f" told={run.instruction_target}" if run.instruction_target else "")
+    tag = (
+        run.policy
+        + (f" shift={run.shift}" if run.shift else "")
+        + (f" told={run.instruction_target}" if run.instruction_target else "")
+    )
 
     def prepare() -> None:  # a half-written evaluation is started over (the outcome log appends)
         if run.out_dir.exists():
             shutil.rmtree(run.out_dir)
         run.out_dir.mkdir(parents=True)
 
-    return Job(f"eval {tag}", cmd, work / "logs" / f"eval_{run.policy}{suffix}.log",
-               done=run.complete, prepare=prepare)
+    return Job(
+        f"eval {tag}",
+        cmd,
+        work / "logs" / f"eval_{run.policy}{suffix}.log",
+        done=run.complete,
+        prepare=prepare,
+    )
 
 
 def read_eval(run: EvalRun) -> dict:
     """Per procedure: lerobot-eval's successes (eval_info.json, task id i = tasks[i]) joined with the
     outcome log (failure kind). The two must agree episode by episode; otherwise the folder is corrupt."""
     info = json.loads((run.out_dir / "eval_info.json").read_text())
-    successes = {run.tasks[t["task_id"]]: [bool(s) for s in t["metrics"]["successes"]] for t in info["per_task"]}
+    successes = {
+        run.tasks[t["task_id"]]: [bool(s) for s in t["metrics"]["successes"]] for t in info["per_task"]
+    }
     records = run.episodes()
     result = {}
     for task in run.tasks:
@@ -300,13 +357,19 @@ def read_eval(run: EvalRun) -> dict:
                 f"({len(ok)} vs {len(mine)} episodes); delete the folder and rerun endowam-benchmark."
             )
         result[task] = {
-            "success": sum(ok), "trials": len(ok), "seeds": [r["seed"] for r in mine],
-            "outcomes": {k: sum(r["outcome"] == k for r in mine) for k in
-                         ("success", "lumen_loss", "wall_impaction", "timeout")},
+            "success": sum(ok),
+            "trials": len(ok),
+            "seeds": [r["seed"] for r in mine],
+            "outcomes": {
+                k: sum(r["outcome"] == k for r in mine)
+                for k in ("success", "lumen_loss", "wall_impaction", "timeout")
+            },
             "mean_steps": sum(r["steps"] for r in mine) / max(1, len(mine)),
             # Where the failures ended (entrance / traversal / localization): how far a policy got.
-            "failed_in_phase": {p: sum(not r["is_success"] and r.get("phase") == p for r in mine)
-                                for p in ("entrance", "traversal", "localization")},
+            "failed_in_phase": {
+                p: sum(not r["is_success"] and r.get("phase") == p for r in mine)
+                for p in ("entrance", "traversal", "localization")
+            },
         }
     return result
 
@@ -336,5 +399,11 @@ def expert_job(task: str, trials: int, work: Path, shift: str | None = None) -> 
 
     name = f"expert {task}" + (f" shift={shift}" if shift else "")
     log = work / "logs" / (f"expert_{task}" + (f"_{shift}" if shift else "") + ".log")
-    return Job(name, cmd, log, done=lambda: read_expert(work, task, trials, shift) is not None, stdout_to=out,
-               prepare=lambda: out.parent.mkdir(parents=True, exist_ok=True))
+    return Job(
+        name,
+        cmd,
+        log,
+        done=lambda: read_expert(work, task, trials, shift) is not None,
+        stdout_to=out,
+        prepare=lambda: out.parent.mkdir(parents=True, exist_ok=True),
+    )

@@ -33,7 +33,10 @@ def table2(table1: dict) -> dict:
     out = {FULL: {**table1[FULL], "delta_average": 0.0}}
     for name in (NO_GROUNDING, NO_AUGMENTATION, FLOOR):
         if name in table1:
-            out[name] = {**table1[name], "delta_average": round(table1[name]["average"] - table1[FULL]["average"], 1)}
+            out[name] = {
+                **table1[name],
+                "delta_average": round(table1[name]["average"] - table1[FULL]["average"], 1),
+            }
     return out
 
 
@@ -56,12 +59,16 @@ def merge(previous: dict, new: dict) -> dict:
         return new
     old_tasks, new_tasks = previous.get("meta", {}).get("tasks"), new["meta"]["tasks"]
     if old_tasks is not None and list(old_tasks) != list(new_tasks):
-        raise ValueError(f"it holds rows for the procedures {old_tasks}, this run has {new_tasks}; "
-                         "write this run to another --output-dir")
+        raise ValueError(
+            f"it holds rows for the procedures {old_tasks}, this run has {new_tasks}; "
+            "write this run to another --output-dir"
+        )
     out = dict(new)
     for key in ("table1", "per_policy", "table3", "table4"):
         out[key] = {**previous.get(key, {}), **new.get(key, {})}
-    for name in new.get("table1", {}):  # a re-evaluated learned policy's old zero-shot row was another checkpoint's
+    for name in new.get(
+        "table1", {}
+    ):  # a re-evaluated learned policy's old zero-shot row was another checkpoint's
         learned = BY_NAME.get(name) is not None and BY_NAME[name].config is not None
         if learned and name not in new.get("table3", {}):
             out["table3"].pop(name, None)
@@ -73,8 +80,13 @@ def merge(previous: dict, new: dict) -> dict:
             rows[name] = {**row, "lineage": old["lineage"]}
     # Table 2 compares the ablations with the full model at the same budget only.
     budget = {n: (r.get("steps"), r.get("batch_size")) for n, r in rows.items()}
-    out["table2"] = {n: r for n, r in table2(out["table1"]).items() if n == FLOOR or budget.get(n) == budget.get(FULL)}
-    out["reference"] = {**previous.get("reference", {}), **{k: v for k, v in new.get("reference", {}).items() if v}}
+    out["table2"] = {
+        n: r for n, r in table2(out["table1"]).items() if n == FLOOR or budget.get(n) == budget.get(FULL)
+    }
+    out["reference"] = {
+        **previous.get("reference", {}),
+        **{k: v for k, v in new.get("reference", {}).items() if v},
+    }
     out["meta"] = {**new["meta"], "rows": rows}
     return out
 
@@ -85,7 +97,11 @@ def _rows_of(results: dict) -> dict:
     rows = dict(meta.get("rows", {}))
     for name in results.get("table1", {}):
         if name not in rows:
-            commands = [c for job, c in meta.get("commands", {}).items() if job in (f"train {name}", f"eval {name}")]
-            rows[name] = {k: meta.get(k) for k in ("commit", "date", "profile", "steps", "batch_size", "trials")}
+            commands = [
+                c for job, c in meta.get("commands", {}).items() if job in (f"train {name}", f"eval {name}")
+            ]
+            rows[name] = {
+                k: meta.get(k) for k in ("commit", "date", "profile", "steps", "batch_size", "trials")
+            }
             rows[name].update(commands=commands, dataset=meta.get("dataset"))
     return rows

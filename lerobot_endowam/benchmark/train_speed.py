@@ -59,12 +59,24 @@ class TrainSetup:
 
     def policy_fields(self) -> dict:
         """The EndoWAMConfig fields this set-up sets (the rest comes from the recipe's config)."""
-        return {"video_batch_fraction": self.video_batch_fraction, "use_amp": self.amp, "compile_model": self.compile,
-                "frame_modulation": self.frame_modulation, "optimizer_fused": self.fused_adamw}
+        return {
+            "video_batch_fraction": self.video_batch_fraction,
+            "use_amp": self.amp,
+            "compile_model": self.compile,
+            "frame_modulation": self.frame_modulation,
+            "optimizer_fused": self.fused_adamw,
+        }
 
 
-BEFORE = TrainSetup("before", threads=2, workers=4, video_batch_fraction=1.0, decode_chunk=True,
-                    frame_modulation=False, fused_adamw=False)
+BEFORE = TrainSetup(
+    "before",
+    threads=2,
+    workers=4,
+    video_batch_fraction=1.0,
+    decode_chunk=True,
+    frame_modulation=False,
+    fused_adamw=False,
+)
 AFTER = TrainSetup("after", threads=1, workers=1, video_batch_fraction=0.25, decode_chunk=False)
 COMPILED = replace(AFTER, name="compiled", compile=True)
 FAST = replace(COMPILED, name="fast", amp=True)
@@ -89,17 +101,36 @@ def _dataset(root: Path, repo_id: str, cfg: Any, decode_chunk: bool):
     delta = resolve_delta_timestamps(cfg, meta)
     if decode_chunk:
         old = sorted(set(range(cfg.chunk_size)) | set(cfg.observation_delta_indices))
-        delta = {k: ([i / meta.fps for i in old] if k.startswith("observation.") else v) for k, v in delta.items()}
+        delta = {
+            k: ([i / meta.fps for i in old] if k.startswith("observation.") else v) for k, v in delta.items()
+        }
     return LeRobotDataset(repo_id, root=root, delta_timestamps=delta), meta
 
 
-def _round(policy, opt, pre, dataset, s: TrainSetup, batch_size: int, steps: int, warmup: int, seed: int,
-           positions: list[int] | None, clip: float, bar) -> tuple[float, float]:
+def _round(
+    policy,
+    opt,
+    pre,
+    dataset,
+    s: TrainSetup,
+    batch_size: int,
+    steps: int,
+    warmup: int,
+    seed: int,
+    positions: list[int] | None,
+    clip: float,
+    bar,
+) -> tuple[float, float]:
     """One round of a set-up: warmup + steps training steps on a fresh DataLoader -> (seconds of
     the timed steps, seconds they waited for data)."""
     loader = torch.utils.data.DataLoader(
-        dataset, batch_size=batch_size, shuffle=True, num_workers=s.workers, drop_last=True,
-        generator=torch.Generator().manual_seed(seed), prefetch_factor=2 if s.workers else None,
+        dataset,
+        batch_size=batch_size,
+        shuffle=True,
+        num_workers=s.workers,
+        drop_last=True,
+        generator=torch.Generator().manual_seed(seed),
+        prefetch_factor=2 if s.workers else None,
         multiprocessing_context="fork" if s.workers else None,
     )
     it = iter(loader)
@@ -154,9 +185,17 @@ def recipe_policy_fields(path: Path = RECIPE_CONFIG) -> dict:
     return {k: v for k, v in fields.items() if k != "type" and k not in SETUP_FIELDS}
 
 
-def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[TrainSetup, ...] | None = None,
-            batch_size: int = 16, steps: int = 8, warmup: int = 2, rounds: int = 2, seed: int = 0,
-            progress: bool = True) -> dict:
+def measure(
+    root: str | Path,
+    repo_id: str = "local/endomotion",
+    setups: tuple[TrainSetup, ...] | None = None,
+    batch_size: int = 16,
+    steps: int = 8,
+    warmup: int = 2,
+    rounds: int = 2,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict:
     """samples/s per set-up and round (rounds alternate between the set-ups)."""
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
@@ -167,8 +206,10 @@ def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[T
     setups = setups or tuple(SETUPS[n] for n in default_setups())
     root = Path(root)
     if not (root / "meta" / "info.json").is_file():
-        raise FileNotFoundError(f"{root} is not a LeRobotDataset (no meta/info.json); build one with "
-                                "endowam-build-dataset --root <dir> ...")
+        raise FileNotFoundError(
+            f"{root} is not a LeRobotDataset (no meta/info.json); build one with "
+            "endowam-build-dataset --root <dir> ..."
+        )
     policy_fields = recipe_policy_fields()
     cfg = EndoWAMConfig(device="cpu", **policy_fields)
     data = {}
@@ -177,8 +218,10 @@ def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[T
             data[s.decode_chunk] = _dataset(root, repo_id, cfg, s.decode_chunk)
     ds, meta = data[setups[0].decode_chunk]
     if tuple(meta.features[IMAGE]["shape"][:2]) != (cfg.image_size, cfg.image_size):
-        raise ValueError(f"the dataset's frames are {meta.features[IMAGE]['shape'][:2]}, the small preset reads "
-                         f"{cfg.image_size}x{cfg.image_size}")
+        raise ValueError(
+            f"the dataset's frames are {meta.features[IMAGE]['shape'][:2]}, the small preset reads "
+            f"{cfg.image_size}x{cfg.image_size}"
+        )
     pre, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
     trainers = {}
     for s in setups:  # one model per set-up, all from the same initial weights
@@ -190,7 +233,9 @@ def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[T
         trainers[s.name] = (policy, c.get_optimizer_preset().build(policy.get_optim_params()))
     positions = cfg.observation_delta_indices
     old_positions = [sorted(set(range(cfg.chunk_size)) | set(positions)).index(i) for i in positions]
-    results: dict[str, dict] = {s.name: {"setup": asdict(s), "samples_per_s": [], "data_wait_s": []} for s in setups}
+    results: dict[str, dict] = {
+        s.name: {"setup": asdict(s), "samples_per_s": [], "data_wait_s": []} for s in setups
+    }
     threads_before = torch.get_num_threads()
     bar = None
     if progress:
@@ -207,8 +252,20 @@ def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[T
                 # set-up that decoded in this process (0 workers) would share those file handles
                 # and read each other's offsets ("Invalid data found when processing input").
                 _decoder_cache().clear()
-                elapsed, wait = _round(policy, opt, pre, dataset, s, batch_size, steps, warmup, seed,
-                                       old_positions if s.decode_chunk else None, cfg.optimizer_grad_clip_norm, bar)
+                elapsed, wait = _round(
+                    policy,
+                    opt,
+                    pre,
+                    dataset,
+                    s,
+                    batch_size,
+                    steps,
+                    warmup,
+                    seed,
+                    old_positions if s.decode_chunk else None,
+                    cfg.optimizer_grad_clip_norm,
+                    bar,
+                )
                 results[s.name]["samples_per_s"].append(steps * batch_size / elapsed)
                 results[s.name]["data_wait_s"].append(wait / steps)
     finally:
@@ -218,8 +275,13 @@ def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[T
     for r in results.values():
         r["median_samples_per_s"] = statistics.median(r["samples_per_s"])
     names = [s.name for s in setups]
-    out = {"batch_size": batch_size, "steps_per_round": steps, "rounds": rounds, "frames_per_sample": {
-        s.name: len(data[s.decode_chunk][0].delta_timestamps[IMAGE]) for s in setups}, "setups": results}
+    out = {
+        "batch_size": batch_size,
+        "steps_per_round": steps,
+        "rounds": rounds,
+        "frames_per_sample": {s.name: len(data[s.decode_chunk][0].delta_timestamps[IMAGE]) for s in setups},
+        "setups": results,
+    }
     if len(names) >= 2:
         out["ratio"] = results[names[-1]]["median_samples_per_s"] / results[names[0]]["median_samples_per_s"]
         out["ratio_of"] = [names[-1], names[0]]
@@ -227,8 +289,10 @@ def measure(root: str | Path, repo_id: str = "local/endomotion", setups: tuple[T
 
 
 def report(result: dict) -> str:
-    lines = [f"EndoWAM small training step, batch {result['batch_size']}, {result['rounds']} alternating rounds "
-             f"of {result['steps_per_round']} steps"]
+    lines = [
+        f"EndoWAM small training step, batch {result['batch_size']}, {result['rounds']} alternating rounds "
+        f"of {result['steps_per_round']} steps"
+    ]
     for name, r in result["setups"].items():
         s = r["setup"]
         rates = " ".join(f"{x:.1f}" for x in r["samples_per_s"])
@@ -243,4 +307,3 @@ def report(result: dict) -> str:
     if "ratio" in result:
         lines.append(f"  ratio {result['ratio_of'][0]} / {result['ratio_of'][1]}: {result['ratio']:.2f}x")
     return "\n".join(lines)
-

@@ -29,9 +29,13 @@ def policy_option(text: str) -> str:
     entry points check the value against the policy's config (policies.loading.policy_config)."""
     key, sep, value = text.partition("=")
     if not sep or not value or not re.fullmatch(r"[A-Za-z][A-Za-z0-9_.]*", key):
-        raise argparse.ArgumentTypeError(f"must be KEY=VALUE with a config field as KEY (e.g. use_amp=false), got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"must be KEY=VALUE with a config field as KEY (e.g. use_amp=false), got {text!r}"
+        )
     if key in RESERVED_POLICY_OPTIONS:
-        raise argparse.ArgumentTypeError(f"{key} is set by this command itself (use its own flag), got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"{key} is set by this command itself (use its own flag), got {text!r}"
+        )
     return text
 
 
@@ -60,11 +64,20 @@ def n_bins(text: str) -> int:
 def add_rule_options(p: argparse.ArgumentParser) -> None:
     """The labelling rule's options beyond its bins (LabelRule.roll_gain, bend_gain, wall_stop), the
     same flags for every entry point that builds, runs or observes with the rule."""
-    p.add_argument("--gains", type=float, nargs=2, default=None, metavar=("ROLL", "BEND"),
-                   help="the rule's roll and bending gains, each in (0, 1] (default 1 1, the expert's: the share "
-                        "of the angular error one step corrects)")
-    p.add_argument("--no-wall-stop", action="store_true",
-                   help="the rule without its wall stop on advancing, which reads the nearest wall from the depth map")
+    p.add_argument(
+        "--gains",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("ROLL", "BEND"),
+        help="the rule's roll and bending gains, each in (0, 1] (default 1 1, the expert's: the share "
+        "of the angular error one step corrects)",
+    )
+    p.add_argument(
+        "--no-wall-stop",
+        action="store_true",
+        help="the rule without its wall stop on advancing, which reads the nearest wall from the depth map",
+    )
 
 
 def rule_options(p: argparse.ArgumentParser, args: argparse.Namespace) -> dict:

@@ -41,8 +41,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     name = argv[0].replace("-", "_")
     if name not in TOOLS:
-        print(f"{usage()}\nendowam-analyze: error: unknown tool {argv[0]!r}; choose one of: {', '.join(TOOLS)}",
-              file=sys.stderr)
+        print(
+            f"{usage()}\nendowam-analyze: error: unknown tool {argv[0]!r}; choose one of: {', '.join(TOOLS)}",
+            file=sys.stderr,
+        )
         return 2
     return importlib.import_module(f"lerobot_endowam.analysis.{name}").main(argv[1:]) or 0
 

@@ -38,32 +38,65 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--profile", choices=sorted(PROFILES), default=None, help="run size (default cpu)")
     p.add_argument("--policies", nargs="+", metavar="NAME", help=f"subset of: {' '.join(BY_NAME)}")
     p.add_argument("--output-dir", type=Path, help="results folder (default results/ or results/quick/)")
-    p.add_argument("--work-dir", type=Path, help="datasets, checkpoints, eval folders, logs "
-                                                 "(default outputs/benchmark/<profile>)")
+    p.add_argument(
+        "--work-dir",
+        type=Path,
+        help="datasets, checkpoints, eval folders, logs (default outputs/benchmark/<profile>)",
+    )
     p.add_argument("--device", default=None, help="cpu | cuda (default: cuda when available)")
-    p.add_argument("--jobs", type=positive_int, default=2,
-                   help="subprocesses at a time, >= 1 (CPU threads are split among them)")
+    p.add_argument(
+        "--jobs",
+        type=positive_int,
+        default=2,
+        help="subprocesses at a time, >= 1 (CPU threads are split among them)",
+    )
     p.add_argument("--dataset-root", type=Path, help="an EndoMotion build to use instead of building one")
     p.add_argument("--dataset-repo-id", default=None, help="its repo id (with --dataset-root)")
-    p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
-                   help="evaluate this pretrained_model folder as policy NAME instead of training it "
-                        "(e.g. endowam=checkpoints/endowam_small); repeatable")
-    p.add_argument("--policy-option", action="append", default=[], metavar="NAME:KEY=VALUE",
-                   help="--policy.KEY=VALUE for policy NAME's evaluations and Table 4 (a --checkpoint or a policy "
-                        "built as is, not one trained here), recorded in its row; e.g. "
-                        "endowam_map_dagger3:use_amp=false (float32 on a CPU that emulates bfloat16); repeatable")
-    p.add_argument("--eval-batch-size", type=positive_int, default=8,
-                   help="lerobot-eval --eval.batch_size: envs stepped together, one batched inference (default 8)")
+    p.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        metavar="NAME=PATH",
+        help="evaluate this pretrained_model folder as policy NAME instead of training it "
+        "(e.g. endowam=checkpoints/endowam_small); repeatable",
+    )
+    p.add_argument(
+        "--policy-option",
+        action="append",
+        default=[],
+        metavar="NAME:KEY=VALUE",
+        help="--policy.KEY=VALUE for policy NAME's evaluations and Table 4 (a --checkpoint or a policy "
+        "built as is, not one trained here), recorded in its row; e.g. "
+        "endowam_map_dagger3:use_amp=false (float32 on a CPU that emulates bfloat16); repeatable",
+    )
+    p.add_argument(
+        "--eval-batch-size",
+        type=positive_int,
+        default=8,
+        help="lerobot-eval --eval.batch_size: envs stepped together, one batched inference (default 8)",
+    )
     p.add_argument("--no-zero-shot", action="store_true", help="skip Table 3")
     p.add_argument("--tasks", nargs="+", metavar="TASK", help="procedures (default all three)")
     p.add_argument("--shifts", nargs="+", metavar="SHIFT", help="zero-shot shifts (default all six)")
-    p.add_argument("--speed-threads", type=positive_int, default=1,
-                   help="torch threads for Table 4 (default 1: the same for every policy, robust to a busy machine)")
+    p.add_argument(
+        "--speed-threads",
+        type=positive_int,
+        default=1,
+        help="torch threads for Table 4 (default 1: the same for every policy, robust to a busy machine)",
+    )
     for name in ("episodes_per_task", "steps", "batch_size", "trials", "speed_steps"):
-        p.add_argument(f"--{name.replace('_', '-')}", type=positive_int, default=None,
-                       help="override the profile (an int >= 1)")
-    p.add_argument("--zero-shot-trials", type=positive_int, default=None,
-                   help="override the profile (an int >= 1; --no-zero-shot skips Table 3)")
+        p.add_argument(
+            f"--{name.replace('_', '-')}",
+            type=positive_int,
+            default=None,
+            help="override the profile (an int >= 1)",
+        )
+    p.add_argument(
+        "--zero-shot-trials",
+        type=positive_int,
+        default=None,
+        help="override the profile (an int >= 1; --no-zero-shot skips Table 3)",
+    )
     args = p.parse_args(argv)
     if args.quick and args.profile not in (None, "quick"):
         p.error("--quick and --profile disagree")
@@ -75,22 +108,30 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
         name, sep, path = item.partition("=")
         if not sep or name not in BY_NAME or BY_NAME[name].config is None:
             learned = " ".join(n for n, s in BY_NAME.items() if s.config is not None)
-            p.error(f"--checkpoint {item!r}: expected NAME=PATH with NAME one of the learned policies: {learned}")
+            p.error(
+                f"--checkpoint {item!r}: expected NAME=PATH with NAME one of the learned policies: {learned}"
+            )
         if not (Path(path) / "model.safetensors").is_file() or not (Path(path) / "config.json").is_file():
-            p.error(f"--checkpoint {item!r}: {path} is not a pretrained_model folder (config.json, model.safetensors)")
+            p.error(
+                f"--checkpoint {item!r}: {path} is not a pretrained_model folder (config.json, model.safetensors)"
+            )
         args.checkpoints[name] = Path(path).resolve()
     args.policy_options = {}
     for item in args.policy_option:
         name, sep, option = item.partition(":")
         if not sep or name not in BY_NAME:
-            p.error(f"--policy-option {item!r}: expected NAME:KEY=VALUE with NAME one of: {' '.join(BY_NAME)}")
+            p.error(
+                f"--policy-option {item!r}: expected NAME:KEY=VALUE with NAME one of: {' '.join(BY_NAME)}"
+            )
         try:
             policy_option(option)
         except argparse.ArgumentTypeError as e:
             p.error(f"--policy-option {item!r}: {e}")
         if BY_NAME[name].config is not None and name not in args.checkpoints:
-            p.error(f"--policy-option {item!r}: options apply to a policy evaluated as given (--checkpoint "
-                    f"{name}=PATH) or built as is, not to one trained in this run (its config is the training's)")
+            p.error(
+                f"--policy-option {item!r}: options apply to a policy evaluated as given (--checkpoint "
+                f"{name}=PATH) or built as is, not to one trained in this run (its config is the training's)"
+            )
         args.policy_options.setdefault(name, []).append(option)
     args.policy_options = {n: tuple(o) for n, o in args.policy_options.items()}
     return args
@@ -104,9 +145,14 @@ def main(argv: list[str] | None = None) -> int:
     from lerobot_endowam.endomotion.fingerprint import file_digest
 
     profile = catalog.PROFILES[args.profile]
-    profile = dataclasses.replace(profile, **{k: getattr(args, k) for k in (
-        "episodes_per_task", "steps", "batch_size", "trials", "zero_shot_trials", "speed_steps")
-        if getattr(args, k) is not None})
+    profile = dataclasses.replace(
+        profile,
+        **{
+            k: getattr(args, k)
+            for k in ("episodes_per_task", "steps", "batch_size", "trials", "zero_shot_trials", "speed_steps")
+            if getattr(args, k) is not None
+        },
+    )
     for name in ("tasks", "shifts"):
         if getattr(args, name):
             profile = dataclasses.replace(profile, **{name: tuple(getattr(args, name))})
@@ -140,11 +186,15 @@ def main(argv: list[str] | None = None) -> int:
     # 1. data
     if args.dataset_root is not None:
         if not (args.dataset_root / "meta" / "info.json").exists():
-            raise SystemExit(f"--dataset-root {args.dataset_root} is not a LeRobotDataset (no meta/info.json).")
+            raise SystemExit(
+                f"--dataset-root {args.dataset_root} is not a LeRobotDataset (no meta/info.json)."
+            )
         augmented = runner.DatasetBuild(args.dataset_repo_id, args.dataset_root.resolve(), 8)
     else:
         augmented = runner.DatasetBuild("local/endomotion_benchmark", work / "data" / "endomotion", 8)
-    unaugmented = runner.DatasetBuild("local/endomotion_benchmark_rolls1", work / "data" / "endomotion_rolls1", 1)
+    unaugmented = runner.DatasetBuild(
+        "local/endomotion_benchmark_rolls1", work / "data" / "endomotion_rolls1", 1
+    )
     to_train = [s for s in learned if s.name not in args.checkpoints]
     builds = [augmented] if args.dataset_root is None and to_train else []
     if any(s.dataset == "unaugmented" for s in to_train):
@@ -155,38 +205,79 @@ def main(argv: list[str] | None = None) -> int:
         return _abort(failed)
 
     # 2. training (matched: same steps and batch for every learned policy)
-    train = {s.name: runner.train_job(s, profile, unaugmented if s.dataset == "unaugmented" else augmented,
-                                      work, device) for s in to_train}
+    train = {
+        s.name: runner.train_job(
+            s, profile, unaugmented if s.dataset == "unaugmented" else augmented, work, device
+        )
+        for s in to_train
+    }
     failed += _failed(runner.run_jobs(list(train.values()), args.jobs, "training", cpus))
-    checkpoints = {name: runner.final_checkpoint(work / "train" / name, profile.steps) for name in train
-                   if train[name].status != "failed"}
+    checkpoints = {
+        name: runner.final_checkpoint(work / "train" / name, profile.steps)
+        for name in train
+        if train[name].status != "failed"
+    }
     checkpoints.update(args.checkpoints)
 
     # 3. evaluation with lerobot-eval (+ zero-shot, + the expert as a reference)
     # A learned policy's evaluations are kept per training length, so extending --steps re-evaluates.
     # A given checkpoint's are kept per weights file, so another checkpoint is evaluated anew.
     tag = {s.name: s.name if s.config is None else f"{s.name}/step_{profile.steps:06d}" for s in specs}
-    tag.update({name: f"{name}/checkpoint_{file_digest(path / 'model.safetensors')}"
-                for name, path in args.checkpoints.items()})
+    tag.update(
+        {
+            name: f"{name}/checkpoint_{file_digest(path / 'model.safetensors')}"
+            for name, path in args.checkpoints.items()
+        }
+    )
     # Another option set is another evaluation: its own folder beside the plain run's (not inside it:
     # an unfinished run's folder is cleared before it starts again).
-    tag.update({name: f"{tag[name]}_{runner.options_tag(opts)}" for name, opts in args.policy_options.items()})
+    tag.update(
+        {name: f"{tag[name]}_{runner.options_tag(opts)}" for name, opts in args.policy_options.items()}
+    )
     options = args.policy_options
     bs = args.eval_batch_size
-    evals = {s.name: runner.EvalRun(s.name, None, work / "eval" / tag[s.name], profile.trials, profile.tasks,
-                                    batch_size=min(bs, profile.trials), policy_options=options.get(s.name, ()))
-             for s in specs if s.config is None or s.name in checkpoints}
-    zero = {} if args.no_zero_shot else {
-        (p, shift): runner.EvalRun(p, shift, work / "eval_zero_shot" / tag[p] / shift, profile.zero_shot_trials,
-                                   profile.tasks, batch_size=min(bs, profile.zero_shot_trials),
-                                   policy_options=options.get(p, ()))
-        for p in catalog.ZERO_SHOT_POLICIES if p in evals for shift in profile.shifts}
-    eval_jobs = [runner.eval_job(r, catalog.BY_NAME[r.policy], checkpoints.get(r.policy), device, work)
-                 for r in [*evals.values(), *zero.values()]]
+    evals = {
+        s.name: runner.EvalRun(
+            s.name,
+            None,
+            work / "eval" / tag[s.name],
+            profile.trials,
+            profile.tasks,
+            batch_size=min(bs, profile.trials),
+            policy_options=options.get(s.name, ()),
+        )
+        for s in specs
+        if s.config is None or s.name in checkpoints
+    }
+    zero = (
+        {}
+        if args.no_zero_shot
+        else {
+            (p, shift): runner.EvalRun(
+                p,
+                shift,
+                work / "eval_zero_shot" / tag[p] / shift,
+                profile.zero_shot_trials,
+                profile.tasks,
+                batch_size=min(bs, profile.zero_shot_trials),
+                policy_options=options.get(p, ()),
+            )
+            for p in catalog.ZERO_SHOT_POLICIES
+            if p in evals
+            for shift in profile.shifts
+        }
+    )
+    eval_jobs = [
+        runner.eval_job(r, catalog.BY_NAME[r.policy], checkpoints.get(r.policy), device, work)
+        for r in [*evals.values(), *zero.values()]
+    ]
     expert_jobs = [runner.expert_job(t, profile.trials, work) for t in profile.tasks]
     if zero and profile.zero_shot_trials > 0:
-        expert_jobs += [runner.expert_job(t, profile.zero_shot_trials, work, shift)
-                        for shift in profile.shifts for t in profile.tasks]
+        expert_jobs += [
+            runner.expert_job(t, profile.zero_shot_trials, work, shift)
+            for shift in profile.shifts
+            for t in profile.tasks
+        ]
     failed += _failed(runner.run_jobs([*eval_jobs, *expert_jobs], args.jobs, "evaluation", cpus))
 
     # 4. tables
@@ -202,24 +293,44 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.speed_threads)
     table4 = _speed(specs, checkpoints, profile, device, work, tag, options)
     results = {
-        "table1": table1, "table2": tables.table2(table1), "table3": tables.table3(zero_rows, profile.tasks),
-        "table4": table4, "reference": {"expert": _expert(profile, work, profile.trials),
-                                        "expert_zero_shot": {} if not zero else _expert_zero_shot(profile, work)},
+        "table1": table1,
+        "table2": tables.table2(table1),
+        "table3": tables.table3(zero_rows, profile.tasks),
+        "table4": table4,
+        "reference": {
+            "expert": _expert(profile, work, profile.trials),
+            "expert_zero_shot": {} if not zero else _expert_zero_shot(profile, work),
+        },
         "per_policy": per_policy,
-        "meta": _meta(args, profile, device, augmented, specs, not_run, train, eval_jobs + expert_jobs, failed,
-                      time.perf_counter() - t_start),
+        "meta": _meta(
+            args,
+            profile,
+            device,
+            augmented,
+            specs,
+            not_run,
+            train,
+            eval_jobs + expert_jobs,
+            failed,
+            time.perf_counter() - t_start,
+        ),
     }
     out.mkdir(parents=True, exist_ok=True)
     artefacts = _artefacts(out, results, evals, checkpoints, profile)
     results["meta"]["files"] = artefacts
     results["meta"]["seconds"] = round(time.perf_counter() - t_start, 1)
-    results["meta"]["rows"] = _rows(results, args, profile, {"augmented": augmented, "unaugmented": unaugmented},
-                                    train, eval_jobs)
+    results["meta"]["rows"] = _rows(
+        results, args, profile, {"augmented": augmented, "unaugmented": unaugmented}, train, eval_jobs
+    )
     results, md = write_results(out, results, profile, failed=bool(failed))
     print(md)
-    summary = {"output_dir": str(out), "profile": profile.name, "seconds": results["meta"]["seconds"],
-               "average_success": {n: r["average"] for n, r in table1.items()},
-               "failed_jobs": [j.name for j in failed]}
+    summary = {
+        "output_dir": str(out),
+        "profile": profile.name,
+        "seconds": results["meta"]["seconds"],
+        "average_success": {n: r["average"] for n, r in table1.items()},
+        "failed_jobs": [j.name for j in failed],
+    }
     print(json.dumps(summary))
     return 1 if failed else 0
 
@@ -256,15 +367,19 @@ def _check_checkpoints(given: dict, specs: list) -> None:
     selected = {s.name: s for s in specs}
     for name, path in given.items():
         if name not in selected:
-            raise SystemExit(f"--checkpoint {name}=...: {name} is not among the selected --policies "
-                             f"({' '.join(selected)}).")
+            raise SystemExit(
+                f"--checkpoint {name}=...: {name} is not among the selected --policies "
+                f"({' '.join(selected)})."
+            )
         spec = selected[name]
         ours = json.loads((path / "config.json").read_text())
         want = json.loads((CONFIGS / spec.config).read_text())["policy"]
         for key in ("type", "variant"):
             if key in want and ours.get(key) != want[key]:
-                raise SystemExit(f"--checkpoint {name}={path}: its {key} is {ours.get(key)!r}, {name} is "
-                                 f"{want[key]!r} (configs/{spec.config}).")
+                raise SystemExit(
+                    f"--checkpoint {name}={path}: its {key} is {ours.get(key)!r}, {name} is "
+                    f"{want[key]!r} (configs/{spec.config})."
+                )
 
 
 def _check_names(profile) -> None:
@@ -284,8 +399,10 @@ def _abort(failed: list) -> int:
     from lerobot_endowam.benchmark.runner import log_tail
 
     for job in failed:
-        print(f"FAILED: {job.name}\n  command: {job.command_line()}\n  log: {job.log}\n{log_tail(job.log)}",
-              file=sys.stderr)
+        print(
+            f"FAILED: {job.name}\n  command: {job.command_line()}\n  log: {job.log}\n{log_tail(job.log)}",
+            file=sys.stderr,
+        )
     print(json.dumps({"failed_jobs": [j.name for j in failed]}))
     return 1
 
@@ -312,9 +429,15 @@ def _speed(specs, checkpoints: dict, profile, device: str, work: Path, tag: dict
             continue
         cache = work / "speed" / f"{tag[s.name].replace('/', '_')}.json"
         if not cache.exists():
-            row = policy_speed(s.policy_type, checkpoints.get(s.name), task=profile.tasks[0],
-                               steps=profile.speed_steps, device=device, rounds=3,
-                               policy_options=options.get(s.name, ()))
+            row = policy_speed(
+                s.policy_type,
+                checkpoints.get(s.name),
+                task=profile.tasks[0],
+                steps=profile.speed_steps,
+                device=device,
+                rounds=3,
+                policy_options=options.get(s.name, ()),
+            )
             cache.parent.mkdir(parents=True, exist_ok=True)
             cache.write_text(json.dumps(row))
         out[s.name] = json.loads(cache.read_text())
@@ -350,7 +473,11 @@ def _artefacts(out: Path, results: dict, evals: dict, checkpoints: dict, profile
     videos = out / "videos"  # only this run's files are (re)written; others stay
     for name in catalog.VIDEO_POLICIES:  # lerobot-eval's first rollout of each procedure (task id i)
         for i, task in enumerate(profile.tasks):
-            src = evals[name].out_dir / "videos" / f"endoscope_{i}" / "eval_episode_0.mp4" if name in evals else None
+            src = (
+                evals[name].out_dir / "videos" / f"endoscope_{i}" / "eval_episode_0.mp4"
+                if name in evals
+                else None
+            )
             if src is not None and src.is_file():
                 videos.mkdir(parents=True, exist_ok=True)
                 shutil.copy(src, videos / f"{name}_{task}.mp4")
@@ -360,11 +487,17 @@ def _artefacts(out: Path, results: dict, evals: dict, checkpoints: dict, profile
     if all(n in checkpoints for n in pair.values()):
         from lerobot_endowam.benchmark.attention import attention_overlays
 
-        files["attention"] = str(attention_overlays({k: checkpoints[v] for k, v in pair.items()},
-                                                    out / "attention.png", task=profile.tasks[0]))
+        files["attention"] = str(
+            attention_overlays(
+                {k: checkpoints[v] for k, v in pair.items()}, out / "attention.png", task=profile.tasks[0]
+            )
+        )
     else:  # said, not silently left out
-        print(f"attention.png not drawn: it compares {' and '.join(pair.values())}, and this run has a "
-              f"checkpoint of {', '.join(n for n in pair.values() if n in checkpoints) or 'neither'}", file=sys.stderr)
+        print(
+            f"attention.png not drawn: it compares {' and '.join(pair.values())}, and this run has a "
+            f"checkpoint of {', '.join(n for n in pair.values() if n in checkpoints) or 'neither'}",
+            file=sys.stderr,
+        )
     return files
 
 
@@ -379,16 +512,24 @@ def _rows(results: dict, args, profile, builds: dict, train: dict, eval_jobs: li
     rows = {}
     for name in results["table1"]:
         given = args.checkpoints.get(name)
-        row = {"commit": results["meta"]["commit"], "date": results["meta"]["date"], "profile": profile.name,
-               "machine": results["meta"]["machine"],  # Table 4's speeds are this machine's
-               "trials": profile.trials, "commands": [j.command_line() for j in eval_jobs if
-                                                      j.name in (f"eval {name}", f"train {name}")]}
+        row = {
+            "commit": results["meta"]["commit"],
+            "date": results["meta"]["date"],
+            "profile": profile.name,
+            "machine": results["meta"]["machine"],  # Table 4's speeds are this machine's
+            "trials": profile.trials,
+            "commands": [j.command_line() for j in eval_jobs if j.name in (f"eval {name}", f"train {name}")],
+        }
         if args.policy_options.get(name):
             row["policy_options"] = list(args.policy_options[name])
         if name in train:
             data = builds[BY_NAME[name].dataset]
-            row.update(steps=profile.steps, batch_size=profile.batch_size, commands=[train[name].command_line(),
-                       *row["commands"]], dataset={"repo_id": data.repo_id, "fingerprint": fingerprint(data)})
+            row.update(
+                steps=profile.steps,
+                batch_size=profile.batch_size,
+                commands=[train[name].command_line(), *row["commands"]],
+                dataset={"repo_id": data.repo_id, "fingerprint": fingerprint(data)},
+            )
         elif given is not None:
             row.update(checkpoint_provenance(given))
         rows[name] = row
@@ -403,8 +544,11 @@ def checkpoint_provenance(given: Path) -> dict:
     cfg = given / "train_config.json"
     if cfg.exists():
         trained = json.loads(cfg.read_text())
-        row.update(steps=trained.get("steps"), batch_size=trained.get("batch_size"),
-                   dataset={"repo_id": trained.get("dataset", {}).get("repo_id")})
+        row.update(
+            steps=trained.get("steps"),
+            batch_size=trained.get("batch_size"),
+            dataset={"repo_id": trained.get("dataset", {}).get("repo_id")},
+        )
     card = given / "endowam_recipe.json"
     if card.exists():
         row["recipe"] = json.loads(card.read_text())
@@ -438,8 +582,11 @@ def _commit() -> str | None:
     res = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True)
     if res.returncode != 0:
         return None
-    dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],
-                           capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(
+        ["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
     return res.stdout.strip() + ("+uncommitted changes" if dirty else "")
 
 
@@ -452,18 +599,40 @@ def _meta(args, profile, device, data, specs, not_run, train, jobs, failed, seco
     summary = data.summary
     built = json.loads(summary.read_text()) if summary.exists() else {}
     return {
-        "profile": profile.name, "commit": _commit(), "date": time.strftime("%Y-%m-%d %H:%M:%S"), "seconds": round(seconds, 1),
+        "profile": profile.name,
+        "commit": _commit(),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "seconds": round(seconds, 1),
         "machine": f"{runner.cpu_name()}, {os.cpu_count()} CPU cores, "
-                   f"device {device}" + (f" ({torch.cuda.get_device_name()})" if device == "cuda" else ""),
-        "tasks": list(profile.tasks), "shifts": list(profile.shifts), "steps": profile.steps,
-        "batch_size": profile.batch_size, "trials": profile.trials, "zero_shot_trials": profile.zero_shot_trials,
-        "episodes_per_task": profile.episodes_per_task, "train_seed": TRAIN_SEED, "eval_seed": EVAL_SEED,
-        "parallel_jobs": args.jobs, "cpu_threads_split_among_jobs": os.cpu_count(),
+        f"device {device}" + (f" ({torch.cuda.get_device_name()})" if device == "cuda" else ""),
+        "tasks": list(profile.tasks),
+        "shifts": list(profile.shifts),
+        "steps": profile.steps,
+        "batch_size": profile.batch_size,
+        "trials": profile.trials,
+        "zero_shot_trials": profile.zero_shot_trials,
+        "episodes_per_task": profile.episodes_per_task,
+        "train_seed": TRAIN_SEED,
+        "eval_seed": EVAL_SEED,
+        "parallel_jobs": args.jobs,
+        "cpu_threads_split_among_jobs": os.cpu_count(),
         "speed_threads": args.speed_threads,
-        "dataset": {"repo_id": data.repo_id, "root": str(data.root), "rolls": data.rolls,
-                    "episodes": built.get("episodes"), "frames": built.get("frames")},
-        "policies": {s.name: {"label": s.label, "block": s.block, "config": s.config,
-                              "cpu_overrides": list(s.cpu_overrides) if device == "cpu" else []} for s in specs},
+        "dataset": {
+            "repo_id": data.repo_id,
+            "root": str(data.root),
+            "rolls": data.rolls,
+            "episodes": built.get("episodes"),
+            "frames": built.get("frames"),
+        },
+        "policies": {
+            s.name: {
+                "label": s.label,
+                "block": s.block,
+                "config": s.config,
+                "cpu_overrides": list(s.cpu_overrides) if device == "cpu" else [],
+            }
+            for s in specs
+        },
         "not_run": not_run,
         "commands": {j.name: j.command_line() for j in [*train.values(), *jobs]},
         "job_seconds": {j.name: round(j.seconds, 1) for j in [*train.values(), *jobs] if j.status == "ok"},

@@ -38,13 +38,17 @@ def driver_spec(path: Path, image_size: int, options: tuple[str, ...] = ()):
 
     if path.is_file():
         if options:
-            raise ValueError(f"{path} is a pixel probe, which has no policy config for the options {list(options)}")
+            raise ValueError(
+                f"{path} is a pixel probe, which has no policy config for the options {list(options)}"
+            )
         from lerobot_endowam.analysis.pixel_probe import load_probe, probe_driver, require_current_frame
 
         net = load_probe(path)
         if net.image_size != image_size:
-            raise ValueError(f"the probe {path} reads {net.image_size} px frames, the build renders {image_size}; "
-                             f"build with --image-size {net.image_size}")  # fmt: skip
+            raise ValueError(
+                f"the probe {path} reads {net.image_size} px frames, the build renders {image_size}; "
+                f"build with --image-size {net.image_size}"
+            )
         require_current_frame(net)
         return DriverSpec(functools.partial(probe_driver, path), file_digest(path), per_task=True)
     from lerobot_endowam.policies.loading import (
@@ -66,9 +70,12 @@ def driver_spec(path: Path, image_size: int, options: tuple[str, ...] = ()):
             load_saved_policy(path, "cpu", options)
         except RuntimeError as e:
             raise ValueError(f"the options {list(options)} do not fit {path}'s weights: {e}") from None
-        recorded = canonical_options(path, options)  # as the driver's config holds them: one spelling per value
-    return DriverSpec(functools.partial(policy_driver, path, options), file_digest(path / "model.safetensors"),
-                      recorded)
+        recorded = canonical_options(
+            path, options
+        )  # as the driver's config holds them: one spelling per value
+    return DriverSpec(
+        functools.partial(policy_driver, path, options), file_digest(path / "model.safetensors"), recorded
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -85,45 +92,100 @@ def main(argv: list[str] | None = None) -> int:
     from lerobot_env_endoscope.procedures import PROCEDURES
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--root", type=Path, help="dataset folder to create (must not exist, or be an empty folder)")
+    p.add_argument(
+        "--root", type=Path, help="dataset folder to create (must not exist, or be an empty folder)"
+    )
     p.add_argument("--repo-id", help="owner/name (Hub id; also the local id)")
-    p.add_argument("--episodes-per-task", type=int, help="expert trajectories per procedure (before augmentation)")
-    p.add_argument("--seed", type=int, default=0, help="first training env seed (default 0; 1000-1999 are refused)")
-    p.add_argument("--tasks", nargs="+", default=list(PROCEDURES), metavar="TASK",
-                   help=f"procedures (default all: {' '.join(PROCEDURES)})")
-    p.add_argument("--rolls", type=int, default=8,
-                   help="viewpoint augmentation: 1, 2, 4 or 8 camera rolls (k * 360 / rolls degrees)")
+    p.add_argument(
+        "--episodes-per-task", type=int, help="expert trajectories per procedure (before augmentation)"
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="first training env seed (default 0; 1000-1999 are refused)"
+    )
+    p.add_argument(
+        "--tasks",
+        nargs="+",
+        default=list(PROCEDURES),
+        metavar="TASK",
+        help=f"procedures (default all: {' '.join(PROCEDURES)})",
+    )
+    p.add_argument(
+        "--rolls",
+        type=int,
+        default=8,
+        help="viewpoint augmentation: 1, 2, 4 or 8 camera rolls (k * 360 / rolls degrees)",
+    )
     p.add_argument("--num-workers", type=int, default=1, help="parallel worker processes")
     p.add_argument("--shard", default=None, metavar="I/N", help="build only shard I of N (0 <= I < N)")
-    p.add_argument("--push-to-hub", action="store_true", help="upload with LeRobotDataset.push_to_hub when done")
+    p.add_argument(
+        "--push-to-hub", action="store_true", help="upload with LeRobotDataset.push_to_hub when done"
+    )
     p.add_argument("--image-size", type=int, default=128)
-    p.add_argument("--bins", type=int, default=LabelRule.n_bins,
-                   help=f"action bins per axis (default {LabelRule.n_bins}, LabelRule.n_bins; bin centres linspace(-1, 1, n))")
+    p.add_argument(
+        "--bins",
+        type=int,
+        default=LabelRule.n_bins,
+        help=f"action bins per axis (default {LabelRule.n_bins}, LabelRule.n_bins; bin centres linspace(-1, 1, n))",
+    )
     add_rule_options(p)  # --gains, --no-wall-stop: the rule behind the labels
-    p.add_argument("--detector-noise", choices=sorted(DETECTOR_NOISE), default=DATASET_DETECTOR_NOISE,
-                   help="the annotator's detector errors behind the labels: off (the rendered segmentation and "
-                        "depth read exactly; default) or realistic (a live detector's jitter, misses and outliers)")
-    p.add_argument("--target-distance", choices=TARGET_DISTANCES, default=AnnotatorConfig.target_distance,
-                   help="how the annotator reads the target's distance for the labels: apparent (from its box's size, "
-                        "what the frame shows; default) or depth (the depth map; the labels before the apparent "
-                        "distance, which the shipped checkpoints/endowam_small was trained on)")
-    p.add_argument("--driver-policy", type=Path, default=None, metavar="CKPT",
-                   help="DAgger: a saved policy (pretrained_model dir, or a pixel-probe file from endowam-analyze pixel_probe "
-                        "--save-net) drives the rollouts instead of the expert; "
-                        "every outcome is kept and labelled by the annotator + rule")
-    p.add_argument("--driver-option", type=policy_option, action="append", default=[], metavar="KEY=VALUE",
-                   help="DAgger: an option of the driver policy's config, as lerobot-eval's --policy.KEY=VALUE "
-                        "(repeatable; e.g. use_amp=false on a CPU without bfloat16 arithmetic, where torch "
-                        "emulates it); recorded in the build plan")
-    p.add_argument("--driver-beta", type=float, default=0.5,
-                   help="DAgger: chance per step that the expert's command is executed instead (default 0.5)")
-    p.add_argument("--base-dataset", type=Path, default=None, metavar="ROOT",
-                   help="DAgger: an EndoMotion dataset whose episodes come first in the new dataset (the aggregate)")
-    p.add_argument("--every-target", action="store_true",
-                   help="each slot once per target of its procedure (the three calyces, the two lesions), trying "
-                        "the same seeds: the seed's lumen with the target (and the instruction) in each place")
-    p.add_argument("--benchmark", action="store_true",
-                   help="build the demo-size dataset (all procedures, 8 rolls) in a temporary folder and time it")
+    p.add_argument(
+        "--detector-noise",
+        choices=sorted(DETECTOR_NOISE),
+        default=DATASET_DETECTOR_NOISE,
+        help="the annotator's detector errors behind the labels: off (the rendered segmentation and "
+        "depth read exactly; default) or realistic (a live detector's jitter, misses and outliers)",
+    )
+    p.add_argument(
+        "--target-distance",
+        choices=TARGET_DISTANCES,
+        default=AnnotatorConfig.target_distance,
+        help="how the annotator reads the target's distance for the labels: apparent (from its box's size, "
+        "what the frame shows; default) or depth (the depth map; the labels before the apparent "
+        "distance, which the shipped checkpoints/endowam_small was trained on)",
+    )
+    p.add_argument(
+        "--driver-policy",
+        type=Path,
+        default=None,
+        metavar="CKPT",
+        help="DAgger: a saved policy (pretrained_model dir, or a pixel-probe file from endowam-analyze pixel_probe "
+        "--save-net) drives the rollouts instead of the expert; "
+        "every outcome is kept and labelled by the annotator + rule",
+    )
+    p.add_argument(
+        "--driver-option",
+        type=policy_option,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="DAgger: an option of the driver policy's config, as lerobot-eval's --policy.KEY=VALUE "
+        "(repeatable; e.g. use_amp=false on a CPU without bfloat16 arithmetic, where torch "
+        "emulates it); recorded in the build plan",
+    )
+    p.add_argument(
+        "--driver-beta",
+        type=float,
+        default=0.5,
+        help="DAgger: chance per step that the expert's command is executed instead (default 0.5)",
+    )
+    p.add_argument(
+        "--base-dataset",
+        type=Path,
+        default=None,
+        metavar="ROOT",
+        help="DAgger: an EndoMotion dataset whose episodes come first in the new dataset (the aggregate)",
+    )
+    p.add_argument(
+        "--every-target",
+        action="store_true",
+        help="each slot once per target of its procedure (the three calyces, the two lesions), trying "
+        "the same seeds: the seed's lumen with the target (and the instruction) in each place",
+    )
+    p.add_argument(
+        "--benchmark",
+        action="store_true",
+        help="build the demo-size dataset (all procedures, 8 rolls) in a temporary folder and time it",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     options = rule_options(p, args)  # a usage error before anything is made
@@ -140,7 +202,11 @@ def main(argv: list[str] | None = None) -> int:
         args.repo_id = args.repo_id or "local/endomotion_benchmark"
         args.episodes_per_task = args.episodes_per_task or DEMO_EPISODES_PER_TASK
         args.tasks, args.rolls = list(PROCEDURES), 8
-    missing = [f"--{k.replace('_', '-')}" for k in ("root", "repo_id", "episodes_per_task") if getattr(args, k) is None]
+    missing = [
+        f"--{k.replace('_', '-')}"
+        for k in ("root", "repo_id", "episodes_per_task")
+        if getattr(args, k) is None
+    ]
     if missing:
         p.error(f"missing {', '.join(missing)} (or use --benchmark)")
     if args.driver_option and args.driver_policy is None:
@@ -153,11 +219,22 @@ def main(argv: list[str] | None = None) -> int:
             except ValueError as e:
                 raise ValueError(f"--driver-policy: {e}") from None
         config = BuildConfig(
-            root=args.root.resolve(), repo_id=args.repo_id, episodes_per_task=args.episodes_per_task, seed=args.seed,
-            tasks=tuple(args.tasks), rolls=args.rolls, image_size=args.image_size, bins=args.bins,
-            shard=parse_shard(args.shard), num_workers=args.num_workers, push_to_hub=args.push_to_hub,
-            annotator=annotator_config(args.detector_noise, target_distance=args.target_distance), driver=driver,
-            driver_beta=args.driver_beta, base_dataset=args.base_dataset, every_target=args.every_target,
+            root=args.root.resolve(),
+            repo_id=args.repo_id,
+            episodes_per_task=args.episodes_per_task,
+            seed=args.seed,
+            tasks=tuple(args.tasks),
+            rolls=args.rolls,
+            image_size=args.image_size,
+            bins=args.bins,
+            shard=parse_shard(args.shard),
+            num_workers=args.num_workers,
+            push_to_hub=args.push_to_hub,
+            annotator=annotator_config(args.detector_noise, target_distance=args.target_distance),
+            driver=driver,
+            driver_beta=args.driver_beta,
+            base_dataset=args.base_dataset,
+            every_target=args.every_target,
             rule_options=options,
         )
         check(config)  # bad input fails here, before any work
@@ -168,17 +245,26 @@ def main(argv: list[str] | None = None) -> int:
             summary = build(config, progress=not args.no_progress)
         except KeyboardInterrupt:
             if tmp is not None:
-                print("\nendowam-build-dataset: interrupted; the --benchmark build's temporary folder is removed",
-                      file=sys.stderr)
+                print(
+                    "\nendowam-build-dataset: interrupted; the --benchmark build's temporary folder is removed",
+                    file=sys.stderr,
+                )
             else:
                 command = shlex.join(["endowam-build-dataset", *(sys.argv[1:] if argv is None else argv)])
-                print(f"\nendowam-build-dataset: interrupted; the build is resumable (finished parts are kept in "
-                      f"{config.work}): rerun the same command to resume it: {command}", file=sys.stderr)
+                print(
+                    f"\nendowam-build-dataset: interrupted; the build is resumable (finished parts are kept in "
+                    f"{config.work}): rerun the same command to resume it: {command}",
+                    file=sys.stderr,
+                )
             return INTERRUPTED
         print(card.table(card.statistics(config.root)))
         if args.benchmark:
-            summary["benchmark"] = {"episodes_per_task": config.episodes_per_task, "rolls": config.rolls,
-                                    "tasks": list(config.tasks), "under_5_min": summary.get("seconds", 0) < 300}
+            summary["benchmark"] = {
+                "episodes_per_task": config.episodes_per_task,
+                "rolls": config.rolls,
+                "tasks": list(config.tasks),
+                "under_5_min": summary.get("seconds", 0) < 300,
+            }
         print(json.dumps(summary))
     finally:
         if tmp is not None:

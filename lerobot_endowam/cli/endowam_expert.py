@@ -20,10 +20,18 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--task", required=True, choices=PROCEDURES)
     p.add_argument("--episodes", type=positive_int, default=32)
-    p.add_argument("--seed", type=non_negative_int, default=1000,
-                   help="first episode seed (viewpoint protocol: seed mod 32)")
-    p.add_argument("--shift", default="none", choices=["none", *SHIFTS],
-                   help="a zero-shot shift of the env's appearance (default: none, the nominal env)")
+    p.add_argument(
+        "--seed",
+        type=non_negative_int,
+        default=1000,
+        help="first episode seed (viewpoint protocol: seed mod 32)",
+    )
+    p.add_argument(
+        "--shift",
+        default="none",
+        choices=["none", *SHIFTS],
+        help="a zero-shot shift of the env's appearance (default: none, the nominal env)",
+    )
     p.add_argument("--image-size", type=image_size, default=128)
     p.add_argument("--video", default=None, help="write the rollouts as one mp4")
     args = p.parse_args(argv)

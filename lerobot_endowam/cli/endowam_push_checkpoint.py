@@ -26,10 +26,14 @@ def hub_problem() -> str | None:
     problems = []
     offline = os.environ.get("HF_HUB_OFFLINE", "").strip().upper() in ("1", "ON", "YES", "TRUE")
     if constants.HF_HUB_OFFLINE or offline:
-        problems.append("HF_HUB_OFFLINE is set, so nothing can be uploaded: unset it (`unset HF_HUB_OFFLINE`)")
+        problems.append(
+            "HF_HUB_OFFLINE is set, so nothing can be uploaded: unset it (`unset HF_HUB_OFFLINE`)"
+        )
     if not get_token():
-        problems.append("no Hugging Face token is found: log in with `hf auth login` (a token with write "
-                        "access) or set HF_TOKEN")
+        problems.append(
+            "no Hugging Face token is found: log in with `hf auth login` (a token with write "
+            "access) or set HF_TOKEN"
+        )
     return "; ".join(problems) + ", then run this command again" if problems else None
 
 
@@ -53,15 +57,18 @@ def push(checkpoint: Path, repo_id: str, private: bool = False) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model folder")
     p.add_argument("--repo-id", required=True, help="<user or org>/<name> on the Hub")
     p.add_argument("--private", action="store_true")
     args = p.parse_args(argv)
     for name in ("config.json", "model.safetensors", "train_config.json"):
         if not (args.checkpoint / name).is_file():
-            p.error(f"--checkpoint {args.checkpoint} has no {name}: pass a lerobot-train pretrained_model folder")
+            p.error(
+                f"--checkpoint {args.checkpoint} has no {name}: pass a lerobot-train pretrained_model folder"
+            )
     if args.repo_id.count("/") != 1 or not all(args.repo_id.split("/")):
         p.error(f"--repo-id {args.repo_id!r}: expected <user or org>/<name>")
     problem = hub_problem()

@@ -85,10 +85,14 @@ def build_endowam(args: argparse.Namespace):
 
     inputs, outputs = _features(args.image_size)
     cfg = EndoWAMConfig(
-        preset=args.preset, image_size=args.image_size, device=args.device, dtype=args.dtype,
-        input_features=inputs, output_features=outputs,
+        preset=args.preset,
+        image_size=args.image_size,
+        device=args.device,
+        dtype=args.dtype,
+        input_features=inputs,
+        output_features=outputs,
         **({"text_encoder": "hashed"} if args.preset != "small" else {}),
-    )  # fmt: skip
+    )
     with torch.device(args.device):  # build the weights where they run (the 2B preset: no 8 GB CPU detour)
         policy = EndoWAMPolicy(cfg)
     return policy.to(args.device).eval()
@@ -98,8 +102,11 @@ def endowam_rates(policy, args: argparse.Namespace) -> dict:
     import torch
 
     device = args.device
-    obs = {"observation.images.endoscope": torch.rand(1, 3, args.image_size, args.image_size, device=device),
-           "observation.state": torch.zeros(1, 3, device=device), "task": [TASK]}  # fmt: skip
+    obs = {
+        "observation.images.endoscope": torch.rand(1, 3, args.image_size, args.image_size, device=device),
+        "observation.state": torch.zeros(1, 3, device=device),
+        "task": [TASK],
+    }
     model, cfg = policy.model, policy.config
     wm = model.world_model
 
@@ -162,13 +169,21 @@ def diffusion_rates(args: argparse.Namespace) -> dict:
     inputs, outputs = _features(args.image_size)
     crop = (84, 84) if args.image_size >= 84 else None  # the default crop, when it fits
     cfg = DiffusionConfig(
-        input_features=inputs, output_features=outputs, device=args.device,
-        pretrained_backbone_weights=None, use_group_norm=True, crop_shape=crop,
-    )  # fmt: skip
+        input_features=inputs,
+        output_features=outputs,
+        device=args.device,
+        pretrained_backbone_weights=None,
+        use_group_norm=True,
+        crop_shape=crop,
+    )
     policy = DiffusionPolicy(cfg).to(args.device).eval()
     n = cfg.n_obs_steps
-    batch = {"observation.images.endoscope": torch.rand(1, n, 3, args.image_size, args.image_size, device=args.device),
-             "observation.state": torch.zeros(1, n, 3, device=args.device)}  # fmt: skip
+    batch = {
+        "observation.images.endoscope": torch.rand(
+            1, n, 3, args.image_size, args.image_size, device=args.device
+        ),
+        "observation.state": torch.zeros(1, n, 3, device=args.device),
+    }
     with torch.inference_mode():
         hz = _rate(lambda: policy.predict_action_chunk(batch), args.diffusion_iters, 1, args.device)
     return {
@@ -187,13 +202,22 @@ def run(args: argparse.Namespace) -> dict:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     device_name = (
-        torch.cuda.get_device_name(0) if args.device.startswith("cuda") else f"CPU, {torch.get_num_threads()} threads"
+        torch.cuda.get_device_name(0)
+        if args.device.startswith("cuda")
+        else f"CPU, {torch.get_num_threads()} threads"
     )
-    result = {"image_size": args.image_size, "device": device_name, "preset": args.preset, "dtype": args.dtype}
+    result = {
+        "image_size": args.image_size,
+        "device": device_name,
+        "preset": args.preset,
+        "dtype": args.dtype,
+    }
     result["endowam"] = endowam_rates(build_endowam(args), args)
     if not args.skip_diffusion:
         result["diffusion"] = diffusion_rates(args)
-        result["endowam_vs_diffusion"] = result["endowam"]["chunks_per_s"] / result["diffusion"]["chunks_per_s"]
+        result["endowam_vs_diffusion"] = (
+            result["endowam"]["chunks_per_s"] / result["diffusion"]["chunks_per_s"]
+        )
     return result
 
 
@@ -251,31 +275,51 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
     p.add_argument("--iters", type=int, default=60, help="timed single-pass inferences (others scale down)")
-    p.add_argument("--warmup", type=int, default=10, help="untimed calls (inference) or steps (--train) first")
-    p.add_argument("--diffusion-iters", type=int, default=3, help="timed diffusion-policy inferences (slow on CPU)")
+    p.add_argument(
+        "--warmup", type=int, default=10, help="untimed calls (inference) or steps (--train) first"
+    )
+    p.add_argument(
+        "--diffusion-iters", type=int, default=3, help="timed diffusion-policy inferences (slow on CPU)"
+    )
     p.add_argument("--denoise-steps", type=int, default=10, help="Euler steps of the iterative baseline")
     p.add_argument(
-        "--threads", type=int, default=1,
+        "--threads",
+        type=int,
+        default=1,
         help="torch CPU threads; 0 = torch's default. Batch-1 inference of small matrices gains little from more "
         "threads, and on a shared CPU contended threads are several times slower than one.",
-    )  # fmt: skip
+    )
     p.add_argument("--skip-diffusion", action="store_true")
     train = p.add_argument_group("training throughput (--train)")
     train.add_argument("--train", action="store_true", help="measure training samples/s, before vs after")
     train.add_argument("--dataset-root", type=Path, help="an EndoMotion LeRobotDataset folder (128x128)")
     train.add_argument("--repo-id", default="local/endomotion", help="its repo id (only a name here)")
     train.add_argument("--batch-size", type=positive_int, default=16)
-    train.add_argument("--train-steps", type=positive_int, default=30,
-                       help="timed steps per round and set-up (after --warmup steps that drain the prefetch)")
+    train.add_argument(
+        "--train-steps",
+        type=positive_int,
+        default=30,
+        help="timed steps per round and set-up (after --warmup steps that drain the prefetch)",
+    )
     train.add_argument("--rounds", type=positive_int, default=2, help="alternating rounds per set-up")
-    train.add_argument("--setups", nargs="+", default=None,
-                       help="set-ups of lerobot_endowam.benchmark.train_speed (before, after, compiled, fast_old, "
-                            "fast: the last two need a CPU with bfloat16 arithmetic); the ratio is the last over "
-                            "the first; default before after compiled, and fast_old fast on such a CPU")
+    train.add_argument(
+        "--setups",
+        nargs="+",
+        default=None,
+        help="set-ups of lerobot_endowam.benchmark.train_speed (before, after, compiled, fast_old, "
+        "fast: the last two need a CPU with bfloat16 arithmetic); the ratio is the last over "
+        "the first; default before after compiled, and fast_old fast on such a CPU",
+    )
     env = p.add_argument_group("the env's own speed (--env)")
-    env.add_argument("--env", action="store_true", help="measure env steps/s (with the rendered frame) instead")
-    env.add_argument("--sizes", type=image_size, nargs="+", default=[128, 224], help="image sizes (default 128 224)")
-    env.add_argument("--env-steps", type=positive_int, default=1000, help="timed env steps per procedure and size")
+    env.add_argument(
+        "--env", action="store_true", help="measure env steps/s (with the rendered frame) instead"
+    )
+    env.add_argument(
+        "--sizes", type=image_size, nargs="+", default=[128, 224], help="image sizes (default 128 224)"
+    )
+    env.add_argument(
+        "--env-steps", type=positive_int, default=1000, help="timed env steps per procedure and size"
+    )
     env.add_argument("--tasks", nargs="+", default=None, metavar="TASK", help="procedures (default all)")
     p.add_argument("--json", default=None, help="also write the numbers to this file")
     args = p.parse_args(argv)
@@ -294,9 +338,15 @@ def main(argv: list[str] | None = None) -> int:
         unknown = [n for n in args.setups if n not in train_speed.SETUPS]
         if unknown or len(set(args.setups)) != len(args.setups):
             p.error(f"--setups: each of {sorted(train_speed.SETUPS)} at most once; got {args.setups}")
-        result = train_speed.measure(args.dataset_root, args.repo_id, batch_size=args.batch_size,
-                                     setups=tuple(train_speed.SETUPS[n] for n in args.setups),
-                                     steps=args.train_steps, warmup=args.warmup, rounds=args.rounds)
+        result = train_speed.measure(
+            args.dataset_root,
+            args.repo_id,
+            batch_size=args.batch_size,
+            setups=tuple(train_speed.SETUPS[n] for n in args.setups),
+            steps=args.train_steps,
+            warmup=args.warmup,
+            rounds=args.rounds,
+        )
         print(train_speed.report(result))
     else:
         result = run(args)

@@ -20,7 +20,9 @@ def write_mp4(path: str | Path, frames: list[np.ndarray], fps: int = 10) -> Path
         stream.width, stream.height = w - w % 2, h - h % 2
         stream.pix_fmt = "yuv420p"
         for f in frames:
-            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(f[: stream.height, : stream.width]), format="rgb24")
+            frame = av.VideoFrame.from_ndarray(
+                np.ascontiguousarray(f[: stream.height, : stream.width]), format="rgb24"
+            )
             for pkt in stream.encode(frame):
                 out.mux(pkt)
         for pkt in stream.encode():

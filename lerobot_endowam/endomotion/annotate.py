@@ -67,21 +67,29 @@ TARGET_DISTANCES = ("apparent", "depth")  # AnnotatorConfig.target_distance
 class AnnotatorConfig:
     approach_mm: float = 25.0
     hysteresis_mm: float = 10.0
-    confirm_hits: int = 3  # detections a target (or branch) track needs before it is chosen (outliers never get there)
-    yield_radius_mm: float = 5.0  # a far target yields to the lumen while the room (local radius) is below this ...
+    confirm_hits: int = (
+        3  # detections a target (or branch) track needs before it is chosen (outliers never get there)
+    )
+    yield_radius_mm: float = (
+        5.0  # a far target yields to the lumen while the room (local radius) is below this ...
+    )
     yield_depth_mm: float = 12.0  # ... and the target is farther than this (seen past a narrow tube's end)
     radius_window: int = 5  # frames in the running median of the local radius ("room"; holes, phantom walls)
     tube_window: int = 30  # frames in the median radius of the tube just travelled
     search_widening: float = 2.5  # entering a wide space: room > this x the tube just travelled ...
     search_steps: int = 40  # ... starts a search of this many frames (once), unless a target is confirmed
-    target_distance: str = "apparent"  # the target's distance: "apparent" (from its box's size) or "depth" (depth map)
+    target_distance: str = (
+        "apparent"  # the target's distance: "apparent" (from its box's size) or "depth" (depth map)
+    )
     noise: DetectorNoise = field(default_factory=DetectorNoise)
     rule: RegionRule = field(default_factory=RegionRule)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
 
     def __post_init__(self):
         if self.target_distance not in TARGET_DISTANCES:
-            raise ValueError(f"target_distance must be one of {TARGET_DISTANCES}, got {self.target_distance!r}")
+            raise ValueError(
+                f"target_distance must be one of {TARGET_DISTANCES}, got {self.target_distance!r}"
+            )
 
 
 # The detector's error models by name (`--detector-noise` of the build and the rule check).
@@ -112,7 +120,9 @@ class FrameAnnotation:
     obb: np.ndarray  # (5,) box of the chosen region (zeros when kind == "none")
     detected: bool  # the chosen region was detected in this frame (-> target_valid)
     tracked: bool  # the chosen region has a live track (-> action labels valid)
-    depth_mm: float  # distance of the chosen region (the target's as `target_distance` reads it: the hold rule)
+    depth_mm: (
+        float  # distance of the chosen region (the target's as `target_distance` reads it: the hold rule)
+    )
     near_mm: float = float("inf")  # nearest wall in view (used by the rule's wall stop)
 
 
@@ -125,8 +135,10 @@ class Chooser:
 
     def __init__(self, config: AnnotatorConfig, target_size_mm: float | None = None):
         if config.target_distance == "apparent" and not (target_size_mm and target_size_mm > 0):
-            raise ValueError("target_distance='apparent' reads the target's distance from its box's size: give "
-                             f"target_size_mm > 0 (ProcedureSpec.largest_target_mm), got {target_size_mm!r}")
+            raise ValueError(
+                "target_distance='apparent' reads the target's distance from its box's size: give "
+                f"target_size_mm > 0 (ProcedureSpec.largest_target_mm), got {target_size_mm!r}"
+            )
         self.cfg = config
         self._size_mm = target_size_mm if config.target_distance == "apparent" else None
         self._target_depth = float("inf")
@@ -140,25 +152,40 @@ class Chooser:
         """Running median of the local radius; starts the search when the view opens into a wide space."""
         self._radii.append(radius_mm)
         room = float(np.median(self._radii))
-        widened = len(self._tube) == self._tube.maxlen and room > self.cfg.search_widening * float(np.median(self._tube))
+        widened = len(self._tube) == self._tube.maxlen and room > self.cfg.search_widening * float(
+            np.median(self._tube)
+        )
         if widened and not self._searched:
             self._searched, self._search_left = True, self.cfg.search_steps
         self._tube.append(room)
         return room
 
-    def choose(self, t: TrackStep, t_det: Detection | None, lu: TrackStep, l_det: Detection | None,
-               near_mm: float, radius_mm: float = float("inf"), br: TrackStep | None = None,
-               b_det: Detection | None = None) -> FrameAnnotation:
+    def choose(
+        self,
+        t: TrackStep,
+        t_det: Detection | None,
+        lu: TrackStep,
+        l_det: Detection | None,
+        near_mm: float,
+        radius_mm: float = float("inf"),
+        br: TrackStep | None = None,
+        b_det: Detection | None = None,
+    ) -> FrameAnnotation:
         if t.detected and t_det is not None:
-            self._target_depth = (t_det.depth_mm if self._size_mm is None
-                                  else apparent_distance_mm(t_det.obb, self._size_mm))
+            self._target_depth = (
+                t_det.depth_mm if self._size_mm is None else apparent_distance_mm(t_det.obb, self._size_mm)
+            )
         if not t.tracked:
             self._target_depth = float("inf")
         limit = self.cfg.approach_mm + (self.cfg.hysteresis_mm if self._on_target else 0.0)
         confirmed = t.tracked and t.hits >= self.cfg.confirm_hits
         self._on_target = confirmed and self._target_depth <= limit
         room = self._room(radius_mm) if np.isfinite(radius_mm) else float("inf")
-        yielded = self._on_target and room < self.cfg.yield_radius_mm and self._target_depth > self.cfg.yield_depth_mm
+        yielded = (
+            self._on_target
+            and room < self.cfg.yield_radius_mm
+            and self._target_depth > self.cfg.yield_depth_mm
+        )
         if self._on_target and not (yielded and lu.tracked):
             self._search_left = 0  # found
             return FrameAnnotation("target", t.obb, t.detected, True, self._target_depth, near_mm)
@@ -166,14 +193,18 @@ class Chooser:
         branch = br is not None and br.tracked and br.hits >= self.cfg.confirm_hits
         if branch and (room >= self.cfg.yield_radius_mm or not lu.tracked):
             self._search_left = 0
-            return FrameAnnotation("branch", br.obb, br.detected, True, b_det.depth_mm if b_det else 0.0, near_mm)
+            return FrameAnnotation(
+                "branch", br.obb, br.detected, True, b_det.depth_mm if b_det else 0.0, near_mm
+            )
         if self._search_left > 0 and not confirmed:
             # Look around; a tentative target (seen, not yet confirmed) is held in view to confirm it.
             self._search_left -= 1
             box = t.obb if t.tracked else np.zeros(5)
             return FrameAnnotation("search", box, t.detected, True, self._target_depth, near_mm)
         if lu.tracked:
-            return FrameAnnotation("lumen", lu.obb, lu.detected, True, l_det.depth_mm if l_det else 0.0, near_mm)
+            return FrameAnnotation(
+                "lumen", lu.obb, lu.detected, True, l_det.depth_mm if l_det else 0.0, near_mm
+            )
         return FrameAnnotation("none", np.zeros(5), False, False, 0.0, near_mm)
 
 
@@ -196,17 +227,27 @@ def procedure_args(task: str) -> dict:
 
 def _detect(detector: Detector, seg: np.ndarray, depth: np.ndarray, branch: bool) -> _Frame:
     detector.next_frame()
-    return _Frame(detector.detect_target(seg, depth), detector.detect_lumen(seg, depth),
-                  detector.nearest_wall(seg, depth), detector.local_radius(seg, depth),
-                  detector.detect_branch(seg, depth) if branch else None)
+    return _Frame(
+        detector.detect_target(seg, depth),
+        detector.detect_lumen(seg, depth),
+        detector.nearest_wall(seg, depth),
+        detector.local_radius(seg, depth),
+        detector.detect_branch(seg, depth) if branch else None,
+    )
 
 
 def _box(d: Detection | None) -> np.ndarray | None:
     return None if d is None else d.obb
 
 
-def annotate_sequence(segs, depths, rng: np.random.Generator, config: AnnotatorConfig = AnnotatorConfig(),
-                      branch: bool = False, target_size_mm: float | None = None) -> list[FrameAnnotation]:
+def annotate_sequence(
+    segs,
+    depths,
+    rng: np.random.Generator,
+    config: AnnotatorConfig = AnnotatorConfig(),
+    branch: bool = False,
+    target_size_mm: float | None = None,
+) -> list[FrameAnnotation]:
     """Annotate a recorded trajectory (T segmentations and depth maps) with smoothed tracks.
 
     branch: the instruction names the side branch that holds the target (procedures.ProcedureSpec
@@ -217,18 +258,30 @@ def annotate_sequence(segs, depths, rng: np.random.Generator, config: AnnotatorC
     frames = [_detect(detector, s, d, branch) for s, d in zip(segs, depths, strict=True)]
     t_steps = track([_box(f.target) for f in frames], config.tracker, smooth=True)
     l_steps = track([_box(f.lumen) for f in frames], config.tracker, smooth=True)
-    b_steps = track([_box(f.branch) for f in frames], config.tracker, smooth=True) if branch else [None] * len(frames)
+    b_steps = (
+        track([_box(f.branch) for f in frames], config.tracker, smooth=True)
+        if branch
+        else [None] * len(frames)
+    )
     chooser = Chooser(config, target_size_mm)
-    return [chooser.choose(t, f.target, lu, f.lumen, f.near_mm, f.radius_mm, b, f.branch)
-            for t, lu, b, f in zip(t_steps, l_steps, b_steps, frames, strict=True)]
+    return [
+        chooser.choose(t, f.target, lu, f.lumen, f.near_mm, f.radius_mm, b, f.branch)
+        for t, lu, b, f in zip(t_steps, l_steps, b_steps, frames, strict=True)
+    ]
 
 
 class Annotator:
     """Frame-by-frame (causal) annotator for a controller on live frames (`branch`, `target_size_mm`: see
     annotate_sequence)."""
 
-    def __init__(self, image_size: int, rng: np.random.Generator, config: AnnotatorConfig = AnnotatorConfig(),
-                 branch: bool = False, target_size_mm: float | None = None):
+    def __init__(
+        self,
+        image_size: int,
+        rng: np.random.Generator,
+        config: AnnotatorConfig = AnnotatorConfig(),
+        branch: bool = False,
+        target_size_mm: float | None = None,
+    ):
         self.detector = Detector(image_size, rng, config.noise, config.rule)
         self.target = OBBTracker(config.tracker)
         self.lumen = OBBTracker(config.tracker)

@@ -82,13 +82,26 @@ class BuildConfig:
 
     def plan(self) -> dict:
         """Everything that decides the data (not where it goes or how many processes make it), as JSON."""
-        return json.loads(json.dumps({
-            "repo_id": self.repo_id, "tasks": list(self.tasks), "episodes_per_task": self.episodes_per_task,
-            "seed": self.seed, "rolls": self.rolls, "image_size": self.image_size, "bins": self.bins,
-            "shard": f"{self.shard[0]}/{self.shard[1]}", "fps": export.FPS, "noise": asdict(self.noise),
-            "annotator": asdict(self.annotator), "labels": {t: self.label_rule(t).record() for t in self.tasks},
-            **self._dagger_plan, **({"every_target": True} if self.every_target else {}),
-        }))
+        return json.loads(
+            json.dumps(
+                {
+                    "repo_id": self.repo_id,
+                    "tasks": list(self.tasks),
+                    "episodes_per_task": self.episodes_per_task,
+                    "seed": self.seed,
+                    "rolls": self.rolls,
+                    "image_size": self.image_size,
+                    "bins": self.bins,
+                    "shard": f"{self.shard[0]}/{self.shard[1]}",
+                    "fps": export.FPS,
+                    "noise": asdict(self.noise),
+                    "annotator": asdict(self.annotator),
+                    "labels": {t: self.label_rule(t).record() for t in self.tasks},
+                    **self._dagger_plan,
+                    **({"every_target": True} if self.every_target else {}),
+                }
+            )
+        )
 
     @functools.cached_property
     def _dagger_plan(self) -> dict:
@@ -99,13 +112,16 @@ class BuildConfig:
         if self.driver is not None:
             out["driver"] = self.driver.plan(self.driver_beta)
         if self.base_dataset is not None:
-            out["base"] = {"fingerprint": dataset_fingerprint(self.base_dataset),
-                           "plan": json.loads((Path(self.base_dataset) / export.BUILD_INFO).read_text())["plan"]}
+            out["base"] = {
+                "fingerprint": dataset_fingerprint(self.base_dataset),
+                "plan": json.loads((Path(self.base_dataset) / export.BUILD_INFO).read_text())["plan"],
+            }
         return out
 
     def slots(self) -> list[trajectory_plan.Slot]:
-        return trajectory_plan.slots(list(self.tasks), self.episodes_per_task, self.seed, self.shard,
-                                     self.every_target)
+        return trajectory_plan.slots(
+            list(self.tasks), self.episodes_per_task, self.seed, self.shard, self.every_target
+        )
 
 
 def check(config: BuildConfig) -> str:
@@ -134,19 +150,27 @@ def check(config: BuildConfig) -> str:
             if done == config.plan():
                 return "complete"
             if done is None:
-                raise ValueError(f"{root} already holds a dataset that is no EndoMotion build (no "
-                                 f"{export.BUILD_INFO}); choose another --root or delete it")
-            raise ValueError(f"{root} already holds a build with other settings ({plan_changes(done, config.plan())}); "
-                             "rerun with its settings, choose another --root or delete it")
+                raise ValueError(
+                    f"{root} already holds a dataset that is no EndoMotion build (no "
+                    f"{export.BUILD_INFO}); choose another --root or delete it"
+                )
+            raise ValueError(
+                f"{root} already holds a build with other settings ({plan_changes(done, config.plan())}); "
+                "rerun with its settings, choose another --root or delete it"
+            )
         if not root.is_dir() or any(root.iterdir()):
-            raise ValueError(f"{root} exists and is not a LeRobot dataset; choose another --root or delete it")
+            raise ValueError(
+                f"{root} exists and is not a LeRobot dataset; choose another --root or delete it"
+            )
     plan_path = config.work / "plan.json"
     if plan_path.is_file():
         started = json.loads(plan_path.read_text())
         if started != config.plan():
-            raise ValueError(f"{config.work} holds an unfinished build with other settings "
-                             f"({plan_changes(started, config.plan())}); rerun with its settings to resume it, "
-                             "or delete it")
+            raise ValueError(
+                f"{config.work} holds an unfinished build with other settings "
+                f"({plan_changes(started, config.plan())}); rerun with its settings to resume it, "
+                "or delete it"
+            )
         return "resume"
     if config.work.exists():
         raise ValueError(f"{config.work} exists but is not an EndoMotion build folder; delete it")
@@ -166,14 +190,19 @@ def plan_changes(old: dict, new: dict) -> str:
                 out[f"{prefix}{k}"] = v
         return out
 
-    def filled(plan: dict) -> dict:  # a rule records its later fields only where they differ (LabelRule.record)
+    def filled(
+        plan: dict,
+    ) -> dict:  # a rule records its later fields only where they differ (LabelRule.record)
         labels = {t: {**LATER_FIELDS, **r} for t, r in plan.get("labels", {}).items()}
         return {**plan, "labels": labels} if "labels" in plan else plan
 
     a, b = flat(filled(old)), flat(filled(new))
     missing = "(none)"
-    changes = [f"{k}: {json.dumps(a[k]) if k in a else missing} -> {json.dumps(b[k]) if k in b else missing}"
-               for k in sorted(set(a) | set(b)) if a.get(k, missing) != b.get(k, missing)]
+    changes = [
+        f"{k}: {json.dumps(a[k]) if k in a else missing} -> {json.dumps(b[k]) if k in b else missing}"
+        for k in sorted(set(a) | set(b))
+        if a.get(k, missing) != b.get(k, missing)
+    ]
     return "; ".join(changes)
 
 
@@ -183,7 +212,9 @@ def _check_dagger(config: BuildConfig) -> None:
     if config.driver is None:
         return
     if not isinstance(config.driver_beta, int | float) or not 0.0 <= config.driver_beta <= 1.0:
-        raise ValueError(f"--driver-beta must be in [0, 1] (the chance of the expert's command), got {config.driver_beta!r}")
+        raise ValueError(
+            f"--driver-beta must be in [0, 1] (the chance of the expert's command), got {config.driver_beta!r}"
+        )
     base = config.base_dataset
     if base is None:
         return
@@ -195,26 +226,40 @@ def _check_dagger(config: BuildConfig) -> None:
     base_plan = json.loads(info.read_text())["plan"]
     for key, mine in (("bins", config.bins), ("image_size", config.image_size), ("fps", export.FPS)):
         if base_plan.get(key) != mine:
-            raise ValueError(f"--base-dataset {base} was built with {key}={base_plan.get(key)}, this build "
-                             f"uses {key}={mine}; aggregate only datasets with the same {key}")
+            raise ValueError(
+                f"--base-dataset {base} was built with {key}={base_plan.get(key)}, this build "
+                f"uses {key}={mine}; aggregate only datasets with the same {key}"
+            )
     for task, rule in base_plan.get("labels", {}).items():
         # compared as the plan stores them (JSON: tuples read back as lists)
-        theirs, mine = ({**LATER_FIELDS, **r} for r in (rule, json.loads(json.dumps(config.label_rule(task).record()))))
-        differ = {k: (theirs.get(k), mine.get(k)) for k in sorted(set(theirs) | set(mine)) if theirs.get(k) != mine.get(k)}
+        theirs, mine = (
+            {**LATER_FIELDS, **r} for r in (rule, json.loads(json.dumps(config.label_rule(task).record())))
+        )
+        differ = {
+            k: (theirs.get(k), mine.get(k))
+            for k in sorted(set(theirs) | set(mine))
+            if theirs.get(k) != mine.get(k)
+        }
         if differ:
             said = ", ".join(f"{k} {a} (base) vs {b} (this build)" for k, (a, b) in differ.items())
-            raise ValueError(f"--base-dataset {base} labelled {task} with another rule ({said}); build with the "
-                             "base's label options (--gains, --no-wall-stop)")
+            raise ValueError(
+                f"--base-dataset {base} labelled {task} with another rule ({said}); build with the "
+                "base's label options (--gains, --no-wall-stop)"
+            )
     theirs, mine = base_plan.get("annotator", {}).get("noise"), asdict(config.annotator.noise)
     if theirs != mine:
-        raise ValueError(f"--base-dataset {base} was labelled with another detector noise "
-                         f"({detector_noise_name(theirs)}) than this build ({detector_noise_name(mine)}); "
-                         "pass the base's --detector-noise")
+        raise ValueError(
+            f"--base-dataset {base} was labelled with another detector noise "
+            f"({detector_noise_name(theirs)}) than this build ({detector_noise_name(mine)}); "
+            "pass the base's --detector-noise"
+        )
     # A base built before the field existed read the depth map.
     theirs = base_plan.get("annotator", {}).get("target_distance", "depth")
     if theirs != config.annotator.target_distance:
-        raise ValueError(f"--base-dataset {base} read the target's distance as {theirs!r}, this build as "
-                         f"{config.annotator.target_distance!r}; pass the base's --target-distance")
+        raise ValueError(
+            f"--base-dataset {base} read the target's distance as {theirs!r}, this build as "
+            f"{config.annotator.target_distance!r}; pass the base's --target-distance"
+        )
 
 
 def quiet_logs() -> None:
@@ -275,8 +320,14 @@ def build_slot(config: BuildConfig, slot: trajectory_plan.Slot) -> dict:
     driver = None if config.driver is None else _driver(config.driver, slot.task)
     for seed in slot.seeds[:1] if driver else slot.seeds:
         if driver:
-            rec = record(env, seed, ActionNoise(burst_rate=0.0), driver=driver, beta=config.driver_beta,
-                         target=slot.target)
+            rec = record(
+                env,
+                seed,
+                ActionNoise(burst_rate=0.0),
+                driver=driver,
+                beta=config.driver_beta,
+                target=slot.target,
+            )
         else:
             rec = record(env, seed, config.noise, target=slot.target)
         attempts.append({"seed": seed, "outcome": rec.outcome, "frames": len(rec)})
@@ -292,11 +343,25 @@ def build_slot(config: BuildConfig, slot: trajectory_plan.Slot) -> dict:
     t0 = time.perf_counter()
     ann = annotate(rec, config.annotator)
     seconds["annotation"] += time.perf_counter() - t0
-    info.update(seed=rec.seed, episodes=config.rolls, recorded_frames=len(rec), frames=len(rec) * config.rolls,
-                detected_frames=int(ann.detected.sum()), tracked_frames=int(ann.tracked.sum()),
-                noisy_frames=int(rec.noisy.sum()), seconds=seconds)
-    export.write_part(part_dir, config.repo_id, config.image_size, rec.instruction,
-                      augment(rec, ann, config.rolls, config.label_rule(slot.task)), max_frames=len(rec), info=info)
+    info.update(
+        seed=rec.seed,
+        episodes=config.rolls,
+        recorded_frames=len(rec),
+        frames=len(rec) * config.rolls,
+        detected_frames=int(ann.detected.sum()),
+        tracked_frames=int(ann.tracked.sum()),
+        noisy_frames=int(rec.noisy.sum()),
+        seconds=seconds,
+    )
+    export.write_part(
+        part_dir,
+        config.repo_id,
+        config.image_size,
+        rec.instruction,
+        augment(rec, ann, config.rolls, config.label_rule(slot.task)),
+        max_frames=len(rec),
+        info=info,
+    )
     return export.read_part(part_dir)
 
 
@@ -306,7 +371,10 @@ def build(config: BuildConfig, progress: bool = True) -> dict:
     t_start = time.perf_counter()
     state = check(config)
     if state == "complete":
-        return {**json.loads((config.root / export.BUILD_INFO).read_text())["summary"], "already_complete": True}
+        return {
+            **json.loads((config.root / export.BUILD_INFO).read_text())["summary"],
+            "already_complete": True,
+        }
     parts_dir = config.work / "parts"
     parts_dir.mkdir(parents=True, exist_ok=True)
     (config.work / "plan.json").write_text(json.dumps(config.plan(), indent=1, sort_keys=True))
@@ -388,15 +456,25 @@ def _summary(config: BuildConfig, infos: list[dict], new_infos: list[dict], resu
     for stage in STAGES:
         secs = sum(i["seconds"][stage] for i in new_infos)
         n = sum(i["sim_frames"] for i in new_infos) if stage in ("simulation", "annotation") else frames_built
-        stages[stage] = {"frames": n, "seconds": round(secs, 3), "frames_per_s": round(n / secs, 1) if secs else None}
+        stages[stage] = {
+            "frames": n,
+            "seconds": round(secs, 3),
+            "frames_per_s": round(n / secs, 1) if secs else None,
+        }
     attempts = [len(i["attempts"]) for i in kept]
     recorded = sum(i["recorded_frames"] for i in kept)
     return {
-        "root": str(config.root), "repo_id": config.repo_id, "shard": f"{config.shard[0]}/{config.shard[1]}",
-        "trajectories": len(kept), "episodes": sum(i["episodes"] for i in kept),
-        "frames": sum(i["frames"] for i in kept), "recorded_frames": recorded,
+        "root": str(config.root),
+        "repo_id": config.repo_id,
+        "shard": f"{config.shard[0]}/{config.shard[1]}",
+        "trajectories": len(kept),
+        "episodes": sum(i["episodes"] for i in kept),
+        "frames": sum(i["frames"] for i in kept),
+        "recorded_frames": recorded,
         "detection_rate": round(sum(i["detected_frames"] for i in kept) / max(1, recorded), 4),
-        "frames_built": frames_built, "resumed_parts": resumed, "stages": stages,
+        "frames_built": frames_built,
+        "resumed_parts": resumed,
+        "stages": stages,
         "failed_slots": [i["slot"] for i in infos if i["episodes"] == 0],
         "attempts_per_trajectory": round(sum(attempts) / len(attempts), 3) if attempts else None,
     }

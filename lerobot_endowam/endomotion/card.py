@@ -27,8 +27,15 @@ PAPER = "EndoWAM: a grounded World-Action Model for generalizable endoscopic nav
 
 def statistics(root: Path) -> dict[str, dict]:
     """Per procedure: trajectories, episodes, frames, mean length, detection and label validity."""
-    cols = [schema.PROCEDURE, schema.SOURCE_SEED, schema.ROLL_INDEX, schema.TARGET_VALID, schema.ACTION_VALID,
-            schema.ACTION_BINS, "episode_index"]
+    cols = [
+        schema.PROCEDURE,
+        schema.SOURCE_SEED,
+        schema.ROLL_INDEX,
+        schema.TARGET_VALID,
+        schema.ACTION_VALID,
+        schema.ACTION_BINS,
+        "episode_index",
+    ]
     f = read_frames(root, cols)
     proc = f[schema.PROCEDURE].reshape(-1)
     roll0 = f[schema.ROLL_INDEX].reshape(-1) == 0
@@ -48,24 +55,32 @@ def statistics(root: Path) -> dict[str, dict]:
             "mean_length": float(src.sum() / max(trajectories, 1)),
             "detection_rate": float(np.mean(f[schema.TARGET_VALID][src])),
             "label_valid_rate": float(np.mean(valid)),
-            "bin_counts": {a: np.bincount(bins[valid, i], minlength=int(bins.max()) + 1).tolist()
-                           for i, a in enumerate(schema.ACTION_NAMES)},
+            "bin_counts": {
+                a: np.bincount(bins[valid, i], minlength=int(bins.max()) + 1).tolist()
+                for i, a in enumerate(schema.ACTION_NAMES)
+            },
         }
     return out
 
 
 def table(stats: dict[str, dict]) -> str:
-    rows = ["| procedure | trajectories | episodes | frames | mean length | detection rate | label valid |",
-            "|---|---|---|---|---|---|---|"]
+    rows = [
+        "| procedure | trajectories | episodes | frames | mean length | detection rate | label valid |",
+        "|---|---|---|---|---|---|---|",
+    ]
     tot = {"trajectories": 0, "episodes": 0, "frames": 0, "recorded_frames": 0}
     for name, s in stats.items():
-        rows.append(f"| {name} | {s['trajectories']} | {s['episodes']} | {s['frames']} | {s['mean_length']:.1f} | "
-                    f"{100 * s['detection_rate']:.1f}% | {100 * s['label_valid_rate']:.1f}% |")
+        rows.append(
+            f"| {name} | {s['trajectories']} | {s['episodes']} | {s['frames']} | {s['mean_length']:.1f} | "
+            f"{100 * s['detection_rate']:.1f}% | {100 * s['label_valid_rate']:.1f}% |"
+        )
         for k in tot:
             tot[k] += s[k]
     if len(stats) > 1:
-        rows.append(f"| total | {tot['trajectories']} | {tot['episodes']} | {tot['frames']} | "
-                    f"{tot['recorded_frames'] / max(tot['trajectories'], 1):.1f} | | |")
+        rows.append(
+            f"| total | {tot['trajectories']} | {tot['episodes']} | {tot['frames']} | "
+            f"{tot['recorded_frames'] / max(tot['trajectories'], 1):.1f} | | |"
+        )
     return "\n".join(rows)
 
 
@@ -104,12 +119,20 @@ def description(root: Path, stats: dict[str, dict]) -> str:
         s = info["summary"]
         failed = s["failed_slots"]
         p = info["plan"]
-        args = (f"--tasks {' '.join(p['tasks'])} --episodes-per-task {p['episodes_per_task']} --seed {p['seed']} "
-                f"--rolls {p['rolls']} --image-size {p['image_size']} --bins {p['bins']} --shard {p['shard']}")
-        lines += ["", "## Build", "", f"`endowam-build-dataset {args}`; every parameter (detector noise, tracker, "
-                  f"label rule, action noise) is in `{BUILD_INFO}`.", "",
-                  f"Expert attempts per kept trajectory: {s['attempts_per_trajectory']}; slots without a successful "
-                  f"demonstration: {len(failed)}{' ' + ', '.join(failed) if failed else ''}."]
+        args = (
+            f"--tasks {' '.join(p['tasks'])} --episodes-per-task {p['episodes_per_task']} --seed {p['seed']} "
+            f"--rolls {p['rolls']} --image-size {p['image_size']} --bins {p['bins']} --shard {p['shard']}"
+        )
+        lines += [
+            "",
+            "## Build",
+            "",
+            f"`endowam-build-dataset {args}`; every parameter (detector noise, tracker, "
+            f"label rule, action noise) is in `{BUILD_INFO}`.",
+            "",
+            f"Expert attempts per kept trajectory: {s['attempts_per_trajectory']}; slots without a successful "
+            f"demonstration: {len(failed)}{' ' + ', '.join(failed) if failed else ''}.",
+        ]
     return "\n".join(lines)
 
 
@@ -127,14 +150,18 @@ def write_card(root: Path, repo_id: str) -> Path:
     from lerobot.datasets.io_utils import load_info
     from lerobot.datasets.utils import create_lerobot_dataset_card
 
-    card = create_lerobot_dataset_card(dataset_info=load_info(Path(root)), repo_id=repo_id, **card_kwargs(root))
+    card = create_lerobot_dataset_card(
+        dataset_info=load_info(Path(root)), repo_id=repo_id, **card_kwargs(root)
+    )
     path = Path(root) / "README.md"
     card.save(str(path))
     return path
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description="Write the EndoMotion dataset card (README.md) of a dataset folder.")
+    p = argparse.ArgumentParser(
+        description="Write the EndoMotion dataset card (README.md) of a dataset folder."
+    )
     p.add_argument("--root", required=True, type=Path)
     p.add_argument("--repo-id", required=True)
     args = p.parse_args(argv)

@@ -33,12 +33,18 @@ class LiveRule:
     episode's seed. It drives here (run_episode) and observes a policy's rollout in
     analysis/onpolicy.py."""
 
-    def __init__(self, env: EndoscopeEnv, seed: int, rule: LabelRule | None = None,
-                 config: AnnotatorConfig = AnnotatorConfig()) -> None:
+    def __init__(
+        self,
+        env: EndoscopeEnv,
+        seed: int,
+        rule: LabelRule | None = None,
+        config: AnnotatorConfig = AnnotatorConfig(),
+    ) -> None:
         self.env = env
         self.rule = rule or LabelRule.for_task(env.task)
-        self.annotator = Annotator(env.image_size, np.random.default_rng([seed, 0xC105]), config,
-                                   **procedure_args(env.task))
+        self.annotator = Annotator(
+            env.image_size, np.random.default_rng([seed, 0xC105]), config, **procedure_args(env.task)
+        )
         self.last = None  # the last frame's annotation (kind, box, detected, ...)
 
     def __call__(self, obs: dict) -> np.ndarray:
@@ -56,8 +62,14 @@ def annotated_command(a: FrameAnnotation, obs: dict, rule: LabelRule) -> np.ndar
     return command(a.kind, a.obb, a.depth_mm, a.near_mm, a.tracked, float(obs["agent_pos"][2]), rule)
 
 
-def run_episode(env: EndoscopeEnv, seed: int, rule: LabelRule | None = None, discrete: bool = False,
-                config: AnnotatorConfig = AnnotatorConfig(), live_rule: Callable[..., LiveRule] = LiveRule) -> dict:
+def run_episode(
+    env: EndoscopeEnv,
+    seed: int,
+    rule: LabelRule | None = None,
+    discrete: bool = False,
+    config: AnnotatorConfig = AnnotatorConfig(),
+    live_rule: Callable[..., LiveRule] = LiveRule,
+) -> dict:
     """One episode driven by `live_rule(env, seed, rule, config)` (a LiveRule, or a variant of it such
     as analysis.rule_closed_loop.MapRule)."""
     obs, info = env.reset(seed=seed)
@@ -73,13 +85,28 @@ def run_episode(env: EndoscopeEnv, seed: int, rule: LabelRule | None = None, dis
         obs, _, term, trunc, info = env.step(cmd)
         if term or trunc:
             break
-    return {"seed": seed, "outcome": info["outcome"], "phase": info["phase"], "steps": env.steps,
-            "detection_rate": detected / env.steps, "search_steps": searched, **live.episode_extras()}
+    return {
+        "seed": seed,
+        "outcome": info["outcome"],
+        "phase": info["phase"],
+        "steps": env.steps,
+        "detection_rate": detected / env.steps,
+        "search_steps": searched,
+        **live.episode_extras(),
+    }
 
 
-def evaluate(task: str, seeds: list[int], n_bins: int | None = None, discrete: bool = False, image_size: int = 128,
-             config: AnnotatorConfig = AnnotatorConfig(), rule_options: dict | None = None,
-             live_rule: Callable[..., LiveRule] = LiveRule, progress: bool = False) -> dict:
+def evaluate(
+    task: str,
+    seeds: list[int],
+    n_bins: int | None = None,
+    discrete: bool = False,
+    image_size: int = 128,
+    config: AnnotatorConfig = AnnotatorConfig(),
+    rule_options: dict | None = None,
+    live_rule: Callable[..., LiveRule] = LiveRule,
+    progress: bool = False,
+) -> dict:
     """The rule (`rule_options`: LabelRule fields beyond its bins, e.g. roll_gain) driving `seeds`
     (through `live_rule`, see run_episode)."""
     rule = LabelRule.for_task(task, n_bins, **(rule_options or {}))
@@ -94,12 +121,20 @@ def evaluate(task: str, seeds: list[int], n_bins: int | None = None, discrete: b
         env.close()
     counts = collections.Counter(r["outcome"] for r in results)
     errors = [e for r in results for e in r.get("centre_errors", [])]
-    extra = {} if not errors else {
-        "centre_error_median": float(np.median(errors)), "centre_error_p90": float(np.percentile(errors, 90)),
-        "centre_error_frames": len(errors),
-    }
+    extra = (
+        {}
+        if not errors
+        else {
+            "centre_error_median": float(np.median(errors)),
+            "centre_error_p90": float(np.percentile(errors, 90)),
+            "centre_error_frames": len(errors),
+        }
+    )
     return {
-        "task": task, "episodes": len(results), "discrete": discrete, "bins": rule.n_bins,
+        "task": task,
+        "episodes": len(results),
+        "discrete": discrete,
+        "bins": rule.n_bins,
         "rule_options": dict(rule_options or {}),
         "success_rate": counts["success"] / len(results),
         "outcomes": {k: counts.get(k, 0) for k in OUTCOMES if k != "running"},

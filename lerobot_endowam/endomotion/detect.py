@@ -48,7 +48,9 @@ class RegionRule:
     min_lumen_px: int = 8  # fewer pixels beyond L: fall back to the deepest part
     rim: float = 0.85  # rim annulus (view radius) used to estimate the local radius
     near_quantile: float = 2.0  # percentile of the view's depth read as the nearest wall
-    top_percentile: float = 99.8  # ... and as the deepest: a hairline crack at a wall seam is a few far pixels
+    top_percentile: float = (
+        99.8  # ... and as the deepest: a hairline crack at a wall seam is a few far pixels
+    )
 
 
 @dataclass(frozen=True)
@@ -80,8 +82,13 @@ class Detection:
 class Detector:
     """Target, lumen and branch detectors of one episode (holds the burst-miss state and the generator)."""
 
-    def __init__(self, image_size: int, rng: np.random.Generator, noise: DetectorNoise = DetectorNoise(),
-                 rule: RegionRule = RegionRule()):
+    def __init__(
+        self,
+        image_size: int,
+        rng: np.random.Generator,
+        noise: DetectorNoise = DetectorNoise(),
+        rule: RegionRule = RegionRule(),
+    ):
         self.size, self.rng, self.noise, self.rule = image_size, rng, noise, rule
         n = image_size
         c = (n - 1) / 2.0
@@ -99,7 +106,9 @@ class Detector:
     def next_frame(self) -> None:
         """Advance the burst-miss state by one frame (call once per frame, before detecting)."""
         n = self.noise
-        self._in_burst = (self.rng.random() >= n.burst_stop) if self._in_burst else (self.rng.random() < n.burst_start)
+        self._in_burst = (
+            (self.rng.random() >= n.burst_stop) if self._in_burst else (self.rng.random() < n.burst_start)
+        )
 
     # ------------------------------------------------------------------ regions (noise-free)
     def _class_region(self, seg: np.ndarray, depth: np.ndarray, cls: int, min_px: int) -> Detection | None:
@@ -132,7 +141,9 @@ class Detector:
         mask = ok & (depth >= look)
         if int(mask.sum()) < rule.min_lumen_px:
             mask = ok & (depth >= math.sqrt(top * med))
-        return Detection(obb_ops.from_pixels(self._rows[mask], self._cols[mask], self.size), top, int(mask.sum()))
+        return Detection(
+            obb_ops.from_pixels(self._rows[mask], self._cols[mask], self.size), top, int(mask.sum())
+        )
 
     def local_radius(self, seg: np.ndarray, depth: np.ndarray, fallback: float | None = None) -> float:
         """The tube's local radius (mm) from the rim annulus: median of z * r * tan(half FOV)."""
@@ -150,7 +161,10 @@ class Detector:
     # ------------------------------------------------------------------ noisy detections
     def detect_target(self, seg: np.ndarray, depth: np.ndarray) -> Detection | None:
         region = self.target_region(seg, depth)
-        if region is not None and self.rng.random() < self.noise.small_px / (self.noise.small_px + region.pixels) * 0.5:
+        if (
+            region is not None
+            and self.rng.random() < self.noise.small_px / (self.noise.small_px + region.pixels) * 0.5
+        ):
             region = None  # small, far targets are the hard ones for a detector
         return self._noisy(region, seg, depth, lookalike=SEG_DISTRACTOR)
 
@@ -181,10 +195,20 @@ class Detector:
         if lookalike is not None:
             mask = self._fov & (seg == lookalike)
             if mask.sum() >= self.rule.min_target_px:
-                return Detection(obb_ops.from_pixels(self._rows[mask], self._cols[mask], self.size),
-                                 float(np.median(depth[mask])), int(mask.sum()))
+                return Detection(
+                    obb_ops.from_pixels(self._rows[mask], self._cols[mask], self.size),
+                    float(np.median(depth[mask])),
+                    int(mask.sum()),
+                )
         r, phi = 0.8 * math.sqrt(rng.random()), rng.uniform(0, 2 * math.pi)
         side = rng.uniform(0.05, 0.25)
-        box = np.array([0.5 + 0.5 * r * math.cos(phi), 0.5 - 0.5 * r * math.sin(phi), side,
-                        side * rng.uniform(0.5, 1.0), rng.uniform(-math.pi / 2, math.pi / 2)])
+        box = np.array(
+            [
+                0.5 + 0.5 * r * math.cos(phi),
+                0.5 - 0.5 * r * math.sin(phi),
+                side,
+                side * rng.uniform(0.5, 1.0),
+                rng.uniform(-math.pi / 2, math.pi / 2),
+            ]
+        )
         return Detection(box, float(np.median(depth[self._fov])), 0)

@@ -34,13 +34,19 @@ class Annotations:
 
     @classmethod
     def stack(cls, frames: list[FrameAnnotation]) -> Annotations:
-        return cls([f.kind for f in frames], np.stack([f.obb for f in frames]),
-                   np.array([f.detected for f in frames]), np.array([f.tracked for f in frames]),
-                   np.array([f.depth_mm for f in frames], dtype=np.float64),
-                   np.array([f.near_mm for f in frames], dtype=np.float64))
+        return cls(
+            [f.kind for f in frames],
+            np.stack([f.obb for f in frames]),
+            np.array([f.detected for f in frames]),
+            np.array([f.tracked for f in frames]),
+            np.array([f.depth_mm for f in frames], dtype=np.float64),
+            np.array([f.near_mm for f in frames], dtype=np.float64),
+        )
 
 
-def annotate(rec: Recording, config: AnnotatorConfig = AnnotatorConfig(), stream: int = 0xA770) -> Annotations:
+def annotate(
+    rec: Recording, config: AnnotatorConfig = AnnotatorConfig(), stream: int = 0xA770
+) -> Annotations:
     """Annotate a recording; the detector noise is seeded by the recording's seed (and `stream`:
     another stream is another noise draw of the same recording)."""
     rng = np.random.default_rng([rec.seed, stream])

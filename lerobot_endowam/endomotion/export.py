@@ -41,8 +41,15 @@ def is_dataset(path: Path) -> bool:
     return (Path(path) / "meta" / "info.json").is_file()
 
 
-def write_part(part_dir: Path, repo_id: str, image_size: int, instruction: str, episodes: Iterable[dict],
-               max_frames: int, info: dict) -> dict:
+def write_part(
+    part_dir: Path,
+    repo_id: str,
+    image_size: int,
+    instruction: str,
+    episodes: Iterable[dict],
+    max_frames: int,
+    info: dict,
+) -> dict:
     """Write the episodes as one finished part; returns seconds spent {'augmentation', 'encoding'}.
 
     `episodes` is consumed lazily: time spent producing an episode counts as augmentation, time in
@@ -55,8 +62,16 @@ def write_part(part_dir: Path, repo_id: str, image_size: int, instruction: str, 
         shutil.rmtree(tmp)
     seconds = {"augmentation": 0.0, "encoding": 0.0}
     t0 = time.perf_counter()
-    ds = LeRobotDataset.create(repo_id, FPS, dataset_features(image_size), root=tmp, robot_type=ROBOT_TYPE,
-                               use_videos=True, streaming_encoding=True, encoder_queue_maxsize=max_frames + 1)
+    ds = LeRobotDataset.create(
+        repo_id,
+        FPS,
+        dataset_features(image_size),
+        root=tmp,
+        robot_type=ROBOT_TYPE,
+        use_videos=True,
+        streaming_encoding=True,
+        encoder_queue_maxsize=max_frames + 1,
+    )
     seconds["encoding"] += time.perf_counter() - t0
     it = iter(episodes)
     while True:
@@ -104,8 +119,14 @@ def merge(part_dirs: list[Path], repo_id: str, out: Path) -> None:
 
     if not part_dirs:
         raise ValueError("nothing to merge: no part holds an episode")
-    aggregate_datasets(repo_ids=[repo_id] * len(part_dirs), aggr_repo_id=repo_id, roots=list(part_dirs),
-                       aggr_root=out, concatenate_videos=False, concatenate_data=False)
+    aggregate_datasets(
+        repo_ids=[repo_id] * len(part_dirs),
+        aggr_repo_id=repo_id,
+        roots=list(part_dirs),
+        aggr_root=out,
+        concatenate_videos=False,
+        concatenate_data=False,
+    )
 
 
 def read_frames(root: Path, columns: list[str]) -> dict[str, np.ndarray]:

@@ -38,8 +38,14 @@ def dataset_fingerprint(root: str | Path) -> str:
     for name in columns:
         if name == "timestamp":  # float seconds derived from frame_index and fps
             continue
-        values = np.concatenate([np.stack(t.column(name).to_numpy(zero_copy_only=False)) if name in t.column_names
-                                 else np.full(len(t), np.nan) for t in tables])
+        values = np.concatenate(
+            [
+                np.stack(t.column(name).to_numpy(zero_copy_only=False))
+                if name in t.column_names
+                else np.full(len(t), np.nan)
+                for t in tables
+            ]
+        )
         values = values[np.argsort(order, kind="stable")]
         h.update(name.encode())
         h.update(np.ascontiguousarray(values.astype(np.float64)).tobytes())

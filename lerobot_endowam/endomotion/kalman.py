@@ -109,13 +109,18 @@ class OBBTracker:
         return self._report(True, self.x, self.P)
 
     def _report(self, detected: bool, x_pred, P_pred) -> TrackStep:
-        return TrackStep(_box(self.x), detected, True, self._id, self.x.copy(), self.P.copy(), x_pred, P_pred,
-                         self._hits)
+        return TrackStep(
+            _box(self.x), detected, True, self._id, self.x.copy(), self.P.copy(), x_pred, P_pred, self._hits
+        )
 
     def step(self, detection: np.ndarray | None) -> TrackStep:
         """Advance one frame with the detector's box (or None for a missed detection)."""
         if self.x is None:
-            return TrackStep(None, False, False) if detection is None else self._start(self._measure(detection, None))
+            return (
+                TrackStep(None, False, False)
+                if detection is None
+                else self._start(self._measure(detection, None))
+            )
         x_pred = self.F @ self.x
         P_pred = self.F @ self.P @ self.F.T + self._Q
         self.x, self.P = x_pred, P_pred
@@ -150,8 +155,9 @@ class OBBTracker:
         return np.array([box[0], box[1], math.log(max(box[2], 1e-4)), math.log(max(box[3], 1e-4)), box[4]])
 
 
-def track(detections: list[np.ndarray | None], config: TrackerConfig = TrackerConfig(),
-          smooth: bool = False) -> list[TrackStep]:
+def track(
+    detections: list[np.ndarray | None], config: TrackerConfig = TrackerConfig(), smooth: bool = False
+) -> list[TrackStep]:
     """Run a fresh tracker over a sequence of detections; `smooth` adds the RTS backward pass."""
     tracker = OBBTracker(config)
     steps = [tracker.step(d) for d in detections]

@@ -102,18 +102,31 @@ class LabelRule:
     @classmethod
     def for_task(cls, task: str, n_bins: int | None = None, **kw) -> LabelRule:
         """The rule with the instrument of that procedure (its tip radius is a device constant)."""
-        return cls(n_bins=cls.n_bins if n_bins is None else n_bins, tip_radius_mm=check_task(task).scope_radius, **kw)
+        return cls(
+            n_bins=cls.n_bins if n_bins is None else n_bins, tip_radius_mm=check_task(task).scope_radius, **kw
+        )
 
 
-def command(kind: str, obb: np.ndarray, depth_mm: float, near_mm: float, tracked: bool, bend_rad: float,
-            rule: LabelRule = LabelRule()) -> np.ndarray:
+def command(
+    kind: str,
+    obb: np.ndarray,
+    depth_mm: float,
+    near_mm: float,
+    tracked: bool,
+    bend_rad: float,
+    rule: LabelRule = LabelRule(),
+) -> np.ndarray:
     """Continuous command (3,) float32 for one frame's annotation."""
     if not tracked or kind == "none":
         return np.asarray(LOST_COMMAND, dtype=np.float32)
     if kind == "search":
         if obb[2] > 0:  # a tentative target in view: hold still until it is confirmed (or lost)
             return np.zeros(3, dtype=np.float32)
-        bend = (rule.search_bend_deg - np.degrees(abs(bend_rad))) / BEND_STEP_DEG * (1.0 if bend_rad >= 0 else -1.0)
+        bend = (
+            (rule.search_bend_deg - np.degrees(abs(bend_rad)))
+            / BEND_STEP_DEG
+            * (1.0 if bend_rad >= 0 else -1.0)
+        )
         cmd = np.array([rule.search_advance, rule.search_roll, np.clip(bend, -1.0, 1.0)], dtype=np.float32)
         return _wall_stop(cmd, near_mm, rule, bend_rad)
     dx, dy = obb_ops.view_offset(obb)
@@ -121,8 +134,18 @@ def command(kind: str, obb: np.ndarray, depth_mm: float, near_mm: float, tracked
         radius, advance = obb_ops.view_radius(obb), depth_mm > rule.hold_mm
     else:  # the lumen, or the instructed branch's mouth: never too close
         radius, advance = 0.0, True
-    cmd = steer(dx, dy, radius, half_fov_deg=HALF_FOV_DEG, roll_step_deg=ROLL_STEP_DEG, bend_step_deg=BEND_STEP_DEG,
-                advance=advance, bend_rad=float(bend_rad), roll_gain=rule.roll_gain, bend_gain=rule.bend_gain)
+    cmd = steer(
+        dx,
+        dy,
+        radius,
+        half_fov_deg=HALF_FOV_DEG,
+        roll_step_deg=ROLL_STEP_DEG,
+        bend_step_deg=BEND_STEP_DEG,
+        advance=advance,
+        bend_rad=float(bend_rad),
+        roll_gain=rule.roll_gain,
+        bend_gain=rule.bend_gain,
+    )
     return _wall_stop(cmd, near_mm, rule, bend_rad)
 
 
@@ -134,7 +157,9 @@ def _stop(near_mm: float, radii: tuple[float, float], tip_radius_mm: float) -> f
 def _wall_stop(cmd: np.ndarray, near_mm: float, rule: LabelRule, bend_rad: float) -> np.ndarray:
     if cmd[0] > 0 and rule.wall_stop:
         cmd[0] = min(cmd[0], _stop(near_mm, rule.wall_stop_radii, rule.tip_radius_mm))
-    if cmd[2] != 0 and cmd[2] * bend_rad >= 0:  # deflecting further (also from straight) sweeps the tip sideways
+    if (
+        cmd[2] != 0 and cmd[2] * bend_rad >= 0
+    ):  # deflecting further (also from straight) sweeps the tip sideways
         cmd[2] *= _stop(near_mm, rule.bend_stop_radii, rule.tip_radius_mm)
     return cmd
 
@@ -146,10 +171,21 @@ class Labels:
     valid: np.ndarray  # (T, 3) float32 0/1
 
 
-def label_frames(kinds: list[str], obbs: np.ndarray, depths: np.ndarray, nears: np.ndarray, tracked: np.ndarray,
-                 bends: np.ndarray, rule: LabelRule = LabelRule()) -> Labels:
+def label_frames(
+    kinds: list[str],
+    obbs: np.ndarray,
+    depths: np.ndarray,
+    nears: np.ndarray,
+    tracked: np.ndarray,
+    bends: np.ndarray,
+    rule: LabelRule = LabelRule(),
+) -> Labels:
     """Labels of a whole trajectory (obbs may be rotated: the rule reads them as they are)."""
-    action = np.stack([command(k, b, d, n, t, be, rule)
-                       for k, b, d, n, t, be in zip(kinds, obbs, depths, nears, tracked, bends, strict=True)])
+    action = np.stack(
+        [
+            command(k, b, d, n, t, be, rule)
+            for k, b, d, n, t, be in zip(kinds, obbs, depths, nears, tracked, bends, strict=True)
+        ]
+    )
     valid = np.repeat(np.asarray(tracked, dtype=np.float32)[:, None], 3, axis=1)
     return Labels(action.astype(np.float32), to_bins(action, rule.n_bins), valid)

@@ -77,7 +77,10 @@ def align(obb: np.ndarray, reference_angle: float) -> np.ndarray:
         d = abs(float(wrap_angle(a - reference_angle)))
         if d < best_d - 1e-12:
             w, h = (obb[3], obb[2]) if k % 2 else (obb[2], obb[3])
-            best, best_d = np.array([obb[0], obb[1], w, h, reference_angle + float(wrap_angle(a - reference_angle))]), d
+            best, best_d = (
+                np.array([obb[0], obb[1], w, h, reference_angle + float(wrap_angle(a - reference_angle))]),
+                d,
+            )
     return best
 
 

@@ -70,13 +70,21 @@ class Driver(Protocol):
         """The env's observation and task description -> a command in [-1, 1]^3."""
 
 
-def record(env: EndoscopeEnv, seed: int, noise: ActionNoise = ActionNoise(), driver: Driver | None = None,
-           beta: float = 0.0, target: str | None = None) -> Recording:
+def record(
+    env: EndoscopeEnv,
+    seed: int,
+    noise: ActionNoise = ActionNoise(),
+    driver: Driver | None = None,
+    beta: float = 0.0,
+    target: str | None = None,
+) -> Recording:
     """Run the noisy expert (or, with `driver`, the driver mixed with the expert at rate `beta`) for
     one episode (env at its configured roll) and record it. `target`: the seed's lumen with the
     target placed there instead (the env's reset option)."""
     if not 0.0 <= beta <= 1.0:
-        raise ValueError(f"beta (the chance per step of executing the expert's command) must be in [0, 1], got {beta}")
+        raise ValueError(
+            f"beta (the chance per step of executing the expert's command) must be in [0, 1], got {beta}"
+        )
     rng = np.random.default_rng([seed, 0x5E1F])  # noise stream apart from the env's own seed use
     t0 = time.perf_counter()
     obs, info = env.reset(seed=seed, options=None if target is None else {"target": target})
@@ -118,8 +126,15 @@ def record(env: EndoscopeEnv, seed: int, noise: ActionNoise = ActionNoise(), dri
         if term or trunc:
             break
     return Recording(
-        task=env.task, seed=seed, instruction=env.task_description, outcome=info["outcome"],
-        frames=np.stack(frames), seg=np.stack(segs), depth=np.stack(depths), states=np.stack(states),
-        phases=np.asarray(phases, dtype=np.int64), noisy=np.asarray(noisy),
+        task=env.task,
+        seed=seed,
+        instruction=env.task_description,
+        outcome=info["outcome"],
+        frames=np.stack(frames),
+        seg=np.stack(segs),
+        depth=np.stack(depths),
+        states=np.stack(states),
+        phases=np.asarray(phases, dtype=np.int64),
+        noisy=np.asarray(noisy),
         seconds={"simulation": sim, "annotation": ann},
     )

@@ -24,7 +24,9 @@ ROLL_COUNTS = (1, 2, 4, 8)  # rolls evenly spaced over 360 degrees, each a multi
 def roll_angles(rolls: int) -> list[float]:
     """The augmentation angles (degrees): k * 360 / rolls, k = 0..rolls-1."""
     if rolls not in ROLL_COUNTS:
-        raise ValueError(f"rolls must be one of {ROLL_COUNTS} (angles at multiples of 45 degrees), got {rolls!r}")
+        raise ValueError(
+            f"rolls must be one of {ROLL_COUNTS} (angles at multiples of 45 degrees), got {rolls!r}"
+        )
     return [k * 360.0 / rolls for k in range(rolls)]
 
 
@@ -82,8 +84,8 @@ def rotate_frames(frames: np.ndarray, angle_deg: float, chunk: int = 64) -> np.n
     r0, c0, wr, wc = _bilinear_map(size, 45.0)
     result = np.empty_like(frames)
     for i in range(0, len(out), chunk):
-        f = np.pad(out[i:i + chunk], ((0, 0), (1, 1), (1, 1), (0, 0))).astype(np.float32)
+        f = np.pad(out[i : i + chunk], ((0, 0), (1, 1), (1, 1), (0, 0))).astype(np.float32)
         top = f[:, r0, c0] * (1 - wc) + f[:, r0, c0 + 1] * wc
         bottom = f[:, r0 + 1, c0] * (1 - wc) + f[:, r0 + 1, c0 + 1] * wc
-        result[i:i + chunk] = np.clip(np.rint(top * (1 - wr) + bottom * wr), 0, 255).astype(frames.dtype)
+        result[i : i + chunk] = np.clip(np.rint(top * (1 - wr) + bottom * wr), 0, 255).astype(frames.dtype)
     return result

@@ -46,7 +46,11 @@ EPISODE_FEATURES = {
 def features(image_size: int) -> dict:
     """LeRobotDataset.create(features=...) for EndoMotion."""
     return {
-        IMAGE: {"dtype": "video", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]},
+        IMAGE: {
+            "dtype": "video",
+            "shape": (image_size, image_size, 3),
+            "names": ["height", "width", "channels"],
+        },
         STATE: {"dtype": "float32", "shape": (3,), "names": STATE_NAMES},
         ACTION: {"dtype": "float32", "shape": (3,), "names": ACTION_NAMES},
         ACTION_BINS: {"dtype": "float32", "shape": (3,), "names": [f"{a}_bin" for a in ACTION_NAMES]},

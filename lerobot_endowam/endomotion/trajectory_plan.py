@@ -62,8 +62,13 @@ def check_seeds(seed: int, episodes_per_task: int) -> range:
     return used
 
 
-def slots(tasks: list[str], episodes_per_task: int, seed: int, shard: tuple[int, int] = (0, 1),
-          every_target: bool = False) -> list[Slot]:
+def slots(
+    tasks: list[str],
+    episodes_per_task: int,
+    seed: int,
+    shard: tuple[int, int] = (0, 1),
+    every_target: bool = False,
+) -> list[Slot]:
     """The slots of one shard, in build order. `every_target`: each slot once per target of its
     procedure (TARGET_CHOICES: the three calyces, the two lesions, the one papilla), the same seeds
     each time, so one anatomy is recorded with each instruction."""
@@ -78,7 +83,11 @@ def slots(tasks: list[str], episodes_per_task: int, seed: int, shard: tuple[int,
     check_seeds(seed, episodes_per_task)
     n = episodes_per_task
     targets = {t: TARGET_CHOICES[t] if every_target else (None,) for t in tasks}
-    ordered = [Slot(t, j, tuple(seed + j + a * n for a in range(MAX_ATTEMPTS)), target)
-               for j in range(n) for t in tasks for target in targets[t]]
+    ordered = [
+        Slot(t, j, tuple(seed + j + a * n for a in range(MAX_ATTEMPTS)), target)
+        for j in range(n)
+        for t in tasks
+        for target in targets[t]
+    ]
     i, count = shard
     return [s for k, s in enumerate(ordered) if k % count == i]

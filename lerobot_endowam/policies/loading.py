@@ -59,7 +59,9 @@ def saved_config(path: str | Path, options: tuple[str, ...] = ()) -> Any:
     return policy_config(cfg.type, d, options) if options else cfg
 
 
-def load_saved_policy(path: str | Path, device: str = "cpu", options: tuple[str, ...] = ()) -> tuple[Any, Any, Any]:
+def load_saved_policy(
+    path: str | Path, device: str = "cpu", options: tuple[str, ...] = ()
+) -> tuple[Any, Any, Any]:
     """(policy in eval mode, pre-processor, post-processor) of a saved pretrained_model dir, all on
     `device` (a GPU-trained checkpoint would otherwise load onto its training device), its config
     with `options` (`saved_config`)."""
@@ -75,8 +77,9 @@ def load_saved_policy(path: str | Path, device: str = "cpu", options: tuple[str,
     return policy, pre, post
 
 
-def policy_config(policy_type: str, pretrained_path: str | Path | None, options: tuple[str, ...] = (),
-                  **fields: Any) -> Any:
+def policy_config(
+    policy_type: str, pretrained_path: str | Path | None, options: tuple[str, ...] = (), **fields: Any
+) -> Any:
     """The policy's config as lerobot-eval makes it: a saved folder's config.json, or the type's
     defaults with `fields`, and `options` (KEY=VALUE) parsed by LeRobot's own parser (draccus, what
     --policy.KEY=VALUE goes through: YAML values, the config's own checks). Raises ValueError."""
@@ -128,7 +131,9 @@ def env_batch(obs: dict, task: str) -> dict:
 
     from lerobot_env_endoscope.config import CAMERA
 
-    batch = preprocess_observation({"pixels": {CAMERA: obs["pixels"][None]}, "agent_pos": obs["agent_pos"][None]})
+    batch = preprocess_observation(
+        {"pixels": {CAMERA: obs["pixels"][None]}, "agent_pos": obs["agent_pos"][None]}
+    )
     batch["task"] = [task]
     return batch
 

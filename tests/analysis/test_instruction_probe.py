@@ -8,8 +8,15 @@ from lerobot_endowam.benchmark.catalog import PolicySpec
 
 
 def _rec(seed, target, told, tubes, success=False):
-    return {"task": "ureteroscopy", "seed": seed, "target": target, "instruction_target": told, "tubes": tubes,
-            "is_success": success, "outcome": "success" if success else "lumen_loss"}
+    return {
+        "task": "ureteroscopy",
+        "seed": seed,
+        "target": target,
+        "instruction_target": told,
+        "tubes": tubes,
+        "is_success": success,
+        "outcome": "success" if success else "lumen_loss",
+    }
 
 
 def _policy_that_goes_to(choose):
@@ -47,15 +54,22 @@ def test_a_policy_that_ignores_its_instruction_is_caught():
 def test_lumens_that_enter_one_calyx_under_two_instructions_are_told_from_followers():
     """Entering only the told calyx (no calyx otherwise) is following; the same calyx under two
     instructions is not, even if it never enters a calyx under the third."""
+
     def choose(told, target):  # seed 3000 (stone lower): told upper -> none, others -> lower; 3001: told only
         if target == "lower":
             return None if told == "upper" else "lower"
         if target == "middle":
             return told if told != "lower" else None
         return {"upper": "middle", "middle": "lower", "lower": "upper"}[told]  # stone upper: each wrong
+
     res = ip.tabulate(_policy_that_goes_to(choose))
-    assert res["lumens"] == {"same_calyx_whatever_told": 0, "one_calyx_under_two_instructions": 1,
-                             "only_the_told_calyx": 1, "other": 1, "no_calyx_ever": 0}
+    assert res["lumens"] == {
+        "same_calyx_whatever_told": 0,
+        "one_calyx_under_two_instructions": 1,
+        "only_the_told_calyx": 1,
+        "other": 1,
+        "no_calyx_ever": 0,
+    }
     assert "1 enter one calyx under two of the instructions" in ip.markdown(res, "t")
 
 
@@ -102,7 +116,9 @@ def test_a_work_folder_serves_one_probe(tmp_path):
 
 def test_each_run_tells_its_calyx_to_lerobot_eval_on_dev_seeds(tmp_path):
     runs = ip.probe_runs(tmp_path, episodes=4, seed=3000, batch_size=2)
-    jobs = ip.probe_jobs(runs, PolicySpec("probe", "servo", None, "lumen_servo", "baseline"), None, "cpu", tmp_path)
+    jobs = ip.probe_jobs(
+        runs, PolicySpec("probe", "servo", None, "lumen_servo", "baseline"), None, "cpu", tmp_path
+    )
     for calyx, job in zip(ip.CALYCES, jobs, strict=True):
         assert f"--env.instruction_target={calyx}" in job.cmd and "--seed=3000" in job.cmd
         assert "--env.task=ureteroscopy" in job.cmd and "--eval.n_episodes=4" in job.cmd
@@ -113,8 +129,20 @@ def test_each_run_tells_its_calyx_to_lerobot_eval_on_dev_seeds(tmp_path):
 
 def test_cli_refuses_protocol_seeds_before_running_anything(tmp_path, capsys):
     with pytest.raises(SystemExit):
-        main(["--policy-type", "lumen_servo", "--seed", "1990", "--episodes", "20", "--out", str(tmp_path / "x.json"),
-              "--work-dir", str(tmp_path / "w")])
+        main(
+            [
+                "--policy-type",
+                "lumen_servo",
+                "--seed",
+                "1990",
+                "--episodes",
+                "20",
+                "--out",
+                str(tmp_path / "x.json"),
+                "--work-dir",
+                str(tmp_path / "w"),
+            ]
+        )
     assert "evaluation protocol" in capsys.readouterr().err
     assert not (tmp_path / "w").exists() and not (tmp_path / "x.json").exists()
     with pytest.raises(SystemExit):
@@ -127,16 +155,32 @@ def test_policy_options_reach_every_run_and_only_it(tmp_path):
     runs = ip.probe_runs(tmp_path, episodes=4, seed=3000, batch_size=2, policy_options=("use_amp=false",))
     for job in ip.probe_jobs(runs, spec, None, "cpu", tmp_path):
         assert job.cmd.count("--policy.use_amp=false") == 1
-    plain = ip.probe_jobs(ip.probe_runs(tmp_path, episodes=4, seed=3000, batch_size=2), spec, None, "cpu", tmp_path)
+    plain = ip.probe_jobs(
+        ip.probe_runs(tmp_path, episodes=4, seed=3000, batch_size=2), spec, None, "cpu", tmp_path
+    )
     assert not any(a.startswith("--policy.use_amp") for job in plain for a in job.cmd)
 
 
 def test_cli_refuses_a_malformed_or_reserved_policy_option_before_running_anything(tmp_path, capsys):
-    for bad, says in (("use_amp", "KEY=VALUE"), ("=false", "KEY=VALUE"), ("use_amp=", "KEY=VALUE"),
-                      ("device=cuda", "set by this command")):
+    for bad, says in (
+        ("use_amp", "KEY=VALUE"),
+        ("=false", "KEY=VALUE"),
+        ("use_amp=", "KEY=VALUE"),
+        ("device=cuda", "set by this command"),
+    ):
         with pytest.raises(SystemExit):
-            main(["--policy-type", "lumen_servo", "--policy-option", bad, "--out", str(tmp_path / "x.json"),
-                  "--work-dir", str(tmp_path / "w")])
+            main(
+                [
+                    "--policy-type",
+                    "lumen_servo",
+                    "--policy-option",
+                    bad,
+                    "--out",
+                    str(tmp_path / "x.json"),
+                    "--work-dir",
+                    str(tmp_path / "w"),
+                ]
+            )
         assert says in capsys.readouterr().err
     assert not (tmp_path / "w").exists()
 
@@ -145,8 +189,18 @@ def test_a_probe_with_other_policy_options_does_not_reuse_the_folder(tmp_path, c
     work = tmp_path / "w"
     ip.claim_work_dir(work, {"policy": "lumen_servo", "episodes": 32, "seed": 3000, "batch_size": 8})
     with pytest.raises(SystemExit):
-        main(["--policy-type", "lumen_servo", "--policy-option", "use_amp=false", "--out", str(tmp_path / "x.json"),
-              "--work-dir", str(work)])
+        main(
+            [
+                "--policy-type",
+                "lumen_servo",
+                "--policy-option",
+                "use_amp=false",
+                "--out",
+                str(tmp_path / "x.json"),
+                "--work-dir",
+                str(work),
+            ]
+        )
     assert "holds the runs of another probe" in capsys.readouterr().err
 
 
@@ -162,7 +216,11 @@ def test_the_record_says_whether_this_cpu_emulates_bfloat16(monkeypatch):
         assert says in text and runner.cpu_name() in text and "torch CPU capability" in text
         assert ("no bfloat16" in text) != native
     result = ip.tabulate({c: [] for c in ip.CALYCES}, seeds=None)
-    result.update(seeds=[3000, 3031], drawn_targets={}, machine="AMD EPYC, 2 CPU cores",
-                  policy_options=["use_amp=false"])
+    result.update(
+        seeds=[3000, 3031],
+        drawn_targets={},
+        machine="AMD EPYC, 2 CPU cores",
+        policy_options=["use_amp=false"],
+    )
     md = ip.markdown(result, "t")
     assert md.count("Run on AMD EPYC, 2 CPU cores.") == 1 and "run with use_amp=false" in md

@@ -83,7 +83,11 @@ def test_agreement_counts_exact_within_one_and_the_wrong_side_of_hold():
     policy = np.array([[2, 4, 3], [1, 2, 2]])
     a = onpolicy.agreement(rule, policy, 5)
     assert a["frames"] == 2
-    assert a["insertion"] == {"exact": 0.5, "within_one": 0.5, "opposite": 0.5}  # advance half vs retract half
+    assert a["insertion"] == {
+        "exact": 0.5,
+        "within_one": 0.5,
+        "opposite": 0.5,
+    }  # advance half vs retract half
     assert a["roll"] == {"exact": 0.5, "within_one": 0.5, "opposite": 0.5}  # full one way vs full the other
     assert a["bending"] == {"exact": 0.5, "within_one": 1.0, "opposite": 0.0}
 
@@ -107,8 +111,14 @@ def test_closest_approach_counts_reached_and_centred_steps():
     d = np.array([30.0, 7.0, 3.0, 5.0, 6.0, 4.0, 9.0])
     off = np.array([0.1, 0.5, 0.2, 0.0, 0.1, 0.2, 0.0])  # step 3: behind the camera, not centred
     got = onpolicy.closest_approach(d, off, np.array([True, True, True, False, True, True, True]), rules)
-    assert got == {"closest_mm": 3.0, "offset_at_closest": 0.2, "in_view_at_closest": True,
-                   "steps_reached": 5, "steps_centred": 3, "longest_centred_run": 2}
+    assert got == {
+        "closest_mm": 3.0,
+        "offset_at_closest": 0.2,
+        "in_view_at_closest": True,
+        "steps_reached": 5,
+        "steps_centred": 3,
+        "longest_centred_run": 2,
+    }
     assert onpolicy.closest_approach(d[3:4], off[3:4], np.array([False]), rules)["offset_at_closest"] is None
 
 
@@ -117,23 +127,55 @@ def test_protocol_seeds_are_refused(seed, episodes, tmp_path):
     with pytest.raises(ValueError, match="protocol"):
         onpolicy.check_dev_seeds(seed, episodes)
     with pytest.raises(SystemExit):
-        cli.main(["--checkpoint", str(REPO / "checkpoints/endowam_small"), "--out", str(tmp_path / "r.json"),
-                  "--seed", str(seed), "--episodes", str(episodes)])
+        cli.main(
+            [
+                "--checkpoint",
+                str(REPO / "checkpoints/endowam_small"),
+                "--out",
+                str(tmp_path / "r.json"),
+                "--seed",
+                str(seed),
+                "--episodes",
+                str(episodes),
+            ]
+        )
     onpolicy.check_dev_seeds(995, 5)  # 995..999 are not the protocol's
 
 
 def test_cli_reports_the_shipped_checkpoint(tmp_path, monkeypatch):
     monkeypatch.chdir(REPO)
     out = tmp_path / "report.json"
-    assert cli.main(["--checkpoint", "checkpoints/endowam_small", "--out", str(out), "--tasks", "esophagoscopy",
-                     "--episodes", "1", "--seed", "3000", "--max-episode-steps", "25", "--no-progress"]) == 0
+    assert (
+        cli.main(
+            [
+                "--checkpoint",
+                "checkpoints/endowam_small",
+                "--out",
+                str(out),
+                "--tasks",
+                "esophagoscopy",
+                "--episodes",
+                "1",
+                "--seed",
+                "3000",
+                "--max-episode-steps",
+                "25",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     rep = json.loads(out.read_text())
-    assert rep["checkpoint"] == "checkpoints/endowam_small" and rep["bins"] == 5 and rep["seeds"] == [3000, 3000]
+    assert (
+        rep["checkpoint"] == "checkpoints/endowam_small" and rep["bins"] == 5 and rep["seeds"] == [3000, 3000]
+    )
     assert rep["max_episode_steps"] == 25
     t = rep["per_task"]["esophagoscopy"]
     (ep,) = t["episodes_detail"]
     assert ep["steps"] <= 25 and (ep["steps"] == 25) == (ep["outcome"] == "timeout")
-    assert t["agreement"]["frames"] == ep["steps"] == sum(a["frames"] for a in t["agreement_by_phase"].values())
+    assert (
+        t["agreement"]["frames"] == ep["steps"] == sum(a["frames"] for a in t["agreement_by_phase"].values())
+    )
     assert sum(t["outcomes"].values()) == 1 and t["outcomes"][ep["outcome"]] == 1
     conf = t["confusion_by_phase"]
     assert conf.keys() == t["agreement_by_phase"].keys()
@@ -153,10 +195,28 @@ def test_cli_reports_a_saved_pixel_probe(tmp_path):
     for name, bins in (("advance", [4, 2, 2]), ("hold", [2, 2, 2])):
         probe = save_biased_probe(tmp_path / f"{name}.pt", bins, image_size=128)
         out = tmp_path / f"{name}.json"
-        assert cli.main(["--checkpoint", str(probe), "--out", str(out), "--tasks", "ercp", "--episodes", "1",
-                         "--max-episode-steps", "6", "--no-progress"]) == 0
+        assert (
+            cli.main(
+                [
+                    "--checkpoint",
+                    str(probe),
+                    "--out",
+                    str(out),
+                    "--tasks",
+                    "ercp",
+                    "--episodes",
+                    "1",
+                    "--max-episode-steps",
+                    "6",
+                    "--no-progress",
+                ]
+            )
+            == 0
+        )
         rep = json.loads(out.read_text())
-        assert os.path.samefile(rep["checkpoint"], probe) and rep["bins"] == 5  # relative to here: no machine paths
+        assert (
+            os.path.samefile(rep["checkpoint"], probe) and rep["bins"] == 5
+        )  # relative to here: no machine paths
         (ep,) = rep["per_task"]["ercp"]["episodes_detail"]
         assert ep["steps"] == 6
         closest[name] = ep["closest_mm"]
@@ -174,7 +234,9 @@ def test_cli_refuses_a_folder_without_weights(tmp_path):
         cli.main(["--checkpoint", str(REPO / "checkpoints/endowam_small"), "--out", str(tmp_path / "r.txt")])
 
 
-def test_the_oracle_axes_and_the_rule_options_reach_the_rollouts_of_a_probe_and_of_a_policy(tmp_path, monkeypatch):
+def test_the_oracle_axes_and_the_rule_options_reach_the_rollouts_of_a_probe_and_of_a_policy(
+    tmp_path, monkeypatch
+):
     """The CLI hands --oracle-axes and the rule's options (--gains, --no-wall-stop) to `drive` for a
     saved probe and for a pretrained_model alike, and the report records them."""
     from endowam_fixtures import save_biased_probe
@@ -183,9 +245,16 @@ def test_the_oracle_axes_and_the_rule_options_reach_the_rollouts_of_a_probe_and_
 
     seen = []
 
-    def drive(make_act, name, n_bins, tasks, episodes, seed, config, image_size, max_steps, progress, axes, options):
+    def drive(
+        make_act, name, n_bins, tasks, episodes, seed, config, image_size, max_steps, progress, axes, options
+    ):
         seen.append((axes, options))
-        return {"checkpoint": name, "seeds": [seed, seed + episodes - 1], "per_task": {}, "oracle_axes": list(axes)}
+        return {
+            "checkpoint": name,
+            "seeds": [seed, seed + episodes - 1],
+            "per_task": {},
+            "oracle_axes": list(axes),
+        }
 
     class StandIn:  # a loaded pretrained_model: only its bins are read before driving
         def __init__(self, path):
@@ -198,14 +267,36 @@ def test_the_oracle_axes_and_the_rule_options_reach_the_rollouts_of_a_probe_and_
     weights.mkdir()
     (weights / "model.safetensors").write_bytes(b"stand-in")
     for ckpt in (probe, weights):
-        assert cli.main(["--checkpoint", str(ckpt), "--out", str(tmp_path / "r.json"), "--oracle-axes", "roll", "bending",
-                         "--gains", "0.5", "0.25", "--no-wall-stop", "--no-progress"]) == 0
+        assert (
+            cli.main(
+                [
+                    "--checkpoint",
+                    str(ckpt),
+                    "--out",
+                    str(tmp_path / "r.json"),
+                    "--oracle-axes",
+                    "roll",
+                    "bending",
+                    "--gains",
+                    "0.5",
+                    "0.25",
+                    "--no-wall-stop",
+                    "--no-progress",
+                ]
+            )
+            == 0
+        )
         assert seen[-1] == (("roll", "bending"), {"roll_gain": 0.5, "bend_gain": 0.25, "wall_stop": False})
     assert len(seen) == 2
 
 
-@pytest.mark.parametrize("argv, message", [(["--gains", "0", "1"], "roll_gain and bend_gain must be in (0, 1]"),
-                                           (["--oracle-axes", "roll", "roll"], "at most once")])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--gains", "0", "1"], "roll_gain and bend_gain must be in (0, 1]"),
+        (["--oracle-axes", "roll", "roll"], "at most once"),
+    ],
+)
 def test_bad_oracle_axes_and_gains_are_usage_errors_before_any_rollout(argv, message, tmp_path, capsys):
     from endowam_fixtures import save_biased_probe
 

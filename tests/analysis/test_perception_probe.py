@@ -133,7 +133,9 @@ def test_recorded_views_hold_each_frame_with_its_own_render(views):
     env.close()
     assert np.array_equal(views["image"][0].permute(1, 2, 0).numpy(), obs["pixels"])
     assert np.array_equal(views["cls"][0].numpy(), pp.seg_to_class(seg))
-    assert np.allclose(views["logdepth"][0].float().numpy(), np.log(np.clip(depth, *pp.DEPTH_RANGE_MM)), atol=5e-3)
+    assert np.allclose(
+        views["logdepth"][0].float().numpy(), np.log(np.clip(depth, *pp.DEPTH_RANGE_MM)), atol=5e-3
+    )
     (instr,) = set(views["instr"].tolist())  # one episode, one instruction
     assert views["insertion"].shape == (n,) and views["insertion"][0] == 0.0  # the reading starts at 0
     assert views["insertion"][-1] > 50.0  # the expert advanced down the esophagus
@@ -176,17 +178,38 @@ def test_load_net_refuses_other_files(tmp_path):
         pp.load_net(tmp_path / "junk.pt")
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--load-net", "x.pt"], "only drives, draws or scores"),
-    (["--load-net", "x.pt", "--region-scores"], "give --out"),
-    (["--train-seeds", "0", "2", "--closed-loop-episodes", "4", "--closed-loop-seed", "998", "--out", "o.json"],
-     "overlap the evaluation protocol"),
-    (["--train-seeds", "0", "2", "--closed-loop-episodes", "4"], "give --out"),
-    (["--train-seeds", "0", "0"], "COUNT must be >= 1"),
-    (["--train-seeds", "0", "2", "--true-renders", "seg", "identity"], "drop identity"),
-    (["--load-net", "x.pt", "--save-net", "y.pt", "--closed-loop-episodes", "1", "--out", "o.json"], "there is none"),
-    (["--load-net", "x.pt", "--insertion", "--closed-loop-episodes", "1", "--out", "o.json"], "how a net is trained"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--load-net", "x.pt"], "only drives, draws or scores"),
+        (["--load-net", "x.pt", "--region-scores"], "give --out"),
+        (
+            [
+                "--train-seeds",
+                "0",
+                "2",
+                "--closed-loop-episodes",
+                "4",
+                "--closed-loop-seed",
+                "998",
+                "--out",
+                "o.json",
+            ],
+            "overlap the evaluation protocol",
+        ),
+        (["--train-seeds", "0", "2", "--closed-loop-episodes", "4"], "give --out"),
+        (["--train-seeds", "0", "0"], "COUNT must be >= 1"),
+        (["--train-seeds", "0", "2", "--true-renders", "seg", "identity"], "drop identity"),
+        (
+            ["--load-net", "x.pt", "--save-net", "y.pt", "--closed-loop-episodes", "1", "--out", "o.json"],
+            "there is none",
+        ),
+        (
+            ["--load-net", "x.pt", "--insertion", "--closed-loop-episodes", "1", "--out", "o.json"],
+            "how a net is trained",
+        ),
+    ],
+)
 def test_cli_refuses_bad_runs_before_any_work(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
         cli.main(argv)
@@ -196,11 +219,22 @@ def test_cli_refuses_bad_runs_before_any_work(argv, message, capsys):
 def test_the_on_policy_report_hands_the_env_to_a_controller_that_reads_it():
     from lerobot_endowam.analysis.onpolicy import drive
 
-    rep = drive(lambda task: pp.PerceivedRule(_blind, task, 32, true_renders=("seg", "depth")), "true renders", 5,
-                tasks=("esophagoscopy",), episodes=1, seed=3004, config=annotator_config("off"), image_size=32,
-                max_episode_steps=12, progress=False)  # fmt: skip
+    rep = drive(
+        lambda task: pp.PerceivedRule(_blind, task, 32, true_renders=("seg", "depth")),
+        "true renders",
+        5,
+        tasks=("esophagoscopy",),
+        episodes=1,
+        seed=3004,
+        config=annotator_config("off"),
+        image_size=32,
+        max_episode_steps=12,
+        progress=False,
+    )
     agreement = rep["per_task"]["esophagoscopy"]["agreement"]
-    assert agreement["frames"] == 12  # the observing rule and the driver are the same rule on the same renders
+    assert (
+        agreement["frames"] == 12
+    )  # the observing rule and the driver are the same rule on the same renders
     assert all(agreement[axis]["exact"] == 1.0 for axis in ("insertion", "roll", "bending"))
 
 
@@ -211,7 +245,9 @@ def test_region_scores_read_the_regions_as_the_detector_does(views):
     assert same["found_not_shown"] == 0 and same["centre_error_median"] == 0.0
     blind = pp.region_scores(np.zeros_like(true), true)["target"]  # all wall: nothing found
     assert blind["recall"] == 0.0 and blind["precision"] is None and blind["centre_error_median"] is None
-    shifted = pp.region_scores(np.roll(true, 16, axis=-1), true)["target"]  # a quarter of the frame to the right
+    shifted = pp.region_scores(np.roll(true, 16, axis=-1), true)[
+        "target"
+    ]  # a quarter of the frame to the right
     assert shifted["centre_error_median"] == pytest.approx(0.5, abs=0.02)
     with pytest.raises(ValueError, match=r"must both be \(N, H, W\)"):
         pp.region_scores(true[0], true[0])

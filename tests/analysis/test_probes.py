@@ -27,8 +27,23 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def built(tmp_path_factory):
     """One esophagoscopy trajectory x 2 rolls at 64 px, made by the builder (it has a build plan)."""
     root = tmp_path_factory.mktemp("probe") / "endomotion"
-    argv = ["--root", str(root), "--repo-id", "local/probe", "--episodes-per-task", "1", "--seed", "5000",
-            "--tasks", "esophagoscopy", "--rolls", "2", "--image-size", str(SIZE), "--no-progress"]  # fmt: skip
+    argv = [
+        "--root",
+        str(root),
+        "--repo-id",
+        "local/probe",
+        "--episodes-per-task",
+        "1",
+        "--seed",
+        "5000",
+        "--tasks",
+        "esophagoscopy",
+        "--rolls",
+        "2",
+        "--image-size",
+        str(SIZE),
+        "--no-progress",
+    ]
     assert build_dataset.main(argv) == 0
     return root
 
@@ -36,7 +51,7 @@ def built(tmp_path_factory):
 def test_region_kinds_are_re_recorded_from_the_build(built):
     kinds = lp.region_kinds(built)
     frames = pd.concat(pd.read_parquet(f) for f in (built / "data").glob("*/*.parquet"))
-    (key, regions), = kinds.items()
+    ((key, regions),) = kinds.items()
     assert key == (int(frames[schema.PROCEDURE].iloc[0]), int(frames[schema.SOURCE_SEED].iloc[0]))
     assert len(regions) == int((frames[schema.ROLL_INDEX] == 0).sum())
     assert set(regions) <= set(lp.REGION_KINDS)
@@ -75,8 +90,12 @@ def test_probe_frames_join_each_frame_with_its_own_box_and_labels(built, tmp_pat
     picked = np.linspace(0, n - 1, 3).round().astype(int)
     table = LeRobotDataset("local/probe", root=built).hf_dataset.select(picked.tolist())
     stored_obb = np.stack([np.asarray(r[schema.TARGET_OBB], np.float32) for r in table])
-    np.testing.assert_allclose(got["obb"], obb_regression_target(torch.as_tensor(stored_obb)).numpy(), atol=1e-6)
-    np.testing.assert_array_equal(got["bins"][:, 0], np.stack([np.asarray(r[schema.ACTION_BINS]) for r in table]))
+    np.testing.assert_allclose(
+        got["obb"], obb_regression_target(torch.as_tensor(stored_obb)).numpy(), atol=1e-6
+    )
+    np.testing.assert_array_equal(
+        got["bins"][:, 0], np.stack([np.asarray(r[schema.ACTION_BINS]) for r in table])
+    )
     np.testing.assert_array_equal(got["frame"], [int(r["frame_index"]) for r in table])
 
 
@@ -88,7 +107,9 @@ def test_box_probe_recovers_the_labels_from_the_annotated_box(built, tmp_path):
     # 120 of the 300 frames, evenly spaced, the same ones for both: a LeRobotDataset item costs tens of
     # milliseconds here (the datasets library copies its features at every query).
     result = lp.probe(ckpt, built, built, train_samples=120, heldout_samples=120, epochs=150)
-    assert sum(r["frames"] for r in result["rows"]) == result["heldout_frames"] == result["train_frames"] == 120
+    assert (
+        sum(r["frames"] for r in result["rows"]) == result["heldout_frames"] == result["train_frames"] == 120
+    )
     lumen = [r for r in result["rows"] if r["region"] == "lumen" and r["phase"] != "localization"]
     weights = np.array([r["frames"] for r in lumen], float)
     assert np.average([np.mean(r["probe_annotated"]) for r in lumen], weights=weights) > 0.85
@@ -124,12 +145,16 @@ def test_block_dct_lowpass_is_what_the_small_encoder_keeps():
 
     enc, x = BlockDCTEncoder(), torch.rand(2, 3, 32, 32)
     torch.testing.assert_close(block_dct_lowpass(x, _DCT_KEPT), enc.decode_images(enc.encode_images(x)))
-    torch.testing.assert_close(block_dct_lowpass(x, dct_kept(15, 15)), x, atol=1e-5, rtol=0)  # all 192: identity
+    torch.testing.assert_close(
+        block_dct_lowpass(x, dct_kept(15, 15)), x, atol=1e-5, rtol=0
+    )  # all 192: identity
     # A 2 x 2-pixel speck on grey, the size of a distant target at 128 px: most of its contrast is gone.
     speck = torch.full((1, 3, 32, 32), 0.5)
     speck[..., 13:15, 13:15] = 1.0
     assert (block_dct_lowpass(speck, _DCT_KEPT) - 0.5).abs().max() < 0.25
-    assert (block_dct_lowpass(speck, dct_kept(8, 2)) - 0.5).abs().max() > 0.25  # more luma diagonals keep more
+    assert (
+        block_dct_lowpass(speck, dct_kept(8, 2)) - 0.5
+    ).abs().max() > 0.25  # more luma diagonals keep more
     with pytest.raises(ValueError, match="luma_diagonals must be an int in"):
         dct_kept(0, 2)
     with pytest.raises(ValueError, match="divisible by 8"):
@@ -158,9 +183,15 @@ def test_pixel_probe_frames_carry_their_own_labels_and_its_driver_executes_the_n
 
     frames = load_frames(built, stride=1, progress=False)
     table = LeRobotDataset("local/probe", root=built).hf_dataset.with_format("numpy")[:]
-    np.testing.assert_array_equal(frames["bins"].numpy(), np.stack(table[schema.ACTION_BINS]).astype(np.int64))
-    np.testing.assert_array_equal(frames["phase"].numpy(), np.asarray(table[schema.PHASE]).ravel().astype(np.int64))
-    curve, net = train_probe(frames, frames, n_bins=5, epochs=1, batch_size=32, fit_frames=100, log=lambda _: None)
+    np.testing.assert_array_equal(
+        frames["bins"].numpy(), np.stack(table[schema.ACTION_BINS]).astype(np.int64)
+    )
+    np.testing.assert_array_equal(
+        frames["phase"].numpy(), np.asarray(table[schema.PHASE]).ravel().astype(np.int64)
+    )
+    curve, net = train_probe(
+        frames, frames, n_bins=5, epochs=1, batch_size=32, fit_frames=100, log=lambda _: None
+    )
     assert len(curve) == 1 and curve[0]["samples"] == (len(frames["bins"]) // 32) * 32
     side = frames["image"].shape[-1]
     env = EndoscopeEnv("esophagoscopy", image_size=side, max_episode_steps=4)
@@ -187,7 +218,9 @@ def test_pixel_probe_fits_each_frames_own_labels(built):
     from lerobot_endowam.analysis.pixel_probe import load_frames, train_probe
 
     frames = load_frames(built, stride=1, progress=False)
-    curve, _ = train_probe(frames, frames, n_bins=5, epochs=25, batch_size=32, fit_frames=100, log=lambda _: None)
+    curve, _ = train_probe(
+        frames, frames, n_bins=5, epochs=25, batch_size=32, fit_frames=100, log=lambda _: None
+    )
     bins = frames["bins"].numpy()
     prior = np.array([np.bincount(bins[:, a]).max() / len(bins) for a in range(3)])
     fit = np.array(curve[-1]["heldout"]["all"])
@@ -226,11 +259,15 @@ def test_pixel_probe_cli_refuses_a_folder_that_is_no_dataset(built, tmp_path, ca
     with pytest.raises(SystemExit) as e:
         cli.main(["--train", str(built), "--heldout", str(built), "--trajectories", "2", "--no-progress"])
     assert e.value.code == 2 and "has only 1 trajectories" in capsys.readouterr().err
-    for extra, says in ((["--closed-loop-episodes", "2"], "give --out"),
-                        (["--closed-loop-episodes", "2", "--out", str(tmp_path / "p.json"), "--history", "3"], "history"),
-                        (["--closed-loop-episodes", "2", "--out", str(tmp_path / "p.json"), "--closed-loop-seed", "1000"],
-                         "protocol"),
-                        (["--save-net", str(built / "meta" / "info.json")], "exists")):
+    for extra, says in (
+        (["--closed-loop-episodes", "2"], "give --out"),
+        (["--closed-loop-episodes", "2", "--out", str(tmp_path / "p.json"), "--history", "3"], "history"),
+        (
+            ["--closed-loop-episodes", "2", "--out", str(tmp_path / "p.json"), "--closed-loop-seed", "1000"],
+            "protocol",
+        ),
+        (["--save-net", str(built / "meta" / "info.json")], "exists"),
+    ):
         with pytest.raises(SystemExit) as e:
             cli.main(["--train", str(built), "--heldout", str(built), *extra])
         assert e.value.code == 2 and says in capsys.readouterr().err

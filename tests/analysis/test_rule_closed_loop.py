@@ -93,8 +93,23 @@ def test_cli_reports_the_maps_centre_error(tmp_path, capsys, monkeypatch):
 
     real = closed_loop.evaluate
     monkeypatch.setattr(closed_loop, "evaluate", functools.partial(real, image_size=64))
-    assert cli.main(["--map-policy", str(mapped), "--episodes", "1", "--tasks", "ercp", "--seed", "3000",
-                     "--detector-noise", "off"]) == 0
+    assert (
+        cli.main(
+            [
+                "--map-policy",
+                str(mapped),
+                "--episodes",
+                "1",
+                "--tasks",
+                "ercp",
+                "--seed",
+                "3000",
+                "--detector-noise",
+                "off",
+            ]
+        )
+        == 0
+    )
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 1  # stdout carries the JSON line only
     out = json.loads(lines[0])

@@ -37,8 +37,10 @@ def test_cross_attention_reproduces_forward(state_dim, latent_dim):
 
 def test_attention_overlays_writes_grid_and_maps(tmp_path):
     torch.manual_seed(0)
-    ckpts = {"EndoWAM": save_tiny_endowam(tmp_path / "fg", SIZE, variant="fg"),
-             "w/o Grounding DiT": save_tiny_endowam(tmp_path / "none", SIZE, variant="none")}  # fmt: skip
+    ckpts = {
+        "EndoWAM": save_tiny_endowam(tmp_path / "fg", SIZE, variant="fg"),
+        "w/o Grounding DiT": save_tiny_endowam(tmp_path / "none", SIZE, variant="none"),
+    }
     out = attention_overlays(ckpts, tmp_path / "fig" / "attention.png", seed=1000, frames=3, image_size=SIZE)
     assert out == tmp_path / "fig" / "attention.png"
     with Image.open(out) as im:
@@ -112,8 +114,11 @@ def test_public_features_are_what_the_action_expert_reads(tmp_path):
 
     torch.manual_seed(0)
     policy = EndoWAMPolicy(small_config(SIZE, use_state=True)).eval()
-    batch = {"observation.images.endoscope": torch.rand(2, 3, SIZE, SIZE), "observation.state": torch.randn(2, 3),
-             "task": ["reach the stone", "reach the papilla"]}
+    batch = {
+        "observation.images.endoscope": torch.rand(2, 3, SIZE, SIZE),
+        "observation.state": torch.randn(2, 3),
+        "task": ["reach the stone", "reach the papilla"],
+    }
     feats, state = policy.features(batch)
     assert state is not None and state.shape == (2, 3)
     with torch.no_grad():

@@ -18,15 +18,34 @@ CLI_ENV = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", "WANDB_MODE"
 # Two policies: the servo (no training) and EndoWAM (data build, lerobot-train, lerobot-eval, zero-shot,
 # speed, attention). An ablation row takes the same path with another config (its tables: test_tables_*).
 TINY = [
-    "--quick", "--tasks", "ercp", "--shifts", "texture", "--policies", "lumen_servo", "endowam",
-    "--episodes-per-task", "1", "--steps", "4", "--trials", "1", "--zero-shot-trials", "1", "--speed-steps", "8",
+    "--quick",
+    "--tasks",
+    "ercp",
+    "--shifts",
+    "texture",
+    "--policies",
+    "lumen_servo",
+    "endowam",
+    "--episodes-per-task",
+    "1",
+    "--steps",
+    "4",
+    "--trials",
+    "1",
+    "--zero-shot-trials",
+    "1",
+    "--speed-steps",
+    "8",
 ]
 
 
 def _bench(work: Path, out: Path, *extra: str, timeout: int = 900) -> subprocess.CompletedProcess:
     return subprocess.run(
         [str(BIN / "endowam-benchmark"), *TINY, "--work-dir", str(work), "--output-dir", str(out), *extra],
-        capture_output=True, text=True, timeout=timeout, env=CLI_ENV,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=CLI_ENV,
     )
 
 
@@ -84,7 +103,10 @@ def test_benchmark_writes_the_tables_and_files(bench):
     assert all(r["actions_per_s"] > 0 and r["threads"] == 1 for r in t4.values())
     meta = results["meta"]
     assert meta["steps"] == 4 and meta["eval_seed"] == catalog.EVAL_SEED and meta["not_run"] == {}
-    assert "--steps=4" in meta["commands"]["train endowam"] and "lerobot-eval" in meta["commands"]["eval endowam"]
+    assert (
+        "--steps=4" in meta["commands"]["train endowam"]
+        and "lerobot-eval" in meta["commands"]["eval endowam"]
+    )
     assert results["per_policy"]["endowam"]["ercp"]["seeds"] == [catalog.EVAL_SEED]
     for name in ("table1.png", "tables.md"):
         assert (out / name).stat().st_size > 1000, name
@@ -92,10 +114,12 @@ def test_benchmark_writes_the_tables_and_files(bench):
     # without the ablation in the run it is not drawn, and the run says so.
     assert not (out / "attention.png").exists() and "attention" not in meta["files"]
     assert "attention.png not drawn: it compares endowam and endowam_none" in res.stderr
-    assert (out / "videos" / "endowam_ercp.mp4").is_file() and (out / "videos" / "lumen_servo_ercp.mp4").is_file()
+    assert (out / "videos" / "endowam_ercp.mp4").is_file() and (
+        out / "videos" / "lumen_servo_ercp.mp4"
+    ).is_file()
     md = (out / "tables.md").read_text()
     assert "Table 1" in md and "## Table 2" in md and "Table 4" in md
-    table3 = md[md.index("## Table 3"):md.index("## Table 4")]
+    table3 = md[md.index("## Table 3") : md.index("## Table 4")]
     assert "| *privileged expert (reference)* | 100.0 (" in table3
     # the checkpoint EndoWAM was evaluated from is the final one of the matched budget
     assert runner.final_checkpoint(work / "train" / "endowam", 4).joinpath("model.safetensors").is_file()
@@ -113,8 +137,9 @@ def test_benchmark_rerun_skips_finished_jobs(bench, monkeypatch, capsys):
 
 
 def _profile(steps: int) -> catalog.Profile:
-    return catalog.Profile("t", episodes_per_task=1, steps=steps, batch_size=2, trials=1, zero_shot_trials=0,
-                           speed_steps=1)
+    return catalog.Profile(
+        "t", episodes_per_task=1, steps=steps, batch_size=2, trials=1, zero_shot_trials=0, speed_steps=1
+    )
 
 
 def test_more_steps_resume_a_finished_training_from_its_last_checkpoint(tmp_path):
@@ -159,8 +184,13 @@ def test_the_attention_overlay_compares_endowam_with_its_ablation(tmp_path, monk
     ckpts = {"endowam": tmp_path / "a", "endowam_none": tmp_path / "b"}
     profile = dataclasses.replace(_profile(4), tasks=("ercp", "ureteroscopy"))
     files = cli._artefacts(tmp_path / "out", {}, {}, ckpts, profile)
-    assert calls == [({"EndoWAM": ckpts["endowam"], "w/o Grounding DiT": ckpts["endowam_none"]},
-                      tmp_path / "out" / "attention.png", "ercp")]
+    assert calls == [
+        (
+            {"EndoWAM": ckpts["endowam"], "w/o Grounding DiT": ckpts["endowam_none"]},
+            tmp_path / "out" / "attention.png",
+            "ercp",
+        )
+    ]
     assert files["attention"] == str(tmp_path / "out" / "attention.png")
 
 
@@ -168,10 +198,21 @@ def test_benchmark_refuses_unknown_names(tmp_path):
     """In process (the entry point's own main; the subprocess runs above cover the installed script)."""
     from lerobot_endowam.cli import endowam_benchmark as cli
 
-    for argv, message in ((["--policies", "gpt"], r"Unknown policy \['gpt'\]"),
-                          (["--tasks", "colonoscopy"], r"Unknown task \['colonoscopy'\]")):  # fmt: skip
+    for argv, message in (
+        (["--policies", "gpt"], r"Unknown policy \['gpt'\]"),
+        (["--tasks", "colonoscopy"], r"Unknown task \['colonoscopy'\]"),
+    ):
         with pytest.raises(SystemExit, match=message):
-            cli.main(["--quick", "--work-dir", str(tmp_path / "work"), "--output-dir", str(tmp_path / "out"), *argv])
+            cli.main(
+                [
+                    "--quick",
+                    "--work-dir",
+                    str(tmp_path / "work"),
+                    "--output-dir",
+                    str(tmp_path / "out"),
+                    *argv,
+                ]
+            )
     assert not (tmp_path / "work").exists() and not (tmp_path / "out").exists()  # refused before any work
 
 
@@ -185,8 +226,13 @@ def test_tables_from_counts():
     full = {"ureteroscopy": _per_task(3, 4, timeout=1), "ercp": _per_task(4, 4)}
     none = {"ureteroscopy": _per_task(1, 4, lumen_loss=3), "ercp": _per_task(2, 4, wall_impaction=2)}
     t1 = {"endowam": tables.success_row(full, tasks), "endowam_none": tables.success_row(none, tasks)}
-    assert t1["endowam"] == {"ureteroscopy": 75.0, "ercp": 100.0, "average": 87.5,
-                             "failures": {"lumen_loss": 0, "wall_impaction": 0, "timeout": 1}, "trials": 4}
+    assert t1["endowam"] == {
+        "ureteroscopy": 75.0,
+        "ercp": 100.0,
+        "average": 87.5,
+        "failures": {"lumen_loss": 0, "wall_impaction": 0, "timeout": 1},
+        "trials": 4,
+    }
     assert tables.table2(t1)["endowam_none"]["delta_average"] == pytest.approx(37.5 - 87.5)
     t3 = tables.table3({"endowam": {"texture": full, "geometry": none}}, tasks)
     assert t3["endowam"]["average"] == pytest.approx((87.5 + 37.5) / 2)
@@ -194,17 +240,36 @@ def test_tables_from_counts():
         tables.success_row({"ureteroscopy": _per_task(1, 4), "ercp": _per_task(1, 3)}, tasks)
     # tables.md of a short run: its rows are not on the whole protocol, so Table 1 holds none of them,
     # they are listed apart with their intervals, and Table 2 says it was not measured.
-    meta = {"profile": "t", "tasks": list(tasks), "shifts": [], "machine": "m", "date": "2026-01-01",
-            "seconds": 60, "rows": {}}
-    per_policy = {"endowam": {t: {**full[t], "seeds": [1000, 1001, 1002, 1003]} for t in tasks},
-                  "endowam_none": {t: {**none[t], "seeds": [1000, 1001, 1002, 1003]} for t in tasks}}
-    md = report.markdown({"meta": meta, "table1": t1, "table2": tables.table2(t1), "table3": {}, "table4": {},
-                          "per_policy": per_policy})
-    table1 = md[md.index("## Table 1"):md.index("## Rows not on")]
-    apart = md[md.index("## Rows not on"):md.index("## Table 2")]
+    meta = {
+        "profile": "t",
+        "tasks": list(tasks),
+        "shifts": [],
+        "machine": "m",
+        "date": "2026-01-01",
+        "seconds": 60,
+        "rows": {},
+    }
+    per_policy = {
+        "endowam": {t: {**full[t], "seeds": [1000, 1001, 1002, 1003]} for t in tasks},
+        "endowam_none": {t: {**none[t], "seeds": [1000, 1001, 1002, 1003]} for t in tasks},
+    }
+    md = report.markdown(
+        {
+            "meta": meta,
+            "table1": t1,
+            "table2": tables.table2(t1),
+            "table3": {},
+            "table4": {},
+            "per_policy": per_policy,
+        }
+    )
+    table1 = md[md.index("## Table 1") : md.index("## Rows not on")]
+    apart = md[md.index("## Rows not on") : md.index("## Table 2")]
     assert "EndoWAM w/o Grounding DiT" not in table1
-    assert "| EndoWAM w/o Grounding DiT | 25.0 (5-70) | 50.0 (15-85) | 37.5 (14-69) | 4 (1000-1003) |" in apart
-    assert md[md.index("## Table 2"):].startswith("## Table 2: ablations\n\nNot measured")
+    assert (
+        "| EndoWAM w/o Grounding DiT | 25.0 (5-70) | 50.0 (15-85) | 37.5 (14-69) | 4 (1000-1003) |" in apart
+    )
+    assert md[md.index("## Table 2") :].startswith("## Table 2: ablations\n\nNot measured")
 
 
 def test_an_expert_summary_from_before_the_detours_is_run_again(tmp_path):
@@ -226,8 +291,10 @@ def test_read_eval_refuses_an_inconsistent_folder(tmp_path):
     info = {"per_task": [{"task_group": "endoscope", "task_id": 0, "metrics": {"successes": [True, False]}}]}
     (tmp_path / "eval_info.json").write_text(json.dumps(info))
     rec = {"task": "ercp", "shift": None, "roll_offset_deg": 5.6, "steps": 10}
-    lines = [{**rec, "seed": 1000, "outcome": "success", "is_success": True},
-             {**rec, "seed": 1001, "outcome": "timeout", "is_success": False}]
+    lines = [
+        {**rec, "seed": 1000, "outcome": "success", "is_success": True},
+        {**rec, "seed": 1001, "outcome": "timeout", "is_success": False},
+    ]
     run.outcomes.write_text("".join(json.dumps(x) + "\n" for x in lines))
     got = runner.read_eval(run)["ercp"]
     assert got["success"] == 1 and got["outcomes"]["timeout"] == 1 and got["seeds"] == [1000, 1001]
@@ -261,8 +328,17 @@ def test_a_given_checkpoint_with_options_is_evaluated_and_merged_without_losing_
     make_policy = factory.make_policy
     monkeypatch.setattr(factory, "make_policy", lambda cfg, **kw: built.append(cfg) or make_policy(cfg, **kw))
     given = ["--policies", "endowam", "--no-zero-shot", "--checkpoint", f"endowam={ckpt}"]
-    rc, _, err = _bench_in_process(tmp_path / "work", out, *given, "--policy-option", "endowam:use_amp=false",
-                                   "--policy-option", "endowam:noise_seed=7", monkeypatch=monkeypatch, capsys=capsys)
+    rc, _, err = _bench_in_process(
+        tmp_path / "work",
+        out,
+        *given,
+        "--policy-option",
+        "endowam:use_amp=false",
+        "--policy-option",
+        "endowam:noise_seed=7",
+        monkeypatch=monkeypatch,
+        capsys=capsys,
+    )
     assert rc == 0, err[-3000:]
     assert not (tmp_path / "work" / "data").exists() and not (tmp_path / "work" / "train").exists()
     results = json.loads((out / "benchmark.json").read_text())
@@ -273,7 +349,9 @@ def test_a_given_checkpoint_with_options_is_evaluated_and_merged_without_losing_
     assert rows["lumen_servo"]["commit"] == before["meta"]["commit"]
     assert "policy_options" not in rows["lumen_servo"]
     # Table 4's speeds of a row are its own run's: the row names the machine that measured them.
-    assert rows["endowam"]["machine"] == results["meta"]["machine"] and "CPU cores" in rows["endowam"]["machine"]
+    assert (
+        rows["endowam"]["machine"] == results["meta"]["machine"] and "CPU cores" in rows["endowam"]["machine"]
+    )
     assert keep.read_bytes() == b"not ours" and (out / "videos" / "endowam_ercp.mp4").is_file()
     # The options: Table 4's policy so configured, the row and its commands record them.
     assert [(c.use_amp, c.noise_seed) for c in built] == [(False, 7)]
@@ -281,7 +359,9 @@ def test_a_given_checkpoint_with_options_is_evaluated_and_merged_without_losing_
     evals = [c for c in rows["endowam"]["commands"] if "lerobot-eval" in c]
     assert evals and all("--policy.use_amp=false" in c and "--policy.noise_seed=7" in c for c in evals)
     assert results["table4"]["endowam"]["policy_options"] == ["use_amp=false", "noise_seed=7"]
-    optioned = list((tmp_path / "work" / "eval" / "endowam").glob("checkpoint_*_options_use_amp=false_noise_seed=7_*"))
+    optioned = list(
+        (tmp_path / "work" / "eval" / "endowam").glob("checkpoint_*_options_use_amp=false_noise_seed=7_*")
+    )
     assert len(optioned) == 1 and (optioned[0] / "eval_info.json").is_file()
     # Beside the plain run's folder, not inside it: a plain run clears its own folder before it starts.
     plain = optioned[0].parent / optioned[0].name.split("_options_")[0]
@@ -292,20 +372,29 @@ def test_a_given_checkpoint_with_options_is_evaluated_and_merged_without_losing_
     from lerobot_endowam.cli import endowam_benchmark as cli
 
     base = [*TINY, "--work-dir", str(tmp_path / "refused"), "--output-dir", str(tmp_path / "refused_out")]
-    for argv, message in ((["--checkpoint", "endowam=/nonexistent"], "is not a pretrained_model folder"),
-                          (["--policies", "lumen_servo", "--checkpoint", f"endowam={ckpt}"], "not among the selected --policies"),
-                          (["--policies", "endowam_none", "--checkpoint", f"endowam_none={ckpt}"],
-                           "its variant is 'fg', endowam_none is 'none'"),
-                          ([*given, "--policy-option", "endowam:use_amp"], "KEY=VALUE"),
-                          ([*given, "--policy-option", "gpt:use_amp=false"], "NAME:KEY=VALUE"),
-                          ([*given, "--policy-option", "endowam:no_such_field=1"], "has no field 'no_such_field'"),
-                          ([*given, "--policy-option", "endowam:use_amp=maybe"], "LeRobot's parser refused"),
-                          ([*given, "--policy-option", "endowam:n_action_steps=99"], "LeRobot's parser refused"),
-                          ([*given, "--policy-option", "endowam:use_amp=false", "--policy-option", "endowam:use_amp=true"],
-                           "given twice"),
-                          (["--policy-option", "endowam:use_amp=false"], "not to one trained in this run"),
-                          ([*given, "--policy-option", "lumen_servo:device=cpu"], "set by this command"),
-                          ([*given, "--policy-option", "lumen_servo:n_action_steps=1"], "not among the selected")):  # fmt: skip
+    for argv, message in (
+        (["--checkpoint", "endowam=/nonexistent"], "is not a pretrained_model folder"),
+        (
+            ["--policies", "lumen_servo", "--checkpoint", f"endowam={ckpt}"],
+            "not among the selected --policies",
+        ),
+        (
+            ["--policies", "endowam_none", "--checkpoint", f"endowam_none={ckpt}"],
+            "its variant is 'fg', endowam_none is 'none'",
+        ),
+        ([*given, "--policy-option", "endowam:use_amp"], "KEY=VALUE"),
+        ([*given, "--policy-option", "gpt:use_amp=false"], "NAME:KEY=VALUE"),
+        ([*given, "--policy-option", "endowam:no_such_field=1"], "has no field 'no_such_field'"),
+        ([*given, "--policy-option", "endowam:use_amp=maybe"], "LeRobot's parser refused"),
+        ([*given, "--policy-option", "endowam:n_action_steps=99"], "LeRobot's parser refused"),
+        (
+            [*given, "--policy-option", "endowam:use_amp=false", "--policy-option", "endowam:use_amp=true"],
+            "given twice",
+        ),
+        (["--policy-option", "endowam:use_amp=false"], "not to one trained in this run"),
+        ([*given, "--policy-option", "lumen_servo:device=cpu"], "set by this command"),
+        ([*given, "--policy-option", "lumen_servo:n_action_steps=1"], "not among the selected"),
+    ):
         with pytest.raises(SystemExit) as exc:
             cli.main([*base, *argv])
         assert message in capsys.readouterr().err + str(exc.value.code), (argv, message)
@@ -317,10 +406,16 @@ def test_a_given_checkpoints_row_counts_the_steps_its_recipe_card_records(tmp_pa
     says 4800, the recipe card 3600, and the row's budget is the card's."""
     from lerobot_endowam.cli.endowam_benchmark import checkpoint_provenance
 
-    (tmp_path / "train_config.json").write_text(json.dumps({"steps": 4800, "batch_size": 16,
-                                                            "dataset": {"repo_id": "local/d"}}))
+    (tmp_path / "train_config.json").write_text(
+        json.dumps({"steps": 4800, "batch_size": 16, "dataset": {"repo_id": "local/d"}})
+    )
     row = checkpoint_provenance(tmp_path)
-    assert row == {"checkpoint": str(tmp_path), "steps": 4800, "batch_size": 16, "dataset": {"repo_id": "local/d"}}
+    assert row == {
+        "checkpoint": str(tmp_path),
+        "steps": 4800,
+        "batch_size": 16,
+        "dataset": {"repo_id": "local/d"},
+    }
     (tmp_path / "endowam_recipe.json").write_text(json.dumps({"steps": 3600, "batch_size": 16}))
     row = checkpoint_provenance(tmp_path)
     assert row["steps"] == 3600 and row["batch_size"] == 16 and row["recipe"]["steps"] == 3600
@@ -329,10 +424,20 @@ def test_a_given_checkpoints_row_counts_the_steps_its_recipe_card_records(tmp_pa
 def test_results_carry_repo_relative_paths_only():
     from lerobot_endowam.cli.endowam_benchmark import _repo_relative
 
-    got = _repo_relative({"c": [f"{runner.REPO}/.venv/bin/lerobot-eval --policy.path={runner.REPO}/checkpoints/e "
-                                "--config_path=/elsewhere/checkout/configs/a.json --x=/tmp/y/checkpoints/z"]})
-    assert got == {"c": [".venv/bin/lerobot-eval --policy.path=checkpoints/e --config_path=configs/a.json "
-                         "--x=/tmp/y/checkpoints/z"]}  # a path outside any checkout stays as it is
+    got = _repo_relative(
+        {
+            "c": [
+                f"{runner.REPO}/.venv/bin/lerobot-eval --policy.path={runner.REPO}/checkpoints/e "
+                "--config_path=/elsewhere/checkout/configs/a.json --x=/tmp/y/checkpoints/z"
+            ]
+        }
+    )
+    assert got == {
+        "c": [
+            ".venv/bin/lerobot-eval --policy.path=checkpoints/e --config_path=configs/a.json "
+            "--x=/tmp/y/checkpoints/z"
+        ]
+    }  # a path outside any checkout stays as it is
 
 
 def test_a_row_made_outside_the_benchmark_is_only_evaluated_from_its_checkpoint():
@@ -340,7 +445,9 @@ def test_a_row_made_outside_the_benchmark_is_only_evaluated_from_its_checkpoint(
     assert dagger.made_by == "endowam-recipe endowam_small_dagger" and dagger.policy_type == "endowam"
     assert "endowam_dagger" not in [s.name for s in catalog.select(None)]  # a default run cannot make it
     assert "endowam_dagger" in [s.name for s in catalog.select(None, ("endowam_dagger",))]
-    with pytest.raises(ValueError, match=r"endowam_dagger is made by endowam-recipe endowam_small_dagger.*--checkpoint"):
+    with pytest.raises(
+        ValueError, match=r"endowam_dagger is made by endowam-recipe endowam_small_dagger.*--checkpoint"
+    ):
         catalog.select(["lumen_servo", "endowam_dagger"])
     assert [s.name for s in catalog.select(["endowam_dagger"], ("endowam_dagger",))] == ["endowam_dagger"]
 
@@ -353,18 +460,39 @@ def test_the_budget_column_is_the_whole_lineage_or_says_it_is_not():
 
     assert of({"steps": 300, "batch_size": 16}) == "300 x 16"  # trained from scratch in one run
     assert of({"steps": 2400, "batch_size": 16, "recipe": {"fine_tuned_from": {"path": "x"}}}) == (
-        "2,400 x 16 (last stage only)")
+        "2,400 x 16 (last stage only)"
+    )
     assert of({}) == "—"
-    lineage = {"steps": 8000, "batch_size": 16, "wall_minutes": 95.0, "uses": [],
-               "stages": [{"kind": "train"}, {"kind": "data"}, {"kind": "train"}]}
+    lineage = {
+        "steps": 8000,
+        "batch_size": 16,
+        "wall_minutes": 95.0,
+        "uses": [],
+        "stages": [{"kind": "train"}, {"kind": "data"}, {"kind": "train"}],
+    }
     assert of({"steps": 2000, "batch_size": 16, "lineage": lineage}) == "8,000 x 16, 2 stages; 1 h 35 min"
 
 
 def _a_run(tasks: list, **meta) -> dict:
     """A run's results as endowam-benchmark's main hands them to `write_results`: no rows finished."""
-    return {"table1": {}, "table2": {}, "table3": {}, "table4": {}, "reference": {}, "per_policy": {},
-            "meta": {"profile": "t", "tasks": tasks, "shifts": [], "trials": 0, "parallel_jobs": 0,
-                     "files": {}, "rows": {}, **meta}}
+    return {
+        "table1": {},
+        "table2": {},
+        "table3": {},
+        "table4": {},
+        "reference": {},
+        "per_policy": {},
+        "meta": {
+            "profile": "t",
+            "tasks": tasks,
+            "shifts": [],
+            "trials": 0,
+            "parallel_jobs": 0,
+            "files": {},
+            "rows": {},
+            **meta,
+        },
+    }
 
 
 def test_a_failed_run_leaves_the_provenance_of_rows_it_did_not_produce(tmp_path):
@@ -381,9 +509,12 @@ def test_a_failed_run_leaves_the_provenance_of_rows_it_did_not_produce(tmp_path)
     merged, _ = write_results(tmp_path, _a_run(committed["meta"]["tasks"]), profile, failed=True)
     written = json.loads((tmp_path / "benchmark.json").read_text())
     assert written == merged
-    assert {k: v for k, v in written["meta"].items() if k != "files"} == \
-        {k: v for k, v in committed["meta"].items() if k != "files"}
-    assert written["table1"] == committed["table1"] and written["meta"]["trials"] == committed["meta"]["trials"]
+    assert {k: v for k, v in written["meta"].items() if k != "files"} == {
+        k: v for k, v in committed["meta"].items() if k != "files"
+    }
+    assert (
+        written["table1"] == committed["table1"] and written["meta"]["trials"] == committed["meta"]["trials"]
+    )
     # A run that completes is the file's last whole run: its meta is the top-level one.
     run = {**committed["meta"], "trials": 3, "parallel_jobs": 1, "files": {}, "rows": {}}
     merged, _ = write_results(tmp_path, _a_run(run.pop("tasks"), **run), profile, failed=False)

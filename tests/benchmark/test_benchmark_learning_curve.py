@@ -32,11 +32,20 @@ def calls(monkeypatch):
 
     def closed(ckpt, out_dir, episodes, seed):
         seen["closed_loop"].append(out_dir.name)
-        per_task = {t: {"success": 1, "trials": episodes, "outcomes": {"success": 1, "wall_impaction": episodes - 1,
-                                                                       "lumen_loss": 0, "timeout": 0}}
-                    for t in lc.PROCEDURES}
-        return {"seeds": [seed, seed + episodes - 1], "per_task": per_task,
-                "success_rate": dict.fromkeys(lc.PROCEDURES, 1 / episodes), "average": 1 / episodes}
+        per_task = {
+            t: {
+                "success": 1,
+                "trials": episodes,
+                "outcomes": {"success": 1, "wall_impaction": episodes - 1, "lumen_loss": 0, "timeout": 0},
+            }
+            for t in lc.PROCEDURES
+        }
+        return {
+            "seeds": [seed, seed + episodes - 1],
+            "per_task": per_task,
+            "success_rate": dict.fromkeys(lc.PROCEDURES, 1 / episodes),
+            "average": 1 / episodes,
+        }
 
     monkeypatch.setattr(lc, "offline_accuracy", offline)
     monkeypatch.setattr(lc, "closed_loop", closed)
@@ -48,7 +57,9 @@ def test_fine_tune_continues_the_curve_and_cached_rows_are_not_rerun(tmp_path, c
     bc = fake_run(tmp_path / "bc", [1000, 2000])
     dagger = fake_run(tmp_path / "dagger", [500, 1000])
     lc.curve(bc, tmp_path, out, episodes=4, label="endowam", work=tmp_path / "work")
-    lc.curve(dagger, tmp_path, out, episodes=4, label="endowam_dagger", work=tmp_path / "work", step_offset=2000)
+    lc.curve(
+        dagger, tmp_path, out, episodes=4, label="endowam_dagger", work=tmp_path / "work", step_offset=2000
+    )
     result = json.loads(out.with_suffix(".json").read_text())
     assert sorted(result["endowam"]["checkpoints"], key=int) == ["1000", "2000"]
     assert sorted(result["endowam_dagger"]["checkpoints"], key=int) == ["2500", "3000"]
@@ -58,7 +69,9 @@ def test_fine_tune_continues_the_curve_and_cached_rows_are_not_rerun(tmp_path, c
 
     # A rerun evaluates only what is new or changed.
     (dagger / "checkpoints" / "001000" / "pretrained_model" / "model.safetensors").write_bytes(b"retrained")
-    lc.curve(dagger, tmp_path, out, episodes=4, label="endowam_dagger", work=tmp_path / "work", step_offset=2000)
+    lc.curve(
+        dagger, tmp_path, out, episodes=4, label="endowam_dagger", work=tmp_path / "work", step_offset=2000
+    )
     assert calls["closed_loop"][4:] == ["step003000"] and calls["offline"][4:] == ["001000"]
 
     # --refresh-offline recomputes the offline numbers of the cached rows, never their closed loop.
@@ -69,14 +82,24 @@ def test_fine_tune_continues_the_curve_and_cached_rows_are_not_rerun(tmp_path, c
     assert {k: r["closed_loop"] for k, r in after.items()} == {k: r["closed_loop"] for k, r in before.items()}
 
     with pytest.raises(ValueError, match="holds 'endowam_dagger' with step_offset 2000, not 1000"):
-        lc.curve(dagger, tmp_path, out, episodes=4, label="endowam_dagger", work=tmp_path / "work", step_offset=1000)
+        lc.curve(
+            dagger,
+            tmp_path,
+            out,
+            episodes=4,
+            label="endowam_dagger",
+            work=tmp_path / "work",
+            step_offset=1000,
+        )
 
     # A baseline's run is its own curve, recorded with its policy; a label of another policy's run is refused.
     act = fake_run(tmp_path / "act", [500], policy="act")
     lc.curve(act, tmp_path, out, episodes=4, label="act", work=tmp_path / "work")
     result = json.loads(out.with_suffix(".json").read_text())
     assert result["act"]["policy"] == "act" and result["endowam"]["policy"] == "endowam"
-    with pytest.raises(ValueError, match=r"holds 'endowam' \(policy endowam\) but .* trains policy act; use another --label"):
+    with pytest.raises(
+        ValueError, match=r"holds 'endowam' \(policy endowam\) but .* trains policy act; use another --label"
+    ):
         lc.curve(act, tmp_path, out, episodes=4, label="endowam", work=tmp_path / "work")
 
 
@@ -104,8 +127,9 @@ def test_a_finished_eval_of_other_weights_is_refused_not_reused(tmp_path, monkey
             shutil.rmtree(out_dir)
         out_dir.mkdir(parents=True)
         (out_dir / "eval_info.json").write_text("{}")
-        (out_dir / "outcomes.jsonl").write_text("".join(
-            json.dumps({"seed": 3000, "task": t, "outcome": "success"}) + "\n" for t in lc.PROCEDURES))
+        (out_dir / "outcomes.jsonl").write_text(
+            "".join(json.dumps({"seed": 3000, "task": t, "outcome": "success"}) + "\n" for t in lc.PROCEDURES)
+        )
         jobs[0].status = "ok"
 
     monkeypatch.setattr(lc, "run_jobs", fake_jobs)
@@ -123,7 +147,9 @@ def test_a_finished_eval_of_other_weights_is_refused_not_reused(tmp_path, monkey
     assert len(ran) == 1 and (out_dir / "eval_info.json").exists()  # nothing deleted
 
 
-def test_best_checkpoint_is_the_most_dev_successes_later_on_a_tie_and_needs_every_row(tmp_path, calls, capsys):
+def test_best_checkpoint_is_the_most_dev_successes_later_on_a_tie_and_needs_every_row(
+    tmp_path, calls, capsys
+):
     out = tmp_path / "curve"
     run = fake_run(tmp_path / "dagger", [400, 800, 1200])
     lc.curve(run, tmp_path, out, episodes=4, label="d", work=tmp_path / "work", step_offset=100)
@@ -132,11 +158,16 @@ def test_best_checkpoint_is_the_most_dev_successes_later_on_a_tie_and_needs_ever
         result["d"]["checkpoints"][step]["closed_loop"]["average"] = avg
     out.with_suffix(".json").write_text(json.dumps(result))
     step, ckpt = lc.best_checkpoint(out.with_suffix(".json"), "d", run)
-    assert step == 1200 and ckpt == run / "checkpoints" / "001200" / "pretrained_model"  # 0.75 twice: the later
+    assert (
+        step == 1200 and ckpt == run / "checkpoints" / "001200" / "pretrained_model"
+    )  # 0.75 twice: the later
     result["d"]["checkpoints"]["900"]["closed_loop"]["average"] = 0.8
     out.with_suffix(".json").write_text(json.dumps(result))
     assert lc.main(["--best", str(out.with_suffix(".json")), "d", str(run)]) == 0
-    assert capsys.readouterr().out.split() == ["800", str(run / "checkpoints" / "000800" / "pretrained_model")]
+    assert capsys.readouterr().out.split() == [
+        "800",
+        str(run / "checkpoints" / "000800" / "pretrained_model"),
+    ]
     # retrained weights, a checkpoint not evaluated yet, or an unknown run: refused, never skipped
     (run / "checkpoints" / "000400" / "pretrained_model" / "model.safetensors").write_bytes(b"retrained")
     with pytest.raises(ValueError, match="no closed-loop result for .*000400"):
@@ -154,8 +185,10 @@ def test_cli_refuses_a_negative_offset_and_protocol_seeds(tmp_path, capsys):
     held.mkdir(parents=True)
     (held / "info.json").write_text("{}")
     base = ["--train-dir", str(run), "--heldout", str(held.parent), "--out", str(tmp_path / "c")]
-    for extra, message in ((["--step-offset", "-1"], "--step-offset must be >= 0"),
-                           (["--seed", "990", "--episodes", "16"], "seeds 1000-1999 are the evaluation protocol's")):
+    for extra, message in (
+        (["--step-offset", "-1"], "--step-offset must be >= 0"),
+        (["--seed", "990", "--episodes", "16"], "seeds 1000-1999 are the evaluation protocol's"),
+    ):
         with pytest.raises(SystemExit) as e:
             lc_cli.main([*base, *extra])
         assert e.value.code == 2 and message in capsys.readouterr().err
@@ -177,7 +210,9 @@ def test_offline_accuracy_splits_the_executed_action_by_phase(mini_endomotion, t
 
     torch.set_num_threads(1)
     root = mini_endomotion
-    cfg = EndoWAMConfig(device="cpu", image_size=64, lambda_box=1.0, lambda_region_map=1.0)  # both current-region heads
+    cfg = EndoWAMConfig(
+        device="cpu", image_size=64, lambda_box=1.0, lambda_region_map=1.0
+    )  # both current-region heads
     ds = load_dataset(root, cfg)
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=ds.meta)
@@ -198,17 +233,22 @@ def test_offline_accuracy_splits_the_executed_action_by_phase(mini_endomotion, t
     boxed = [bool(ds[int(i)][schema.TARGET_VALID].reshape(-1)[0] > 0.5) for i in idx]
     rows = result["by_phase"]
     assert list(rows) == ["entrance", "traversal", "localization"]
-    assert [rows[p]["labels"] for p in rows] == [sum(v for i, v in zip(idx, valid, strict=True) if i % 3 == k)
-                                                 for k in range(3)]
+    assert [rows[p]["labels"] for p in rows] == [
+        sum(v for i, v in zip(idx, valid, strict=True) if i % 3 == k) for k in range(3)
+    ]
     # The box head's centre error counts the frames with an annotated region, phase by phase.
-    assert [rows[p].get("boxes", 0) for p in rows] == [sum(b for i, b in zip(idx, boxed, strict=True) if i % 3 == k)
-                                                       for k in range(3)]
+    assert [rows[p].get("boxes", 0) for p in rows] == [
+        sum(b for i, b in zip(idx, boxed, strict=True) if i % 3 == k) for k in range(3)
+    ]
     assert sum(boxed) > 0
     for row in rows.values():
         if "boxes" in row:
             assert 0.0 <= row["box_centre_error_median"] <= row["box_centre_error_p90"]
             # The region map's centre, on the same frames.
-            assert row["maps"] == row["boxes"] and 0.0 <= row["map_centre_error_median"] <= row["map_centre_error_p90"]
+            assert (
+                row["maps"] == row["boxes"]
+                and 0.0 <= row["map_centre_error_median"] <= row["map_centre_error_p90"]
+            )
     total = sum(row["labels"] for row in rows.values())
     for axis in ("insertion", "roll", "bending"):
         pooled = sum(row["labels"] * row[f"acc_{axis}"] for row in rows.values()) / total
@@ -255,8 +295,18 @@ def _act_checkpoint(root: Path, out: Path) -> None:
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     meta = LeRobotDatasetMetadata("local/mini_endomotion", root=root)
-    cfg = ACTConfig(device="cpu", chunk_size=6, n_action_steps=1, dim_model=32, dim_feedforward=64, n_heads=2,
-                    n_encoder_layers=1, n_decoder_layers=1, use_vae=False, pretrained_backbone_weights=None)
+    cfg = ACTConfig(
+        device="cpu",
+        chunk_size=6,
+        n_action_steps=1,
+        dim_model=32,
+        dim_feedforward=64,
+        n_heads=2,
+        n_encoder_layers=1,
+        n_decoder_layers=1,
+        use_vae=False,
+        pretrained_backbone_weights=None,
+    )
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=meta)
     pre, post = make_pre_post_processors(policy.config, dataset_stats=meta.stats)
@@ -264,8 +314,9 @@ def _act_checkpoint(root: Path, out: Path) -> None:
         part.save_pretrained(out)
 
 
-def test_offline_accuracy_of_a_continuous_policy_bins_its_commands_like_the_labels(mini_endomotion, tmp_path,
-                                                                                  monkeypatch):
+def test_offline_accuracy_of_a_continuous_policy_bins_its_commands_like_the_labels(
+    mini_endomotion, tmp_path, monkeypatch
+):
     """ACT's chunk, un-normalised by its post-processor and binned with the labels' edges: an ACT
     that outputs the (normalised) true chunk scores 1 on every axis and chunk position; one that
     outputs zeros (the dataset's mean command) hits exactly the labels in the mean command's bins,
@@ -295,13 +346,17 @@ def test_offline_accuracy_of_a_continuous_policy_bins_its_commands_like_the_labe
     # its bins then hit exactly the labels that fall in the mean command's bins.
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
-    mean = torch.as_tensor(LeRobotDatasetMetadata("local/mini_endomotion", root=mini_endomotion).stats[schema.ACTION]
-                           ["mean"], dtype=torch.float32)
+    mean = torch.as_tensor(
+        LeRobotDatasetMetadata("local/mini_endomotion", root=mini_endomotion).stats[schema.ACTION]["mean"],
+        dtype=torch.float32,
+    )
     mean_bins = action_labels(mean, 5)[0].numpy()
-    monkeypatch.setattr(ACTPolicy, "predict_action_chunk", lambda self, batch: torch.zeros_like(batch[schema.ACTION]))
+    monkeypatch.setattr(
+        ACTPolicy, "predict_action_chunk", lambda self, batch: torch.zeros_like(batch[schema.ACTION])
+    )
     frames = lc.baseline_heldout_frames(tmp_path, mini_endomotion, max_samples=12, batch_size=6)
     assert frames["hit"].shape == frames["valid"].shape == frames["bins"].shape == (12, 6, 3)
-    want = (frames["bins"] == mean_bins)
+    want = frames["bins"] == mean_bins
     assert np.array_equal(frames["hit"].astype(bool), want)
     valid = frames["valid"][:, 0] > 0
     assert valid.any() and not want[:, 0][valid].all()  # not every label is the mean's bin: the test can fail
@@ -342,7 +397,10 @@ def test_recipe_card_names_the_label_options_a_build_was_made_with():
     old = {k: v for k, v in asdict(LabelRule()).items() if k not in LATER_FIELDS}  # an earlier build's plan
     assert label_options({"labels": {"ercp": old}}) == {}
     free = LabelRule(wall_stop=False, bend_gain=0.5).record()
-    assert label_options({"labels": {"ercp": free, "esophagoscopy": free}}) == {"wall_stop": False, "bend_gain": 0.5}
+    assert label_options({"labels": {"ercp": free, "esophagoscopy": free}}) == {
+        "wall_stop": False,
+        "bend_gain": 0.5,
+    }
 
 
 def test_recipe_card_command_carries_the_variables_that_reproduce_the_labels_and_training():
@@ -356,8 +414,9 @@ def test_recipe_card_command_carries_the_variables_that_reproduce_the_labels_and
     shipped = {**default, "target_distance": "depth"}
     assert recipe_variables(shipped) == "RECIPE_TARGET_DISTANCE=depth "
     every = {"detector_noise": "realistic", "target_distance": "depth", "label_options": {"wall_stop": False}}
-    assert recipe_variables(every, fast=True) == ("RECIPE_DETECTOR_NOISE=realistic RECIPE_TARGET_DISTANCE=depth "
-                                                  "RECIPE_WALL_STOP=off RECIPE_FAST=on ")
+    assert recipe_variables(every, fast=True) == (
+        "RECIPE_DETECTOR_NOISE=realistic RECIPE_TARGET_DISTANCE=depth RECIPE_WALL_STOP=off RECIPE_FAST=on "
+    )
     with pytest.raises(ValueError, match=r"rule options \{'bend_gain': 0.5\} that no recipe variable sets"):
         recipe_variables({**default, "label_options": {"wall_stop": False, "bend_gain": 0.5}})
     with pytest.raises(ValueError, match="is not one RECIPE_DETECTOR_NOISE names"):
@@ -372,7 +431,9 @@ def test_recipe_card_reads_fast_training_from_the_checkpoint_and_names_it_only_f
     ckpt = tmp_path / "pretrained_model"
     ckpt.mkdir()
     for amp, compiled, fast in ((True, True, True), (True, False, False), (False, True, False)):
-        (ckpt / "train_config.json").write_text(json.dumps({"policy": {"use_amp": amp, "compile_model": compiled}}))
+        (ckpt / "train_config.json").write_text(
+            json.dumps({"policy": {"use_amp": amp, "compile_model": compiled}})
+        )
         assert trained_fast(ckpt) is fast
     (ckpt / "train_config.json").write_text(json.dumps({"policy": {"type": "act"}}))  # a baseline's
     assert trained_fast(ckpt) is False

@@ -18,7 +18,8 @@ def test_committed_tables_are_what_the_results_give(path):
     text = (ROOT / path).read_text()
     assert report.MARKER.search(text), f"{path} holds no generated table"
     assert report.fill(text, report.sections(RESULTS), path) == text, (
-        f"{path}'s tables differ from results/benchmark.json: run python -m lerobot_endowam.benchmark.report")
+        f"{path}'s tables differ from results/benchmark.json: run python -m lerobot_endowam.benchmark.report"
+    )
 
 
 def test_a_changed_result_changes_the_readme():
@@ -36,8 +37,21 @@ def test_check_mode_reports_a_stale_file(tmp_path, capsys):
     assert report.main(["--results", str(results), "--files", str(page), "--check"]) == 1
     assert "differ" in capsys.readouterr().out
     assert "typed" in page.read_text()  # --check changes nothing
-    assert report.main(["--results", str(results), "--files", str(page), "--figures", str(tmp_path),
-                        "--curves", str(tmp_path / "none.json")]) == 0
+    assert (
+        report.main(
+            [
+                "--results",
+                str(results),
+                "--files",
+                str(page),
+                "--figures",
+                str(tmp_path),
+                "--curves",
+                str(tmp_path / "none.json"),
+            ]
+        )
+        == 0
+    )
     assert "typed" not in page.read_text() and (tmp_path / "table1.png").is_file()
     assert report.main(["--results", str(results), "--files", str(page), "--check"]) == 0
 
@@ -99,7 +113,9 @@ def test_table2_says_not_measured_without_a_matched_ablation_and_compares_with_o
     for name in ("endowam_none",):
         matched["per_policy"][name] = copy.deepcopy(matched["per_policy"]["endowam"])
         matched["table1"][name] = copy.deepcopy(matched["table1"]["endowam"])
-        matched["meta"]["rows"][name]["lineage"] = copy.deepcopy(matched["meta"]["rows"]["endowam"]["lineage"])
+        matched["meta"]["rows"][name]["lineage"] = copy.deepcopy(
+            matched["meta"]["rows"]["endowam"]["lineage"]
+        )
         matched["meta"]["rows"][name]["lineage"]["label"] = "w/o Grounding DiT"
     table = report.table2(matched)
     assert "w/o Grounding DiT" in table and "+0.0" in table

@@ -9,22 +9,33 @@ from lerobot_endowam.cli import endowam_expert as expert
 from lerobot_endowam.cli import endowam_speed as speed
 
 
-@pytest.mark.parametrize("main,argv,message", [
-    (expert.main, ["--task", "ercp", "--seed", "-5"], "argument --seed: must be >= 0, got -5"),
-    (expert.main, ["--task", "ercp", "--episodes", "0"], "argument --episodes: must be >= 1, got 0"),
-    (expert.main, ["--task", "ercp", "--image-size", "16"], "argument --image-size: must be an image side in [32, 1024]"),
-    (speed.main, ["--env", "--sizes", "7"], "argument --sizes: must be an image side in [32, 1024] pixels, got 7"),
-    (speed.main, ["--env", "--env-steps", "0"], "argument --env-steps: must be >= 1, got 0"),
-    (speed.main, ["--env", "--tasks", "colonoscopy"], "--tasks: unknown procedures ['colonoscopy']"),
-    (speed.main, ["--env", "--train"], "--env and --train measure different things"),
-    (benchmark.main, ["--speed-threads", "0"], "argument --speed-threads: must be >= 1, got 0"),
-    # Refused before any job runs (a run with no trials or no job slot would record them as its protocol).
-    (benchmark.main, ["--trials", "0"], "argument --trials: must be >= 1, got 0"),
-    (benchmark.main, ["--zero-shot-trials", "-1"], "argument --zero-shot-trials: must be >= 1, got -1"),
-    (benchmark.main, ["--jobs", "0"], "argument --jobs: must be >= 1, got 0"),
-    (benchmark.main, ["--steps", "-3"], "argument --steps: must be >= 1, got -3"),
-    (benchmark.main, ["--eval-batch-size", "0"], "argument --eval-batch-size: must be >= 1, got 0"),
-])
+@pytest.mark.parametrize(
+    "main,argv,message",
+    [
+        (expert.main, ["--task", "ercp", "--seed", "-5"], "argument --seed: must be >= 0, got -5"),
+        (expert.main, ["--task", "ercp", "--episodes", "0"], "argument --episodes: must be >= 1, got 0"),
+        (
+            expert.main,
+            ["--task", "ercp", "--image-size", "16"],
+            "argument --image-size: must be an image side in [32, 1024]",
+        ),
+        (
+            speed.main,
+            ["--env", "--sizes", "7"],
+            "argument --sizes: must be an image side in [32, 1024] pixels, got 7",
+        ),
+        (speed.main, ["--env", "--env-steps", "0"], "argument --env-steps: must be >= 1, got 0"),
+        (speed.main, ["--env", "--tasks", "colonoscopy"], "--tasks: unknown procedures ['colonoscopy']"),
+        (speed.main, ["--env", "--train"], "--env and --train measure different things"),
+        (benchmark.main, ["--speed-threads", "0"], "argument --speed-threads: must be >= 1, got 0"),
+        # Refused before any job runs (a run with no trials or no job slot would record them as its protocol).
+        (benchmark.main, ["--trials", "0"], "argument --trials: must be >= 1, got 0"),
+        (benchmark.main, ["--zero-shot-trials", "-1"], "argument --zero-shot-trials: must be >= 1, got -1"),
+        (benchmark.main, ["--jobs", "0"], "argument --jobs: must be >= 1, got 0"),
+        (benchmark.main, ["--steps", "-3"], "argument --steps: must be >= 1, got -3"),
+        (benchmark.main, ["--eval-batch-size", "0"], "argument --eval-batch-size: must be >= 1, got 0"),
+    ],
+)
 def test_bad_argument_is_a_usage_error(main, argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # nothing may be written; a stray output folder would show here
     with pytest.raises(SystemExit) as e:
@@ -36,10 +47,12 @@ def test_bad_argument_is_a_usage_error(main, argv, message, capsys, tmp_path, mo
 def test_rule_closed_loop_arguments(capsys):
     from lerobot_endowam.analysis import rule_closed_loop
 
-    for argv, message in ((["--bins", "1"], "--bins: n_bins must be an int >= 2"),
-                          (["--tasks", "colonoscopy"], "invalid choice: 'colonoscopy'"),
-                          (["--episodes", "0"], "must be >= 1, got 0"),
-                          (["--gains", "0.5", "2"], "--gains 0.5 2.0: roll_gain and bend_gain must be in (0, 1]")):
+    for argv, message in (
+        (["--bins", "1"], "--bins: n_bins must be an int >= 2"),
+        (["--tasks", "colonoscopy"], "invalid choice: 'colonoscopy'"),
+        (["--episodes", "0"], "must be >= 1, got 0"),
+        (["--gains", "0.5", "2"], "--gains 0.5 2.0: roll_gain and bend_gain must be in (0, 1]"),
+    ):
         with pytest.raises(SystemExit) as e:
             rule_closed_loop.main(argv)
         assert e.value.code == 2 and message in capsys.readouterr().err
@@ -77,12 +90,15 @@ def test_the_public_surface_is_a_few_commands_and_the_analysis_tools_behind_one(
     for target in scripts.values():
         module, _, func = target.partition(":")
         assert callable(getattr(importlib.import_module(module), func)), target
-    tools = sorted(p.stem for p in (REPO / "lerobot_endowam" / "analysis").glob("*.py") if p.stem != "__init__")
+    tools = sorted(
+        p.stem for p in (REPO / "lerobot_endowam" / "analysis").glob("*.py") if p.stem != "__init__"
+    )
     assert sorted(endowam_analyze.TOOLS) == tools
     for name in tools:
         source = (REPO / "lerobot_endowam" / "analysis" / f"{name}.py").read_text()
         assert 'if __name__ == "__main__":' in source and callable(
-            importlib.import_module(f"lerobot_endowam.analysis.{name}").main), name
+            importlib.import_module(f"lerobot_endowam.analysis.{name}").main
+        ), name
 
 
 def test_endowam_analyze_lists_its_tools_and_refuses_an_unknown_one(capsys):

@@ -25,7 +25,9 @@ CONFIGS = REPO / "configs"
 )
 def test_config_files_parse_as_lerobot_train_configs(name, preset, block):
     cfg = draccus.parse(
-        TrainPipelineConfig, config_path=str(CONFIGS / name), args=["--dataset.root=/nowhere", "--policy.device=cpu"]
+        TrainPipelineConfig,
+        config_path=str(CONFIGS / name),
+        args=["--dataset.root=/nowhere", "--policy.device=cpu"],
     )
     assert isinstance(cfg.policy, EndoWAMConfig) and cfg.policy.type == "endowam"
     assert (cfg.policy.preset, cfg.policy.feature_block, cfg.env.type) == (preset, block, "endoscope")
@@ -36,14 +38,31 @@ def test_speed_cli_reports_single_pass_and_iterative(tmp_path, capsys):
     n = torch.get_num_threads()
     out = tmp_path / "speed.json"
     try:
-        speed.main(["--image-size", "64", "--iters", "4", "--warmup", "1", "--denoise-steps", "4", "--threads", "1",
-                    "--skip-diffusion", "--json", str(out)])  # fmt: skip
+        speed.main(
+            [
+                "--image-size",
+                "64",
+                "--iters",
+                "4",
+                "--warmup",
+                "1",
+                "--denoise-steps",
+                "4",
+                "--threads",
+                "1",
+                "--skip-diffusion",
+                "--json",
+                str(out),
+            ]
+        )
     finally:
         torch.set_num_threads(n)
     result = json.loads(out.read_text())
     e = result["endowam"]
     assert e["params_total"] > e["params_inference"] > 0  # the Grounding DiT is training-only
-    assert e["chunks_per_s"] > 0 and e["actions_per_s"] == pytest.approx(e["chunks_per_s"] * e["n_action_steps"])
+    assert e["chunks_per_s"] > 0 and e["actions_per_s"] == pytest.approx(
+        e["chunks_per_s"] * e["n_action_steps"]
+    )
     # The work, not the wall clock (a loaded machine can invert a timing): the single pass runs
     # blocks 0..k once; 4 denoising steps run every block 4 times, then the same feature pass.
     assert e["blocks_single"] == e["feature_block"] + 1
@@ -77,7 +96,9 @@ def test_the_optimizer_preset_is_lerobots_adamw_with_torchs_fused_kernel():
 
 def test_speed_env_measures_the_env_and_writes_its_numbers(tmp_path, capsys):
     out = tmp_path / "env.json"
-    assert speed.main(["--env", "--sizes", "64", "--env-steps", "5", "--tasks", "ercp", "--json", str(out)]) == 0
+    assert (
+        speed.main(["--env", "--sizes", "64", "--env-steps", "5", "--tasks", "ercp", "--json", str(out)]) == 0
+    )
     result = json.loads(out.read_text())
     assert list(result["steps_per_s"]) == ["ercp@64"] and result["steps_per_s"]["ercp@64"] > 0
     assert result["reset_ms"]["ercp@64"] > 0 and "ercp@64" in capsys.readouterr().out
@@ -89,13 +110,17 @@ def _pushable(tmp_path):
     return tmp_path
 
 
-@pytest.mark.parametrize("offline,token,says", [
-    (True, "hf_x", ["HF_HUB_OFFLINE is set", "unset HF_HUB_OFFLINE"]),
-    (False, None, ["no Hugging Face token", "hf auth login", "HF_TOKEN"]),
-    (True, None, ["unset HF_HUB_OFFLINE", "hf auth login"]),
-])
-def test_push_checkpoint_says_what_to_do_when_it_cannot_reach_the_hub(tmp_path, monkeypatch, capsys, offline,
-                                                                      token, says):
+@pytest.mark.parametrize(
+    "offline,token,says",
+    [
+        (True, "hf_x", ["HF_HUB_OFFLINE is set", "unset HF_HUB_OFFLINE"]),
+        (False, None, ["no Hugging Face token", "hf auth login", "HF_TOKEN"]),
+        (True, None, ["unset HF_HUB_OFFLINE", "hf auth login"]),
+    ],
+)
+def test_push_checkpoint_says_what_to_do_when_it_cannot_reach_the_hub(
+    tmp_path, monkeypatch, capsys, offline, token, says
+):
     """Offline mode and a missing token are checked first: one message with what to do, exit 2, and
     nothing is loaded or uploaded (no traceback of LeRobot's or the Hub's)."""
     import huggingface_hub.constants
@@ -119,8 +144,20 @@ def test_push_checkpoint_says_what_to_do_when_it_cannot_reach_the_hub(tmp_path, 
 
 
 def _build_argv(root, *extra):
-    return ["--root", str(root), "--repo-id", "local/d", "--episodes-per-task", "1", "--tasks", "ercp",
-            "--image-size", "64", "--no-progress", *extra]
+    return [
+        "--root",
+        str(root),
+        "--repo-id",
+        "local/d",
+        "--episodes-per-task",
+        "1",
+        "--tasks",
+        "ercp",
+        "--image-size",
+        "64",
+        "--no-progress",
+        *extra,
+    ]
 
 
 @pytest.mark.parametrize("finished", [True, False])
@@ -132,7 +169,9 @@ def test_build_dataset_names_each_setting_a_root_was_built_with_otherwise(tmp_pa
     from lerobot_endowam.endomotion.export import BUILD_INFO
 
     root = tmp_path / "d"
-    old = BuildConfig(root=root, repo_id="local/d", episodes_per_task=1, tasks=("ercp",), image_size=64, rolls=8)
+    old = BuildConfig(
+        root=root, repo_id="local/d", episodes_per_task=1, tasks=("ercp",), image_size=64, rolls=8
+    )
     if finished:  # what a finished build leaves: a dataset whose build record holds its plan
         (root / "meta").mkdir(parents=True)
         (root / "meta" / "info.json").write_text("{}")
@@ -144,7 +183,9 @@ def test_build_dataset_names_each_setting_a_root_was_built_with_otherwise(tmp_pa
         build_dataset.main(_build_argv(root, "--seed", "3", "--rolls", "2", "--gains", "0.5", "1"))
     err = capsys.readouterr().err
     assert e.value.code == 2
-    assert "seed: 0 -> 3" in err and "rolls: 8 -> 2" in err and "labels.ercp.roll_gain: 1.0 -> 0.5" in err, err
+    assert "seed: 0 -> 3" in err and "rolls: 8 -> 2" in err and "labels.ercp.roll_gain: 1.0 -> 0.5" in err, (
+        err
+    )
     assert "episodes_per_task" not in err and "bend_gain" not in err  # only what differs
     assert not (tmp_path / "d.partial" / "parts").exists()
 

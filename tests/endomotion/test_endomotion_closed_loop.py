@@ -67,16 +67,26 @@ def test_a_far_target_yields_to_the_lumen_while_the_tube_is_narrow():
     far, narrow, room = _det(20.0), cfg.yield_radius_mm - 2.0, cfg.yield_radius_mm + 1.0
     for k in range(cfg.radius_window):
         assert chooser.choose(_step(5 + k), far, LUMEN, _det(40.0), 5.0, narrow).kind == "lumen"
-    kinds = [chooser.choose(_step(10 + k), far, LUMEN, _det(40.0), 5.0, room).kind for k in range(cfg.radius_window)]
-    assert kinds[0] == "lumen" and kinds[-1] == "target"  # the room is a running median: one wide frame is not room
+    kinds = [
+        chooser.choose(_step(10 + k), far, LUMEN, _det(40.0), 5.0, room).kind
+        for k in range(cfg.radius_window)
+    ]
+    assert (
+        kinds[0] == "lumen" and kinds[-1] == "target"
+    )  # the room is a running median: one wide frame is not room
     # A near target (the final approach to a wall target) never yields.
     chooser = Chooser(cfg)
-    assert chooser.choose(_step(9), _det(cfg.yield_depth_mm - 1), LUMEN, _det(40.0), 0.5, narrow).kind == "target"
+    assert (
+        chooser.choose(_step(9), _det(cfg.yield_depth_mm - 1), LUMEN, _det(40.0), 0.5, narrow).kind
+        == "target"
+    )
 
 
 def _box_of_sphere(size_mm, depth_mm):
     """The box a sphere of radius size_mm at depth depth_mm (its centre) projects to, at the view's centre."""
-    side = size_mm / depth_mm / math.tan(math.radians(HALF_FOV_DEG))  # its radius in view units = its side / image
+    side = (
+        size_mm / depth_mm / math.tan(math.radians(HALF_FOV_DEG))
+    )  # its radius in view units = its side / image
     return np.array([0.5, 0.5, side, side, 0.0])
 
 
@@ -113,8 +123,10 @@ def test_entering_a_wide_space_without_a_target_starts_one_search():
     chooser = Chooser(cfg)
     for _ in range(cfg.tube_window):
         assert chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 2.0, 3.0).kind == "lumen"
-    kinds = [chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, 3.0 * cfg.search_widening + 1).kind
-             for _ in range(cfg.radius_window)]
+    kinds = [
+        chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, 3.0 * cfg.search_widening + 1).kind
+        for _ in range(cfg.radius_window)
+    ]
     assert kinds[0] == "lumen" and kinds[-1] == "search"
     a = chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, 10.0)
     assert a.kind == "search" and a.tracked and a.obb[2] == 0  # nothing to look at: the rule sweeps
@@ -131,8 +143,10 @@ def test_search_runs_out():
     chooser = Chooser(cfg)
     for _ in range(cfg.tube_window):
         chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 2.0, 3.0)
-    kinds = [chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, 12.0).kind
-             for _ in range(cfg.search_steps + cfg.radius_window + 5)]
+    kinds = [
+        chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, 12.0).kind
+        for _ in range(cfg.search_steps + cfg.radius_window + 5)
+    ]
     assert kinds.count("search") == cfg.search_steps and kinds[-1] == "lumen"
 
 
@@ -150,14 +164,21 @@ def test_the_instructed_branch_leads_where_there_is_room():
     for _ in range(cfg.radius_window):
         a = chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, narrow, _branch(10), _det(30.0))
         assert a.kind == "lumen"
-    kinds = [chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, wide, _branch(10), _det(30.0)).kind
-             for _ in range(cfg.radius_window)]
+    kinds = [
+        chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, wide, _branch(10), _det(30.0)).kind
+        for _ in range(cfg.radius_window)
+    ]
     assert kinds[-1] == "branch"
     a = chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, wide, _branch(10, x=0.2), _det(30.0))
     assert a.obb[0] == pytest.approx(0.2) and a.depth_mm == 30.0  # the branch's box and depth
     # Tentative (one detection, perhaps an outlier): not chosen.
-    assert chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, wide, _branch(1), _det(30.0)).kind == "lumen"
-    assert chooser.choose(_step(9), _det(10.0), LUMEN, _det(40.0), 4.0, wide, _branch(10), _det(30.0)).kind == "target"
+    assert (
+        chooser.choose(NO_TARGET, None, LUMEN, _det(40.0), 4.0, wide, _branch(1), _det(30.0)).kind == "lumen"
+    )
+    assert (
+        chooser.choose(_step(9), _det(10.0), LUMEN, _det(40.0), 4.0, wide, _branch(10), _det(30.0)).kind
+        == "target"
+    )
 
 
 def test_branch_region_is_the_named_branch_wall_and_top_depth_ignores_a_crack():

@@ -86,13 +86,33 @@ def test_aggregate_keeps_the_base_first_and_every_on_policy_outcome(tmp_path, ca
     _build(["--root", str(base), "--repo-id", "local/base", "--seed", "0", *common], capsys)
     policy = save_tiny_endowam(tmp_path / "policy", SIZE, use_state=True)
     agg = tmp_path / "agg"
-    summary = _build(["--root", str(agg), "--repo-id", "local/agg", "--seed", "100", *common,
-                      "--driver-policy", str(policy), "--driver-beta", "0.25", "--base-dataset", str(base),
-                      "--driver-option", "noise_seed=3"], capsys)
+    summary = _build(
+        [
+            "--root",
+            str(agg),
+            "--repo-id",
+            "local/agg",
+            "--seed",
+            "100",
+            *common,
+            "--driver-policy",
+            str(policy),
+            "--driver-beta",
+            "0.25",
+            "--base-dataset",
+            str(base),
+            "--driver-option",
+            "noise_seed=3",
+        ],
+        capsys,
+    )
     assert summary["trajectories"] == 1 and summary["episodes"] == 2
     plan = json.loads((agg / BUILD_INFO).read_text())["plan"]
-    assert plan["driver"] == {"weights": file_digest(policy / "model.safetensors"), "beta": 0.25,
-                              "options": ["noise_seed=3"]}
+    assert plan["driver"] == {
+        "weights": file_digest(policy / "model.safetensors"),
+        "beta": 0.25,
+        "options": ["noise_seed=3"],
+    }
     assert plan["base"]["plan"] == json.loads((base / BUILD_INFO).read_text())["plan"]
 
     ds_base = LeRobotDataset("local/base", root=base, video_backend="pyav")
@@ -109,21 +129,61 @@ def test_aggregate_keeps_the_base_first_and_every_on_policy_outcome(tmp_path, ca
     assert labels.min() >= 0 and labels.max() <= 4
     # A base labelled with other bins cannot be aggregated: refused before any rollout.
     with pytest.raises(SystemExit) as e:
-        build_dataset.main(["--root", str(tmp_path / "agg3"), "--repo-id", "local/agg3", "--seed", "100", *common,
-                            "--bins", "3", "--driver-policy", str(policy), "--base-dataset", str(base), "--no-progress"])
+        build_dataset.main(
+            [
+                "--root",
+                str(tmp_path / "agg3"),
+                "--repo-id",
+                "local/agg3",
+                "--seed",
+                "100",
+                *common,
+                "--bins",
+                "3",
+                "--driver-policy",
+                str(policy),
+                "--base-dataset",
+                str(base),
+                "--no-progress",
+            ]
+        )
     assert e.value.code == 2 and "was built with bins=5, this build uses bins=3" in capsys.readouterr().err
     # Nor a base labelled with another detector noise (the aggregate's labels would mix two rules), other
     # gains of the rule, or a target distance read another way: each refused, nothing written.
-    for k, (options, message) in enumerate([
-        (["--detector-noise", "realistic"], "another detector noise (off) than this build (realistic)"),
-        (["--gains", "0.33", "0.33"], "labelled ercp with another rule (bend_gain 1.0 (base) vs 0.33 (this build), "
-                                      "roll_gain 1.0 (base) vs 0.33 (this build))"),
-        (["--target-distance", "depth"], "read the target's distance as 'apparent', this build as 'depth'"),
-    ], start=4):
+    for k, (options, message) in enumerate(
+        [
+            (["--detector-noise", "realistic"], "another detector noise (off) than this build (realistic)"),
+            (
+                ["--gains", "0.33", "0.33"],
+                "labelled ercp with another rule (bend_gain 1.0 (base) vs 0.33 (this build), "
+                "roll_gain 1.0 (base) vs 0.33 (this build))",
+            ),
+            (
+                ["--target-distance", "depth"],
+                "read the target's distance as 'apparent', this build as 'depth'",
+            ),
+        ],
+        start=4,
+    ):
         root = tmp_path / f"agg{k}"
         with pytest.raises(SystemExit) as e:
-            build_dataset.main(["--root", str(root), "--repo-id", f"local/agg{k}", "--seed", "100", *common, *options,
-                                "--driver-policy", str(policy), "--base-dataset", str(base), "--no-progress"])
+            build_dataset.main(
+                [
+                    "--root",
+                    str(root),
+                    "--repo-id",
+                    f"local/agg{k}",
+                    "--seed",
+                    "100",
+                    *common,
+                    *options,
+                    "--driver-policy",
+                    str(policy),
+                    "--base-dataset",
+                    str(base),
+                    "--no-progress",
+                ]
+            )
         assert e.value.code == 2
         assert message in capsys.readouterr().err
         assert not root.exists()
@@ -138,43 +198,85 @@ def test_a_saved_pixel_probe_drives_the_recording(tmp_path):
         advance = save_biased_probe(tmp_path / "advance.pt", [4, 2, 2])
         rec = record(env, seed=100, driver=probe_driver(advance, "ercp"), beta=0.0)
         assert rec.noisy.all() and (np.diff(rec.states[:, 0]) > 0).all()
-        hold = record(env, seed=100, driver=probe_driver(save_biased_probe(tmp_path / "hold.pt", [2, 2, 2]), "ercp"),
-                      beta=0.0)
+        hold = record(
+            env,
+            seed=100,
+            driver=probe_driver(save_biased_probe(tmp_path / "hold.pt", [2, 2, 2]), "ercp"),
+            beta=0.0,
+        )
         np.testing.assert_allclose(hold.states[:, 0], hold.states[0, 0])
     finally:
         env.close()
-    cfg = BuildConfig(root=tmp_path / "ds", repo_id="local/x", episodes_per_task=1, driver=driver_spec(advance, SIZE),
-                      driver_beta=0.5)
+    cfg = BuildConfig(
+        root=tmp_path / "ds",
+        repo_id="local/x",
+        episodes_per_task=1,
+        driver=driver_spec(advance, SIZE),
+        driver_beta=0.5,
+    )
     assert cfg.plan()["driver"] == {"weights": file_digest(advance), "beta": 0.5}
 
 
-@pytest.mark.parametrize("extra,message", [
-    (["--base-dataset", "BASE"], "--base-dataset aggregates on-policy data: it needs --driver-policy"),
-    (["--driver-policy", "MISSING"], "--driver-policy: Pretrained policy dir"),
-    (["--driver-policy", "POLICY", "--driver-beta", "1.5"], "--driver-beta must be in [0, 1]"),
-    (["--driver-policy", "POLICY", "--base-dataset", "POLICY"], "is not an EndoMotion dataset"),
-    (["--driver-policy", "PROBE64"], "reads 64 px frames, the build renders 128; build with --image-size 64"),
-    (["--driver-policy", "JUNK"], "is not a saved pixel probe"),
-    (["--gains", "0.33", "0"], "--gains 0.33 0.0: roll_gain and bend_gain must be in (0, 1]"),
-    (["--driver-option", "use_amp=false"], "--driver-option configures the --driver-policy: give one"),
-    (["--driver-policy", "POLICY", "--driver-option", "no_such_field=1"], "has no field 'no_such_field'"),
-    (["--driver-policy", "POLICY", "--driver-option", "use_amp=maybe"], "LeRobot's parser refused"),
-    (["--driver-policy", "POLICY", "--driver-option", "n_bins=3"], "do not fit"),
-    (["--driver-policy", "POLICY", "--driver-option", "use_amp=false", "--driver-option", "use_amp=true"],
-     "use_amp is given twice"),
-    (["--driver-policy", "PROBE", "--driver-option", "use_amp=false"], "is a pixel probe, which has no policy config"),
-])
+@pytest.mark.parametrize(
+    "extra,message",
+    [
+        (["--base-dataset", "BASE"], "--base-dataset aggregates on-policy data: it needs --driver-policy"),
+        (["--driver-policy", "MISSING"], "--driver-policy: Pretrained policy dir"),
+        (["--driver-policy", "POLICY", "--driver-beta", "1.5"], "--driver-beta must be in [0, 1]"),
+        (["--driver-policy", "POLICY", "--base-dataset", "POLICY"], "is not an EndoMotion dataset"),
+        (
+            ["--driver-policy", "PROBE64"],
+            "reads 64 px frames, the build renders 128; build with --image-size 64",
+        ),
+        (["--driver-policy", "JUNK"], "is not a saved pixel probe"),
+        (["--gains", "0.33", "0"], "--gains 0.33 0.0: roll_gain and bend_gain must be in (0, 1]"),
+        (["--driver-option", "use_amp=false"], "--driver-option configures the --driver-policy: give one"),
+        (["--driver-policy", "POLICY", "--driver-option", "no_such_field=1"], "has no field 'no_such_field'"),
+        (["--driver-policy", "POLICY", "--driver-option", "use_amp=maybe"], "LeRobot's parser refused"),
+        (["--driver-policy", "POLICY", "--driver-option", "n_bins=3"], "do not fit"),
+        (
+            [
+                "--driver-policy",
+                "POLICY",
+                "--driver-option",
+                "use_amp=false",
+                "--driver-option",
+                "use_amp=true",
+            ],
+            "use_amp is given twice",
+        ),
+        (
+            ["--driver-policy", "PROBE", "--driver-option", "use_amp=false"],
+            "is a pixel probe, which has no policy config",
+        ),
+    ],
+)
 def test_bad_dagger_input_fails_before_any_work(tmp_path, capsys, extra, message):
     policy = save_tiny_endowam(tmp_path / "policy", SIZE)
     junk = tmp_path / "junk.pt"
     junk.write_text("not a network")
-    subst = {"BASE": str(tmp_path / "base"), "MISSING": str(tmp_path / "missing"), "POLICY": str(policy),
-             "PROBE64": str(save_biased_probe(tmp_path / "p64.pt", [2, 2, 2], 64)), "JUNK": str(junk),
-             "PROBE": str(save_biased_probe(tmp_path / "p.pt", [2, 2, 2]))}
+    subst = {
+        "BASE": str(tmp_path / "base"),
+        "MISSING": str(tmp_path / "missing"),
+        "POLICY": str(policy),
+        "PROBE64": str(save_biased_probe(tmp_path / "p64.pt", [2, 2, 2], 64)),
+        "JUNK": str(junk),
+        "PROBE": str(save_biased_probe(tmp_path / "p.pt", [2, 2, 2])),
+    }
     root = tmp_path / "ds"
     with pytest.raises(SystemExit) as e:
-        build_dataset.main(["--root", str(root), "--repo-id", "local/x", "--episodes-per-task", "1",
-                            *[subst.get(x, x) for x in extra], "--no-progress"])
+        build_dataset.main(
+            [
+                "--root",
+                str(root),
+                "--repo-id",
+                "local/x",
+                "--episodes-per-task",
+                "1",
+                *[subst.get(x, x) for x in extra],
+                "--no-progress",
+            ]
+        )
     assert e.value.code == 2 and message in capsys.readouterr().err
     assert not root.exists() and not root.with_name("ds.partial").exists()
 
@@ -199,18 +301,26 @@ def test_driver_options_reach_the_driver_and_the_plan(tmp_path):
     # A build's worker processes receive the driver's factory pickled (spawn): it arrives whole.
     spec = pickle.loads(pickle.dumps(driver_spec(policy, SIZE, ("noise_seed=6",))))
     assert spec.make("ercp").policy.config.noise_seed == 6
-    cfg = BuildConfig(root=tmp_path / "ds", repo_id="local/x", episodes_per_task=1,
-                      driver=driver_spec(policy, SIZE, ("use_amp=false",)))
+    cfg = BuildConfig(
+        root=tmp_path / "ds",
+        repo_id="local/x",
+        episodes_per_task=1,
+        driver=driver_spec(policy, SIZE, ("use_amp=false",)),
+    )
     weights = file_digest(policy / "model.safetensors")
     assert cfg.plan()["driver"] == {"weights": weights, "beta": 0.5, "options": ["use_amp=false"]}
     # The plan records each value as the parsed config holds it: another spelling of the same
     # config resumes the same build, another value does not.
-    respelt = dataclasses.replace(cfg, driver=driver_spec(policy, SIZE, ("use_amp=false", "optimizer_lr=1e-3",
-                                                                        "noise_seed=07")))
+    respelt = dataclasses.replace(
+        cfg, driver=driver_spec(policy, SIZE, ("use_amp=false", "optimizer_lr=1e-3", "noise_seed=07"))
+    )
     assert respelt.plan()["driver"]["options"] == ["noise_seed=7", "optimizer_lr=0.001", "use_amp=false"]
-    reordered = dataclasses.replace(cfg, driver=driver_spec(policy, SIZE, ("noise_seed=7", "use_amp=false",
-                                                                          "optimizer_lr=.001")))
+    reordered = dataclasses.replace(
+        cfg, driver=driver_spec(policy, SIZE, ("noise_seed=7", "use_amp=false", "optimizer_lr=.001"))
+    )
     assert reordered.plan() == respelt.plan()
     assert dataclasses.replace(cfg, driver=driver_spec(policy, SIZE, ("use_amp=true",))).plan() != cfg.plan()
-    plain = BuildConfig(root=tmp_path / "ds", repo_id="local/x", episodes_per_task=1, driver=driver_spec(policy, SIZE))
+    plain = BuildConfig(
+        root=tmp_path / "ds", repo_id="local/x", episodes_per_task=1, driver=driver_spec(policy, SIZE)
+    )
     assert plain.plan()["driver"] == {"weights": weights, "beta": 0.5}

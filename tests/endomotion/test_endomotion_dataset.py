@@ -35,20 +35,38 @@ def run_main(argv, capsys):
 def mini(tmp_path_factory):
     """2 procedures x 1 trajectory x 8 rolls at 64 px (about 2k frames)."""
     root = tmp_path_factory.mktemp("endomotion") / "mini"
-    argv = ["--root", str(root), "--repo-id", "local/endomotion_mini", "--episodes-per-task", "1", "--seed", "0",
-            "--tasks", *TASKS, "--image-size", str(SIZE), "--no-progress"]
+    argv = [
+        "--root",
+        str(root),
+        "--repo-id",
+        "local/endomotion_mini",
+        "--episodes-per-task",
+        "1",
+        "--seed",
+        "0",
+        "--tasks",
+        *TASKS,
+        "--image-size",
+        str(SIZE),
+        "--no-progress",
+    ]
     assert build_dataset.main(argv) == 0
     return root
 
 
 def episode_table(ds: LeRobotDataset) -> dict:
-    cols = ds.hf_dataset.select_columns(["episode_index", schema.PROCEDURE, schema.SOURCE_SEED, schema.ROLL_INDEX,
-                                         schema.ROLL_DEG])
+    cols = ds.hf_dataset.select_columns(
+        ["episode_index", schema.PROCEDURE, schema.SOURCE_SEED, schema.ROLL_INDEX, schema.ROLL_DEG]
+    )
     eps = {}
     for row in cols:
         e = int(row["episode_index"])
-        key = (int(row[schema.PROCEDURE]), int(row[schema.SOURCE_SEED]), int(row[schema.ROLL_INDEX]),
-               float(row[schema.ROLL_DEG]))
+        key = (
+            int(row[schema.PROCEDURE]),
+            int(row[schema.SOURCE_SEED]),
+            int(row[schema.ROLL_INDEX]),
+            float(row[schema.ROLL_DEG]),
+        )
         assert eps.setdefault(e, key) == key  # metadata constant within an episode
     return eps
 
@@ -57,7 +75,9 @@ def test_mini_dataset_reloads_with_declared_features(mini):
     ds = LeRobotDataset("local/endomotion_mini", root=mini, video_backend="pyav")
     declared = dataset_features(SIZE)
     for key, ft in declared.items():
-        assert ds.features[key]["dtype"] == ft["dtype"] and tuple(ds.features[key]["shape"]) == tuple(ft["shape"])
+        assert ds.features[key]["dtype"] == ft["dtype"] and tuple(ds.features[key]["shape"]) == tuple(
+            ft["shape"]
+        )
         assert ds.features[key]["names"] == ft["names"]
     item = ds[len(ds) // 2]
     assert item[schema.IMAGE].shape == (3, SIZE, SIZE) and item[schema.IMAGE].dtype == torch.float32
@@ -107,7 +127,9 @@ def _backends():
         import torchcodec.decoders  # noqa: F401  (imports only with a system FFmpeg)
     except Exception as e:  # noqa: BLE001  (torchcodec raises RuntimeError/OSError without FFmpeg)
         first = str(e).strip().splitlines()[0]
-        yield pytest.param("torchcodec", marks=pytest.mark.skip(reason=f"torchcodec does not load here: {first}"))
+        yield pytest.param(
+            "torchcodec", marks=pytest.mark.skip(reason=f"torchcodec does not load here: {first}")
+        )
     else:
         yield "torchcodec"
 
@@ -117,8 +139,12 @@ def test_future_frames_and_boxes_load_with_delta_timestamps(mini, backend):
     """What a grounding policy reads: future frames and their boxes/validity, padded at the end."""
     fps = 10
     future = [0.0, 2 / fps, 4 / fps]
-    ds = LeRobotDataset("local/endomotion_mini", root=mini, video_backend=backend,
-                        delta_timestamps={schema.IMAGE: future, schema.TARGET_OBB: future, schema.TARGET_VALID: future})
+    ds = LeRobotDataset(
+        "local/endomotion_mini",
+        root=mini,
+        video_backend=backend,
+        delta_timestamps={schema.IMAGE: future, schema.TARGET_OBB: future, schema.TARGET_VALID: future},
+    )
     ep0 = ds.meta.episodes[0]
     last = int(ep0["dataset_to_index"]) - 1
     item = ds[last - 2]  # 2 frames before the end: +0.2 s exists, +0.4 s is padding
@@ -134,16 +160,45 @@ def test_future_frames_and_boxes_load_with_delta_timestamps(mini, backend):
 
 def test_rerun_of_a_finished_build_does_nothing(mini, capsys):
     before = sorted(p.relative_to(mini) for p in mini.rglob("*"))
-    summary, _ = run_main(["--root", str(mini), "--repo-id", "local/endomotion_mini", "--episodes-per-task", "1",
-                           "--seed", "0", "--tasks", *TASKS, "--image-size", str(SIZE), "--no-progress"], capsys)
+    summary, _ = run_main(
+        [
+            "--root",
+            str(mini),
+            "--repo-id",
+            "local/endomotion_mini",
+            "--episodes-per-task",
+            "1",
+            "--seed",
+            "0",
+            "--tasks",
+            *TASKS,
+            "--image-size",
+            str(SIZE),
+            "--no-progress",
+        ],
+        capsys,
+    )
     assert summary["already_complete"] and summary["episodes"] == 16
     assert sorted(p.relative_to(mini) for p in mini.rglob("*")) == before
 
 
 @pytest.mark.slow
 def test_two_shards_merge_with_lerobot_edit_dataset(tmp_path, capsys, monkeypatch):
-    common = ["--repo-id", "local/endomotion_shards", "--episodes-per-task", "2", "--seed", "10", "--tasks", "ercp",
-              "--rolls", "2", "--image-size", str(SIZE), "--no-progress"]
+    common = [
+        "--repo-id",
+        "local/endomotion_shards",
+        "--episodes-per-task",
+        "2",
+        "--seed",
+        "10",
+        "--tasks",
+        "ercp",
+        "--rolls",
+        "2",
+        "--image-size",
+        str(SIZE),
+        "--no-progress",
+    ]
     roots = [tmp_path / f"shard{i}" for i in range(2)]
     for i, root in enumerate(roots):
         summary, _ = run_main(["--root", str(root), "--shard", f"{i}/2", *common], capsys)
@@ -152,31 +207,63 @@ def test_two_shards_merge_with_lerobot_edit_dataset(tmp_path, capsys, monkeypatc
     # lerobot-edit-dataset's own entry function, in this process (its main adds only global logging set-up).
     from lerobot.scripts.lerobot_edit_dataset import edit_dataset
 
-    monkeypatch.setattr(sys, "argv", ["lerobot-edit-dataset", "--new_repo_id=local/endomotion_merged",
-                                      f"--new_root={merged}", "--operation.type=merge",
-                                      "--operation.repo_ids=['local/endomotion_shards','local/endomotion_shards']",
-                                      f"--operation.roots=['{roots[0]}','{roots[1]}']"])
+    monkeypatch.setattr(
+        sys,
+        "argv",
+        [
+            "lerobot-edit-dataset",
+            "--new_repo_id=local/endomotion_merged",
+            f"--new_root={merged}",
+            "--operation.type=merge",
+            "--operation.repo_ids=['local/endomotion_shards','local/endomotion_shards']",
+            f"--operation.roots=['{roots[0]}','{roots[1]}']",
+        ],
+    )
     edit_dataset()
     ds = LeRobotDataset("local/endomotion_merged", root=merged, video_backend="pyav")
     eps = episode_table(ds)
     assert ds.num_episodes == 4 and sorted(eps.values()) == sorted(
-        (PROCEDURES.index("ercp"), seed, k, 180.0 * k) for seed in {e[1] for e in eps.values()} for k in range(2))
+        (PROCEDURES.index("ercp"), seed, k, 180.0 * k)
+        for seed in {e[1] for e in eps.values()}
+        for k in range(2)
+    )
     assert len({e[1] for e in eps.values()}) == 2  # the shards hold different trajectories
     assert ds[len(ds) - 1][schema.IMAGE].shape == (3, SIZE, SIZE)
     # The card is regenerated from the merged data.
     assert card.main(["--root", str(merged), "--repo-id", "local/endomotion_merged"]) == 0
-    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["statistics"]["ercp"]["trajectories"] == 2
+    assert (
+        json.loads(capsys.readouterr().out.strip().splitlines()[-1])["statistics"]["ercp"]["trajectories"]
+        == 2
+    )
     assert "| ercp | 2 | 4 |" in (merged / "README.md").read_text()
 
 
 @pytest.mark.slow
 def test_interrupted_build_resumes_without_duplicates(tmp_path, capsys):
     root = tmp_path / "resume"
-    args = ["--root", str(root), "--repo-id", "local/endomotion_resume", "--episodes-per-task", "3", "--seed", "20",
-            "--tasks", "esophagoscopy", "--rolls", "2", "--image-size", str(SIZE)]
+    args = [
+        "--root",
+        str(root),
+        "--repo-id",
+        "local/endomotion_resume",
+        "--episodes-per-task",
+        "3",
+        "--seed",
+        "20",
+        "--tasks",
+        "esophagoscopy",
+        "--rolls",
+        "2",
+        "--image-size",
+        str(SIZE),
+    ]
     parts = tmp_path / "resume.partial" / "parts"
-    proc = subprocess.Popen([str(BIN / "endowam-build-dataset"), *args, "--no-progress"], env=ENV,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [str(BIN / "endowam-build-dataset"), *args, "--no-progress"],
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         deadline = time.time() + 300
         # Kill it while a part is half-written, after at least one part is complete.
@@ -203,15 +290,18 @@ def test_interrupted_build_resumes_without_duplicates(tmp_path, capsys):
     assert not (tmp_path / "resume.partial").exists()
 
 
-@pytest.mark.parametrize("argv,message", [
-    (["--tasks", "colonoscopy"], "Unknown endoscope task"),
-    (["--shard", "2/2"], "--shard I/N needs"),
-    (["--shard", "one/two"], "--shard must look like"),
-    (["--seed", "998"], "overlap the evaluation seeds"),  # tries seeds 998-1001
-    (["--rolls", "3"], "rolls must be one of"),
-    (["--bins", "1"], "n_bins"),
-    (["--repo-id", "noslash"], "--repo-id must look like"),
-])
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["--tasks", "colonoscopy"], "Unknown endoscope task"),
+        (["--shard", "2/2"], "--shard I/N needs"),
+        (["--shard", "one/two"], "--shard must look like"),
+        (["--seed", "998"], "overlap the evaluation seeds"),  # tries seeds 998-1001
+        (["--rolls", "3"], "rolls must be one of"),
+        (["--bins", "1"], "n_bins"),
+        (["--repo-id", "noslash"], "--repo-id must look like"),
+    ],
+)
 def test_bad_input_fails_fast(tmp_path, capsys, argv, message):
     root = tmp_path / "ds"
     base = {"--root": str(root), "--repo-id": "local/x", "--episodes-per-task": "1"}
@@ -232,8 +322,17 @@ def test_existing_non_dataset_folder_and_offline_push_fail_fast(tmp_path, capsys
     assert e.value.code == 2 and "is not a LeRobot dataset" in capsys.readouterr().err
     assert sorted(p.name for p in root.iterdir()) == ["notes.txt"]
     with pytest.raises(SystemExit) as e:
-        build_dataset.main(["--root", str(tmp_path / "new"), "--repo-id", "local/x", "--episodes-per-task", "1",
-                            "--push-to-hub"])
+        build_dataset.main(
+            [
+                "--root",
+                str(tmp_path / "new"),
+                "--repo-id",
+                "local/x",
+                "--episodes-per-task",
+                "1",
+                "--push-to-hub",
+            ]
+        )
     assert e.value.code == 2 and "--push-to-hub needs the network" in capsys.readouterr().err
 
 
@@ -243,8 +342,23 @@ def test_same_command_and_seed_give_the_same_fingerprint(tmp_path):
 
     def build(name: str, seed: int) -> str:
         root = tmp_path / name
-        argv = ["--root", str(root), "--repo-id", f"local/{name}", "--episodes-per-task", "1", "--seed", str(seed),
-                "--tasks", "ercp", "--rolls", "1", "--image-size", str(SIZE), "--no-progress"]
+        argv = [
+            "--root",
+            str(root),
+            "--repo-id",
+            f"local/{name}",
+            "--episodes-per-task",
+            "1",
+            "--seed",
+            str(seed),
+            "--tasks",
+            "ercp",
+            "--rolls",
+            "1",
+            "--image-size",
+            str(SIZE),
+            "--no-progress",
+        ]
         assert build_dataset.main(argv) == 0
         return dataset_fingerprint(root)
 
@@ -261,8 +375,22 @@ def test_push_to_hub_uploads_the_built_dataset_through_lerobot(tmp_path, capsys,
     from endowam_fixtures import FakeHub
     from lerobot.datasets.lerobot_dataset import CODEBASE_VERSION
 
-    argv = ["--root", str(tmp_path / "ds"), "--repo-id", "someone/endomotion", "--episodes-per-task", "1",
-            "--tasks", "ercp", "--rolls", "1", "--image-size", str(SIZE), "--no-progress", "--push-to-hub"]
+    argv = [
+        "--root",
+        str(tmp_path / "ds"),
+        "--repo-id",
+        "someone/endomotion",
+        "--episodes-per-task",
+        "1",
+        "--tasks",
+        "ercp",
+        "--rolls",
+        "1",
+        "--image-size",
+        str(SIZE),
+        "--no-progress",
+        "--push-to-hub",
+    ]
     monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
     with pytest.raises(SystemExit) as e:
         build_dataset.main(argv)
@@ -273,13 +401,19 @@ def test_push_to_hub_uploads_the_built_dataset_through_lerobot(tmp_path, capsys,
     hub = FakeHub(tmp_path / "hub")
     monkeypatch.setattr(lerobot.datasets.lerobot_dataset, "HfApi", hub)
     cards = []
-    monkeypatch.setattr(huggingface_hub.repocard.RepoCard, "push_to_hub",
-                        lambda self, repo_id, **kw: cards.append((repo_id, kw.get("repo_type"), str(self))))
+    monkeypatch.setattr(
+        huggingface_hub.repocard.RepoCard,
+        "push_to_hub",
+        lambda self, repo_id, **kw: cards.append((repo_id, kw.get("repo_type"), str(self))),
+    )
     summary, _ = run_main(argv, capsys)
     assert summary["pushed_to_hub"] is True
     local = {p.relative_to(tmp_path / "ds") for p in (tmp_path / "ds").rglob("*") if p.is_file()}
-    pushed = {p.relative_to(tmp_path / "hub" / "someone" / "endomotion")
-              for p in (tmp_path / "hub" / "someone" / "endomotion").rglob("*") if p.is_file()}
+    pushed = {
+        p.relative_to(tmp_path / "hub" / "someone" / "endomotion")
+        for p in (tmp_path / "hub" / "someone" / "endomotion").rglob("*")
+        if p.is_file()
+    }
     assert pushed == local and Path("meta/info.json") in pushed and any(p.suffix == ".mp4" for p in pushed)
     assert [(r, t) for r, t, _ in cards] == [("someone/endomotion", "dataset")]
     assert "ercp" in cards[0][2]  # our per-procedure statistics are in the card LeRobot pushes

@@ -51,7 +51,9 @@ def test_the_detector_noise_is_part_of_the_build_plan(tmp_path):
     realistic = BuildConfig(**kw, annotator=annotator_config("realistic")).plan()
     assert off["annotator"]["noise"]["miss_rate"] == 0.0
     assert realistic["annotator"]["noise"]["miss_rate"] == DetectorNoise().miss_rate > 0
-    assert {k: v for k, v in off.items() if k != "annotator"} == {k: v for k, v in realistic.items() if k != "annotator"}
+    assert {k: v for k, v in off.items() if k != "annotator"} == {
+        k: v for k, v in realistic.items() if k != "annotator"
+    }
 
 
 def test_build_dataset_hands_the_target_distance_to_the_annotator(tmp_path, monkeypatch):
@@ -66,8 +68,21 @@ def test_build_dataset_hands_the_target_distance_to_the_annotator(tmp_path, monk
     monkeypatch.setattr(card, "statistics", lambda root: None)
     monkeypatch.setattr(card, "table", lambda stats: "")
     for extra in ([], ["--target-distance", "depth"]):
-        assert endowam_build_dataset.main(["--root", str(tmp_path / "d"), "--repo-id", "local/d",
-                                           "--episodes-per-task", "1", "--no-progress", *extra]) == 0
+        assert (
+            endowam_build_dataset.main(
+                [
+                    "--root",
+                    str(tmp_path / "d"),
+                    "--repo-id",
+                    "local/d",
+                    "--episodes-per-task",
+                    "1",
+                    "--no-progress",
+                    *extra,
+                ]
+            )
+            == 0
+        )
     assert [c.annotator.target_distance for c in seen] == ["apparent", "depth"]
     assert [c.plan()["annotator"]["target_distance"] for c in seen] == ["apparent", "depth"]
 

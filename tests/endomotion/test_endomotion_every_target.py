@@ -25,8 +25,12 @@ def test_the_reset_option_moves_the_target_and_keeps_the_anatomy():
     for name, tube in drawn.tubes.items():  # the same lumen, calyx for calyx
         assert np.array_equal(tube.points, moved.tubes[name].points), name
     assert moved.target.tube == "upper" and drawn.target.tube == "lower"
-    assert moved.path.points[-1].tolist() != drawn.path.points[-1].tolist()  # the path leads into the upper calyx
-    with pytest.raises(ValueError, match=r"target 'distal' is not a target of ureteroscopy.*upper, middle, lower"):
+    assert (
+        moved.path.points[-1].tolist() != drawn.path.points[-1].tolist()
+    )  # the path leads into the upper calyx
+    with pytest.raises(
+        ValueError, match=r"target 'distal' is not a target of ureteroscopy.*upper, middle, lower"
+    ):
         env.reset(seed=3000, options={"target": "distal"})
     # Keys of wrappers (LeRobot's FreezeAfterEpisodeEnd passes one) are theirs: the seed's own target.
     env.reset(seed=3000, options={"lerobot_new_rollout": True})
@@ -42,17 +46,42 @@ def test_every_target_gives_each_slot_once_per_target_with_the_same_seeds():
         assert [e.target for e in mine] == list(TARGET_CHOICES[s.task])
         assert all(e.seeds == s.seeds for e in mine)
     assert len({e.name for e in every}) == len(every)  # one part folder each
-    assert [s.name for s in plain][:2] == ["ureteroscopy-00000", "esophagoscopy-00000"]  # unchanged without it
+    assert [s.name for s in plain][:2] == [
+        "ureteroscopy-00000",
+        "esophagoscopy-00000",
+    ]  # unchanged without it
     kw = {"root": "d", "repo_id": "local/d", "episodes_per_task": 1}
-    assert "every_target" not in BuildConfig(**kw).plan()  # plans (and fingerprints) of earlier builds unchanged
+    assert (
+        "every_target" not in BuildConfig(**kw).plan()
+    )  # plans (and fingerprints) of earlier builds unchanged
     assert BuildConfig(**kw, every_target=True).plan()["every_target"] is True
 
 
 def test_build_every_target_records_each_calyx_in_one_lumen(tmp_path, capsys):
     root = tmp_path / "every"
-    assert build_dataset.main(["--root", str(root), "--repo-id", "local/every", "--episodes-per-task", "1",
-                               "--seed", "0", "--tasks", "ureteroscopy", "--rolls", "1", "--image-size", "32",
-                               "--every-target", "--no-progress"]) == 0
+    assert (
+        build_dataset.main(
+            [
+                "--root",
+                str(root),
+                "--repo-id",
+                "local/every",
+                "--episodes-per-task",
+                "1",
+                "--seed",
+                "0",
+                "--tasks",
+                "ureteroscopy",
+                "--rolls",
+                "1",
+                "--image-size",
+                "32",
+                "--every-target",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["episodes"] == 3
     ds = LeRobotDataset("local/every", root=root, video_backend="pyav")

@@ -36,7 +36,9 @@ def _same_frames(a: LeRobotDataset, b: LeRobotDataset) -> None:
     assert len(a) == len(b) and a.meta.total_episodes == b.meta.total_episodes
     for i in (0, len(a) // 2, len(a) - 1):
         x, y = a[i], b[i]
-        assert torch.equal(x[schema.IMAGE], y[schema.IMAGE]) and torch.equal(x[schema.ACTION], y[schema.ACTION])
+        assert torch.equal(x[schema.IMAGE], y[schema.IMAGE]) and torch.equal(
+            x[schema.ACTION], y[schema.ACTION]
+        )
 
 
 def test_by_repo_id_from_the_lerobot_home(mini_endomotion, lerobot_home):

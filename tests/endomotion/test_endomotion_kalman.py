@@ -11,8 +11,16 @@ from lerobot_endowam.endomotion.kalman import OBBTracker, TrackerConfig, track
 def _truth(n: int = 200) -> np.ndarray:
     """A smoothly moving, growing, turning box (image fractions)."""
     t = np.arange(n)
-    return np.stack([0.5 + 0.25 * np.sin(t / 25.0), 0.5 + 0.2 * np.cos(t / 35.0), 0.12 + 0.04 * np.sin(t / 50.0),
-                     0.07 + 0.02 * np.cos(t / 40.0), 0.8 * np.sin(t / 60.0)], axis=1)
+    return np.stack(
+        [
+            0.5 + 0.25 * np.sin(t / 25.0),
+            0.5 + 0.2 * np.cos(t / 35.0),
+            0.12 + 0.04 * np.sin(t / 50.0),
+            0.07 + 0.02 * np.cos(t / 40.0),
+            0.8 * np.sin(t / 60.0),
+        ],
+        axis=1,
+    )
 
 
 def _noisy(truth: np.ndarray, rng: np.random.Generator, miss: float = 0.15) -> list:

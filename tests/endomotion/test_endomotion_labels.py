@@ -20,8 +20,18 @@ def box(dx, dy, side=0.1, angle=0.0):
 
 
 def rule_says(dx, dy, radius=0.0, advance=True, bend=0.0, rule=RULE):
-    return steer(dx, dy, radius, half_fov_deg=HALF_FOV_DEG, roll_step_deg=ROLL_STEP_DEG, bend_step_deg=BEND_STEP_DEG,
-                 advance=advance, bend_rad=bend, roll_gain=rule.roll_gain, bend_gain=rule.bend_gain)
+    return steer(
+        dx,
+        dy,
+        radius,
+        half_fov_deg=HALF_FOV_DEG,
+        roll_step_deg=ROLL_STEP_DEG,
+        bend_step_deg=BEND_STEP_DEG,
+        advance=advance,
+        bend_rad=bend,
+        roll_gain=rule.roll_gain,
+        bend_gain=rule.bend_gain,
+    )
 
 
 def offset_at(deg: float) -> float:
@@ -33,7 +43,10 @@ def test_the_gains_widen_each_bins_band_of_offsets():
     """A 2.5-degree offset on the bending axis asks the expert's gain (1) for a half bend; the labels'
     gain 0.33 holds until 3.6 degrees and gives a half bend up to 10.9 (5 bins: edges 0.2, 0.6)."""
     gentle = LabelRule.for_task("esophagoscopy", roll_gain=0.33, bend_gain=0.33)
-    bend = lambda deg, rule: to_bins(command("lumen", box(0.0, offset_at(deg), 0.4), FAR, FAR, True, 0.0, rule), 5)[2]  # noqa: E731
+
+    def bend(deg, rule):
+        return to_bins(command("lumen", box(0.0, offset_at(deg), 0.4), FAR, FAR, True, 0.0, rule), 5)[2]
+
     assert (RULE.roll_gain, RULE.bend_gain) == (1.0, 1.0)  # the default is the expert's
     assert [bend(d, RULE) for d in (1.0, 2.5, 4.0)] == [2, 3, 4]
     assert [bend(d, gentle) for d in (1.0, 3.0, 4.0, 10.0, 12.0)] == [2, 2, 3, 3, 4]
@@ -51,7 +64,11 @@ def test_without_the_wall_stop_a_centred_lumen_is_advanced_into_even_beside_a_wa
     assert command("lumen", box(0.0, 0.0, 0.4), FAR, near, True, 0.0, RULE)[0] == 0.0
     assert command("lumen", box(0.0, 0.0, 0.4), FAR, near, True, 0.0, free)[0] == 1.0
     up = box(0.0, offset_at(10.0), 0.4)  # bend up from straight: deflecting further
-    assert command("lumen", up, FAR, near, True, 0.0, free)[2] == 0.0 < command("lumen", up, FAR, FAR, True, 0.0, free)[2]
+    assert (
+        command("lumen", up, FAR, near, True, 0.0, free)[2]
+        == 0.0
+        < command("lumen", up, FAR, FAR, True, 0.0, free)[2]
+    )
     assert free.record()["wall_stop"] is False and "wall_stop" not in RULE.record()
 
 
@@ -69,12 +86,32 @@ def test_gains_outside_zero_to_one_are_refused(gains):
     with pytest.raises(ValueError, match="roll_gain and bend_gain must be in"):
         LabelRule(roll_gain=gains[0], bend_gain=gains[1])
     with pytest.raises(ValueError, match="roll_gain and bend_gain must be in"):
-        steer(0.1, 0.1, 0.0, half_fov_deg=HALF_FOV_DEG, roll_step_deg=ROLL_STEP_DEG, bend_step_deg=BEND_STEP_DEG,
-              roll_gain=gains[0], bend_gain=gains[1])
+        steer(
+            0.1,
+            0.1,
+            0.0,
+            half_fov_deg=HALF_FOV_DEG,
+            roll_step_deg=ROLL_STEP_DEG,
+            bend_step_deg=BEND_STEP_DEG,
+            roll_gain=gains[0],
+            bend_gain=gains[1],
+        )
 
 
-@pytest.mark.parametrize("dx,dy", [(0.0, 0.0), (0.0, 0.3), (0.0, -0.3), (0.05, 0.0), (0.5, 0.0), (-0.5, 0.1),
-                                   (0.3, 0.3), (-0.2, -0.6), (0.1, 0.02)])
+@pytest.mark.parametrize(
+    "dx,dy",
+    [
+        (0.0, 0.0),
+        (0.0, 0.3),
+        (0.0, -0.3),
+        (0.05, 0.0),
+        (0.5, 0.0),
+        (-0.5, 0.1),
+        (0.3, 0.3),
+        (-0.2, -0.6),
+        (0.1, 0.02),
+    ],
+)
 def test_lumen_labels_are_the_steering_rule(dx, dy):
     cmd = command("lumen", box(dx, dy, side=0.4), FAR, FAR, True, 0.0, RULE)
     np.testing.assert_allclose(cmd, rule_says(dx, dy), atol=1e-6)
@@ -82,13 +119,18 @@ def test_lumen_labels_are_the_steering_rule(dx, dy):
 
 def test_documented_bins_on_constructed_offsets():
     """3 bins per axis: 0 negative, 1 hold, 2 positive (insertion advance / roll / bend up)."""
+
     def bins(dx, dy, kind="lumen", depth=FAR, near=FAR, side=0.1):
         return to_bins(command(kind, box(dx, dy, side), depth, near, True, 0.0, RULE)).tolist()
 
     assert bins(0.0, 0.0) == [2, 1, 1]  # centred: advance, hold roll and bending
     assert bins(0.0, 0.4) == [1, 1, 2]  # above, on the bending axis: bend up, no advance
     assert bins(0.0, -0.4) == [1, 1, 0]  # below: bend down
-    assert bins(0.5, 0.0) == [1, 0, 1]  # right: roll it onto the bending axis first (positive roll = clockwise)
+    assert bins(0.5, 0.0) == [
+        1,
+        0,
+        1,
+    ]  # right: roll it onto the bending axis first (positive roll = clockwise)
     assert bins(-0.5, 0.0) == [1, 2, 1]  # left: the other roll
     assert bins(0.0, 0.0, "target", depth=5.0) == [1, 1, 1]  # target reached: hold
     assert bins(0.0, 0.0, "target", side=0.7) == [0, 1, 1]  # target filling the view: retract
@@ -140,7 +182,8 @@ def test_wall_stop_scales_deflecting_further_not_straightening():
         assert free > 0.5 and half == pytest.approx(free / 2, rel=1e-5) and touching == 0.0, bend
     # Bent down, the same command straightens the tip: never capped.
     assert command("lumen", up, FAR, a, True, -0.3, RULE)[2] == pytest.approx(
-        command("lumen", up, FAR, FAR, True, -0.3, RULE)[2])
+        command("lumen", up, FAR, FAR, True, -0.3, RULE)[2]
+    )
 
 
 @pytest.mark.parametrize("n_bins", [2, 3, 5, 7])
@@ -148,7 +191,9 @@ def test_number_of_bins_is_configurable(n_bins):
     rule = LabelRule.for_task("ercp", n_bins=n_bins)
     obbs = np.stack([box(dx, dy) for dx, dy in [(0, 0), (0.3, 0.1), (-0.2, -0.5), (0.0, 0.25)]])
     n = len(obbs)
-    lab = label_frames(["lumen"] * n, obbs, np.full(n, FAR), np.full(n, FAR), np.ones(n, bool), np.zeros(n), rule)
+    lab = label_frames(
+        ["lumen"] * n, obbs, np.full(n, FAR), np.full(n, FAR), np.ones(n, bool), np.zeros(n), rule
+    )
     assert lab.bins.min() >= 0 and lab.bins.max() < n_bins
     np.testing.assert_array_equal(lab.bins, to_bins(lab.action, n_bins))
     # A bin's centre falls back into the same bin (the discrete policy executes from_bins).
@@ -157,8 +202,9 @@ def test_number_of_bins_is_configurable(n_bins):
 
 def test_untracked_frames_are_invalid_and_back_off():
     obbs = np.stack([box(0.1, 0.1), np.zeros(5)])
-    lab = label_frames(["lumen", "none"], obbs, np.full(2, FAR), np.full(2, FAR), np.array([True, False]),
-                       np.zeros(2), RULE)
+    lab = label_frames(
+        ["lumen", "none"], obbs, np.full(2, FAR), np.full(2, FAR), np.array([True, False]), np.zeros(2), RULE
+    )
     np.testing.assert_array_equal(lab.valid, [[1, 1, 1], [0, 0, 0]])
     np.testing.assert_allclose(lab.action[1], LOST_COMMAND)
 
@@ -172,10 +218,14 @@ def test_lost_frames_are_recognised_from_the_command_alone():
         for _ in range(400):
             kind = rng.choice(["lumen", "target", "branch", "search"])
             obb = box(rng.uniform(-0.9, 0.9), rng.uniform(-0.9, 0.9), side=rng.choice([0.0, 0.05, 0.3, 1.2]))
-            cmd = command(kind, obb, rng.uniform(0, 40), rng.uniform(0, 5), True, rng.uniform(-1.2, 1.2), rule)
+            cmd = command(
+                kind, obb, rng.uniform(0, 40), rng.uniform(0, 5), True, rng.uniform(-1.2, 1.2), rule
+            )
             assert not is_lost(cmd), (kind, obb, cmd)
         assert is_lost(command("none", np.zeros(5), FAR, FAR, False, 0.3, rule))
-    np.testing.assert_array_equal(is_lost(np.array([LOST_COMMAND, [-0.5, 0.1, 0.0]], np.float32)), [True, False])
+    np.testing.assert_array_equal(
+        is_lost(np.array([LOST_COMMAND, [-0.5, 0.1, 0.0]], np.float32)), [True, False]
+    )
 
 
 def test_bad_bins_fail():

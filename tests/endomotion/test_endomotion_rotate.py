@@ -17,8 +17,16 @@ ANGLES = roll_angles(8)
 
 def random_obbs(n=50, seed=0):
     rng = np.random.default_rng(seed)
-    return np.stack([rng.uniform(0.2, 0.8, n), rng.uniform(0.2, 0.8, n), rng.uniform(0.02, 0.4, n),
-                     rng.uniform(0.02, 0.4, n), rng.uniform(-math.pi / 2, math.pi / 2, n)], axis=1)
+    return np.stack(
+        [
+            rng.uniform(0.2, 0.8, n),
+            rng.uniform(0.2, 0.8, n),
+            rng.uniform(0.02, 0.4, n),
+            rng.uniform(0.02, 0.4, n),
+            rng.uniform(-math.pi / 2, math.pi / 2, n),
+        ],
+        axis=1,
+    )
 
 
 def same_box(a, b, atol=1e-12):
@@ -64,7 +72,9 @@ def test_frame_rotation_by_quarter_turns_is_exact_and_clockwise():
 
 
 def _labels(env, ann, bend):
-    return command(ann.kind, ann.obb, ann.depth_mm, ann.near_mm, ann.tracked, bend, LabelRule.for_task(env.task))
+    return command(
+        ann.kind, ann.obb, ann.depth_mm, ann.near_mm, ann.tracked, bend, LabelRule.for_task(env.task)
+    )
 
 
 @pytest.mark.parametrize("task,seed", [("ureteroscopy", 3), ("esophagoscopy", 4), ("ercp", 5)])
@@ -95,8 +105,15 @@ def test_rotated_frame_labels_equal_the_labels_of_the_rolled_env(task, seed):
             rotated_box = rotate_obbs(base.obb, a)
             # The box of the rolled view is the rotated box (up to the pixel grid).
             assert np.hypot(*(rotated_box[:2] - rolled.obb[:2])) < 0.02, (step, a)
-            mine = command(base.kind, rotated_box, base.depth_mm, base.near_mm, base.tracked, 0.0,
-                           LabelRule.for_task(task))
+            mine = command(
+                base.kind,
+                rotated_box,
+                base.depth_mm,
+                base.near_mm,
+                base.tracked,
+                0.0,
+                LabelRule.for_task(task),
+            )
             theirs = _labels(envs[a], rolled, 0.0)
             np.testing.assert_allclose(mine, theirs, atol=0.15)
             compared += 1

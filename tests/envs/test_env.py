@@ -107,7 +107,10 @@ def test_the_reference_expert_detours_when_a_tortuous_lumen_stalls_it(task, seed
     while not done:
         _, _, term, trunc, info = env.step(expert.act())
         done, steps = term or trunc, steps + 1
-    assert info["outcome"] == "timeout" and env.path_position() < env.lumen.target_path_s - 10.0, (steps, info)
+    assert info["outcome"] == "timeout" and env.path_position() < env.lumen.target_path_s - 10.0, (
+        steps,
+        info,
+    )
 
 
 def test_success_only_when_hold_met_then_terminates():
@@ -175,8 +178,11 @@ def test_shifts_change_the_scene(shift):
         ref.reset(seed=11)
         gid_shift = env.scene.model.geom(f"lm{env.lumen.landmarks.index(lm)}")
         gid_ref = ref.scene.model.geom(f"lm{ref.lumen.landmarks.index(ref.lumen.target)}")
-        assert (not np.allclose(gid_shift.size, gid_ref.size) or not np.allclose(gid_shift.rgba, gid_ref.rgba)
-                or gid_shift.type != gid_ref.type)
+        assert (
+            not np.allclose(gid_shift.size, gid_ref.size)
+            or not np.allclose(gid_shift.rgba, gid_ref.rgba)
+            or gid_shift.type != gid_ref.type
+        )
     else:
         assert not np.array_equal(base, shifted)
 
@@ -292,8 +298,10 @@ def test_counterfactual_instruction_names_another_calyx_and_the_log_keeps_both(t
 
     from lerobot_env_endoscope.wrappers import OutcomeLog
 
-    own, told = EndoscopeEnv("ureteroscopy", image_size=32), EndoscopeEnv("ureteroscopy", image_size=32,
-                                                                          instruction_target="upper")
+    own, told = (
+        EndoscopeEnv("ureteroscopy", image_size=32),
+        EndoscopeEnv("ureteroscopy", image_size=32, instruction_target="upper"),
+    )
     obs_own, _ = own.reset(seed=3000)  # the lower calyx's seed
     obs_told, _ = told.reset(seed=3000)
     assert own.lumen.target_choice == told.lumen.target_choice == "lower"
@@ -301,8 +309,9 @@ def test_counterfactual_instruction_names_another_calyx_and_the_log_keeps_both(t
     assert "lower calyx" in own.task_description and "upper calyx" in told.task_description
     assert own.task_description.replace("lower", "upper") == told.task_description
     log = tmp_path / "outcomes.jsonl"
-    env = OutcomeLog(EndoscopeEnv("ureteroscopy", image_size=32, max_episode_steps=2,
-                                  instruction_target="upper"), str(log))
+    env = OutcomeLog(
+        EndoscopeEnv("ureteroscopy", image_size=32, max_episode_steps=2, instruction_target="upper"), str(log)
+    )
     env.reset(seed=3000)
     env.step(np.zeros(3, np.float32))
     env.step(np.zeros(3, np.float32))
@@ -329,7 +338,9 @@ def test_contact_balls_stay_inside_the_drawn_domes():
         # The drawn rings are the hemisphere itself (its radius sqrt(R^2 - x^2), x into the cap).
         x = tube.s - (tube.s[-1] - end_r)
         cap = x > 0
-        np.testing.assert_allclose(tube.radius[cap], np.sqrt(np.clip(end_r**2 - x[cap] ** 2, 0, None)), rtol=0.01, atol=0.02)
+        np.testing.assert_allclose(
+            tube.radius[cap], np.sqrt(np.clip(end_r**2 - x[cap] ** 2, 0, None)), rtol=0.01, atol=0.02
+        )
 
 
 @pytest.mark.parametrize("task", TASKS)
@@ -361,7 +372,11 @@ def test_the_wall_is_closed_along_expert_runs(task):
         # Only the instructed calyx's wall is the branch class (the instruction names it).
         assert branch_seen == env.spec_.target_in_branch, seed
         scene = env.scene
-        tubes = {span[0] for g, span in zip(scene._chunk_geoms, scene.mesh.chunk_span, strict=True) if g in scene._branch_geoms}
+        tubes = {
+            span[0]
+            for g, span in zip(scene._chunk_geoms, scene.mesh.chunk_span, strict=True)
+            if g in scene._branch_geoms
+        }
         assert tubes == ({env.lumen.target.tube} if env.spec_.target_in_branch else set()), seed
     env.close()
 
@@ -376,12 +391,15 @@ def test_partial_wall_upload_draws_the_full_deformed_wall(task):
     env.reset(seed=1001)
     scene = env.scene
     assert len(scene.mesh.chunks) > 4
+
     # The chunks' triangles are exactly the wall's, on the same (shared) vertices: no seam.
     def rows(f):
         f = np.sort(f, 1)
         return f[np.lexsort(f.T[::-1])]
 
-    assert np.array_equal(rows(np.concatenate([idx[f] for idx, f in scene.mesh.chunks])), rows(scene.mesh.faces))
+    assert np.array_equal(
+        rows(np.concatenate([idx[f] for idx, f in scene.mesh.chunks])), rows(scene.mesh.faces)
+    )
     assert len(np.intersect1d(scene.mesh.chunks[0][0], scene.mesh.chunks[1][0])) >= 18  # a shared ring
     ex = Expert(env)
     compared, culled, stale = 0, 0, 0
@@ -458,7 +476,12 @@ class _ReferenceEnv(_Recorder, EndoscopeEnv):
             else:
                 dx, dy = c[0] / c[2] / self._tan, c[1] / c[2] / self._tan
                 rad = radius / c[2] / self._tan
-                self._cache[key] = float(dx), float(dy), float(rad), math.hypot(dx, dy) < 1.0 and self.line_of_sight(p)
+                self._cache[key] = (
+                    float(dx),
+                    float(dy),
+                    float(rad),
+                    math.hypot(dx, dy) < 1.0 and self.line_of_sight(p),
+                )
         return self._cache[key]
 
     def _judge(self):  # every query made, in the order the rules read
@@ -489,7 +512,9 @@ class _ReferenceEnv(_Recorder, EndoscopeEnv):
         s_tip = self.path_position() if s_tip is None else s_tip
         r = path.radius_at(s_tip)
         s_look = min(s_tip + float(np.clip(3.0 * r, 8.0, 24.0)), path.s[-1] - path.radius[-1])
-        return path.point_at(s_look) + self.deform.offset(np.array([s_look]), self.scene.wall_t)[0], path.radius_at(s_look)
+        return path.point_at(s_look) + self.deform.offset(np.array([s_look]), self.scene.wall_t)[
+            0
+        ], path.radius_at(s_look)
 
     def target_position(self):
         k = next(i for i, lm in enumerate(self.lumen.landmarks) if lm.is_target)
@@ -511,7 +536,9 @@ def _twin_rollout(fast, ref, seed, policy):
         else:
             a1 = a2 = policy[k % len(policy)]
         r1, r2 = fast.step(a1), ref.step(a2)
-        assert np.array_equal(r1[0]["pixels"], r2[0]["pixels"]) and np.array_equal(r1[0]["agent_pos"], r2[0]["agent_pos"])
+        assert np.array_equal(r1[0]["pixels"], r2[0]["pixels"]) and np.array_equal(
+            r1[0]["agent_pos"], r2[0]["agent_pos"]
+        )
         assert r1[1:] == r2[1:], (seed, k, r1[1:], r2[1:])
         if r1[2] or r1[3]:
             break
@@ -523,7 +550,9 @@ def _twin_rollout(fast, ref, seed, policy):
 
 
 # Ureteroscopy (its calyces, the most branches) in every run; the two others with --all (12 s each).
-@pytest.mark.parametrize("task", [t if t == "ureteroscopy" else pytest.param(t, marks=pytest.mark.slow) for t in TASKS])
+@pytest.mark.parametrize(
+    "task", [t if t == "ureteroscopy" else pytest.param(t, marks=pytest.mark.slow) for t in TASKS]
+)
 def test_fast_geometry_matches_the_brute_force_reference(task):
     """The vectorised clearance / line of sight and the per-step memos change nothing: the expert
     and fixed command sequences give the same frames, outcomes and step counts as brute force."""
@@ -531,14 +560,19 @@ def test_fast_geometry_matches_the_brute_force_reference(task):
     outcomes = {}
     for seed in (1000, 1001, 1002):
         outcomes[("expert", seed)] = _twin_rollout(fast, ref, seed, "expert")
-    fixed = {"push_bend": [np.array([1.0, 0.0, 1.0])], "still": [np.zeros(3)],
-             "bend_away": [np.array([0.0, 0.0, 1.0])],
-             "wiggle": [np.array([0.5, 0.8, -0.6]), np.array([0.3, -0.4, 0.7]), np.array([-0.2, 0.1, 0.0])]}
+    fixed = {
+        "push_bend": [np.array([1.0, 0.0, 1.0])],
+        "still": [np.zeros(3)],
+        "bend_away": [np.array([0.0, 0.0, 1.0])],
+        "wiggle": [np.array([0.5, 0.8, -0.6]), np.array([0.3, -0.4, 0.7]), np.array([-0.2, 0.1, 0.0])],
+    }
     for name, seq in fixed.items():
         for seed in (1, 2):
             fast.max_episode_steps = ref.max_episode_steps = 40 if name != "wiggle" else 120
             outcomes[(name, seed)] = _twin_rollout(fast, ref, seed, seq)
-    expected = {"success", "wall_impaction", "timeout"} | ({"lumen_loss"} if task == "ureteroscopy" else set())
+    expected = {"success", "wall_impaction", "timeout"} | (
+        {"lumen_loss"} if task == "ureteroscopy" else set()
+    )
     assert {o for o, _ in outcomes.values()} >= expected, outcomes
 
 
@@ -591,7 +625,12 @@ def test_gym_make_runs_each_procedure_to_its_own_step_limit():
         while not (term or trunc) and step < 1000:
             _, _, term, trunc, info = env.step(hold)
             step += 1
-        assert (step, term, trunc, info["outcome"]) == (SPECS["ureteroscopy"].max_steps, False, True, "timeout")
+        assert (step, term, trunc, info["outcome"]) == (
+            SPECS["ureteroscopy"].max_steps,
+            False,
+            True,
+            "timeout",
+        )
         assert SPECS["ureteroscopy"].max_steps == 360
     finally:
         env.close()

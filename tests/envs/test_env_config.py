@@ -31,7 +31,12 @@ CLI_ENV = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", "WANDB_MODE"
 
 def _cli(*args: str, timeout: int = 240) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [str(BIN / args[0]), *args[1:]], capture_output=True, text=True, timeout=timeout, env=CLI_ENV, cwd="/tmp"
+        [str(BIN / args[0]), *args[1:]],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=CLI_ENV,
+        cwd="/tmp",
     )
 
 
@@ -40,7 +45,13 @@ def test_registered_with_lerobot():
     assert EnvConfig.get_choice_class("endoscope") is EndoscopeEnvConfig
     cfg = make_env_config("endoscope")
     assert cfg.type == "endoscope"
-    assert (cfg.task, cfg.fps, cfg.image_size, cfg.shift, cfg.roll_offset_deg) == ("ureteroscopy", 10, 128, None, None)
+    assert (cfg.task, cfg.fps, cfg.image_size, cfg.shift, cfg.roll_offset_deg) == (
+        "ureteroscopy",
+        10,
+        128,
+        None,
+        None,
+    )
     assert cfg.gym_id == "lerobot_env_endoscope/Endoscope-v0"
 
 
@@ -63,22 +74,35 @@ def test_episode_length_and_gym_kwargs(task):
     assert cfg.gym_kwargs["max_episode_steps"] == SPECS[task].max_steps
     cfg = EndoscopeEnvConfig(task=task, episode_length=42, shift=SHIFTS[0], roll_offset_deg=10.0)
     assert cfg.gym_kwargs == {
-        "task": task, "image_size": 128, "shift": SHIFTS[0], "max_episode_steps": 42,
-        "roll_offset_deg": 10.0, "render_mode": "rgb_array", "instruction_target": None,
+        "task": task,
+        "image_size": 128,
+        "shift": SHIFTS[0],
+        "max_episode_steps": 42,
+        "roll_offset_deg": 10.0,
+        "render_mode": "rgb_array",
+        "instruction_target": None,
     }
 
 
 def test_instruction_target_must_be_a_target_of_every_procedure():
-    assert EndoscopeEnvConfig(task="ureteroscopy", instruction_target="upper").gym_kwargs["instruction_target"] == "upper"
+    assert (
+        EndoscopeEnvConfig(task="ureteroscopy", instruction_target="upper").gym_kwargs["instruction_target"]
+        == "upper"
+    )
     assert EndoscopeEnvConfig(task="ureteroscopy", instruction_target="none").instruction_target is None
-    with pytest.raises(ValueError, match=r"--env.instruction_target 'distal' is not a target of ureteroscopy.*upper, middle, lower"):
+    with pytest.raises(
+        ValueError,
+        match=r"--env.instruction_target 'distal' is not a target of ureteroscopy.*upper, middle, lower",
+    ):
         EndoscopeEnvConfig(task="ureteroscopy", instruction_target="distal")
     with pytest.raises(ValueError, match=r"not a target of ercp.*major"):
         EndoscopeEnvConfig(task="ureteroscopy,ercp", instruction_target="lower")
 
 
 def test_unknown_task_and_shift_are_rejected_early():
-    with pytest.raises(ValueError, match=r"Unknown endoscope task 'colonoscopy'.*ureteroscopy, esophagoscopy, ercp"):
+    with pytest.raises(
+        ValueError, match=r"Unknown endoscope task 'colonoscopy'.*ureteroscopy, esophagoscopy, ercp"
+    ):
         EndoscopeEnvConfig(task="colonoscopy")
     with pytest.raises(ValueError, match=r"Unknown zero-shot shift 'fog'.*reflectance"):
         EndoscopeEnvConfig(shift="fog")
@@ -186,8 +210,14 @@ def test_cli_help_lists_endoscope(monkeypatch, capsys):
 
 def test_cli_unknown_task_fails_clearly(monkeypatch):
     # eval_main is what lerobot-eval's main calls after setting up logging (not done here: it is global).
-    ended = _lerobot("lerobot-eval", "eval_main", monkeypatch, "--env.type=endoscope", "--env.task=colonoscopy",
-                     "--policy.type=lumen_servo")
+    ended = _lerobot(
+        "lerobot-eval",
+        "eval_main",
+        monkeypatch,
+        "--env.type=endoscope",
+        "--env.task=colonoscopy",
+        "--policy.type=lumen_servo",
+    )
     chain, err = [], ended
     while err is not None:  # draccus wraps the config's own ValueError
         chain.append(str(err))
@@ -206,9 +236,17 @@ def test_lerobot_eval_several_procedures_with_outcome_log_and_video(tmp_path):
     LeRobot's plugin discovery: the one such run CI keeps (the others are `slow`)."""
     out, log = tmp_path / "eval", tmp_path / "outcomes.jsonl"
     res = _cli(
-        "lerobot-eval", "--policy.type=lumen_servo", "--policy.device=cpu", "--env.type=endoscope",
-        "--env.task=ureteroscopy,ercp", "--env.episode_length=15", f"--env.outcome_log={log}",
-        "--eval.n_episodes=2", "--eval.batch_size=1", "--seed=1000", f"--output_dir={out}",
+        "lerobot-eval",
+        "--policy.type=lumen_servo",
+        "--policy.device=cpu",
+        "--env.type=endoscope",
+        "--env.task=ureteroscopy,ercp",
+        "--env.episode_length=15",
+        f"--env.outcome_log={log}",
+        "--eval.n_episodes=2",
+        "--eval.batch_size=1",
+        "--seed=1000",
+        f"--output_dir={out}",
     )
     assert res.returncode == 0, res.stderr[-4000:]
     info = json.loads((out / "eval_info.json").read_text())
@@ -224,11 +262,16 @@ def test_lerobot_eval_several_procedures_with_outcome_log_and_video(tmp_path):
         assert video.is_file() and video.stat().st_size > 1000 and str(video) in overall["video_paths"]
     records = [json.loads(line) for line in log.read_text().splitlines()]
     assert [(r["task"], r["seed"]) for r in records] == [
-        ("ureteroscopy", 1000), ("ureteroscopy", 1001), ("ercp", 1000), ("ercp", 1001)
+        ("ureteroscopy", 1000),
+        ("ureteroscopy", 1001),
+        ("ercp", 1000),
+        ("ercp", 1001),
     ]
     for r, success in zip(records, per_task[0] + per_task[1], strict=True):
         assert r["is_success"] == success and (r["outcome"] == "success") == success
-        assert r["outcome"] in ("success", "lumen_loss", "wall_impaction", "timeout") and 1 <= r["steps"] <= 15
+        assert (
+            r["outcome"] in ("success", "lumen_loss", "wall_impaction", "timeout") and 1 <= r["steps"] <= 15
+        )
         assert r["phase"] in ("entrance", "traversal", "localization")  # where the episode ended
     # The instructed target of each episode: what the env draws from that seed.
     for r in records:
@@ -272,17 +315,27 @@ def test_outcome_log_of_an_earlier_run_is_refused_not_appended_to(tmp_path):
         dataclasses.replace(cfg, outcome_log=str(tmp_path)).create_envs(n_envs=1)
 
 
-@pytest.mark.parametrize("kw,message", [
-    ({"image_size": 16}, r"--env.image_size must be an int in \[32, 1024\] pixels, got 16"),
-    ({"image_size": 2048}, r"--env.image_size must be an int in \[32, 1024\] pixels, got 2048"),
-    ({"roll_offset_deg": float("nan")}, r"--env.roll_offset_deg must be a finite angle"),
-    ({"roll_offset_deg": float("inf")}, r"--env.roll_offset_deg must be a finite angle"),
-    ({"episode_length": 0}, r"--env.episode_length must be >= 1 or None, got 0"),
-])
+@pytest.mark.parametrize(
+    "kw,message",
+    [
+        ({"image_size": 16}, r"--env.image_size must be an int in \[32, 1024\] pixels, got 16"),
+        ({"image_size": 2048}, r"--env.image_size must be an int in \[32, 1024\] pixels, got 2048"),
+        ({"roll_offset_deg": float("nan")}, r"--env.roll_offset_deg must be a finite angle"),
+        ({"roll_offset_deg": float("inf")}, r"--env.roll_offset_deg must be a finite angle"),
+        ({"episode_length": 0}, r"--env.episode_length must be >= 1 or None, got 0"),
+    ],
+)
 def test_config_refuses_what_the_env_refuses(kw, message):
     with pytest.raises(ValueError, match=message):
         EndoscopeEnvConfig(task="ercp", **kw)
-    env_kw = {"image_size": kw["image_size"]} if "image_size" in kw else {
-        "roll_offset_deg": kw["roll_offset_deg"]} if "roll_offset_deg" in kw else {"max_episode_steps": 0}
-    with pytest.raises(ValueError, match=r"image_size must be an int|roll_offset_deg must be a finite|max_episode_steps"):
+    env_kw = (
+        {"image_size": kw["image_size"]}
+        if "image_size" in kw
+        else {"roll_offset_deg": kw["roll_offset_deg"]}
+        if "roll_offset_deg" in kw
+        else {"max_episode_steps": 0}
+    )
+    with pytest.raises(
+        ValueError, match=r"image_size must be an int|roll_offset_deg must be a finite|max_episode_steps"
+    ):
         EndoscopeEnv("ercp", **env_kw)

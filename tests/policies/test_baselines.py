@@ -145,7 +145,12 @@ def collate(dataset, indices) -> dict:
 
 def run_cli(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [str(BIN / args[0]), *args[1:]], capture_output=True, text=True, timeout=timeout, env=CLI_ENV, cwd=REPO
+        [str(BIN / args[0]), *args[1:]],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=CLI_ENV,
+        cwd=REPO,
     )
 
 
@@ -173,7 +178,8 @@ def endomotion_root(tmp_path_factory) -> Path:
                     schema.ACTION: rng.uniform(-1, 1, 3).astype(np.float32),
                     schema.ACTION_BINS: rng.integers(0, 9, 3).astype(np.float32),
                     schema.ACTION_VALID: np.ones(3, np.float32),
-                    schema.TARGET_OBB: np.array([0.5, 0.5, 0.2, 0.1, 0.3], np.float32) * 7.0,  # far off any norm
+                    schema.TARGET_OBB: np.array([0.5, 0.5, 0.2, 0.1, 0.3], np.float32)
+                    * 7.0,  # far off any norm
                     schema.TARGET_VALID: np.array([frame % 2], np.float32),
                     schema.PHASE: np.array([min(frame // 8, 2)], np.float32),
                     schema.PROCEDURE: np.array([episode], np.int64),
@@ -260,9 +266,10 @@ def test_config_parses_to_policy_without_supervision_inputs(name, endomotion_roo
     cfg = parse_train_config(name, f"--dataset.root={endomotion_root}")
     policy = cfg.policy
     assert policy.type == EXPECTED_TYPE[name]
-    assert type(policy).__name__ == {"diffusion": "DiffusionConfig", "act": "ACTConfig", "pi05": "PI05Config"}[
-        policy.type
-    ]
+    assert (
+        type(policy).__name__
+        == {"diffusion": "DiffusionConfig", "act": "ACTConfig", "pi05": "PI05Config"}[policy.type]
+    )
     assert cfg.dataset.repo_id == "endowam/endomotion" and cfg.dataset.root == str(endomotion_root)
     assert cfg.env.type == "endoscope" and cfg.env.image_size == IMAGE_SIZE
     assert cfg.env_eval_freq > 0 and cfg.eval.n_episodes > 0
@@ -306,8 +313,13 @@ def test_without_declared_inputs_make_policy_would_feed_the_labels(endomotion_ro
 
 
 ENDOWAM_CONFIGS = {
-    "endowam_small.json": "fg", "endowam_cg.json": "cg", "endowam_fg_gen.json": "fg_gen",
-    "endowam_eg.json": "eg", "endowam_none.json": "none", "endowam_noaug.json": "fg", "endowam_cosmos2b.json": "fg",
+    "endowam_small.json": "fg",
+    "endowam_cg.json": "cg",
+    "endowam_fg_gen.json": "fg_gen",
+    "endowam_eg.json": "eg",
+    "endowam_none.json": "none",
+    "endowam_noaug.json": "fg",
+    "endowam_cosmos2b.json": "fg",
 }
 
 
@@ -391,7 +403,12 @@ def test_diffusion_trains_two_steps_with_lerobot_train(endomotion_root, tmp_path
     ):
         assert (model_dir / f).is_file(), f
     assert list(model_dir.glob("policy_preprocessor_step_*_normalizer_processor.safetensors"))
-    for f in ("training_step.json", "optimizer_state.safetensors", "scheduler_state.json", "rng_state.safetensors"):
+    for f in (
+        "training_step.json",
+        "optimizer_state.safetensors",
+        "scheduler_state.json",
+        "rng_state.safetensors",
+    ):
         assert (ckpt / "training_state" / f).is_file(), f
     assert (out / "checkpoints" / "last").resolve() == ckpt.resolve()
     assert json.loads((ckpt / "training_state" / "training_step.json").read_text())["step"] == 2

@@ -31,7 +31,10 @@ def grid_positions(grid: tuple[int, int, int], dim: int, device: torch.device) -
     target sits in the image is what the steering depends on, so readers of H add this."""
     t, h, w = grid
     tt, yy, xx = torch.meshgrid(
-        torch.arange(t, device=device), torch.arange(h, device=device), torch.arange(w, device=device), indexing="ij"
+        torch.arange(t, device=device),
+        torch.arange(h, device=device),
+        torch.arange(w, device=device),
+        indexing="ij",
     )
     return position_code(tt.flatten(), yy.flatten(), xx.flatten(), dim)
 
@@ -88,7 +91,9 @@ class ContextProjection(nn.Module):
         if self.fine is None:
             return x
         if feats.latent is None:
-            raise ValueError("this reader was built with fine_tokens=True but H came without the current frame's latent")
+            raise ValueError(
+                "this reader was built with fine_tokens=True but H came without the current frame's latent"
+            )
         return torch.cat([x, self.fine(feats.latent.to(x.dtype), feats.grid, feats.latent_frame)], dim=1)
 
 
@@ -146,7 +151,9 @@ class ActionExpert(nn.Module):
         if self.region_proj is None:
             return q
         if region is None:
-            raise ValueError("this action expert was built with map_conditioning=True but got no region summary")
+            raise ValueError(
+                "this action expert was built with map_conditioning=True but got no region summary"
+            )
         return q + self.region_proj(region.to(self.queries.dtype))[:, None].to(q.dtype)
 
     def forward(self, feats: Features, state: Tensor | None = None, region: Tensor | None = None) -> Tensor:
@@ -175,7 +182,9 @@ class ActionExpert(nn.Module):
             )
             x = x + layer.dropout2(h)
             maps.append(w)
-            x = x + layer.dropout3(layer.linear2(layer.dropout(layer.activation(layer.linear1(layer.norm3(x))))))
+            x = x + layer.dropout3(
+                layer.linear2(layer.dropout(layer.activation(layer.linear1(layer.norm3(x)))))
+            )
         if self.blocks.norm is not None:
             x = self.blocks.norm(x)
         return self.head(x).unflatten(-1, (len(AXES), self.n_bins)), maps

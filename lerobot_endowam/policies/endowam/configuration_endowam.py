@@ -322,7 +322,9 @@ class EndoWAMConfig(PreTrainedConfig):
     crop_size: int | None = None
     grounding_tokens: int = 16
     grounding_steps: int = 1000
-    eg_source: str = "detector"  # "detector" (train and inference) | "annotation" (train; detector at inference)
+    eg_source: str = (
+        "detector"  # "detector" (train and inference) | "annotation" (train; detector at inference)
+    )
 
     # Losses: L = L_action + lambda_video L_video + lambda_ground L_ground.
     lambda_video: float = 0.5
@@ -385,7 +387,10 @@ class EndoWAMConfig(PreTrainedConfig):
         for kind in ("VISUAL", "ACTION"):
             # Images must reach the encoders in [0, 1]; bin centres are already the env's units.
             mode = NormalizationMode(self.normalization_mapping.get(kind, NormalizationMode.IDENTITY))
-            need(mode is NormalizationMode.IDENTITY, f"normalization_mapping[{kind!r}] must be IDENTITY, got {mode}")
+            need(
+                mode is NormalizationMode.IDENTITY,
+                f"normalization_mapping[{kind!r}] must be IDENTITY, got {mode}",
+            )
         need(self.variant in VARIANTS, f"variant must be one of {VARIANTS}, got {self.variant!r}")
         need(self.encoder in ENCODERS, f"encoder must be one of {ENCODERS}, got {self.encoder!r}")
         need(
@@ -403,7 +408,10 @@ class EndoWAMConfig(PreTrainedConfig):
             f"n_action_steps must be in [1, chunk_size={self.chunk_size}], got {self.n_action_steps}",
         )
         need(0.0 < self.tau_v <= 1.0, f"tau_v must be in (0, 1], got {self.tau_v}")
-        need(0.0 <= self.cond_timestep < self.tau_v, f"cond_timestep must be in [0, tau_v), got {self.cond_timestep}")
+        need(
+            0.0 <= self.cond_timestep < self.tau_v,
+            f"cond_timestep must be in [0, tau_v), got {self.cond_timestep}",
+        )
         need(self.n_future_latents >= 1, f"n_future_latents must be >= 1, got {self.n_future_latents}")
         need(self.future_stride >= 1, f"future_stride must be >= 1, got {self.future_stride}")
         need(
@@ -455,7 +463,10 @@ class EndoWAMConfig(PreTrainedConfig):
             0.0 < self.video_batch_fraction <= 1.0,
             f"video_batch_fraction must be in (0, 1], got {self.video_batch_fraction}",
         )
-        need(self.video_tau_sampling in ("logit_normal", "uniform"), f"video_tau_sampling: {self.video_tau_sampling!r}")
+        need(
+            self.video_tau_sampling in ("logit_normal", "uniform"),
+            f"video_tau_sampling: {self.video_tau_sampling!r}",
+        )
         need(
             self.eg_source in ("detector", "annotation"),
             f"eg_source must be detector|annotation, got {self.eg_source!r}",
@@ -489,7 +500,9 @@ class EndoWAMConfig(PreTrainedConfig):
     @property
     def text_dim(self) -> int:
         kw = self.transformer_kwargs
-        return int(kw["crossattn_proj_in_channels"] if kw.get("use_crossattn_projection") else kw["text_embed_dim"])
+        return int(
+            kw["crossattn_proj_in_channels"] if kw.get("use_crossattn_projection") else kw["text_embed_dim"]
+        )
 
     @property
     def frame_offsets(self) -> list[int]:
@@ -505,15 +518,34 @@ class EndoWAMConfig(PreTrainedConfig):
 
     @property
     def uses_target_annotations(self) -> bool:
-        return (self.variant in VARIANTS_NEEDING_TARGETS or (self.variant == "eg" and self.eg_source == "annotation")
-                or self.lambda_box > 0 or self.lambda_region_map > 0)
+        return (
+            self.variant in VARIANTS_NEEDING_TARGETS
+            or (self.variant == "eg" and self.eg_source == "annotation")
+            or self.lambda_box > 0
+            or self.lambda_region_map > 0
+        )
 
     def architecture(self) -> dict[str, str]:
         """What the weights' meaning depends on; stored in model.safetensors and checked on load."""
         inputs = {k: list(v.shape) for k, v in sorted((self.input_features or {}).items())}
-        fields = ("preset", "variant", "encoder", "text_encoder", "image_key", "image_size", "chunk_size",
-                  "n_bins", "use_state", "feature_block", "n_future_latents", "lora_rank", "expert_dim",
-                  "expert_layers", "crop_size", "grounding_tokens")  # fmt: skip
+        fields = (
+            "preset",
+            "variant",
+            "encoder",
+            "text_encoder",
+            "image_key",
+            "image_size",
+            "chunk_size",
+            "n_bins",
+            "use_state",
+            "feature_block",
+            "n_future_latents",
+            "lora_rank",
+            "expert_dim",
+            "expert_layers",
+            "crop_size",
+            "grounding_tokens",
+        )
         arch = {name: json.dumps(getattr(self, name)) for name in fields}
         arch["transformer"] = json.dumps(self.transformer_kwargs, sort_keys=True)
         arch["input_features"] = json.dumps(inputs, sort_keys=True)
@@ -545,29 +577,39 @@ class EndoWAMConfig(PreTrainedConfig):
 
     def get_optimizer_preset(self) -> EndoWAMAdamWConfig:
         return EndoWAMAdamWConfig(
-            lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay, grad_clip_norm=self.optimizer_grad_clip_norm,
+            lr=self.optimizer_lr,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
             fused=self.optimizer_fused,
         )
 
     def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
         # LeRobot scales warmup and decay down to --steps when a run is shorter than the decay.
         return CosineDecayWithWarmupSchedulerConfig(
-            num_warmup_steps=self.scheduler_warmup_steps, num_decay_steps=self.scheduler_decay_steps,
-            peak_lr=self.optimizer_lr, decay_lr=self.scheduler_decay_lr,
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.scheduler_decay_lr,
         )
 
     def set_dataset_feature_metadata(self, dataset_features: dict[str, dict]) -> None:
         """Called by `make_policy` with the dataset's features: drop the supervision labels from
         the model inputs and check the dataset has what this variant trains on."""
-        self.input_features = {k: v for k, v in (self.input_features or {}).items() if k not in SUPERVISION_KEYS}
+        self.input_features = {
+            k: v for k, v in (self.input_features or {}).items() if k not in SUPERVISION_KEYS
+        }
         missing = [k for k in (ACTION,) if k not in dataset_features]
         if self.uses_target_annotations:
             missing += [k for k in (TARGET_OBB, TARGET_VALID) if k not in dataset_features]
         if missing:
             needs = [f"variant {self.variant!r} (--policy.variant=none needs none)"] * (
-                self.variant in VARIANTS_NEEDING_TARGETS)
-            needs += [f"{name} > 0 (--policy.{name}=0)" for name in ("lambda_box", "lambda_region_map")
-                      if getattr(self, name) > 0]  # fmt: skip
+                self.variant in VARIANTS_NEEDING_TARGETS
+            )
+            needs += [
+                f"{name} > 0 (--policy.{name}=0)"
+                for name in ("lambda_box", "lambda_region_map")
+                if getattr(self, name) > 0
+            ]
             if self.variant == "eg" and self.eg_source == "annotation":
                 needs.append("eg_source='annotation' (--policy.eg_source=detector)")
             hint = f"; the target boxes are read by {', '.join(needs)}" if needs else ""

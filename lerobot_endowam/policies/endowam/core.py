@@ -59,9 +59,15 @@ def build_world_model(cfg: EndoWAMConfig) -> WorldModel:
     transformer = load_transformer(cfg.transformer_kwargs, path, rev, dtype)
     if cfg.lora_rank > 0:
         add_lora(transformer, cfg.lora_rank, cfg.lora_alpha, cfg.lora_targets)
-    backbone = CosmosBackbone(transformer, fps=cfg.rope_fps, gradient_checkpointing=cfg.gradient_checkpointing,
-                              frame_modulation=cfg.frame_modulation)
-    encoder = BlockDCTEncoder() if cfg.encoder == "dct" else WanVAEEncoder(load_vae(cfg.vae, path, rev, dtype))
+    backbone = CosmosBackbone(
+        transformer,
+        fps=cfg.rope_fps,
+        gradient_checkpointing=cfg.gradient_checkpointing,
+        frame_modulation=cfg.frame_modulation,
+    )
+    encoder = (
+        BlockDCTEncoder() if cfg.encoder == "dct" else WanVAEEncoder(load_vae(cfg.vae, path, rev, dtype))
+    )
     if encoder.z_dim + 1 != int(cfg.transformer_kwargs["in_channels"]):
         raise ValueError(
             f"The transformer takes {cfg.transformer_kwargs['in_channels']} input channels but the {cfg.encoder} "
@@ -126,21 +132,32 @@ class EndoWAM(nn.Module):
         state_dim = config.input_features[OBS_STATE].shape[0] if config.use_state else None
         latent_dim = self.world_model.encoder.z_dim if config.fine_tokens else None
         self.action_expert = ActionExpert(
-            self.world_model.dim, config.chunk_size, config.n_bins, config.expert_dim, config.expert_layers,
-            config.expert_heads, config.expert_dropout, state_dim, latent_dim,
+            self.world_model.dim,
+            config.chunk_size,
+            config.n_bins,
+            config.expert_dim,
+            config.expert_layers,
+            config.expert_heads,
+            config.expert_dropout,
+            state_dim,
+            latent_dim,
             len(MAP_SUMMARY) if config.map_conditioning else None,
-        )  # fmt: skip
+        )
         # With `state_in_world_model`: the state as one more token of the DiT's text context.
         text_width = int(config.transformer_kwargs["text_embed_dim"])
         self.state_context = nn.Linear(state_dim, text_width) if config.state_in_world_model else None
         self.grounding = self._build_grounding()
         # Training only, like the grounding branch: the current task region's box regressed from
         # what the action expert reads (H, and the fine tokens with `fine_tokens`).
-        self.box_head = OBBHead(self.world_model.dim, 1, latent_dim=latent_dim) if config.lambda_box > 0 else None
+        self.box_head = (
+            OBBHead(self.world_model.dim, 1, latent_dim=latent_dim) if config.lambda_box > 0 else None
+        )
         # The same region as a dense map on H's current-frame tokens: training only, unless the
         # action expert reads it (`map_conditioning`).
         patch = int(config.transformer_kwargs["patch_size"][1])
-        self.region_map_head = RegionMapHead(self.world_model.dim, patch) if config.lambda_region_map > 0 else None
+        self.region_map_head = (
+            RegionMapHead(self.world_model.dim, patch) if config.lambda_region_map > 0 else None
+        )
         weights = config.action_class_weights or [[1.0] * config.n_bins for _ in AXES]
         self.register_buffer("class_weights", torch.tensor(weights, dtype=torch.float32), persistent=False)
         self._delta = config.observation_delta_indices
@@ -182,7 +199,9 @@ class EndoWAM(nn.Module):
         feats, _ = self._features(batch, training=False)
         return feats, self._state(batch)
 
-    def action_logits(self, feats: Features, state: Tensor | None = None, region_map: Tensor | None = None) -> Tensor:
+    def action_logits(
+        self, feats: Features, state: Tensor | None = None, region_map: Tensor | None = None
+    ) -> Tensor:
         """The action expert on H (and the state, and with `map_conditioning` the region map's summary):
         (B, chunk_size, 3, n_bins) logits. region_map: the map's logits when the caller has them
         already (training), else predicted here."""
@@ -197,7 +216,9 @@ class EndoWAM(nn.Module):
             region_map = self.region_map_head.predict(feats)
         return map_summary(region_map.detach())
 
-    def conditioning(self, batch: dict[str, Any], training: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
+    def conditioning(
+        self, batch: dict[str, Any], training: bool = False
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
         """Clean conditioning latents (B, C, n_cond, h, w) and the text context of the batch."""
         cfg, wm = self.config, self.world_model
         frames = batch[cfg.image_key]
@@ -211,7 +232,9 @@ class EndoWAM(nn.Module):
             token = self.state_context(self._state(batch).to(self.state_context.weight.dtype))[:, None]
             context = torch.cat([context, token.to(context.dtype)], dim=1)
             if context_mask is not None:
-                context_mask = torch.cat([context_mask, context_mask.new_ones(context_mask.shape[0], 1)], dim=1)
+                context_mask = torch.cat(
+                    [context_mask, context_mask.new_ones(context_mask.shape[0], 1)], dim=1
+                )
         return cond, context, context_mask
 
     def _features(self, batch: dict[str, Any], training: bool) -> tuple[Features, tuple]:
@@ -275,7 +298,9 @@ class EndoWAM(nn.Module):
         if p == 0 or region_map is None:
             return region_map
         seen = per_frame(batch, TARGET_VALID)[:, 0] > 0.5
-        return with_annotated_region(region_map, batch[TARGET_OBB][:, 0], seen & (torch.rand(seen.shape, device=seen.device) < p))
+        return with_annotated_region(
+            region_map, batch[TARGET_OBB][:, 0], seen & (torch.rand(seen.shape, device=seen.device) < p)
+        )
 
     def video_loss(
         self, frames: Tensor, pad: Tensor, conditioning: tuple, targets: tuple | None
@@ -316,7 +341,9 @@ class EndoWAM(nn.Module):
             z_target = self._encode_crops(target_frames, obb, self.config.crop_size)
         return self.grounding(feats, z_target, u)
 
-    def velocity_error(self, x0: Tensor, cond: Tensor, context: Tensor, context_mask: Tensor | None) -> Tensor:
+    def velocity_error(
+        self, x0: Tensor, cond: Tensor, context: Tensor, context_mask: Tensor | None
+    ) -> Tensor:
         """Rectified flow: x_tau = (1 - tau) x0 + tau eps, target velocity eps - x0; per-latent MSE."""
         b = x0.shape[0]
         if self.config.video_tau_sampling == "logit_normal":
@@ -336,7 +363,9 @@ class EndoWAM(nn.Module):
             boxes = torch.where(ok[:, None], obb.to(boxes), boxes)
         return boxes
 
-    def _future_targets(self, batch: dict[str, Any], frames: Tensor, pad: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def _future_targets(
+        self, batch: dict[str, Any], frames: Tensor, pad: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """Grounding supervision at the target offsets: frames (B, n, 3, H, W), boxes (B, n, 5) and
         u_n (B, n) = target detected in that frame and the frame inside the episode."""
         idx = [self._delta.index(o) for o in self.config.target_offsets]
@@ -348,7 +377,6 @@ class EndoWAM(nn.Module):
         b, n = frames.shape[:2]
         crops = crop_obb(frames.flatten(0, 1), obb.flatten(0, 1), size)
         return self.world_model.encoder.encode_images(crops).unflatten(0, (b, n)).transpose(1, 2)
-
 
     def _state(self, batch: dict[str, Any]) -> Tensor | None:
         if not self.config.use_state:

@@ -68,7 +68,9 @@ def detector_boxes(images: Tensor, min_side: float = 0.25) -> Tensor:
     use_t = det.target_visible[:, None]
     xy = torch.where(use_t, det.target_xy, det.lumen_xy)  # normalised, y up, half height = 1
     radius = torch.where(det.target_visible, det.target_radius, det.lumen_radius)
-    side = (3.0 * radius).clamp_min(2 * min_side) / 2.0  # image fraction: 1.5 x the blob diameter, >= min_side
+    side = (3.0 * radius).clamp_min(
+        2 * min_side
+    ) / 2.0  # image fraction: 1.5 x the blob diameter, >= min_side
     cx = 0.5 + xy[:, 0] * (images.shape[-2] / images.shape[-1]) / 2.0
     cy = 0.5 - xy[:, 1] / 2.0
     zeros = torch.zeros_like(cx)
@@ -210,7 +212,9 @@ class Resampler(nn.Module):
         self.queries = nn.Parameter(torch.randn(n_tokens, dim) * 0.02)
         self.norm = nn.LayerNorm(dim)
         self.attn = nn.MultiheadAttention(dim, max(1, dim // 32), batch_first=True)
-        self.ff = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
+        self.ff = nn.Sequential(
+            nn.LayerNorm(dim), nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim)
+        )
 
     def forward(self, feats: Features) -> Tensor:
         kv = self.context(feats)
@@ -243,7 +247,9 @@ class GroundingDiT(nn.Module):
         z_s = ab.sqrt() * z_target + (1 - ab).sqrt() * eps
         context = self.resampler(feats)
         t = (s.float() / self.steps).view(b, 1, n, 1, 1)
-        eps_hat = self.denoiser(hidden_states=z_s, timestep=t, encoder_hidden_states=context, return_dict=False)[0]
+        eps_hat = self.denoiser(
+            hidden_states=z_s, timestep=t, encoder_hidden_states=context, return_dict=False
+        )[0]
         per_frame = (eps_hat.float() - eps).pow(2).mean(dim=(1, 3, 4))  # (B, N)
         return (per_frame * valid).sum() / valid.sum().clamp_min(1.0)
 
@@ -252,7 +258,9 @@ class OBBHead(nn.Module):
     """CG variant: one query per future frame reads H and regresses its box (6 numbers). Also the
     current-region box head (`lambda_box`), which reads what the action expert reads."""
 
-    def __init__(self, context_dim: int, n_frames: int, dim: int = 128, latent_dim: int | None = None) -> None:
+    def __init__(
+        self, context_dim: int, n_frames: int, dim: int = 128, latent_dim: int | None = None
+    ) -> None:
         super().__init__()
         self.resampler = Resampler(context_dim, dim, n_frames, latent_dim)
         self.out = nn.Linear(dim, 6)
@@ -269,6 +277,16 @@ class OBBHead(nn.Module):
 
 
 __all__ = [
-    "MAP_SUMMARY", "GroundingDiT", "OBBHead", "RegionMapHead", "annotated_map_logits", "box_occupancy", "crop_obb",
-    "detector_boxes", "map_centre", "map_summary", "obb_regression_target", "with_annotated_region",
+    "MAP_SUMMARY",
+    "GroundingDiT",
+    "OBBHead",
+    "RegionMapHead",
+    "annotated_map_logits",
+    "box_occupancy",
+    "crop_obb",
+    "detector_boxes",
+    "map_centre",
+    "map_summary",
+    "obb_regression_target",
+    "with_annotated_region",
 ]

@@ -93,7 +93,9 @@ class EndoWAMPolicy(PreTrainedPolicy):
     _no_split_modules = ["CosmosTransformerBlock", "TransformerDecoderLayer"]
     _fsdp_wrap_modules = _no_split_modules
 
-    def __init__(self, config: EndoWAMConfig, dataset_stats: Any = None, dataset_meta: Any = None, **kwargs: Any):
+    def __init__(
+        self, config: EndoWAMConfig, dataset_stats: Any = None, dataset_meta: Any = None, **kwargs: Any
+    ):
         # make_policy passes dataset_stats= and dataset_meta=; the stats live in the processor.
         super().__init__(config)
         config.validate_features()
@@ -107,7 +109,8 @@ class EndoWAMPolicy(PreTrainedPolicy):
             logging.warning(
                 "EndoWAM use_amp on a CPU without bfloat16 arithmetic (no AVX512-BF16/AMX; this one: %s): torch "
                 "emulates bfloat16 here, which makes training and evaluation several times slower than float32. "
-                "Set --policy.use_amp=false on this machine.", torch.backends.cpu.get_cpu_capability(),
+                "Set --policy.use_amp=false on this machine.",
+                torch.backends.cpu.get_cpu_capability(),
             )
         if config.compile_model:
             self.model.compile_blocks(config.compile_mode)
@@ -203,7 +206,9 @@ class EndoWAMPolicy(PreTrainedPolicy):
         with self.precision():
             return self.model.features(batch)
 
-    def conditioning(self, batch: dict[str, Any], training: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
+    def conditioning(
+        self, batch: dict[str, Any], training: bool = False
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
         """Clean conditioning latents (B, C, n_cond, h, w) and the text context of the batch."""
         self._check_observation(batch, state=self.config.state_in_world_model)  # the DiT reads it then
         with self.precision():
@@ -274,7 +279,9 @@ class EndoWAMPolicy(PreTrainedPolicy):
     def _require(batch: dict[str, Any], keys: list[str]) -> None:
         missing = [k for k in keys if k not in batch]
         if missing:
-            raise ValueError(f"EndoWAM training batch lacks {missing}: train on an EndoMotion dataset (schema.py).")
+            raise ValueError(
+                f"EndoWAM training batch lacks {missing}: train on an EndoMotion dataset (schema.py)."
+            )
 
     # --- checkpoints ---------------------------------------------------------------------------
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
@@ -312,7 +319,9 @@ class EndoWAMPolicy(PreTrainedPolicy):
         expected = {k: v for k, v in model.state_dict().items() if k not in model._frozen_keys}
         missing = sorted(set(expected) - set(state))
         unexpected = sorted(set(state) - set(expected))
-        shapes = sorted(k for k in set(expected) & set(state) if tuple(expected[k].shape) != tuple(state[k].shape))
+        shapes = sorted(
+            k for k in set(expected) & set(state) if tuple(expected[k].shape) != tuple(state[k].shape)
+        )
         if missing or unexpected or shapes:
             raise RuntimeError(
                 f"{model_file} does not fit this EndoWAM model: {len(missing)} missing keys {missing[:5]}, "
@@ -342,7 +351,9 @@ class EndoWAMPolicy(PreTrainedPolicy):
         ours = self.config.architecture()
         diff = [name for name in sorted(set(saved) | set(ours)) if saved.get(name) != ours.get(name)]
         if diff:
-            lines = "; ".join(f"{n}: checkpoint {_short(saved.get(n))} vs config {_short(ours.get(n))}" for n in diff)
+            lines = "; ".join(
+                f"{n}: checkpoint {_short(saved.get(n))} vs config {_short(ours.get(n))}" for n in diff
+            )
             raise RuntimeError(
                 f"The checkpoint {model_file} was trained with another EndoWAM architecture ({lines}). "
                 "Load it with its own config (--policy.path=<checkpoint>/pretrained_model, or "

@@ -157,4 +157,6 @@ class LumenServoConfig(PreTrainedConfig):
         self.resolved_image_key  # noqa: B018  (raises on a bad image_key)
         act = self.action_feature
         if act is None or act.type is not FeatureType.ACTION or tuple(act.shape) != (3,):
-            raise ValueError(f"lumen_servo outputs a 3-DoF action, got output features {self.output_features}")
+            raise ValueError(
+                f"lumen_servo outputs a 3-DoF action, got output features {self.output_features}"
+            )

@@ -45,8 +45,14 @@ def command(det: Detection, cfg: LumenServoConfig, bend_rad: np.ndarray | None =
     for i in range(out.shape[0]):
         if t_vis[i]:
             dx, dy = t_xy[i]
-            out[i] = steer(dx, dy, float(t_rad[i]), advance=bool(t_rad[i] < cfg.target_hold_radius),
-                           bend_rad=float(bends[i]), **kw)
+            out[i] = steer(
+                dx,
+                dy,
+                float(t_rad[i]),
+                advance=bool(t_rad[i] < cfg.target_hold_radius),
+                bend_rad=float(bends[i]),
+                **kw,
+            )
         elif l_vis[i]:
             dx, dy = l_xy[i]
             out[i] = steer(dx, dy, 0.0, advance=True, bend_rad=float(bends[i]), **kw)

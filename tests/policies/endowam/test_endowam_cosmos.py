@@ -64,13 +64,19 @@ def save_tiny_qwen(root: Path) -> None:
     PreTrainedTokenizerFast(
         tokenizer_object=tok, pad_token="<pad>", unk_token="<unk>", chat_template=template
     ).save_pretrained(root / "tokenizer")
-    text = {"vocab_size": 64, "hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2,
-            "num_attention_heads": 2, "num_key_value_heads": 1,
-            "rope_scaling": {"type": "mrope", "mrope_section": [2, 3, 3]}}  # fmt: skip
+    text = {
+        "vocab_size": 64,
+        "hidden_size": 32,
+        "intermediate_size": 64,
+        "num_hidden_layers": 2,
+        "num_attention_heads": 2,
+        "num_key_value_heads": 1,
+        "rope_scaling": {"type": "mrope", "mrope_section": [2, 3, 3]},
+    }
     vision = {"depth": 1, "hidden_size": 16, "intermediate_size": 32, "num_heads": 2, "out_hidden_size": 32}
-    Qwen2_5_VLForConditionalGeneration(Qwen2_5_VLConfig(text_config=text, vision_config=vision)).save_pretrained(
-        root / "text_encoder"
-    )
+    Qwen2_5_VLForConditionalGeneration(
+        Qwen2_5_VLConfig(text_config=text, vision_config=vision)
+    ).save_pretrained(root / "text_encoder")
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +84,9 @@ def pretrained(tmp_path_factory) -> Path:
     """A local stand-in for nvidia/Cosmos-Predict2.5-2B: diffusers' layout, tiny random weights."""
     root = tmp_path_factory.mktemp("tiny_cosmos")
     torch.manual_seed(0)
-    CosmosTransformer3DModel(**{**PRESETS[PRESET_COSMOS]["transformer"], **TINY}).save_pretrained(root / "transformer")
+    CosmosTransformer3DModel(**{**PRESETS[PRESET_COSMOS]["transformer"], **TINY}).save_pretrained(
+        root / "transformer"
+    )
     AutoencoderKLWan(**TINY_VAE).save_pretrained(root / "vae")
     save_tiny_qwen(root)
     return root
@@ -86,10 +94,18 @@ def pretrained(tmp_path_factory) -> Path:
 
 def tiny_cosmos_config(path: Path | None, **kw) -> EndoWAMConfig:
     params = dict(
-        preset=PRESET_COSMOS, transformer=TINY, vae=TINY_VAE, grounding_dit=TINY_GROUNDING, feature_block=2,
-        text_max_tokens=24, lora_rank=4, crop_size=32, chunk_size=4, n_action_steps=2,
+        preset=PRESET_COSMOS,
+        transformer=TINY,
+        vae=TINY_VAE,
+        grounding_dit=TINY_GROUNDING,
+        feature_block=2,
+        text_max_tokens=24,
+        lora_rank=4,
+        crop_size=32,
+        chunk_size=4,
+        n_action_steps=2,
         world_model_path=None if path is None else str(path),
-    )  # fmt: skip
+    )
     return small_config(SIZE, **{**params, **kw})
 
 
@@ -111,7 +127,9 @@ def synthetic_batch(cfg: EndoWAMConfig, b: int = 2) -> dict:
 def test_2b_preset_is_the_cosmos_predict_2_5_2b_transformer():
     cfg = EndoWAMConfig(device="cpu", preset=PRESET_COSMOS)
     assert (cfg.feature_block, cfg.encoder, cfg.text_encoder, cfg.lora_rank) == (17, "wan-vae", "cosmos", 16)
-    assert cfg.text_dim == 100352 and cfg.observation_delta_indices == list(range(5))  # now + a Wan latent's 4 frames
+    assert cfg.text_dim == 100352 and cfg.observation_delta_indices == list(
+        range(5)
+    )  # now + a Wan latent's 4 frames
     with torch.device("meta"):
         model = CosmosTransformer3DModel(**cfg.transformer_kwargs)
     n = sum(p.numel() for p in model.parameters())
@@ -147,7 +165,11 @@ def test_lora_frozen_vae_and_late_blocks_skipped(pretrained):
     for i, block in enumerate(wm.backbone.transformer.transformer_blocks):
         block.register_forward_hook(lambda *_, i=i: calls.__setitem__(i, calls[i] + 1))
     policy.eval()
-    obs = {schema.IMAGE: batch[schema.IMAGE][:, 0], schema.STATE: batch[schema.STATE][:, 0], "task": batch["task"]}
+    obs = {
+        schema.IMAGE: batch[schema.IMAGE][:, 0],
+        schema.STATE: batch[schema.STATE][:, 0],
+        "task": batch["task"],
+    }
     assert policy.predict_action_chunk(obs).shape == (2, 4, 3)
     assert calls == [1, 1, 1, 0]  # H = block 2; block 3 is never run at inference
 
@@ -195,7 +217,10 @@ def test_preset_numbers_must_match_the_weights(pretrained):
 def test_prompt_embeddings_are_computed_once_per_instruction(pretrained):
     policy = EndoWAMPolicy(tiny_cosmos_config(pretrained))
     text = policy.model.world_model.text
-    obs = {schema.IMAGE: torch.rand(2, 3, SIZE, SIZE), "task": ["reach the kidney stone", "reach the papilla"]}
+    obs = {
+        schema.IMAGE: torch.rand(2, 3, SIZE, SIZE),
+        "task": ["reach the kidney stone", "reach the papilla"],
+    }
     policy.eval()
     policy.predict_action_chunk(obs)
     encoder = text._encoder.text_encoder  # loaded lazily, from <path>/text_encoder
@@ -208,7 +233,9 @@ def test_prompt_embeddings_are_computed_once_per_instruction(pretrained):
     wm = policy.model.world_model
     assert calls == [] and set(wm._context_cache) == set(obs["task"]) and not text._cache
     emb, mask = text(["reach the kidney stone"], "cpu")
-    assert emb.shape == (1, 24, TINY["crossattn_proj_in_channels"]) and mask is None  # padded, unmasked, as Cosmos
+    assert (
+        emb.shape == (1, 24, TINY["crossattn_proj_in_channels"]) and mask is None
+    )  # padded, unmasked, as Cosmos
     text.release()
     policy.predict_action_chunk(obs)  # cached instructions need no encoder
     assert text._encoder is None

@@ -24,12 +24,23 @@ def root(mini_endomotion) -> Path:
 
 def _train_args(root: Path, out: Path, steps: int, batch_size: int) -> list[str]:
     return [
-        "--policy.type=endowam", f"--policy.image_size={SIZE}", "--policy.device=cpu", "--policy.push_to_hub=false",
+        "--policy.type=endowam",
+        f"--policy.image_size={SIZE}",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
         "--policy.optimizer_lr=1e-3",
-        "--dataset.repo_id=local/mini_endomotion", f"--dataset.root={root}", "--dataset.video_backend=pyav",
-        f"--steps={steps}", f"--batch_size={batch_size}", f"--save_freq={steps}", "--log_freq=1", "--num_workers=0",
-        "--seed=0", f"--output_dir={out}", "--wandb.enable=false",
-    ]  # fmt: skip
+        "--dataset.repo_id=local/mini_endomotion",
+        f"--dataset.root={root}",
+        "--dataset.video_backend=pyav",
+        f"--steps={steps}",
+        f"--batch_size={batch_size}",
+        f"--save_freq={steps}",
+        "--log_freq=1",
+        "--num_workers=0",
+        "--seed=0",
+        f"--output_dir={out}",
+        "--wandb.enable=false",
+    ]
 
 
 def _logged(output: str, name: str) -> list[float]:
@@ -42,10 +53,22 @@ def _fail_message(r) -> str:
 
 def test_lerobot_train_eval_resume(root, tmp_path):
     out = tmp_path / "train"
-    env = ["--env.type=endoscope", "--env.task=ureteroscopy", f"--env.image_size={SIZE}", "--env.episode_length=12"]
+    env = [
+        "--env.type=endoscope",
+        "--env.task=ureteroscopy",
+        f"--env.image_size={SIZE}",
+        "--env.episode_length=12",
+    ]
     # One episode (36 frames) so that 30 steps of batch 12 are ~10 epochs: long enough to see the fall.
-    r = run_cli("lerobot-train", *_train_args(root, out, steps=30, batch_size=12), "--dataset.episodes=[0]", *env,
-                "--env_eval_freq=30", "--eval.n_episodes=1", "--eval.batch_size=1")  # fmt: skip
+    r = run_cli(
+        "lerobot-train",
+        *_train_args(root, out, steps=30, batch_size=12),
+        "--dataset.episodes=[0]",
+        *env,
+        "--env_eval_freq=30",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+    )
     assert r.returncode == 0, _fail_message(r)
     log = r.stdout + r.stderr
     action = _logged(log, "action_loss")
@@ -56,16 +79,29 @@ def test_lerobot_train_eval_resume(root, tmp_path):
     assert (ckpt / "model.safetensors").exists() and (ckpt / "policy_preprocessor.json").exists()
 
     ev = tmp_path / "eval"
-    r = run_cli("lerobot-eval", f"--policy.path={ckpt}", *env[:3], "--env.episode_length=20", "--eval.n_episodes=2",
-                "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={ev}")  # fmt: skip
+    r = run_cli(
+        "lerobot-eval",
+        f"--policy.path={ckpt}",
+        *env[:3],
+        "--env.episode_length=20",
+        "--eval.n_episodes=2",
+        "--eval.batch_size=1",
+        "--policy.device=cpu",
+        f"--output_dir={ev}",
+    )
     assert r.returncode == 0, _fail_message(r)
     info = json.loads((ev / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2
     assert list(ev.glob("videos/**/*.mp4"))
 
     # As endowam-benchmark extends a run: --steps and --save_freq over the checkpoint's train config.
-    r = run_cli("lerobot-train", f"--config_path={ckpt / 'train_config.json'}", "--resume=true", "--steps=34",
-                "--save_freq=17")
+    r = run_cli(
+        "lerobot-train",
+        f"--config_path={ckpt / 'train_config.json'}",
+        "--resume=true",
+        "--steps=34",
+        "--save_freq=17",
+    )
     assert r.returncode == 0, _fail_message(r)
     assert (out / "checkpoints" / "000034" / "pretrained_model" / "model.safetensors").exists()
     assert _logged(r.stdout + r.stderr, "action_loss")
@@ -94,10 +130,17 @@ def test_accelerate_launch_two_cpu_processes(root, tmp_path):
     """LeRobot's accelerate path with 2 processes on the CPU: DDP over gloo (torchrun launcher)."""
     out = tmp_path / "ddp"
     r = run_cli(
-        "accelerate", "launch", "--multi_gpu", "--num_processes=2", "--num_machines=1", "--mixed_precision=no",
-        "--dynamo_backend=no", f"--main_process_port={_free_port()}",
-        str(Path(sys.executable).parent / "lerobot-train"), *_train_args(root, out, steps=3, batch_size=2),
-    )  # fmt: skip
+        "accelerate",
+        "launch",
+        "--multi_gpu",
+        "--num_processes=2",
+        "--num_machines=1",
+        "--mixed_precision=no",
+        "--dynamo_backend=no",
+        f"--main_process_port={_free_port()}",
+        str(Path(sys.executable).parent / "lerobot-train"),
+        *_train_args(root, out, steps=3, batch_size=2),
+    )
     assert r.returncode == 0, _fail_message(r)
     log = r.stdout + r.stderr
     assert "Effective batch size: 2 x 2 = 4" in log

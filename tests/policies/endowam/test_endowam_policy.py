@@ -106,7 +106,14 @@ def test_a_few_steps_lower_the_action_loss(root):
     and 0.5 of it for torch seeds 0 and 1); a policy whose gradients do not reach its weights stays
     at the start. The full fit is the slow test below."""
     _, _, losses, info = _fit(root, 20)
-    assert set(info) >= {"action_loss", "video_loss", "ground_loss", "acc_insertion", "acc_roll", "acc_bending"}
+    assert set(info) >= {
+        "action_loss",
+        "video_loss",
+        "ground_loss",
+        "acc_insertion",
+        "acc_roll",
+        "acc_bending",
+    }
     assert sum(losses[-5:]) / 5 < 0.7 * sum(losses[:5]) / 5, losses
 
 
@@ -177,13 +184,28 @@ def test_checkpoint_roundtrip_is_exact(root, tmp_path):
     [
         ({"variant": "cg"}, "variant"),
         ({"use_state": True}, "use_state"),
-        ({"preset": "cosmos-predict2.5-2b", "text_encoder": "hashed", "lora_rank": 0, "feature_block": 1,
-          "transformer": {"num_layers": 2, "num_attention_heads": 2, "attention_head_dim": 16, "text_embed_dim": 32,
-                          "crossattn_proj_in_channels": 32, "encoder_hidden_states_channels": 32, "adaln_lora_dim": 8},
-          "vae": {"base_dim": 8, "dim_mult": [1, 1, 1, 1], "num_res_blocks": 1}}, "preset"),
+        (
+            {
+                "preset": "cosmos-predict2.5-2b",
+                "text_encoder": "hashed",
+                "lora_rank": 0,
+                "feature_block": 1,
+                "transformer": {
+                    "num_layers": 2,
+                    "num_attention_heads": 2,
+                    "attention_head_dim": 16,
+                    "text_embed_dim": 32,
+                    "crossattn_proj_in_channels": 32,
+                    "encoder_hidden_states_channels": 32,
+                    "adaln_lora_dim": 8,
+                },
+                "vae": {"base_dim": 8, "dim_mult": [1, 1, 1, 1], "num_res_blocks": 1},
+            },
+            "preset",
+        ),
     ],
     ids=["other-variant", "other-features", "other-preset"],
-)  # fmt: skip
+)
 def test_mismatching_checkpoint_fails_clearly(tmp_path, change, match):
     small_config(SIZE)
     EndoWAMPolicy(small_config(SIZE)).save_pretrained(tmp_path)
@@ -201,10 +223,14 @@ def test_foreign_or_partial_checkpoint_fails_clearly(tmp_path):
     state = {k: v for k, v in policy.state_dict().items() if not k.startswith("model.action_expert.")}
     arch = {f"endowam.{k}": v for k, v in policy.config.architecture().items()}
     save_file(state, str(tmp_path / "model.safetensors"), metadata=arch)  # no format: the first layout
-    older = "model.safetensors is in EndoWAM checkpoint format 1, an older or unknown one.*reads format 3 only"
+    older = (
+        "model.safetensors is in EndoWAM checkpoint format 1, an older or unknown one.*reads format 3 only"
+    )
     with pytest.raises(RuntimeError, match=older + ".*Download the checkpoint again.*or retrain it"):
         EndoWAMPolicy.from_pretrained(tmp_path)
-    save_file(state, str(tmp_path / "model.safetensors"), metadata={**arch, "endowam.format": CHECKPOINT_FORMAT})
+    save_file(
+        state, str(tmp_path / "model.safetensors"), metadata={**arch, "endowam.format": CHECKPOINT_FORMAT}
+    )
     with pytest.raises(RuntimeError, match="missing keys"):
         EndoWAMPolicy.from_pretrained(tmp_path)
 
@@ -227,15 +253,21 @@ def test_other_checkpoint_formats_are_refused_with_what_to_do(tmp_path):
     old = {k.removeprefix("model."): v for k, v in state.items()}
 
     _rewrite(path, old, metadata, "2")
-    with pytest.raises(RuntimeError, match=r"model\.safetensors is in EndoWAM checkpoint format 2, an older.*format 3 "
-                       r"only\. Download the checkpoint again .*retrain it"):  # fmt: skip
+    with pytest.raises(
+        RuntimeError,
+        match=r"model\.safetensors is in EndoWAM checkpoint format 2, an older.*format 3 "
+        r"only\. Download the checkpoint again .*retrain it",
+    ):
         EndoWAMPolicy.from_pretrained(tmp_path)
     _rewrite(path, old, metadata, CHECKPOINT_FORMAT)
     with pytest.raises(RuntimeError, match=r"missing keys \['model\..*unexpected \['action_expert\."):
         EndoWAMPolicy.from_pretrained(tmp_path)
     _rewrite(path, state, metadata, "4")
-    with pytest.raises(RuntimeError, match="model.safetensors is in EndoWAM checkpoint format 4, newer than the "
-                       "format 3 this lerobot-endowam reads: update lerobot-endowam"):  # fmt: skip
+    with pytest.raises(
+        RuntimeError,
+        match="model.safetensors is in EndoWAM checkpoint format 4, newer than the "
+        "format 3 this lerobot-endowam reads: update lerobot-endowam",
+    ):
         EndoWAMPolicy.from_pretrained(tmp_path)
     _rewrite(path, state, metadata, CHECKPOINT_FORMAT)
     loaded = EndoWAMPolicy.from_pretrained(tmp_path)
@@ -256,7 +288,10 @@ def test_a_damaged_model_file_is_refused_with_how_to_get_it_again(tmp_path, keep
     with pytest.raises(RuntimeError) as info:
         EndoWAMPolicy.from_pretrained(bad)
     msg = str(info.value)
-    assert str(bad / "model.safetensors") in msg and "is damaged: it is truncated or not a safetensors file" in msg
+    assert (
+        str(bad / "model.safetensors") in msg
+        and "is damaged: it is truncated or not a safetensors file" in msg
+    )
     assert "huggingface-cli download" in msg and "re-clone" in msg and "retrain" in msg
     # The intact file loads, so the message is about the file, not the model.
     EndoWAMPolicy.from_pretrained(tmp_path / "good")
@@ -291,7 +326,11 @@ def test_callers_use_no_private_member_of_a_policy():
         if "policies" in path.relative_to(package).parts:
             continue
         for node in ast.walk(ast.parse(path.read_text())):
-            if not isinstance(node, ast.Attribute) or not node.attr.startswith("_") or node.attr.endswith("__"):
+            if (
+                not isinstance(node, ast.Attribute)
+                or not node.attr.startswith("_")
+                or node.attr.endswith("__")
+            ):
                 continue
             owner = getattr(node.value, "attr", None) or getattr(node.value, "id", "")
             if "policy" in owner or owner == "model":
@@ -306,7 +345,8 @@ def test_bad_input_fails_clearly(root):
     policy.eval()
     with pytest.raises(ValueError, match="needs the camera 'observation.images.endoscope'"):
         policy.select_action(
-            {k: v for k, v in obs.items() if k != schema.IMAGE} | {"observation.images.wrist": obs[schema.IMAGE]}
+            {k: v for k, v in obs.items() if k != schema.IMAGE}
+            | {"observation.images.wrist": obs[schema.IMAGE]}
         )
     with pytest.raises(ValueError, match="image_size"):
         policy.select_action({**obs, schema.IMAGE: torch.rand(2, 3, 96, 96)})
@@ -324,25 +364,33 @@ def test_bad_input_fails_clearly(root):
 def test_config_rejects_unusable_setups():
     features = {k: {"shape": (SIZE, SIZE, 3) if k == schema.IMAGE else (1,)} for k in schema.features(SIZE)}
     no_targets = {k: v for k, v in features.items() if k not in (schema.TARGET_OBB, schema.TARGET_VALID)}
-    with pytest.raises(ValueError, match=r"trains on \['observation.target_obb'.*variant 'fg' \(--policy.variant=none"):
+    with pytest.raises(
+        ValueError, match=r"trains on \['observation.target_obb'.*variant 'fg' \(--policy.variant=none"
+    ):
         small_config(SIZE, variant="fg").set_dataset_feature_metadata(no_targets)
     small_config(SIZE, variant="none").set_dataset_feature_metadata(no_targets)  # fine without boxes
     # The current-region heads read the boxes too, whatever the variant; the message names them.
     with pytest.raises(ValueError, match=r"lambda_region_map > 0 \(--policy.lambda_region_map=0\)"):
         small_config(SIZE, variant="none", lambda_region_map=1.0).set_dataset_feature_metadata(no_targets)
-    with pytest.raises(ValueError, match=r"map_conditioning=True reads the region map: it needs lambda_region_map > 0"):
+    with pytest.raises(
+        ValueError, match=r"map_conditioning=True reads the region map: it needs lambda_region_map > 0"
+    ):
         small_config(SIZE, map_conditioning=True)
     with pytest.raises(ValueError, match="set --policy.image_size=64"):
         small_config(128).set_dataset_feature_metadata(features)
     with pytest.raises(ValueError, match="needs the camera"):
-        EndoWAMConfig(device="cpu", image_size=SIZE, input_features={}, output_features={}).validate_features()
-    for bad, message in (({"variant": "xg"}, r"variant must be one of .*got 'xg'"),
-                         ({"n_action_steps": 9}, r"n_action_steps must be in \[1, chunk_size=8\], got 9"),
-                         ({"feature_block": 6}, r"feature_block must be in \[0, 5\], got 6"),
-                         ({"tau_v": 0.0}, r"tau_v must be in \(0, 1\], got 0.0"),
-                         ({"preset": "big"}, r"Unknown EndoWAM preset 'big'"),
-                         ({"action_decoding": "mean"}, r"action_decoding must be one of .*got 'mean'"),
-                         ({"compile_mode": "fast"}, r"compile_mode must be one of default\|.*got 'fast'")):
+        EndoWAMConfig(
+            device="cpu", image_size=SIZE, input_features={}, output_features={}
+        ).validate_features()
+    for bad, message in (
+        ({"variant": "xg"}, r"variant must be one of .*got 'xg'"),
+        ({"n_action_steps": 9}, r"n_action_steps must be in \[1, chunk_size=8\], got 9"),
+        ({"feature_block": 6}, r"feature_block must be in \[0, 5\], got 6"),
+        ({"tau_v": 0.0}, r"tau_v must be in \(0, 1\], got 0.0"),
+        ({"preset": "big"}, r"Unknown EndoWAM preset 'big'"),
+        ({"action_decoding": "mean"}, r"action_decoding must be one of .*got 'mean'"),
+        ({"compile_mode": "fast"}, r"compile_mode must be one of default\|.*got 'fast'"),
+    ):
         with pytest.raises(ValueError, match=message):
             small_config(SIZE, **bad)
 
@@ -388,7 +436,9 @@ def test_labels_derived_from_the_action_chunk_equal_the_stored_ones(n_bins):
 
     g = torch.Generator().manual_seed(0)
     action = torch.rand(64, 8, 3, generator=g) * 2 - 1
-    action[0, :4] = torch.tensor(bin_edges(n_bins)[0])  # exactly on an edge: digitize puts it in the upper bin
+    action[0, :4] = torch.tensor(
+        bin_edges(n_bins)[0]
+    )  # exactly on an edge: digitize puts it in the upper bin
     action[1, 2] = torch.tensor(LOST_COMMAND)
     bins, valid = action_labels(action, n_bins)
     np.testing.assert_array_equal(bins.numpy(), to_bins(action.numpy(), n_bins))
@@ -455,7 +505,11 @@ def test_box_occupancy_covers_the_rotated_box_and_the_map_centre_finds_it():
     # The map's centre is its peak's: a background probability of 0.01 everywhere and a second,
     # fainter blob elsewhere do not pull it (a whole-map mean would land near the image centre).
     small = torch.tensor([[0.8, 0.8, 0.1, 0.1, 0.0]])
-    p = (0.01 + 0.98 * box_occupancy(small, (16, 16)) + 0.5 * box_occupancy(torch.tensor([[0.2, 0.3, 0.1, 0.1, 0.0]]), (16, 16)))
+    p = (
+        0.01
+        + 0.98 * box_occupancy(small, (16, 16))
+        + 0.5 * box_occupancy(torch.tensor([[0.2, 0.3, 0.1, 0.1, 0.0]]), (16, 16))
+    )
     assert torch.allclose(map_centre(torch.logit(p.clamp(max=0.999))), small[:, :2], atol=0.02)
 
 
@@ -577,7 +631,9 @@ def test_map_teacher_forcing_reads_the_annotated_region_in_training_only(root):
     batch[schema.TARGET_VALID] = valid
     seen, maps = [], []
     real, real_predict = model.action_expert.forward, model.region_map_head.predict
-    model.action_expert.forward = lambda feats, state, region: seen.append(region) or real(feats, state, region)
+    model.action_expert.forward = lambda feats, state, region: (
+        seen.append(region) or real(feats, state, region)
+    )
     model.region_map_head.predict = lambda feats: maps.append(real_predict(feats).detach()) or maps[-1]
     map_losses = []
     for p in (1.0, 0.0):
@@ -595,7 +651,12 @@ def test_map_teacher_forcing_reads_the_annotated_region_in_training_only(root):
     assert not torch.allclose(annotated[1:], predicted[0][1:], atol=1e-2)  # the test can tell them apart
     assert torch.allclose(plain, predicted[1]) and torch.allclose(at_inference, predicted[2])
     # The map's loss scores the prediction either way (the two training passes draw their own noise).
-    assert map_losses[0] == pytest.approx(model.region_map_head.loss(maps[0], batch[schema.TARGET_OBB][:, 0].float(), valid.view(4, -1)[:, 0]).item(), rel=1e-4)
+    assert map_losses[0] == pytest.approx(
+        model.region_map_head.loss(
+            maps[0], batch[schema.TARGET_OBB][:, 0].float(), valid.view(4, -1)[:, 0]
+        ).item(),
+        rel=1e-4,
+    )
     with pytest.raises(ValueError, match=r"map_teacher_forcing is a share .* in \[0, 1\]; got 1.5"):
         small_config(SIZE, lambda_region_map=1.0, map_conditioning=True, map_teacher_forcing=1.5)
     with pytest.raises(ValueError, match="map_teacher_forcing replaces .* it needs map_conditioning=True"):
@@ -665,9 +726,14 @@ def test_fine_tokens_let_the_expert_and_box_head_read_the_current_latent(root, t
     assert feats.latent is not None and feats.latent.shape[-2:] == (2 * h, 2 * w)
     memory = model.action_expert.memory(feats, state)
     assert memory.shape[1] == t * h * w + 4 * h * w + 1  # H, the fine tokens, the state token
-    assert model.grounding.resampler.context.fine is None and model.box_head.resampler.context.fine is not None
+    assert (
+        model.grounding.resampler.context.fine is None and model.box_head.resampler.context.fine is not None
+    )
     # A fine cell's code sits between the codes of the H tokens around it, nearest its own.
-    fine, coarse = latent_positions((2 * h, 2 * w), feats.grid, 96, memory.device), grid_positions(feats.grid, 96, "cpu")
+    fine, coarse = (
+        latent_positions((2 * h, 2 * w), feats.grid, 96, memory.device),
+        grid_positions(feats.grid, 96, "cpu"),
+    )
     nearest = torch.cdist(fine, coarse[: h * w]).argmin(-1).view(2 * h, 2 * w)
     rows, cols = torch.arange(2 * h)[:, None] // 2, torch.arange(2 * w)[None] // 2
     assert torch.equal(nearest, rows * w + cols)
@@ -694,8 +760,11 @@ def test_fine_tokens_let_the_expert_and_box_head_read_the_current_latent(root, t
 def _linear_output_dtypes(policy: EndoWAMPolicy, run) -> set[torch.dtype]:
     """dtypes of every nn.Linear output (world model, expert, heads) while run() runs."""
     seen: set[torch.dtype] = set()
-    hooks = [m.register_forward_hook(lambda _m, _i, out: seen.add(out.dtype))
-             for m in policy.modules() if isinstance(m, torch.nn.Linear)]
+    hooks = [
+        m.register_forward_hook(lambda _m, _i, out: seen.add(out.dtype))
+        for m in policy.modules()
+        if isinstance(m, torch.nn.Linear)
+    ]
     try:
         run()
     finally:
@@ -749,8 +818,11 @@ def test_use_amp_runs_bfloat16_with_float32_weights_and_matches_float32(root):
     loss_low, _ = amp(batch)
     assert seen == {torch.bfloat16}
     assert abs(float(loss_low) - float(loss_ref)) < 0.05 * float(loss_ref)
-    assert all(p.dtype == torch.float32 and p.grad is not None and p.grad.dtype == torch.float32
-               for p in amp.get_optim_params() if p.grad is not None)
+    assert all(
+        p.dtype == torch.float32 and p.grad is not None and p.grad.dtype == torch.float32
+        for p in amp.get_optim_params()
+        if p.grad is not None
+    )
     assert sum(p.grad is not None for p in amp.get_optim_params()) > 0.9 * len(amp.get_optim_params())
 
 
@@ -764,11 +836,18 @@ def test_compile_model_compiles_the_transformer_blocks_in_place(root, tmp_path):
     n_world = compiled.config.transformer_kwargs["num_layers"]
     n_ground = compiled.config.grounding_dit_kwargs["num_layers"]
     assert len(blocks) == n_world + n_ground and all(b._compiled_call_impl is not None for b in blocks)
-    assert not any(b._compiled_call_impl is not None for b in eager.modules() if isinstance(b, CosmosTransformerBlock))
+    assert not any(
+        b._compiled_call_impl is not None for b in eager.modules() if isinstance(b, CosmosTransformerBlock)
+    )
     assert list(compiled.state_dict()) == list(eager.state_dict())  # same keys: checkpoints interchange
     compiled.save_pretrained(tmp_path)
-    reloaded = EndoWAMPolicy.from_pretrained(tmp_path, config=dataclasses.replace(compiled.config, compile_model=False))
-    assert all(torch.equal(a, b) for a, b in zip(reloaded.state_dict().values(), compiled.state_dict().values(), strict=True))
+    reloaded = EndoWAMPolicy.from_pretrained(
+        tmp_path, config=dataclasses.replace(compiled.config, compile_model=False)
+    )
+    assert all(
+        torch.equal(a, b)
+        for a, b in zip(reloaded.state_dict().values(), compiled.state_dict().values(), strict=True)
+    )
     # The compiled blocks compute what the eager ones do (dynamo's eager backend: the graph
     # capture without inductor's C++ build, which takes a minute on a CPU).
     traced, *_ = _trained_setup(root)

@@ -58,14 +58,21 @@ def test_block_by_block_equals_diffusers_forward(cfg, frame_modulation):
     for p in model.parameters():  # diffusers zero-initialises some layers; every path must matter here
         p.data.normal_(0.0, 0.05)
     keys = list(model.state_dict())
-    text_dim = cfg["crossattn_proj_in_channels"] if cfg.get("use_crossattn_projection") else cfg["text_embed_dim"]
+    text_dim = (
+        cfg["crossattn_proj_in_channels"] if cfg.get("use_crossattn_projection") else cfg["text_embed_dim"]
+    )
     latents, cond_mask, timestep, text, text_mask = _inputs(cfg, text_dim)
 
     def diffusers_forward():
         return model(
-            hidden_states=latents, timestep=timestep, encoder_hidden_states=text, attention_mask=text_mask,
-            condition_mask=cond_mask, padding_mask=torch.zeros(1, 1, 64, 64), return_dict=False,
-        )[0]  # fmt: skip
+            hidden_states=latents,
+            timestep=timestep,
+            encoder_hidden_states=text,
+            attention_mask=text_mask,
+            condition_mask=cond_mask,
+            padding_mask=torch.zeros(1, 1, 64, 64),
+            return_dict=False,
+        )[0]
 
     with torch.no_grad():
         ref = diffusers_forward()

@@ -59,11 +59,22 @@ def best():
 def test_shipped_checkpoint_is_a_small_lerobot_pretrained_model(shipped):
     policy, _, _ = shipped
     files = {p.name for p in SHIPPED.iterdir()}
-    assert {"config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"} <= files
+    assert {
+        "config.json",
+        "model.safetensors",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+    } <= files
     assert not any("optimizer" in f or f == "training_state" for f in files)
     assert sum(p.stat().st_size for p in SHIPPED.iterdir()) <= 25 * 2**20
     cfg = policy.config
-    assert (cfg.preset, cfg.variant, cfg.use_state, cfg.n_bins, cfg.n_action_steps) == ("small", "fg", True, 5, 1)
+    assert (cfg.preset, cfg.variant, cfg.use_state, cfg.n_bins, cfg.n_action_steps) == (
+        "small",
+        "fg",
+        True,
+        5,
+        1,
+    )
 
 
 @pytest.mark.parametrize("name", sorted(p.name for p in (REPO / "checkpoints").iterdir() if p.is_dir()))
@@ -99,7 +110,9 @@ def test_shipped_checkpoints_keep_the_per_token_modulation_they_were_evaluated_w
     assert cfg.frame_modulation is False
 
 
-@pytest.mark.parametrize("name,steps", [("endowam_small_map_dagger", 2400), ("endowam_small_map_dagger3", 3600)])
+@pytest.mark.parametrize(
+    "name,steps", [("endowam_small_map_dagger", 2400), ("endowam_small_map_dagger3", 3600)]
+)
 def test_shipped_map_dagger_checkpoints_load_with_their_map_and_recipe_card(name, steps):
     """The map + DAgger checkpoints (Table 1's rows): LeRobot pretrained_model folders of at most
     25 MB without optimizer state, loading with the region map fed to the action expert, and a
@@ -130,11 +143,17 @@ def _teacher_frames(task: str, seeds: list[int]) -> list[tuple[np.ndarray, np.nd
     try:
         for seed in seeds:
             obs, _ = env.reset(seed=seed)
-            annotator = Annotator(env.image_size, np.random.default_rng([seed, 0xC105]), **procedure_args(task))
+            annotator = Annotator(
+                env.image_size, np.random.default_rng([seed, 0xC105]), **procedure_args(task)
+            )
             for _ in range(80):
                 a = annotator.update(*env.scene.render_annotations())
-                cmd = command(a.kind, a.obb, a.depth_mm, a.near_mm, a.tracked, float(obs["agent_pos"][2]), rule)
-                out.append((obs["pixels"].copy(), obs["agent_pos"].astype(np.float32), cmd, env.task_description))
+                cmd = command(
+                    a.kind, a.obb, a.depth_mm, a.near_mm, a.tracked, float(obs["agent_pos"][2]), rule
+                )
+                out.append(
+                    (obs["pixels"].copy(), obs["agent_pos"].astype(np.float32), cmd, env.task_description)
+                )
                 obs, _, term, trunc, _ = env.step(cmd)
                 if term or trunc:
                     break
@@ -170,8 +189,11 @@ def _assert_bends_with_the_image(policy, pre) -> None:
 
     task = "esophagoscopy"
     n = policy.config.n_bins
-    picked = [(f, s, c, t) for f, s, c, t in _teacher_frames(task, [3100, 3101, 3102, 3103])
-              if to_bins(c, n)[2] in (0, n - 1) and to_bins(c, n)[1] == n // 2 and abs(s[2]) < 0.15]
+    picked = [
+        (f, s, c, t)
+        for f, s, c, t in _teacher_frames(task, [3100, 3101, 3102, 3103])
+        if to_bins(c, n)[2] in (0, n - 1) and to_bins(c, n)[1] == n // 2 and abs(s[2]) < 0.15
+    ]
     assert len(picked) >= 6, f"only {len(picked)} frames with a hard bend and the roll held"
     frames = np.stack([p[0] for p in picked])
     states = np.stack([p[1] for p in picked])
@@ -183,7 +205,11 @@ def _assert_bends_with_the_image(policy, pre) -> None:
     # turn. A policy blind to the image sends the same command for both (same state and task), so
     # it scores 0 here whatever its prior.
     both = (np.sign(bend) == want) & (np.sign(turned) == -want)
-    assert both.mean() >= 0.6, (both.mean(), np.mean(np.sign(bend) == want), np.mean(np.sign(turned) == -want))
+    assert both.mean() >= 0.6, (
+        both.mean(),
+        np.mean(np.sign(bend) == want),
+        np.mean(np.sign(turned) == -want),
+    )
 
 
 def _populate_hub_cache(cache: Path, repo_id: str, files: Path) -> None:
@@ -212,11 +238,19 @@ def test_push_then_pull_by_repo_id_offline(tmp_path, monkeypatch):
     monkeypatch.setattr(lerobot.utils.hub, "HfApi", hub)  # the processors' push_to_hub (LeRobot's HubMixin)
     # LeRobot's generate_model_card validates the card against huggingface.co: not here.
     monkeypatch.setattr(huggingface_hub.repocard.RepoCard, "validate", lambda self, *a, **k: None)
-    monkeypatch.setattr(push_checkpoint, "hub_problem", lambda: None)  # the fake Hub needs no network or token
+    monkeypatch.setattr(
+        push_checkpoint, "hub_problem", lambda: None
+    )  # the fake Hub needs no network or token
     assert push_checkpoint.main(["--checkpoint", str(SHIPPED), "--repo-id", "someone/endowam_small"]) == 0
     pushed = tmp_path / "hub" / "someone" / "endowam_small"
-    assert {"config.json", "model.safetensors", "train_config.json", "README.md", "policy_preprocessor.json",
-            "policy_postprocessor.json"} <= {p.name for p in pushed.iterdir()}
+    assert {
+        "config.json",
+        "model.safetensors",
+        "train_config.json",
+        "README.md",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+    } <= {p.name for p in pushed.iterdir()}
 
     cache = tmp_path / "cache"
     _populate_hub_cache(cache, "someone/endowam_small", pushed)
@@ -225,7 +259,9 @@ def test_push_then_pull_by_repo_id_offline(tmp_path, monkeypatch):
     monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(cache))
     pulled = EndoWAMPolicy.from_pretrained("someone/endowam_small", cache_dir=cache)
     ours = EndoWAMPolicy.from_pretrained(SHIPPED)
-    for (k, a), (_, b) in zip(sorted(pulled.state_dict().items()), sorted(ours.state_dict().items()), strict=True):
+    for (k, a), (_, b) in zip(
+        sorted(pulled.state_dict().items()), sorted(ours.state_dict().items()), strict=True
+    ):
         assert torch.equal(a, b), k
 
 

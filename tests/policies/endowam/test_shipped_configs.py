@@ -70,9 +70,12 @@ def policy_differences(cfg: TrainPipelineConfig, checkpoint: dict) -> dict[str, 
 
 
 def test_every_shipped_checkpoint_is_tested():
-    assert {"endowam_small", "endowam_small_dagger", "endowam_small_map_dagger", "endowam_small_map_dagger3"} <= set(
-        SHIPPED
-    )
+    assert {
+        "endowam_small",
+        "endowam_small_dagger",
+        "endowam_small_map_dagger",
+        "endowam_small_map_dagger3",
+    } <= set(SHIPPED)
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -86,7 +89,9 @@ def test_config_file_gives_the_shipped_policy_config(name):
     assert not diff, f"configs/{name}.json differs from checkpoints/{name}/config.json in " + "; ".join(
         f"{k}: config {json.dumps(a)[:80]} vs checkpoint {json.dumps(b)[:80]}" for k, (a, b) in diff.items()
     )
-    assert f"`{name}.json`" in (CONFIGS / "README.md").read_text(), f"configs/README.md does not list {name}.json"
+    assert f"`{name}.json`" in (CONFIGS / "README.md").read_text(), (
+        f"configs/README.md does not list {name}.json"
+    )
 
 
 def test_a_differing_field_is_named():

@@ -29,7 +29,9 @@ STONE = (0.82, 0.70, 0.32)  # yellowish
 BUBBLE = (0.92, 0.90, 0.90)  # near-white
 
 
-def synthetic(blobs: list[tuple[float, float, float, tuple[float, float, float]]], seed: int = 0) -> torch.Tensor:
+def synthetic(
+    blobs: list[tuple[float, float, float, tuple[float, float, float]]], seed: int = 0
+) -> torch.Tensor:
     """(1, 3, H, W) image in [0, 1]: textured pink mucosa with disc `blobs` (dx, dy, radius, rgb) in
     normalised coordinates (x right, y up, half image height = 1), through the env's FOV mask."""
     rng = np.random.default_rng(seed)

@@ -27,8 +27,9 @@ from diffusers.models.transformers.transformer_cosmos import CosmosAdaLayerNorm,
 from torch import Tensor, nn
 
 
-def _per_frame(norm: nn.Module, hidden_states: Tensor, embedded_timestep: Tensor, temb: Tensor | None,
-               n_mod: int) -> tuple[Tensor, list[Tensor]] | None:
+def _per_frame(
+    norm: nn.Module, hidden_states: Tensor, embedded_timestep: Tensor, temb: Tensor | None, n_mod: int
+) -> tuple[Tensor, list[Tensor]] | None:
     """A diffusers AdaLN norm on per-frame embeddings (B, T, D) and tokens (B, T * S, D): the
     normalised, shifted and scaled tokens and the remaining modulations, each (B, T, 1, D). None
     when the embeddings are per token (or per sample): diffusers' own forward handles those."""
@@ -71,7 +72,10 @@ def use_frame_modulation(transformer: nn.Module) -> int:
     (same parameters, same state-dict keys). -> norms changed."""
     swapped = 0
     for module in transformer.modules():
-        for base, frame in ((CosmosAdaLayerNormZero, FrameAdaLayerNormZero), (CosmosAdaLayerNorm, FrameAdaLayerNorm)):
+        for base, frame in (
+            (CosmosAdaLayerNormZero, FrameAdaLayerNormZero),
+            (CosmosAdaLayerNorm, FrameAdaLayerNorm),
+        ):
             if type(module) is base:
                 module.__class__ = frame
                 swapped += 1
@@ -96,8 +100,13 @@ class BlockInputs:
 class CosmosBackbone(nn.Module):
     """`CosmosTransformer3DModel` driven block by block: prepare -> run(upto k) [-> output]."""
 
-    def __init__(self, transformer: nn.Module, fps: int | None = None, gradient_checkpointing: bool = False,
-                 frame_modulation: bool = True):
+    def __init__(
+        self,
+        transformer: nn.Module,
+        fps: int | None = None,
+        gradient_checkpointing: bool = False,
+        frame_modulation: bool = True,
+    ):
         super().__init__()
         self.transformer = transformer
         self.fps = fps
@@ -152,7 +161,8 @@ class CosmosBackbone(nn.Module):
             temb, emb = (e.view(b, grid[0], -1) for e in (temb, emb))
         else:  # diffusers' layout: a copy per token
             temb, emb = (
-                e.view(b, grid[0], 1, 1, -1).expand(-1, -1, grid[1], grid[2], -1).flatten(1, 3) for e in (temb, emb)
+                e.view(b, grid[0], 1, 1, -1).expand(-1, -1, grid[1], grid[2], -1).flatten(1, 3)
+                for e in (temb, emb)
             )
         mask = context_mask[:, None, None, :] if context_mask is not None else None
         return BlockInputs(tokens, context, emb, temb, rope, extra_pos, mask, grid)
@@ -162,8 +172,15 @@ class CosmosBackbone(nn.Module):
         last = self.num_blocks - 1 if upto is None else upto
         x = inputs.tokens
         for block in self.transformer.transformer_blocks[: last + 1]:
-            args = (x, inputs.context, inputs.embedded_timestep, inputs.temb, inputs.rope,
-                    inputs.extra_pos, inputs.attention_mask)  # fmt: skip
+            args = (
+                x,
+                inputs.context,
+                inputs.embedded_timestep,
+                inputs.temb,
+                inputs.rope,
+                inputs.extra_pos,
+                inputs.attention_mask,
+            )
             if self.gradient_checkpointing and torch.is_grad_enabled():
                 x = torch.utils.checkpoint.checkpoint(block, *args, use_reentrant=False)
             else:

@@ -57,8 +57,13 @@ def dct_kept(luma_diagonals: int, chroma_diagonals: int) -> list[tuple[int, int,
     for name, n in (("luma_diagonals", luma_diagonals), ("chroma_diagonals", chroma_diagonals)):
         if not isinstance(n, int) or not 1 <= n <= 15:
             raise ValueError(f"{name} must be an int in [1, 15] (an 8x8 block has 15 diagonals), got {n!r}")
-    return [(c, u, s - u) for c, n in ((0, luma_diagonals), (1, chroma_diagonals), (2, chroma_diagonals))
-            for s in range(n) for u in range(s + 1) if u < 8 and s - u < 8]  # fmt: skip
+    return [
+        (c, u, s - u)
+        for c, n in ((0, luma_diagonals), (1, chroma_diagonals), (2, chroma_diagonals))
+        for s in range(n)
+        for u in range(s + 1)
+        if u < 8 and s - u < 8
+    ]
 
 
 def _dct_basis(kept: list[tuple[int, int, int]]) -> Tensor:

@@ -47,7 +47,9 @@ def load_vae(kwargs: dict, path: str | None, revision: str | None, dtype: torch.
     cls = diffusers.AutoencoderKLWan
     if path is None:
         return _cast(cls(**kwargs), dtype)
-    return cls.from_pretrained(path, subfolder="vae", revision=None if _is_local(path) else revision, torch_dtype=dtype)
+    return cls.from_pretrained(
+        path, subfolder="vae", revision=None if _is_local(path) else revision, torch_dtype=dtype
+    )
 
 
 def _cast(model: nn.Module, dtype: torch.dtype) -> nn.Module:
@@ -78,4 +80,6 @@ def add_lora(transformer: nn.Module, rank: int, alpha: float, targets: Sequence[
     except ImportError as e:  # pragma: no cover
         raise ImportError("LoRA on the Cosmos transformer needs peft (pip install peft).") from e
     transformer.requires_grad_(False)
-    transformer.add_adapter(LoraConfig(r=rank, lora_alpha=alpha, target_modules=list(targets), init_lora_weights=True))
+    transformer.add_adapter(
+        LoraConfig(r=rank, lora_alpha=alpha, target_modules=list(targets), init_lora_weights=True)
+    )

@@ -56,7 +56,9 @@ class WorldModel(nn.Module):
     ) -> None:
         super().__init__()
         if not 0 <= feature_block < backbone.num_blocks:
-            raise ValueError(f"feature_block={feature_block} outside the DiT's blocks 0..{backbone.num_blocks - 1}")
+            raise ValueError(
+                f"feature_block={feature_block} outside the DiT's blocks 0..{backbone.num_blocks - 1}"
+            )
         self.encoder = encoder
         self.backbone = backbone
         self.text = text
@@ -121,7 +123,9 @@ class WorldModel(nn.Module):
             noise = torch.randn(
                 b, c, n_gen, h, w, generator=generator, device=cond.device if generator is None else "cpu"
             )
-        return self.features_at(cond, noise.to(cond.device), cond.new_full((b,), self.tau_v), context, context_mask)
+        return self.features_at(
+            cond, noise.to(cond.device), cond.new_full((b,), self.tau_v), context, context_mask
+        )
 
     def features_at(
         self, cond: Tensor, gen: Tensor, tau: Tensor, context: Tensor, context_mask: Tensor | None
@@ -129,7 +133,9 @@ class WorldModel(nn.Module):
         """Block k's activation for given generated latents gen at flow times tau (B,)."""
         inputs = self._inputs(cond, gen, tau, context, context_mask)
         tokens = self.backbone.run(inputs, upto=self.feature_block)
-        return Features(tokens.float(), inputs.grid, latent=cond[:, :, -1].float(), latent_frame=cond.shape[2] - 1)
+        return Features(
+            tokens.float(), inputs.grid, latent=cond[:, :, -1].float(), latent_frame=cond.shape[2] - 1
+        )
 
     def velocity(
         self, cond: Tensor, x_tau: Tensor, tau: Tensor, context: Tensor, context_mask: Tensor | None
@@ -142,13 +148,20 @@ class WorldModel(nn.Module):
 
     @torch.no_grad()
     def denoise(
-        self, cond: Tensor, n_gen: int, context: Tensor, context_mask: Tensor | None, steps: int,
+        self,
+        cond: Tensor,
+        n_gen: int,
+        context: Tensor,
+        context_mask: Tensor | None,
+        steps: int,
         generator: torch.Generator | None = None,
-    ) -> Tensor:  # fmt: skip
+    ) -> Tensor:
         """Iterative rectified-flow denoising (Euler, tau 1 -> 0) of the future latents: what a
         policy that first predicts the future video must do (the `endowam-speed` baseline)."""
         b, c, _, h, w = cond.shape
-        x = torch.randn(b, c, n_gen, h, w, generator=generator, device=cond.device if generator is None else "cpu")
+        x = torch.randn(
+            b, c, n_gen, h, w, generator=generator, device=cond.device if generator is None else "cpu"
+        )
         x = x.to(cond.device)
         taus = torch.linspace(1.0, 0.0, steps + 1, device=cond.device)
         for i in range(steps):

@@ -33,7 +33,9 @@ class TextEmbedder:
     def _embed_one(self, text: str) -> tuple[Tensor, Tensor | None]:
         raise NotImplementedError
 
-    def __call__(self, texts: Sequence[str], device: torch.device, cache: bool = True) -> tuple[Tensor, Tensor | None]:
+    def __call__(
+        self, texts: Sequence[str], device: torch.device, cache: bool = True
+    ) -> tuple[Tensor, Tensor | None]:
         rows = {}
         for text in dict.fromkeys(texts):
             rows[text] = self._cache.get(text) or self._embed_one(text)
@@ -58,7 +60,9 @@ class HashedTextEmbedder(TextEmbedder):
     def _embed_one(self, text: str) -> tuple[Tensor, Tensor]:
         words = "".join(ch if ch.isalnum() else " " for ch in text.lower()).split()
         if len(words) > self.max_tokens:
-            logger.warning("Instruction longer than text_max_tokens=%d words, truncated: %r", self.max_tokens, text)
+            logger.warning(
+                "Instruction longer than text_max_tokens=%d words, truncated: %r", self.max_tokens, text
+            )
             words = words[: self.max_tokens]
         words = words or [""]  # one token even for a string without words: an all-masked row is NaN
         emb = torch.zeros(self.max_tokens, self.dim)
