@@ -309,6 +309,40 @@ def table4(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def lineages(results: dict) -> str:
+    """Every Table 1 row's stages, in order: what it trained on, for how long, where."""
+    lines = [
+        _row(["policy", "stages (steps x batch, minutes)", "CPU", "privileged expert drives data"]),
+        "|---|---|---|---|",
+    ]
+    for n in results["table1"]:
+        lineage = _lineage(results, n)
+        if lineage is None or not on_protocol(results, n):
+            continue
+        stages = []
+        for st in lineage["stages"]:
+            if st["kind"] == "train":
+                extra = f", {'; '.join(st['overrides'])}" if st.get("overrides") else ""
+                pick = f"; {st['pick']}" if st.get("pick") else ""
+                stages.append(
+                    f"{st['name']}: {st['steps']:,} x {st['batch_size']} from {st['from']}{extra} "
+                    f"({st['minutes']:g}{pick})"
+                )
+            else:
+                stages.append(f"data {st['name']} ({st['minutes']:g})")
+        lines.append(
+            _row(
+                [
+                    label(results, n),
+                    " → ".join(stages) or "none",
+                    lineage["cpu"] or "—",
+                    "yes" if lineage["expert_in_data_loop"] else "no",
+                ]
+            )
+        )
+    return "\n".join(lines) + "\n"
+
+
 def data_header(results: dict) -> str:
     """What the Table 1 rows were trained on and how they were evaluated."""
     rows = [n for n in results["table1"] if on_protocol(results, n)]
@@ -369,6 +403,7 @@ def _row(cells: list[str]) -> str:
 SECTIONS = {
     "table1": table1,
     "table1_header": data_header,
+    "lineages": lineages,
     "off_protocol": off_protocol,
     "table2": table2,
     "table3": table3,
