@@ -49,13 +49,12 @@ from __future__ import annotations
 
 import collections
 from dataclasses import asdict, dataclass, field
-from typing import NamedTuple
 
 import numpy as np
 
 from lerobot_env_endoscope.procedures import check_task
 
-from .detect import Detection, Detector, DetectorNoise, RegionRule
+from .detect import Detection, Detector, DetectorNoise, FrameDetections, RegionRule
 from .kalman import OBBTracker, TrackerConfig, TrackStep, track
 from .obb import apparent_distance_mm
 
@@ -208,16 +207,6 @@ class Chooser:
         return FrameAnnotation("none", np.zeros(5), False, False, 0.0, near_mm)
 
 
-class _Frame(NamedTuple):
-    """One frame's detections (None: missed) and wall readings."""
-
-    target: Detection | None
-    lumen: Detection | None
-    near_mm: float
-    radius_mm: float
-    branch: Detection | None
-
-
 def procedure_args(task: str) -> dict:
     """What the annotator is told of a procedure (`branch`, `target_size_mm` of annotate_sequence and
     Annotator): the procedure's own spec, never a shift's (a zero-shot shift is not announced)."""
@@ -225,9 +214,11 @@ def procedure_args(task: str) -> dict:
     return {"branch": spec.target_in_branch, "target_size_mm": spec.largest_target_mm}
 
 
-def _detect(detector: Detector, seg: np.ndarray, depth: np.ndarray, branch: bool) -> _Frame:
+def detect_renders(detector: Detector, seg: np.ndarray, depth: np.ndarray, branch: bool) -> FrameDetections:
+    """One frame's detections from its segmentation (SEG_* classes) and depth (mm): the simulator's
+    camera-side detector (detectors.SimulatorDetector runs it over an episode)."""
     detector.next_frame()
-    return _Frame(
+    return FrameDetections(
         detector.detect_target(seg, depth),
         detector.detect_lumen(seg, depth),
         detector.nearest_wall(seg, depth),
@@ -240,22 +231,19 @@ def _box(d: Detection | None) -> np.ndarray | None:
     return None if d is None else d.obb
 
 
-def annotate_sequence(
-    segs,
-    depths,
-    rng: np.random.Generator,
+def annotate_detections(
+    frames: list[FrameDetections],
     config: AnnotatorConfig = AnnotatorConfig(),
     branch: bool = False,
     target_size_mm: float | None = None,
 ) -> list[FrameAnnotation]:
-    """Annotate a recorded trajectory (T segmentations and depth maps) with smoothed tracks.
+    """The stages after detection, whichever detector made `frames`: Kalman-smoothed tracks of the
+    target, the lumen (and the instructed branch), then each frame's region (`Chooser`).
 
     branch: the instruction names the side branch that holds the target (procedures.ProcedureSpec
-    .target_in_branch), so the detector also looks for that branch.
+    .target_in_branch), so the branch is tracked too.
     target_size_mm: the procedure's largest target (ProcedureSpec.largest_target_mm), see Chooser.
     """
-    detector = Detector(segs[0].shape[0], rng, config.noise, config.rule)
-    frames = [_detect(detector, s, d, branch) for s, d in zip(segs, depths, strict=True)]
     t_steps = track([_box(f.target) for f in frames], config.tracker, smooth=True)
     l_steps = track([_box(f.lumen) for f in frames], config.tracker, smooth=True)
     b_steps = (
@@ -268,6 +256,21 @@ def annotate_sequence(
         chooser.choose(t, f.target, lu, f.lumen, f.near_mm, f.radius_mm, b, f.branch)
         for t, lu, b, f in zip(t_steps, l_steps, b_steps, frames, strict=True)
     ]
+
+
+def annotate_sequence(
+    segs,
+    depths,
+    rng: np.random.Generator,
+    config: AnnotatorConfig = AnnotatorConfig(),
+    branch: bool = False,
+    target_size_mm: float | None = None,
+) -> list[FrameAnnotation]:
+    """Annotate a recorded trajectory (T segmentations and depth maps) with smoothed tracks: the
+    simulator's detector (noise drawn from `rng`), then `annotate_detections`."""
+    detector = Detector(segs[0].shape[0], rng, config.noise, config.rule)
+    frames = [detect_renders(detector, s, d, branch) for s, d in zip(segs, depths, strict=True)]
+    return annotate_detections(frames, config, branch, target_size_mm)
 
 
 class Annotator:
@@ -290,7 +293,10 @@ class Annotator:
 
     def update(self, seg: np.ndarray, depth: np.ndarray) -> FrameAnnotation:
         """Annotate the next frame from its segmentation (SEG_* classes) and depth (mm)."""
-        f = _detect(self.detector, seg, depth, self.branch is not None)
+        return self.update_detections(detect_renders(self.detector, seg, depth, self.branch is not None))
+
+    def update_detections(self, f: FrameDetections) -> FrameAnnotation:
+        """Annotate the next frame from any detector's detections (detectors.RegionDetector.detect_frame)."""
         t = self.target.step(_box(f.target))
         lu = self.lumen.step(_box(f.lumen))
         b = None if self.branch is None else self.branch.step(_box(f.branch))

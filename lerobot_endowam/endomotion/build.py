@@ -142,12 +142,18 @@ def check(config: BuildConfig) -> str:
 
         if constants.HF_HUB_OFFLINE:
             raise ValueError("--push-to-hub needs the network, but HF_HUB_OFFLINE is set")
-    root = config.root
+    return check_output(config.root, config.work, config.plan())
+
+
+def check_output(root: Path, work: Path, plan: dict) -> str:
+    """Where a build writes (`root`, its `work` folder) against its `plan`: 'new', 'resume' (an
+    unfinished build of the same plan) or 'complete' (a finished one). Never overwrites: another
+    plan, or a folder that is no build, raises ValueError saying what differs or what to do."""
     if root.exists():
         if export.is_dataset(root):
             info_path = root / export.BUILD_INFO
             done = json.loads(info_path.read_text())["plan"] if info_path.is_file() else None
-            if done == config.plan():
+            if done == plan:
                 return "complete"
             if done is None:
                 raise ValueError(
@@ -155,25 +161,25 @@ def check(config: BuildConfig) -> str:
                     f"{export.BUILD_INFO}); choose another --root or delete it"
                 )
             raise ValueError(
-                f"{root} already holds a build with other settings ({plan_changes(done, config.plan())}); "
+                f"{root} already holds a build with other settings ({plan_changes(done, plan)}); "
                 "rerun with its settings, choose another --root or delete it"
             )
         if not root.is_dir() or any(root.iterdir()):
             raise ValueError(
                 f"{root} exists and is not a LeRobot dataset; choose another --root or delete it"
             )
-    plan_path = config.work / "plan.json"
+    plan_path = work / "plan.json"
     if plan_path.is_file():
         started = json.loads(plan_path.read_text())
-        if started != config.plan():
+        if started != plan:
             raise ValueError(
-                f"{config.work} holds an unfinished build with other settings "
-                f"({plan_changes(started, config.plan())}); rerun with its settings to resume it, "
+                f"{work} holds an unfinished build with other settings "
+                f"({plan_changes(started, plan)}); rerun with its settings to resume it, "
                 "or delete it"
             )
         return "resume"
-    if config.work.exists():
-        raise ValueError(f"{config.work} exists but is not an EndoMotion build folder; delete it")
+    if work.exists():
+        raise ValueError(f"{work} exists but is not an EndoMotion build folder; delete it")
     return "new"
 
 

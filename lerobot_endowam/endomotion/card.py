@@ -87,13 +87,26 @@ def table(stats: dict[str, dict]) -> str:
 def description(root: Path, stats: dict[str, dict]) -> str:
     build = Path(root) / BUILD_INFO
     info = json.loads(build.read_text()) if build.is_file() else None
+    annotated = info is not None and "source" in info["plan"]
+    if annotated:
+        p = info["plan"]
+        opening = (
+            "EndoMotion annotated from recorded endoscope video by `lerobot-endowam`'s `endowam-annotate` "
+            f"(detector `{p['detector']['name']}`, camera `{p['source']['camera_key']}`): per-frame detections "
+            "of the task-relevant region turned into Kalman-tracked oriented boxes, target-relative per-axis "
+            "action labels, and viewpoint augmentation by camera rolls."
+        )
+    else:
+        opening = (
+            "EndoMotion rebuilt in simulation (the `lerobot_env_endoscope` MuJoCo env) for "
+            "`lerobot-endowam`: privileged-expert demonstrations with injected action noise "
+            "in three procedures (ureteroscopy, esophagoscopy, ERCP), annotated from what the camera sees "
+            "(grounded target segmentation and depth, with realistic detector noise and misses) into "
+            "Kalman-tracked oriented boxes of the task-relevant region, target-relative per-axis action "
+            "labels, and viewpoint augmentation by k x 45 degree camera rolls."
+        )
     lines = [
-        "EndoMotion rebuilt in simulation (the `lerobot_env_endoscope` MuJoCo env) for "
-        "`lerobot-endowam`: privileged-expert demonstrations with injected action noise "
-        "in three procedures (ureteroscopy, esophagoscopy, ERCP), annotated from what the camera sees "
-        "(grounded target segmentation and depth, with realistic detector noise and misses) into Kalman-tracked "
-        "oriented boxes of the task-relevant region, target-relative per-axis action labels, and viewpoint "
-        "augmentation by k x 45 degree camera rolls.",
+        opening,
         "",
         "## Per-procedure statistics",
         "",
@@ -115,7 +128,18 @@ def description(root: Path, stats: dict[str, dict]) -> str:
         "metadata (constant per episode).",
         "- task: the language instruction.",
     ]
-    if info is not None:
+    if annotated:
+        s = info["summary"]
+        lines += [
+            "",
+            "## Annotation",
+            "",
+            f"`endowam-annotate --detector {p['detector']['name']} --rolls {p['rolls']} --image-size "
+            f"{p['image_size']} --fps {p['fps']} --bins {p['bins']}` over {s['source_episodes']} source episodes "
+            f"(source fingerprint {p['source']['fingerprint']}); every parameter (detector, thresholds, "
+            f"tracker, label rule) is in `{BUILD_INFO}`.",
+        ]
+    elif info is not None:
         s = info["summary"]
         failed = s["failed_slots"]
         p = info["plan"]

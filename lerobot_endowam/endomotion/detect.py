@@ -79,6 +79,21 @@ class Detection:
     pixels: int
 
 
+@dataclass
+class FrameDetections:
+    """One frame's detections (None: missed) and wall readings: what every detector gives the tracks.
+
+    A detector without a depth estimate leaves `near_mm` and `radius_mm` infinite: the rule's wall
+    stop then never caps a command, and the annotator's room (yield, search) is never read.
+    """
+
+    target: Detection | None
+    lumen: Detection | None
+    near_mm: float = math.inf
+    radius_mm: float = math.inf
+    branch: Detection | None = None
+
+
 class Detector:
     """Target, lumen and branch detectors of one episode (holds the burst-miss state and the generator)."""
 

@@ -1,6 +1,8 @@
 """From one recording to its EndoMotion episodes: annotation, then one episode per roll angle.
 
-annotate(): the annotator over the recorded segmentation/depth, Kalman-smoothed (annotate.py).
+annotate_view(): any detector (detectors/), then the shared stages after detection: Kalman tracks and
+the region choice (annotate.annotate_detections). annotate(): the same with the simulator's
+detector over the recorded segmentation/depth, what endowam-build-dataset runs.
 augment(): for roll angle theta = k * 360 / rolls, frames and boxes rotated together
 (rotate.py) and the action labels re-derived from the rotated boxes (labels.py). State,
 validity, phase and instruction do not change with the roll: agent_pos reads the encoders
@@ -17,7 +19,8 @@ import numpy as np
 from lerobot_env_endoscope.procedures import PROCEDURES
 
 from . import schema
-from .annotate import AnnotatorConfig, FrameAnnotation, annotate_sequence, procedure_args
+from .annotate import AnnotatorConfig, FrameAnnotation, annotate_detections, procedure_args
+from .detectors import EpisodeView, RegionDetector
 from .labels import LabelRule, Labels, label_frames
 from .rollouts import Recording
 from .rotate import roll_angles, rotate_frames, rotate_obbs
@@ -44,13 +47,32 @@ class Annotations:
         )
 
 
+def view_of(rec: Recording) -> EpisodeView:
+    """What a detector may read of a recording (its renders are None for a recorded video)."""
+    return EpisodeView(rec.frames, rec.instruction, rec.task, rec.seed, rec.states, rec.seg, rec.depth)
+
+
+def annotate_view(
+    view: EpisodeView, detector: RegionDetector, config: AnnotatorConfig = AnnotatorConfig()
+) -> Annotations:
+    """Detect with `detector`, then track and choose the regions (the same stages for every detector)."""
+    args = procedure_args(view.task)
+    frames = detector.detect(view, args["branch"])
+    if len(frames) != len(view.frames):
+        raise RuntimeError(
+            f"the {detector.name} detector gave {len(frames)} detections for {len(view.frames)} frames"
+        )
+    return Annotations.stack(annotate_detections(frames, config, **args))
+
+
 def annotate(
     rec: Recording, config: AnnotatorConfig = AnnotatorConfig(), stream: int = 0xA770
 ) -> Annotations:
-    """Annotate a recording; the detector noise is seeded by the recording's seed (and `stream`:
-    another stream is another noise draw of the same recording)."""
-    rng = np.random.default_rng([rec.seed, stream])
-    return Annotations.stack(annotate_sequence(rec.seg, rec.depth, rng, config, **procedure_args(rec.task)))
+    """Annotate a recording with the simulator's detector; its noise is seeded by the recording's seed
+    (and `stream`: another stream is another noise draw of the same recording)."""
+    from .detectors.simulator import SimulatorDetector
+
+    return annotate_view(view_of(rec), SimulatorDetector(config.noise, config.rule, stream), config)
 
 
 def roll_labels(rec: Recording, ann: Annotations, angle: float, rule: LabelRule) -> tuple[np.ndarray, Labels]:

@@ -49,6 +49,7 @@ def write_part(
     episodes: Iterable[dict],
     max_frames: int,
     info: dict,
+    fps: int = FPS,
 ) -> dict:
     """Write the episodes as one finished part; returns seconds spent {'augmentation', 'encoding'}.
 
@@ -64,7 +65,7 @@ def write_part(
     t0 = time.perf_counter()
     ds = LeRobotDataset.create(
         repo_id,
-        FPS,
+        fps,
         dataset_features(image_size),
         root=tmp,
         robot_type=ROBOT_TYPE,
