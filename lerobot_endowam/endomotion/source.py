@@ -232,7 +232,7 @@ class Source:
 
         keep = np.arange(0, ep.length, self.stride)
         src_fps = float(self.meta.fps)
-        timestamps = [ep.from_timestamp + i / src_fps for i in keep]
+        timestamps = [float(ep.from_timestamp + int(i) / src_fps) for i in keep]
         frames = decode_video_frames(
             ep.video, timestamps, tolerance_s=0.5 / src_fps, backend="pyav", return_uint8=True
         )

@@ -136,3 +136,124 @@ class GroundingDinoDetector:
         lumens, _ = self.lumen.boxes(view.frames)
         targets = self.targets(view.frames, view.instruction)
         return [FrameDetections(t, lu) for t, lu in zip(targets, lumens, strict=True)]
+
+
+# A vocabulary for the random-weights models below: enough for the env's instructions.
+_WORDS = [
+    "[PAD]",
+    "[UNK]",
+    "[CLS]",
+    "[SEP]",
+    "[MASK]",
+    ".",
+    ",",
+    "a",
+    "an",
+    "the",
+    "to",
+    "of",
+    "in",
+    "on",
+    "and",
+    "into",
+    "up",
+    "down",
+    "around",
+    "kidney",
+    "stone",
+    "calyx",
+    "upper",
+    "middle",
+    "lower",
+    "lesion",
+    "papilla",
+    "esophagus",
+    "esophageal",
+    "sphincter",
+    "duodenum",
+    "pylorus",
+    "flexure",
+    "ureter",
+    "renal",
+    "pelvis",
+    "ureteroscope",
+    "navigate",
+    "reach",
+    "centre",
+    "pass",
+    "advance",
+    "follow",
+]
+
+
+def save_random_model(folder: Path, size: str = "test", image_side: int = 128) -> Path:
+    """A Grounding DINO with random weights and its processor saved to `folder` (nothing downloaded).
+
+    size "test": a few layers of a few channels, for tests; "tiny": Grounding DINO tiny's
+    configuration (Swin-T, a BERT-base text encoder, 900 queries: the real model's cost) with the
+    processor's own resize (shortest edge 800). The vocabulary is a small one: the text encoder's
+    cost depends on the prompt's length, not on the vocabulary's.
+    """
+    from transformers import (
+        BertConfig,
+        BertTokenizerFast,
+        GroundingDinoConfig,
+        GroundingDinoForObjectDetection,
+        GroundingDinoImageProcessor,
+        GroundingDinoProcessor,
+        SwinConfig,
+    )
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "vocab.txt").write_text("\n".join(_WORDS) + "\n")
+    tokenizer = BertTokenizerFast(vocab_file=str(folder / "vocab.txt"))
+    if size == "tiny":
+        config = GroundingDinoConfig()
+        image_processor = GroundingDinoImageProcessor()
+    elif size == "test":
+        config = GroundingDinoConfig(
+            backbone_config=SwinConfig(
+                embed_dim=8,
+                depths=[1, 1, 1, 1],
+                num_heads=[1, 1, 1, 1],
+                window_size=4,
+                image_size=image_side,
+                out_features=["stage2", "stage3", "stage4"],
+            ),
+            text_config=BertConfig(
+                vocab_size=len(_WORDS),
+                hidden_size=32,
+                num_hidden_layers=1,
+                num_attention_heads=2,
+                intermediate_size=32,
+                max_position_embeddings=64,
+            ),
+            d_model=32,
+            encoder_layers=1,
+            decoder_layers=2,
+            encoder_attention_heads=2,
+            decoder_attention_heads=2,
+            encoder_ffn_dim=32,
+            decoder_ffn_dim=32,
+            num_queries=10,
+            max_text_len=48,
+            num_feature_levels=3,
+            encoder_n_points=2,
+            decoder_n_points=2,
+            text_enhancer_ffn_dim=32,
+            fusion_ffn_dim=32,
+        )
+        image_processor = GroundingDinoImageProcessor(
+            size={"shortest_edge": image_side, "longest_edge": image_side}
+        )
+    else:
+        raise ValueError(f"size must be 'test' or 'tiny', got {size!r}")
+    import torch
+
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        model = GroundingDinoForObjectDetection(config).eval()
+    model.save_pretrained(folder)
+    GroundingDinoProcessor(image_processor=image_processor, tokenizer=tokenizer).save_pretrained(folder)
+    return folder
