@@ -592,7 +592,7 @@ def plan(
         offset = recipe.step_offset(s)
         curve = Command(
             [
-                "endowam-learning-curve",
+                *("python", "-m", "lerobot_endowam.cli.endowam_learning_curve"),
                 *_args(
                     train_dir=d / "train",
                     heldout=data_roots["heldout"],
@@ -756,7 +756,7 @@ class Runner:
 
     def run(self) -> Path:
         p = self.p
-        for name in ("lerobot-train", "endowam-build-dataset", "endowam-learning-curve"):
+        for name in ("lerobot-train", "endowam-build-dataset", "python"):
             self.executable(name)
         shipped = check_ship(p)
         self.stamp(

@@ -76,6 +76,9 @@ def test_wheel_installs_the_few_commands_of_the_plugin(wheel):
     assert len(scripts) <= 8 and scripts["endowam-analyze"] == "lerobot_endowam.cli.endowam_analyze:main", (
         scripts
     )
+    # The annotator of recorded video is a command; the learning curve runs as a module (the recipe's way).
+    assert scripts["endowam-annotate"] == "lerobot_endowam.cli.endowam_annotate:main"
+    assert "endowam-learning-curve" not in scripts
 
 
 def test_an_installed_copy_finds_its_configs_outside_any_checkout(wheel, tmp_path):

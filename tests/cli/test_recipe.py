@@ -503,7 +503,7 @@ def test_a_stage_with_a_checkpoint_resumes_a_finished_one_is_kept_a_folder_witho
     _checkpoint(work / "map_cond" / "train", 6000, use_amp=True)  # finished
     _checkpoint(work / "map_teacher" / "train", 1000)  # stopped after its second save
     stages = dry(capsys, recipe, "--work-dir", "work", "--fast", "off", has_bfloat16=False)
-    assert [c[0] for c in stages["map_cond"]] == ["endowam-learning-curve"]  # nothing left to train
+    assert [c[:3] for c in stages["map_cond"]] == [CURVE]  # nothing left to train
     assert stages["map_teacher"][0] == [
         "lerobot-train",
         "--config_path=work/map_teacher/train/checkpoints/last/pretrained_model/train_config.json",
@@ -573,6 +573,9 @@ def test_the_ship_folder_is_never_overwritten(tmp_path, capsys, monkeypatch):
     assert rc.check_ship(rc.plan(rc.load(recipe), Path("work"), fast=False, ship=Path("free"))) is None
 
 
+# The learning curve runs as a module (it is no console script).
+CURVE = ["python", "-m", "lerobot_endowam.cli.endowam_learning_curve"]
+
 FAKE_TOOL = """
 import hashlib, json, os, sys
 from pathlib import Path
@@ -607,7 +610,7 @@ elif name == "lerobot-train":
         last.symlink_to(f"{step:06d}")
         if stop == f"{out}:{step}":
             sys.exit(1)
-elif name == "endowam-learning-curve":
+elif name == "python" and args[:2] == ["-m", "lerobot_endowam.cli.endowam_learning_curve"]:
     out, label, offset = Path(pairs["out"]).with_suffix(".json"), pairs["label"], int(pairs["step-offset"])
     result = json.loads(out.read_text()) if out.exists() else {}
     rows = {}
@@ -631,7 +634,7 @@ def test_a_run_resumes_after_an_interruption_ships_the_dev_best_checkpoint_once_
     monkeypatch.chdir(tmp_path)
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
-    for name in ("lerobot-train", "endowam-build-dataset", "endowam-learning-curve"):
+    for name in ("lerobot-train", "endowam-build-dataset", "python"):
         (bin_dir / name).write_text(f"#!{sys.executable}\n{FAKE_TOOL}")
         (bin_dir / name).chmod(0o755)
     monkeypatch.setattr(rc.Runner, "executable", staticmethod(lambda name: str(bin_dir / name)))
@@ -668,7 +671,7 @@ def test_a_run_resumes_after_an_interruption_ships_the_dev_best_checkpoint_once_
         "--resume=true",
         "--steps=6",
     ]
-    assert [c[c.index("--label") + 1] for c in calls if c[0] == "endowam-learning-curve"] == [
+    assert [c[c.index("--label") + 1] for c in calls if c[:3] == CURVE] == [
         "first",
         "first",
         "dagger3",
@@ -729,7 +732,9 @@ def test_every_recipes_commands_use_only_flags_their_tools_know(capsys):
 
     helps = {
         "endowam-build-dataset": _help(capsys, endowam_build_dataset),
-        "endowam-learning-curve": _help(capsys, endowam_learning_curve),
+        "python": _help(
+            capsys, endowam_learning_curve
+        ),  # python -m lerobot_endowam.cli.endowam_learning_curve
     }
     fields = json.loads((CKPT / "endowam_small_map_dagger3" / "train_config.json").read_text())
     for path in sorted((REPO / "recipes").glob("*.json")):
