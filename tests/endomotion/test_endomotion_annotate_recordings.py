@@ -118,9 +118,27 @@ def test_grounding_dino_with_a_tiny_random_config_runs_the_whole_annotation(plai
     source, kept = plain
     model = save_random_model(tmp_path / "gdino", "test", SIZE)
     out = tmp_path / "annotated"
-    argv = ["--dataset", source, "--root", out, "--repo-id", "local/annotated", "--detector", "grounding-dino",
-            "--detector-model", model, "--image-size", SIZE, "--rolls", 2, "--box-threshold", 0.0,
-            "--text-threshold", 0.0, "--no-progress"]  # fmt: skip
+    argv = [
+        "--dataset",
+        source,
+        "--root",
+        out,
+        "--repo-id",
+        "local/annotated",
+        "--detector",
+        "grounding-dino",
+        "--detector-model",
+        model,
+        "--image-size",
+        SIZE,
+        "--rolls",
+        2,
+        "--box-threshold",
+        0.0,
+        "--text-threshold",
+        0.0,
+        "--no-progress",
+    ]
     code, res = run(argv, capsys)
     assert code == 0, res.err[-2000:]
     summary = json.loads(res.out.strip().splitlines()[-1])
@@ -199,8 +217,18 @@ def test_a_detector_that_sees_nothing_for_a_stretch_coasts_then_marks_the_frames
         np.zeros((60, 32, 32, 3), np.uint8), "x", "esophagoscopy", 0, np.zeros((60, 3), np.float32)
     )
     ann = annotate_view(view, Gappy(), annotator_config("off"))
-    rec = Recording("esophagoscopy", 0, "x", "recorded", view.frames, None, None, view.states,
-                    np.zeros(60, np.int64), np.zeros(60, bool))  # fmt: skip
+    rec = Recording(
+        "esophagoscopy",
+        0,
+        "x",
+        "recorded",
+        view.frames,
+        None,
+        None,
+        view.states,
+        np.zeros(60, np.int64),
+        np.zeros(60, bool),
+    )
     (ep,) = augment(rec, ann, 1, LabelRule.for_task("esophagoscopy"))
     valid, detected = ep[schema.ACTION_VALID][:, 0], ep[schema.TARGET_VALID][:, 0]
     coast = TrackerConfig().max_coast
@@ -257,14 +285,28 @@ def test_a_detector_model_that_is_neither_a_folder_nor_reachable_says_how_to_get
         make_detector("perception-net", model=str(tmp_path / "net.pt"))
 
 
-def test_an_interrupted_annotation_resumes_and_an_existing_output_is_never_overwritten(converted, tmp_path, capsys,
-                                                                                         monkeypatch):  # fmt: skip
+def test_an_interrupted_annotation_resumes_and_an_existing_output_is_never_overwritten(
+    converted, tmp_path, capsys, monkeypatch
+):
     from lerobot_endowam.endomotion import annotate_dataset
 
     _, source = converted
     out = tmp_path / "ann"
-    argv = ["--dataset", source, "--root", out, "--repo-id", "local/ann", "--detector", "lumen-pixel",
-            "--image-size", SIZE, "--rolls", 1, "--no-progress"]  # fmt: skip
+    argv = [
+        "--dataset",
+        source,
+        "--root",
+        out,
+        "--repo-id",
+        "local/ann",
+        "--detector",
+        "lumen-pixel",
+        "--image-size",
+        SIZE,
+        "--rolls",
+        1,
+        "--no-progress",
+    ]
     real, calls = annotate_dataset.annotate_part, []
 
     def stop_at_second(config, ep):
@@ -288,3 +330,18 @@ def test_an_interrupted_annotation_resumes_and_an_existing_output_is_never_overw
     assert (
         "is not a LeRobot dataset" in capsys.readouterr().err and (other / "notes.txt").read_text() == "mine"
     )
+
+
+def test_the_speed_command_reports_each_detector_and_the_stages_after_detection(tmp_path, capsys):
+    out = tmp_path / "speed.json"
+    code, res = run(
+        ["speed", "--detectors", "lumen-pixel", "--frames", 4, "--image-size", 32, "--out", out], capsys
+    )
+    assert code == 0, res.err[-2000:]
+    speed = json.loads(out.read_text())
+    assert speed["detectors"]["lumen-pixel"]["frames_per_s"] > 0
+    assert (
+        speed["whole_annotation_frames_per_s"]["lumen-pixel"]
+        <= speed["detectors"]["lumen-pixel"]["frames_per_s"]
+    )
+    assert speed["after_detection"]["labels_and_8_rolls_frames_per_s"] > 0
