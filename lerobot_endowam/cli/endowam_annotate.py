@@ -270,7 +270,7 @@ def compare_main(argv: list[str]) -> int:
     from lerobot_endowam.endomotion.compare import compare, table
 
     try:
-        out = {str(a): compare(args.privileged, a) for a in args.annotated}
+        out = {a.name: compare(args.privileged, a) for a in args.annotated}  # no machine paths in results
     except ValueError as e:
         p.exit(2, f"endowam-annotate compare: error: {e}\n")
     md = table(out)

@@ -138,7 +138,7 @@ def table(results: dict[str, dict]) -> str:
         return "n/a" if v is None else f"{100 * v:.1f}%"
 
     for name, per in results.items():
-        for proc, r in per.items():
+        for proc, r in sorted(per.items(), key=lambda kv: PROCEDURES.index(kv[0])):
             la, ph = r["label_agreement"], r["label_agreement_all_axes_by_phase"]
             err = r["obb_centre_error_median"]
             rows.append(

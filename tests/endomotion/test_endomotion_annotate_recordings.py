@@ -345,3 +345,13 @@ def test_the_speed_command_reports_each_detector_and_the_stages_after_detection(
         <= speed["detectors"]["lumen-pixel"]["frames_per_s"]
     )
     assert speed["after_detection"]["labels_and_8_rolls_frames_per_s"] > 0
+
+
+def test_the_committed_pixel_only_table_is_generated_from_its_json():
+    from pathlib import Path
+
+    from lerobot_endowam.endomotion.compare import table
+
+    results = Path(__file__).resolve().parents[2] / "results" / "annotation"
+    data = json.loads((results / "pixel_only.json").read_text())
+    assert (results / "pixel_only.md").read_text() == table(data) + "\n"
