@@ -922,6 +922,8 @@ def lineage(p: Plan, step: int, final: Path, invocation: str) -> dict:
         train_seconds += rec["train_seconds"]
     last = p.stages[-1]
     data_seconds = sum(d["build_seconds"] for d in data.values()) + heldout["build_seconds"]
+    from lerobot_endowam.benchmark.runner import cpu_description
+
     policy = json.loads((final / "train_config.json").read_text()).get("policy", {})
     batches = sorted({s.batch_size for s in p.recipe.stages})
     card = {
@@ -947,6 +949,7 @@ def lineage(p: Plan, step: int, final: Path, invocation: str) -> dict:
             "stages": stages,
             "steps": p.recipe.step_offset(last.stage) + step,
             "batch_size": batches[0] if len(batches) == 1 else batches,
+            "cpu": cpu_description(),
         },
     }
     if last.parent is not None:

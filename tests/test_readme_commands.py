@@ -149,3 +149,21 @@ def test_lerobot_commands_know_their_flags_and_files(words):
 def test_the_checks_catch_a_wrong_command(words):
     with pytest.raises(AssertionError):
         (check_lerobot if words[0].startswith("lerobot-") else check_ours)(words)
+
+
+def test_the_docs_links_lead_somewhere():
+    pages = [
+        ROOT / "README.md",
+        ROOT / "CONTRIBUTING.md",
+        ROOT / "configs/README.md",
+        *(ROOT / "docs").glob("*.md"),
+    ]
+    broken = []
+    for page in pages:
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", page.read_text()):
+            if (
+                not target.startswith(("http://", "https://", "mailto:"))
+                and not (page.parent / target).exists()
+            ):
+                broken.append(f"{page.relative_to(ROOT)}: {target}")
+    assert not broken, "links to nothing:\n" + "\n".join(broken)

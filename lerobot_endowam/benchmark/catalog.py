@@ -43,7 +43,7 @@ class PolicySpec:
 
 
 POLICIES: tuple[PolicySpec, ...] = (
-    PolicySpec("lumen_servo", "Lumen servo (classical)", None, "lumen_servo", "baseline"),
+    PolicySpec("lumen_servo", "Lumen servo (classical, no training)", None, "lumen_servo", "baseline"),
     PolicySpec(
         "diffusion",
         "Diffusion Policy",
@@ -90,28 +90,32 @@ POLICIES: tuple[PolicySpec, ...] = (
         "endowam_eg", "EndoWAM-EG (explicit input grounding)", "endowam_eg.json", "endowam", "endowam"
     ),
     PolicySpec(
-        "endowam", "EndoWAM (future grounding, Grounding DiT)", "endowam_small.json", "endowam", "endowam"
+        "endowam",
+        "EndoWAM FG, behaviour cloning (the paper's training)",
+        "endowam_small.json",
+        "endowam",
+        "endowam",
     ),
     PolicySpec(
         "endowam_dagger",
-        "EndoWAM + DAgger (1 on-policy iteration)",
-        "endowam_small.json",
+        "EndoWAM FG, realistic labels + DAgger (1 iteration)",
+        "endowam_small_dagger.json",
         "endowam",
         "endowam",
         made_by="endowam-recipe endowam_small_dagger",
     ),
     PolicySpec(
         "endowam_map_dagger",
-        "EndoWAM reading its region map + DAgger (1 on-policy iteration)",
-        "endowam_small.json",
+        "EndoWAM FG + region map + DAgger (1 iteration)",
+        "endowam_small_map_dagger.json",
         "endowam",
         "endowam",
         made_by="endowam-recipe endowam_small_map_dagger",
     ),
     PolicySpec(
         "endowam_map_dagger3",
-        "EndoWAM reading its region map + DAgger (3 on-policy iterations)",
-        "endowam_small.json",
+        "EndoWAM FG + region map + DAgger (3 iterations)",
+        "endowam_small_map_dagger3.json",
         "endowam",
         "endowam",
         made_by="endowam-recipe endowam_small_map_dagger3",

@@ -67,7 +67,32 @@ def _rate(k: int, n: int) -> str:
 
 
 def _lineage(results: dict, name: str) -> dict | None:
-    return results["meta"].get("rows", {}).get(name, {}).get("lineage")
+    """The row's lineage: its own record, else its checkpoint card's (endowam_recipe.json, which
+    endowam-benchmark copies to `meta.rows.<name>.recipe`), completed where a card leaves a field out."""
+    row = results["meta"].get("rows", {}).get(name, {})
+    lineage = row.get("lineage") or (row.get("recipe") or {}).get("lineage")
+    return None if lineage is None else complete_lineage(lineage, row)
+
+
+def complete_lineage(lineage: dict, row: dict) -> dict:
+    """A lineage with every field the tables read. A card written by endowam-recipe records seconds
+    per stage and the beta of each on-policy build; what the policy reads comes from its config."""
+    out = dict(lineage)
+    stages = [dict(s) for s in lineage.get("stages", [])]
+    for s in stages:
+        if "minutes" not in s:
+            s["minutes"] = round((s.get("train_seconds") or s.get("build_seconds") or 0.0) / 60, 1)
+    out["stages"] = stages
+    out.setdefault("expert_in_data_loop", any(s["kind"] == "data" and s.get("beta") for s in stages))
+    if "uses" not in out:
+        config = Path(str(row.get("checkpoint", ""))) / "config.json"
+        if not config.is_file():
+            return {**out, "uses": ["?"], "wall_minutes": sum(s["minutes"] for s in stages)}
+        uses = config_uses(json.loads(config.read_text()))
+        out["uses"] = uses + (["privileged expert in the data loop"] if out["expert_in_data_loop"] else [])
+    out.setdefault("wall_minutes", round(sum(s["minutes"] for s in stages), 1))
+    out.setdefault("cpu", (row.get("recipe") or {}).get("cpu"))
+    return out
 
 
 def label(results: dict, name: str) -> str:
@@ -97,7 +122,7 @@ def config_uses(policy: dict) -> list[str]:
     if policy.get("use_state") or "observation.state" in policy.get("input_features", {}):
         out.append("state")
     if policy.get("map_conditioning"):
-        out.append("region map at inference")
+        out.append("own region map at inference")
     if policy.get("map_teacher_forcing"):
         out.append("teacher forcing")
     return out
@@ -116,7 +141,8 @@ def _budget(results: dict, name: str) -> str:
     if lineage is None:
         row = results["meta"].get("rows", {}).get(name, {})
         if not row.get("steps"):
-            return "—"
+            spec = BY_NAME.get(name)
+            return "no training" if spec is not None and spec.config is None else "—"
         fine_tune = (row.get("recipe") or {}).get("fine_tuned_from")
         return f"{row['steps']:,} x {row['batch_size']}" + (" (last stage only)" if fine_tune else "")
     if not lineage["steps"]:

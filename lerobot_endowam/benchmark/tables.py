@@ -66,13 +66,15 @@ def merge(previous: dict, new: dict) -> dict:
     out = dict(new)
     for key in ("table1", "per_policy", "table3", "table4"):
         out[key] = {**previous.get(key, {}), **new.get(key, {})}
-    for name in new.get(
-        "table1", {}
-    ):  # a re-evaluated learned policy's old zero-shot row was another checkpoint's
-        learned = BY_NAME.get(name) is not None and BY_NAME[name].config is not None
-        if learned and name not in new.get("table3", {}):
-            out["table3"].pop(name, None)
     old_rows = _rows_of(previous)
+    # A learned policy re-evaluated from another checkpoint: its old zero-shot row was the other one's.
+    for name in new.get("table1", {}):
+        learned = BY_NAME.get(name) is not None and BY_NAME[name].config is not None
+        same = old_rows.get(name, {}).get("checkpoint") == new["meta"].get("rows", {}).get(name, {}).get(
+            "checkpoint"
+        )
+        if learned and name not in new.get("table3", {}) and not (same and old_rows[name].get("checkpoint")):
+            out["table3"].pop(name, None)
     rows = {**old_rows, **new["meta"].get("rows", {})}
     for name, row in new["meta"].get("rows", {}).items():  # the same checkpoint keeps its recorded lineage
         old = old_rows.get(name, {})

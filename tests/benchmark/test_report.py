@@ -145,3 +145,16 @@ def test_a_re_evaluated_checkpoint_keeps_its_lineage():
     assert merged["meta"]["rows"][name]["lineage"] == RESULTS["meta"]["rows"][name]["lineage"]
     new["meta"]["rows"][name] = {**row, "checkpoint": "outputs/another/pretrained_model"}
     assert "lineage" not in tables.merge(RESULTS, new)["meta"]["rows"][name]  # another checkpoint's row
+
+
+def test_a_re_evaluated_checkpoint_keeps_its_zero_shot_row_and_another_checkpoint_drops_it():
+    from lerobot_endowam.benchmark import tables
+
+    name = "endowam_map_dagger3"
+    new = copy.deepcopy(RESULTS)
+    new["table3"] = {}
+    new["meta"]["rows"] = {name: copy.deepcopy(RESULTS["meta"]["rows"][name])}
+    new["table1"] = {name: RESULTS["table1"][name]}
+    assert name in tables.merge(RESULTS, new)["table3"]
+    new["meta"]["rows"][name]["checkpoint"] = "outputs/another/pretrained_model"
+    assert name not in tables.merge(RESULTS, new)["table3"]

@@ -313,7 +313,7 @@ class EndoWAMPolicy(PreTrainedPolicy):
         except SafetensorError as e:
             raise RuntimeError(
                 f"{model_file} is damaged: it is truncated or not a safetensors file ({e}). Get it again: "
-                "re-download the checkpoint (huggingface-cli download <repo_id> --local-dir <dir>) or re-clone "
+                "re-download the checkpoint (hf download <repo_id> --local-dir <dir>) or re-clone "
                 "the repository with git (git lfs pull where it uses Git LFS), or retrain it."
             ) from e
         expected = {k: v for k, v in model.state_dict().items() if k not in model._frozen_keys}

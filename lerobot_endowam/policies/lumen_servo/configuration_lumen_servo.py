@@ -1,4 +1,4 @@
-"""Config of `lumen_servo`: a classical, pixel-only visual-servoing baseline (no weights).
+"""Config of `lumen_servo`: a classical visual-servoing baseline (the frame, and the bending from the state; no weights).
 
 `lerobot-eval --policy.type=lumen_servo --env.type=endoscope --env.task=ureteroscopy` runs it
 without a checkpoint: `make_policy` fills `input_features`/`output_features` from the env config.

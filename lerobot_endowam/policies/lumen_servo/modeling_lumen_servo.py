@@ -1,4 +1,4 @@
-"""`lumen_servo`: classical pixel-only visual servoing for the endoscope env (no learnable weights).
+"""`lumen_servo`: classical visual servoing for the endoscope env (the frame, and the bending from the state).
 
 Per frame (batched over B, torch, deterministic):
 1-3. `lerobot_endowam.policies.lumen_detector.detect`: blur inside the circular region of interest,

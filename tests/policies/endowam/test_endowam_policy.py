@@ -292,7 +292,7 @@ def test_a_damaged_model_file_is_refused_with_how_to_get_it_again(tmp_path, keep
         str(bad / "model.safetensors") in msg
         and "is damaged: it is truncated or not a safetensors file" in msg
     )
-    assert "huggingface-cli download" in msg and "re-clone" in msg and "retrain" in msg
+    assert "hf download" in msg and "re-clone" in msg and "retrain" in msg
     # The intact file loads, so the message is about the file, not the model.
     EndoWAMPolicy.from_pretrained(tmp_path / "good")
 
