@@ -58,6 +58,24 @@ def _add_detector_options(p: argparse.ArgumentParser, default: str | None = "gro
     p.add_argument("--device", default="cpu", help="grounding-dino: torch device (cpu, cuda)")
 
 
+def load_perception_net(path: str | None):
+    """The saved perception net as the perception-net detector reads it (its render classes and
+    instruction index beside its forward)."""
+    from pathlib import Path
+
+    from lerobot_endowam.analysis import perception_probe
+
+    if not path or not Path(path).is_file():
+        raise ValueError(
+            f"the perception-net detector needs --detector-model FILE, a net saved by "
+            f"`endowam-analyze perception_probe --save-net FILE` (got {path!r})"
+        )
+    net = perception_probe.load_net(path)
+    net.seg_of_class = perception_probe._SEG_OF_CLASS
+    net.instruction_index = perception_probe.instruction_index
+    return net
+
+
 def detector_of(args: argparse.Namespace, name: str | None = None):
     from lerobot_endowam.endomotion.detectors import make_detector
 
@@ -72,7 +90,7 @@ def detector_of(args: argparse.Namespace, name: str | None = None):
             device=args.device,
         )
     if name == "perception-net":
-        return make_detector(name, model=args.detector_model)
+        return make_detector(name, net=load_perception_net(args.detector_model), model=args.detector_model)
     if args.detector_model and name == args.detector:
         raise ValueError(f"--detector-model is not read by the {name} detector")
     return make_detector(name)

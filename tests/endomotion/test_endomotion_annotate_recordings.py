@@ -355,3 +355,39 @@ def test_the_committed_pixel_only_table_is_generated_from_its_json():
     results = Path(__file__).resolve().parents[2] / "results" / "annotation"
     data = json.loads((results / "pixel_only.json").read_text())
     assert (results / "pixel_only.md").read_text() == table(data) + "\n"
+
+
+def test_the_perception_net_detector_reads_the_net_it_is_handed(tmp_path):
+    """The command loads the net (analysis code) and hands it to the detector: a net that sees the
+    target as a disc in the middle of every frame gives a target box there on every frame."""
+    import torch
+
+    from lerobot_endowam.endomotion.detectors import EpisodeView, make_detector
+    from lerobot_env_endoscope.scene import SEG_TARGET, SEG_WALL
+
+    n = 32
+    yy, xx = np.mgrid[:n, :n]
+    disc = torch.from_numpy(((yy - n / 2) ** 2 + (xx - n / 2) ** 2 < 16).astype(np.float32))
+
+    class Net:
+        image_size, reads_insertion = n, False
+        seg_of_class = np.asarray([SEG_WALL, SEG_TARGET], dtype=np.uint8)
+        seen = []
+
+        def __call__(self, x, instruction, insertion):
+            self.seen.append(int(instruction[0]))
+            logits = torch.stack([1 - disc, disc])[None].repeat(len(x), 1, 1, 1)
+            return logits, torch.full((len(x), n, n), float(np.log(10.0)))
+
+        def instruction_index(self, description):
+            return 7
+
+    detector = make_detector("perception-net", net=Net(), model=str(tmp_path / "net.pt"))
+    view = EpisodeView(np.zeros((3, n, n, 3), np.uint8), "reach the papilla", "ercp", 0)
+    dets = detector.detect(view, branch=False)
+    assert len(dets) == 3 and Net.seen == [7]
+    for d in dets:
+        assert d.target is not None and d.target.pixels == int(disc.sum())
+        assert d.target.depth_mm == pytest.approx(10.0, rel=1e-4)
+    with pytest.raises(ValueError, match="reads 32 px frames"):
+        detector.detect(EpisodeView(np.zeros((1, 16, 16, 3), np.uint8), "x", "ercp", 0), branch=False)
