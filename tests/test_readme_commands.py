@@ -77,7 +77,7 @@ def check_ours(words: list[str]) -> None:
         assert words[0] in SCRIPTS, f"{words[0]} is not a console script of pyproject.toml"
         command = (str(BIN / words[0]),)
         rest = words[1:]
-    if rest and not rest[0].startswith("-") and words[0] == "endowam-analyze":
+    if rest and not rest[0].startswith("-") and words[0] in ("endowam-analyze", "endowam-annotate"):
         command, rest = (*command, rest[0]), rest[1:]  # a sub-command
     text = _help(*command)
     for flag in _flags(rest):

@@ -93,7 +93,9 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument(
-        "--root", type=Path, help="dataset folder to create (must not exist, or be an empty folder)"
+        "--root",
+        type=Path,
+        help="dataset folder to create: new or empty, or a build of the same settings to resume or reuse",
     )
     p.add_argument("--repo-id", help="owner/name (Hub id; also the local id)")
     p.add_argument(
