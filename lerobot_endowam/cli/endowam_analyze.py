@@ -15,6 +15,7 @@ import sys
 
 # name -> what it answers (each is a module lerobot_endowam.analysis.<name> with main(argv) -> int)
 TOOLS = {
+    "calyx_view": "where the calyces are in the view when the expert reaches the renal pelvis",
     "env_grid": "one frame per procedure for the nominal env and each zero-shot shift (docs/env_grid.png)",
     "instruction_probe": "does a policy go into the calyx its instruction names? (lerobot-eval per told calyx)",
     "label_agreement": "how far the annotator's detector noise decides the action labels",
