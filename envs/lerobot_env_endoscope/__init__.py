@@ -9,3 +9,9 @@ gymnasium.register(
     id="lerobot_env_endoscope/Endoscope-v0",
     entry_point="lerobot_env_endoscope.env:EndoscopeEnv",
 )
+# v1: the canonical viewpoint (the env's Version History).
+gymnasium.register(
+    id="lerobot_env_endoscope/Endoscope-v1",
+    entry_point="lerobot_env_endoscope.env:EndoscopeEnv",
+    kwargs={"viewpoint": "canonical"},
+)

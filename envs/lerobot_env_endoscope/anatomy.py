@@ -17,7 +17,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .procedures import TARGET_CHOICES, ProcedureSpec
+from .procedures import (
+    ANTERIOR,
+    CALYX_AZIMUTH_JITTER_DEG,
+    MEDIAL,
+    PAPILLA_AZIMUTH_JITTER_DEG,
+    TARGET_CHOICES,
+    ProcedureSpec,
+)
 
 
 def _u(rng: np.random.Generator, r: tuple[float, float]) -> float:
@@ -200,10 +207,23 @@ def ring_spacing(radius: float) -> float:
     return float(np.clip(0.45 * radius, 1.2, 4.0))
 
 
-def build_lumen(spec: ProcedureSpec, rng: np.random.Generator, target: str | None = None) -> Lumen:
+def azimuth_of(tube: Tube, s_at: float, direction: tuple[float, float, float]) -> float:
+    """The azimuth (radians, in the tube's normal/binormal frame at arc length s_at, as _branch and
+    wall_point read it) of `direction` projected across the tube's axis."""
+    i = int(np.clip(np.searchsorted(tube.s, s_at), 0, len(tube.s) - 1))
+    d = np.asarray(direction, dtype=np.float64)
+    d = d - float(d @ tube.tangent[i]) * tube.tangent[i]
+    return float(np.arctan2(d @ tube.binormal[i], d @ tube.normal[i]))
+
+
+def build_lumen(
+    spec: ProcedureSpec, rng: np.random.Generator, target: str | None = None, canonical: bool = False
+) -> Lumen:
     """Draw one lumen of `spec`'s procedure (all ranges documented in procedures.py). `target`
     replaces the drawn target choice (one of TARGET_CHOICES) after the draw, so the rest of the
-    lumen (geometry, appearance) is the one the generator's state gives without it."""
+    lumen (geometry, appearance) is the one the generator's state gives without it. `canonical`
+    (Endoscope-v1) lays the calyces and the papilla out around the patient's axes
+    (procedures.ANTERIOR, MEDIAL) with their natural jitter instead of at a uniform azimuth."""
     ante_r = _u(rng, spec.antechamber_radius)
     orifice_r = _u(rng, spec.orifice_radius)
     lumen_r = _u(rng, spec.lumen_radius)
@@ -284,8 +304,15 @@ def build_lumen(spec: ProcedureSpec, rng: np.random.Generator, target: str | Non
                 ("lower", s_end0 + 1.1 * end_r),
             )
         }
-        base_az = rng.uniform(0, 2 * np.pi)
-        az_of = {"upper": base_az, "middle": base_az + np.pi * 0.6, "lower": base_az + np.pi * 1.3}
+        if canonical:  # upper towards the front, lower towards the back, middle to the side
+            jitter = np.radians(CALYX_AZIMUTH_JITTER_DEG)
+            az_of = {
+                name: azimuth_of(main, s_branch[name], ANTERIOR) + turn + rng.uniform(-jitter, jitter)
+                for name, turn in (("upper", 0.0), ("middle", np.pi / 2), ("lower", np.pi))
+            }
+        else:
+            base_az = rng.uniform(0, 2 * np.pi)
+            az_of = {"upper": base_az, "middle": base_az + np.pi * 0.6, "lower": base_az + np.pi * 1.3}
         angle_of = {"upper": rng.uniform(15.0, 28.0)}
         for name in spec.branches:
             ang = np.radians(angle_of.get(name, _u(rng, spec.branch_angle)))
@@ -346,7 +373,11 @@ def build_lumen(spec: ProcedureSpec, rng: np.random.Generator, target: str | Non
                 _u(rng, spec.branch_length),
                 rng,
             )
-        az_t = rng.uniform(0, 2 * np.pi)
+        if canonical and spec.name == "ercp":  # the major papilla on the medial wall
+            jitter = np.radians(PAPILLA_AZIMUTH_JITTER_DEG)
+            az_t = azimuth_of(main, s_target, MEDIAL) + rng.uniform(-jitter, jitter)
+        else:
+            az_t = rng.uniform(0, 2 * np.pi)
         az_d = az_t + rng.uniform(-0.8, 0.8)
         pos, nrm = wall_point(main, s_target, az_t, t_size, embed=0.3)
         landmarks.append(Landmark(kinds[0], kinds[0], "main", s_target, pos, nrm, t_size, True))

@@ -43,6 +43,7 @@ from .procedures import PROCEDURES, SHIFTS, SPECS, check_instruction_target
 from .wrappers import CAMERA, EnvFactory, NestPixels, OutcomeLog
 
 GYM_ID = "lerobot_env_endoscope/Endoscope-v0"
+VERSIONS = ("v0", "v1")  # the env's Version History; v1 is the canonical viewpoint
 IMAGE_KEY = f"{OBS_IMAGES}.{CAMERA}"  # "observation.images.endoscope"
 ENV_FPS = 10  # the simulator's control rate (metadata["render_fps"])
 ACTION_DIM = 3  # insertion, roll, bending
@@ -74,6 +75,8 @@ class EndoscopeEnvConfig(EnvConfig):
     instruction_target: a counterfactual instruction (`EndoscopeEnv`): the instruction names this
         target (e.g. "upper" for the upper calyx) instead of the one each seed draws; lumen and
         success rule unchanged. It must be a target of every procedure in `task`. None = the drawn one.
+    version: the env's version (`EndoscopeEnv`'s Version History): "v0", every start at a random
+        roll; "v1", the canonical viewpoint that the protocol's roll offsets rotate.
     """
 
     # Procedure: ureteroscopy | esophagoscopy | ercp, or a comma-separated list of them.
@@ -93,6 +96,8 @@ class EndoscopeEnvConfig(EnvConfig):
     outcome_log: str | None = None
     # Counterfactual instruction: the target it names (None: the episode's own).
     instruction_target: str | None = None
+    # Env version: v0 (random start roll) | v1 (canonical viewpoint).
+    version: str = "v0"
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,)),
@@ -147,6 +152,10 @@ class EndoscopeEnvConfig(EnvConfig):
             )
         if self.episode_length is not None and self.episode_length < 1:
             raise ValueError(f"--env.episode_length must be >= 1 or None, got {self.episode_length}.")
+        if self.version not in VERSIONS:
+            raise ValueError(
+                f"Unknown endoscope env version {self.version!r}; valid choices for --env.version: {', '.join(VERSIONS)}."
+            )
         if self.render_mode != "rgb_array":
             raise ValueError(f"The endoscope env only renders 'rgb_array', got {self.render_mode!r}.")
         self.features[IMAGE_KEY] = PolicyFeature(
@@ -159,7 +168,7 @@ class EndoscopeEnvConfig(EnvConfig):
 
     @property
     def gym_id(self) -> str:
-        return GYM_ID
+        return GYM_ID.replace("-v0", f"-{self.version}")
 
     @property
     def tasks(self) -> list[str]:
@@ -291,6 +300,7 @@ __all__ = [
     "NestPixels",
     "OutcomeLog",
     "GYM_ID",
+    "VERSIONS",
     "IMAGE_KEY",
     "CAMERA",
     "ENV_FPS",

@@ -22,7 +22,16 @@ from gymnasium import spaces
 from . import optics, protocol
 from .anatomy import Lumen, build_lumen
 from .deformation import Deformation
-from .procedures import ProcedureSpec, apply_shift, check_instruction_target, check_shift, check_task
+from .procedures import (
+    ANTERIOR,
+    CANONICAL_UP_JITTER_DEG,
+    VIEWPOINTS,
+    ProcedureSpec,
+    apply_shift,
+    check_instruction_target,
+    check_shift,
+    check_task,
+)
 from .scene import N_BUBBLES, N_DEBRIS, Scene
 from .scope import Scope
 
@@ -114,6 +123,7 @@ class EndoscopeEnv(gym.Env):
     | `render_mode`       | `"rgb_array"`    | `render()` returns the current frame                      |
     | `instruction_target`| None             | a counterfactual instruction (below); None: the drawn one  |
     | `rules`, `hard`     | defaults         | success/failure criteria, disturbance strengths           |
+    | `viewpoint`         | `"random"`       | `random` (v0) or `canonical` (v1, below)                   |
 
     `instruction_target` names another of the procedure's targets (`procedures.TARGET_CHOICES`, e.g.
     the "upper" calyx) in the instruction than the one the seed draws, the lumen and the success
@@ -122,7 +132,18 @@ class EndoscopeEnv(gym.Env):
 
     LeRobot: `--env.type=endoscope` (`config.EndoscopeEnvConfig`) builds vector envs of this id.
 
+    `viewpoint="canonical"` (`Endoscope-v1`): the anatomy lies the way a patient lies and the scope
+    starts the way a clinician holds it (`procedures.ANTERIOR`, `MEDIAL`): the upper calyx's mouth
+    towards the patient's front, the lower towards the back, the middle to the side (each within
+    `CALYX_AZIMUTH_JITTER_DEG`), the major papilla on the medial wall (`PAPILLA_AZIMUTH_JITTER_DEG`),
+    and the camera's up towards the front at the start (`CANONICAL_UP_JITTER_DEG`). The protocol's
+    roll offset then rotates that canonical view. With `viewpoint="random"` (v0) the start's roll
+    and those azimuths are uniform, so every start is already at a random roll.
+
     ## Version History
+    - v1: the canonical viewpoint (`viewpoint="canonical"`): the protocol's roll offsets rotate a
+      view whose up is the patient's front, and the calyces and the papilla lie around the patient's
+      axes. Opt-in while the shipped results are v0's (`--env.version=v1`).
     - v0: initial version (procedures, shifts and the viewpoint protocol of the EndoWAM paper).
     """
 
@@ -139,7 +160,13 @@ class EndoscopeEnv(gym.Env):
         rules: Rules = Rules(),
         hard: HardParts = HardParts(),
         instruction_target: str | None = None,
+        viewpoint: str = "random",
     ):
+        if viewpoint not in VIEWPOINTS:
+            raise ValueError(
+                f"viewpoint must be one of {', '.join(VIEWPOINTS)} (Endoscope-v0, Endoscope-v1), got {viewpoint!r}"
+            )
+        self.viewpoint = viewpoint
         self.base_spec = check_task(task)
         self.instruction_target = check_instruction_target(task, instruction_target)
         self.shift = check_shift(shift)
@@ -190,7 +217,8 @@ class EndoscopeEnv(gym.Env):
         super().reset(seed=seed)
         rng = self.np_random
         spec: ProcedureSpec = self.spec_
-        self.lumen: Lumen = build_lumen(spec, rng, (options or {}).get("target"))
+        canonical = self.viewpoint == "canonical"
+        self.lumen: Lumen = build_lumen(spec, rng, (options or {}).get("target"), canonical=canonical)
         self.deform = Deformation.sample(spec, rng, self.lumen.entrance_s)
         if self.scene is not None:
             self.scene.close()
@@ -292,7 +320,13 @@ class EndoscopeEnv(gym.Env):
         perp = np.cross(fwd, rng.normal(size=3))
         perp /= np.linalg.norm(perp)
         fwd = math.cos(tilt) * fwd + math.sin(tilt) * perp
-        up = np.cross(fwd, perp)
+        if self.viewpoint == "canonical":  # held with the view's up towards the patient's front
+            up = np.asarray(ANTERIOR) - float(np.dot(ANTERIOR, fwd)) * fwd
+            up /= np.linalg.norm(up)
+            jitter = math.radians(rng.uniform(-CANONICAL_UP_JITTER_DEG, CANONICAL_UP_JITTER_DEG))
+            up = math.cos(jitter) * up + math.sin(jitter) * np.cross(fwd, up)
+        else:  # any roll about the view axis
+            up = np.cross(fwd, perp)
         up -= np.dot(up, fwd) * fwd
         up /= np.linalg.norm(up)
         right = np.cross(fwd, up)  # (right, up, forward) with right x up = -forward (camera looks down -z)

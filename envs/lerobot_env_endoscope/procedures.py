@@ -10,6 +10,17 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 PROCEDURES = ("ureteroscopy", "esophagoscopy", "ercp")
+
+# Endoscope-v1's canonical viewpoint: the anatomy lies the way a patient lies and the scope starts
+# the way a clinician holds it. World x runs along the lumen's entry; ANTERIOR is the patient's
+# front, MEDIAL the side the duodenum's papilla faces. Each jitter is the half-width (degrees) of a
+# uniform natural variation.
+VIEWPOINTS = ("random", "canonical")  # Endoscope-v0, Endoscope-v1
+ANTERIOR = (0.0, 0.0, 1.0)
+MEDIAL = (0.0, -1.0, 0.0)
+CANONICAL_UP_JITTER_DEG = 3.0  # the camera's up about ANTERIOR at the start
+CALYX_AZIMUTH_JITTER_DEG = 15.0  # each calyx's mouth about its canonical direction (upper: ANTERIOR)
+PAPILLA_AZIMUTH_JITTER_DEG = 20.0  # the major papilla about MEDIAL
 SHIFTS = ("reflectance", "geometry", "texture", "target_shape", "target_size", "target_color")
 
 Range = tuple[float, float]
