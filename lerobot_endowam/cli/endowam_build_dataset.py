@@ -184,6 +184,13 @@ def main(argv: list[str] | None = None) -> int:
         "the same seeds: the seed's lumen with the target (and the instruction) in each place",
     )
     p.add_argument(
+        "--env-version",
+        choices=("v0", "v1"),
+        default="v0",
+        help="the env the expert records in: v0 (every start at a random roll; default) or v1 (the "
+        "canonical viewpoint, so the --rolls augmentation is the only viewpoint diversity)",
+    )
+    p.add_argument(
         "--benchmark",
         action="store_true",
         help="build the demo-size dataset (all procedures, 8 rolls) in a temporary folder and time it",
@@ -238,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
             base_dataset=args.base_dataset,
             every_target=args.every_target,
             rule_options=options,
+            env_version=args.env_version,
         )
         check(config)  # bad input fails here, before any work
     except ValueError as e:

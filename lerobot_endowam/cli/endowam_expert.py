@@ -33,10 +33,17 @@ def main(argv: list[str] | None = None) -> int:
         help="a zero-shot shift of the env's appearance (default: none, the nominal env)",
     )
     p.add_argument("--image-size", type=image_size, default=128)
+    p.add_argument(
+        "--env-version",
+        choices=("v0", "v1"),
+        default="v0",
+        help="v0: every start at a random roll (default); v1: the canonical viewpoint",
+    )
     p.add_argument("--video", default=None, help="write the rollouts as one mp4")
     args = p.parse_args(argv)
     args.shift = None if args.shift == "none" else args.shift  # the env's and the summary's nominal
-    env = EndoscopeEnv(args.task, image_size=args.image_size, shift=args.shift)
+    viewpoint = "canonical" if args.env_version == "v1" else "random"
+    env = EndoscopeEnv(args.task, image_size=args.image_size, shift=args.shift, viewpoint=viewpoint)
     frames: list | None = [] if args.video else None
     results = []
     for ep in tqdm(range(args.episodes), desc=f"expert {args.task}", file=sys.stderr):
@@ -55,6 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         "success_rate": counts["success"] / args.episodes,
         "outcomes": {k: counts.get(k, 0) for k in OUTCOMES if k != "running"},
         "mean_steps": sum(r["steps"] for r in results) / args.episodes,
+        "env_version": args.env_version,
         "detours": True,  # run_episode's reference expert (stall detours); results without it are older
         "video": args.video,
     }

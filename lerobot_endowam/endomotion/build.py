@@ -72,6 +72,9 @@ class BuildConfig:
     driver_beta: float = 0.5  # chance per step that the expert's command is executed instead
     base_dataset: Path | None = None  # DAgger: an EndoMotion dataset merged first (the aggregate)
     every_target: bool = False  # each slot once per target of its procedure, in the same lumen
+    # The env version the recordings are made in: "v1" records at the canonical viewpoint, so the
+    # roll augmentation is the only viewpoint diversity (lerobot_env_endoscope.config.VERSIONS).
+    env_version: str = "v0"
 
     def label_rule(self, task: str) -> LabelRule:
         return LabelRule.for_task(task, self.bins, **self.rule_options)
@@ -99,6 +102,7 @@ class BuildConfig:
                     "labels": {t: self.label_rule(t).record() for t in self.tasks},
                     **self._dagger_plan,
                     **({"every_target": True} if self.every_target else {}),
+                    **({"env_version": self.env_version} if self.env_version != "v0" else {}),
                 }
             )
         )
@@ -134,6 +138,8 @@ def check(config: BuildConfig) -> str:
         raise ValueError(f"--image-size must be an int in [{lo}, {hi}], got {config.image_size!r}")
     if config.num_workers < 1:
         raise ValueError(f"--num-workers must be >= 1, got {config.num_workers}")
+    if config.env_version not in ("v0", "v1"):
+        raise ValueError(f"--env-version must be v0 or v1 (the env's versions), got {config.env_version!r}")
     _check_dagger(config)
     if "/" not in config.repo_id or config.repo_id.startswith("/") or config.repo_id.endswith("/"):
         raise ValueError(f"--repo-id must look like owner/name, got {config.repo_id!r}")
@@ -303,13 +309,14 @@ def _driver(spec: DriverSpec, task: str):
     return _DRIVERS[key]
 
 
-def _env(task: str, image_size: int):
+def _env(task: str, image_size: int, env_version: str = "v0"):
     from lerobot_env_endoscope.env import EndoscopeEnv
 
-    key = (task, image_size)
+    key = (task, image_size, env_version)
     if key not in _ENVS:
         # Roll 0: the 8 viewpoints come from augmentation, never from the env's protocol offsets.
-        _ENVS[key] = EndoscopeEnv(task, image_size=image_size, roll_offset_deg=0.0)
+        viewpoint = "canonical" if env_version == "v1" else "random"
+        _ENVS[key] = EndoscopeEnv(task, image_size=image_size, roll_offset_deg=0.0, viewpoint=viewpoint)
     return _ENVS[key]
 
 
@@ -319,7 +326,7 @@ def build_slot(config: BuildConfig, slot: trajectory_plan.Slot) -> dict:
 
     datasets.disable_progress_bars()
     part_dir = config.work / "parts" / slot.name
-    env = _env(slot.task, config.image_size)
+    env = _env(slot.task, config.image_size, config.env_version)
     attempts, seconds, sim_frames = [], dict.fromkeys(STAGES, 0.0), 0
     rec = None
     # On-policy slots record once and keep any outcome: the failure is what DAgger learns from.

@@ -4,6 +4,7 @@ the patient's axes; v0 keeps its random start roll."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import gymnasium as gym
@@ -121,3 +122,20 @@ def test_the_expert_solves_the_canonical_env_under_the_protocol(task):
     results = [run_episode(env, seed)["is_success"] for seed in PROTOCOL_SEEDS[:6]]
     env.close()
     assert sum(results) >= 5, results
+
+
+def test_a_v1_build_records_at_the_canonical_viewpoint_and_says_so_in_its_plan(tmp_path):
+    from lerobot_endowam.endomotion import build
+
+    v0 = build.BuildConfig(root=tmp_path / "d", repo_id="local/x", episodes_per_task=1, tasks=("ercp",))
+    v1 = dataclasses.replace(v0, env_version="v1")
+    assert "env_version" not in v0.plan()  # a v0 build's plan, and so its resume check, are unchanged
+    assert v1.plan()["env_version"] == "v1"
+    assert 'env_version: (none) -> "v1"' in build.plan_changes(v0.plan(), v1.plan())
+    env = build._env("ercp", 32, "v1")
+    env.reset(seed=0)
+    assert env.viewpoint == "canonical" and env.roll_offset_deg == 0.0
+    assert abs(roll_from_anterior_deg(env)) <= CANONICAL_UP_JITTER_DEG + 0.5
+    assert build._env("ercp", 32).viewpoint == "random"
+    with pytest.raises(ValueError, match="--env-version must be v0 or v1"):
+        build.check(dataclasses.replace(v0, env_version="v2"))
