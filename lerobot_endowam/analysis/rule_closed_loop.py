@@ -2,9 +2,22 @@
 
     endowam-analyze rule_closed_loop --episodes 32 --seed 1000 [--tasks ...] [--bins 5] [--continuous]
         [--detector-noise off] [--gains ROLL BEND] [--no-wall-stop] [--map-policy CHECKPOINT]
+        [--detector lumen-pixel | perception-net --detector-model FILE | grounding-dino --detector-model DIR]
+        [--out results/annotation/closed_loop.json]
 
-One JSON line per procedure (success rate, outcomes, failures with their final phase). The default
-seeds are the evaluation protocol's; choices are made on development seeds (3000+).
+One JSON line per procedure (success rate, outcomes, failures with their final phase, the share of
+steps without a live track and coasting). The default seeds are the evaluation protocol's; choices
+are made on development seeds (3000+). `--out` adds the run to a JSON file of runs (keyed by what
+steered: "privileged", or the detector's name; a rerun of the same replaces its entry) and writes
+its Markdown table beside it (`endomotion.compare.closed_loop_table`).
+
+Steering on pixels alone: by default the annotator reads the env's rendered segmentation and depth
+(privileged, with the simulated detector's noise). With `--detector NAME` each step's RGB frame goes
+to one of `endowam-annotate`'s pixel detectors (endomotion/detectors/, the same interface and
+options), its detections to the live annotator's tracks (`Annotator.update_detections`) and their
+choice to the rule; the renders are never read and the simulated noise is unused (the detector's
+errors are the noise). This is the labelling rule's closed-loop success on the detections
+`endowam-annotate` makes of recorded video (tracked causally here, smoothed there).
 
 Is an EndoWAM checkpoint's region map precise enough to steer by? With `--map-policy` the rule
 drives the env as in `endomotion.closed_loop`, with one change: wherever the annotator steers to a
@@ -32,8 +45,9 @@ from typing import Any
 import numpy as np
 
 from lerobot_endowam.cli.args import add_rule_options, n_bins, non_negative_int, positive_int, rule_options
-from lerobot_endowam.endomotion.annotate import AnnotatorConfig
+from lerobot_endowam.endomotion.annotate import AnnotatorConfig, procedure_args
 from lerobot_endowam.endomotion.closed_loop import LiveRule, annotated_command
+from lerobot_endowam.endomotion.detectors import EpisodeView, RegionDetector
 from lerobot_endowam.endomotion.labels import LabelRule
 from lerobot_env_endoscope.env import EndoscopeEnv
 
@@ -104,7 +118,95 @@ class MapRule(LiveRule):
         return {"centre_errors": self.errors}
 
 
+class DetectorRule(LiveRule):
+    """`LiveRule` on what `detector` finds in the live RGB frame (module docstring): the frame and the
+    scope's state (for a net that reads the insertion) as a one-frame episode, its detections to the
+    annotator's tracks; a frame without detections lets the tracks coast, then lose them."""
+
+    def __init__(
+        self,
+        env: EndoscopeEnv,
+        seed: int,
+        rule: LabelRule | None = None,
+        config: AnnotatorConfig = AnnotatorConfig(),
+        *,
+        detector: RegionDetector,
+    ) -> None:
+        if detector.needs_renders:
+            raise ValueError(
+                f"the {detector.name} detector reads the renders: the closed loop on pixels needs a pixel detector"
+            )
+        super().__init__(env, seed, rule, config)
+        self.detector, self.seed = detector, seed
+        self.branch = procedure_args(env.task)["branch"]
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        view = EpisodeView(
+            frames=obs["pixels"][None],
+            instruction=self.env.task_description,
+            task=self.env.task,
+            seed=self.seed,
+            states=np.asarray(obs["agent_pos"], dtype=np.float32)[None],
+        )
+        frames = self.detector.detect(view, self.branch)
+        if len(frames) != 1:
+            raise ValueError(f"the {self.detector.name} detector gave {len(frames)} detections for one frame")
+        self.last = self.annotator.update_detections(frames[0])
+        return annotated_command(self.last, obs, self.rule)
+
+
+def read_runs(path: Path) -> dict:
+    """The runs in `--out`'s file ({} where there is none yet); ValueError where it is not one."""
+    path = Path(path)
+    if path.suffix != ".json":
+        raise ValueError(f"--out {path}: a .json file (its table goes beside it as .md)")
+    if not path.exists():
+        return {}
+    try:
+        runs = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"--out {path} exists and is not a JSON file of runs ({e})") from None
+    if not isinstance(runs, dict) or not all(
+        isinstance(r, dict) and "procedures" in r for r in runs.values()
+    ):
+        raise ValueError(f"--out {path} exists and is not a file of rule_closed_loop runs")
+    return runs
+
+
+def add_run(path: Path, name: str, run: dict) -> dict:
+    """`run` under `name` in the JSON file of runs at `path` (created, or its entry of that name
+    replaced), with the Markdown table of all its runs beside it (.md). Returns all the runs."""
+    from lerobot_endowam.endomotion.compare import closed_loop_table
+
+    path = Path(path)
+    runs = read_runs(path)
+    runs[name] = run
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(runs, indent=1) + "\n")
+    path.with_suffix(".md").write_text(closed_loop_table(runs) + "\n")
+    return runs
+
+
+def run_name(args: argparse.Namespace) -> str:
+    """A run's key in `--out`'s file: what steered the rule, then each setting off its default."""
+    parts = [args.detector or "privileged"]
+    if args.detector_noise not in (None, "realistic"):
+        parts.append(f"noise {args.detector_noise}")
+    if args.map_policy:
+        parts.append(f"map {Path(args.map_policy).name}")
+    if args.gains:
+        parts.append(f"gains {args.gains[0]:g} {args.gains[1]:g}")
+    if args.no_wall_stop:
+        parts.append("no wall stop")
+    if args.continuous:
+        parts.append("continuous")
+    elif args.bins != LabelRule.n_bins:
+        parts.append(f"{args.bins} bins")
+    return ", ".join(parts)
+
+
 def main(argv: list[str] | None = None) -> int:
+    from lerobot_endowam.cli.endowam_annotate import _add_detector_options, detector_of
     from lerobot_endowam.endomotion.annotate import DETECTOR_NOISE, annotator_config
     from lerobot_endowam.endomotion.closed_loop import LiveRule, evaluate
     from lerobot_endowam.endomotion.labels import LabelRule
@@ -123,19 +225,49 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--detector-noise",
         choices=sorted(DETECTOR_NOISE),
-        default="realistic",
-        help="the live annotator's detector errors (default realistic)",
+        default=None,
+        help="the privileged annotator's simulated detector errors (default realistic)",
     )
     p.add_argument(
         "--map-policy",
         metavar="CHECKPOINT",
         help="steer to this EndoWAM checkpoint's region-map centre (a pretrained_model dir with a map head)",
     )
+    _add_detector_options(p, default=None)  # endowam-annotate's --detector and its options
+    p._option_string_actions["--detector"].help += "; default: none, the privileged annotator on the renders"
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="JSON",
+        help="add this run to a JSON file of runs and write their Markdown table beside it (.md)",
+    )
     add_rule_options(p)
     args = p.parse_args(argv)
     options = rule_options(p, args)
     seeds = list(range(args.seed, args.seed + args.episodes))
+    if args.out is not None:
+        try:
+            read_runs(args.out)
+        except ValueError as e:
+            p.error(str(e))
     live_rule, extra = LiveRule, {}
+    steered_by: dict = {"name": "privileged", "noise": args.detector_noise or "realistic"}
+    if args.detector is not None:
+        if args.detector_noise is not None:
+            p.error(
+                "--detector-noise is the privileged annotator's; with --detector the detector's errors are the noise"
+            )
+        if args.map_policy:
+            p.error("--map-policy steers the privileged annotator's rule; drop --detector")
+        try:
+            detector = detector_of(args)
+        except ValueError as e:
+            p.error(str(e))
+        live_rule, steered_by = functools.partial(DetectorRule, detector=detector), detector.plan()
+        extra = {"detector": args.detector}
+    elif args.detector_model:
+        p.error("--detector-model is read by --detector grounding-dino or perception-net")
     if args.map_policy:
         try:  # LeRobot's loader prints to stdout, which carries this command's JSON lines
             with contextlib.redirect_stdout(sys.stderr):
@@ -143,18 +275,24 @@ def main(argv: list[str] | None = None) -> int:
         except (FileNotFoundError, ValueError) as e:
             p.error(str(e))
         live_rule, extra = functools.partial(MapRule, centre=centre), {"map_policy": args.map_policy}
+        steered_by = {**steered_by, "map_policy": Path(args.map_policy).name}
+    results = {}
     for task in args.tasks:
         result = evaluate(
             task,
             seeds,
             args.bins,
             discrete=not args.continuous,
-            config=annotator_config(args.detector_noise),
+            config=annotator_config(args.detector_noise or "realistic"),
             rule_options=options,
             live_rule=live_rule,
-            progress=bool(args.map_policy),
+            progress=bool(args.map_policy or args.detector),
         )
         print(json.dumps({**result, **extra}), flush=True)
+        results[task] = result
+    if args.out is not None:
+        run = {"steered_by": steered_by, "seeds": [args.seed, args.episodes], "procedures": results}
+        add_run(args.out, run_name(args), run)
     return 0
 
 

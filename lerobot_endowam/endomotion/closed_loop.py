@@ -4,7 +4,8 @@ This checks the labels: if the commands the labels encode do not reach the targe
 loop, a policy that imitates them cannot either. Nothing privileged is read: each step renders
 what the annotator sees (frame segmentation and depth), annotates it (detector noise included),
 and executes the rule's command (continuous, or its bins mapped back with steering.from_bins,
-as a discrete policy such as EndoWAM executes them).
+as a discrete policy such as EndoWAM executes them). `endowam-analyze rule_closed_loop --detector`
+steers on a pixel detector's detections of the RGB frame instead (`Annotator.update_detections`).
 
     endowam-analyze rule_closed_loop --episodes 32 --seed 1000 [--bins N] [--continuous]
 
@@ -75,11 +76,13 @@ def run_episode(
     obs, info = env.reset(seed=seed)
     live = live_rule(env, seed, rule, config)
     rule = live.rule
-    detected = searched = 0
+    detected = searched = lost = coasting = 0
     while True:
         cmd = live(obs)
         detected += live.last.detected
         searched += live.last.kind == "search"
+        lost += not live.last.tracked  # no live track: the rule has nothing to steer by
+        coasting += live.last.tracked and not live.last.detected  # a track carried without a detection
         if discrete:
             cmd = from_bins(to_bins(cmd, rule.n_bins), rule.n_bins)
         obs, _, term, trunc, info = env.step(cmd)
@@ -92,6 +95,8 @@ def run_episode(
         "steps": env.steps,
         "detection_rate": detected / env.steps,
         "search_steps": searched,
+        "lost_steps": lost,
+        "coasting_steps": coasting,
         **live.episode_extras(),
     }
 
@@ -141,6 +146,8 @@ def evaluate(
         "failures": [(r["seed"], r["outcome"], r["phase"]) for r in results if r["outcome"] != "success"],
         "detection_rate": float(np.mean([r["detection_rate"] for r in results])),
         "mean_steps": float(np.mean([r["steps"] for r in results])),
+        "lost_rate": float(np.mean([r["lost_steps"] / r["steps"] for r in results])),
+        "coasting_rate": float(np.mean([r["coasting_steps"] / r["steps"] for r in results])),
         "episodes_searched": sum(r["search_steps"] > 0 for r in results),
         **extra,
     }

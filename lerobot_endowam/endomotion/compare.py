@@ -1,4 +1,5 @@
-"""An annotated build against the privileged build of the same episodes (`endowam-annotate compare`).
+"""An annotated build against the privileged build of the same episodes (`endowam-annotate compare`),
+and the table of the labelling rule's closed loop on each detector (`closed_loop_table`).
 
 Episodes are matched by (procedure, source seed, roll) and frames by their index: `endowam-annotate
 record-sim` records the rollouts `endowam-build-dataset` annotates from its renders, so frame i of
@@ -148,5 +149,31 @@ def table(results: dict[str, dict]) -> str:
                 f"{'n/a' if err is None else f'{err:.3f}, {r["obb_centre_error_p90"]:.3f}'} | "
                 f"{pct(r['lost_rate']['annotated'])} / {pct(r['lost_rate']['privileged'])} | "
                 f"{pct(r['coasting_rate']['annotated'])} / {pct(r['coasting_rate']['privileged'])} |"
+            )
+    return "\n".join(rows)
+
+
+def closed_loop_table(runs: dict[str, dict]) -> str:
+    """Markdown of `endowam-analyze rule_closed_loop --out`'s runs: one row per (what steered the
+    labelling rule, procedure), its success, the count of each failure, and the share of steps (mean
+    over episodes) whose chosen region was detected, coasted on its track, or had no track."""
+    from lerobot_env_endoscope.env import OUTCOMES
+
+    ends = [o for o in OUTCOMES if o not in ("running", "success")]
+    rows = [
+        "| steered by | procedure | seeds | success | "
+        + " | ".join(o.replace("_", " ") for o in ends)
+        + " | detected steps | lost steps | coasting steps | mean steps |",
+        "|---|---|---|---|" + "---|" * len(ends) + "---|---|---|---|",
+    ]
+    for name, run in runs.items():
+        first, count = run["seeds"]
+        for proc, r in sorted(run["procedures"].items(), key=lambda kv: PROCEDURES.index(kv[0])):
+            rows.append(
+                f"| {name} | {proc} | {first}-{first + count - 1} | "
+                f"{r['outcomes']['success']} / {r['episodes']} ({100 * r['success_rate']:.1f}%) | "
+                + " | ".join(str(r["outcomes"][o]) for o in ends)
+                + f" | {100 * r['detection_rate']:.1f}% | {100 * r['lost_rate']:.1f}% | "
+                f"{100 * r['coasting_rate']:.1f}% | {r['mean_steps']:.0f} |"
             )
     return "\n".join(rows)

@@ -347,14 +347,19 @@ def test_the_speed_command_reports_each_detector_and_the_stages_after_detection(
     assert speed["after_detection"]["labels_and_8_rolls_frames_per_s"] > 0
 
 
-def test_the_committed_pixel_only_table_is_generated_from_its_json():
+def test_the_committed_annotation_tables_are_generated_from_their_json():
+    """pixel_only.md (endowam-annotate compare) and closed_loop.md (endowam-analyze rule_closed_loop
+    --out) are their JSON's tables, so neither can drift from the numbers."""
     from pathlib import Path
 
-    from lerobot_endowam.endomotion.compare import table
+    from lerobot_endowam.endomotion.compare import closed_loop_table, table
 
     results = Path(__file__).resolve().parents[2] / "results" / "annotation"
     data = json.loads((results / "pixel_only.json").read_text())
     assert (results / "pixel_only.md").read_text() == table(data) + "\n"
+    runs = json.loads((results / "closed_loop.json").read_text())
+    assert (results / "closed_loop.md").read_text() == closed_loop_table(runs) + "\n"
+    assert "privileged" in runs and "lumen-pixel" in runs
 
 
 def test_the_perception_net_detector_reads_the_net_it_is_handed(tmp_path):
