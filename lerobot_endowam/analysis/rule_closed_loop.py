@@ -202,6 +202,10 @@ def run_name(args: argparse.Namespace) -> str:
         parts.append("continuous")
     elif args.bins != LabelRule.n_bins:
         parts.append(f"{args.bins} bins")
+    if getattr(args, "shift", "none") != "none":
+        parts.append(f"shift {args.shift}")
+    if getattr(args, "env_version", "v0") != "v0":
+        parts.append(args.env_version)
     return ", ".join(parts)
 
 
@@ -210,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     from lerobot_endowam.endomotion.annotate import DETECTOR_NOISE, annotator_config
     from lerobot_endowam.endomotion.closed_loop import LiveRule, evaluate
     from lerobot_endowam.endomotion.labels import LabelRule
-    from lerobot_env_endoscope.procedures import PROCEDURES
+    from lerobot_env_endoscope.procedures import PROCEDURES, SHIFTS
 
     p = argparse.ArgumentParser(prog="endowam-analyze rule_closed_loop", description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", nargs="+", default=list(PROCEDURES), choices=PROCEDURES, metavar="TASK")
@@ -222,6 +226,18 @@ def main(argv: list[str] | None = None) -> int:
         "--bins", type=n_bins, default=LabelRule.n_bins, help="bins per axis the rule is executed as"
     )
     p.add_argument("--continuous", action="store_true", help="execute the continuous command, not its bins")
+    p.add_argument(
+        "--shift",
+        choices=("none", *SHIFTS),
+        default="none",
+        help="a zero-shot shift of the env (default none)",
+    )
+    p.add_argument(
+        "--env-version",
+        choices=("v0", "v1"),
+        default="v0",
+        help="v0: every start at a random roll (default); v1: the canonical viewpoint",
+    )
     p.add_argument(
         "--detector-noise",
         choices=sorted(DETECTOR_NOISE),
@@ -287,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
             rule_options=options,
             live_rule=live_rule,
             progress=bool(args.map_policy or args.detector),
+            shift=None if args.shift == "none" else args.shift,
+            viewpoint="canonical" if args.env_version == "v1" else "random",
         )
         print(json.dumps({**result, **extra}), flush=True)
         results[task] = result

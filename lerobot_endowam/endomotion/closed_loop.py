@@ -111,11 +111,13 @@ def evaluate(
     rule_options: dict | None = None,
     live_rule: Callable[..., LiveRule] = LiveRule,
     progress: bool = False,
+    shift: str | None = None,
+    viewpoint: str = "random",
 ) -> dict:
     """The rule (`rule_options`: LabelRule fields beyond its bins, e.g. roll_gain) driving `seeds`
-    (through `live_rule`, see run_episode)."""
+    (through `live_rule`, see run_episode) in the env with `shift` and `viewpoint` (EndoscopeEnv's)."""
     rule = LabelRule.for_task(task, n_bins, **(rule_options or {}))
-    env = EndoscopeEnv(task, image_size=image_size)
+    env = EndoscopeEnv(task, image_size=image_size, shift=shift, viewpoint=viewpoint)
     if progress:
         from tqdm import tqdm
 
@@ -137,6 +139,8 @@ def evaluate(
     )
     return {
         "task": task,
+        **({"shift": shift} if shift else {}),
+        **({"viewpoint": viewpoint} if viewpoint != "random" else {}),
         "episodes": len(results),
         "discrete": discrete,
         "bins": rule.n_bins,
