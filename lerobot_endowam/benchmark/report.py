@@ -96,10 +96,16 @@ def complete_lineage(lineage: dict, row: dict) -> dict:
 
 
 def label(results: dict, name: str) -> str:
+    """The row's name; a checkpoint evaluated in another env version than its data's says so."""
     lineage = _lineage(results, name)
     if lineage and lineage.get("label"):
-        return lineage["label"]
-    return BY_NAME[name].label if name in BY_NAME else name
+        text = lineage["label"]
+    else:
+        text = BY_NAME[name].label if name in BY_NAME else name
+    trained = results["meta"].get("rows", {}).get(name, {}).get("trained_env_version")
+    if trained is not None and trained != results["meta"].get("env_version", "v0"):
+        text += f" (trained on {trained} data)"
+    return text
 
 
 def uses(results: dict, name: str) -> str:
@@ -386,8 +392,9 @@ def data_header(results: dict) -> str:
         or "each row's `meta.rows.<name>.dataset`"
     )
     meta = results["meta"]
+    version = meta.get("env_version", "v0")
     return (
-        f"Evaluation: `lerobot-eval`, {PROTOCOL_TRIALS} episodes per procedure (env seeds "
+        f"Evaluation: `lerobot-eval` on Endoscope-{version}, {PROTOCOL_TRIALS} episodes per procedure (env seeds "
         f"{EVAL_SEED}-{EVAL_SEED + PROTOCOL_TRIALS - 1}, roll offsets over 360 degrees), rates in % with "
         f"95 % Wilson intervals. Expert data of the rows (EndoMotion build fingerprint): {data}. "
         "DAgger rows add on-policy builds; every stage is in `meta.rows.<name>.lineage` of "

@@ -278,6 +278,7 @@ class EvalRun:
     batch_size: int = 1  # lerobot-eval --eval.batch_size (envs stepped together, one batched inference)
     instruction_target: str | None = None  # --env.instruction_target: a counterfactual instruction
     policy_options: tuple[str, ...] = ()  # KEY=VALUE, passed as --policy.KEY=VALUE (e.g. use_amp=false)
+    env_version: str = "v0"  # --env.version (lerobot_env_endoscope.config.VERSIONS)
 
     @property
     def outcomes(self) -> Path:
@@ -317,6 +318,8 @@ def eval_job(run: EvalRun, spec: PolicySpec, checkpoint: Path | None, device: st
         cmd.append(f"--env.shift={run.shift}")
     if run.instruction_target is not None:
         cmd.append(f"--env.instruction_target={run.instruction_target}")
+    if run.env_version != "v0":
+        cmd.append(f"--env.version={run.env_version}")
     cmd += [f"--policy.{option}" for option in run.policy_options]
     suffix = "".join(f"_{x}" for x in (run.shift, run.instruction_target) if x)
     tag = (
@@ -389,13 +392,15 @@ def read_expert(work: Path, task: str, trials: int, shift: str | None = None) ->
         return None
 
 
-def expert_job(task: str, trials: int, work: Path, shift: str | None = None) -> Job:
+def expert_job(task: str, trials: int, work: Path, shift: str | None = None, env_version: str = "v0") -> Job:
     """The privileged expert on the protocol seeds: Table 1's reference, or under a shift Table 3's
     (a shift that the expert cannot solve measures an infeasible task, not a policy)."""
     out = expert_json(work, task, shift)
     cmd = [cli("endowam-expert"), "--task", task, "--episodes", str(trials), "--seed", str(EVAL_SEED)]
     if shift is not None:
         cmd += ["--shift", shift]
+    if env_version != "v0":
+        cmd += ["--env-version", env_version]
 
     name = f"expert {task}" + (f" shift={shift}" if shift else "")
     log = work / "logs" / (f"expert_{task}" + (f"_{shift}" if shift else "") + ".log")

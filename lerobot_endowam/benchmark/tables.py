@@ -63,6 +63,13 @@ def merge(previous: dict, new: dict) -> dict:
             f"it holds rows for the procedures {old_tasks}, this run has {new_tasks}; "
             "write this run to another --output-dir"
         )
+    old_version = previous.get("meta", {}).get("env_version", "v0")
+    new_version = new["meta"].get("env_version", "v0")
+    if old_version != new_version:
+        raise ValueError(
+            f"it holds rows evaluated on the env's {old_version}, this run is on {new_version}; "
+            "write this run to another --output-dir"
+        )
     out = dict(new)
     for key in ("table1", "per_policy", "table3", "table4"):
         out[key] = {**previous.get(key, {}), **new.get(key, {})}

@@ -76,6 +76,13 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
         help="lerobot-eval --eval.batch_size: envs stepped together, one batched inference (default 8)",
     )
     p.add_argument("--no-zero-shot", action="store_true", help="skip Table 3")
+    p.add_argument(
+        "--env-version",
+        choices=("v0", "v1"),
+        default="v0",
+        help="the env the evaluations run in: v0 (every start at a random roll; default) or v1 (the "
+        "canonical viewpoint); with v1 every learned policy comes from --checkpoint",
+    )
     p.add_argument("--tasks", nargs="+", metavar="TASK", help="procedures (default all three)")
     p.add_argument("--shifts", nargs="+", metavar="SHIFT", help="zero-shot shifts (default all six)")
     p.add_argument(
@@ -196,6 +203,12 @@ def main(argv: list[str] | None = None) -> int:
         "local/endomotion_benchmark_rolls1", work / "data" / "endomotion_rolls1", 1
     )
     to_train = [s for s in learned if s.name not in args.checkpoints]
+    if to_train and args.env_version != "v0":
+        raise SystemExit(
+            f"--env-version {args.env_version} evaluates given checkpoints only (its training builds are "
+            f"made by endowam-recipe); give --checkpoint for {', '.join(s.name for s in to_train)}."
+        )
+    _warn_other_env_version(args.checkpoints, args.env_version)
     builds = [augmented] if args.dataset_root is None and to_train else []
     if any(s.dataset == "unaugmented" for s in to_train):
         builds.append(unaugmented)
@@ -234,6 +247,8 @@ def main(argv: list[str] | None = None) -> int:
     tag.update(
         {name: f"{tag[name]}_{runner.options_tag(opts)}" for name, opts in args.policy_options.items()}
     )
+    if args.env_version != "v0":  # another env's evaluations get their own folders
+        tag = {name: f"{t}_{args.env_version}" for name, t in tag.items()}
     options = args.policy_options
     bs = args.eval_batch_size
     evals = {
@@ -245,6 +260,7 @@ def main(argv: list[str] | None = None) -> int:
             profile.tasks,
             batch_size=min(bs, profile.trials),
             policy_options=options.get(s.name, ()),
+            env_version=args.env_version,
         )
         for s in specs
         if s.config is None or s.name in checkpoints
@@ -261,6 +277,7 @@ def main(argv: list[str] | None = None) -> int:
                 profile.tasks,
                 batch_size=min(bs, profile.zero_shot_trials),
                 policy_options=options.get(p, ()),
+                env_version=args.env_version,
             )
             for p in catalog.ZERO_SHOT_POLICIES
             if p in evals
@@ -271,10 +288,11 @@ def main(argv: list[str] | None = None) -> int:
         runner.eval_job(r, catalog.BY_NAME[r.policy], checkpoints.get(r.policy), device, work)
         for r in [*evals.values(), *zero.values()]
     ]
-    expert_jobs = [runner.expert_job(t, profile.trials, work) for t in profile.tasks]
+    ev = args.env_version
+    expert_jobs = [runner.expert_job(t, profile.trials, work, env_version=ev) for t in profile.tasks]
     if zero and profile.zero_shot_trials > 0:
         expert_jobs += [
-            runner.expert_job(t, profile.zero_shot_trials, work, shift)
+            runner.expert_job(t, profile.zero_shot_trials, work, shift, env_version=ev)
             for shift in profile.shifts
             for t in profile.tasks
         ]
@@ -536,11 +554,30 @@ def _rows(results: dict, args, profile, builds: dict, train: dict, eval_jobs: li
     return rows
 
 
+def trained_env_version(checkpoint: Path) -> str:
+    """The env version a checkpoint's training data was recorded in: its recipe card's dataset
+    records it for a v1 build; a checkpoint without one was trained on v0 data."""
+    card = checkpoint / "endowam_recipe.json"
+    data = json.loads(card.read_text()).get("dataset", {}) if card.exists() else {}
+    return data.get("env_version", "v0")
+
+
+def _warn_other_env_version(checkpoints: dict, env_version: str) -> None:
+    for name, path in checkpoints.items():
+        trained = trained_env_version(path)
+        if trained != env_version:
+            print(
+                f"warning: {name} ({path}) was trained on {trained} data and is evaluated on {env_version}; "
+                f"its row says so (trained_env_version)",
+                file=sys.stderr,
+            )
+
+
 def checkpoint_provenance(given: Path) -> dict:
     """A given checkpoint's row: its training length and data from its train_config.json, and its
     recipe card (endowam_recipe.json) where it has one. The card's steps win: a checkpoint saved
     before its run's end carries the whole run's --steps in train_config.json, the card its own."""
-    row = {"checkpoint": str(given)}
+    row = {"checkpoint": str(given), "trained_env_version": trained_env_version(given)}
     cfg = given / "train_config.json"
     if cfg.exists():
         trained = json.loads(cfg.read_text())
@@ -607,6 +644,7 @@ def _meta(args, profile, device, data, specs, not_run, train, jobs, failed, seco
         f"device {device}" + (f" ({torch.cuda.get_device_name()})" if device == "cuda" else ""),
         "tasks": list(profile.tasks),
         "shifts": list(profile.shifts),
+        "env_version": args.env_version,
         "steps": profile.steps,
         "batch_size": profile.batch_size,
         "trials": profile.trials,

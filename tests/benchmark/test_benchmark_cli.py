@@ -412,13 +412,61 @@ def test_a_given_checkpoints_row_counts_the_steps_its_recipe_card_records(tmp_pa
     row = checkpoint_provenance(tmp_path)
     assert row == {
         "checkpoint": str(tmp_path),
+        "trained_env_version": "v0",  # no card says otherwise
         "steps": 4800,
         "batch_size": 16,
         "dataset": {"repo_id": "local/d"},
     }
-    (tmp_path / "endowam_recipe.json").write_text(json.dumps({"steps": 3600, "batch_size": 16}))
+    card = {"steps": 3600, "batch_size": 16, "dataset": {"env_version": "v1"}}
+    (tmp_path / "endowam_recipe.json").write_text(json.dumps(card))
     row = checkpoint_provenance(tmp_path)
     assert row["steps"] == 3600 and row["batch_size"] == 16 and row["recipe"]["steps"] == 3600
+    assert row["trained_env_version"] == "v1"
+
+
+def test_a_v1_run_evaluates_in_v1_warns_about_v0_data_and_refuses_to_train(tmp_path, capsys):
+    from lerobot_endowam.benchmark import report
+    from lerobot_endowam.cli import endowam_benchmark
+
+    run = runner.EvalRun("endowam_map_dagger3", None, tmp_path / "e", 32, ("ercp",), env_version="v1")
+    job = runner.eval_job(
+        run, catalog.BY_NAME["endowam_map_dagger3"], runner.REPO / "checkpoints/x", "cpu", tmp_path
+    )
+    assert "--env.version=v1" in job.command_line()
+    assert "--env-version v1" in runner.expert_job("ercp", 32, tmp_path, env_version="v1").command_line()
+    assert (
+        "--env.version"
+        not in runner.eval_job(
+            runner.EvalRun("lumen_servo", None, tmp_path / "s", 32, ("ercp",)),
+            catalog.BY_NAME["lumen_servo"],
+            None,
+            "cpu",
+            tmp_path,
+        ).command_line()
+    )
+    endowam_benchmark._warn_other_env_version(
+        {"best": runner.REPO / "checkpoints/endowam_small_map_dagger3"}, "v1"
+    )
+    assert "trained on v0 data and is evaluated on v1" in capsys.readouterr().err
+    results = {"meta": {"env_version": "v1", "rows": {"endowam_map_dagger3": {"trained_env_version": "v0"}}}}
+    assert report.label(results, "endowam_map_dagger3").endswith("(trained on v0 data)")
+    with pytest.raises(SystemExit, match="evaluates given checkpoints only"):
+        endowam_benchmark.main(
+            [
+                "--profile",
+                "quick",
+                "--policies",
+                "endowam",
+                "--env-version",
+                "v1",
+                "--work-dir",
+                str(tmp_path / "w"),
+                "--output-dir",
+                str(tmp_path / "o"),
+            ]
+        )
+    with pytest.raises(ValueError, match="env's v0, this run is on v1"):
+        tables.merge({"meta": {"tasks": ["ercp"]}}, {"meta": {"tasks": ["ercp"], "env_version": "v1"}})
 
 
 def test_results_carry_repo_relative_paths_only():
