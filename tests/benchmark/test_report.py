@@ -128,7 +128,10 @@ def test_the_readme_states_results_only_in_generated_tables():
     assert not rates, f"README states result numbers outside the generated tables: {rates}"
 
 
-@pytest.mark.parametrize("results", ["results/benchmark.json", "results/cpu_avx2_float32/benchmark.json"])
+@pytest.mark.parametrize(
+    "results",
+    ["results/benchmark.json", "results/cpu_avx2_float32/benchmark.json", "results/v1/benchmark.json"],
+)
 def test_the_committed_tables_md_is_what_its_results_give(results):
     data = json.loads((ROOT / results).read_text())
     assert (ROOT / results).with_name("tables.md").read_text() == report.markdown(data)
