@@ -1,6 +1,6 @@
 """Why a policy misses its target: its own rollouts, each visited frame labelled by the annotator + rule.
 
-Offline accuracy (learning_curve.py) is measured on the states the expert visits; in closed loop a
+Offline accuracy (learning_curve.py) is computed on the states the expert visits; in closed loop a
 policy visits its own. This report drives the env with a saved policy on development seeds, fed
 exactly as lerobot-eval feeds it (policies.loading.PolicyDriver), and labels every frame it visits with the
 camera-side annotator + rule that labels EndoMotion (closed_loop.LiveRule, observing only). It says:

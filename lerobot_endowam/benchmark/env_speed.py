@@ -12,7 +12,7 @@ from lerobot_env_endoscope.env import EndoscopeEnv
 
 def bench(task: str, size: int, steps: int, seed: int = 0) -> tuple[float, float]:
     """(steps/s of env.step with its frame, ms per reset). Roll-only commands keep the episode
-    running, so step cost is measured apart from the (much rarer) reset with its new lumen."""
+    running, so step cost is timed apart from the (much rarer) reset with its new lumen."""
     env = EndoscopeEnv(task, image_size=size, max_episode_steps=10**6)
     rng = np.random.default_rng(seed)
     t0 = time.perf_counter()

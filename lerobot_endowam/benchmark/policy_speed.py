@@ -1,4 +1,4 @@
-"""Table 4: parameters and control frequency of any LeRobot policy, measured the same way for all.
+"""Table 4: parameters and control frequency of any LeRobot policy, timed the same way for all.
 
 The policy drives the real endoscope env (the registered `endoscope` config's vector env, as in
 lerobot-eval) and its actions are fed back; only the policy side of each step is timed, in

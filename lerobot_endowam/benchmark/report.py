@@ -320,7 +320,7 @@ def table3(results: dict) -> str:
 
 
 def table4(results: dict) -> str:
-    """Parameters and control frequency, each row as the run that evaluated it measured it."""
+    """Parameters and control frequency, each row as the run that evaluated it timed it."""
     lines = [
         _row(["policy", "parameters", "trainable", "actions/s", "inference (ms)", "threads"]),
         "|---|---:|---:|---:|---:|---:|",

@@ -3,7 +3,7 @@
 A step here is what `lerobot-train` does per batch: wait for the DataLoader (LeRobotDataset with
 the policy's delta timestamps, video decoded by the workers), the policy pre-processor, forward,
 backward, gradient clipping, AdamW, on the recipe's model (configs/endowam_small.json). The
-`TrainSetup`s are measured in alternating rounds of one process on one dataset, so all see the
+`TrainSetup`s are timed in alternating rounds of one process on one dataset, so all see the
 same machine in the same minutes:
 
 - `BEFORE`: the data layout and settings the project trained with until the labels were derived

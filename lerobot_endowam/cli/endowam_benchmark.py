@@ -438,7 +438,7 @@ def _chart(out: Path, results: dict, profile) -> dict:
 
 
 def _speed(specs, checkpoints: dict, profile, device: str, work: Path, tag: dict, options: dict) -> dict:
-    """Table 4, every policy measured here, one after the other (cached per policy in the work dir)."""
+    """Table 4, every policy timed here, one after the other (cached per policy in the work dir)."""
     from lerobot_endowam.benchmark.policy_speed import policy_speed
 
     out = {}

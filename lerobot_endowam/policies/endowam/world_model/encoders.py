@@ -99,7 +99,7 @@ def block_dct_lowpass(images: Tensor, kept: list[tuple[int, int, int]]) -> Tenso
 
 # Kept frequencies of the small preset: luma u + v <= 3 (10), chroma u + v <= 1 (3 + 3).
 _DCT_KEPT = dct_kept(4, 2)
-# Per-channel mean/std of the kept coefficients, measured once on 356 expert-rollout frames of the
+# Per-channel mean/std of the kept coefficients, computed once from expert-rollout frames of the
 # three procedures at 128x128 (the role of the Wan VAE's latents_mean/latents_std).
 _DCT_MEAN = [-3.79, 0.0, 0.0, -0.02, 0.0, -0.02, 0.0, 0.0, 0.0, 0.0, -0.69, 0.0, 0.0, 1.14, 0.0, 0.0]
 _DCT_STD = [
