@@ -78,6 +78,7 @@ class Build:
     target_distance: str = "apparent"
     wall_stop: bool = True
     num_workers: int = 2
+    env_version: str = "v0"  # the env the expert records in and the dev seeds run in (v1: canonical)
 
 
 @dataclass
@@ -303,6 +304,8 @@ def check(recipe: Recipe) -> None:
         raise RecipeError(f"{p}: build.detector_noise must be off or realistic, got {b.detector_noise!r}")
     if b.target_distance not in ("apparent", "depth"):
         raise RecipeError(f"{p}: build.target_distance must be apparent or depth, got {b.target_distance!r}")
+    if b.env_version not in ("v0", "v1"):
+        raise RecipeError(f"{p}: build.env_version must be v0 or v1, got {b.env_version!r}")
     if b.num_workers < 1:
         raise RecipeError(f"{p}: build.num_workers must be >= 1, got {b.num_workers}")
     for key, d in recipe.datasets.items():
@@ -491,7 +494,8 @@ def _build_args(b: Build) -> list[str]:
         detector_noise=b.detector_noise,
         target_distance=b.target_distance,
     )
-    return words + ([] if b.wall_stop else ["--no-wall-stop"])
+    words += [] if b.wall_stop else ["--no-wall-stop"]
+    return words + ([] if b.env_version == "v0" else ["--env-version", b.env_version])
 
 
 def _dataset_command(recipe: Recipe, root: Path, d: Dataset) -> Command:
@@ -603,6 +607,7 @@ def plan(
                     label=s.name,
                     step_offset=offset,
                 ),
+                *([] if recipe.build.env_version == "v0" else ["--env-version", recipe.build.env_version]),
             ],
             {"OMP_NUM_THREADS": "1"},
         )
@@ -862,6 +867,7 @@ def build_record(root: Path) -> dict:
         "bins": build["bins"],
         "detector_noise": detector_noise_name(build["annotator"]["noise"]),
         "target_distance": build["annotator"].get("target_distance", "depth"),
+        "env_version": build.get("env_version", "v0"),
         "label_options": {k: v for k, v in (rules[0] if rules else {}).items() if k in LATER_FIELDS},
         "build_seconds": info["summary"]["seconds"],
     }

@@ -280,8 +280,10 @@ def closed_loop(
     seed: int = DEV_SEED,
     tasks: tuple[str, ...] = PROCEDURES,
     batch_size: int = 8,
+    env_version: str = "v0",
 ) -> dict:
-    """lerobot-eval on `episodes` seeds per procedure from `seed`; per procedure success and outcomes."""
+    """lerobot-eval on `episodes` seeds per procedure from `seed` of the env's `env_version`; per
+    procedure success and outcomes."""
     if seed < 2000 and seed + episodes > 1000:
         raise ValueError(
             f"seeds {seed}..{seed + episodes - 1} overlap the evaluation protocol's 1000-1999; "
@@ -295,6 +297,7 @@ def closed_loop(
         tasks,
         seed=seed,
         batch_size=min(batch_size, episodes),
+        env_version=env_version,
     )
     # The runner skips a finished evaluation (and starts a half-written one over); the weights a
     # finished one evaluated are stamped beside it, so a retrained checkpoint at the same step is
@@ -332,6 +335,7 @@ def curve(
     work: Path = Path("outputs/learning_curve"),
     step_offset: int = 0,
     refresh_offline: bool = False,
+    env_version: str = "v0",
 ) -> dict:
     """Evaluate every checkpoint not in `<out>.json` yet; write the JSON and the PNG (lerobot-eval's
     folders and logs go to `work`). `step_offset`: the steps the run started from (a fine-tune, e.g.
@@ -352,8 +356,14 @@ def curve(
             "dev_seeds": [seed, seed + episodes - 1],
             "checkpoints": {},
             **({"step_offset": step_offset} if step_offset else {}),
+            **({"env_version": env_version} if env_version != "v0" else {}),
         },
     )
+    if run.get("env_version", "v0") != env_version:
+        raise ValueError(
+            f"{out_json} holds {label!r} evaluated on {run.get('env_version', 'v0')}, not {env_version}; "
+            "use another --label"
+        )
     if run.get("policy", "endowam") != kind:
         raise ValueError(
             f"{out_json} holds {label!r} (policy {run.get('policy', 'endowam')}) but {train_dir} trains "
@@ -383,7 +393,7 @@ def curve(
         else:
             row = {"weights": weights, "offline": offline_accuracy(ckpt, heldout_root, max_samples)}
             row["closed_loop"] = closed_loop(
-                ckpt, work / label / f"step{step + step_offset:06d}", episodes, seed
+                ckpt, work / label / f"step{step + step_offset:06d}", episodes, seed, env_version=env_version
             )
         rows[key] = row
         out_json.parent.mkdir(parents=True, exist_ok=True)

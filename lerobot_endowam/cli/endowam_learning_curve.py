@@ -48,6 +48,12 @@ def main(argv: list[str] | None = None) -> int:
         help="steps the run started from (a fine-tune such as DAgger continues the curve there)",
     )
     p.add_argument(
+        "--env-version",
+        choices=("v0", "v1"),
+        default="v0",
+        help="the env the dev-seed episodes run in (v1: the canonical viewpoint)",
+    )
+    p.add_argument(
         "--refresh-offline",
         action="store_true",
         help="recompute the offline accuracy of checkpoints already in the JSON (same weights), keeping "
@@ -80,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
             args.work_dir,
             args.step_offset,
             args.refresh_offline,
+            args.env_version,
         )
     except ValueError as e:
         p.error(str(e))

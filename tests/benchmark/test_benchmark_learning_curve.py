@@ -30,7 +30,7 @@ def calls(monkeypatch):
         seen["offline"].append(ckpt.parent.name)
         return {"samples": 1, "acc_insertion": 0.5, "acc_roll": 0.5, "acc_bending": 0.5}
 
-    def closed(ckpt, out_dir, episodes, seed):
+    def closed(ckpt, out_dir, episodes, seed, env_version="v0"):
         seen["closed_loop"].append(out_dir.name)
         per_task = {
             t: {
@@ -109,6 +109,14 @@ def test_a_label_keeps_its_train_dir(tmp_path, calls):
     with pytest.raises(ValueError, match=r"holds 'r' from .*a, not .*b; use another --label"):
         lc.curve(fake_run(tmp_path / "b", [10]), tmp_path, out, episodes=2, label="r", work=tmp_path / "work")
     assert calls["closed_loop"] == ["step000010"]
+
+
+def test_a_label_keeps_its_env_version(tmp_path, calls):
+    out, run = tmp_path / "curve", fake_run(tmp_path / "a", [10])
+    lc.curve(run, tmp_path, out, episodes=2, label="r", work=tmp_path / "work", env_version="v1")
+    assert json.loads(out.with_suffix(".json").read_text())["r"]["env_version"] == "v1"
+    with pytest.raises(ValueError, match="holds 'r' evaluated on v1, not v0; use another --label"):
+        lc.curve(run, tmp_path, out, episodes=2, label="r", work=tmp_path / "work")
 
 
 def test_a_finished_eval_of_other_weights_is_refused_not_reused(tmp_path, monkeypatch):

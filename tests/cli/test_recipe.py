@@ -3,6 +3,7 @@ refusals before any work, and the resume and ship logic on fake folders (nothing
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import shlex
@@ -749,3 +750,16 @@ def test_every_recipes_commands_use_only_flags_their_tools_know(capsys):
                     assert top in fields or top == "config_path", (path.stem, key)
                     if sub and not (baseline and top == "policy"):
                         assert sub in fields[top] or (top, sub) == ("policy", "path"), (path.stem, key)
+
+
+def test_a_v1_recipe_records_and_evaluates_on_the_canonical_viewpoint_and_a_v0_one_says_nothing(capsys):
+    v1 = dry(capsys, "endowam_small_v1", "--work-dir", WORK, "--fast", "off")
+    builds = v1["datasets"]
+    curves = [c for c in v1["bc"] if "lerobot_endowam.cli.endowam_learning_curve" in c]
+    assert len(builds) == 2 and curves
+    for command in [*builds, *curves]:
+        assert flags(command)["env-version"] == "v1", command
+    v0 = dry(capsys, "endowam_small", "--work-dir", WORK, "--fast", "off")
+    assert all("--env-version" not in c for cs in v0.values() for c in cs)
+    with pytest.raises(rc.RecipeError, match="build.env_version must be v0 or v1"):
+        rc.check(dataclasses.replace(rc.load("endowam_small_v1"), build=rc.Build(env_version="v2")))
