@@ -51,6 +51,11 @@ def _counts(results: dict, name: str, tasks: tuple[str, ...]) -> dict[str, tuple
     return {t: (per[t]["success"], per[t]["trials"]) for t in tasks}
 
 
+def _pooled(counts: dict[str, tuple[int, int]]) -> tuple[int, int]:
+    """Successes and trials over every procedure (the average's episodes)."""
+    return sum(k for k, _ in counts.values()), sum(n for _, n in counts.values())
+
+
 def on_protocol(results: dict, name: str) -> bool:
     """Whether `name` was evaluated on the whole protocol: the same 32 seeds per procedure from the
     protocol's first seed (their roll offsets span 360 degrees)."""
@@ -167,7 +172,7 @@ def table1(results: dict) -> str:
     """The rows on the whole protocol, best average first, and the privileged expert for reference."""
     tasks = tuple(results["meta"]["tasks"])
     names = [n for n in results["table1"] if on_protocol(results, n)]
-    names.sort(key=lambda n: -sum(k for k, _ in _counts(results, n, tasks).values()))
+    names.sort(key=lambda n: -_pooled(_counts(results, n, tasks))[0])
     head = [
         "policy",
         "uses beyond frame + instruction",
@@ -179,7 +184,7 @@ def table1(results: dict) -> str:
     lines = [_row(head), "|---|---|" + "---:|" * (len(tasks) + 1) + "---|---|"]
     for n in names:
         counts = _counts(results, n, tasks)
-        k, trials = sum(c[0] for c in counts.values()), sum(c[1] for c in counts.values())
+        k, trials = _pooled(counts)
         f = results["table1"][n]["failures"]
         lines.append(
             _row(
@@ -232,7 +237,7 @@ def off_protocol(results: dict) -> str:
     ]
     for n in names:
         counts = _counts(results, n, tasks)
-        k, trials = sum(c[0] for c in counts.values()), sum(c[1] for c in counts.values())
+        k, trials = _pooled(counts)
         seeds = results["per_policy"][n][tasks[0]]["seeds"]
         lines.append(
             _row(
@@ -275,7 +280,7 @@ def table2(results: dict) -> str:
     base = results["table1"][FULL]["average"]
     for n in (FULL, *matched):
         counts = _counts(results, n, tasks)
-        k, trials = sum(c[0] for c in counts.values()), sum(c[1] for c in counts.values())
+        k, trials = _pooled(counts)
         lines.append(
             _row(
                 [
